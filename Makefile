@@ -1,0 +1,33 @@
+# Two commands do all set-up on a fresh machine: `make demo` and `make test`.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+DEMO_OUT ?= runs/demo
+
+.PHONY: demo test bench sysdeps venv clean-venv estimators
+
+sysdeps:
+	@bash scripts/sysdeps.sh
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade "pip>=24"
+	$(PY) -m pip install -q -e ".[all,dev]"
+	@touch $(STAMP)
+
+venv: sysdeps $(STAMP)
+
+test: venv
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+demo: venv
+	$(VENV)/bin/codesign optimize scenes/default.toml --out $(DEMO_OUT) --resume
+
+bench: venv
+	$(VENV)/bin/codesign bench --out benchmarks/results
+
+estimators: venv
+	$(PY) estimators/make_zoo.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,41 @@
+"""Shared fixtures: dtype/device parameters, tolerance table, paths to optional real assets."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+YCB_CAN = SHARED / "assets" / "ycb" / "005_tomato_soup_can"
+
+# One tolerance table per dtype (absolute, relative) for comparisons of computed values.
+TOL = {torch.float32: (1e-5, 1e-4), torch.float64: (1e-10, 1e-9)}
+
+
+@pytest.fixture(params=[torch.float32, torch.float64], ids=["f32", "f64"])
+def dtype(request) -> torch.dtype:
+    return request.param
+
+
+@pytest.fixture(params=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def device(request) -> str:
+    return request.param
+
+
+@pytest.fixture
+def ycb_can() -> Path:
+    """Folder of the real YCB soup can; the test skips when ../shared is not beside the checkout."""
+    if not (YCB_CAN / "textured.obj").exists():
+        pytest.skip(f"real YCB can not found at {YCB_CAN} (../shared absent in this checkout)")
+    return YCB_CAN
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
