@@ -111,11 +111,16 @@ def pixel_grid(K: Intrinsics, dtype: torch.dtype = torch.float32, device=None) -
     return torch.stack([uu, vv], dim=-1)
 
 
-def _undistort(xd: Tensor, yd: Tensor, dist: tuple[float, ...], iters: int = 10) -> tuple[Tensor, Tensor]:
-    """Invert OpenCV's distortion model on normalised coordinates by fixed-point iteration.
+def _undistort(
+    xd: Tensor, yd: Tensor, dist: tuple[float, ...], iters: int = 10, newton_steps: int = 3
+) -> tuple[Tensor, Tensor]:
+    """Invert OpenCV's distortion model on normalised coordinates.
 
-    Converges for the mild distortion of real lenses (|k1| r^2 well below 1); the residual is checked by
-    the tests against OpenCV's forward projection.
+    ``iters`` fixed-point iterations (OpenCV's own scheme: x = (xd - tangential(x)) / radial(x)) bring the
+    estimate close, then ``newton_steps`` Newton steps on ``distort(x) - xd`` with the analytic 2x2 Jacobian
+    converge quadratically, so the residual is far below 1e-3 px for real lenses (|k1| r^2 well below 1);
+    the tests check it against ``cv2.projectPoints``. Where the Jacobian is singular (far outside the
+    lens's valid field) the Newton step is skipped.
     """
     k1, k2, k3, p1, p2 = dist
     x, y = xd.clone(), yd.clone()
@@ -126,6 +131,23 @@ def _undistort(xd: Tensor, yd: Tensor, dist: tuple[float, ...], iters: int = 10)
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         x = (xd - dx) / radial
         y = (yd - dy) / radial
+    for _ in range(newton_steps):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        g = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        fx, fy = distort(x, y, dist)
+        fx, fy = fx - xd, fy - yd
+        jxx = radial + 2.0 * x * x * g + 2.0 * p1 * y + 6.0 * p2 * x
+        jyy = radial + 2.0 * y * y * g + 6.0 * p1 * y + 2.0 * p2 * x
+        jxy = 2.0 * x * y * g + 2.0 * p1 * x + 2.0 * p2 * y
+        det = jxx * jyy - jxy * jxy
+        ok = det.abs() > torch.finfo(x.dtype).eps
+        # Safe divisor on the skipped branch so no inf/NaN appears even where it is discarded.
+        det = torch.where(ok, det, torch.ones_like(det))
+        step_x = (jyy * fx - jxy * fy) / det
+        step_y = (jxx * fy - jxy * fx) / det
+        x = torch.where(ok, x - step_x, x)
+        y = torch.where(ok, y - step_y, y)
     return x, y
 
 

@@ -1,0 +1,105 @@
+"""The one estimator contract every frozen task model is seen through.
+
+An :class:`Estimator` takes float images (B, 3, H, W), sRGB in [0, 1], at any size, and returns the task
+output:
+
+* segmentation: (B, H, W) per-pixel probability of the card's target channel, at the input resolution;
+* classification: (B, C) class probabilities (the card's ``channel`` is the target class).
+
+The adapter owns resizing, layout, value range, mean/std, channel order, output selection, activation and
+channel (:mod:`codesign.adapters.preprocessing`), so the optimiser never knows them. Parameters are frozen
+(``requires_grad`` False) and the module stays in eval mode (``train()`` is a no-op); gradients flow to the
+input image. Bad inputs and bad network outputs (NaN/inf, wrong rank) raise a one-line ValueError naming the
+card and the tensor.
+
+Subclasses implement :meth:`Estimator.run_network`: network-input tensor → raw outputs (tensor, tuple or
+name → tensor mapping).
+
+Example:
+    >>> est = load_estimator("estimators/tinyseg/card.toml")       # doctest: +SKIP
+    >>> prob = est(torch.rand(2, 3, 96, 160))                      # doctest: +SKIP
+    >>> prob.shape                                                  # doctest: +SKIP
+    torch.Size([2, 96, 160])
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from jaxtyping import Float
+from torch import Tensor, nn
+
+from codesign.adapters.card import EstimatorCard
+from codesign.adapters.preprocessing import postprocess, preprocess, select_output
+
+__all__ = ["Estimator", "freeze"]
+
+
+def freeze(module: nn.Module) -> nn.Module:
+    """Put a module in eval mode with every parameter's ``requires_grad`` off; returns it."""
+    module.eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+class Estimator(nn.Module):
+    """A frozen task model behind the card's pre/post-processing (see module docs)."""
+
+    output_names: Sequence[str] = ()
+
+    def __init__(self, card: EstimatorCard):
+        super().__init__()
+        self.card = card
+
+    @property
+    def task(self) -> str:
+        return self.card.task
+
+    @property
+    def target(self) -> int:
+        """Target channel (segmentation) or class (classification)."""
+        return self.card.output.channel
+
+    def train(self, mode: bool = True) -> "Estimator":
+        """Estimators are frozen: always stays in eval mode."""
+        return super().train(False)
+
+    def run_network(self, x: Tensor) -> Any:
+        """Network input (preprocessed) → raw outputs. Implemented by each adapter."""
+        raise NotImplementedError(f"{type(self).__name__} must implement run_network")
+
+    def check_images(self, images: Any) -> None:
+        """Raise a one-line ValueError naming the card when ``images`` is not (B, 3, H, W) floats."""
+        label = self.card.label
+        if not isinstance(images, Tensor):
+            raise ValueError(f"estimator {label}: images must be a torch.Tensor (B, 3, H, W), got {type(images).__name__}")
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(
+                f"estimator {label}: images tensor has shape {tuple(images.shape)}, expected (B, 3, H, W) channels-first sRGB"
+            )
+        if not images.is_floating_point():
+            raise ValueError(f"estimator {label}: images tensor has dtype {images.dtype}, expected float in [0, 1]")
+        if images.shape[0] == 0 or images.shape[2] < 2 or images.shape[3] < 2:
+            raise ValueError(f"estimator {label}: images tensor has shape {tuple(images.shape)}, too small")
+
+    def forward(self, images: Float[Tensor, "b 3 h w"]) -> Tensor:
+        """Images (B, 3, H, W) sRGB [0, 1] → (B, H, W) probabilities or (B, C) class probabilities."""
+        self.check_images(images)
+        b, _, h, w = images.shape
+        x = preprocess(images, self.card.input)
+        try:
+            outputs = self.run_network(x)
+        except (RuntimeError, ValueError, IndexError) as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(
+                f"estimator {self.card.label}: the network rejected its input tensor of shape {tuple(x.shape)} "
+                f"(check [input] size/layout in the card): {msg}"
+            ) from e
+        raw = select_output(outputs, self.card.output, self.card, self.output_names)
+        return postprocess(raw, self.card, h, w, b)
+
+    def extra_repr(self) -> str:
+        return f"card={self.card.label}, task={self.card.task}, kind={self.card.kind}"
+

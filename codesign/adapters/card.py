@@ -1,0 +1,325 @@
+"""Estimator cards: a small TOML file next to a model that says how to feed it and read it.
+
+A card describes everything the adapter owns, so the optimiser never knows about it: which file to load,
+the network's input size, layout, value range, normalisation and channel order, and which output,
+activation and channel (segmentation) or class (classification) is the task's target. Paths are relative
+to the card's folder.
+
+Example card::
+
+    [estimator]
+    kind = "onnx"            # "onnx" | "torch" | "torchscript" | "python"
+    path = "model.onnx"      # torch: state-dict file + factory = "module:function"; python: entry = "module:factory"
+    task = "segmentation"    # | "classification"
+    gradient = "autograd"    # | "spsa" | "nes" (black-box: onnxruntime + gradient estimates, onnx only)
+    parity_tol = 1e-3        # onnx: refuse a conversion whose outputs differ more from onnxruntime
+
+    [input]
+    size = [128, 128]        # [W, H]; or multiple_of = 32 (the image is resized to the nearest multiple)
+    layout = "NCHW"          # | "NHWC"
+    range = [0.0, 1.0]       # the network's value range for sRGB 0..1
+    mean = [0.0, 0.0, 0.0]   # subtracted after the range mapping (in range units) ...
+    std = [1.0, 1.0, 1.0]    # ... then divided by
+    channels = "RGB"         # | "BGR"
+
+    [output]
+    index = 0                # or name = "logits"
+    activation = "sigmoid"   # "none" | "sigmoid" | "softmax"
+    channel = 0              # target channel (segmentation) / target class (classification)
+    layout = "NCHW"          # | "NHWC" for (B, h, w, C) segmentation outputs
+
+    [blackbox]               # only read when gradient = "spsa" | "nes"
+    queries = 200            # network evaluations per backward pass (antithetic pairs = queries / 2)
+    sigma = 1e-2             # finite-difference step, in network-input units
+    seed = 0
+    downsample = 4           # probe directions at 1/downsample resolution, upsampled bilinearly
+
+    [notes]                  # free-form strings for people (how the model was made, caveats)
+    how = "..."
+
+Errors name the card file and the key, on one line.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+__all__ = [
+    "Kind",
+    "Task",
+    "Layout",
+    "Activation",
+    "GradientMode",
+    "InputSpec",
+    "OutputSpec",
+    "BlackBoxSpec",
+    "EstimatorCard",
+    "load_card",
+    "parse_card",
+]
+
+Kind = Literal["onnx", "torch", "torchscript", "python"]
+Task = Literal["segmentation", "classification"]
+Layout = Literal["NCHW", "NHWC"]
+Activation = Literal["none", "sigmoid", "softmax"]
+GradientMode = Literal["autograd", "spsa", "nes"]
+Channels = Literal["RGB", "BGR"]
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How an sRGB image in [0, 1] becomes the network's input tensor."""
+
+    size: tuple[int, int] | None = None
+    """Fixed network input size [W, H]; None when ``multiple_of`` is used."""
+    multiple_of: int | None = None
+    """Resize each side to the nearest positive multiple of this (fully convolutional nets)."""
+    layout: Layout = "NCHW"
+    range: tuple[float, float] = (0.0, 1.0)
+    """Values that sRGB 0 and 1 map to (e.g. [0, 255])."""
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Subtracted per channel after the range mapping, in the network's channel order."""
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    channels: Channels = "RGB"
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """Which network output is the task's, and how it becomes probabilities."""
+
+    index: int | None = 0
+    name: str | None = None
+    activation: Activation = "sigmoid"
+    channel: int = 0
+    layout: Layout = "NCHW"
+
+
+@dataclass(frozen=True)
+class BlackBoxSpec:
+    """Gradient-estimate settings for black-box mode (see :mod:`codesign.adapters.blackbox`)."""
+
+    queries: int = 200
+    sigma: float = 1e-2
+    seed: int = 0
+    downsample: int = 4
+
+
+@dataclass(frozen=True)
+class EstimatorCard:
+    """A parsed, validated card. ``source`` is the card file; model paths are resolved absolute."""
+
+    source: Path
+    kind: Kind
+    task: Task
+    path: Path | None = None
+    factory: str | None = None
+    entry: str | None = None
+    gradient: GradientMode = "autograd"
+    parity_tol: float = 1e-3
+    name: str = ""
+    input: InputSpec = field(default_factory=InputSpec)
+    output: OutputSpec = field(default_factory=OutputSpec)
+    blackbox: BlackBoxSpec = field(default_factory=BlackBoxSpec)
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        """Short identifier used in error messages: the card file."""
+        return str(self.source)
+
+
+_SECTIONS = {"estimator", "input", "output", "blackbox", "notes"}
+_ESTIMATOR_KEYS = {"kind", "path", "factory", "entry", "task", "gradient", "parity_tol", "name"}
+_INPUT_KEYS = {"size", "multiple_of", "layout", "range", "mean", "std", "channels"}
+_OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout"}
+_BLACKBOX_KEYS = {"queries", "sigma", "seed", "downsample"}
+
+
+class _Reader:
+    """Typed access to one card table, with errors that name the card and the key."""
+
+    def __init__(self, card: str, section: str, table: Any, allowed: set[str]):
+        if not isinstance(table, dict):
+            raise ValueError(f"estimator card {card}: [{section}] must be a table")
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            raise ValueError(
+                f"estimator card {card}: unknown key {section}.{unknown[0]} (allowed: {', '.join(sorted(allowed))})"
+            )
+        self.card, self.section, self.table = card, section, table
+
+    def _err(self, key: str, what: str) -> ValueError:
+        return ValueError(f"estimator card {self.card}: {self.section}.{key} {what}, got {self.table.get(key)!r}")
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def choice(self, key: str, options: tuple[str, ...], default: str | None = None) -> str:
+        if key not in self.table:
+            if default is None:
+                raise ValueError(f"estimator card {self.card}: missing key {self.section}.{key} (one of {options})")
+            return default
+        v = self.table[key]
+        if v not in options:
+            raise self._err(key, f"must be one of {options}")
+        return v
+
+    def string(self, key: str) -> str | None:
+        if key not in self.table:
+            return None
+        v = self.table[key]
+        if not isinstance(v, str) or not v:
+            raise self._err(key, "must be a non-empty string")
+        return v
+
+    def integer(self, key: str, default: int | None, minimum: int) -> int | None:
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise self._err(key, f"must be an integer >= {minimum}")
+        return v
+
+    def number(self, key: str, default: float, positive: bool = True) -> float:
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
+            raise self._err(key, "must be a finite number" + (" > 0" if positive else ""))
+        return float(v)
+
+    def numbers(self, key: str, n: int, default: tuple, positive: bool = False) -> tuple:
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        ok = (
+            isinstance(v, list)
+            and len(v) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        )
+        if ok and positive:
+            ok = all(x > 0 for x in v)
+        if not ok:
+            raise self._err(key, f"must be a list of {n} finite numbers" + (" > 0" if positive else ""))
+        return tuple(float(x) for x in v)
+
+
+def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
+    """Validate a card already parsed from TOML. ``source`` is the card's path (relative paths resolve from it)."""
+    source = Path(source)
+    card = str(source)
+    unknown = sorted(set(data) - _SECTIONS)
+    if unknown:
+        raise ValueError(f"estimator card {card}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(_SECTIONS))})")
+    if "estimator" not in data:
+        raise ValueError(f"estimator card {card}: missing table [estimator]")
+    est = _Reader(card, "estimator", data["estimator"], _ESTIMATOR_KEYS)
+    kind = est.choice("kind", get_args(Kind))
+    task = est.choice("task", get_args(Task))
+    gradient = est.choice("gradient", get_args(GradientMode), "autograd")
+    if gradient != "autograd" and kind != "onnx":
+        raise ValueError(f"estimator card {card}: estimator.gradient = {gradient!r} (black-box) needs kind = 'onnx'")
+
+    def resolve(key: str) -> Path:
+        rel = est.string(key)
+        if rel is None:
+            raise ValueError(f"estimator card {card}: missing key estimator.{key} (needed for kind = {kind!r})")
+        p = (source.parent / rel).resolve()
+        if not p.is_file():
+            raise FileNotFoundError(f"estimator card {card}: estimator.{key} = {rel!r}: file not found at {p}")
+        return p
+
+    path = factory = entry = None
+    if kind in ("onnx", "torchscript"):
+        path = resolve("path")
+    elif kind == "torch":
+        factory = est.string("factory")
+        if factory is None or ":" not in factory:
+            raise ValueError(f"estimator card {card}: estimator.factory must be 'module:function' for kind = 'torch'")
+        path = resolve("path") if est.has("path") else None
+    elif kind == "python":
+        entry = est.string("entry")
+        if entry is None or ":" not in entry:
+            raise ValueError(f"estimator card {card}: estimator.entry must be 'module:factory' for kind = 'python'")
+        path = resolve("path") if est.has("path") else None
+    for key, allowed_kinds in (("factory", ("torch",)), ("entry", ("python",))):
+        if est.has(key) and kind not in allowed_kinds:
+            raise ValueError(f"estimator card {card}: estimator.{key} is not used by kind = {kind!r}")
+
+    inp = _Reader(card, "input", data.get("input", {}), _INPUT_KEYS)
+    size = inp.numbers("size", 2, None, positive=True)
+    if size is not None and any(s != int(s) for s in size):
+        raise ValueError(f"estimator card {card}: input.size must be two positive integers [W, H], got {list(size)}")
+    multiple_of = inp.integer("multiple_of", None, 1)
+    if (size is None) == (multiple_of is None):
+        raise ValueError(f"estimator card {card}: [input] needs exactly one of size = [W, H] or multiple_of = N")
+    rng = inp.numbers("range", 2, (0.0, 1.0))
+    if rng[0] == rng[1]:
+        raise ValueError(f"estimator card {card}: input.range must map 0 and 1 to different values, got {list(rng)}")
+    input_spec = InputSpec(
+        size=None if size is None else (int(size[0]), int(size[1])),
+        multiple_of=multiple_of,
+        layout=inp.choice("layout", get_args(Layout), "NCHW"),
+        range=rng,
+        mean=inp.numbers("mean", 3, (0.0, 0.0, 0.0)),
+        std=inp.numbers("std", 3, (1.0, 1.0, 1.0), positive=True),
+        channels=inp.choice("channels", get_args(Channels), "RGB"),
+    )
+
+    out = _Reader(card, "output", data.get("output", {}), _OUTPUT_KEYS)
+    if out.has("index") and out.has("name"):
+        raise ValueError(f"estimator card {card}: [output] takes index or name, not both")
+    name = out.string("name")
+    output_spec = OutputSpec(
+        index=None if name is not None else out.integer("index", 0, 0),
+        name=name,
+        activation=out.choice("activation", get_args(Activation), "sigmoid" if task == "segmentation" else "softmax"),
+        channel=out.integer("channel", 0, 0),
+        layout=out.choice("layout", get_args(Layout), "NCHW"),
+    )
+
+    bb = _Reader(card, "blackbox", data.get("blackbox", {}), _BLACKBOX_KEYS)
+    queries = bb.integer("queries", 200, 2)
+    if queries % 2:
+        raise ValueError(f"estimator card {card}: blackbox.queries must be even (antithetic pairs), got {queries}")
+    blackbox = BlackBoxSpec(
+        queries=queries,
+        sigma=bb.number("sigma", 1e-2),
+        seed=bb.integer("seed", 0, 0),
+        downsample=bb.integer("downsample", 4, 1),
+    )
+
+    notes = data.get("notes", {})
+    if not isinstance(notes, dict):
+        raise ValueError(f"estimator card {card}: [notes] must be a table")
+    return EstimatorCard(
+        source=source,
+        kind=kind,
+        task=task,
+        path=path,
+        factory=factory,
+        entry=entry,
+        gradient=gradient,
+        parity_tol=est.number("parity_tol", 1e-3),
+        name=est.string("name") or source.parent.name,
+        input=input_spec,
+        output=output_spec,
+        blackbox=blackbox,
+        notes=dict(notes),
+    )
+
+
+def load_card(path: str | Path) -> EstimatorCard:
+    """Read and validate a card file; raises FileNotFoundError / ValueError naming the card and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"estimator card not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"estimator card {path}: not valid TOML ({e})") from None
+    return parse_card(data, path.resolve())

@@ -1,0 +1,51 @@
+"""Architectures of the bundled toy estimators (``estimators/``): a tiny U-Net for binary segmentation.
+
+Used by ``estimators/make_zoo.py`` to train and export the zoo, and by the zoo's torch cards
+(``factory = "codesign.adapters.zoo_nets:tinyseg"``) to rebuild the module for a state dict.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor, nn
+
+__all__ = ["TinyUNet", "tinyseg"]
+
+
+def _block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU(inplace=True)
+    )
+
+
+class TinyUNet(nn.Module):
+    """Three-level U-Net: images (B, 3, H, W) in [0, 1] (H, W multiples of 4) → logits (B, 1, H, W).
+
+    Decoder upsampling is bilinear (``align_corners=False``), which exports to an opset-17 ``Resize``.
+    """
+
+    def __init__(self, width: int = 16):
+        super().__init__()
+        c = int(width)
+        self.enc1 = _block(3, c)
+        self.enc2 = _block(c, 2 * c)
+        self.mid = _block(2 * c, 2 * c)
+        self.pool = nn.MaxPool2d(2)
+        self.up = nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False)
+        self.dec2 = _block(4 * c, 2 * c)
+        self.dec1 = _block(3 * c, c)
+        self.head = nn.Conv2d(c, 1, 1)
+
+    def forward(self, x: Float[Tensor, "b 3 h w"]) -> Float[Tensor, "b 1 h w"]:
+        e1 = self.enc1(x)
+        e2 = self.enc2(self.pool(e1))
+        m = self.mid(self.pool(e2))
+        d2 = self.dec2(torch.cat([self.up(m), e2], 1))
+        d1 = self.dec1(torch.cat([self.up(d2), e1], 1))
+        return self.head(d1)
+
+
+def tinyseg() -> TinyUNet:
+    """Factory of the zoo's segmentation nets (the cards' ``factory``): an untrained TinyUNet(width=8)."""
+    return TinyUNet(width=8)

@@ -1,0 +1,321 @@
+"""Bake the perturbation into the mesh's UV texture, export it, and check the bake against the NeRF.
+
+For each texel of the texture (trimesh/OpenGL UV convention: ``v = 0`` is the image's bottom row, texel
+``(row, col)`` has its centre at ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``) the triangles are
+rasterised in UV space: texel centres inside a triangle get barycentric coordinates ``b``, the surface point
+``x = Σ b_k V_k`` and the interpolated unit normal ``n``. The field is queried at ``x - inset · n`` (``inset``
+metres inside the surface; 0 by default, since the colour Δ is a smooth, view-independent 3D field that is the
+same just inside and on the surface; a NeRF's *colour* is better read slightly inside, where its density peaks).
+
+What is written (``what=``):
+
+* ``"delta"`` (default): ``texture_after = apply_delta(texture_before, Δ(x))`` — only the *change* is baked. The
+  perturbation is smooth (a coarse grid), while the original texture carries print detail finer than any NeRF
+  resolves; adding Δ to the original texels keeps that detail and changes exactly what the optimiser changed,
+  and at Δ = 0 the texture is returned unchanged bit for bit.
+* ``"colour"``: the field's colour itself ``rgb(x, d = -n)`` (the NeRF's appearance, blurrier than the original).
+
+Texels not covered by any triangle keep the original colour, except a ``gutter_px`` wide band around the
+charts, which takes the Δ of the nearest covered texel so that bilinear texture filtering at chart seams does
+not mix in unchanged colours. With ``texture_size`` smaller than the texture, Δ is evaluated at that size and
+upsampled bilinearly onto the full-size texture (Δ is smooth), which keeps the original size and detail.
+
+Example:
+    >>> from codesign.data.procedural import make_can
+    >>> can = make_can(texture_size=32, segments=8)
+    >>> tex = bake_texture(lambda x: torch.zeros_like(x), can)
+    >>> tex.size
+    (32, 32)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import trimesh
+from PIL import Image
+from torch import Tensor
+from typing_extensions import assert_never
+
+from codesign.fields.perturbation import apply_delta
+
+__all__ = ["texel_surface_points", "bake_texture", "export_textured_mesh", "bake_check", "mesh_texture"]
+
+BakeWhat = Literal["delta", "colour"]
+# Texel centres this far outside a triangle (in barycentric units) still count as inside: the edge a texel
+# centre lies exactly on belongs to both neighbours, and rounding must not drop it from both.
+_BARY_TOL = 1e-9
+# Upper bound on candidate texels per rasterisation chunk (bounds memory at ~50 bytes per candidate).
+_CHUNK = 2_000_000
+
+
+def mesh_texture(mesh: trimesh.Trimesh) -> Image.Image:
+    """The mesh's base-colour texture (PIL, RGB), or a ValueError naming what is missing."""
+    visual = mesh.visual
+    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
+        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with codesign.data.procedural.load_mesh")
+    if len(visual.uv) != len(mesh.vertices):
+        raise ValueError(f"mesh has {len(visual.uv)} UVs for {len(mesh.vertices)} vertices; load it with process=False")
+    mat = visual.material
+    image = getattr(mat, "image", None)
+    if image is None:
+        image = getattr(mat, "baseColorTexture", None)
+    if image is None:
+        raise ValueError("mesh's material has no texture image")
+    return image.convert("RGB")
+
+
+def texel_surface_points(
+    mesh: trimesh.Trimesh, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rasterise the mesh's UV charts at ``width x height``.
+
+    Returns:
+        ``rows, cols`` (T,) int texel indices, ``points`` (T, 3) float64 surface points, ``normals`` (T, 3)
+        unit normals (interpolated vertex normals), one entry per covered texel (a texel claimed by two
+        triangles, on a shared edge, appears once).
+    """
+    uv = np.asarray(mesh.visual.uv, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    vnorm = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    # Texel-space coordinates: x = u W - 0.5, y = (1 - v) H - 0.5 so texel (row, col) centre is (col, row).
+    tx = uv[:, 0] * width - 0.5
+    ty = (1.0 - uv[:, 1]) * height - 0.5
+    fx, fy = tx[faces], ty[faces]  # (F, 3)
+    c0 = np.clip(np.ceil(fx.min(1)), 0, width - 1).astype(np.int64)
+    c1 = np.clip(np.floor(fx.max(1)), 0, width - 1).astype(np.int64)
+    r0 = np.clip(np.ceil(fy.min(1)), 0, height - 1).astype(np.int64)
+    r1 = np.clip(np.floor(fy.max(1)), 0, height - 1).astype(np.int64)
+    nw = np.maximum(c1 - c0 + 1, 0)
+    nh = np.maximum(r1 - r0 + 1, 0)
+    # Triangles whose bbox holds no texel centre (or that lie outside the atlas) produce nothing.
+    nw[fx.max(1) < 0] = 0
+    nw[fx.min(1) > width - 1] = 0
+    nh[fy.max(1) < 0] = 0
+    nh[fy.min(1) > height - 1] = 0
+    counts = nw * nh
+    out_r, out_c, out_p, out_n = [], [], [], []
+    start = 0
+    csum = np.cumsum(counts)
+    while start < len(faces):
+        base = csum[start - 1] if start > 0 else 0
+        stop = int(np.searchsorted(csum, base + _CHUNK, side="right"))
+        stop = max(stop, start + 1)
+        idx = np.arange(start, stop)
+        cnt = counts[idx]
+        if cnt.sum() > 0:
+            f = np.repeat(idx, cnt)
+            local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            col = c0[f] + local % nw[f]
+            row = r0[f] + local // nw[f]
+            ax, ay = fx[f, 0], fy[f, 0]
+            e1x, e1y = fx[f, 1] - ax, fy[f, 1] - ay
+            e2x, e2y = fx[f, 2] - ax, fy[f, 2] - ay
+            det = e1x * e2y - e2x * e1y
+            ok = np.abs(det) > 1e-14  # UV-degenerate triangles cover no texels
+            safe = np.where(ok, det, 1.0)
+            px, py = col - ax, row - ay
+            b1 = (px * e2y - e2x * py) / safe
+            b2 = (e1x * py - px * e1y) / safe
+            b0 = 1.0 - b1 - b2
+            inside = ok & (b0 >= -_BARY_TOL) & (b1 >= -_BARY_TOL) & (b2 >= -_BARY_TOL)
+            f, row, col = f[inside], row[inside], col[inside]
+            bary = np.stack([b0[inside], b1[inside], b2[inside]], -1)
+            tri = faces[f]
+            out_p.append(np.einsum("tk,tkd->td", bary, verts[tri]))
+            out_n.append(np.einsum("tk,tkd->td", bary, vnorm[tri]))
+            out_r.append(row)
+            out_c.append(col)
+        start = stop
+    if not out_r:
+        z = np.zeros((0, 3))
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), z, z
+    rows, cols = np.concatenate(out_r), np.concatenate(out_c)
+    pts, nrm = np.concatenate(out_p), np.concatenate(out_n)
+    # One entry per texel: keep the last writer (shared edges map to the same 3D point anyway).
+    key = rows * width + cols
+    _, first = np.unique(key[::-1], return_index=True)
+    keep = len(key) - 1 - first
+    nrm = nrm[keep]
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    return rows[keep], cols[keep], pts[keep], nrm
+
+
+def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int) -> Tensor:
+    outs = []
+    for i in range(0, x.shape[0], chunk):
+        xs, ns = x[i : i + chunk], n[i : i + chunk]
+        match what:
+            case "delta":
+                v = fn(xs)
+            case "colour":
+                v = fn(xs, -ns)[1]
+            case _:
+                assert_never(what)
+        if v.shape != xs.shape:
+            raise ValueError(f"the bake field must return (N, 3) colours/deltas, got {tuple(v.shape)} for {tuple(xs.shape)}")
+        outs.append(v.detach().to(torch.float32).cpu())
+    return torch.cat(outs) if outs else torch.zeros(0, 3)
+
+
+def _dilate(values: Tensor, covered: Tensor, steps: int) -> tuple[Tensor, Tensor]:
+    """Spread (H, W, C) values into uncovered texels, ``steps`` texels (8-neighbour mean), for gutters."""
+    v = (values * covered[..., None]).permute(2, 0, 1)[None]
+    m = covered.to(values.dtype)[None, None]
+    for _ in range(steps):
+        num = F.avg_pool2d(v, 3, stride=1, padding=1, count_include_pad=False)
+        den = F.avg_pool2d(m, 3, stride=1, padding=1, count_include_pad=False)
+        grow = (den > 0) & (m == 0)
+        v = torch.where(grow, num / den.clamp_min(1e-12), v)
+        m = torch.where(grow, torch.ones_like(m), m)
+    return v[0].permute(1, 2, 0), m[0, 0] > 0
+
+
+@torch.no_grad()
+def bake_texture(
+    field_fn_rgb: Callable,
+    mesh: trimesh.Trimesh,
+    *,
+    texture_size: int | tuple[int, int] | None = None,
+    what: BakeWhat = "delta",
+    inset: float = 0.0,
+    gutter_px: int = 2,
+    chunk: int = 2**16,
+    device: torch.device | str | None = None,
+) -> Image.Image:
+    """Bake the field into the mesh's texture (module doc) and return the new texture (same size, RGB).
+
+    Args:
+        field_fn_rgb: ``what="delta"``: ``Δ(x (N, 3)) -> (N, 3)`` (e.g. ``PerturbationField.delta_rgb``);
+            ``what="colour"``: a field ``(x, d) -> (σ, rgb)`` (e.g. the ``PerturbedField``).
+        mesh: UV-textured mesh in the object frame (the frame the field lives in).
+        texture_size: resolution ``S`` or ``(W, H)`` at which the field is evaluated (None: the texture's own).
+        inset: query depth below the surface along the normal, metres.
+        gutter_px: width of the gutter band around the charts that also gets the change.
+        device: where the field is evaluated (default: the field's parameters' device, else CPU).
+    """
+    before = mesh_texture(mesh)
+    W, H = before.size
+    if texture_size is None:
+        w, h = W, H
+    elif isinstance(texture_size, int):
+        w, h = texture_size, texture_size
+    else:
+        w, h = (int(s) for s in texture_size)
+    if w < 1 or h < 1:
+        raise ValueError(f"texture_size must be positive, got {texture_size}")
+    if device is None:
+        params = list(getattr(field_fn_rgb, "parameters", lambda: [])()) or list(
+            getattr(getattr(field_fn_rgb, "__self__", None), "parameters", lambda: [])()
+        )
+        device = params[0].device if params else "cpu"
+    rows, cols, pts, nrm = texel_surface_points(mesh, w, h)
+    x = torch.as_tensor(pts - inset * nrm, dtype=torch.float32, device=device)
+    n = torch.as_tensor(nrm, dtype=torch.float32, device=device)
+    vals = _query(field_fn_rgb, what, x, n, chunk)
+    r_t, c_t = torch.as_tensor(rows), torch.as_tensor(cols)
+    grid = torch.zeros(h, w, 3)
+    covered = torch.zeros(h, w, dtype=torch.bool)
+    grid[r_t, c_t] = vals
+    covered[r_t, c_t] = True
+    grid, covered = _dilate(grid, covered, gutter_px)
+    if (w, h) != (W, H):
+        # Bilinear upsampling of a smooth Δ (or colour); the coverage mask with nearest neighbours.
+        grid = F.interpolate(grid.permute(2, 0, 1)[None], size=(H, W), mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
+        covered = F.interpolate(covered[None, None].float(), size=(H, W), mode="nearest")[0, 0] > 0
+    tex = torch.from_numpy(np.asarray(before, dtype=np.float32) / 255.0)
+    match what:
+        case "delta":
+            new = apply_delta(tex, grid)
+        case "colour":
+            new = grid.clamp(0.0, 1.0)
+        case _:
+            assert_never(what)
+    out = torch.where(covered[..., None], new, tex)
+    arr = np.round(out.numpy() * 255.0).clip(0, 255).astype(np.uint8)
+    return Image.fromarray(arr, mode="RGB")
+
+
+def export_textured_mesh(mesh: trimesh.Trimesh, texture: Image.Image, out_dir: str | Path, name: str = "baked") -> Path:
+    """Write ``name.obj`` + its MTL + PNG texture into ``out_dir`` (each file atomically; the OBJ last).
+
+    Returns the OBJ's path; ``trimesh.load(path, process=False)`` gives back the UVs and the texture.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    uv = np.asarray(mesh.visual.uv)
+    material = trimesh.visual.material.SimpleMaterial(image=texture.convert("RGB"), diffuse=[255, 255, 255, 255],
+                                                      ambient=[255, 255, 255, 255])
+    baked = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False,
+                            visual=trimesh.visual.TextureVisuals(uv=uv, image=texture.convert("RGB"), material=material))
+    text, files = trimesh.exchange.obj.export_obj(baked, include_texture=True, return_texture=True,
+                                                  mtl_name=f"{name}.mtl")
+
+    def _atomic(path: Path, data: bytes) -> None:
+        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    for fname, data in files.items():
+        _atomic(out / fname, data)
+    obj = out / f"{name}.obj"
+    _atomic(obj, text.encode("utf-8"))
+    return obj
+
+
+def bake_check(
+    baked_mesh: trimesh.Trimesh,
+    field_fn: Callable,
+    K,
+    obj2cam: Tensor,
+    *,
+    aabb: Tensor,
+    renderer_kwargs: dict | None = None,
+    min_opacity: float = 0.5,
+) -> dict[str, float]:
+    """Render the baked mesh (pyrender, flat/unlit) and the perturbed NeRF from one view and compare them.
+
+    PSNR (dB) over object pixels: pixels in the mesh's mask where the NeRF's opacity is at least
+    ``min_opacity``; the NeRF colour is un-premultiplied by its opacity. The goal for a good bake is >= 28 dB.
+
+    Returns ``psnr``, ``mse``, ``max_abs`` (over object pixels), ``pixels`` (how many), ``mask_iou`` (mesh mask
+    vs NeRF opacity > ``min_opacity``).
+    """
+    from codesign.data.synth import render_mesh
+    from codesign.geometry.camera import invert_pose
+    from codesign.render.renderer import render_image
+
+    rgb_m, mask, _ = render_mesh(baked_mesh, K, obj2cam)
+    kw = {"near": 0.0, "far": 1e3, "n_samples": 128, **(renderer_kwargs or {})}
+    with torch.no_grad():
+        out = render_image(field_fn, K, invert_pose(torch.as_tensor(obj2cam, dtype=torch.float32)), aabb=aabb, **kw)
+    alpha = out["opacity"].cpu()
+    nerf = out["rgb"].cpu() / alpha.clamp_min(1e-6)[..., None]
+    nerf_mask = alpha >= min_opacity
+    sel = (mask > 0) & nerf_mask
+    n = int(sel.sum())
+    if n == 0:
+        raise ValueError("bake_check: the baked mesh and the NeRF share no object pixel in this view; pick a view that sees the object")
+    diff = (rgb_m[sel] - nerf[sel].clamp(0, 1)).float()
+    mse = float((diff**2).mean())
+    union = int(((mask > 0) | nerf_mask).sum())
+    return {
+        "psnr": 10.0 * math.log10(1.0 / max(mse, 1e-12)),
+        "mse": mse,
+        "max_abs": float(diff.abs().max()),
+        "pixels": float(n),
+        "mask_iou": n / max(union, 1),
+    }

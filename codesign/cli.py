@@ -1,0 +1,227 @@
+"""The ``codesign`` command line: a thin layer over :mod:`codesign.pipeline`.
+
+Exit codes: 0 success, 2 bad input (one line on stderr, no traceback unless ``--debug``), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tomllib
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from codesign.errors import InputError
+
+__all__ = ["main", "app"]
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Find the smallest change to an object's appearance that makes a frozen perception model succeed.",
+)
+
+_STATE = {"debug": False}
+
+Out = Annotated[Path, typer.Option("--out", "-o", help="Run folder to write (never overwritten without --force).")]
+Force = Annotated[bool, typer.Option("--force", help="Replace an existing run folder (swapped in only on success).")]
+Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run in --out.")]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+Seed = Annotated[Optional[int], typer.Option("--seed", help="Override [scene] seed.")]
+Mesh = Annotated[Optional[str], typer.Option("--mesh", help="Override [object] mesh (a path, or procedural:can).")]
+Est = Annotated[Optional[str], typer.Option("--estimator", help="Override [estimator] card (a card.toml path or zoo:NAME).")]
+
+
+@app.callback()
+def _root(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks.")] = False) -> None:
+    _STATE["debug"] = debug
+
+
+def _overrides(seed=None, mesh=None, estimator=None, **sections) -> dict:
+    ov: dict[str, dict] = {}
+    if seed is not None:
+        ov.setdefault("scene", {})["seed"] = seed
+    for sec, kv in sections.items():
+        kv = {k: v for k, v in kv.items() if v is not None}
+        if kv:
+            ov.setdefault(sec, {}).update(kv)
+    cli_paths = {}
+    if mesh is not None:
+        cli_paths["mesh"] = mesh
+    if estimator is not None:
+        cli_paths["estimator"] = estimator
+    return {"overrides": ov, "cli_paths": cli_paths}
+
+
+@app.command()
+def optimize(
+    scene: Annotated[Path, typer.Argument(help="Scene file (TOML), e.g. scenes/default.toml.")],
+    out: Out = Path("runs/optimize"),
+    mesh: Mesh = None,
+    estimator: Est = None,
+    seed: Seed = None,
+    preset: Annotated[Optional[str], typer.Option("--preset", help="default | seed001 (NeRF-Frenemy's setting).")] = None,
+    steps: Annotated[Optional[int], typer.Option("--steps", help="Override [optimize] steps.")] = None,
+    train_seconds: Annotated[Optional[float], typer.Option("--train-seconds", help="Override [train] max_seconds.")] = None,
+    base: Annotated[Optional[Path], typer.Option("--base", help="Reuse a base-field checkpoint (from codesign train).")] = None,
+    sweep: Annotated[bool, typer.Option("--sweep", help="Also run the λ sweep of [optimize] lambdas (Pareto front).")] = False,
+    crosscheck: Annotated[Optional[bool], typer.Option("--crosscheck/--no-crosscheck", help="Mitsuba cross-check.")] = None,
+    resume: Resume = False,
+    force: Force = False,
+    quiet: Quiet = False,
+) -> None:
+    """Train the base NeRF, optimise the perturbation, evaluate, bake, cross-check and write the report."""
+    from codesign import pipeline
+
+    ov = _overrides(seed, mesh, estimator, optimize={"preset": preset, "steps": steps},
+                    train={"max_seconds": train_seconds}, crosscheck={"enabled": crosscheck})
+    report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume,
+                                   force=force, quiet=quiet, **ov)
+    typer.echo(f"report: {report}")
+
+
+@app.command()
+def train(
+    source: Annotated[Path, typer.Argument(help="Scene file (TOML), a transforms.json, or an LLFF folder.")],
+    out: Out = Path("runs/train"),
+    max_seconds: Annotated[Optional[float], typer.Option("--max-seconds", help="Training time budget.")] = None,
+    steps: Annotated[Optional[int], typer.Option("--steps", help="Training step budget.")] = None,
+    field: Annotated[Optional[str], typer.Option("--field", help="fast | vanilla")] = None,
+    mesh: Mesh = None,
+    seed: Seed = None,
+    resume: Resume = False,
+    force: Force = False,
+    quiet: Quiet = False,
+) -> None:
+    """Train a base field and write metrics.json (held-out PSNR/SSIM) and a checkpoint."""
+    from codesign import pipeline
+
+    ov = _overrides(seed, mesh, None, train={"max_seconds": max_seconds, "steps": steps, "field": field})
+    path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, **ov)
+    typer.echo(f"metrics: {path}")
+
+
+@app.command()
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="A run folder written by codesign train or optimize.")],
+    video: Annotated[bool, typer.Option("--video", help="Also render an orbit GIF.")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Re-evaluate a run's base field on its held-out views (PSNR, SSIM; orbit video)."""
+    from codesign import pipeline
+
+    path = pipeline.run_evaluate(run, video=video, quiet=quiet)
+    typer.echo(f"metrics: {path}")
+
+
+@app.command(name="crosscheck")
+def crosscheck_cmd(
+    run: Annotated[Path, typer.Argument(help="A completed codesign optimize run folder.")],
+    spp: Annotated[Optional[int], typer.Option("--spp", help="Samples per pixel.")] = None,
+    quiet: Quiet = False,
+) -> None:
+    """Mitsuba 3 renders of the original and baked mesh under several lights, through the same estimator."""
+    from codesign import pipeline
+
+    path = pipeline.run_crosscheck(run, spp=spp, quiet=quiet)
+    typer.echo(f"metrics: {path}")
+
+
+@app.command()
+def synth(
+    scene: Annotated[Path, typer.Argument(help="Scene file (TOML) whose [object], [views] and [frames] to render.")],
+    out: Out = Path("runs/synth"),
+    mesh: Mesh = None,
+    seed: Seed = None,
+    force: Force = False,
+) -> None:
+    """Mesh → posed views (transforms.json with masks and depth) and scene frames (frames.json)."""
+    from codesign import pipeline
+
+    path = pipeline.run_synth(scene, out=out, force=force, **_overrides(seed, mesh, None))
+    typer.echo(f"dataset: {path}")
+
+
+@app.command()
+def bench(
+    names: Annotated[Optional[list[str]], typer.Argument(help="Benchmarks to run (default: all).")] = None,
+    out: Out = Path("benchmarks/results"),
+    list_: Annotated[bool, typer.Option("--list", help="Name the benchmarks and exit.")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Smaller sizes (minutes, not tens of minutes).")] = False,
+) -> None:
+    """Speed-against-error benchmarks: JSON + Markdown (+ plots) per benchmark under --out."""
+    from codesign import bench as bench_mod
+
+    if list_:
+        for name, doc in bench_mod.describe().items():
+            typer.echo(f"{name:12s} {doc}")
+        return
+    for path in bench_mod.run(names or [], out=out, quick=quick):
+        typer.echo(f"wrote {path}")
+
+
+@app.command()
+def photos2dataset(
+    images: Annotated[Path, typer.Argument(help="Folder of photos of the object.")],
+    out: Out = Path("runs/dataset"),
+    matcher: Annotated[str, typer.Option("--matcher", help="exhaustive | sequential (video frames)")] = "exhaustive",
+    camera: Annotated[str, typer.Option("--camera", help="PINHOLE | OPENCV (shared by all images)")] = "OPENCV",
+    masks: Annotated[Optional[Path], typer.Option("--masks", help="Folder of object masks (same file names).")] = None,
+    auto_masks: Annotated[bool, typer.Option("--auto-masks", help="Estimate object masks (GrabCut from sparse points).")] = False,
+    force: Force = False,
+) -> None:
+    """Structure from motion (pycolmap) → transforms.json and LLFF poses_bounds.npy."""
+    from codesign.data import sfm
+
+    path = sfm.photos_to_dataset(images, out, matcher=matcher, camera_model=camera, mask_dir=masks,
+                                 auto_masks=auto_masks, force=force)
+    typer.echo(f"dataset: {path}")
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = str(exc).strip().splitlines()
+    return msg[0] if msg else type(exc).__name__
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    argv = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in argv
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    try:
+        app(args=argv, standalone_mode=False)
+        return 0
+    except (InputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, tomllib.TOMLDecodeError, ValueError) as exc:
+        if debug:
+            raise
+        print(f"codesign: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except (typer.Abort, KeyboardInterrupt):
+        print("codesign: interrupted (rerun with --resume to continue)", file=sys.stderr)
+        return 130
+    except typer.Exit as exc:
+        return int(getattr(exc, "exit_code", 0) or 0)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except Exception as exc:  # noqa: BLE001 - the one place that turns crashes into exit code 1
+        if isinstance(exc, typer.TyperException) or hasattr(exc, "format_message"):
+            # Usage errors (unknown option, missing argument) are bad input.
+            fmt = getattr(exc, "format_message", None)
+            print(f"codesign: error: {fmt() if fmt else _one_line(exc)}", file=sys.stderr)
+            return 2
+        if debug:
+            raise
+        print(f"codesign: internal error: {type(exc).__name__}: {_one_line(exc)} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def entry() -> None:  # pragma: no cover - the console script
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()

@@ -1,0 +1,341 @@
+"""Textured mesh -> posed RGB, mask and depth views, rendered headless with pyrender (EGL).
+
+Conventions:
+
+* ``obj2cam`` is the object-to-camera pose in OpenGL camera axes (x right, y up, looking down -z), the same
+  axes pyrender uses, so the pyrender camera node's pose is ``invert_pose(obj2cam)`` with the object at the
+  origin of pyrender's world.
+* Intrinsics are exact: ``pyrender.IntrinsicsCamera(fx, fy, cx, cy)`` maps a camera point to
+  ``u = fx x / (-z) + cx``, ``v = cy - fy y / (-z)`` in window coordinates whose pixel centres are at +0.5,
+  which is :func:`codesign.geometry.camera.project_points` (tested to 0.05 px).
+* ``lighting="flat"`` renders the unlit texture colour (pyrender's FLAT shader: texture value x 1), i.e. the
+  texture's sRGB value itself.  This is the "training light" that the Mitsuba cross-check reproduces with a
+  constant environment and a diffuse BSDF.  ``"lit"`` adds a camera-aligned directional light and ambient light
+  (pyrender's PBR shader, gamma 2.2 output) for variety.
+* The colour pass uses pyrender's 4x MSAA and is un-premultiplied by the coverage, so inside the mask ``rgb`` is
+  the object's own colour with no background fringe, and ``rgb * mask`` composites cleanly over any background.
+  Mask and depth come from a second pass without multisampling, so they are sampled exactly at pixel centres
+  (what a ray through ``(u + 0.5, v + 0.5)`` sees).  The mask is binary.
+* Depth is z-depth in metres (distance along the viewing axis), 0 where the mask is 0.
+
+One OffscreenRenderer (one GL context) is kept per process and resized to each request's image size, so GL
+objects never cross contexts; :func:`release_renderer` frees it (also called at exit).
+
+Example:
+    >>> from codesign.data.procedural import make_can
+    >>> views = render_views(make_can(), count=4, resolution=(32, 32))  # doctest: +SKIP
+    >>> tuple(views.images.shape)  # doctest: +SKIP
+    (4, 32, 32, 3)
+"""
+
+from __future__ import annotations
+
+import atexit
+import math
+import os
+from pathlib import Path
+from typing import Literal, assert_never
+
+import numpy as np
+import torch
+import trimesh
+from torch import Tensor
+
+from codesign.data.procedural import mesh_aabb
+from codesign.data.types import ViewDataset
+from codesign.geometry.camera import Intrinsics, invert_pose
+
+__all__ = [
+    "Lighting",
+    "MeshRenderer",
+    "render_mesh",
+    "render_views",
+    "synthesise_dataset",
+    "look_at",
+    "fibonacci_directions",
+    "release_renderer",
+]
+
+Lighting = Literal["flat", "lit"]
+
+_RENDERER: dict = {}  # the one OffscreenRenderer, under key "r"
+
+
+def _pyrender():
+    """Import pyrender headless (EGL unless the user chose another PyOpenGL platform)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    try:
+        import pyrender
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("mesh rendering needs pyrender: pip install 'codesign[synth]'") from e
+    return pyrender
+
+
+def _offscreen(width: int, height: int):
+    """The shared OffscreenRenderer, resized to (width, height)."""
+    pyrender = _pyrender()
+    r = _RENDERER.get("r")
+    if r is None:
+        r = pyrender.OffscreenRenderer(width, height)
+        _RENDERER["r"] = r
+    r.viewport_width, r.viewport_height = int(width), int(height)
+    return r
+
+
+def release_renderer() -> None:
+    """Free the shared GL context and its buffers (a later render makes a new one)."""
+    r = _RENDERER.pop("r", None)
+    if r is not None:
+        r.delete()
+
+
+atexit.register(release_renderer)
+
+
+def _texture_image(mesh: trimesh.Trimesh) -> np.ndarray:
+    """The mesh's base-colour texture as (h, w, 3|4) uint8, or raise naming what is missing."""
+    visual = mesh.visual
+    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
+        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with codesign.data.procedural.load_mesh")
+    mat = visual.material
+    image = getattr(mat, "image", None)
+    if image is None:
+        image = getattr(mat, "baseColorTexture", None)
+    if image is None:
+        raise ValueError("mesh's material has no texture image")
+    arr = np.asarray(image.convert("RGBA") if image.mode not in ("RGB", "RGBA") else image)
+    return np.ascontiguousarray(arr[..., :3])
+
+
+class MeshRenderer:
+    """A textured mesh prepared once (GL buffers, texture) and rendered from many poses.
+
+    Args:
+        mesh: triangle mesh with ``TextureVisuals`` (per-vertex UVs and a texture image).
+        lighting: ``"flat"`` (unlit texture colour) or ``"lit"`` (directional + ambient light).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, lighting: Lighting = "flat") -> None:
+        pyrender = _pyrender()
+        self.lighting = lighting
+        tex = pyrender.Texture(source=_texture_image(mesh), source_channels="RGB")
+        material = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=1.0,
+            doubleSided=True,
+        )
+        prim = pyrender.Primitive(
+            positions=np.asarray(mesh.vertices, dtype=np.float32),
+            normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
+            texcoord_0=np.asarray(mesh.visual.uv, dtype=np.float32),
+            indices=np.asarray(mesh.faces, dtype=np.uint32),
+            material=material,
+        )
+        match lighting:
+            case "flat":
+                ambient = (0.0, 0.0, 0.0)
+            case "lit":
+                ambient = (0.35, 0.35, 0.35)
+            case _:
+                assert_never(lighting)
+        self.scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=ambient)
+        self._mesh_node = self.scene.add(pyrender.Mesh([prim]))
+        self.extent = float(np.max(mesh.extents))
+        self.centre = np.asarray(mesh.bounds, dtype=np.float64).mean(0)
+        self.radius = 0.5 * float(np.linalg.norm(mesh.extents))
+        self._camera_node = None
+        self._light_node = None
+
+    def render(self, K: Intrinsics, obj2cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(rgb (H, W, 3) float32 in [0, 1], mask (H, W) float32 in {0, 1}, depth (H, W) float32 metres).
+
+        ``obj2cam``: (4, 4) object-to-camera pose, OpenGL camera axes.  No gradient flows (rasterised).
+        """
+        pyrender = _pyrender()
+        if K.has_distortion:
+            raise ValueError("render_mesh renders ideal pinhole images; K has lens distortion (undistort the photo first)")
+        T = torch.as_tensor(obj2cam, dtype=torch.float64).cpu()
+        if T.shape != (4, 4) or not torch.isfinite(T).all():
+            raise ValueError(f"obj2cam must be a finite (4, 4) pose, got shape {tuple(T.shape)}")
+        # Near/far planes hug the object: a tight range keeps the 24-bit depth buffer precise.
+        centre_cam = T[:3, :3].numpy() @ self.centre + T[:3, 3].numpy()
+        dist = -centre_cam[2]
+        znear = max(dist - 2.0 * self.radius, 1e-3 * self.radius, 1e-4)
+        zfar = max(dist + 2.0 * self.radius, znear + 4.0 * self.radius)
+        cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=znear, zfar=zfar)
+        pose = invert_pose(T).numpy()
+        if self._camera_node is not None:
+            self.scene.remove_node(self._camera_node)
+        self._camera_node = self.scene.add(cam, pose=pose)
+        flags = pyrender.RenderFlags.RGBA
+        match self.lighting:
+            case "flat":
+                flags |= pyrender.RenderFlags.FLAT
+            case "lit":
+                if self._light_node is not None:
+                    self.scene.remove_node(self._light_node)
+                # Light from the camera's upper left, travelling along -z of its node.
+                tilt = trimesh.transformations.euler_matrix(math.radians(25.0), math.radians(-30.0), 0.0)
+                self._light_node = self.scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose @ tilt)
+            case _:
+                assert_never(self.lighting)
+        r = _offscreen(K.width, K.height)
+        color, _ = r.render(self.scene, flags=flags)
+        # Second pass for mask and depth with multisampling off (pyrender's SEG mode): coverage and depth are
+        # then sampled at the pixel centre, as a ray through (u + 0.5, v + 0.5) sees them.
+        seg, depth = r.render(self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)})
+        rgba = torch.from_numpy(np.array(color, dtype=np.float32)) / 255.0
+        depth_t = torch.from_numpy(np.array(depth, dtype=np.float32))
+        mask = (torch.from_numpy(np.array(seg[..., 0])) > 0).to(torch.float32) * (depth_t > 0)
+        return _unpremultiply(rgba, mask), mask, depth_t * mask
+
+
+def _unpremultiply(rgba: Tensor, mask: Tensor) -> Tensor:
+    """Object colour (H, W, 3) inside ``mask`` from an MSAA-resolved RGBA image over a transparent background.
+
+    The resolve averages 4 samples, so colour is premultiplied by coverage alpha; dividing gives the object's
+    own colour.  A masked pixel none of whose 4 samples was covered (a sliver) takes its covered neighbours'
+    mean colour.
+    """
+    alpha = rgba[..., 3:]
+    covered = alpha > 0
+    rgb = torch.where(covered, rgba[..., :3] / alpha.clamp_min(1.0 / 255.0), torch.zeros_like(rgba[..., :3])).clamp(0.0, 1.0)
+    holes = (mask > 0) & ~covered[..., 0]
+    if bool(holes.any()):
+        w = covered.to(rgb.dtype).permute(2, 0, 1)[None]
+        num = torch.nn.functional.avg_pool2d((rgb.permute(2, 0, 1)[None] * w), 3, stride=1, padding=1)
+        den = torch.nn.functional.avg_pool2d(w, 3, stride=1, padding=1)
+        fill = (num / den.clamp_min(1e-6))[0].permute(1, 2, 0)
+        rgb = torch.where(holes[..., None], fill, rgb)
+    return _quantise(rgb * mask[..., None])
+
+
+def _quantise(x: Tensor) -> Tensor:
+    """Round to 8-bit levels (k / 255): what a camera's PNG holds, so written datasets load back bit-identical."""
+    return torch.round(x * 255.0) / 255.0
+
+
+def render_mesh(
+    mesh: trimesh.Trimesh, K: Intrinsics, obj2cam: Tensor, *, lighting: Lighting = "flat"
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Render one view of a textured mesh: (rgb (H, W, 3), mask (H, W), depth (H, W)); see the module docs.
+
+    For many views of one mesh, build a :class:`MeshRenderer` once instead (the texture is uploaded once).
+    """
+    return MeshRenderer(mesh, lighting).render(K, obj2cam)
+
+
+def fibonacci_directions(count: int, layout: Literal["sphere", "hemisphere"] = "sphere") -> Tensor:
+    """Unit directions (count, 3) float64 spread evenly on the sphere (or the z >= 0 hemisphere), Fibonacci lattice."""
+    if count < 1:
+        raise ValueError(f"count={count} must be >= 1")
+    i = torch.arange(count, dtype=torch.float64) + 0.5
+    match layout:
+        case "sphere":
+            z = 1.0 - 2.0 * i / count
+        case "hemisphere":
+            z = 1.0 - i / count
+        case _:
+            assert_never(layout)
+    golden = math.pi * (3.0 - math.sqrt(5.0))
+    phi = golden * i
+    r = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1)
+
+
+def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:
+    """Camera-to-world pose (4, 4) float64, OpenGL axes, at ``eye`` looking at ``target``.
+
+    ``up`` defaults to +z (the can's axis); when the viewing direction is (nearly) parallel to it, +y is used.
+    """
+    eye, target = torch.as_tensor(eye, dtype=torch.float64), torch.as_tensor(target, dtype=torch.float64)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) if up is None else torch.as_tensor(up, dtype=torch.float64)
+    back = eye - target
+    norm = torch.linalg.norm(back)
+    if norm <= 0:
+        raise ValueError("look_at: eye and target coincide")
+    back = back / norm
+    if torch.linalg.norm(torch.linalg.cross(up, back)) < 1e-6:
+        up = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    right = torch.linalg.cross(up, back)
+    right = right / torch.linalg.norm(right)
+    true_up = torch.linalg.cross(back, right)
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, true_up, back, eye
+    return c2w
+
+
+def render_views(
+    mesh: trimesh.Trimesh,
+    *,
+    count: int = 100,
+    resolution: tuple[int, int] | list[int] = (128, 128),
+    fov_deg: float = 40.0,
+    distance: float = 0.3,
+    layout: Literal["sphere", "hemisphere"] = "sphere",
+    seed: int = 0,
+    lighting: Lighting = "flat",
+    background: tuple[float, float, float] | list[float] = (0.0, 0.0, 0.0),
+) -> ViewDataset:
+    """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres.
+
+    Args:
+        resolution: (width, height) in pixels.
+        fov_deg: horizontal field of view.
+        layout: whole sphere, or the upper (+z) hemisphere only.
+        seed: rotates the Fibonacci lattice about the axis by a seeded random angle.
+        background: colour (3,) in [0, 1] shown where the mask is 0.
+
+    Returns:
+        :class:`ViewDataset` with images (N, H, W, 3) on 8-bit levels (k / 255), masks, z-depths, c2w
+        (N, 4, 4) float32 in the mesh's frame, names ``images/r_000.png`` ... and the mesh's padded AABB.
+    """
+    w, h = int(resolution[0]), int(resolution[1])
+    if w < 1 or h < 1:
+        raise ValueError(f"resolution={resolution} must be positive (width, height)")
+    if not 0.0 < fov_deg < 180.0:
+        raise ValueError(f"fov_deg={fov_deg} must be in (0, 180)")
+    if len(background) != 3:
+        raise ValueError(f"background={background} must be an RGB triple in [0, 1]")
+    renderer = MeshRenderer(mesh, lighting)
+    if distance <= renderer.radius:
+        raise ValueError(f"distance={distance} m puts the camera inside the object's bounding sphere (radius {renderer.radius:.3f} m)")
+    K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
+    gen = torch.Generator().manual_seed(int(seed))
+    spin = float(torch.rand((), generator=gen, dtype=torch.float64)) * 2.0 * math.pi
+    dirs = fibonacci_directions(count, layout)
+    rot = torch.tensor([[math.cos(spin), -math.sin(spin), 0.0], [math.sin(spin), math.cos(spin), 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    dirs = dirs @ rot.T
+    centre = torch.as_tensor(renderer.centre, dtype=torch.float64)
+    bg = torch.tensor([float(c) for c in background], dtype=torch.float32)
+    images, masks, depths, c2ws = [], [], [], []
+    for d in dirs:
+        c2w = look_at(centre + distance * d, centre)
+        rgb, mask, depth = renderer.render(K, invert_pose(c2w))
+        images.append(_quantise(rgb + (1.0 - mask[..., None]) * bg))
+        masks.append(mask)
+        depths.append(depth)
+        c2ws.append(c2w.to(torch.float32))
+    return ViewDataset(
+        images=torch.stack(images),
+        intrinsics=[K] * count,
+        c2w=torch.stack(c2ws),
+        masks=torch.stack(masks),
+        depths=torch.stack(depths),
+        names=[f"images/r_{i:03d}.png" for i in range(count)],
+        aabb=mesh_aabb(mesh),
+        background=tuple(float(c) for c in background),
+    )
+
+
+def synthesise_dataset(mesh: trimesh.Trimesh, out_dir: str | Path, **kwargs) -> Path:
+    """Render views (``render_views(mesh, **kwargs)``) and write them as a Blender/nerfstudio dataset folder.
+
+    Returns the path of the written ``transforms.json`` (see :func:`codesign.data.blender.write_transforms`).
+    """
+    from codesign.data.blender import write_transforms
+
+    views = render_views(mesh, **kwargs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = write_transforms(views, out)
+    return Path(written) if written is not None else out / "transforms.json"

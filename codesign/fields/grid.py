@@ -1,0 +1,320 @@
+"""The fast field: a multi-resolution feature grid (dense, or hashed where a level is too fine) + tiny MLPs.
+
+Encoding (instant-ngp's layout, used dense by default): ``n_levels`` grids with resolutions growing
+geometrically from ``base_res`` to ``finest_res`` cells per axis over the object's AABB; each grid vertex
+stores ``n_features`` learnable values. A point is mapped to ``u in [0, 1]^3`` of the box, each level
+interpolates its 8 surrounding vertices trilinearly, and the levels' features are concatenated
+(N, n_levels * n_features). A level whose ``(res + 1)^3`` vertices fit in ``2^log2_table_size`` entries is
+stored densely (index ``i + j (R+1) + k (R+1)^2``); a finer one is hashed (instant-ngp's spatial hash, XOR of
+coordinates times the primes 1, 2654435761, 805459861, modulo the table size). For a small bounded object a
+dense grid of modest resolution fits in memory and avoids hash collisions; both layouts run in the same
+kernels.
+
+Two implementations of the lookup, which must agree in values and gradients (tests/test_fields.py):
+
+* ``"torch"``: gathers and weighted sums in plain PyTorch (autograd gives gradients w.r.t. the table and
+  the points);
+* ``"cpp"``: a fused C++ kernel (``codesign/fields/csrc/grid.cpp``, compiled on first use by
+  :mod:`codesign.fields._ext`) that loops over points in parallel and accumulates the table's gradient with
+  atomic adds; it also gives the points' gradient (pose refinement needs it). CPU tensors only.
+* ``"auto"`` (default): ``"cpp"`` on CPU when the extension compiled, else ``"torch"`` (with one warning).
+
+Field heads: density MLP ``enc -> hidden -> (1 + geo_feat_dim)`` whose first output is the raw density
+(bounded activation, truncated exp by default, see :mod:`codesign.fields.activation`), and a colour MLP
+``[geo_feat, SH(d)] -> hidden -> hidden -> 3`` (sigmoid) with degree-4 real spherical harmonics of the view
+direction. Density is 0 outside the AABB.
+
+Example:
+    >>> f = GridField(aabb=[[-0.1] * 3, [0.1] * 3], n_levels=4, finest_res=32, backend="torch")
+    >>> sigma, rgb = f(torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3))
+    >>> sigma.shape, rgb.shape
+    (torch.Size([5]), torch.Size([5, 3]))
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, assert_never
+
+import torch
+from torch import Tensor, nn
+
+from codesign.fields.activation import DensityActivation, density_activation
+from codesign.fields.encoding import SphericalHarmonics, check_aabb
+
+__all__ = ["GridEncoding", "GridField", "finest_grid_resolution", "grid_lookup_torch"]
+
+Backend = Literal["auto", "cpp", "torch"]
+
+_PRIMES = (1, 2654435761, 805459861)
+
+
+def finest_grid_resolution(
+    aabb: Tensor | list | tuple,
+    fx: float,
+    distance: float,
+    *,
+    oversample: float = 1.0,
+    max_res: int = 2048,
+) -> int:
+    """Finest grid resolution (cells per axis) the views can support: one cell per finest pixel footprint.
+
+    A pixel of a pinhole camera with focal length ``fx`` (pixels) covers ``distance / fx`` metres on a surface
+    ``distance`` metres away (facing the camera). Detail finer than that footprint is never observed, so a
+    finer grid only adds parameters the data cannot constrain ("field capacity follows the data"). With the
+    box's longest side ``E``: ``res = ceil(oversample * E * fx / distance)``, clamped to ``[1, max_res]``.
+    Use the *closest* camera-to-surface distance and the largest focal length over the training views.
+
+    Example:
+        >>> finest_grid_resolution([[-0.05] * 3, [0.05] * 3], fx=500.0, distance=0.5)
+        100
+    """
+    box = check_aabb(aabb, "finest_grid_resolution")
+    if fx <= 0 or distance <= 0 or oversample <= 0:
+        raise ValueError(
+            f"finest_grid_resolution: fx, distance and oversample must be > 0, got {fx}, {distance}, {oversample}"
+        )
+    extent = float((box[1] - box[0]).max())
+    footprint = distance / fx
+    return int(min(max(math.ceil(oversample * extent / footprint - 1e-9), 1), max_res))
+
+
+def _level_layout(
+    n_levels: int, base_res: int, finest_res: int, log2_table_size: int | None
+) -> tuple[list[int], list[int], list[bool]]:
+    """Per level: resolution (cells per axis), table size (entries), hashed flag."""
+    if n_levels == 1:
+        res = [int(finest_res)]
+    else:
+        b = math.exp((math.log(finest_res) - math.log(base_res)) / (n_levels - 1))
+        res = [int(math.floor(base_res * b**lv + 1e-6)) for lv in range(n_levels)]
+    sizes, hashed = [], []
+    for r in res:
+        dense = (r + 1) ** 3
+        if log2_table_size is None or dense <= 2**log2_table_size:
+            sizes.append(dense)
+            hashed.append(False)
+        else:
+            sizes.append(2**log2_table_size)
+            hashed.append(True)
+    return res, sizes, hashed
+
+
+def grid_lookup_torch(
+    u: Tensor, table: Tensor, offsets: Tensor, res: Tensor, hashed: Tensor, sizes: Tensor
+) -> Tensor:
+    """Pure-PyTorch trilinear multi-level lookup (the reference the C++ kernel must match).
+
+    Args:
+        u: (N, 3) points in [0, 1]^3 (the caller clamps).
+        table: (T, F) all levels' vertex features, level ``l`` at rows ``offsets[l] : offsets[l] + sizes[l]``.
+        offsets, res, sizes: (L,) int64 per-level row offset, resolution and table size.
+        hashed: (L,) bool, hashed (else dense) indexing.
+
+    Returns:
+        (N, L * F) features, level-major; differentiable w.r.t. ``u`` and ``table``.
+    """
+    outs = []
+    corners = torch.tensor(
+        [[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.long, device=u.device
+    )  # (8, 3)
+    for lv in range(int(res.shape[0])):
+        r = int(res[lv])
+        pos = u * r
+        i0 = torch.floor(pos).clamp(0, r - 1)
+        frac = pos - i0  # gradient w.r.t. u flows through pos
+        i0 = i0.long()
+        idx3 = i0[:, None, :] + corners[None]  # (N, 8, 3)
+        if bool(hashed[lv]):
+            h = (idx3[..., 0] * _PRIMES[0]) ^ (idx3[..., 1] * _PRIMES[1]) ^ (idx3[..., 2] * _PRIMES[2])
+            idx = h % int(sizes[lv])
+        else:
+            r1 = r + 1
+            idx = idx3[..., 0] + idx3[..., 1] * r1 + idx3[..., 2] * (r1 * r1)
+        idx = idx + int(offsets[lv])
+        cf = corners.to(u.dtype)  # (8, 3)
+        w = torch.where(cf[None] > 0, frac[:, None, :], 1 - frac[:, None, :]).prod(-1)  # (N, 8)
+        feats = table[idx.reshape(-1)].reshape(idx.shape[0], 8, -1)  # (N, 8, F)
+        outs.append((w[..., None] * feats).sum(1))
+    return torch.cat(outs, dim=-1)
+
+
+class _GridLookupCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, table, offsets, res, hashed, sizes):  # noqa: D401
+        from codesign.fields._ext import load_grid_ext
+
+        ext = load_grid_ext()
+        out = ext.forward(u.contiguous(), table.contiguous(), offsets, res, hashed, sizes)
+        ctx.save_for_backward(u, table, offsets, res, hashed, sizes)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        from codesign.fields._ext import load_grid_ext
+
+        u, table, offsets, res, hashed, sizes = ctx.saved_tensors
+        ext = load_grid_ext()
+        need_u = ctx.needs_input_grad[0]
+        g_table, g_u = ext.backward(
+            grad_out.contiguous(), u.contiguous(), table.contiguous(), offsets, res, hashed, sizes, bool(need_u)
+        )
+        return (g_u if need_u else None), (g_table if ctx.needs_input_grad[1] else None), None, None, None, None
+
+
+class GridEncoding(nn.Module):
+    """Multi-resolution dense/hashed feature grid over ``[0, 1]^3`` (see the module docstring).
+
+    Args:
+        n_levels: number of resolutions L.
+        n_features: features per vertex per level F.
+        base_res: coarsest resolution (cells per axis).
+        finest_res: finest resolution (see :func:`finest_grid_resolution`).
+        log2_table_size: levels with more than ``2^log2_table_size`` vertices are hashed; ``None``: all dense.
+        init_scale: table initialised uniform in ``[-init_scale, init_scale]``.
+        backend: ``"auto"``, ``"cpp"`` or ``"torch"``.
+    """
+
+    def __init__(
+        self,
+        *,
+        n_levels: int = 8,
+        n_features: int = 4,
+        base_res: int = 16,
+        finest_res: int = 128,
+        log2_table_size: int | None = 21,
+        init_scale: float = 1e-4,
+        backend: Backend = "auto",
+    ) -> None:
+        super().__init__()
+        if n_levels < 1 or n_features < 1 or base_res < 1 or finest_res < base_res:
+            raise ValueError(
+                f"GridEncoding: need n_levels, n_features, base_res >= 1 and finest_res >= base_res, got "
+                f"{n_levels}, {n_features}, {base_res}, {finest_res}"
+            )
+        res, sizes, hashed = _level_layout(n_levels, base_res, finest_res, log2_table_size)
+        offsets = [0]
+        for s in sizes[:-1]:
+            offsets.append(offsets[-1] + s)
+        self.n_levels, self.n_features = n_levels, n_features
+        self.register_buffer("res", torch.tensor(res, dtype=torch.long), persistent=False)
+        self.register_buffer("sizes", torch.tensor(sizes, dtype=torch.long), persistent=False)
+        self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.long), persistent=False)
+        self.register_buffer("hashed", torch.tensor(hashed, dtype=torch.bool), persistent=False)
+        self.table = nn.Parameter(torch.empty(sum(sizes), n_features).uniform_(-init_scale, init_scale))
+        self.backend: Backend = backend
+
+    @property
+    def out_dim(self) -> int:
+        return self.n_levels * self.n_features
+
+    def resolved_backend(self, u: Tensor) -> Literal["cpp", "torch"]:
+        """The implementation a call with ``u`` uses."""
+        if self.backend == "torch":
+            return "torch"
+        elif self.backend in ("cpp", "auto"):
+            if u.device.type != "cpu":
+                if self.backend == "cpp":
+                    raise ValueError(f"GridEncoding: backend='cpp' needs CPU tensors, got device {u.device}")
+                return "torch"
+            from codesign.fields._ext import load_grid_ext
+
+            if load_grid_ext() is None:
+                if self.backend == "cpp":
+                    raise RuntimeError("GridEncoding: backend='cpp' but the C++ extension failed to compile")
+                return "torch"
+            return "cpp"
+        else:
+            assert_never(self.backend)
+
+    def forward(self, u: Tensor) -> Tensor:
+        """u (N, 3) in [0, 1]^3 (clamped here) -> (N, n_levels * n_features)."""
+        if u.dim() != 2 or u.shape[-1] != 3:
+            raise ValueError(f"GridEncoding: u must be (N, 3), got shape {tuple(u.shape)}")
+        u = u.clamp(0.0, 1.0).to(self.table.dtype)
+        args = (self.table, self.offsets, self.res, self.hashed, self.sizes)
+        if self.resolved_backend(u) == "cpp":
+            return _GridLookupCpp.apply(u, *args)
+        return grid_lookup_torch(u, *args)
+
+
+class GridField(nn.Module):
+    """Fast field ``(x, d) -> (sigma, rgb)``: :class:`GridEncoding` + tiny density and colour MLPs.
+
+    Args:
+        aabb: (2, 3) object box [min, max] in metres.
+        n_levels, n_features, base_res, finest_res, log2_table_size, backend: see :class:`GridEncoding`.
+        hidden: width of the tiny MLPs (64).
+        geo_feat_dim: geometry feature passed from the density MLP to the colour MLP (15).
+        sh_degree: view-direction encoding, real SH with ``sh_degree**2`` coefficients (4 -> 16).
+        density_act: ``"trunc_exp"`` (default) or ``"softplus"``.
+    """
+
+    def __init__(
+        self,
+        *,
+        aabb: Tensor | list | tuple,
+        n_levels: int = 8,
+        n_features: int = 4,
+        base_res: int = 16,
+        finest_res: int = 128,
+        log2_table_size: int | None = 21,
+        hidden: int = 64,
+        geo_feat_dim: int = 15,
+        sh_degree: int = 4,
+        density_act: DensityActivation = "trunc_exp",
+        backend: Backend = "auto",
+    ) -> None:
+        super().__init__()
+        self.register_buffer("aabb", check_aabb(aabb, "GridField"))
+        self.encoding = GridEncoding(
+            n_levels=n_levels,
+            n_features=n_features,
+            base_res=base_res,
+            finest_res=finest_res,
+            log2_table_size=log2_table_size,
+            backend=backend,
+        )
+        self.sh = SphericalHarmonics(sh_degree)
+        self.density_act: DensityActivation = density_act
+        self.geo_feat_dim = geo_feat_dim
+        self.density_net = nn.Sequential(
+            nn.Linear(self.encoding.out_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1 + geo_feat_dim)
+        )
+        self.color_net = nn.Sequential(
+            nn.Linear(geo_feat_dim + self.sh.out_dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 3),
+        )
+
+    def _check(self, t: Tensor, name: str) -> None:
+        if t.dim() != 2 or t.shape[-1] != 3:
+            raise ValueError(f"GridField: {name} must be (N, 3), got shape {tuple(t.shape)}")
+
+    def feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """sigma (N,) >= 0 (0 outside the AABB) and the geometry feature (N, geo_feat_dim) at x (N, 3) metres."""
+        self._check(x, "x")
+        lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
+        u = (x - lo) / (hi - lo)
+        inside = ((u >= 0) & (u <= 1)).all(dim=-1)
+        h = self.density_net(self.encoding(u))
+        sigma = density_activation(h[:, 0], self.density_act) * inside.to(h.dtype)
+        return sigma, h[:, 1:]
+
+    def density(self, x: Tensor) -> Tensor:
+        """sigma (N,) >= 0 at x (N, 3); 0 outside the AABB."""
+        return self.feature(x)[0]
+
+    def rgb(self, x: Tensor, d: Tensor, features: Tensor) -> Tensor:
+        """rgb (N, 3) in (0, 1) from the geometry feature (N, geo_feat_dim) and directions d (N, 3); x unused."""
+        self._check(d, "d")
+        return torch.sigmoid(self.color_net(torch.cat([features, self.sh(d).to(features.dtype)], dim=-1)))
+
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        """x (N, 3) object-space metres, d (N, 3) unit -> sigma (N,) >= 0, rgb (N, 3) in (0, 1)."""
+        if d.shape != x.shape:
+            raise ValueError(f"GridField: d shape {tuple(d.shape)} must match x shape {tuple(x.shape)}")
+        sigma, feat = self.feature(x)
+        return sigma, self.rgb(x, d, feat)

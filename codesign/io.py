@@ -1,0 +1,77 @@
+"""Atomic file writes and checkpoints.
+
+Every file the package writes goes through here: the bytes go to a temporary file in the same folder, are
+flushed to disk, and the temporary file is renamed over the target with :func:`os.replace`, so a reader (or a
+run killed half-way) sees either the old file or the complete new one, never a torn write.
+
+Checkpoints are ``torch.save`` dictionaries of tensors and plain Python values; they are loaded with
+``torch.load(weights_only=True)``, so a checkpoint cannot run code when it is opened.
+
+Example:
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "ckpt.pt"
+    >>> _ = save_checkpoint(p, {"step": 3, "w": torch.ones(2)})
+    >>> load_checkpoint(p)["step"]
+    3
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint", "load_checkpoint"]
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, fsync, ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """Write a text file atomically."""
+    return atomic_write_bytes(path, text.encode(encoding))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> Path:
+    """Write ``obj`` as JSON atomically (NaN/inf are rejected: they are not JSON)."""
+    return atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False, sort_keys=False) + "\n")
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
+    """Save a checkpoint dictionary (tensors, state dicts, numbers, strings, lists) atomically."""
+    if not isinstance(state, dict):
+        raise ValueError(f"checkpoint state for {path} must be a dict, got {type(state).__name__}")
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``: no code is executed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist; train first or pass resume=False")
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(state, dict):
+        raise ValueError(f"checkpoint {path} does not hold a dict; was it written by codesign.io.save_checkpoint?")
+    return state

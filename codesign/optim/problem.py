@@ -1,0 +1,250 @@
+"""One co-design step as a composed objective: sample → render (cached or full) → jitter → estimator → loss.
+
+:class:`CodesignObjective` is the callable the loop (:func:`codesign.optim.loop.codesign_loop`) minimises:
+
+    loss = task_loss(estimator(jitter(composite(base + Δ))), target) + Σ budget terms        (seed 001, eq. 1)
+
+Two render paths:
+
+* **cached** (colour mode): every optimisation frame, and ``jitter_variants - 1`` copies of it with a small
+  random object-pose jitter, is rendered once with the frozen base field (:class:`~codesign.render.cache.FrameCache`);
+  each step evaluates only the perturbation at the kept samples. The expectation over poses is over that fixed
+  set of cached variants.
+* **full** (density modes, or ``use_cache=False``): each step renders the sampled frames with
+  :class:`~codesign.fields.perturbation.PerturbedField`, with fresh pose jitter, optionally only
+  ``rays_per_step`` random rays inside the mask (seed 001's N = 12000), the rest from the last full render.
+
+The target of the task loss is the object's silhouette at the frame's pose: the GT mask for unjittered frames,
+the base render's opacity > 0.5 for jittered ones. Held-out frames never enter here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable, Literal, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from codesign.data.types import Frame
+from codesign.geometry.lie import se3_exp
+from codesign.optim.constraints import Budget, BudgetInputs
+from codesign.render.cache import FrameCache
+from codesign.render.composite import FrameRender, render_frame
+
+__all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose"]
+
+
+def jitter_pose(obj2cam: Tensor, rot_deg: float, trans_m: float, generator: torch.Generator) -> Tensor:
+    """``obj2cam`` composed with a random small rigid motion of the object about its own origin.
+
+    The rotation vector and translation are Gaussian with standard deviations ``rot_deg`` (degrees) and
+    ``trans_m`` (metres) per axis.
+    """
+    xi = torch.randn(6, generator=generator, dtype=torch.float64)
+    xi[:3] *= trans_m
+    xi[3:] *= math.radians(rot_deg)
+    return obj2cam @ se3_exp(xi).to(obj2cam.dtype)
+
+
+@dataclass(frozen=True)
+class PhotometricJitter:
+    """Differentiable colour jitter of composites (B, 3, H, W): brightness, contrast, white balance, noise.
+
+    Each image gets its own factors, drawn uniformly in ``±brightness`` (additive), ``1 ± contrast`` (about the
+    image mean), ``1 ± white_balance`` per channel (gain), plus Gaussian noise of std ``noise_std``; the result
+    is clamped to [0, 1] as a camera would.
+    """
+
+    brightness: float = 0.0
+    contrast: float = 0.0
+    white_balance: float = 0.0
+    noise_std: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        return any(v > 0 for v in (self.brightness, self.contrast, self.white_balance, self.noise_std))
+
+    def __call__(self, x: Tensor, generator: torch.Generator) -> Tensor:
+        if not self.active:
+            return x
+        B = x.shape[0]
+
+        def u(*shape: int) -> Tensor:
+            return (torch.rand(*shape, generator=generator) * 2.0 - 1.0).to(x)
+
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = (x - mean) * (1.0 + self.contrast * u(B, 1, 1, 1)) + mean
+        x = x * (1.0 + self.white_balance * u(B, 3, 1, 1)) + self.brightness * u(B, 1, 1, 1)
+        if self.noise_std > 0:
+            x = x + self.noise_std * torch.randn(x.shape, generator=generator).to(x)
+        return x.clamp(0.0, 1.0)
+
+
+@dataclass
+class _Variant:
+    frame: Frame
+    target: Tensor  # (H, W) silhouette the estimator should find
+    before: Tensor  # (H, W, 3) composite with the unperturbed object
+    cache: FrameCache | None = None
+    last_full: FrameRender | None = None
+
+
+class CodesignObjective:
+    """``(step, generator) -> (loss, terms)`` for :func:`~codesign.optim.loop.codesign_loop` (module doc).
+
+    Args:
+        perturbation: the :class:`~codesign.fields.perturbation.PerturbationField` being optimised.
+        base: the frozen base field callable.
+        frames: optimisation frames (never held-out ones).
+        estimator: frozen estimator, images (B, 3, H, W) → probability (B, H, W).
+        task_loss: ``(prob (B, H, W), target (B, H, W)) -> scalar``.
+        budget: :class:`~codesign.optim.constraints.Budget` of named terms.
+        aabb: object box; renderer_kwargs: for the ray renderer (``n_samples``, ``occupancy``, ...).
+        composite: ``"opacity"`` or ``"mask"`` (seed 001's two ways).
+        use_cache: cached frozen geometry (colour mode only).
+        batch_frames: frames per step; jitter_variants: cached pose variants per frame (incl. the original).
+        pose_jitter_deg, pose_jitter_m: object-pose jitter; photometric: colour jitter of the composites.
+        rays_per_step: full path only: random rays inside the mask per frame (0: the whole box).
+        weight_eps: cache: keep samples with compositing weight above this.
+    """
+
+    def __init__(
+        self,
+        *,
+        perturbation: nn.Module,
+        base: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+        frames: Sequence[Frame],
+        estimator: Callable[[Tensor], Tensor],
+        task_loss: Callable[[Tensor, Tensor], Tensor],
+        budget: Budget,
+        aabb: Tensor,
+        renderer_kwargs: dict,
+        composite: Literal["opacity", "mask"] = "opacity",
+        use_cache: bool = True,
+        batch_frames: int = 4,
+        jitter_variants: int = 3,
+        pose_jitter_deg: float = 0.0,
+        pose_jitter_m: float = 0.0,
+        photometric: PhotometricJitter = PhotometricJitter(),
+        rays_per_step: int = 0,
+        weight_eps: float = 1e-4,
+        seed: int = 0,
+        field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
+    ) -> None:
+        if not frames:
+            raise ValueError("co-design needs at least one optimisation frame")
+        mode = getattr(perturbation, "mode", "colour")
+        if use_cache and mode != "colour":
+            use_cache = False  # geometry changes: the cache would be stale
+        self.perturbation, self.base, self.estimator = perturbation, base, estimator
+        self.task_loss, self.budget, self.aabb = task_loss, budget, aabb
+        self.rkw, self.composite, self.use_cache = dict(renderer_kwargs), composite, use_cache
+        self.batch_frames = batch_frames
+        self.pose_jitter = (pose_jitter_deg, pose_jitter_m)
+        self.photometric, self.rays_per_step, self.weight_eps = photometric, rays_per_step, weight_eps
+        if field_factory is None:
+            from codesign.fields.perturbation import PerturbedField
+
+            field_factory = PerturbedField
+        self.perturbed = field_factory(base, perturbation)
+        gen = torch.Generator().manual_seed(seed)
+        n_var = max(1, jitter_variants) if use_cache and (pose_jitter_deg > 0 or pose_jitter_m > 0) else 1
+        self.variants: list[_Variant] = []
+        for frame in frames:
+            for v in range(n_var):
+                f = frame if v == 0 else replace(frame, obj2cam=jitter_pose(frame.obj2cam, pose_jitter_deg, pose_jitter_m, gen),
+                                                 name=f"{frame.name}~{v}")
+                var = self._prepare(f, jittered=v > 0)
+                if var is not None:
+                    self.variants.append(var)
+        if not self.variants:
+            raise ValueError(
+                "every optimisation frame is empty (the object projects outside the image or the mask has zero "
+                "area); check the frames' obj2cam poses and masks"
+            )
+
+    @torch.no_grad()
+    def _prepare(self, frame: Frame, jittered: bool) -> _Variant | None:
+        if self.use_cache:
+            cache = FrameCache.build(self.base, frame, aabb=self.aabb, renderer_kwargs=self.rkw,
+                                     weight_eps=self.weight_eps, mode=self.composite)
+            if cache.empty:
+                return None
+            base = cache.render(lambda x: torch.zeros_like(x))
+            before, opacity, box = base.image, base.opacity, base.box
+        else:
+            fr = render_frame(self.base, frame, aabb=self.aabb, renderer_kwargs=self.rkw, mode=self.composite)
+            if fr.empty:
+                return None
+            cache, before, opacity, box = None, fr.image, fr.opacity, fr.box
+        if jittered or frame.mask is None:
+            target = torch.zeros(before.shape[:2], dtype=before.dtype)
+            target[box.slices] = (opacity > 0.5).to(before.dtype)
+        else:
+            target = (frame.mask > 0.5).to(before.dtype)
+        if float(target.sum()) <= 0:
+            return None
+        return _Variant(frame, target, before, cache)
+
+    def _render(self, var: _Variant, gen: torch.Generator) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """(image (H, W, 3), Δ at samples or None, their weights or None)."""
+        if var.cache is not None:
+            out = var.cache.render(self.perturbation.delta_rgb)
+            return out.image, out.delta, out.weights
+        frame = var.frame
+        if any(j > 0 for j in self.pose_jitter):
+            frame = replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen))
+        subset = self.rays_per_step or None
+        if subset is not None and var.last_full is None:
+            with torch.no_grad():
+                var.last_full = render_frame(self.perturbed, frame, aabb=self.aabb, renderer_kwargs=self.rkw,
+                                             mode=self.composite)
+        fr = render_frame(self.perturbed, frame, aabb=self.aabb, renderer_kwargs=self.rkw, rays_subset=subset,
+                          last_full=var.last_full, mode=self.composite, generator=gen)
+        if fr.empty:
+            return var.before, None, None
+        return fr.image, None, None
+
+    def __call__(self, step: int, generator: torch.Generator) -> tuple[Tensor, dict[str, float]]:
+        n = len(self.variants)
+        k = min(self.batch_frames, n)
+        pick = torch.randperm(n, generator=generator)[:k].tolist()
+        images, befores, targets, deltas, weights = [], [], [], [], []
+        for i in pick:
+            var = self.variants[i]
+            img, delta, w = self._render(var, generator)
+            images.append(img)
+            befores.append(var.before)
+            targets.append(var.target)
+            if delta is not None:
+                deltas.append(delta)
+                weights.append(w)
+        after = torch.stack(images)  # (B, H, W, 3)
+        before = torch.stack(befores)
+        target = torch.stack(targets)
+        x = self.photometric(after.permute(0, 3, 1, 2), generator)
+        prob = self.estimator(x)
+        task = self.task_loss(prob, target)
+        if deltas:
+            delta, wts = torch.cat(deltas), torch.cat(weights)
+        else:
+            pts = self._probe_points(generator)
+            delta, wts = self.perturbation.delta_rgb(pts), None
+        terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=before, after=after, mask=target,
+                                         perturbation=self.perturbation))
+        loss = task + terms["total"]
+        with torch.no_grad():
+            hit = (prob > 0.5).to(target.dtype)
+            inter = (hit * target).sum(dim=(1, 2))
+            union = ((hit + target) > 0).to(target.dtype).sum(dim=(1, 2)).clamp_min(1.0)
+            train_iou = float((inter / union).mean())
+        logs = {"task_loss": float(task.detach()), "budget": float(terms["total"].detach()), "train_iou": train_iou}
+        logs.update({f"budget.{k}": float(v.detach()) for k, v in terms.items() if k != "total"})
+        return loss, logs
+
+    def _probe_points(self, generator: torch.Generator, n: int = 4096) -> Tensor:
+        """Random points in the AABB where the full path measures ‖Δ‖ (the cache path uses its samples)."""
+        lo, hi = self.aabb[0], self.aabb[1]
+        return lo + (hi - lo) * torch.rand(n, 3, generator=generator).to(lo)

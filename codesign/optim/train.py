@@ -1,0 +1,363 @@
+"""Train a base radiance field on posed views (the only base-field training loop).
+
+Modes, chosen by the data:
+
+* **object-only** (``dataset.masks`` given): the field models the object alone. Predictions are composited
+  over the dataset's background colour, ``C = Σ w c + (1 - Σ w) c_bg``, and the opacity ``Σ w`` is supervised
+  by the mask (BCE or L2); the background is never modelled.
+* **whole scene in its box** (no masks): the AABB (``dataset.aabb``, else the field's ``aabb``) bounds the
+  samples, like instant-ngp's ``aabb_scale``; the same background colour fills what the box leaves empty.
+* **NDC** (``dataset.ndc``, forward-facing LLFF): rays are mapped to NDC (near plane 1) and sampled on
+  t ∈ [0, 1]; no AABB and no occupancy grid.
+
+Adam on the field (and on ``extra_param_groups``, e.g. the pose plug-in's per-camera se(3) deltas, each with
+its own lr); all learning rates decay exponentially by ``lr_decay`` over the run. One ``seed`` drives ray
+batches, stratified jitter, density noise and occupancy updates, so a run is reproducible on CPU, and a run
+resumed from a checkpoint (field, optimiser, occupancy, generator and step) continues bit for bit.
+
+Example:
+    >>> # result = train_field(GridField(aabb=ds.aabb), ds, max_seconds=180)
+    >>> # out = render_image(result.field_fn, K, c2w, **result.render_kwargs)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Callable, Literal, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from typing import assert_never
+
+from codesign.data.types import ViewDataset
+from codesign.geometry.camera import pixel_rays
+from codesign.geometry.rays import ndc_rays
+from codesign.io import load_checkpoint, save_checkpoint
+from codesign.optim.callbacks import StepSnapshot, call_end
+from codesign.render.occupancy import OccupancyGrid
+from codesign.render.renderer import render_rays
+
+__all__ = ["TrainResult", "train_field", "dataset_rays"]
+
+# Opacity is clamped into [ε, 1-ε] inside the BCE so log(0) never occurs for fully empty / opaque rays.
+_BCE_EPS = 1e-5
+# PSNR of a perfect batch would be +inf; the MSE is floored at this value (PSNR 100 dB) for logging.
+_MSE_FLOOR = 1e-10
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train_field`.
+
+    Attributes:
+        field: the trained field (same object that was passed in).
+        steps: optimiser steps taken in total (including those before a resume).
+        elapsed: training seconds (callbacks excluded).
+        loss, psnr: last step's loss and batch PSNR.
+        history: list of snapshot dicts every ``log_every`` steps.
+        occupancy: the occupancy grid (``None`` when disabled).
+        stopped_by: ``"steps"`` or ``"time"``.
+        render_kwargs: keyword arguments for :func:`codesign.render.renderer.render_image` that reproduce
+            the training renders (near, far, aabb, samples, occupancy, background, ndc).
+    """
+
+    field: nn.Module
+    steps: int
+    elapsed: float
+    loss: float
+    psnr: float
+    history: list[dict[str, Any]]
+    occupancy: OccupancyGrid | None
+    stopped_by: Literal["steps", "time"]
+    render_kwargs: dict[str, Any] = dc_field(default_factory=dict)
+
+
+def dataset_rays(dataset: ViewDataset) -> dict[str, Tensor]:
+    """All pixel rays of a dataset, flattened: origins, dirs, rgb, view index, pixel (u, v), mask, depth."""
+    if dataset.images.ndim != 4 or dataset.images.shape[-1] != 3:
+        raise ValueError(f"dataset.images must be (N, H, W, 3), got {tuple(dataset.images.shape)}")
+    N, H, W, _ = dataset.images.shape
+    if len(dataset.intrinsics) != N or dataset.c2w.shape != (N, 4, 4):
+        raise ValueError(f"dataset has {N} images but {len(dataset.intrinsics)} intrinsics and c2w {tuple(dataset.c2w.shape)}")
+    os_, ds_ = [], []
+    for K, c2w in zip(dataset.intrinsics, dataset.c2w):
+        if (K.width, K.height) != (W, H):
+            raise ValueError(f"intrinsics {K.width}x{K.height} do not match the images' {W}x{H}")
+        o, d = pixel_rays(K, c2w.to(torch.float32))
+        os_.append(o.reshape(-1, 3))
+        ds_.append(d.reshape(-1, 3))
+    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    pix = torch.stack([uu, vv], -1).reshape(-1, 2).repeat(N, 1)
+    out = {
+        "origins": torch.cat(os_),
+        "dirs": torch.cat(ds_),
+        "rgb": dataset.images.reshape(-1, 3).to(torch.float32),
+        "view_idx": torch.arange(N).repeat_interleave(H * W),
+        "pixels": pix,
+    }
+    if dataset.masks is not None:
+        out["mask"] = dataset.masks.reshape(-1).to(torch.float32)
+    if dataset.depths is not None:
+        out["depth"] = dataset.depths.reshape(-1).to(torch.float32)
+    if dataset.near_far is not None:
+        out["near_far"] = dataset.near_far.to(torch.float32).repeat_interleave(H * W, dim=0)
+    return out
+
+
+def _rng_state(gen: torch.Generator) -> dict[str, Tensor]:
+    return {"generator": gen.get_state(), "torch": torch.get_rng_state()}
+
+
+def train_field(
+    field: nn.Module,
+    dataset: ViewDataset,
+    *,
+    steps: int | None = None,
+    max_seconds: float | None = None,
+    batch_rays: int = 4096,
+    lr: float | None = None,
+    lr_decay: float = 0.1,
+    adam_betas: tuple[float, float] = (0.9, 0.99),
+    adam_eps: float = 1e-15,
+    seed: int = 0,
+    n_samples: int = 64,
+    n_importance: int = 0,
+    field_fine: nn.Module | None = None,
+    near: float | None = None,
+    far: float | None = None,
+    occupancy: bool = True,
+    occupancy_resolution: int = 64,
+    occupancy_warmup: int = 64,
+    occupancy_every: int = 16,
+    occupancy_fraction: float = 0.25,
+    early_stop_eps: float = 1e-4,
+    raw_noise_std: float = 0.0,
+    mask_loss: Literal["bce", "l2"] = "bce",
+    mask_loss_weight: float = 0.1,
+    callbacks: Sequence[Any] = (),
+    extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = (),
+    extra_param_groups: Sequence[dict[str, Any]] = (),
+    ray_transform: nn.Module | Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
+    checkpoint_path: str | Path | None = None,
+    checkpoint_every: int = 1000,
+    resume: bool = False,
+    progress: bool = True,
+    log_every: int = 50,
+) -> TrainResult:
+    """Fit ``field`` to ``dataset``; stop after ``steps`` optimiser steps or ``max_seconds`` of training.
+
+    Args:
+        field: ``nn.Module`` with ``forward(x, d) -> (sigma, rgb)``, ``density(x)`` and ``aabb``.
+        dataset: training views (see module doc for the three modes).
+        steps, max_seconds: stopping rule (at least one); progress is the larger of the two fractions.
+        batch_rays: rays per step, drawn uniformly over all pixels of all views.
+        lr: field learning rate; default ``field.default_lr`` if the field has one, else 1e-2 (grid fields;
+            NeRF's MLP wants 5e-4). ``lr_decay``: factor reached at the end (exponential schedule).
+        seed: seeds every random choice of the run (not the field's initialisation: seed that yourself).
+        n_samples, n_importance, field_fine: coarse samples, fine samples (hierarchical), optional fine field.
+        near, far: ray bounds (default: per-view ``dataset.near_far`` or [0, ∞) clipped to the AABB).
+        occupancy: use an occupancy grid (``occupancy_resolution``³, EMA-updated from ``field.density`` every
+            ``occupancy_every`` steps after ``occupancy_warmup``; ``occupancy_fraction`` of cells per update).
+        early_stop_eps: early ray termination threshold on transmittance (0 disables).
+        raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
+        mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).
+        callbacks: objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``).
+        extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
+            ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
+            when the dataset has them; ``outputs`` is :func:`render_rays`'s dict plus ``zdepth``.
+        extra_param_groups: Adam parameter groups (dicts with ``params`` and ``lr``) trained alongside.
+        ray_transform: ``(view_idx (B,), origins (B, 3), dirs (B, 3)) -> (origins, dirs)``, applied to every
+            batch before rendering (pose refinement); if it is an ``nn.Module`` its state is checkpointed.
+        checkpoint_path, checkpoint_every: atomic checkpoints every so many steps and at the end.
+        resume: continue from ``checkpoint_path`` if it exists.
+        progress: show a tqdm bar; log_every: history interval.
+    """
+    if steps is None and max_seconds is None:
+        raise ValueError("train_field needs steps or max_seconds (or both) to know when to stop")
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if batch_rays < 1:
+        raise ValueError(f"batch_rays must be >= 1, got {batch_rays}")
+    if not 0.0 < lr_decay <= 1.0:
+        raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay}")
+    if resume and checkpoint_path is None:
+        raise ValueError("resume=True needs a checkpoint_path")
+    params = list(field.parameters())
+    if not params:
+        raise ValueError("train_field: the field has no parameters to train")
+    device = params[0].device
+    lr = float(lr if lr is not None else getattr(field, "default_lr", 1e-2))
+
+    rays = {k: v.to(device) for k, v in dataset_rays(dataset).items()}
+    P = rays["origins"].shape[0]
+    has_mask = "mask" in rays
+    background = torch.tensor(dataset.background, dtype=torch.float32, device=device)
+    if dataset.ndc:
+        aabb = None
+        ray_near, ray_far = 0.0, 1.0
+        ndc_near = 1.0 if near is None else float(near)
+        use_occ = False
+    else:
+        aabb = dataset.aabb if dataset.aabb is not None else getattr(field, "aabb", None)
+        if aabb is None:
+            raise ValueError("train_field: neither dataset.aabb nor field.aabb is set; give the scene's box")
+        aabb = torch.as_tensor(aabb, dtype=torch.float32, device=device)
+        ray_near = 0.0 if near is None else float(near)
+        ray_far = 1e6 if far is None else float(far)
+        use_occ = occupancy
+    grid = OccupancyGrid(aabb, occupancy_resolution).to(device) if use_occ else None
+
+    groups = [{"params": params, "lr": lr, "name": "field"}]
+    if field_fine is not None:
+        groups.append({"params": list(field_fine.parameters()), "lr": lr, "name": "field_fine"})
+    for g in extra_param_groups:
+        if "params" not in g:
+            raise ValueError("each extra_param_groups entry must be a dict with 'params' (and usually 'lr')")
+        groups.append(dict(g, params=list(g["params"])))
+    opt = torch.optim.Adam(groups, lr=lr, betas=adam_betas, eps=adam_eps)
+    base_lrs = [g["lr"] for g in opt.param_groups]
+
+    gen = torch.Generator(device=device).manual_seed(int(seed))
+    start, elapsed, history = 0, 0.0, []
+    modules = {"field": field, "field_fine": field_fine, "ray_transform": ray_transform if isinstance(ray_transform, nn.Module) else None}
+
+    def state(step_done: int) -> dict[str, Any]:
+        st = {k: m.state_dict() for k, m in modules.items() if m is not None}
+        st.update(optimizer=opt.state_dict(), step=step_done, elapsed=elapsed, history=history, rng=_rng_state(gen))
+        if grid is not None:
+            st["occupancy"] = grid.state_dict()
+        return st
+
+    if resume and checkpoint_path is not None and Path(checkpoint_path).is_file():
+        ck = load_checkpoint(checkpoint_path, map_location=device)
+        for k, m in modules.items():
+            if m is not None:
+                if k not in ck:
+                    raise ValueError(f"checkpoint {checkpoint_path} has no '{k}' state but this run has a {k}")
+                m.load_state_dict(ck[k])
+        opt.load_state_dict(ck["optimizer"])
+        if grid is not None and "occupancy" in ck:
+            grid.load_state_dict(ck["occupancy"])
+        gen.set_state(ck["rng"]["generator"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        start, elapsed, history = int(ck["step"]), float(ck["elapsed"]), list(ck["history"])
+
+    try:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=start, disable=not progress, desc="train field", leave=False)
+    except ImportError:  # tqdm is a core dependency; this only guards stripped installs.
+        bar = None
+
+    step = start
+    last: StepSnapshot | None = None
+    loss_v, psnr_v = float("nan"), float("nan")
+    stopped_by: Literal["steps", "time"] = "steps"
+    field.train()
+    while True:
+        frac_steps = step / steps if steps is not None else 0.0
+        frac_time = elapsed / max_seconds if max_seconds is not None else 0.0
+        if steps is not None and step >= steps:
+            stopped_by = "steps"
+            break
+        if max_seconds is not None and elapsed >= max_seconds:
+            stopped_by = "time"
+            break
+        prog = min(1.0, max(frac_steps, frac_time))
+        t0 = time.perf_counter()
+        factor = lr_decay**prog
+        for g, b in zip(opt.param_groups, base_lrs):
+            g["lr"] = b * factor
+        occ_active = grid is not None and step >= occupancy_warmup
+        if occ_active and (step - occupancy_warmup) % occupancy_every == 0:
+            grid.update(field.density, fraction=occupancy_fraction, generator=gen)
+
+        idx = torch.randint(0, P, (batch_rays,), generator=gen, device=device)
+        batch = {k: v[idx] for k, v in rays.items()}
+        o, d = batch["origins"], batch["dirs"]
+        if ray_transform is not None:
+            o, d = ray_transform(batch["view_idx"], o, d)
+            batch["origins"], batch["dirs"] = o, d
+        view_dirs = None
+        if "near_far" in batch and near is None and not dataset.ndc:
+            b_near, b_far = batch["near_far"][:, 0], batch["near_far"][:, 1]
+        else:
+            b_near, b_far = ray_near, ray_far
+        if dataset.ndc:
+            view_dirs = d / torch.linalg.norm(d, dim=-1, keepdim=True)
+            o, d = ndc_rays(dataset.intrinsics[0], o, d, near=ndc_near)
+        out = render_rays(
+            o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
+            field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=background,
+            raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
+            generator=gen,
+        )
+        cam_z = dataset.c2w.to(device)[batch["view_idx"], :3, 2]
+        out["zdepth"] = out["depth"] * -(batch["dirs"] / torch.linalg.norm(batch["dirs"], dim=-1, keepdim=True) * cam_z).sum(-1)
+        terms: dict[str, Tensor] = {"rgb": F.mse_loss(out["rgb"], batch["rgb"])}
+        if "rgb_coarse" in out:
+            terms["rgb_coarse"] = F.mse_loss(out["rgb_coarse"], batch["rgb"])
+        if has_mask and mask_loss_weight > 0:
+            for key in ("opacity", "opacity_coarse"):
+                if key not in out:
+                    continue
+                if mask_loss == "bce":
+                    m = F.binary_cross_entropy(out[key].clamp(_BCE_EPS, 1.0 - _BCE_EPS), batch["mask"])
+                elif mask_loss == "l2":
+                    m = F.mse_loss(out[key], batch["mask"])
+                else:
+                    assert_never(mask_loss)
+                terms["mask" if key == "opacity" else "mask_coarse"] = mask_loss_weight * m
+        for i, fn in enumerate(extra_losses):
+            terms[f"extra_{i}"] = fn(batch, out)
+        loss = sum(terms.values())
+        opt.zero_grad(set_to_none=True)
+        if loss.requires_grad:
+            loss.backward()
+            opt.step()
+        mse = float(terms["rgb"].detach())
+        loss_v = float(loss.detach())
+        psnr_v = -10.0 * math.log10(max(mse, _MSE_FLOOR))
+        elapsed += time.perf_counter() - t0
+        step += 1
+        extras = {k: float(v.detach()) for k, v in terms.items()}
+        if grid is not None:
+            extras["occupied"] = grid.occupied_fraction
+        last = StepSnapshot(
+            step=step - 1,
+            progress=min(1.0, max(step / steps if steps else 0.0, elapsed / max_seconds if max_seconds else 0.0)),
+            loss=loss_v, psnr=psnr_v, elapsed=elapsed, lr=opt.param_groups[0]["lr"],
+            extras=MappingProxyType(extras),
+        )
+        if (step - 1) % log_every == 0:
+            history.append(last.as_dict())
+        for cb in callbacks:
+            cb.on_step(last)
+        if bar is not None:
+            bar.update(1)
+            if (step - 1) % log_every == 0:
+                bar.set_postfix(loss=f"{loss_v:.4f}", psnr=f"{psnr_v:.2f}")
+        if checkpoint_path is not None and step % checkpoint_every == 0:
+            save_checkpoint(checkpoint_path, state(step))
+    if bar is not None:
+        bar.close()
+    if last is not None and (not history or history[-1]["step"] != last.step):
+        history.append(last.as_dict())
+    call_end(callbacks, last)
+    if checkpoint_path is not None and step > start:
+        save_checkpoint(checkpoint_path, state(step))
+    field.eval()
+    render_kwargs: dict[str, Any] = dict(
+        near=(ndc_near if dataset.ndc else ray_near), far=(1.0 if dataset.ndc else ray_far), aabb=aabb,
+        n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fine, occupancy=grid,
+        background=background, ndc=dataset.ndc, early_stop_eps=early_stop_eps,
+    )
+    return TrainResult(
+        field=field, steps=step, elapsed=elapsed, loss=loss_v, psnr=psnr_v, history=history,
+        occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs,
+    )

@@ -1,0 +1,735 @@
+"""The end-to-end pipeline behind the CLI (and the notebooks): scene → base NeRF → co-design → bake → check.
+
+Every stage reads a frozen config (:mod:`codesign.config`), writes into a :class:`~codesign.runfolder.RunFolder`
+atomically and marks itself done, so ``--resume`` skips finished stages and continues the unfinished one from
+its checkpoint. Stages of ``codesign optimize``:
+
+1. ``base``       synthesise views of the mesh, train the base field (or load ``--base``), evaluate held-out views;
+2. ``before``     synthesise scene frames, load the estimator, score the unperturbed object on held-out frames;
+3. ``codesign``   optimise the perturbation on the optimisation frames (checkpointed);
+4. ``after``      score the perturbed object on held-out frames; size of the change (ΔE2000, L2); Wilcoxon;
+5. ``bake``       bake Δ into the mesh's UV texture, render the baked mesh (pyrender) and score it;
+6. ``crosscheck`` Mitsuba 3 renders of the original and baked mesh under several lights (optional);
+7. ``sweep``      λ sweep for the Pareto front (``--sweep``);
+8. the report.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from codesign.config import (
+    Config,
+    config_to_dict,
+    load_config,
+    resolve_path,
+)
+from codesign.data.types import Frame, FrameSet, ViewDataset
+from codesign.errors import InputError
+from codesign.io import load_checkpoint, save_checkpoint
+from codesign.runfolder import RunFolder, write_json
+
+__all__ = [
+    "Scene",
+    "BaseModel",
+    "load_scene",
+    "make_field",
+    "train_base",
+    "load_base",
+    "build_frames",
+    "score_frames",
+    "change_size",
+    "run_optimize",
+    "run_train",
+    "run_evaluate",
+    "run_crosscheck",
+    "run_synth",
+    "optimise_perturbation",
+]
+
+
+def _say(quiet: bool, msg: str) -> None:
+    if not quiet:
+        print(f"[codesign] {msg}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------ the scene
+
+
+@dataclass
+class Scene:
+    """A loaded scene: its config, the textured mesh and the object's box."""
+
+    cfg: Config
+    mesh: Any  # trimesh.Trimesh
+    aabb: Tensor
+    mesh_path: str
+    card_path: Path
+
+
+def load_scene(scene: str | Path, overrides: dict | None = None, cli_paths: dict | None = None) -> Scene:
+    """Read a scene file, apply CLI overrides and load the mesh (paths: see :mod:`codesign.config`)."""
+    from codesign.data.procedural import load_mesh, mesh_aabb
+
+    cli_paths = cli_paths or {}
+    ov = {k: dict(v) for k, v in (overrides or {}).items()}
+    if "mesh" in cli_paths:
+        ov.setdefault("object", {})["mesh"] = cli_paths["mesh"]
+    if "estimator" in cli_paths:
+        ov.setdefault("estimator", {})["card"] = cli_paths["estimator"]
+    cfg = load_config(scene, ov)
+    base = cfg.base_dir
+    spec = cfg.object.mesh
+    if spec.startswith("procedural:"):
+        mesh_path = spec
+    else:
+        mesh_path = str(resolve_path(spec, base, what="mesh", from_cli="mesh" in cli_paths))
+    card = resolve_path(cfg.estimator.card, base, what="estimator card", from_cli="estimator" in cli_paths)
+    try:
+        mesh = load_mesh(mesh_path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    return Scene(cfg=cfg, mesh=mesh, aabb=mesh_aabb(mesh), mesh_path=mesh_path, card_path=card)
+
+
+def resolved_tables(scene: Scene) -> dict:
+    """The config as written to ``config.toml``: paths resolved so the run can be repeated from anywhere."""
+    tables = config_to_dict(scene.cfg)
+    prefixed = lambda s: s.split(":", 1)[0] in ("procedural", "zoo", "shared")  # noqa: E731
+    if not prefixed(scene.cfg.object.mesh):
+        tables["object"]["mesh"] = scene.mesh_path
+    if not prefixed(scene.cfg.estimator.card):
+        tables["estimator"]["card"] = str(scene.card_path)
+    return tables
+
+
+# ------------------------------------------------------------------------------------------- the base field
+
+FIELD_KINDS = ("fast", "vanilla")
+
+
+def make_field(kind: str, aabb: Tensor) -> nn.Module:
+    """A fresh base field: ``fast`` (multi-resolution grid + tiny MLPs) or ``vanilla`` (seed 002's MLP)."""
+    from codesign.fields import GridField, NerfMLP
+
+    if kind == "fast":
+        return GridField(aabb=aabb)
+    if kind == "vanilla":
+        return NerfMLP(aabb=aabb)
+    raise InputError(f"train.field must be one of {FIELD_KINDS}, got {kind!r}")
+
+
+@dataclass
+class BaseModel:
+    """A trained base field with what it takes to render it as in training."""
+
+    field: nn.Module
+    kind: str
+    occupancy: Any
+    n_samples: int
+    n_importance: int
+
+    def renderer_kwargs(self) -> dict:
+        """Keyword arguments for :func:`codesign.render.renderer.render_rays` (AABB and bounds come separately)."""
+        return {"n_samples": self.n_samples, "n_importance": self.n_importance, "occupancy": self.occupancy}
+
+
+def _base_state(base: BaseModel, aabb: Tensor) -> dict:
+    st = {"kind": base.kind, "field": base.field.state_dict(), "aabb": aabb, "n_samples": base.n_samples,
+          "n_importance": base.n_importance}
+    if base.occupancy is not None:
+        st["occupancy"] = base.occupancy.state_dict()
+    return st
+
+
+def save_base(path: Path, base: BaseModel, aabb: Tensor) -> Path:
+    return save_checkpoint(path, _base_state(base, aabb))
+
+
+def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
+    """Load a base-field checkpoint written by :func:`save_base` (``codesign train`` / ``optimize``)."""
+    from codesign.render.occupancy import OccupancyGrid
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"base checkpoint not found: {path}")
+    st = load_checkpoint(path)
+    for key in ("kind", "field", "aabb"):
+        if key not in st:
+            raise InputError(f"{path} is not a codesign base-field checkpoint (no {key!r})")
+    aabb = st["aabb"]
+    field = make_field(st["kind"], aabb)
+    field.load_state_dict(st["field"])
+    field.eval().requires_grad_(False)
+    occ = None
+    if "occupancy" in st:
+        res = int(round(st["occupancy"]["grid"].numel() ** (1 / 3))) if "grid" in st["occupancy"] else 64
+        occ = OccupancyGrid(aabb, res)
+        occ.load_state_dict(st["occupancy"])
+    return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0))), aabb
+
+
+def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDataset]:
+    """Every ``every``-th view held out (LLFF's llffhold); the rest train."""
+    n = len(views)
+    test = [i for i in range(n) if i % every == 0]
+    train = [i for i in range(n) if i % every != 0]
+    return views.subset(train), views.subset(test)
+
+
+def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, views: ViewDataset | None = None) -> tuple[BaseModel, dict]:
+    """Synthesise the object's views, train the base field, evaluate it on held-out views.
+
+    Returns the model and flat metrics (``base.heldout.psnr`` ...). With a run folder, the checkpoint goes
+    to ``checkpoints/base.pt`` (training checkpoints to ``checkpoints/base_train.pt`` for ``--resume``).
+    """
+    from codesign.data.synth import render_views
+    from codesign.evaluation import evaluate_views
+    from codesign.optim.train import train_field
+
+    cfg = scene.cfg
+    t0 = time.perf_counter()
+    if views is None:
+        v = cfg.views
+        _say(quiet, f"rendering {v.count} views of the object at {v.resolution[0]}x{v.resolution[1]}")
+        views = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg,
+                             distance=v.distance, layout=v.layout, seed=cfg.scene.seed)
+    train_set, test_set = split_views(views, cfg.views.heldout_every)
+    t_views = time.perf_counter() - t0
+    torch.manual_seed(cfg.scene.seed)
+    aabb = views.aabb if views.aabb is not None else scene.aabb
+    field = make_field(cfg.train.field, aabb)
+    tc = cfg.train
+    _say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
+    ckpt = run.file("checkpoints/base_train.pt") if run else None
+    res = train_field(
+        field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
+        lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
+        checkpoint_path=ckpt, resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
+    )
+    field.eval().requires_grad_(False)
+    base = BaseModel(field, tc.field, res.occupancy, tc.n_samples, tc.n_importance)
+    ev = evaluate_views(field, test_set, render_kwargs=res.render_kwargs)
+    metrics = {
+        "base.heldout.psnr": ev["psnr"], "base.heldout.psnr_full": ev["psnr_full"], "base.heldout.ssim": ev["ssim"],
+        "base.train.steps": res.steps, "base.train.samples_per_s": res.history[-1].get("extras", {}).get("samples_per_s") if res.history else None,
+        "timing.views_s": t_views, "timing.train_s": res.elapsed,
+    }
+    if run is not None:
+        save_base(run.file("checkpoints/base.pt"), base, aabb)
+        write_json(run.file("train_history.json"), [h | h.get("extras", {}) for h in res.history])
+    return base, metrics
+
+
+# ---------------------------------------------------------------------------------------------- the frames
+
+
+def build_frames(scene: Scene) -> FrameSet:
+    """Scene frames: synthesised from the mesh on background photos, or loaded from ``frames.path``."""
+    from codesign.data.frames import load_frames, make_frames
+
+    f = scene.cfg.frames
+    if f.path:
+        return load_frames(resolve_path(f.path, scene.cfg.base_dir, what="frames folder"))
+    return make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
+                       heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
+                       resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
+                       max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir)
+
+
+def load_scene_estimator(scene: Scene):
+    from codesign.adapters.registry import load_estimator
+
+    return load_estimator(scene.card_path, force=scene.cfg.estimator.force)
+
+
+@torch.no_grad()
+def render_composites(field_fn, frames: list[Frame], aabb: Tensor, rkw: dict, mode: str = "opacity") -> list:
+    """Full (uncached) renders of the object into each frame: :class:`~codesign.render.composite.FrameRender` list."""
+    from codesign.render.composite import render_frame
+
+    return [render_frame(field_fn, f, aabb=aabb, renderer_kwargs=rkw, mode=mode) for f in frames]
+
+
+@torch.no_grad()
+def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> dict[str, np.ndarray]:
+    """Per-frame IoU at 0.5 and mean target probability of the estimator on composites (N, H, W, 3)."""
+    from codesign.metrics import iou, mean_prob
+
+    ious, probs, outs = [], [], []
+    for i in range(0, images.shape[0], batch):
+        x = images[i : i + batch].permute(0, 3, 1, 2).float()
+        p = estimator(x)
+        m = masks[i : i + batch].to(p)
+        ious.append(iou(p, m))
+        probs.append(mean_prob(p, m))
+        outs.append(p)
+    return {"iou": torch.cat(ious).cpu().numpy(), "mean_prob": torch.cat(probs).cpu().numpy(),
+            "prob": torch.cat(outs)}
+
+
+@torch.no_grad()
+def change_size(before: Tensor, after: Tensor, masks: Tensor) -> dict[str, float]:
+    """Size of the change on object pixels (N, H, W, 3 composites; masks N, H, W): ΔE2000 and RGB L2."""
+    from codesign.colour import delta_e2000_rgb
+
+    sel = masks > 0.5
+    if not bool(sel.any()):
+        raise InputError("no object pixels in the held-out frames' masks; cannot measure the change")
+    de = delta_e2000_rgb(before.double(), after.double())[sel].float()
+    l2 = (after - before).norm(dim=-1)[sel]
+    q = torch.quantile(de, torch.tensor([0.5, 0.95]))
+    return {
+        "change.delta_e2000.mean": float(de.mean()), "change.delta_e2000.median": float(q[0]),
+        "change.delta_e2000.p95": float(q[1]), "change.delta_e2000.max": float(de.max()),
+        "change.delta_e2000.share_above_2.3": float((de > 2.3).float().mean()),
+        "change.rgb_l2.mean": float(l2.mean()),
+    }
+
+
+def _png(img: Tensor) -> bytes:
+    from PIL import Image
+
+    arr = (img.detach().clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _save_images(run: RunFolder, tag: str, frames: list[Frame], images: Tensor, probs: Tensor) -> None:
+    from codesign.io import atomic_write_bytes
+
+    for i, f in enumerate(frames):
+        name = f"{i:02d}"
+        atomic_write_bytes(run.file(f"images/heldout_{name}_{tag}.png"), _png(images[i]))
+        p = probs[i][..., None].expand(*probs[i].shape, 3)
+        atomic_write_bytes(run.file(f"images/heldout_{name}_prob_{tag}.png"), _png(p))
+
+
+# ---------------------------------------------------------------------------------------------- co-design
+
+
+def _task_loss(kind: str) -> Callable[[Tensor, Tensor], Tensor]:
+    from codesign.objectives import segmentation_loss
+
+    return lambda prob, target: segmentation_loss(kind, prob, target)
+
+
+def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
+    from codesign.fields.perturbation import PerturbationField
+
+    o = scene.cfg.optimize
+    kw = {"mode": o.mode}
+    if o.linf > 0:
+        kw["max_change"] = o.linf
+    return PerturbationField(aabb, **kw)
+
+
+def make_budget(scene: Scene, lam: float | None = None):
+    from codesign.optim.constraints import Budget, DeltaE2000Budget, PerturbationNorm, PrintGamutPenalty, TotalVariation
+
+    o = scene.cfg.optimize
+    lam = o.lam if lam is None else lam
+    terms: dict[str, Any] = {}
+    if lam > 0:
+        terms["norm"] = PerturbationNorm(weight=lam, reduce="rms" if o.preset == "default" else "norm")
+    if o.delta_e_weight > 0:
+        terms["delta_e"] = DeltaE2000Budget(weight=o.delta_e_weight, max_mean=o.delta_e_max or None)
+    if o.tv_weight > 0:
+        terms["tv"] = TotalVariation(weight=o.tv_weight, on="grid")
+    if o.palette_weight > 0:
+        terms["gamut"] = PrintGamutPenalty(weight=o.palette_weight)
+    return Budget(**terms)
+
+
+class _CheckpointEvery:
+    """Co-design callback: checkpoint the perturbation (and Adam state via the closure) every ``every`` steps."""
+
+    def __init__(self, fn: Callable[[int], None], every: int) -> None:
+        self.fn, self.every = fn, every
+
+    def on_step(self, s) -> None:
+        if (s.step + 1) % self.every == 0:
+            self.fn(s.step + 1)
+
+
+class _Progress:
+    def __init__(self, total: int, quiet: bool) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, desc="co-design", disable=quiet, leave=False, file=sys.stderr)
+
+    def on_step(self, s) -> None:
+        self.bar.update(1)
+        self.bar.set_postfix(loss=f"{s.loss:.3f}", iou=f"{s.extras.get('train_iou', float('nan')):.2f}")
+
+    def on_end(self, s) -> None:
+        self.bar.close()
+
+
+def optimise_perturbation(
+    scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, run: RunFolder | None = None,
+    lam: float | None = None, tag: str = "perturbation", quiet: bool = False, steps: int | None = None,
+) -> tuple[nn.Module, dict, list[dict]]:
+    """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history)."""
+    from codesign.optim.loop import codesign_loop
+    from codesign.optim.problem import CodesignObjective, PhotometricJitter
+
+    o = scene.cfg.optimize
+    seed = scene.cfg.scene.seed
+    torch.manual_seed(seed)
+    pert = make_perturbation(scene, aabb)
+    t0 = time.perf_counter()
+    objective = CodesignObjective(
+        perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss),
+        budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
+        use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
+        pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
+        photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
+        rays_per_step=o.rays_per_step, seed=seed,
+    )
+    t_prep = time.perf_counter() - t0
+    total = steps or o.steps
+    start, opt_state = 0, None
+    ckpt = run.file(f"checkpoints/{tag}.pt") if run else None
+    if run is not None and run.resumed and ckpt.exists():
+        st = load_checkpoint(ckpt)
+        pert.load_state_dict(st["perturbation"])
+        start, opt_state = int(st["step"]), st["optimizer"]
+        _say(quiet, f"resuming co-design at step {start}/{total}")
+    holder: dict = {}
+
+    def save(step: int) -> None:
+        if ckpt is not None:
+            save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": step,
+                                   "optimizer": holder["opt"].state_dict() if "opt" in holder else {}})
+
+    callbacks = [_Progress(total - start, quiet)]
+    if hasattr(pert, "set_progress"):
+        callbacks.insert(0, _SetProgress(pert))
+    if ckpt is not None:
+        callbacks.append(_CheckpointEvery(save, every=max(10, total // 10)))
+    res = codesign_loop(pert.parameters(), objective, steps=total, lr=o.lr, callbacks=callbacks,
+                        max_seconds=o.max_seconds, seed=seed, start_step=start, optimizer_state=opt_state,
+                        on_optimizer=lambda opt: holder.__setitem__("opt", opt))
+    if ckpt is not None:
+        save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": res.steps_done,
+                               "optimizer": res.optimizer_state or {}})
+    pert.eval().requires_grad_(False)
+    metrics = {"timing.optimize_s": res.elapsed_s, "timing.optimize_prep_s": t_prep, "optimize.steps": res.steps_done,
+               "optimize.skipped_steps": res.skipped_steps, "optimize.stopped": res.stopped,
+               "optimize.variants": len(objective.variants)}
+    return pert, metrics, res.history
+
+
+class _SetProgress:
+    """Coarse-to-fine Δ: opens the perturbation's finer levels as the run progresses (a schedule callback)."""
+
+    def __init__(self, pert) -> None:
+        self.pert = pert
+
+    def on_step(self, s) -> None:
+        self.pert.set_progress(s.progress)
+
+
+# ------------------------------------------------------------------------------------------ optimize command
+
+
+def _frames_tensors(frames: list[Frame]) -> tuple[Tensor, Tensor]:
+    return torch.stack([f.background for f in frames]), torch.stack([f.mask for f in frames])
+
+
+def heldout_scores(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator,
+                   field_fn=None) -> tuple[Tensor, dict]:
+    """Render (uncached) the object with ``field_fn`` (default: the base field) into held-out frames and score."""
+    mode = scene.cfg.optimize.composite
+    renders = render_composites(field_fn or base.field, frames, aabb, base.renderer_kwargs(), mode)
+    images = torch.stack([r.image for r in renders])
+    _, masks = _frames_tensors(frames)
+    return images, score_frames(estimator, images, masks)
+
+
+def _wilcoxon(after: np.ndarray, before: np.ndarray) -> float | None:
+    from scipy.stats import wilcoxon
+
+    d = after - before
+    if len(d) < 2 or np.allclose(d, 0):
+        return None
+    return float(wilcoxon(after, before).pvalue)
+
+
+def _stage_base(scene: Scene, run: RunFolder, base_checkpoint: Path | None, quiet: bool) -> tuple[BaseModel, Tensor]:
+    ckpt = run.file("checkpoints/base.pt")
+    if base_checkpoint is not None:
+        base, aabb = load_base(base_checkpoint)
+        run.update_metrics({"base.checkpoint": str(Path(base_checkpoint).resolve())})
+        return base, aabb
+    if run.stage_done("base") and ckpt.exists():
+        return load_base(ckpt)
+    base, metrics = train_base(scene, run, quiet=quiet)
+    run.update_metrics(metrics)
+    run.mark_stage("base")
+    _say(quiet, f"base field: held-out object PSNR {metrics['base.heldout.psnr']:.2f} dB")
+    return base, base.field.aabb if hasattr(base.field, "aabb") else scene.aabb
+
+
+def run_optimize(
+    scene_path: str | Path, *, out: str | Path, base_checkpoint: Path | None = None, sweep: bool = False,
+    resume: bool = False, force: bool = False, quiet: bool = False, overrides: dict | None = None,
+    cli_paths: dict | None = None,
+) -> Path:
+    """``codesign optimize``: every stage (module doc); returns the report's path."""
+    t_all = time.perf_counter()
+    scene = load_scene(scene_path, overrides, cli_paths)  # validate everything before touching --out
+    run = RunFolder.open(out, force=force, resume=resume)
+    run.write_config(resolved_tables(scene))
+    cfg = scene.cfg
+    run.update_metrics({"scene.name": cfg.scene.name, "scene.mesh": scene.mesh_path,
+                        "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset})
+
+    base, aabb = _stage_base(scene, run, base_checkpoint, quiet)
+    frames = build_frames(scene)
+    estimator = load_scene_estimator(scene)
+    if hasattr(estimator, "parity") and estimator.parity is not None:
+        run.update_metrics({"estimator.onnx_parity_max_abs": estimator.parity})
+    train_frames = frames.train if cfg.optimize.preset != "seed001" else frames.train[:1]
+    _say(quiet, f"{len(train_frames)} optimisation frames, {len(frames.heldout)} held-out frames")
+
+    # Before: the unperturbed base render in the held-out frames.
+    before_img, before = heldout_scores(scene, base, aabb, frames.heldout, estimator)
+    bgs, masks = _frames_tensors(frames.heldout)
+    run.update_metrics({"heldout.before.iou": float(before["iou"].mean()),
+                        "heldout.before.mean_prob": float(before["mean_prob"].mean()),
+                        "heldout.frames": len(frames.heldout)})
+    _save_images(run, "before", frames.heldout, before_img, before["prob"])
+    _say(quiet, f"held-out IoU before: {before['iou'].mean():.3f}")
+
+    # Co-design.
+    pert, metrics, history = optimise_perturbation(scene, base, aabb, train_frames, estimator, run=run, quiet=quiet)
+    run.update_metrics(metrics)
+    write_json(run.file("history.json"), history)
+
+    # After.
+    from codesign.fields.perturbation import PerturbedField
+
+    perturbed = PerturbedField(base.field, pert)
+    after_img, after = heldout_scores(scene, base, aabb, frames.heldout, estimator, perturbed)
+    change = change_size(before_img, after_img, masks)
+    run.update_metrics({
+        "heldout.after.iou": float(after["iou"].mean()), "heldout.after.mean_prob": float(after["mean_prob"].mean()),
+        "heldout.per_frame.before_iou": before["iou"].tolist(), "heldout.per_frame.after_iou": after["iou"].tolist(),
+        "heldout.wilcoxon_p": _wilcoxon(after["iou"], before["iou"]), **change,
+    })
+    _save_images(run, "after", frames.heldout, after_img, after["prob"])
+    _say(quiet, f"held-out IoU after: {after['iou'].mean():.3f}; mean ΔE2000 {change['change.delta_e2000.mean']:.2f}")
+
+    # Bake into the texture, check the baked mesh.
+    baked_mesh = _stage_bake(scene, run, pert, perturbed, base, aabb, frames.heldout, estimator, after_img, quiet)
+
+    # Mitsuba cross-check.
+    if cfg.crosscheck.enabled:
+        _stage_crosscheck(scene, run, baked_mesh, frames.heldout, estimator,
+                          nerf_gain=float(after["iou"].mean() - before["iou"].mean()), base=base, aabb=aabb,
+                          quiet=quiet)
+
+    if sweep:
+        _stage_sweep(scene, run, base, aabb, train_frames, frames.heldout, estimator, before_img, quiet)
+
+    run.update_metrics({"timing.total_s": time.perf_counter() - t_all})
+    from codesign.report import write_report
+
+    write_report(run.path)
+    final = run.complete()
+    return final / "report.html"
+
+
+def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Frame], estimator, *, nerf_gain: float,
+                      base: BaseModel | None = None, aabb: Tensor | None = None, quiet: bool = False,
+                      spp: int | None = None) -> dict:
+    """Mitsuba renders of the original and the baked texture under each light; transfer ratio; fidelity."""
+    try:
+        from codesign.crosscheck import compare
+        from codesign.crosscheck.mitsuba import available_variant
+    except ImportError as exc:  # the mitsuba extra is not installed
+        run.update_metrics({"crosscheck_skipped": str(exc)})
+        return {}
+    variant = available_variant()
+    cc = scene.cfg.crosscheck
+    sel = frames[: cc.max_frames] if cc.max_frames else frames
+    t0 = time.perf_counter()
+    _say(quiet, f"Mitsuba cross-check ({variant}): {len(sel)} frames x {len(cc.lights)} lights")
+    tex_before = scene.mesh.visual.material.image
+    tex_after = baked_mesh.visual.material.image
+    m = compare.crosscheck(sel, scene.mesh, tex_before, tex_after, estimator, lights=cc.lights, spp=spp or cc.spp,
+                           nerf_gain=nerf_gain, out_dir=run.file("images/mitsuba"), seed=scene.cfg.scene.seed)
+    flat = {f"crosscheck.{k}" if not k.startswith("crosscheck.") else k: v for k, v in m.items()}
+    flat["timing.crosscheck_s"] = time.perf_counter() - t0
+    flat["crosscheck.variant"] = variant
+    if base is not None and aabb is not None:
+        flat.update(_fidelity(scene, base, aabb, sel, spp or cc.spp))
+    run.update_metrics(flat)
+    return flat
+
+
+@torch.no_grad()
+def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], spp: int) -> dict:
+    """Mitsuba render of the original mesh under the training light vs the base NeRF render of the same frame."""
+    from codesign.crosscheck.compare import fidelity
+    from codesign.crosscheck.mitsuba import mitsuba_scene, render
+
+    rows = []
+    for f in frames[:4]:
+        rgb, alpha = render(mitsuba_scene(scene.mesh, scene.mesh.visual.material.image, f.K, f.obj2cam,
+                                          light="uniform", spp=spp), spp=spp)
+        fr = render_composites(base.field, [f], aabb, base.renderer_kwargs(), "opacity")[0]
+        nerf_rgb = torch.zeros(f.K.height, f.K.width, 3)
+        nerf_a = torch.zeros(f.K.height, f.K.width)
+        if not fr.empty:
+            nerf_rgb[fr.box.slices] = fr.rgb
+            nerf_a[fr.box.slices] = fr.opacity
+        # Both premultiplied on black; compare on the union of the silhouettes.
+        rows.append(fidelity(torch.as_tensor(rgb) * torch.as_tensor(alpha)[..., None], torch.as_tensor(alpha),
+                             nerf_rgb, (nerf_a > 0.5).float()))
+    keys = rows[0].keys() if rows else []
+    return {f"crosscheck.fidelity.{k}": float(np.mean([r[k] for r in rows])) for k in keys}
+
+
+# --------------------------------------------------------------------------------------- the other commands
+
+
+def _source_dataset(source: Path, scene_overrides: dict | None, cli_paths: dict | None, quiet: bool):
+    """``codesign train``'s input: a scene file, a transforms.json (or its folder), or an LLFF folder."""
+    from codesign.config import config_from_dict
+
+    source = Path(source)
+    if source.suffix == ".toml":
+        scene = load_scene(source, scene_overrides, cli_paths)
+        return scene, None
+    if source.is_dir() and (source / "poses_bounds.npy").exists():
+        from codesign.data.llff import load_llff
+
+        ds = load_llff(source, split="all")
+    elif source.name.endswith(".json") or (source.is_dir() and (source / "transforms.json").exists()):
+        from codesign.data.blender import load_transforms
+
+        ds = load_transforms(source if source.suffix == ".json" else source / "transforms.json")
+    else:
+        raise InputError(f"{source}: not a scene file (.toml), a transforms.json dataset or an LLFF folder (poses_bounds.npy)")
+    cfg = config_from_dict({k: v for k, v in (scene_overrides or {}).items()}, source="")
+    aabb = ds.aabb if ds.aabb is not None else torch.tensor([[-1.0, -1, -1], [1.0, 1, 1]])
+    return Scene(cfg=cfg, mesh=None, aabb=aabb, mesh_path="", card_path=Path()), ds
+
+
+def run_train(source: str | Path, *, out: str | Path, resume: bool = False, force: bool = False, quiet: bool = False,
+              overrides: dict | None = None, cli_paths: dict | None = None) -> Path:
+    """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json."""
+    scene, ds = _source_dataset(Path(source), overrides, cli_paths, quiet)
+    run = RunFolder.open(out, force=force, resume=resume)
+    tables = resolved_tables(scene) if scene.mesh is not None else config_to_dict(scene.cfg)
+    tables.setdefault("scene", {})["dataset"] = str(Path(source).resolve())
+    run.write_config(tables)
+    base, metrics = train_base(scene, run, quiet=quiet, views=ds)
+    flat = {k.removeprefix("base."): v for k, v in metrics.items()}
+    run.update_metrics(flat | {"base.checkpoint": str(run.final / "checkpoints" / "base.pt")})
+    run.mark_stage("base")
+    final = run.complete()
+    _say(quiet, f"held-out PSNR {flat['heldout.psnr']:.2f} dB (object), {flat['heldout.psnr_full']:.2f} dB (full)")
+    return final / "metrics.json"
+
+
+def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = False) -> Path:
+    """``codesign evaluate``: re-score a run's base field on its held-out views (and render an orbit GIF)."""
+    import tomllib
+
+    from codesign.evaluation import evaluate_views, orbit_video
+
+    run_dir = Path(run_dir)
+    cfg_path, ckpt = run_dir / "config.toml", run_dir / "checkpoints" / "base.pt"
+    if not cfg_path.exists() or not ckpt.exists():
+        raise InputError(f"{run_dir} is not a completed codesign run (needs config.toml and checkpoints/base.pt)")
+    tables = tomllib.loads(cfg_path.read_text())
+    base, aabb = load_base(ckpt)
+    dataset = tables.get("scene", {}).pop("dataset", None)
+    if dataset:
+        scene, ds = _source_dataset(Path(dataset), None, None, quiet)
+    else:
+        scene = load_scene(cfg_path, cli_paths={"mesh": tables["object"]["mesh"]} if not tables["object"]["mesh"].startswith("procedural:") else None)
+        from codesign.data.synth import render_views
+
+        v = scene.cfg.views
+        ds = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
+                          layout=v.layout, seed=scene.cfg.scene.seed)
+    _, test_set = split_views(ds, scene.cfg.views.heldout_every)
+    rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
+    ev = evaluate_views(base.field, test_set, render_kwargs=rkw)
+    from codesign.runfolder import _jsonable
+    import json
+
+    m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
+    m.setdefault("evaluate", {}).update({k: _jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})
+    if video:
+        path = orbit_video(base.field, test_set, run_dir / "images" / "orbit.gif", render_kwargs=rkw)
+        m["evaluate"]["orbit"] = str(path)
+    write_json(run_dir / "metrics.json", m)
+    return run_dir / "metrics.json"
+
+
+def run_crosscheck(run_dir: str | Path, *, spp: int | None = None, quiet: bool = False) -> Path:
+    """``codesign crosscheck``: (re)run the Mitsuba cross-check of a completed optimize run."""
+    import json
+
+    from codesign.data.procedural import load_mesh
+
+    run_dir = Path(run_dir)
+    mfile, cfg_path = run_dir / "metrics.json", run_dir / "config.toml"
+    baked = run_dir / "texture" / "baked.obj"
+    if not (mfile.exists() and cfg_path.exists() and baked.exists()):
+        raise InputError(f"{run_dir} is not a completed codesign optimize run (needs metrics.json, config.toml, texture/baked.obj)")
+    import tomllib
+
+    tables = tomllib.loads(cfg_path.read_text())
+    cli = {k: v for k, v in (("mesh", tables["object"]["mesh"]), ("estimator", tables["estimator"]["card"]))
+           if not v.split(":", 1)[0] in ("procedural", "zoo", "shared")}
+    scene = load_scene(cfg_path, cli_paths=cli)
+    m = json.loads(mfile.read_text())
+    gain = float(m["heldout"]["after"]["iou"]) - float(m["heldout"]["before"]["iou"])
+    run = RunFolder(run_dir, run_dir, resumed=True)
+    frames = build_frames(scene)
+    estimator = load_scene_estimator(scene)
+    base, aabb = load_base(run_dir / "checkpoints" / "base.pt")
+    _stage_crosscheck(scene, run, load_mesh(str(baked)), frames.heldout, estimator, nerf_gain=gain, base=base,
+                      aabb=aabb, quiet=quiet, spp=spp)
+    from codesign.report import write_report
+
+    write_report(run_dir)
+    return mfile
+
+
+def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, overrides: dict | None = None,
+              cli_paths: dict | None = None) -> Path:
+    """``codesign synth``: the scene's views as a transforms.json dataset and its frames as frames.json."""
+    from codesign.data.blender import write_transforms
+    from codesign.data.frames import save_frames
+    from codesign.data.synth import render_views
+
+    scene = load_scene(scene_path, overrides, cli_paths)
+    run = RunFolder.open(out, force=force)
+    v = scene.cfg.views
+    ds = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
+                      layout=v.layout, seed=scene.cfg.scene.seed)
+    path = write_transforms(ds, run.path / "views")
+    save_frames(build_frames(scene), run.path / "frames")
+    run.write_config(resolved_tables(scene))
+    final = run.complete()
+    return final / "views" / Path(path).name

@@ -1,0 +1,196 @@
+"""Evaluation of pose refinement, as BARF / UP-NeRF do it.
+
+1. **Alignment.** Refined cameras agree with the true ones only up to a similarity of the world frame (the
+   field and the cameras can drift together), so the refined camera centres are aligned to the true ones by
+   Umeyama / Procrustes (:func:`codesign.geometry.align.align_cameras`) before errors are measured.
+2. **Pose errors.** Rotation error: geodesic angle (degrees) between aligned and true orientations;
+   translation error: camera-centre distance, reported in units of the object size (the AABB diagonal of the
+   object, or any length the caller passes), so "1 %" means 0.01 object sizes.
+3. **Test-time pose optimisation** (UP-NeRF supplement, "Test-time optimization"): held-out views are
+   initialised by mapping their true poses into the refined reconstruction's frame with the inverse of the
+   train-set alignment, then each pose alone is optimised photometrically with the field frozen; PSNR is
+   measured on the result. This removes the residual misalignment that would otherwise be charged to the
+   field's quality.
+
+Example:
+    >>> c2w = torch.eye(4).repeat(4, 1, 1); c2w[:, :3, 3] = torch.tensor([[1.0, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]])
+    >>> m = pose_metrics(c2w, c2w, object_size=0.1)
+    >>> round(m.rot_mean_deg, 6), round(m.trans_mean, 6)
+    (0.0, 0.0)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from codesign.data.types import ViewDataset
+from codesign.geometry.align import align_cameras, pose_errors
+from codesign.pose.refine import optimize_poses_photometric
+from codesign.render.renderer import FieldFn, render_image
+
+__all__ = [
+    "PoseMetrics",
+    "pose_metrics",
+    "similarity_inverse_apply",
+    "init_test_poses",
+    "test_time_optimize",
+    "psnr",
+    "heldout_psnr",
+]
+
+
+@dataclass(frozen=True)
+class PoseMetrics:
+    """Pose errors after similarity alignment.
+
+    Attributes:
+        rot_mean_deg, rot_median_deg: rotation error (degrees).
+        trans_mean, trans_median: camera-centre error in units of ``object_size``.
+        object_size: the length (metres) translation errors are divided by.
+        scale: the alignment's scale factor (1 for a rigid alignment).
+    """
+
+    rot_mean_deg: float
+    rot_median_deg: float
+    trans_mean: float
+    trans_median: float
+    object_size: float
+    scale: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def pose_metrics(
+    c2w_est: Tensor, c2w_true: Tensor, *, object_size: float, with_scale: bool = True
+) -> PoseMetrics:
+    """Align ``c2w_est`` (N, 4, 4) to ``c2w_true`` and measure rotation / translation errors.
+
+    ``object_size`` (> 0, metres) is the unit of the translation errors (e.g. the AABB diagonal).
+    """
+    if not object_size > 0:
+        raise ValueError(f"pose_metrics: object_size must be > 0, got {object_size}")
+    est, true = c2w_est.to(torch.float64), c2w_true.to(torch.float64)
+    aligned, (s, _, _) = align_cameras(est, true, with_scale=with_scale)
+    rot, trans = pose_errors(aligned, true)
+    trans = trans / float(object_size)
+    return PoseMetrics(
+        rot_mean_deg=float(rot.mean()),
+        rot_median_deg=float(rot.median()),
+        trans_mean=float(trans.mean()),
+        trans_median=float(trans.median()),
+        object_size=float(object_size),
+        scale=float(s),
+    )
+
+
+def similarity_inverse_apply(c2w: Tensor, s: Tensor | float, R: Tensor, t: Tensor) -> Tensor:
+    """Map cameras (N, 4, 4) through the inverse of the similarity ``x -> s R x + t``.
+
+    Centres ``c -> R^T (c - t) / s``, orientations ``R_c -> R^T R_c``: the inverse of what
+    :func:`codesign.geometry.align.align_cameras` does to the estimated cameras.
+    """
+    R = R.to(c2w.dtype)
+    t = t.to(c2w.dtype)
+    s = float(s)
+    out = c2w.clone()
+    out[..., :3, :3] = R.transpose(-1, -2) @ c2w[..., :3, :3]
+    out[..., :3, 3] = ((c2w[..., :3, 3] - t) @ R) / s
+    return out
+
+
+def init_test_poses(train_est: Tensor, train_true: Tensor, test_true: Tensor, *, with_scale: bool = True) -> Tensor:
+    """Initial held-out poses in the refined reconstruction's frame (UP-NeRF's test-time initialisation).
+
+    The similarity that aligns the refined train cameras to their true poses is fitted (Procrustes), and
+    its inverse is applied to the true held-out poses.
+
+    Args:
+        train_est, train_true: (N, 4, 4) refined and true train poses.
+        test_true: (M, 4, 4) true held-out poses.
+
+    Returns:
+        (M, 4, 4) in the dtype of ``test_true``.
+    """
+    _, (s, R, t) = align_cameras(train_est.to(torch.float64), train_true.to(torch.float64), with_scale=with_scale)
+    return similarity_inverse_apply(test_true.to(torch.float64), s, R, t).to(test_true.dtype)
+
+
+def test_time_optimize(
+    field_fn: FieldFn,
+    views: ViewDataset,
+    init_c2w: Tensor,
+    *,
+    steps: int = 100,
+    lr: float = 1e-3,
+    lr_end: float | None = 1e-4,
+    n_rays: int = 1024,
+    render_kw: dict | None = None,
+    seed: int = 0,
+) -> Tensor:
+    """Optimise each held-out pose photometrically against its image with the field frozen.
+
+    Args:
+        views: held-out views (images, intrinsics, background colour, masks if any).
+        init_c2w: (M, 4, 4) initial poses (see :func:`init_test_poses`).
+        render_kw: :func:`~codesign.render.renderer.render_rays` keywords (``near``, ``far``, ``aabb``,
+            ``n_samples``, ...); ``background`` defaults to the views' background colour.
+
+    Returns:
+        (M, 4, 4) refined c2w.
+    """
+    if init_c2w.shape != (len(views), 4, 4):
+        raise ValueError(f"test_time_optimize: init_c2w must be ({len(views)}, 4, 4), got {tuple(init_c2w.shape)}")
+    kw = {k: v for k, v in dict(render_kw or {}).items() if k not in ("background", "ndc", "field_fn_fine", "occupancy")}
+    bg = torch.tensor(views.background, dtype=init_c2w.dtype)
+    res = optimize_poses_photometric(
+        field_fn,
+        list(views.intrinsics),
+        init_c2w,
+        list(views.images),
+        mode="camera",
+        backgrounds=bg,
+        steps=steps,
+        lr=lr,
+        lr_end=lr_end,
+        n_rays=n_rays,
+        render_kw=kw,
+        seed=seed,
+    )
+    return res.poses
+
+
+# Its name starts with "test_" (the protocol's name); keep pytest from collecting it where it is imported.
+test_time_optimize.__test__ = False  # type: ignore[attr-defined]
+
+
+def psnr(pred: Tensor, target: Tensor) -> float:
+    """PSNR (dB) of images in [0, 1] (kornia's metric on (..., 3) images, max value 1)."""
+    import kornia
+
+    if pred.shape != target.shape:
+        raise ValueError(f"psnr: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    return float(kornia.metrics.psnr(pred.clamp(0, 1).to(torch.float64), target.to(torch.float64), 1.0))
+
+
+@torch.no_grad()
+def heldout_psnr(field_fn: FieldFn, views: ViewDataset, c2w: Tensor, *, render_kw: dict) -> list[float]:
+    """PSNR of each view rendered at ``c2w`` (N, 4, 4) against its image, over the whole image.
+
+    ``render_kw`` are :func:`~codesign.render.renderer.render_image` keywords (e.g. a
+    ``TrainResult.render_kwargs``); the background defaults to the views' colour.
+    """
+    if c2w.shape != (len(views), 4, 4):
+        raise ValueError(f"heldout_psnr: c2w must be ({len(views)}, 4, 4), got {tuple(c2w.shape)}")
+    kw = dict(render_kw)
+    kw.setdefault("background", torch.tensor(views.background, dtype=torch.float32))
+    out = []
+    for i in range(len(views)):
+        img = render_image(field_fn, views.intrinsics[i], c2w[i].to(torch.float32), **kw)["rgb"]
+        val = psnr(img, views.images[i].to(img))
+        out.append(val if math.isfinite(val) else 100.0)
+    return out

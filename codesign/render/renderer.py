@@ -1,0 +1,296 @@
+"""Render rays and images of a radiance field given as a callable.
+
+``field_fn(x (N, 3), d (N, 3) unit) -> (sigma (N,) >= 0, rgb (N, 3))``. The renderer never imports
+:mod:`codesign.fields`: "base + perturbation" or a pose-corrected field is just another callable.
+
+Pipeline per ray: stratified bins on ``[near, far]`` clipped to the AABB → samples at bin centres → samples
+in empty occupancy cells (and, with ``early_stop_eps > 0``, samples behind an already opaque prefix of the ray)
+are dropped → the field is evaluated on the remaining samples only, packed into one (N, 3) batch → densities
+and colours are scattered back into the dense (R, S) layout (zeros where dropped) → log-space compositing
+(:func:`codesign.render.volrend.composite`). With ``n_importance > 0`` a fine pass resamples by inverse CDF of
+the coarse weights (``field_fn_fine`` or the same field) and both results are returned.
+
+Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
+distances ``t`` and the masks are not differentiated.
+
+Example:
+    >>> ball = lambda x, d: (100.0 * (x.norm(dim=-1) < 0.5).to(x), torch.ones_like(x) * 0.5)
+    >>> from codesign.geometry.camera import Intrinsics
+    >>> K = Intrinsics(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    >>> c2w = torch.eye(4); c2w[2, 3] = 3.0
+    >>> aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    >>> out = render_image(ball, K, c2w, near=0.1, far=6.0, aabb=aabb, n_samples=32)
+    >>> tuple(out["rgb"].shape), round(float(out["opacity"][8, 8]), 3)
+    ((16, 16, 3), 1.0)
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from jaxtyping import Bool, Float
+from torch import Tensor
+
+from codesign.geometry.camera import Intrinsics, pixel_rays
+from codesign.geometry.rays import ndc_rays
+from codesign.render.occupancy import OccupancyGrid
+from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
+from codesign.render.volrend import add_density_noise, composite
+
+__all__ = ["FieldFn", "render_rays", "render_image"]
+
+FieldFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+# Samples are evaluated in segments of this many along the ray when early termination is on: after each
+# segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
+_SEGMENT = 16
+
+
+def _evaluate(
+    field_fn: FieldFn,
+    origins: Tensor,
+    dirs: Tensor,
+    view_dirs: Tensor,
+    t: Tensor,
+    *,
+    occupancy: OccupancyGrid | None,
+    raw_noise_std: float,
+    early_stop_eps: float,
+    generator: torch.Generator | None,
+) -> tuple[Tensor, Tensor, int]:
+    """Dense (R, S) densities and (R, S, 3) colours, with the field evaluated only on kept samples."""
+    R, S = t.shape[0], t.shape[1] - 1
+    mids = bin_midpoints(t)
+    x = origins[:, None, :] + dirs[:, None, :] * mids[..., None]
+    with torch.no_grad():
+        keep = (t[:, 1:] - t[:, :-1]) > 0
+        if occupancy is not None:
+            keep &= occupancy.query(x.detach().reshape(-1, 3)).reshape(R, S)
+    sig_parts: list[Tensor] = []
+    rgb_parts: list[Tensor] = []
+    n_eval = 0
+    seg = S if early_stop_eps <= 0 else _SEGMENT
+    optical = torch.zeros(R, dtype=t.dtype, device=t.device)
+    for s0 in range(0, S, seg):
+        s1 = min(S, s0 + seg)
+        m: Bool[Tensor, "R s"] = keep[:, s0:s1]
+        if early_stop_eps > 0 and s0 > 0:
+            m = m & (torch.exp(-optical) > early_stop_eps)[:, None]
+        sig = torch.zeros((R, s1 - s0), dtype=x.dtype, device=x.device)
+        col = torch.zeros((R, s1 - s0, 3), dtype=x.dtype, device=x.device)
+        n = int(m.sum())
+        if n > 0:
+            xs = x[:, s0:s1][m]
+            ds = view_dirs[:, None, :].expand(-1, s1 - s0, -1)[m]
+            s_val, c_val = field_fn(xs, ds)
+            s_val = add_density_noise(s_val.reshape(-1).to(x.dtype), raw_noise_std, generator)
+            sig = sig.masked_scatter(m, s_val)
+            col = col.masked_scatter(m[..., None].expand(-1, -1, 3), c_val.reshape(-1, 3).to(x.dtype))
+            n_eval += n
+            if early_stop_eps > 0:
+                with torch.no_grad():
+                    optical = optical + (sig.detach() * (t[:, s0 + 1 : s1 + 1] - t[:, s0:s1])).sum(-1)
+        sig_parts.append(sig)
+        rgb_parts.append(col)
+    return torch.cat(sig_parts, dim=1), torch.cat(rgb_parts, dim=1), n_eval
+
+
+def _split(v, R: int, chunk: int):
+    if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] == R:
+        return list(v.split(chunk))
+    return None
+
+
+def render_rays(
+    origins: Float[Tensor, "R 3"],
+    dirs: Float[Tensor, "R 3"],
+    field_fn: FieldFn,
+    *,
+    near: float | Float[Tensor, "R"],
+    far: float | Float[Tensor, "R"],
+    aabb: Float[Tensor, "2 3"] | None = None,
+    n_samples: int = 64,
+    n_importance: int = 0,
+    field_fn_fine: FieldFn | None = None,
+    occupancy: OccupancyGrid | None = None,
+    background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | None = None,
+    raw_noise_std: float = 0.0,
+    perturb: bool = False,
+    early_stop_eps: float = 1e-4,
+    view_dirs: Float[Tensor, "R 3"] | None = None,
+    generator: torch.Generator | None = None,
+    chunk: int | None = None,
+    return_samples: bool = False,
+) -> dict[str, Tensor]:
+    """Render a batch of rays.
+
+    Args:
+        origins, dirs: (R, 3) rays; ``dirs`` need not be unit (NDC rays are not), distances are in units of
+            ``|dirs|``.
+        field_fn: the radiance field callable (coarse field when ``n_importance > 0``).
+        near, far: scalars or (R,) bounds; clipped further to ``aabb`` when given.
+        n_samples: stratified (coarse) samples per ray; ``n_importance``: extra fine samples per ray.
+        occupancy: optional grid; samples in empty cells are not evaluated.
+        background: colour (3,) or per-ray colours (R, 3) behind the field; ``None`` is black.
+        raw_noise_std: density noise (NeRF regulariser, training only), see :mod:`codesign.render.volrend`.
+        perturb: jitter the stratified bins (training).
+        early_stop_eps: stop evaluating a ray once its transmittance is below this (0 disables); the colour
+            error this introduces is at most ``early_stop_eps`` per channel.
+        view_dirs: unit directions given to the field (defaults to normalised ``dirs``; NDC passes the
+            original world directions).
+        chunk: render at most this many rays at a time (bounded memory under ``torch.no_grad``).
+        return_samples: also return ``t`` (R, S+1) bin edges and ``weights`` (R, S) of the last pass.
+
+    Returns:
+        dict with ``rgb`` (R, 3), ``depth`` (R,), ``opacity`` (R,), ``n_evals`` (number of field evaluations),
+        ``hit`` (R,) whether the ray meets the box; with ``n_importance > 0`` also ``rgb_coarse``,
+        ``opacity_coarse``, ``depth_coarse``.
+    """
+    if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
+        raise ValueError(f"origins and dirs must both be (R, 3), got {tuple(origins.shape)}, {tuple(dirs.shape)}")
+    R = origins.shape[0]
+    kwargs = dict(
+        aabb=aabb, n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fn_fine,
+        occupancy=occupancy, raw_noise_std=raw_noise_std, perturb=perturb, early_stop_eps=early_stop_eps,
+        generator=generator, return_samples=return_samples,
+    )
+    if chunk is not None and R > chunk:
+        pieces = {k: _split(v, R, chunk) for k, v in
+                  dict(near=near, far=far, background=background, view_dirs=view_dirs).items()}
+        outs = []
+        for i, (o, d) in enumerate(zip(origins.split(chunk), dirs.split(chunk))):
+            per = {k: (p[i] if p is not None else v) for (k, p), v in
+                   zip(pieces.items(), (near, far, background, view_dirs))}
+            outs.append(render_rays(o, d, field_fn, chunk=None, **per, **kwargs))
+        res = {}
+        for k in outs[0]:
+            if k.startswith("n_evals"):
+                res[k] = sum(o[k] for o in outs)
+            else:
+                res[k] = torch.cat([o[k] for o in outs], dim=0)
+        return res
+    if view_dirs is None:
+        view_dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
+    t, hit = stratified_bins(
+        origins, dirs, near=near, far=far, n_samples=n_samples, aabb=aabb, perturb=perturb, generator=generator
+    )
+    common = dict(occupancy=occupancy, raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, generator=generator)
+    sigma, rgb, n_evals = _evaluate(field_fn, origins, dirs, view_dirs, t, **common)
+    out = composite(sigma, rgb, t, background=background)
+    result = {"rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit}
+    result["n_evals"] = torch.tensor(n_evals)
+    if n_importance > 0:
+        t_extra = sample_pdf(t, out["weights"].detach(), n_importance, deterministic=not perturb, generator=generator)
+        t = merge_bins(t, t_extra)
+        fine = field_fn_fine if field_fn_fine is not None else field_fn
+        sigma, rgb, n_fine = _evaluate(fine, origins, dirs, view_dirs, t, **common)
+        coarse = out
+        out = composite(sigma, rgb, t, background=background)
+        result = {
+            "rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit,
+            "rgb_coarse": coarse["rgb"], "depth_coarse": coarse["depth"], "opacity_coarse": coarse["opacity"],
+            "n_evals": torch.tensor(n_evals + n_fine),
+        }
+    if return_samples:
+        result["t"] = t
+        result["weights"] = out["weights"]
+    return result
+
+
+def _box_pixels(box: Sequence[int], K: Intrinsics) -> tuple[Tensor, tuple[int, int]]:
+    u0, v0, u1, v1 = (int(b) for b in box)
+    u0, v0 = max(u0, 0), max(v0, 0)
+    u1, v1 = min(u1, K.width), min(v1, K.height)
+    if u1 <= u0 or v1 <= v0:
+        raise ValueError(f"box {tuple(box)} (u0, v0, u1, v1) is empty inside a {K.width}x{K.height} image")
+    vv, uu = torch.meshgrid(torch.arange(v0, v1), torch.arange(u0, u1), indexing="ij")
+    return torch.stack([uu, vv], dim=-1).reshape(-1, 2), (v1 - v0, u1 - u0)
+
+
+def render_image(
+    field_fn: FieldFn,
+    K: Intrinsics,
+    c2w: Float[Tensor, "4 4"],
+    *,
+    near: float,
+    far: float,
+    aabb: Float[Tensor, "2 3"] | None = None,
+    n_samples: int = 64,
+    n_importance: int = 0,
+    field_fn_fine: FieldFn | None = None,
+    occupancy: OccupancyGrid | None = None,
+    background: Float[Tensor, "3"] | Float[Tensor, "H W 3"] | None = None,
+    raw_noise_std: float = 0.0,
+    early_stop_eps: float = 1e-4,
+    pixels: Tensor | None = None,
+    box: Sequence[int] | None = None,
+    ndc: bool = False,
+    chunk: int = 2**14,
+) -> dict[str, Tensor]:
+    """Render a whole image, a box ``(u0, v0, u1, v1)`` (half-open pixel indices), or a pixel subset.
+
+    ``pixels`` are integer pixel indices (P, 2) as (u, v) columns/rows; the ray goes through the pixel centre.
+    ``background`` is a colour (3,) or a full (H, W, 3) image (indexed at the rendered pixels). With ``ndc``
+    the rays are mapped to NDC (near plane ``near``) and sampled on t ∈ [0, 1] without AABB.
+
+    Returns maps shaped (H, W, ...) for a full image, (h, w, ...) for a box (plus ``box``), (P, ...) for
+    pixels: ``rgb``, ``opacity``, ``depth`` (distance along the ray), ``zdepth`` (camera z-depth) and the
+    coarse maps when ``n_importance > 0``. Rays are rendered in chunks of ``chunk``: under ``torch.no_grad``
+    memory is bounded by the chunk size at any resolution.
+    """
+    if c2w.shape != (4, 4):
+        raise ValueError(f"c2w must be a (4, 4) camera-to-world pose, got {tuple(c2w.shape)}")
+    if pixels is not None and box is not None:
+        raise ValueError("give either pixels or box to render_image, not both")
+    if box is not None:
+        pix, shape = _box_pixels(box, K)
+    elif pixels is not None:
+        pix, shape = torch.as_tensor(pixels).long().reshape(-1, 2), None
+        if pix.numel() and ((pix[:, 0] < 0) | (pix[:, 0] >= K.width) | (pix[:, 1] < 0) | (pix[:, 1] >= K.height)).any():
+            raise ValueError(f"pixels must lie inside the {K.width}x{K.height} image")
+    else:
+        pix, shape = None, (K.height, K.width)
+    if pix is None:
+        o, d = pixel_rays(K, c2w)
+        o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    else:
+        o, d = pixel_rays(K, c2w, pixels=pix.to(c2w.dtype) + 0.5)
+    bg = None
+    if background is not None:
+        background = torch.as_tensor(background)
+        if background.shape == (3,):
+            bg = background.to(o)
+        elif background.shape == (K.height, K.width, 3):
+            flat = background.to(o).reshape(-1, 3)
+            bg = flat if pix is None else flat[pix[:, 1].to(flat.device) * K.width + pix[:, 0].to(flat.device)]
+        else:
+            raise ValueError(
+                f"background must be (3,) or the image's (H, W, 3) = {(K.height, K.width, 3)}, got {tuple(background.shape)}"
+            )
+    view_dirs = None
+    ray_near, ray_far, box_aabb = near, far, aabb
+    if ndc:
+        view_dirs = d
+        o, d = ndc_rays(K, o, d, near=near)
+        ray_near, ray_far, box_aabb = 0.0, 1.0, None
+    out = render_rays(
+        o, d, field_fn, near=ray_near, far=ray_far, aabb=box_aabb, n_samples=n_samples, n_importance=n_importance,
+        field_fn_fine=field_fn_fine, occupancy=occupancy, background=bg, raw_noise_std=raw_noise_std,
+        early_stop_eps=early_stop_eps, view_dirs=view_dirs, chunk=chunk,
+    )
+    # z-depth: ray distance times the cosine between the unit ray and the camera's viewing axis (-z).
+    if not ndc:
+        cos = -(d @ c2w[:3, 2].to(d))
+        out["zdepth"] = out["depth"] * cos
+    res: dict[str, Tensor] = {}
+    for k, v in out.items():
+        if k == "n_evals":
+            res[k] = v
+        elif shape is not None:
+            res[k] = v.reshape(*shape, *v.shape[1:])
+        else:
+            res[k] = v
+    if box is not None:
+        res["box"] = torch.tensor([int(b) for b in box])
+    return res

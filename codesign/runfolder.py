@@ -1,0 +1,144 @@
+"""Run folders: where a command writes its results, never clobbering an earlier run.
+
+Layout::
+
+    RUN/config.toml      the resolved config (enough to rerun)
+    RUN/run.json         status ("running" | "complete"), command, timestamps, stage marks
+    RUN/metrics.json     the figures (schema in README.md)
+    RUN/images/          before/after composites, estimator outputs, Mitsuba renders
+    RUN/texture/         the baked mesh (OBJ + MTL + PNG)
+    RUN/checkpoints/     base field, perturbation, optimiser state
+    RUN/report.html      the self-contained report
+
+Rules: a new run refuses an existing folder unless ``resume`` (continue it) or ``force`` (replace it). A forced
+run is built in a staging folder beside the old one and swapped in only when it completes, so an interrupted
+forced run loses nothing. Every file is written atomically (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from codesign.errors import InputError
+from codesign.io import atomic_write_json, atomic_write_text
+
+__all__ = ["RunFolder", "write_json"]
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item) and getattr(obj, "ndim", 1) == 0:
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):  # NaN/inf are not JSON; a missing figure is null
+        return None
+    return obj
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """Atomic JSON write; NaN becomes null (a missing figure), tensors and numpy scalars become numbers."""
+    return atomic_write_json(path, _jsonable(obj))
+
+
+class RunFolder:
+    """A run folder being written. Use :meth:`open`, then :meth:`complete` at the end."""
+
+    def __init__(self, final: Path, work: Path, resumed: bool):
+        self.final = final
+        self.path = work
+        self.resumed = resumed
+        for sub in ("images", "texture", "checkpoints"):
+            (self.path / sub).mkdir(parents=True, exist_ok=True)
+
+    @classmethod
+    def open(cls, out: str | Path, *, force: bool = False, resume: bool = False, command: str = "") -> "RunFolder":
+        final = Path(out).expanduser().resolve()
+        staging = final.with_name(final.name + ".partial")
+        if force and resume:
+            raise InputError("--force and --resume exclude each other: resume continues a run, force replaces it")
+        if final.exists() and not final.is_dir():
+            raise InputError(f"--out {final} exists and is not a folder")
+        if resume:
+            for cand in (staging, final):
+                if (cand / "run.json").exists():
+                    run = cls(final, cand, resumed=True)
+                    run._mark(status="running", resumed_at=time.time())
+                    return run
+            raise InputError(f"nothing to resume at {final} (no run.json); start a new run without --resume")
+        if final.exists() and any(final.iterdir()) and not force:
+            raise InputError(f"run folder {final} already exists; use --resume to continue it or --force to replace it")
+        work = staging if (force and final.exists()) else final
+        if work.exists():
+            shutil.rmtree(work)  # a stale staging folder of an earlier forced run that never completed
+        work.mkdir(parents=True)
+        run = cls(final, work, resumed=False)
+        run._mark(status="running", command=command or " ".join(sys.argv), started_at=time.time(), stages={})
+        return run
+
+    # -- state ---------------------------------------------------------------------------------------------
+    def _read(self) -> dict:
+        p = self.path / "run.json"
+        return json.loads(p.read_text()) if p.exists() else {}
+
+    def _mark(self, **kv: Any) -> None:
+        state = self._read()
+        state.update(kv)
+        write_json(self.path / "run.json", state)
+
+    def stage_done(self, name: str) -> bool:
+        return bool(self._read().get("stages", {}).get(name))
+
+    def mark_stage(self, name: str, info: Any = True) -> None:
+        state = self._read()
+        state.setdefault("stages", {})[name] = info
+        write_json(self.path / "run.json", state)
+
+    # -- files ---------------------------------------------------------------------------------------------
+    def file(self, rel: str) -> Path:
+        p = self.path / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def write_config(self, tables: dict) -> Path:
+        return atomic_write_text(self.path / "config.toml", tomli_w.dumps(tables))
+
+    def metrics(self) -> dict:
+        p = self.path / "metrics.json"
+        return json.loads(p.read_text()) if p.exists() else {}
+
+    def update_metrics(self, flat: dict[str, Any]) -> dict:
+        """Merge dotted keys (``heldout.after.iou``) into metrics.json as nested tables."""
+        m = self.metrics()
+        for key, value in flat.items():
+            node = m
+            *parents, leaf = key.split(".")
+            for part in parents:
+                node = node.setdefault(part, {})
+            node[leaf] = _jsonable(value)
+        write_json(self.path / "metrics.json", m)
+        return m
+
+    def complete(self) -> Path:
+        """Mark the run complete; a forced run's staging folder replaces the old run now."""
+        self._mark(status="complete", finished_at=time.time())
+        if self.path != self.final:
+            trash = self.final.with_name(self.final.name + ".replaced")
+            if trash.exists():
+                shutil.rmtree(trash)
+            if self.final.exists():
+                os.replace(self.final, trash)
+            os.replace(self.path, self.final)
+            shutil.rmtree(trash, ignore_errors=True)
+            self.path = self.final
+        return self.final
