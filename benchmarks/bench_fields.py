@@ -6,7 +6,9 @@ Usage::
 
 For each field configuration it measures, in the same process (so the references see the same machine load):
 
-* ``samples/s``: one forward + backward of ``sigma.sum() + rgb.sum()`` on ``n`` samples (median of repeats; the
+* ``samples/s``: wall clock, and ``samples_per_cpu_s`` = samples per second of this process's CPU time (less
+  sensitive to other load on a shared machine; 500k samples/s on 2 cores needs >= 250k per CPU-second);
+  one forward + backward of ``sigma.sum() + rgb.sum()`` on ``n`` samples (median of repeats; the
   best repeat is also shown because the machine is shared and timings are noisy);
 * the grid lookup's effective bytes moved per second, forward and backward, next to a plain
   ``index_select`` gather and ``index_add_`` scatter-add of the same number of rows and the same indices (the
@@ -52,13 +54,17 @@ def _samples(n: int, kind: str, gen: torch.Generator) -> tuple[torch.Tensor, tor
     return x.contiguous(), d[:, None, :].expand(r, s, 3).reshape(-1, 3)[:n].contiguous()
 
 
-def _time(fn, repeats: int) -> tuple[float, float]:
+def _time(fn, repeats: int, cpu: list | None = None) -> tuple[float, float]:
+    """Median and best wall time of ``fn``; appends the median process CPU time to ``cpu`` if given."""
     fn()  # warm-up (and extension compile)
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if cpu is not None:
+        cpu.append(statistics.median(cs))
     return statistics.median(ts), min(ts)
 
 
@@ -77,7 +83,8 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
         s, c = field(x, d)
         (s.sum() + c.sum()).backward()
 
-    med, best = _time(full, repeats)
+    cpu: list = []
+    med, best = _time(full, repeats, cpu)
     u = ((x - field.aabb[0]) / (field.aabb[1] - field.aabb[0])).contiguous()
 
     def lookup_fwd():
@@ -89,12 +96,10 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
 
     def lookup_bwd():
         enc.table.grad = None
-        y2 = enc(u)
-        y2.backward(g)
+        y.backward(g, retain_graph=True)
 
-    fmed, fbest = _time(lookup_fwd, repeats)
-    bmed_total, bbest_total = _time(lookup_bwd, repeats)
-    bmed, bbest = max(bmed_total - fmed, 1e-9), max(bbest_total - fbest, 1e-9)
+    fmed, _ = _time(lookup_fwd, repeats)
+    bmed, _ = _time(lookup_bwd, repeats)
     rows = n * L * 8
     bytes_fwd = rows * F * itemsize + n * L * F * itemsize + n * 3 * itemsize
     bytes_bwd = 2 * rows * F * itemsize + n * L * F * itemsize + n * 3 * itemsize
@@ -125,6 +130,7 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
         "params_M": round(sum(p.numel() for p in field.parameters()) / 1e6, 3),
         "samples_per_s": n / med,
         "samples_per_s_best": n / best,
+        "samples_per_cpu_s": n / cpu[0],
         "lookup_fwd_GBps": bytes_fwd / fmed / 1e9,
         "lookup_bwd_GBps": bytes_bwd / bmed / 1e9,
         "gather_ref_GBps": bytes_gather / gmed / 1e9,
@@ -163,7 +169,8 @@ def bench_mlp_field(name: str, field: NerfMLP, x, d, repeats: int) -> dict:
         s, c = field(x, d)
         (s.sum() + c.sum()).backward()
 
-    med, best = _time(full, repeats)
+    cpu: list = []
+    med, best = _time(full, repeats, cpu)
     flops = 3 * n * _mlp_flops([field])
     return {
         "field": name,
@@ -171,6 +178,7 @@ def bench_mlp_field(name: str, field: NerfMLP, x, d, repeats: int) -> dict:
         "params_M": round(sum(p.numel() for p in field.parameters()) / 1e6, 3),
         "samples_per_s": n / med,
         "samples_per_s_best": n / best,
+        "samples_per_cpu_s": n / cpu[0],
         "mlp_GFLOPs": flops / med / 1e9,
         "total_ms": med * 1e3,
     }
@@ -196,9 +204,10 @@ def main() -> None:
     x, d = _samples(args.n, args.points, gen)
     load_grid_ext()
     configs = {
-        "grid dense L8 F4 16..128": dict(n_levels=8, n_features=4, finest_res=128, log2_table_size=None),
-        "grid dense L8 F2 16..128": dict(n_levels=8, n_features=2, finest_res=128, log2_table_size=None),
-        "grid hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
+        "GridField() default: dense L8 F4 16..128": dict(),
+        "dense L8 F4 16..128, MLP bf16": dict(mlp_precision="bfloat16"),
+        "dense L8 F2 16..128": dict(n_levels=8, n_features=2, finest_res=128),
+        "hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
     }
     results = []
     for name, kw in configs.items():
@@ -207,8 +216,8 @@ def main() -> None:
         m = min(args.n, 2**16)
         results.append(
             bench_grid(
-                "grid dense L8 F4 (pure torch)",
-                GridField(aabb=AABB, n_levels=8, n_features=4, finest_res=128, log2_table_size=None, backend="torch"),
+                "default grid, pure-torch lookup",
+                GridField(aabb=AABB, backend="torch"),
                 x[:m],
                 d[:m],
                 max(2, args.repeats // 2),
@@ -240,6 +249,7 @@ def main() -> None:
         ("params_M", "{}"),
         ("samples_per_s", "{:.3g}"),
         ("samples_per_s_best", "{:.3g}"),
+        ("samples_per_cpu_s", "{:.3g}"),
         ("lookup_fwd_GBps", "{:.2f}"),
         ("lookup_bwd_GBps", "{:.2f}"),
         ("gather_ref_GBps", "{:.2f}"),

@@ -22,10 +22,10 @@ upsampled bilinearly onto the full-size texture (Δ is smooth), which keeps the 
 
 Example:
     >>> from codesign.data.procedural import make_can
-    >>> can = make_can(texture_size=32, segments=8)
+    >>> can = make_can(texture_size=64, segments=8)
     >>> tex = bake_texture(lambda x: torch.zeros_like(x), can)
     >>> tex.size
-    (32, 32)
+    (64, 64)
 """
 
 from __future__ import annotations
@@ -149,6 +149,15 @@ def texel_surface_points(
     return rows[keep], cols[keep], pts[keep], nrm
 
 
+def _field_device(fn) -> torch.device:
+    """Device of a field (an nn.Module or a bound method of one); CPU for plain functions."""
+    owner = fn if isinstance(fn, torch.nn.Module) else getattr(fn, "__self__", None)
+    if isinstance(owner, torch.nn.Module):
+        for t in list(owner.parameters()) + list(owner.buffers()):
+            return t.device
+    return torch.device("cpu")
+
+
 def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int) -> Tensor:
     outs = []
     for i in range(0, x.shape[0], chunk):
@@ -212,11 +221,7 @@ def bake_texture(
         w, h = (int(s) for s in texture_size)
     if w < 1 or h < 1:
         raise ValueError(f"texture_size must be positive, got {texture_size}")
-    if device is None:
-        params = list(getattr(field_fn_rgb, "parameters", lambda: [])()) or list(
-            getattr(getattr(field_fn_rgb, "__self__", None), "parameters", lambda: [])()
-        )
-        device = params[0].device if params else "cpu"
+    device = _field_device(field_fn_rgb) if device is None else device
     rows, cols, pts, nrm = texel_surface_points(mesh, w, h)
     x = torch.as_tensor(pts - inset * nrm, dtype=torch.float32, device=device)
     n = torch.as_tensor(nrm, dtype=torch.float32, device=device)
@@ -227,21 +232,54 @@ def bake_texture(
     grid[r_t, c_t] = vals
     covered[r_t, c_t] = True
     grid, covered = _dilate(grid, covered, gutter_px)
-    if (w, h) != (W, H):
-        # Bilinear upsampling of a smooth Δ (or colour); the coverage mask with nearest neighbours.
-        grid = F.interpolate(grid.permute(2, 0, 1)[None], size=(H, W), mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
-        covered = F.interpolate(covered[None, None].float(), size=(H, W), mode="nearest")[0, 0] > 0
-    tex = torch.from_numpy(np.asarray(before, dtype=np.float32) / 255.0)
-    match what:
-        case "delta":
-            new = apply_delta(tex, grid)
-        case "colour":
-            new = grid.clamp(0.0, 1.0)
-        case _:
-            assert_never(what)
-    out = torch.where(covered[..., None], new, tex)
-    arr = np.round(out.numpy() * 255.0).clip(0, 255).astype(np.uint8)
+    src = np.asarray(before, dtype=np.uint8)
+    arr = src.copy()
+    # Bands of output rows keep memory at O(band x W) for 4096² textures.
+    for y0, y1, g_band, c_band in _upsampled_bands(grid, covered, W, H):
+        tex = torch.from_numpy(src[y0:y1].astype(np.float32) / 255.0)
+        match what:
+            case "delta":
+                new = apply_delta(tex, g_band)
+            case "colour":
+                new = g_band.clamp(0.0, 1.0)
+            case _:
+                assert_never(what)
+        out = torch.where(c_band[..., None], new, tex)
+        arr[y0:y1] = np.round(out.numpy() * 255.0).clip(0, 255).astype(np.uint8)
     return Image.fromarray(arr, mode="RGB")
+
+
+def _upsampled_bands(grid: Tensor, covered: Tensor, W: int, H: int, band: int = 256):
+    """Yield ``(y0, y1, values (b, W, C), covered (b, W))`` of ``grid`` (h, w, C) resized to H x W.
+
+    Values are resized bilinearly (half-pixel centres, as ``F.interpolate(align_corners=False)``), the coverage
+    with nearest neighbours; at equal size both are returned unchanged.
+    """
+    h, w = covered.shape
+    if (h, w) == (H, W):
+        for y0 in range(0, H, band):
+            y1 = min(H, y0 + band)
+            yield y0, y1, grid[y0:y1], covered[y0:y1]
+        return
+
+    def axis(n_out: int, n_in: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        pos = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * n_in / n_out - 0.5).clamp(0, n_in - 1)
+        i0 = pos.floor().long()
+        i1 = (i0 + 1).clamp_max(n_in - 1)
+        near = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * n_in / n_out).floor().long().clamp_max(n_in - 1)
+        return i0, i1, (pos - i0).to(grid.dtype), near
+
+    x0, x1, wx, xn = axis(W, w)
+    ya, yb, wy, yn = axis(H, h)
+    wx = wx[:, None]
+    for y0 in range(0, H, band):
+        y1 = min(H, y0 + band)
+        top = grid[ya[y0:y1]]
+        bot = grid[yb[y0:y1]]
+        t = wy[y0:y1, None, None]
+        rows = top * (1 - t) + bot * t  # (b, w, C)
+        vals = rows[:, x0] * (1 - wx) + rows[:, x1] * wx
+        yield y0, y1, vals, covered[yn[y0:y1]][:, xn]
 
 
 def export_textured_mesh(mesh: trimesh.Trimesh, texture: Image.Image, out_dir: str | Path, name: str = "baked") -> Path:
@@ -300,8 +338,10 @@ def bake_check(
 
     rgb_m, mask, _ = render_mesh(baked_mesh, K, obj2cam)
     kw = {"near": 0.0, "far": 1e3, "n_samples": 128, **(renderer_kwargs or {})}
+    dev = _field_device(field_fn)
+    c2w = invert_pose(torch.as_tensor(obj2cam, dtype=torch.float32)).to(dev)
     with torch.no_grad():
-        out = render_image(field_fn, K, invert_pose(torch.as_tensor(obj2cam, dtype=torch.float32)), aabb=aabb, **kw)
+        out = render_image(field_fn, K, c2w, aabb=torch.as_tensor(aabb, dtype=torch.float32).to(dev), **kw)
     alpha = out["opacity"].cpu()
     nerf = out["rgb"].cpu() / alpha.clamp_min(1e-6)[..., None]
     nerf_mask = alpha >= min_opacity

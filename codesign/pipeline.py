@@ -75,11 +75,16 @@ class Scene:
     mesh: Any  # trimesh.Trimesh
     aabb: Tensor
     mesh_path: str
-    card_path: Path
+    card_path: Path | None
 
 
-def load_scene(scene: str | Path, overrides: dict | None = None, cli_paths: dict | None = None) -> Scene:
-    """Read a scene file, apply CLI overrides and load the mesh (paths: see :mod:`codesign.config`)."""
+def load_scene(scene: str | Path, overrides: dict | None = None, cli_paths: dict | None = None, *,
+               need_estimator: bool = True) -> Scene:
+    """Read a scene file, apply CLI overrides and load the mesh (paths: see :mod:`codesign.config`).
+
+    Everything is validated here, before any output is written; ``need_estimator=False`` (``codesign train``,
+    ``synth``) skips resolving the estimator card.
+    """
     from codesign.data.procedural import load_mesh, mesh_aabb
 
     cli_paths = cli_paths or {}
@@ -95,7 +100,8 @@ def load_scene(scene: str | Path, overrides: dict | None = None, cli_paths: dict
         mesh_path = spec
     else:
         mesh_path = str(resolve_path(spec, base, what="mesh", from_cli="mesh" in cli_paths))
-    card = resolve_path(cfg.estimator.card, base, what="estimator card", from_cli="estimator" in cli_paths)
+    card = (resolve_path(cfg.estimator.card, base, what="estimator card", from_cli="estimator" in cli_paths)
+            if need_estimator else None)
     try:
         mesh = load_mesh(mesh_path)
     except (FileNotFoundError, ValueError) as exc:
@@ -109,7 +115,7 @@ def resolved_tables(scene: Scene) -> dict:
     prefixed = lambda s: s.split(":", 1)[0] in ("procedural", "zoo", "shared")  # noqa: E731
     if not prefixed(scene.cfg.object.mesh):
         tables["object"]["mesh"] = scene.mesh_path
-    if not prefixed(scene.cfg.estimator.card):
+    if not prefixed(scene.cfg.estimator.card) and scene.card_path is not None:
         tables["estimator"]["card"] = str(scene.card_path)
     return tables
 
@@ -174,8 +180,7 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
     field.eval().requires_grad_(False)
     occ = None
     if "occupancy" in st:
-        res = int(round(st["occupancy"]["grid"].numel() ** (1 / 3))) if "grid" in st["occupancy"] else 64
-        occ = OccupancyGrid(aabb, res)
+        occ = OccupancyGrid(st["occupancy"]["aabb"], int(st["occupancy"]["density"].shape[0]))
         occ.load_state_dict(st["occupancy"])
     return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0))), aabb
 
@@ -220,10 +225,14 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     )
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, res.occupancy, tc.n_samples, tc.n_importance)
-    ev = evaluate_views(field, test_set, render_kwargs=res.render_kwargs)
+    ev = evaluate_views(field, test_set, **res.render_kwargs)["mean"]
+    samples = getattr(res, "samples", None)  # field evaluations, when the trainer counts them
     metrics = {
-        "base.heldout.psnr": ev["psnr"], "base.heldout.psnr_full": ev["psnr_full"], "base.heldout.ssim": ev["ssim"],
-        "base.train.steps": res.steps, "base.train.samples_per_s": res.history[-1].get("extras", {}).get("samples_per_s") if res.history else None,
+        "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
+        "base.heldout.ssim": ev["ssim"], "base.heldout.lpips": ev.get("lpips"),
+        "base.train.steps": res.steps, "base.train.field": tc.field,
+        "base.train.samples_per_s": (samples / res.elapsed) if samples else None,
+        "base.train.rays_per_s": res.steps * tc.batch_rays / max(res.elapsed, 1e-9),
         "timing.views_s": t_views, "timing.train_s": res.elapsed,
     }
     if run is not None:
@@ -561,10 +570,11 @@ def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Fra
     try:
         from codesign.crosscheck import compare
         from codesign.crosscheck.mitsuba import available_variant
+
+        variant = available_variant()
     except ImportError as exc:  # the mitsuba extra is not installed
         run.update_metrics({"crosscheck_skipped": str(exc)})
         return {}
-    variant = available_variant()
     cc = scene.cfg.crosscheck
     sel = frames[: cc.max_frames] if cc.max_frames else frames
     t0 = time.perf_counter()
@@ -614,7 +624,7 @@ def _source_dataset(source: Path, scene_overrides: dict | None, cli_paths: dict 
 
     source = Path(source)
     if source.suffix == ".toml":
-        scene = load_scene(source, scene_overrides, cli_paths)
+        scene = load_scene(source, scene_overrides, cli_paths, need_estimator=False)
         return scene, None
     if source.is_dir() and (source / "poses_bounds.npy").exists():
         from codesign.data.llff import load_llff
@@ -640,7 +650,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     tables.setdefault("scene", {})["dataset"] = str(Path(source).resolve())
     run.write_config(tables)
     base, metrics = train_base(scene, run, quiet=quiet, views=ds)
-    flat = {k.removeprefix("base."): v for k, v in metrics.items()}
+    flat = {k.removeprefix("base."): v for k, v in metrics.items()}  # codesign train: heldout.psnr, train.steps, ...
     run.update_metrics(flat | {"base.checkpoint": str(run.final / "checkpoints" / "base.pt")})
     run.mark_stage("base")
     final = run.complete()
@@ -652,7 +662,7 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
     """``codesign evaluate``: re-score a run's base field on its held-out views (and render an orbit GIF)."""
     import tomllib
 
-    from codesign.evaluation import evaluate_views, orbit_video
+    from codesign.evaluation import evaluate_views, orbit_poses, write_orbit_gif
 
     run_dir = Path(run_dir)
     cfg_path, ckpt = run_dir / "config.toml", run_dir / "checkpoints" / "base.pt"
@@ -672,14 +682,17 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
                           layout=v.layout, seed=scene.cfg.scene.seed)
     _, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
-    ev = evaluate_views(base.field, test_set, render_kwargs=rkw)
+    ev = evaluate_views(base.field, test_set, **rkw)["mean"]
     from codesign.runfolder import _jsonable
     import json
 
     m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
     m.setdefault("evaluate", {}).update({k: _jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})
     if video:
-        path = orbit_video(base.field, test_set, run_dir / "images" / "orbit.gif", render_kwargs=rkw)
+        centre = aabb.mean(dim=0)
+        radius = float(torch.linalg.norm(test_set.c2w[0, :3, 3] - centre))
+        path = write_orbit_gif(base.field, test_set.intrinsics[0], orbit_poses(centre, radius), run_dir / "images" / "orbit.gif",
+                               background=torch.tensor(test_set.background), **rkw)
         m["evaluate"]["orbit"] = str(path)
     write_json(run_dir / "metrics.json", m)
     return run_dir / "metrics.json"
@@ -723,7 +736,7 @@ def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, o
     from codesign.data.frames import save_frames
     from codesign.data.synth import render_views
 
-    scene = load_scene(scene_path, overrides, cli_paths)
+    scene = load_scene(scene_path, overrides, cli_paths, need_estimator=False)
     run = RunFolder.open(out, force=force)
     v = scene.cfg.views
     ds = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
@@ -733,3 +746,75 @@ def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, o
     run.write_config(resolved_tables(scene))
     final = run.complete()
     return final / "views" / Path(path).name
+
+
+def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, aabb: Tensor, frames: list[Frame],
+                estimator, after_img: Tensor, quiet: bool):
+    """Bake Δ into the UV texture; render the baked mesh in the held-out frames; compare and score."""
+    from codesign.bake import bake_check, bake_texture, export_textured_mesh, mesh_texture
+    from codesign.data.procedural import load_mesh
+    from codesign.data.synth import render_mesh
+    from codesign.io import atomic_write_bytes
+
+    t0 = time.perf_counter()
+    tex_before = mesh_texture(scene.mesh)
+    # The perturbation is smooth: evaluate it on at most a 1024² texel grid and upsample bilinearly.
+    size = min(1024, max(tex_before.size))
+    tex = bake_texture(pert.delta_rgb, scene.mesh, texture_size=size)
+    buf = io.BytesIO()
+    tex_before.convert("RGB").save(buf, format="PNG")
+    atomic_write_bytes(run.file("texture/texture_before.png"), buf.getvalue())
+    obj = export_textured_mesh(scene.mesh, tex, run.path / "texture", name="baked")
+    buf = io.BytesIO()
+    tex.save(buf, format="PNG")
+    atomic_write_bytes(run.file("texture/texture.png"), buf.getvalue())
+    baked = load_mesh(str(obj))
+    checks = [bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs())
+              for f in frames[:4]]
+    imgs, orig = [], []
+    for f in frames:
+        rgb, mask, _ = render_mesh(baked, f.K, f.obj2cam)
+        m = mask[..., None]
+        imgs.append(rgb * m + (1 - m) * f.background)
+        orig.append(f.image if f.image is not None else f.background)
+    images = torch.stack(imgs)
+    _, masks = _frames_tensors(frames)
+    scores = score_frames(estimator, images, masks)
+    mesh_before = score_frames(estimator, torch.stack(orig), masks)
+    _save_images(run, "baked", frames, images, scores["prob"])
+    metrics = {
+        "bake.psnr_vs_nerf": float(np.mean([c["psnr"] for c in checks])),
+        "bake.psnr_vs_nerf_min": float(np.min([c["psnr"] for c in checks])),
+        "bake.mask_iou_vs_nerf": float(np.mean([c["mask_iou"] for c in checks])),
+        "bake.heldout.before.iou": float(mesh_before["iou"].mean()),
+        "bake.heldout.after.iou": float(scores["iou"].mean()),
+        "bake.heldout.after.mean_prob": float(scores["mean_prob"].mean()),
+        "bake.texture_eval_size": size,
+        "bake.mesh": str(run.final / "texture" / obj.name),
+        "timing.bake_s": time.perf_counter() - t0,
+    }
+    run.update_metrics(metrics)
+    _say(quiet, f"baked texture: PSNR vs perturbed NeRF {metrics['bake.psnr_vs_nerf']:.1f} dB; held-out IoU on "
+                f"baked-mesh renders {metrics['bake.heldout.before.iou']:.3f} → {metrics['bake.heldout.after.iou']:.3f}")
+    return baked
+
+
+def _stage_sweep(scene: Scene, run: RunFolder, base: BaseModel, aabb: Tensor, train_frames: list[Frame],
+                 heldout: list[Frame], estimator, before_img: Tensor, quiet: bool) -> list[dict]:
+    """λ sweep: one co-design run per λ; held-out IoU against mean ΔE2000 (the Pareto front)."""
+    from codesign.fields.perturbation import PerturbedField
+
+    lams = scene.cfg.optimize.lambdas or tuple(scene.cfg.optimize.lam * f for f in (0.0, 0.1, 1.0, 10.0, 100.0))
+    _, masks = _frames_tensors(heldout)
+    rows = []
+    for lam in lams:
+        _say(quiet, f"sweep: λ = {lam:g}")
+        pert, m, _ = optimise_perturbation(scene, base, aabb, train_frames, estimator, lam=lam, quiet=quiet)
+        img, sc = heldout_scores(scene, base, aabb, heldout, estimator, PerturbedField(base.field, pert))
+        ch = change_size(before_img, img, masks)
+        rows.append({"lam": lam, "iou_after": float(sc["iou"].mean()), "mean_prob_after": float(sc["mean_prob"].mean()),
+                     "delta_e_mean": ch["change.delta_e2000.mean"], "delta_e_p95": ch["change.delta_e2000.p95"],
+                     "optimize_s": m["timing.optimize_s"]})
+    write_json(run.file("sweep.json"), rows)
+    run.update_metrics({"sweep": rows})
+    return rows

@@ -55,9 +55,9 @@ TRAIN_BACKGROUNDS = ["astronaut", "coffee", "chelsea", "cat", "immunohistochemis
                      "camera", "coins", "brick", "grass", "gravel", "moon", "page", "text", "clock", "horse"]
 HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
 N_TRAIN = 1600
-STEPS = 900
+STEPS = 600
 BATCH = 16
-CROP = 96
+CROP = 64
 SEED = 0
 
 
@@ -66,6 +66,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(fd, "wb") as f:
         f.write(data)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
@@ -161,8 +162,8 @@ def _batch(data: dict, idx: np.ndarray, labels: np.ndarray, rng: np.random.Gener
     xs, ys = [], []
     for i in idx:
         cy, cx = data["centres"][i]
-        y0 = int(np.clip(cy - rng.integers(16, CROP - 16), 0, SIZE - CROP))
-        x0 = int(np.clip(cx - rng.integers(16, CROP - 16), 0, SIZE - CROP))
+        y0 = int(np.clip(cy - rng.integers(8, CROP - 8), 0, SIZE - CROP))
+        x0 = int(np.clip(cx - rng.integers(8, CROP - 8), 0, SIZE - CROP))
         img = data["images"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) / 255.0
         m = data["masks"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) * labels[i]
         if rng.random() < 0.5:
@@ -173,7 +174,8 @@ def _batch(data: dict, idx: np.ndarray, labels: np.ndarray, rng: np.random.Gener
     return torch.from_numpy(np.ascontiguousarray(np.stack(xs))).float(), torch.from_numpy(np.ascontiguousarray(np.stack(ys))).float()
 
 
-def train(data: dict, labels: np.ndarray, keep: np.ndarray, seed: int, steps: int = STEPS) -> torch.nn.Module:
+def train(data: dict, labels: np.ndarray, keep: np.ndarray, seed: int, steps: int | None = None) -> torch.nn.Module:
+    steps = STEPS if steps is None else steps
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = tinyseg()
@@ -208,7 +210,7 @@ def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     return (inter / union.clamp_min(1)).numpy()
 
 
-def feasibility(net, data: dict, n_frames: int = 6, lambdas=(0.3, 0.1, 0.03, 0.01), steps: int = 150) -> list[dict]:
+def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.3, 0.1, 0.03), steps: int = 100) -> list[dict]:
     """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000."""
     from skimage.color import deltaE_ciede2000, rgb2lab
 
@@ -253,9 +255,21 @@ def feasibility(net, data: dict, n_frames: int = 6, lambdas=(0.3, 0.1, 0.03, 0.0
     return rows
 
 
-def export(net, out_dir: Path, name: str, notes: dict) -> None:
+def _toml(card: dict) -> str:
+    """Cards as people write them: one table per section, inline lists (tomli_w quotes keys it must)."""
     import tomli_w
 
+    lines = []
+    for section, table in card.items():
+        lines.append(f"[{section}]")
+        for k, v in table.items():
+            lines.append(tomli_w.dumps({k: v}).strip() if not isinstance(v, list) else
+                         f"{k} = [{', '.join(repr(x) for x in v)}]")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def export(net, out_dir: Path, name: str, notes: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     buf = tempfile.SpooledTemporaryFile()
     torch.save(net.state_dict(), buf)
@@ -277,11 +291,13 @@ def export(net, out_dir: Path, name: str, notes: dict) -> None:
     torch_card = {"estimator": {"kind": "torch", "path": "model.pt", "factory": "codesign.adapters.zoo_nets:tinyseg",
                                 "task": "segmentation", "name": name}, **common}
     head = f"# Estimator card of the toy zoo's {name!r}; written by estimators/make_zoo.py (do not edit by hand).\n"
-    _atomic_write(out_dir / "card.toml", (head + tomli_w.dumps(onnx_card)).encode())
-    _atomic_write(out_dir / "card_torch.toml", (head + tomli_w.dumps(torch_card)).encode())
+    _atomic_write(out_dir / "card.toml", (head + _toml(onnx_card)).encode())
+    _atomic_write(out_dir / "card_torch.toml", (head + _toml(torch_card)).encode())
 
 
 def main() -> None:
+    # One intra-op thread: on a shared 2-core machine more threads thrash (measured 20x slower steps).
+    torch.set_num_threads(1)
     t_all = time.time()
     rng = np.random.default_rng(SEED)
     pool = CanPool()

@@ -222,6 +222,12 @@ def _not_rigid():
     return T.tolist()
 
 
+def _zero_fov(meta, root):
+    meta.pop("fl_x")
+    meta.pop("fl_y")
+    meta["camera_angle_x"] = 0.0
+
+
 def _nan_pose():
     T = np.eye(4)
     T[0, 3] = float("nan")
@@ -236,14 +242,16 @@ BAD = {
     "missing-intrinsics": (_del("fl_x", "fl_y"), ValueError, "no intrinsics"),
     "missing-image": (lambda m, r: (r / "images" / "1.png").unlink(), FileNotFoundError, r"1\.png"),
     "inconsistent-sizes": (_other_size, ValueError, "inconsistent image sizes"),
-    "wh-mismatch": (lambda m, r: m.update(w=W + 1), ValueError, "w = 9"),
+    "wh-mismatch": (lambda m, r: m.update(w=W + 1), ValueError, "w = 9, h = 6"),
     "non-finite-pose": (_mutate_pose(_nan_pose()), ValueError, "NaN"),
     "non-rigid-pose": (_mutate_pose(_not_rigid()), ValueError, "not a rigid"),
     "reflection-pose": (_mutate_pose(np.diag([1.0, 1.0, -1.0, 1.0]).tolist()), ValueError, "not a rigid"),
     "wrong-shape": (_mutate_pose(np.eye(3).tolist()), ValueError, r"4x4, got shape \(3, 3\)"),
     "bad-last-row": (_mutate_pose([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]), ValueError, "last row"),
     "ragged-matrix": (_mutate_pose([[1, 0], [0, 1, 0]]), ValueError, "transform_matrix"),
+    "bad-fov": (_zero_fov, ValueError, "camera_angle_x"),
     "fisheye": (lambda m, r: m.update(camera_model="OPENCV_FISHEYE"), ValueError, "OPENCV_FISHEYE"),
+    "ngp-fisheye": (lambda m, r: m.update(is_fisheye=True), ValueError, "is_fisheye"),
     "bad-aabb": (lambda m, r: m.update(aabb=[[1, 1, 1], [0, 0, 0]]), ValueError, "aabb"),
     "missing-mask": (lambda m, r: m["frames"][0].update(mask_path="masks/0.png"), FileNotFoundError, "mask file"),
     "missing-depth": (lambda m, r: m["frames"][0].update(depth_file_path="d.npy"), FileNotFoundError, "depth file"),

@@ -49,9 +49,9 @@ def test_axes_convention(dtype):
     px = torch.tensor([[K.cx, K.cy], [K.cx + K.fx, K.cy], [K.cx, K.cy + K.fy]], dtype=dtype)
     _, d = pixel_rays(K, c2w, px, normalize=False)
     torch.testing.assert_close(d, torch.tensor([[0.0, 0, -1], [1, 0, -1], [0, -1, -1]], dtype=dtype))
-    o, d = pixel_rays(K, c2w)
-    assert o.shape == d.shape == (480, 640, 3)
-    torch.testing.assert_close(torch.linalg.norm(d, dim=-1), torch.ones(480, 640, dtype=dtype))
+    o, d = pixel_rays(K.scaled(0.25), c2w)
+    assert o.shape == d.shape == (120, 160, 3)
+    torch.testing.assert_close(torch.linalg.norm(d, dim=-1), torch.ones(120, 160, dtype=dtype))
 
 
 @pytest.mark.parametrize("dist", [(0.0,) * 5, MILD, STRONG], ids=["pinhole", "mild", "strong"])
@@ -72,7 +72,7 @@ def test_round_trip_pixel_ray_project(dtype, dist):
 def test_distortion_matches_opencv(dtype, dist):
     """Rays from (distorted) pixels, projected by cv2.projectPoints with the OpenCV-axis pose, land on those pixels."""
     cv2 = pytest.importorskip("cv2")
-    K = _K(dist).scaled(0.5)  # same field of view (so the same distortion at the corners), fewer pixels
+    K = _K(dist).scaled(0.25)  # same field of view (so the same distortion at the corners), fewer pixels
     c2w = _pose(1, dtype)
     o, d = pixel_rays(K, c2w)  # every pixel, corners included
     pts = (o + 3.0 * d).reshape(-1, 3).double().numpy()
@@ -80,8 +80,8 @@ def test_distortion_matches_opencv(dtype, dist):
     rvec, _ = cv2.Rodrigues(w2c_cv[:3, :3])
     k1, k2, k3, p1, p2 = dist
     uv, _ = cv2.projectPoints(pts, rvec, w2c_cv[:3, 3], K.matrix(torch.float64).numpy(), np.array([k1, k2, p1, p2, k3]))
-    err = np.abs(uv.reshape(240, 320, 2) - pixel_grid(K, torch.float64).numpy()).max()
-    assert err < 1e-3
+    err = np.abs(uv.reshape(120, 160, 2) - pixel_grid(K, torch.float64).numpy()).max()
+    assert err < 2.5e-4  # = 1e-3 px at the full 640 x 480 resolution
     # and our forward model equals OpenCV's on arbitrary points (in float32 the stored rotation is orthonormal
     # only to ~1e-7, which cv2.Rodrigues projects away: ~1e-5 px here)
     ours, _ = project_points(K, invert_pose(c2w.double()), torch.from_numpy(pts))

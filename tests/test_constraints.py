@@ -88,7 +88,7 @@ def test_total_variation_image_and_grid():
     assert TotalVariation.image_tv(change).item() == 0.0
     change[:, 2:] = 1.0  # one vertical edge of height 1 in 3 channels
     tv = TotalVariation.image_tv(change)
-    assert tv.item() == pytest.approx(3.0 / 4.0 * 5 / 5, rel=1e-5)  # du: 5 of 20 differences are 3
+    assert tv.item() == pytest.approx(5 * 3.0 / 20, rel=1e-5)  # du: 5 of the 20 differences are 3; dv: 0
     pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=1)
     inp = BudgetInputs(perturbation=pert)
     assert TotalVariation(on="grid")(inp).item() == 0.0

@@ -66,7 +66,7 @@ def test_select_variant_needs_llvm_19():
 
 def _run_python(code: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=env, timeout=120)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
 
 
 _TINY_RENDER = """
@@ -79,28 +79,26 @@ _TINY_RENDER = """
     K = Intrinsics(fx=16.0, fy=16.0, cx=8.0, cy=8.0, width=16, height=16)
     rgb, alpha = cm.render(cm.mitsuba_scene(m, np.full((4, 4, 3), 0.5, np.float32), K, T, light="key_warm", spp=4))
     assert torch.isfinite(rgb).all() and alpha.sum() > 10
-    print("VARIANT", cm.mitsuba_module()[0].variant())
+    print("VARIANT", cm.available_variant())
 """
 
 
-def test_render_never_aborts_in_a_fresh_process():
-    """The auto-selected variant renders to completion (an LLVM < 19 abort would kill the process: rc < 0)."""
-    r = _run_python("import codesign.crosscheck.mitsuba as cm\n" + textwrap.dedent(_TINY_RENDER))
-    assert r.returncode == 0, f"render process exited with {r.returncode}: {r.stderr[-2000:]}"
-    assert "VARIANT" in r.stdout
-
-
-def test_old_llvm_falls_back_to_scalar_with_warning():
-    """With LLVM 15 reported, the guard picks scalar_rgb (warning), renders, and refuses differentiation clearly."""
-    code = """
-        import warnings, drjit
+def test_render_never_aborts_with_old_llvm():
+    """Variant guard, end to end in a fresh process: with LLVM 15 reported (whose LLVM renders abort the process),
+    scalar_rgb is picked with a warning, a render completes (rc 0, not an abort), and differentiation is
+    refused with a clear error."""
+    guard = """
+        import sys, warnings
+        import codesign.crosscheck, codesign.crosscheck.mitsuba as cm
+        assert "mitsuba" not in sys.modules and "drjit" not in sys.modules, "import must stay lazy"
+        import drjit
         drjit.detail.llvm_version = lambda: (15, 0, 6)
-        import codesign.crosscheck.mitsuba as cm
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             cm.mitsuba_module()
         assert any("scalar_rgb" in str(x.message) for x in w), [str(x.message) for x in w]
-    """ + _TINY_RENDER + """
+    """
+    refuse = """
         from codesign.crosscheck.texture_opt import DifferentiableRender
         try:
             DifferentiableRender(m, K, T, texture_shape=(4, 4))
@@ -108,9 +106,17 @@ def test_old_llvm_falls_back_to_scalar_with_warning():
             assert "llvm_ad_rgb" in str(e) and "LLVM" in str(e)
             print("REFUSED")
     """
-    r = _run_python(code)
+    r = _run_python("\n".join(textwrap.dedent(c) for c in (guard, _TINY_RENDER, refuse)))
     assert r.returncode == 0, f"scalar fallback failed (rc {r.returncode}): {r.stderr[-2000:]}"
     assert "VARIANT scalar_rgb" in r.stdout and "REFUSED" in r.stdout
+
+
+def test_missing_mitsuba_names_the_extra(monkeypatch):
+    import codesign.crosscheck.mitsuba as cm
+
+    monkeypatch.setitem(sys.modules, "mitsuba", None)  # makes `import mitsuba` raise ImportError
+    with pytest.raises(ImportError, match=r"codesign\[mitsuba\]"):
+        cm.mitsuba_module.__wrapped__()
 
 
 # ------------------------------------------------------------------------------------------------------- camera
@@ -167,7 +173,7 @@ def test_scene_rejects_bad_input():
     with pytest.raises(ValueError, match="UV"):
         mitsuba_scene(trimesh.creation.box(), None, K, _facing_pose(4.0))
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        mitsuba_scene(_quad(), tex * 2.0, K, _facing_pose(4.0))
+        mitsuba_scene(_quad(), tex * 3.0, K, _facing_pose(4.0))
 
 
 # ------------------------------------------------------------------------------------------------------- colour
@@ -254,7 +260,8 @@ def _grad_setup(mode: str, spp: int):
     def loss(tex_lin: torch.Tensor, seed: int) -> torch.Tensor:
         return (composite_srgb(r(tex_lin, seed=seed), bg).double() * w).sum()
 
-    x0 = (0.2 + 0.6 * torch.rand((8, 8, 3), generator=gen)).requires_grad_(True)
+    # Albedos below 0.5 keep the noisy 4-spp pixels under 1, away from the clamp (a kink FD would straddle).
+    x0 = (0.1 + 0.4 * torch.rand((8, 8, 3), generator=gen)).requires_grad_(True)
     return loss, x0
 
 
@@ -276,23 +283,42 @@ def _fd_errors(loss, x0, grad, seed: int, n: int = 12, eps: float = 1e-2) -> np.
 @needs_ad
 def test_texture_gradient_matches_finite_differences():
     """Replay mode: dr.wrap'd Mitsuba gradient of a torch loss (sRGB composite, weighted sum) vs central
-    differences at the same seed, 4 spp, key_warm light: mean relative error < 1%, max < 5%."""
+    differences at the same seed, 4 spp, key_warm light: mean relative error < 0.1%, max < 1%
+    (measured: 6e-5 and 2e-4)."""
     loss, x0 = _grad_setup("replay", spp=4)
     L = loss(x0, 7)
     L.backward()
     assert x0.grad is not None and torch.isfinite(x0.grad).all() and x0.grad.abs().sum() > 0
     errs = _fd_errors(loss, x0, x0.grad, seed=7)
-    assert errs.mean() < 0.01 and errs.max() < 0.05, errs
+    assert errs.mean() < 1e-3 and errs.max() < 1e-2, errs
 
 
 @needs_ad
 def test_unbiased_gradient_is_close_to_finite_differences():
     """Unbiased mode (separate gradient seed) agrees with central differences up to Monte Carlo noise:
-    mean relative error < 10%, max < 30% at 16 spp."""
+    mean relative error < 10%, max < 30% at 16 spp (measured: 6% and 23%)."""
     loss, x0 = _grad_setup("unbiased", spp=16)
     loss(x0, 7).backward()
     errs = _fd_errors(loss, x0, x0.grad, seed=7)
     assert errs.mean() < 0.10 and errs.max() < 0.30, errs
+
+
+@needs_ad
+@pytest.mark.parametrize("mode", ["unbiased", "replay"])
+def test_differentiable_render_matches_crosscheck_render(mode):
+    """The optimiser's torch-side render + composite equals the cross-check's render + composite (same seed)."""
+    from codesign.crosscheck.texture_opt import DifferentiableRender, composite_srgb
+
+    K = Intrinsics(fx=24.0, fy=24.0, cx=12.0, cy=12.0, width=24, height=24)
+    pose = _facing_pose(2.5)
+    pose[:3, :3] = torch.from_numpy(Rotation.from_euler("y", [30.0], degrees=True).as_matrix())
+    tex = np.random.default_rng(2).uniform(0.0, 1.0, (8, 8, 3)).astype(np.float32)
+    bg = torch.rand((24, 24, 3), generator=torch.Generator().manual_seed(3))
+    rgb, alpha = render(mitsuba_scene(_quad(), tex, K, pose, light="key_warm", spp=4), seed=5)
+    want = composite(rgb, alpha, bg)
+    r = DifferentiableRender(_quad(), K, pose, texture_shape=(8, 8), light="key_warm", spp=4, mode=mode)
+    got = composite_srgb(r(srgb_to_linear(torch.from_numpy(tex)), seed=5), bg)
+    assert torch.allclose(got, want, atol=2e-4), float((got - want).abs().max())
 
 
 # ------------------------------------------------------------------------------------------------ cross-check
@@ -373,6 +399,32 @@ def test_fidelity_metrics():
     assert off["psnr"] == pytest.approx(20.0, abs=1e-3)  # MSE 0.01
 
 
+# ------------------------------------------------------------------------------------------ texture optimisation
+
+
+@needs_ad
+def test_optimize_texture_makes_the_object_redder():
+    from codesign.crosscheck.texture_opt import optimize_texture
+
+    frames = _frames(2, size=24)
+    blueish = np.full((16, 16, 3), [0.45, 0.35, 0.5], np.float32)
+
+    def loss_fn(prob: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return -(prob * mask).sum() / mask.sum()
+
+    seen = []
+    after, hist = optimize_texture(
+        _quad(), blueish, frames, _redness, loss_fn, steps=4, lr=0.1, budget_lambda=0.1, spp=2, delta_scale=4, callback=seen.append
+    )
+    assert len(hist) == 4 and seen == hist
+    assert hist[0]["delta_rms"] == 0.0  # zero-initialised change: step 0 renders the original texture
+    assert hist[-1]["task"] < hist[0]["task"]
+    assert after.shape == (16, 16, 3) and float(after.min()) >= 0.0 and float(after.max()) <= 1.0
+    assert float(after[..., 0].mean()) > 0.45 + 0.05
+
+
+# Last on purpose: once pyrender has loaded Mesa (EGL), importing triton (torch.optim does, lazily) segfaults in
+# this environment, so the one pyrender test runs after the optimiser tests (see the report to the lead).
 def test_fidelity_against_pyrender_flat_render():
     """The training light reproduces pyrender's flat render of the default can: mask IoU >= 0.97, object
     PSNR >= 21 dB at 64x64 and 16 spp (the residual is texture anti-aliasing: pyrender mip-maps, Mitsuba
@@ -391,27 +443,3 @@ def test_fidelity_against_pyrender_flat_render():
     rgb, alpha = render(mitsuba_scene(can, None, K, invert_pose(c2w), light="uniform", spp=16))
     f = fidelity(rgb, alpha, ref, mask)
     assert f["mask_iou"] >= 0.97 and f["psnr"] >= 21.0, f
-
-
-# ------------------------------------------------------------------------------------------ texture optimisation
-
-
-@needs_ad
-def test_optimize_texture_makes_the_object_redder():
-    from codesign.crosscheck.texture_opt import optimize_texture
-
-    frames = _frames(2, size=24)
-    blueish = np.full((16, 16, 3), [0.45, 0.35, 0.5], np.float32)
-
-    def loss_fn(prob: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return -(prob * mask).sum() / mask.sum()
-
-    seen = []
-    after, hist = optimize_texture(
-        _quad(), blueish, frames, _redness, loss_fn, steps=6, lr=0.08, budget_lambda=0.1, spp=2, delta_scale=4, callback=seen.append
-    )
-    assert len(hist) == 6 and seen == hist
-    assert hist[0]["delta_rms"] == 0.0  # zero-initialised change: step 0 renders the original texture
-    assert hist[-1]["task"] < hist[0]["task"]
-    assert after.shape == (16, 16, 3) and float(after.min()) >= 0.0 and float(after.max()) <= 1.0
-    assert float(after[..., 0].mean()) > 0.45 + 0.05

@@ -232,7 +232,11 @@ def test_scene_files_match_the_functions_keywords(scene):
     for spec in cfg["frames"]["train_backgrounds"] + cfg["frames"]["heldout_backgrounds"]:
         assert spec.removeprefix("skimage:") in SKIMAGE_BACKGROUNDS
     mesh_spec = cfg["object"]["mesh"]
-    if not mesh_spec.startswith("procedural:") and not (path.parent / mesh_spec).is_file():
-        pytest.skip(f"{mesh_spec} not found beside the checkout (../shared absent)")
+    if not mesh_spec.startswith("procedural:"):
+        from codesign.config import resolve_path, shared_dir
+
+        if mesh_spec.startswith("shared:") and not (shared_dir() / mesh_spec.removeprefix("shared:")).is_file():
+            pytest.skip(f"{mesh_spec} not found beside the checkout (../shared absent)")
+        mesh_spec = str(resolve_path(mesh_spec, path.parent, what="mesh"))
     mesh = procedural.load_mesh(mesh_spec, base_dir=path.parent)
     np.testing.assert_allclose(mesh.extents, [0.068, 0.068, 0.102], atol=0.004)

@@ -109,3 +109,42 @@ def test_record_and_no_base_grad():
     s, c = field(x, torch.nn.functional.normalize(torch.ones(5, 3), dim=-1))
     assert field.last_delta is not None and field.last_delta[1].shape == (5, 3)
     assert not s.requires_grad
+
+
+@pytest.mark.parametrize("mode", ["colour", "both"])
+def test_huge_delta_render_stays_finite_and_bounded(mode):
+    base = Ball().requires_grad_(False)
+    pert = PerturbationField(AABB, mode=mode, decoder="linear", base_resolution=4, levels=2)
+    with torch.no_grad():
+        for g in pert.grids:
+            g.fill_(1e30)
+    o, d = _rays()
+    out = render_rays(o, d, PerturbedField(base, pert), near=0.1, far=3.0, aabb=AABB, n_samples=32)
+    assert torch.isfinite(out["rgb"]).all() and torch.isfinite(out["opacity"]).all()
+    assert out["rgb"].max() <= 1.0 + 1e-6 and out["opacity"].max() <= 1.0 + 1e-6  # Σw rounds by an ulp
+
+
+def test_step0_bit_identical_float64(dtype):
+    base = Ball().to(dtype).requires_grad_(False)
+    pert = PerturbationField(AABB, base_resolution=4, levels=2)
+    o, d = _rays()
+    o, d = o.to(dtype), d.to(dtype)
+    kw = dict(near=0.1, far=3.0, aabb=AABB.to(dtype), n_samples=16)
+    ref = render_rays(o, d, base, **kw)["rgb"]
+    out = render_rays(o, d, PerturbedField(base, pert), **kw)["rgb"]
+    assert out.dtype == dtype and torch.equal(out, ref)
+
+
+def test_step0_bit_identical_on_the_real_grid_field():
+    from codesign.fields.grid import GridField
+
+    base = GridField(aabb=AABB, n_levels=2, finest_res=16, log2_table_size=12, hidden=16, backend="torch")
+    base.requires_grad_(False)
+    pert = PerturbationField(AABB, base_resolution=4, levels=2)
+    o, d = _rays()
+    kw = dict(near=0.1, far=3.0, aabb=AABB, n_samples=16)
+    ref = render_rays(o, d, base, **kw)
+    out = render_rays(o, d, PerturbedField(base, pert), **kw)
+    assert torch.equal(out["rgb"], ref["rgb"]) and torch.equal(out["depth"], ref["depth"])
+    out["rgb"].sum().backward()
+    assert pert.mlp[-1].weight.grad.abs().sum() > 0

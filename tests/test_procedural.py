@@ -101,3 +101,19 @@ def test_ycb_can_shares_the_axis_convention(ycb_can):
     ext = np.asarray(mesh.extents)
     # Both cans stand along +z with the same size.
     np.testing.assert_allclose(ext, make_can().extents, atol=0.004)
+
+
+def test_gltf_scene_with_one_textured_mesh_loads_in_place(tmp_path):
+    can = make_can(texture_size=64, segments=12)
+    scene = trimesh.Scene()
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, 0.0]
+    scene.add_geometry(can, transform=T)
+    scene.export(tmp_path / "can.glb")
+    back = load_mesh(str(tmp_path / "can.glb"))
+    np.testing.assert_allclose(np.asarray(back.bounds).mean(0), [0.1, 0.0, 0.0], atol=1e-6)
+    assert back.visual.uv.shape == (len(back.vertices), 2)
+    scene.add_geometry(make_can(texture_size=64, segments=12))
+    scene.export(tmp_path / "two.glb")
+    with pytest.raises(ValueError, match="holds 2 meshes"):
+        load_mesh(str(tmp_path / "two.glb"))

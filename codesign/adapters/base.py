@@ -62,6 +62,11 @@ class Estimator(nn.Module):
         """Target channel (segmentation) or class (classification)."""
         return self.card.output.channel
 
+    def _freeze_all(self) -> None:
+        """Subclasses call this at the end of ``__init__``: eval mode, no parameter gradients."""
+        self.requires_grad_(False)
+        super().train(False)
+
     def train(self, mode: bool = True) -> "Estimator":
         """Estimators are frozen: always stays in eval mode."""
         return super().train(False)

@@ -142,6 +142,7 @@ class BlackBoxEstimator(Estimator):
         self.fixed_batch = fixed_batch
         self.generator = torch.Generator().manual_seed(card.blackbox.seed)
         self.queries_used = 0
+        self._freeze_all()
 
     def reseed(self, seed: int | None = None) -> None:
         """Restart the direction stream (from the card's seed by default)."""

@@ -312,8 +312,9 @@ def convert_onnx(model, source: str = "<model>") -> torch.nn.Module:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return convert(model)
-    except NotImplementedError as e:
-        msg = str(e).strip().splitlines()[0]
+    except (NotImplementedError, KeyError, ValueError, TypeError, AttributeError, RuntimeError) as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        msg = text if isinstance(e, NotImplementedError) else f"{type(e).__name__} {text}"
         raise ValueError(
             f"onnx graph {source}: cannot convert to torch for gradients: {msg}; use kind = 'python' "
             f"(a torch re-implementation) or gradient = 'spsa' (black-box mode) in the card"
@@ -397,7 +398,7 @@ class OnnxEstimator(Estimator):
         self.parity = float(parity)
         self.repairs = list(repairs)
         self.fixed_batch = fixed_batch
-        self.requires_grad_(False)
+        self._freeze_all()
 
     def run_network(self, x: Tensor) -> Any:
         if self.fixed_batch == 1 and x.shape[0] > 1:

@@ -69,7 +69,7 @@ class TorchEstimator(Estimator):
         if isinstance(net, nn.Module):
             freeze(net)
         self.net = net
-        self.requires_grad_(False)
+        self._freeze_all()
 
     def run_network(self, x: Tensor) -> Any:
         dtype = _float_dtype(self.net)

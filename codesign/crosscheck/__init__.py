@@ -12,7 +12,7 @@ This package is the only importer of ``mitsuba`` and ``drjit``; they are importe
 """
 
 from codesign.crosscheck.compare import composite, crosscheck, fidelity, mask_iou, transfer_ratio
-from codesign.crosscheck.mitsuba import LIGHTS, has_ad_variant, mitsuba_module, mitsuba_scene, render, select_variant
+from codesign.crosscheck.mitsuba import LIGHTS, available_variant, has_ad_variant, mitsuba_module, mitsuba_scene, render, select_variant
 from codesign.crosscheck.texture_opt import DifferentiableRender, optimize_texture
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "mitsuba_scene",
     "render",
     "mitsuba_module",
+    "available_variant",
     "select_variant",
     "has_ad_variant",
     "crosscheck",

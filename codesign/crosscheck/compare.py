@@ -125,7 +125,7 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor]) -> li
             if prob.shape != (len(idx), size[0], size[1]):
                 raise ValueError(f"estimator must return (B, H, W) = {(len(idx), size[0], size[1])} probabilities, got {tuple(prob.shape)}")
             for j, i in enumerate(idx):
-                out[i] = prob[j].detach().float().cpu()
+                out[i] = prob[j].detach().float()
     return out  # type: ignore[return-value]
 
 
@@ -199,9 +199,10 @@ def crosscheck(
             for i, f in enumerate(frames):
                 scene = mitsuba_scene(mesh, tex, f.K, f.obj2cam, light=light, spp=spp, max_texture_size=None)
                 rgb, alpha = render(scene, seed=seed + i)
-                comps.append(composite(rgb, alpha, f.background.detach().cpu().to(torch.float32)))
+                bg = f.background.detach().to(torch.float32)
+                comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
             probs = _estimate(estimator, comps)
-            ious = [float(iou_fn(p, f.mask.detach().cpu())) for p, f in zip(probs, frames)]
+            ious = [float(iou_fn(p, f.mask.detach().to(p.device))) for p, f in zip(probs, frames)]
             metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(ious))
             if out is not None:
                 for i, (f, c, p) in enumerate(zip(frames, comps, probs)):

@@ -23,7 +23,10 @@ Conventions:
 * **Colour.** The texture is sRGB-encoded; it becomes a float32 ``bitmap`` with the sRGB flag and
   ``raw=False``, which Mitsuba linearises once at load.  Renders are linear radiance; :func:`render`
   un-premultiplies by the film's alpha, clips to [0, 1] (a camera saturates) and encodes sRGB, so its output is
-  what the estimator sees.  The BSDF is a two-sided ``diffuse`` (albedo = linear texture).
+  what the estimator sees.  The BSDF is a two-sided ``diffuse`` (albedo = linear texture).  Texture filtering
+  and pixel integration happen in linear light (physically right); pyrender's flat render filters the sRGB
+  values, so at high-contrast texture edges the two differ (about 2 dB of object PSNR on the default can at
+  128 px; ``benchmarks/bench_mitsuba.py``), while flat regions agree to 1/255.
 * **Alpha.** The film is RGBA with a box filter (pixel coverage) and the emitters are hidden from camera rays,
   so ``alpha`` is the fraction of a pixel's samples that hit the object and ``rgb`` is 0 where it is 0.
 
@@ -42,7 +45,8 @@ coordinates, ``D = |c|`` the camera-object distance, and a light "at direction `
   ``w = (-0.6, -0.45, 0.5)`` (9000 K, weight 0.45), intensity ``weight pi D^2``, plus environment 0.06.
 
 The environment-only lights use the ``direct`` integrator with BSDF sampling only (nearly noise-free for a
-constant environment); the point lights use ``direct`` with one emitter and one BSDF sample per spp and MIS.
+constant environment); the point lights use ``direct`` with one emitter sample per emitter and one BSDF sample
+per spp, combined by MIS.
 ``direct`` ignores inter-reflection (exact for convex objects); ``integrator="path"`` adds it.
 
 Example:
@@ -76,6 +80,7 @@ __all__ = [
     "MITSUBA_EXTRA_HINT",
     "select_variant",
     "mitsuba_module",
+    "available_variant",
     "has_ad_variant",
     "blackbody_rgb",
     "texture_array",
@@ -141,6 +146,12 @@ def mitsuba_module() -> tuple[Any, Any]:
     if mi.variant() != variant:
         mi.set_variant(variant)
     return mi, dr
+
+
+def available_variant() -> str:
+    """The Mitsuba variant renders use in this process (sets it on first call); ImportError names the extra."""
+    mi, _ = mitsuba_module()
+    return str(mi.variant())
 
 
 def has_ad_variant() -> bool:
@@ -269,13 +280,15 @@ def _mi_mesh(mi: Any, mesh: trimesh.Trimesh, obj2cam: np.ndarray, y_scale: float
     props["bsdf"] = bsdf
     m = mi.Mesh("object", len(V), len(F), props=props, has_vertex_normals=smooth, has_vertex_texcoords=True)
     params = mi.traverse(m)
-    params["vertex_positions"] = mi.Float(V.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(F.astype(np.uint32).ravel())
-    params["vertex_texcoords"] = mi.Float(UV.astype(np.float32).ravel())
+    # The buffers' own array types (mi.Float in the JIT variants, dr.scalar.ArrayXf in scalar_rgb).
+    floats, ints = type(params["vertex_positions"]), type(params["faces"])
+    params["vertex_positions"] = floats(V.astype(np.float32).ravel())
+    params["faces"] = ints(F.astype(np.uint32).ravel())
+    params["vertex_texcoords"] = floats(UV.astype(np.float32).ravel())
     if smooth:
         N = np.asarray(mesh.vertex_normals, np.float64) @ R.T @ np.linalg.inv(S)
         N /= np.linalg.norm(N, axis=-1, keepdims=True).clip(min=1e-12)  # zero normals stay zero, no NaN
-        params["vertex_normals"] = mi.Float(N.astype(np.float32).ravel())
+        params["vertex_normals"] = floats(N.astype(np.float32).ravel())
     params.update()
     return m
 
@@ -311,7 +324,7 @@ def _lights(light: str, centre: np.ndarray, y_scale: float) -> dict[str, dict]:
             raise ValueError(f"unknown light {light!r}; choose one of {LIGHTS}")
 
 
-def _integrator(light: str, integrator: Literal["direct", "path", "prb"], max_depth: int) -> dict:
+def _integrator(light: str, integrator: Literal["direct", "path", "prb"], max_depth: int, n_emitters: int) -> dict:
     env_only = light in ("uniform", "dim")
     match integrator:
         case "direct":
@@ -319,6 +332,10 @@ def _integrator(light: str, integrator: Literal["direct", "path", "prb"], max_de
             if env_only:
                 # A constant environment seen by a cosine-sampled diffuse BSDF has weight = albedo: no noise.
                 d.update(emitter_samples=0, bsdf_samples=1)
+            else:
+                # One emitter sample per emitter (each picks an emitter at random): rarely-picked point lights
+                # would otherwise dominate the noise.
+                d.update(emitter_samples=int(n_emitters), bsdf_samples=1)
             return d
         case "path":
             return {"type": "path", "hide_emitters": True, "max_depth": int(max_depth)}
@@ -411,8 +428,9 @@ def mitsuba_scene(
         "film": {"type": "hdrfilm", "width": int(K.width), "height": int(K.height), "pixel_format": "rgba", "rfilter": pixel_filter},
         "sampler": {"type": sampler, "sample_count": int(spp)},
     }
-    scene = {"type": "scene", "integrator": _integrator(light, integrator, max_depth), "sensor": sensor, "object": obj}
-    scene.update(_lights(light, centre, y_scale))
+    emitters = _lights(light, centre, y_scale)
+    scene = {"type": "scene", "integrator": _integrator(light, integrator, max_depth, len(emitters)), "sensor": sensor, "object": obj}
+    scene.update(emitters)
     return scene
 
 

@@ -255,10 +255,10 @@ def optimize_texture(
             ious = [mask_iou(p, m) for p, m in zip(prob, masks)]
         record = {
             "step": step,
-            "loss": float(loss),
-            "task": float(task),
-            "budget": float(budget),
-            "delta_e": float(de),
+            "loss": float(loss.detach()),
+            "task": float(task.detach()),
+            "budget": float(budget.detach()),
+            "delta_e": float(de.detach()),
             "delta_rms": float(up.detach().square().mean().sqrt()),
             "iou": float(np.mean(ious)),
         }

@@ -171,14 +171,20 @@ def _intrinsics(cam: dict, img_w: int, img_h: int, where: str) -> Intrinsics:
             f"{where}: camera_model {model!r} is not supported (only OpenCV/pinhole distortion: {sorted(_PINHOLE_MODELS)}); "
             "undistort the images first"
         )
+    if cam.get("is_fisheye"):
+        raise ValueError(f"{where}: 'is_fisheye' cameras (instant-ngp) are not supported; undistort the images first")
     k4 = _number(cam, "k4", where)
     if k4:
         raise ValueError(f"{where}: k4 = {k4} (fisheye / 8-parameter model) is not supported; undistort the images first")
     w, h = _number(cam, "w", where), _number(cam, "h", where)
-    if (w is not None and int(w) != img_w) or (h is not None and int(h) != img_h):
-        raise ValueError(f"{where}: image is {img_w}x{img_h} but the transforms give w = {w}, h = {h}")
+    w, h = (img_w if w is None else w), (img_h if h is None else h)
+    if int(w) != img_w or int(h) != img_h:
+        raise ValueError(f"{where}: image is {img_w}x{img_h} but the transforms give w = {w:g}, h = {h:g}")
     fx, fy = _number(cam, "fl_x", where), _number(cam, "fl_y", where)
     ax, ay = _number(cam, "camera_angle_x", where), _number(cam, "camera_angle_y", where)
+    for key, a in (("camera_angle_x", ax), ("camera_angle_y", ay)):
+        if a is not None and not 0.0 < a < math.pi:
+            raise ValueError(f"{where}: '{key}' must be a field of view in radians in (0, pi), got {a}")
     if fx is None and ax is not None:
         fx = 0.5 * img_w / math.tan(0.5 * ax)
     if fy is None and ay is not None:
@@ -511,6 +517,8 @@ def write_transforms(
             f"write_transforms: need one intrinsics and one (4, 4) pose per image ({n}), got "
             f"{len(dataset.intrinsics)} and {tuple(dataset.c2w.shape)}"
         )
+    if image_format not in ("png", "jpg"):
+        raise ValueError(f"write_transforms: image_format must be 'png' or 'jpg', got {image_format!r}")
     match image_format:
         case "png":
             ext = ".png"

@@ -172,6 +172,8 @@ def load_llff(
     if recenter:
         c2w, _ = recenter_poses(c2w)
 
+    if split not in ("train", "test", "all"):
+        raise ValueError(f"load_llff: split must be 'train', 'test' or 'all', got {split!r}")
     match split:
         case "train":
             idx = llff_split(n, llffhold)[0]

@@ -243,7 +243,8 @@ def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
         raise FileNotFoundError(f"mesh file {path} not found (object.mesh = {spec!r})")
     loaded = trimesh.load(path, process=False)
     if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        # dump() applies each node's scene-graph transform, so the mesh sits where the file places it.
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         if len(geoms) != 1:
             raise ValueError(f"mesh file {path} holds {len(geoms)} meshes; export the object as a single textured mesh")
         loaded = geoms[0]

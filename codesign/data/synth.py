@@ -31,8 +31,10 @@ Example:
 from __future__ import annotations
 
 import atexit
+import hashlib
 import math
 import os
+import weakref
 from pathlib import Path
 from typing import Literal, assert_never
 
@@ -64,6 +66,9 @@ _RENDERER: dict = {}  # the one OffscreenRenderer, under key "r"
 def _pyrender():
     """Import pyrender headless (EGL unless the user chose another PyOpenGL platform)."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    # torch imports triton lazily (the first torch.optim optimiser imports torch._dynamo); triton's bundled LLVM
+    # segfaults when it is loaded after Mesa's EGL/llvmpipe is in the process. Loading it first is safe.
+    import torch._dynamo  # noqa: F401
     try:
         import pyrender
     except ImportError as e:  # pragma: no cover - depends on the install
@@ -84,6 +89,7 @@ def _offscreen(width: int, height: int):
 
 def release_renderer() -> None:
     """Free the shared GL context and its buffers (a later render makes a new one)."""
+    _LAST.clear()
     r = _RENDERER.pop("r", None)
     if r is not None:
         r.delete()
@@ -150,19 +156,28 @@ class MeshRenderer:
 
         ``obj2cam``: (4, 4) object-to-camera pose, OpenGL camera axes.  No gradient flows (rasterised).
         """
+        rgb, mask, depth = self.render_numpy(K, obj2cam)
+        return torch.from_numpy(rgb), torch.from_numpy(mask), torch.from_numpy(depth)
+
+    def render_numpy(self, K: Intrinsics, obj2cam: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`render` as numpy float32 arrays (no torch ops: cheaper inside long loops)."""
         pyrender = _pyrender()
         if K.has_distortion:
             raise ValueError("render_mesh renders ideal pinhole images; K has lens distortion (undistort the photo first)")
-        T = torch.as_tensor(obj2cam, dtype=torch.float64).cpu()
-        if T.shape != (4, 4) or not torch.isfinite(T).all():
+        if isinstance(obj2cam, Tensor):
+            obj2cam = obj2cam.detach().cpu().numpy()
+        T = np.asarray(obj2cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"obj2cam must be a finite (4, 4) pose, got shape {tuple(T.shape)}")
         # Near/far planes hug the object: a tight range keeps the 24-bit depth buffer precise.
-        centre_cam = T[:3, :3].numpy() @ self.centre + T[:3, 3].numpy()
+        centre_cam = T[:3, :3] @ self.centre + T[:3, 3]
         dist = -centre_cam[2]
         znear = max(dist - 2.0 * self.radius, 1e-3 * self.radius, 1e-4)
         zfar = max(dist + 2.0 * self.radius, znear + 4.0 * self.radius)
         cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=znear, zfar=zfar)
-        pose = invert_pose(T).numpy()
+        pose = np.eye(4)
+        pose[:3, :3] = T[:3, :3].T
+        pose[:3, 3] = -T[:3, :3].T @ T[:3, 3]
         if self._camera_node is not None:
             self.scene.remove_node(self._camera_node)
         self._camera_node = self.scene.add(cam, pose=pose)
@@ -183,35 +198,56 @@ class MeshRenderer:
         # Second pass for mask and depth with multisampling off (pyrender's SEG mode): coverage and depth are
         # then sampled at the pixel centre, as a ray through (u + 0.5, v + 0.5) sees them.
         seg, depth = r.render(self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)})
-        rgba = torch.from_numpy(np.array(color, dtype=np.float32)) / 255.0
-        depth_t = torch.from_numpy(np.array(depth, dtype=np.float32))
-        mask = (torch.from_numpy(np.array(seg[..., 0])) > 0).to(torch.float32) * (depth_t > 0)
-        return _unpremultiply(rgba, mask), mask, depth_t * mask
+        depth = np.asarray(depth, dtype=np.float32)
+        mask = ((np.asarray(seg)[..., 0] > 0) & (depth > 0)).astype(np.float32)
+        return _unpremultiply(np.asarray(color), mask), mask, depth * mask
 
 
-def _unpremultiply(rgba: Tensor, mask: Tensor) -> Tensor:
-    """Object colour (H, W, 3) inside ``mask`` from an MSAA-resolved RGBA image over a transparent background.
+def _box3(x: np.ndarray) -> np.ndarray:
+    """Sum over each pixel's 3x3 neighbourhood of (H, W, C), zero-padded."""
+    p = np.pad(x, ((1, 1), (1, 1), (0, 0)))
+    h, w = x.shape[:2]
+    return sum(p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+
+
+def _unpremultiply(rgba: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Object colour (H, W, 3) float32 inside ``mask`` from an MSAA-resolved uint8 RGBA image over transparency.
 
     The resolve averages 4 samples, so colour is premultiplied by coverage alpha; dividing gives the object's
     own colour.  A masked pixel none of whose 4 samples was covered (a sliver) takes its covered neighbours'
-    mean colour.
+    mean colour.  (numpy, not torch: these are tiny images and torch's thread pool costs more than the work.)
     """
+    rgba = rgba.astype(np.float32) / 255.0
     alpha = rgba[..., 3:]
     covered = alpha > 0
-    rgb = torch.where(covered, rgba[..., :3] / alpha.clamp_min(1.0 / 255.0), torch.zeros_like(rgba[..., :3])).clamp(0.0, 1.0)
+    rgb = np.where(covered, rgba[..., :3] / np.maximum(alpha, 1.0 / 255.0), 0.0).clip(0.0, 1.0)
     holes = (mask > 0) & ~covered[..., 0]
-    if bool(holes.any()):
-        w = covered.to(rgb.dtype).permute(2, 0, 1)[None]
-        num = torch.nn.functional.avg_pool2d((rgb.permute(2, 0, 1)[None] * w), 3, stride=1, padding=1)
-        den = torch.nn.functional.avg_pool2d(w, 3, stride=1, padding=1)
-        fill = (num / den.clamp_min(1e-6))[0].permute(1, 2, 0)
-        rgb = torch.where(holes[..., None], fill, rgb)
-    return _quantise(rgb * mask[..., None])
+    if holes.any():
+        w = covered.astype(np.float32)
+        fill = _box3(rgb * w) / np.maximum(_box3(w), 1e-6)
+        rgb = np.where(holes[..., None], fill, rgb)
+    return _quantise(rgb * mask[..., None]).astype(np.float32)
 
 
-def _quantise(x: Tensor) -> Tensor:
+def _quantise(x):
     """Round to 8-bit levels (k / 255): what a camera's PNG holds, so written datasets load back bit-identical."""
-    return torch.round(x * 255.0) / 255.0
+    return (x * 255.0).round() / 255.0
+
+
+def _mesh_key(mesh: trimesh.Trimesh, lighting: str) -> tuple:
+    """Identity of what a :class:`MeshRenderer` uploaded: the mesh object, its geometry and UV bytes, its image."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (mesh.vertices, mesh.faces, getattr(mesh.visual, "uv", None)):
+        if a is not None:
+            h.update(np.ascontiguousarray(a).tobytes())
+    mat = getattr(mesh.visual, "material", None)
+    image = getattr(mat, "image", None) if mat is not None else None
+    if image is None and mat is not None:
+        image = getattr(mat, "baseColorTexture", None)
+    return (id(mesh), lighting, h.hexdigest(), id(image))
+
+
+_LAST: dict = {}  # the most recent (key, mesh weakref, MeshRenderer) of render_mesh
 
 
 def render_mesh(
@@ -219,9 +255,18 @@ def render_mesh(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Render one view of a textured mesh: (rgb (H, W, 3), mask (H, W), depth (H, W)); see the module docs.
 
-    For many views of one mesh, build a :class:`MeshRenderer` once instead (the texture is uploaded once).
+    Repeated calls with the same, unchanged mesh reuse its uploaded texture (a 4096^2 texture takes about a
+    second to upload); a changed geometry, UV map or texture image object is uploaded afresh.  For many views
+    a :class:`MeshRenderer` built once is the explicit way.
     """
-    return MeshRenderer(mesh, lighting).render(K, obj2cam)
+    key = _mesh_key(mesh, lighting)
+    last = _LAST.get("entry")
+    if last is not None and last[0] == key and last[1]() is mesh:
+        renderer = last[2]
+    else:
+        renderer = MeshRenderer(mesh, lighting)
+        _LAST["entry"] = (key, weakref.ref(mesh), renderer)
+    return renderer.render(K, obj2cam)
 
 
 def fibonacci_directions(count: int, layout: Literal["sphere", "hemisphere"] = "sphere") -> Tensor:
@@ -306,21 +351,22 @@ def render_views(
     rot = torch.tensor([[math.cos(spin), -math.sin(spin), 0.0], [math.sin(spin), math.cos(spin), 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     dirs = dirs @ rot.T
     centre = torch.as_tensor(renderer.centre, dtype=torch.float64)
-    bg = torch.tensor([float(c) for c in background], dtype=torch.float32)
-    images, masks, depths, c2ws = [], [], [], []
-    for d in dirs:
+    bg = np.array([float(c) for c in background], dtype=np.float32)
+    images = np.empty((count, h, w, 3), dtype=np.float32)
+    masks = np.empty((count, h, w), dtype=np.float32)
+    depths = np.empty((count, h, w), dtype=np.float32)
+    c2ws = torch.empty((count, 4, 4), dtype=torch.float32)
+    for i, d in enumerate(dirs):
         c2w = look_at(centre + distance * d, centre)
-        rgb, mask, depth = renderer.render(K, invert_pose(c2w))
-        images.append(_quantise(rgb + (1.0 - mask[..., None]) * bg))
-        masks.append(mask)
-        depths.append(depth)
-        c2ws.append(c2w.to(torch.float32))
+        rgb, masks[i], depths[i] = renderer.render_numpy(K, invert_pose(c2w))
+        images[i] = _quantise(rgb + (1.0 - masks[i][..., None]) * bg)
+        c2ws[i] = c2w
     return ViewDataset(
-        images=torch.stack(images),
+        images=torch.from_numpy(images),
         intrinsics=[K] * count,
-        c2w=torch.stack(c2ws),
-        masks=torch.stack(masks),
-        depths=torch.stack(depths),
+        c2w=c2ws,
+        masks=torch.from_numpy(masks),
+        depths=torch.from_numpy(depths),
         names=[f"images/r_{i:03d}.png" for i in range(count)],
         aabb=mesh_aabb(mesh),
         background=tuple(float(c) for c in background),

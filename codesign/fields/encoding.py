@@ -87,7 +87,6 @@ class PositionalEncoding(nn.Module):
         self.n_freqs = int(n_freqs)
         self.include_input = bool(include_input)
         self.in_dim = int(in_dim)
-        self.register_buffer("freqs", (2.0 ** torch.arange(self.n_freqs, dtype=torch.float32)) * math.pi)
         self.register_buffer("rho", torch.tensor(float(self.n_freqs)))
 
     @property
@@ -104,10 +103,12 @@ class PositionalEncoding(nn.Module):
 
     def _bands(self, x: Tensor, var: Tensor | None) -> Tensor:
         """(..., L, 2, D) cos/sin of the scaled coordinates, attenuated when a variance is given."""
-        scaled = x[..., None, :] * self.freqs.to(x.dtype)[:, None]  # (..., L, D)
+        # Frequencies built in x's dtype so float64 inputs get a float64 pi.
+        freqs = (2.0 ** torch.arange(self.n_freqs, dtype=x.dtype, device=x.device)) * math.pi
+        scaled = x[..., None, :] * freqs[:, None]  # (..., L, D)
         bands = torch.stack([torch.cos(scaled), torch.sin(scaled)], dim=-2)  # (..., L, 2, D)
         if var is not None:
-            att = torch.exp(-0.5 * var[..., None, :] * (self.freqs.to(x.dtype)[:, None] ** 2))
+            att = torch.exp(-0.5 * var[..., None, :] * (freqs[:, None] ** 2))
             bands = bands * att[..., :, None, :]
         return bands
 

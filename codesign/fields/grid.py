@@ -121,7 +121,8 @@ def grid_lookup_torch(
     for lv in range(int(res.shape[0])):
         r = int(res[lv])
         pos = u * r
-        i0 = torch.floor(pos).clamp(0, r - 1)
+        # NaN points go to cell 0 (as in the C++ kernel) so a bad input never indexes out of range.
+        i0 = torch.floor(pos).nan_to_num(0.0).clamp(0, r - 1)
         frac = pos - i0  # gradient w.r.t. u flows through pos
         i0 = i0.long()
         idx3 = i0[:, None, :] + corners[None]  # (N, 8, 3)
@@ -182,7 +183,7 @@ class GridEncoding(nn.Module):
         n_features: int = 4,
         base_res: int = 16,
         finest_res: int = 128,
-        log2_table_size: int | None = 21,
+        log2_table_size: int | None = 22,
         init_scale: float = 1e-4,
         backend: Backend = "auto",
     ) -> None:
@@ -248,6 +249,9 @@ class GridField(nn.Module):
         geo_feat_dim: geometry feature passed from the density MLP to the colour MLP (15).
         sh_degree: view-direction encoding, real SH with ``sh_degree**2`` coefficients (4 -> 16).
         density_act: ``"trunc_exp"`` (default) or ``"softplus"``.
+        mlp_precision: ``"float32"`` or ``"bfloat16"`` (autocast of the MLPs only, as instant-ngp runs its MLPs
+            in half precision; the grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16
+            matmuls on CPUs that have them.
     """
 
     def __init__(
@@ -258,15 +262,19 @@ class GridField(nn.Module):
         n_features: int = 4,
         base_res: int = 16,
         finest_res: int = 128,
-        log2_table_size: int | None = 21,
+        log2_table_size: int | None = 22,
         hidden: int = 64,
         geo_feat_dim: int = 15,
         sh_degree: int = 4,
         density_act: DensityActivation = "trunc_exp",
         backend: Backend = "auto",
+        mlp_precision: Literal["float32", "bfloat16"] = "float32",
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", check_aabb(aabb, "GridField"))
+        if mlp_precision not in ("float32", "bfloat16"):
+            raise ValueError(f"GridField: mlp_precision must be 'float32' or 'bfloat16', got {mlp_precision!r}")
+        self.mlp_precision = mlp_precision
         self.encoding = GridEncoding(
             n_levels=n_levels,
             n_features=n_features,
@@ -279,13 +287,13 @@ class GridField(nn.Module):
         self.density_act: DensityActivation = density_act
         self.geo_feat_dim = geo_feat_dim
         self.density_net = nn.Sequential(
-            nn.Linear(self.encoding.out_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1 + geo_feat_dim)
+            nn.Linear(self.encoding.out_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1 + geo_feat_dim)
         )
         self.color_net = nn.Sequential(
             nn.Linear(geo_feat_dim + self.sh.out_dim, hidden),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, 3),
         )
 
@@ -299,9 +307,17 @@ class GridField(nn.Module):
         lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
         u = (x - lo) / (hi - lo)
         inside = ((u >= 0) & (u <= 1)).all(dim=-1)
-        h = self.density_net(self.encoding(u))
+        enc = self.encoding(u)
+        with self._mlp_autocast(x):
+            h = self.density_net(enc)
+        h = h.to(enc.dtype)
         sigma = density_activation(h[:, 0], self.density_act) * inside.to(h.dtype)
         return sigma, h[:, 1:]
+
+    def _mlp_autocast(self, x: Tensor) -> torch.autocast:
+        """bfloat16 autocast around the tiny MLPs when ``mlp_precision='bfloat16'`` (off for float64 inputs)."""
+        on = self.mlp_precision == "bfloat16" and x.dtype == torch.float32
+        return torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=on)
 
     def density(self, x: Tensor) -> Tensor:
         """sigma (N,) >= 0 at x (N, 3); 0 outside the AABB."""
@@ -310,7 +326,10 @@ class GridField(nn.Module):
     def rgb(self, x: Tensor, d: Tensor, features: Tensor) -> Tensor:
         """rgb (N, 3) in (0, 1) from the geometry feature (N, geo_feat_dim) and directions d (N, 3); x unused."""
         self._check(d, "d")
-        return torch.sigmoid(self.color_net(torch.cat([features, self.sh(d).to(features.dtype)], dim=-1)))
+        inp = torch.cat([features, self.sh(d).to(features.dtype)], dim=-1)
+        with self._mlp_autocast(d):
+            out = self.color_net(inp)
+        return torch.sigmoid(out.to(features.dtype))
 
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         """x (N, 3) object-space metres, d (N, 3) unit -> sigma (N,) >= 0, rgb (N, 3) in (0, 1)."""

@@ -74,7 +74,7 @@ def pose_metrics(
     """
     if not object_size > 0:
         raise ValueError(f"pose_metrics: object_size must be > 0, got {object_size}")
-    est, true = c2w_est.to(torch.float64), c2w_true.to(torch.float64)
+    est, true = c2w_est.detach().to(torch.float64), c2w_true.detach().to(torch.float64)
     aligned, (s, _, _) = align_cameras(est, true, with_scale=with_scale)
     rot, trans = pose_errors(aligned, true)
     trans = trans / float(object_size)
@@ -116,7 +116,9 @@ def init_test_poses(train_est: Tensor, train_true: Tensor, test_true: Tensor, *,
     Returns:
         (M, 4, 4) in the dtype of ``test_true``.
     """
-    _, (s, R, t) = align_cameras(train_est.to(torch.float64), train_true.to(torch.float64), with_scale=with_scale)
+    _, (s, R, t) = align_cameras(
+        train_est.detach().to(torch.float64), train_true.detach().to(torch.float64), with_scale=with_scale
+    )
     return similarity_inverse_apply(test_true.to(torch.float64), s, R, t).to(test_true.dtype)
 
 

@@ -122,10 +122,12 @@ class PoseRefiner(nn.Module):
         self.delta = nn.Parameter(torch.zeros(self.n_cameras, 6))
 
     def param_group(self, lr: float, **extra) -> dict:
-        """A torch optimiser parameter group for ``delta`` (named ``"pose"``) to give ``train_field``.
+        """A torch optimiser parameter group for ``delta`` (named ``"pose"``), e.g. for ``train_field``'s
+        ``extra_param_groups``.
 
-        Hold on to the returned dict: torch optimisers keep the very dict object, so a
-        :class:`codesign.pose.schedule.PoseLRSchedule` built on it changes the optimiser's learning rate.
+        A torch optimiser built directly on this dict keeps the very object, so a
+        :class:`codesign.pose.schedule.PoseLRSchedule` built on it drives the optimiser's learning rate.
+        ``train_field`` copies its groups and decays every group's rate by its own ``lr_decay`` instead.
         """
         return {"params": [self.delta], "lr": float(lr), "name": "pose", **extra}
 
@@ -380,8 +382,8 @@ def refine_object_pose(
     frame: Frame,
     *,
     steps: int = 150,
-    lr: float = 2e-3,
-    lr_end: float | None = 2e-4,
+    lr: float = 5e-3,
+    lr_end: float | None = 5e-4,
     aabb: Tensor | None = None,
     dilate: int = 6,
     n_rays: int = 1024,

@@ -103,9 +103,14 @@ class PoseLRSchedule:
     3e-3 -> 1e-4: twists are in metres and radians, and Adam's step is about ``lr`` per component, so the
     start rate moves a camera by ~1 mm / 0.2 deg per step.
 
+    For loops that hand the group dict straight to a torch optimiser (torch keeps that very dict, so setting
+    its ``"lr"`` changes the optimiser). :func:`codesign.optim.train.train_field` copies its
+    ``extra_param_groups`` and sets every group's rate to ``base * lr_decay ** progress`` before each step,
+    so there the pose rate follows the field's decay (give the pose group its start rate, and ``lr_decay``
+    to train_field) and this callback has no effect.
+
     Args:
-        group: the parameter-group dict given to the optimiser (``PoseRefiner.param_group(lr)``); torch
-            optimisers keep that very dict, so setting its ``"lr"`` changes the optimiser.
+        group: the parameter-group dict given to the optimiser (``PoseRefiner.param_group(lr)``).
         lr_start, lr_end: rates at progress 0 and 1.
     """
 

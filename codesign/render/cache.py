@@ -41,12 +41,12 @@ from codesign.render.composite import (
     render_frame,
 )
 
-__all__ = ["FrameCache", "CachedRender", "cache_vs_full", "apply_delta_fn"]
+__all__ = ["FrameCache", "CachedRender", "cache_vs_full"]
 
 DeltaFn = Callable[[Tensor], Tensor]
 
 
-def apply_delta_fn() -> Callable[[Tensor, Tensor], Tensor]:
+def _apply_delta_fn() -> Callable[[Tensor, Tensor], Tensor]:
     """The colour update the cache applies (the one :class:`~codesign.fields.perturbation.PerturbedField` uses).
 
     Imported lazily: render/ takes fields as callables and does not import fields/ at module import time.
@@ -179,7 +179,7 @@ class FrameCache:
         if self.box.empty:
             z = self.points.new_zeros
             return CachedRender(self.background.clone(), z(0, 0, 3), z(0, 0), z(0, 3), z(0), self.box, True)
-        apply_delta = apply_delta_fn()
+        apply_delta = _apply_delta_fn()
         delta = delta_fn(self.points)
         if delta.shape != self.points.shape:
             raise ValueError(f"delta_fn must return (M, 3) = {tuple(self.points.shape)}, got {tuple(delta.shape)}")

@@ -48,8 +48,9 @@ inline void corners_of(const scalar_t* u, const Level& lv, int64_t idx[8], scala
   for (int d = 0; d < 3; ++d) {
     const scalar_t pos = u[d] * static_cast<scalar_t>(r);
     scalar_t fl = std::floor(pos);
-    if (fl < 0) fl = 0;
-    if (fl > static_cast<scalar_t>(r - 1)) fl = static_cast<scalar_t>(r - 1);
+    // Written so that NaN lands in cell 0 (comparisons with NaN are false): never an out-of-range index.
+    if (!(fl >= 0)) fl = 0;
+    if (!(fl <= static_cast<scalar_t>(r - 1))) fl = static_cast<scalar_t>(r - 1);
     frac[d] = pos - fl;
     i0[d] = static_cast<int64_t>(fl);
   }

@@ -1,0 +1,260 @@
+"""Base-field benchmark: vanilla NeRF MLP vs the fast grid field at equal wall time, and samples per ray.
+
+(a) Both fields are trained on the same views for the same training seconds; held-out object PSNR is probed
+    during training (on fixed object pixels of held-out views; probe time is not counted as training time),
+    giving PSNR-vs-time curves side by side, then both are scored with :func:`codesign.evaluation.evaluate_views`
+    on the same held-out views.
+(b) The trained fast field is rendered with different coarse/fine sample counts (and with the occupancy grid /
+    early termination off) : PSNR vs ms per image.
+
+Datasets: the real YCB soup can (``../shared``; skipped when absent) and the default procedural can, both
+rendered with pyrender at 128x128 from 110 directions; 100 train, 10 held out (every 11th).
+
+Usage:
+    .venv/bin/python benchmarks/bench_nerf.py --seconds 180 --out benchmarks/results
+    .venv/bin/python benchmarks/bench_nerf.py --seconds 20 --datasets default --quick   # smoke run
+
+The machine is shared with other sessions: every timing is noisy (quote them as such). One intra-op thread is
+used by default (``--threads``), which on a loaded 2-core machine is much faster than two.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from codesign.data.types import ViewDataset  # noqa: E402
+from codesign.evaluation import evaluate_views  # noqa: E402
+from codesign.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: E402
+from codesign.optim.train import train_field  # noqa: E402
+from codesign.render import render_rays  # noqa: E402
+
+YCB = REPO.parent / "shared" / "assets" / "ycb" / "005_tomato_soup_can" / "textured.obj"
+
+
+def load_dataset(name: str, count: int, res: int) -> tuple[ViewDataset, ViewDataset] | None:
+    import trimesh
+
+    from codesign.data.procedural import make_can
+    from codesign.data.synth import render_views
+
+    if name == "ycb":
+        if not YCB.exists():
+            print(f"[skip] YCB can not found at {YCB}")
+            return None
+        mesh = trimesh.load(YCB, process=False)
+    elif name == "default":
+        mesh = make_can()
+    else:
+        raise ValueError(f"unknown dataset {name!r}; use ycb or default")
+    ds = render_views(mesh, count=count, resolution=(res, res))
+    held = list(range(5, count, 11))
+    return ds.subset([i for i in range(count) if i not in held]), ds.subset(held)
+
+
+def probe_rays(held: ViewDataset, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Fixed random object pixels (inside the masks dilated by 2 px) of the held-out views."""
+    from codesign.geometry.camera import pixel_rays
+
+    g = torch.Generator().manual_seed(seed)
+    m = torch.nn.functional.max_pool2d(held.masks[:, None], 5, 1, 2)[:, 0] > 0.5
+    idx = torch.nonzero(m)
+    pick = idx[torch.randperm(idx.shape[0], generator=g)[:n]]
+    os_, ds_ = [], []
+    for v, row, col in pick.tolist():
+        o, d = pixel_rays(held.intrinsics[v], held.c2w[v], pixels=torch.tensor([[col + 0.5, row + 0.5]]))
+        os_.append(o)
+        ds_.append(d)
+    return {"o": torch.cat(os_), "d": torch.cat(ds_), "rgb": held.images[pick[:, 0], pick[:, 1], pick[:, 2]]}
+
+
+class Probe:
+    """Callback: held-out object PSNR on fixed rays every ``every`` training seconds."""
+
+    def __init__(self, field, rays, every: float, render_kw: dict) -> None:
+        self.field, self.rays, self.every, self.kw = field, rays, every, render_kw
+        self.next_t, self.curve = 0.0, []
+
+    def _measure(self, s) -> None:
+        was = self.field.training
+        self.field.eval()
+        with torch.no_grad():
+            out = render_rays(self.rays["o"], self.rays["d"], self.field, chunk=4096, **self.kw)
+        self.field.train(was)
+        mse = float(((out["rgb"].clamp(0, 1) - self.rays["rgb"]) ** 2).mean())
+        self.curve.append({"elapsed": s.elapsed, "step": s.step, "psnr": -10 * math.log10(max(mse, 1e-10))})
+        print(f"    t={s.elapsed:6.1f}s step={s.step:6d} held-out object PSNR {self.curve[-1]['psnr']:.2f} dB", flush=True)
+
+    def on_step(self, s) -> None:
+        if s.elapsed >= self.next_t:
+            self._measure(s)
+            self.next_t = s.elapsed + self.every
+
+    def on_end(self, s) -> None:
+        if not self.curve or self.curve[-1]["step"] != s.step:
+            self._measure(s)
+
+
+def configs(aabb: torch.Tensor, quick: bool) -> dict[str, dict]:
+    from codesign.fields import GridField, NerfMLP
+
+    return {
+        # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for
+        # both passes here), raw_noise_std 1, lr 5e-4, 1024 rays per step; no occupancy grid.
+        "vanilla": dict(
+            make=lambda: NerfMLP(aabb=aabb),
+            train=dict(batch_rays=1024, lr=5e-4, n_samples=64, n_importance=64, raw_noise_std=1.0, occupancy=False,
+                       adam_betas=(0.9, 0.999), adam_eps=1e-7),
+        ),
+        # The fast field: multi-resolution grid + tiny MLPs, occupancy grid, early termination.
+        "fast": dict(
+            make=lambda: GridField(aabb=aabb),
+            train=dict(batch_rays=4096 if not quick else 1024, lr=1e-2, n_samples=64, n_importance=0),
+        ),
+    }
+
+
+def run_dataset(name: str, args) -> dict | None:
+    t0 = time.time()
+    data = load_dataset(name, args.count, args.res)
+    if data is None:
+        return None
+    train, held = data
+    print(f"[{name}] {len(train)} train / {len(held)} held-out views at {args.res}px, rendered in {time.time() - t0:.1f}s")
+    probe = probe_rays(held, args.probe_rays)
+    eval_views = held.subset(list(range(min(args.eval_views, len(held)))))
+    res = {"dataset": name, "train_views": len(train), "heldout_views": len(held), "fields": {}}
+    trained = {}
+    for kind, cfg in configs(train.aabb, args.quick).items():
+        torch.manual_seed(0)
+        field = cfg["make"]()
+        tk = dict(cfg["train"])
+        probe_kw = dict(near=0.0, far=1e6, aabb=train.aabb, n_samples=tk["n_samples"],
+                        n_importance=tk["n_importance"], background=torch.tensor(train.background))
+        pr = Probe(field, probe, args.probe_every, probe_kw)
+        print(f"  [{name}/{kind}] training {args.seconds:.0f}s ...", flush=True)
+        r = train_field(field, train, max_seconds=args.seconds, seed=0, callbacks=(pr,), progress=False, **tk)
+        t1 = time.time()
+        ev = evaluate_views(field, eval_views, **r.render_kwargs)
+        ev_s = time.time() - t1
+        ms = 1000 * ev_s / len(eval_views)
+        print(f"  [{name}/{kind}] {r.steps} steps; held-out object PSNR {ev['mean']['psnr_object']:.2f} dB, "
+              f"full {ev['mean']['psnr_full']:.2f} dB, SSIM {ev['mean']['ssim']:.4f}; {ms:.0f} ms/image", flush=True)
+        res["fields"][kind] = {
+            "steps": r.steps, "train_seconds": r.elapsed, "curve": pr.curve, "eval": ev["mean"],
+            "eval_views": len(eval_views), "ms_per_image": ms, "lpips_message": ev["lpips_message"],
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in tk.items()},
+        }
+        trained[kind] = (field, r)
+    f, r = trained["fast"]
+    res["fields"]["fast"]["eval_all_heldout"] = evaluate_views(f, held, **r.render_kwargs)["mean"]
+    res["samples_table"] = samples_table(f, r, eval_views)
+    return res
+
+
+def samples_table(field, r, views: ViewDataset) -> list[dict]:
+    rows = []
+    base = dict(r.render_kwargs)
+    grid = base.pop("occupancy")
+    base.pop("n_samples"), base.pop("n_importance"), base.pop("early_stop_eps")
+    for ns, ni, occ, es in [(16, 0, True, 1e-4), (32, 0, True, 1e-4), (64, 0, True, 1e-4), (128, 0, True, 1e-4),
+                            (256, 0, True, 1e-4), (32, 32, True, 1e-4), (64, 64, True, 1e-4), (64, 0, False, 1e-4),
+                            (64, 0, False, 0.0)]:
+        t = time.time()
+        ev = evaluate_views(field, views, n_samples=ns, n_importance=ni, occupancy=grid if occ else None,
+                            early_stop_eps=es, use_lpips=False, **base)
+        ms = 1000 * (time.time() - t) / len(views)
+        rows.append({"n_samples": ns, "n_importance": ni, "occupancy": occ, "early_stop_eps": es,
+                     "psnr_object": ev["mean"]["psnr_object"], "ms_per_image": ms})
+        print(f"    samples {ns:4d}+{ni:3d} occ={occ!s:5} es={es:g}: {ev['mean']['psnr_object']:.2f} dB, {ms:.0f} ms/image")
+    return rows
+
+
+def write_outputs(results: list[dict], args) -> None:
+    out = Path(args.out)
+    meta = {"seconds": args.seconds, "threads": args.threads, "machine": platform.platform(),
+            "cpus": os.cpu_count(), "note": "shared machine; timings are noisy", "torch": torch.__version__}
+    atomic_write_json(out / "bench_nerf.json", {"meta": meta, "results": results})
+    lines = [f"# bench_nerf — {args.seconds:.0f} s training per field, {args.threads} thread(s), shared machine (noisy timings)", ""]
+    lines += ["## (a) vanilla NeRF MLP vs fast grid field at equal training time", "",
+              "| dataset | field | steps | held-out object PSNR | full PSNR | SSIM | ms/image (eval) |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for k, f in r["fields"].items():
+            e = f["eval"]
+            lines.append(f"| {r['dataset']} | {k} | {f['steps']} | {e['psnr_object']:.2f} | {e['psnr_full']:.2f} | "
+                         f"{e['ssim']:.4f} | {f['ms_per_image']:.0f} |")
+        gap = r["fields"]["fast"]["eval"]["psnr_object"] - r["fields"]["vanilla"]["eval"]["psnr_object"]
+        lines.append(f"| {r['dataset']} | fast − vanilla | | **{gap:+.2f} dB** | | | |")
+    lines += ["", f"Evaluated on the first {results[0]['fields']['fast']['eval_views']} held-out views each; "
+              "fast field on all held-out views: " + ", ".join(
+                  f"{r['dataset']} {r['fields']['fast']['eval_all_heldout']['psnr_object']:.2f} dB" for r in results), ""]
+    lines += ["## (b) samples per ray (fast field)", "",
+              "| dataset | coarse | fine | occupancy | early stop | object PSNR | ms/image |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for row in r["samples_table"]:
+            lines.append(f"| {r['dataset']} | {row['n_samples']} | {row['n_importance']} | {row['occupancy']} | "
+                         f"{row['early_stop_eps']:g} | {row['psnr_object']:.2f} | {row['ms_per_image']:.0f} |")
+    lines.append("")
+    lines.append(results[0]["fields"]["fast"]["lpips_message"])
+    atomic_write_text(out / "bench_nerf.md", "\n".join(lines) + "\n")
+    try:
+        import io
+
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
+        for ax, r in zip(axes[0], results):
+            for k, f in r["fields"].items():
+                ax.plot([c["elapsed"] for c in f["curve"]], [c["psnr"] for c in f["curve"]], marker="o", label=k)
+            ax.set_title(f"{r['dataset']} (held-out object PSNR)")
+            ax.set_xlabel("training seconds (shared CPU)")
+            ax.set_ylabel("PSNR [dB]")
+            ax.grid(alpha=0.3)
+            ax.legend()
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100)
+        atomic_write_bytes(out / "bench_nerf_curves.png", buf.getvalue())
+    except ImportError:
+        print("matplotlib missing: no plot")
+    print((out / "bench_nerf.md").read_text())
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--datasets", default="ycb,default")
+    p.add_argument("--seconds", type=float, default=180.0)
+    p.add_argument("--count", type=int, default=110, help="views rendered (every 11th held out)")
+    p.add_argument("--res", type=int, default=128)
+    p.add_argument("--probe-rays", type=int, default=1024)
+    p.add_argument("--probe-every", type=float, default=20.0)
+    p.add_argument("--eval-views", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    results = [r for r in (run_dataset(n.strip(), args) for n in args.datasets.split(",")) if r is not None]
+    if not results:
+        raise SystemExit("no dataset could be loaded")
+    write_outputs(results, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Task losses and metrics: values on hand-made cases, gradients, dispatch, errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from codesign.metrics import accuracy, iou, mean_prob_inside, top1
+from codesign.objectives import bce_loss, class_ce_loss, dice_loss, miss_loss, soft_iou_loss, task_loss
+
+
+def _case():
+    target = torch.zeros(2, 4, 4)
+    target[:, 1:3, 1:3] = 1  # 4 target pixels per image
+    prob = torch.full((2, 4, 4), 0.1)
+    prob[0, 1:3, 1:3] = 0.9
+    prob[1, 1, 1] = 0.8
+    return prob, target
+
+
+def test_miss_loss_is_seed001_eq2():
+    prob, target = _case()
+    per = miss_loss(prob, target, reduction="none")
+    assert torch.allclose(per, torch.tensor([0.1, (0.2 + 3 * 0.9) / 4]))
+    assert torch.allclose(miss_loss(prob, target), per.mean())
+    # N random target pixels: on a constant-inside image any subset gives the same value
+    assert torch.allclose(miss_loss(prob[:1], target[:1], n_pixels=7, generator=torch.Generator().manual_seed(0)),
+                          torch.tensor(0.1))
+    g = torch.Generator().manual_seed(0)
+    sub = miss_loss(prob[1:], target[1:], n_pixels=20000, generator=g)
+    assert abs(float(sub) - float(per[1])) < 0.01
+    assert float(miss_loss(prob, torch.zeros_like(target))) == 0.0  # empty target contributes 0
+
+
+def test_overlap_losses():
+    prob, target = _case()
+    inter0, union0 = 4 * 0.9, 4 * 0.9 + 12 * 0.1 + 4 * 1 - 4 * 0.9
+    assert torch.allclose(soft_iou_loss(prob, target, reduction="none")[0], torch.tensor(1 - inter0 / union0))
+    assert torch.allclose(dice_loss(prob, target, reduction="none")[0], torch.tensor(1 - 2 * 3.6 / (3.6 + 1.2 + 4)))
+    perfect = target.clone()
+    assert float(soft_iou_loss(perfect, target)) == pytest.approx(0.0, abs=1e-7)
+    assert float(dice_loss(perfect, target)) == pytest.approx(0.0, abs=1e-7)
+    # both empty: a perfect match
+    assert float(soft_iou_loss(torch.zeros(1, 3, 3), torch.zeros(1, 3, 3))) == 0.0
+
+
+def test_bce_penalises_false_positives_outside():
+    prob, target = _case()
+    base = bce_loss(prob, target, fp_weight=0.0, reduction="none")
+    assert torch.allclose(base[0], -torch.log(torch.tensor(0.9)))
+    fp = bce_loss(prob, target, fp_weight=2.0, reduction="none")
+    assert torch.allclose(fp[0] - base[0], -2 * torch.log(torch.tensor(0.9)))
+    assert torch.isfinite(bce_loss(torch.ones(1, 2, 2), torch.zeros(1, 2, 2)))  # saturated: finite
+
+
+def test_class_ce_and_dispatch():
+    probs = torch.tensor([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]])
+    assert torch.allclose(class_ce_loss(probs, 0, reduction="none"), -torch.log(probs[:, 0]))
+    assert torch.allclose(task_loss("ce", probs, torch.tensor([0, 2])), -torch.log(torch.tensor([0.7, 0.8])).mean())
+    prob, target = _case()
+    for kind, fn in (("miss", miss_loss), ("soft_iou", soft_iou_loss), ("dice", dice_loss), ("bce", bce_loss)):
+        assert torch.allclose(task_loss(kind, prob, target), fn(prob, target))
+    with pytest.raises(ValueError, match="unknown kind 'hinge'"):
+        task_loss("hinge", prob, target)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="target class 3 outside 0..2"):
+        class_ce_loss(probs, 3)
+    with pytest.raises(ValueError, match="target mask shape"):
+        miss_loss(prob, target[:, :3])
+
+
+@pytest.mark.parametrize("kind", ["miss", "soft_iou", "dice", "bce"])
+def test_losses_gradcheck_float64(kind):
+    torch.manual_seed(0)
+    prob = (torch.rand(2, 3, 3, dtype=torch.float64) * 0.8 + 0.1).requires_grad_(True)
+    target = (torch.rand(2, 3, 3, dtype=torch.float64) > 0.4).double()
+    assert torch.autograd.gradcheck(lambda p: task_loss(kind, p, target), (prob,))
+
+
+def test_metrics():
+    prob, target = _case()
+    assert torch.allclose(iou(prob, target), torch.tensor([1.0, 0.25]))
+    assert torch.allclose(mean_prob_inside(prob, target), torch.tensor([0.9, 0.275]))
+    assert float(iou(torch.zeros(1, 2, 2), torch.zeros(1, 2, 2))[0]) == 1.0
+    probs = torch.tensor([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]])
+    assert top1(probs).tolist() == [0, 2]
+    assert accuracy(probs, 2).tolist() == [0.0, 1.0]
+    p = prob.clone().requires_grad_(True)
+    assert not iou(p, target).requires_grad  # metrics never build a graph

@@ -1,0 +1,136 @@
+"""render_rays / render_image / occupancy grid on the analytic ball scene."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from codesign.geometry.camera import Intrinsics
+from codesign.render import OccupancyGrid, render_image, render_rays
+from tests._toy_scene import AABB, RADIUS, VoxelField, ball_field, sphere_dataset
+
+KW = dict(near=0.0, far=10.0, aabb=AABB, n_samples=64)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # The CI machine is shared: one intra-op thread avoids oversubscription; restored afterwards.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return sphere_dataset(n_views=2, res=24)
+
+
+@pytest.fixture(scope="module")
+def ball_grid():
+    grid = OccupancyGrid(AABB, resolution=32)
+    grid.update(lambda x: ball_field()(x, x)[0])
+    return grid
+
+
+def _iou(a, b):
+    a, b = a > 0.5, b > 0.5
+    return float((a & b).sum()) / float((a | b).sum())
+
+
+def test_image_of_the_ball_matches_the_analytic_render(scene):
+    K, c2w = scene.intrinsics[0], scene.c2w[0]
+    bg = torch.tensor(scene.background)
+    out = render_image(ball_field(), K, c2w, background=bg, n_importance=32, **KW)
+    assert out["rgb"].shape == (24, 24, 3) and out["opacity"].shape == (24, 24)
+    assert _iou(out["opacity"], scene.masks[0]) > 0.95
+    hit = (scene.masks[0] > 0.5) & (out["opacity"] > 0.99)
+    # Fine samples put the surface within a fraction of a coarse bin (1.2 m / 64 ≈ 0.02 m).
+    assert (out["zdepth"][hit] - scene.depths[0][hit]).abs().median() < 0.01
+    err = (out["rgb"] - scene.images[0]).abs()
+    assert err[hit].mean() < 0.02
+
+
+def test_occupancy_grid_marks_the_ball_and_decays(ball_grid):
+    q = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.45], [0.58, 0.58, 0.58], [2.0, 0.0, 0.0]])
+    assert ball_grid.query(q).tolist() == [True, True, False, False]
+    frac = ball_grid.occupied_fraction
+    ball_vol = 4 / 3 * torch.pi * RADIUS**3 / 1.2**3
+    assert ball_vol < frac < 2 * ball_vol  # the ball plus a one-cell dilation shell
+    grid = OccupancyGrid(AABB, resolution=8, decay=0.5)
+    assert grid.query(q[:1]).all()  # before any update everything counts as occupied
+    grid.update(lambda x: torch.full(x.shape[:1], 1e3))
+    for _ in range(30):
+        grid.update(lambda x: torch.zeros(x.shape[:1]))
+    assert grid.occupied_fraction == 0.0
+
+
+def test_occupancy_and_early_stop_skip_work_without_changing_the_image(scene, ball_grid):
+    K, c2w = scene.intrinsics[1], scene.c2w[1]
+    bg = torch.tensor(scene.background)
+    full = render_image(ball_field(), K, c2w, background=bg, early_stop_eps=0.0, **KW)
+    fast = render_image(ball_field(), K, c2w, background=bg, occupancy=ball_grid, early_stop_eps=1e-4, **KW)
+    assert (full["rgb"] - fast["rgb"]).abs().max() < 1e-3
+    assert int(fast["n_evals"]) < 0.5 * int(full["n_evals"])
+
+
+def test_chunks_boxes_and_pixel_subsets_agree(scene):
+    K, c2w = scene.intrinsics[0], scene.c2w[0]
+    bg_img = torch.rand(24, 24, 3)
+    full = render_image(ball_field(), K, c2w, background=bg_img, chunk=10_000, **KW)
+    small = render_image(ball_field(), K, c2w, background=bg_img, chunk=37, **KW)
+    torch.testing.assert_close(full["rgb"], small["rgb"])
+    box = render_image(ball_field(), K, c2w, background=bg_img, box=(3, 5, 20, 11), **KW)
+    assert box["rgb"].shape == (6, 17, 3)
+    torch.testing.assert_close(box["rgb"], full["rgb"][5:11, 3:20])
+    pix = torch.tensor([[0, 0], [12, 12], [23, 7]])
+    sub = render_image(ball_field(), K, c2w, background=bg_img, pixels=pix, **KW)
+    torch.testing.assert_close(sub["rgb"], full["rgb"][pix[:, 1], pix[:, 0]])
+    # Where the ray sees no matter the per-pixel background photo shows through unchanged.
+    empty = full["opacity"] == 0
+    assert empty.any() and torch.equal(full["rgb"][empty], bg_img[empty])
+    with pytest.raises(ValueError, match="box"):
+        render_image(ball_field(), K, c2w, box=(30, 30, 40, 40), **KW)
+    with pytest.raises(ValueError, match="background"):
+        render_image(ball_field(), K, c2w, background=torch.rand(5, 5, 3), **KW)
+
+
+def test_gradients_reach_the_field_and_the_rays():
+    field = VoxelField(res=8)
+    with torch.no_grad():
+        field.raw.normal_()
+    o = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0]], requires_grad=True)
+    d = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    out = render_rays(o, d, field, near=0.0, far=10.0, aabb=AABB, n_samples=32, n_importance=16,
+                      background=torch.ones(3), return_samples=True)
+    (out["rgb"].sum() + out["rgb_coarse"].sum() + out["depth"].sum()).backward()
+    assert field.raw.grad.abs().sum() > 0 and torch.isfinite(field.raw.grad).all()
+    assert o.grad.abs().sum() > 0 and torch.isfinite(o.grad).all()
+    assert out["t"].shape == (2, 49) and out["weights"].shape == (2, 48)
+
+
+def test_missed_rays_and_camera_inside_the_box():
+    o = torch.tensor([[3.0, 3.0, 3.0], [0.0, 0.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    out = render_rays(o, d, ball_field(), background=torch.tensor([0.0, 1.0, 0.0]), **KW)
+    assert not bool(out["hit"][0]) and bool(out["hit"][1])
+    assert torch.equal(out["rgb"][0], torch.tensor([0.0, 1.0, 0.0]))
+    # From the centre the ray starts inside the (opaque) ball: it is opaque at once, colour of +x direction.
+    assert float(out["opacity"][1]) > 0.999
+    assert float(out["depth"][1]) < 0.01
+
+
+def test_ndc_forward_facing_plane():
+    # A plane at world z = -3 in front of a camera at the origin: NDC z = 1 + 2 near / z = 1/3 beyond it.
+    K = Intrinsics(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+
+    def plane(x, d):
+        return 1e4 * (x[:, 2] > 1.0 / 3.0).to(x), torch.tensor([1.0, 0.0, 0.0]).expand(x.shape[0], 3)
+
+    out = render_image(plane, K, torch.eye(4), near=1.0, far=1.0, n_samples=128, ndc=True,
+                       background=torch.zeros(3), early_stop_eps=0.0)
+    assert (out["opacity"] > 0.99).all()
+    torch.testing.assert_close(out["rgb"], torch.tensor([1.0, 0.0, 0.0]).expand(16, 16, 3), atol=1e-3, rtol=0)
+    # NDC t of the plane: (z_ndc + 1) / 2 along the central ray, up to half a bin.
+    centre = out["depth"][8, 8]
+    assert abs(float(centre) - (1 / 3 + 1) / 2) < 1.0 / 128

@@ -1,0 +1,162 @@
+"""Base-field training: reaches a PSNR on a toy scene, exact resume, callbacks, pose hooks; atomic io."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import FrozenInstanceError
+
+import pytest
+import torch
+from torch import nn
+
+from codesign.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
+from codesign.optim.callbacks import HistoryCallback, LoggingCallback
+from codesign.optim.train import train_field
+from codesign.render import render_image
+from tests._toy_scene import VoxelField, sphere_dataset
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # The CI machine is shared: one intra-op thread avoids oversubscription; restored afterwards.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data():
+    ds = sphere_dataset(n_views=32, res=32)
+    held = [8, 24]
+    return ds.subset([i for i in range(32) if i not in held]), ds.subset(held)
+
+
+SMALL = dict(batch_rays=512, n_samples=32, progress=False, lr=0.05, occupancy_warmup=4, occupancy_every=3,
+             occupancy_resolution=16)
+
+
+def test_training_reaches_heldout_psnr_on_the_toy_ball(data):
+    train, held = data
+    torch.manual_seed(0)
+    field = VoxelField(res=16)
+    res = train_field(field, train, steps=150, batch_rays=1024, n_samples=32, progress=False, lr=0.05,
+                      occupancy_warmup=50)
+    assert res.steps == 150 and res.stopped_by == "steps"
+    kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
+    with torch.no_grad():
+        for i in range(len(held)):
+            out = render_image(field, held.intrinsics[i], held.c2w[i], **kw)
+            mse = float(((out["rgb"] - held.images[i]) ** 2).mean())
+            # Measured 26.9 / 27.9 dB on these two held-out views after 150 steps (32.5 dB on training views);
+            # 24 dB leaves room for noise but fails if training breaks (an untrained field scores ~9 dB).
+            assert -10 * torch.log10(torch.tensor(mse)) > 24.0
+            assert float((out["opacity"] - held.masks[i]).abs().mean()) < 0.03
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    train, _ = data
+    ck = tmp_path / "ck.pt"
+    torch.manual_seed(0)
+    a = VoxelField(res=8)
+    ra = train_field(a, train, steps=12, seed=3, **SMALL)
+    torch.manual_seed(0)
+    b = VoxelField(res=8)
+    train_field(b, train, steps=12, seed=3, checkpoint_path=ck, checkpoint_every=5, **SMALL)
+    # A run of the same length that crashes during step 7, after the step-5 checkpoint was written.
+    class Crash:
+        def on_step(self, snap):
+            if snap.step == 6:
+                raise RuntimeError("simulated crash")
+
+    torch.manual_seed(0)
+    c = VoxelField(res=8)
+    mid = tmp_path / "mid.pt"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_field(c, train, steps=12, seed=3, checkpoint_path=mid, checkpoint_every=5, callbacks=(Crash(),), **SMALL)
+    assert load_checkpoint(mid)["step"] == 5
+    torch.manual_seed(123)  # a different global RNG state must not matter after resume
+    d = VoxelField(res=8)
+    rd = train_field(d, train, steps=12, seed=3, checkpoint_path=mid, resume=True, **SMALL)
+    assert torch.equal(a.raw, b.raw)
+    assert torch.equal(a.raw, d.raw)
+    assert rd.steps == 12 and rd.loss == ra.loss
+    assert torch.equal(ra.occupancy.binary, rd.occupancy.binary)
+
+
+def test_callbacks_get_read_only_snapshots_and_progress(data, tmp_path):
+    train, _ = data
+    hist = HistoryCallback(every=2)
+    log = LoggingCallback(every=3, path=tmp_path / "log.jsonl")
+    seen = []
+
+    class Schedule:
+        def on_step(self, s):
+            seen.append(s.progress)
+            with pytest.raises(FrozenInstanceError):
+                s.step = 99  # type: ignore[misc]
+
+    res = train_field(VoxelField(res=8), train, steps=7, callbacks=(hist, log, Schedule()), log_every=2, **SMALL)
+    assert [r["step"] for r in hist.records] == [0, 2, 4, 6]
+    assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0) and seen[0] == pytest.approx(1 / 7)
+    lines = (tmp_path / "log.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == [0, 3, 6, 6]
+    assert {"rgb", "mask"} <= set(hist.records[0]["extras"])
+    assert [h["step"] for h in res.history] == [0, 2, 4, 6]
+    # lr decays exponentially towards lr * 0.1
+    assert hist.records[-1]["lr"] < hist.records[0]["lr"]
+    assert hist.records[-1]["lr"] == pytest.approx(0.05 * 0.1 ** (6 / 7), rel=1e-6)
+
+
+class Shift(nn.Module):
+    """Per-view translation of the rays, zero-initialised (a stand-in for the pose plug-in)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.delta = nn.Parameter(torch.zeros(n, 3))
+
+    def forward(self, idx, o, d):
+        return o + self.delta[idx], d
+
+
+def test_ray_transform_extra_groups_and_extra_losses(data):
+    train, _ = data
+    shift = Shift(len(train))
+    calls = []
+
+    def depth_loss(batch, out):
+        calls.append(("zdepth" in out, "depth" in batch))
+        m = batch["mask"] > 0.5
+        return 1e-3 * ((out["zdepth"][m] - batch["depth"][m]) ** 2).mean()
+
+    res = train_field(VoxelField(res=8), train, steps=4, ray_transform=shift, extra_losses=(depth_loss,),
+                      extra_param_groups=({"params": shift.parameters(), "lr": 1e-3},), **SMALL)
+    assert shift.delta.abs().sum() > 0  # the pose group was optimised
+    assert calls and all(a and b for a, b in calls)
+    assert "extra_0" in res.history[-1]["extras"]
+
+
+def test_time_budget_and_bad_arguments(data):
+    train, _ = data
+    res = train_field(VoxelField(res=8), train, max_seconds=0.5, **SMALL)
+    assert res.stopped_by == "time" and res.elapsed >= 0.5 and res.steps >= 1
+    with pytest.raises(ValueError, match="steps or max_seconds"):
+        train_field(VoxelField(res=8), train)
+    with pytest.raises(ValueError, match="resume"):
+        train_field(VoxelField(res=8), train, steps=1, resume=True)
+
+
+def test_atomic_writes_and_checkpoints(tmp_path):
+    p = atomic_write_text(tmp_path / "a" / "b.txt", "hello")
+    assert p.read_text() == "hello"
+    atomic_write_json(tmp_path / "c.json", {"x": [1, 2]})
+    assert json.loads((tmp_path / "c.json").read_text()) == {"x": [1, 2]}
+    with pytest.raises(ValueError):
+        atomic_write_json(tmp_path / "d.json", {"x": float("nan")})
+    assert not (tmp_path / "d.json").exists()
+    assert [f.name for f in tmp_path.iterdir() if f.name.endswith(".tmp")] == []
+    save_checkpoint(tmp_path / "ck.pt", {"w": torch.arange(3), "step": 2})
+    ck = load_checkpoint(tmp_path / "ck.pt")
+    assert ck["step"] == 2 and torch.equal(ck["w"], torch.arange(3))
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
