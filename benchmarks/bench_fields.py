@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -118,9 +119,10 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
 
     def mlp():
         field.zero_grad(set_to_none=True)
-        h = field.density_net(feat_in)
-        c = field.color_net(torch.cat([h[:, 1:], sh], -1))
-        (h[:, 0].sum() + c.sum()).backward()
+        with field._mlp_autocast(x):
+            h = field.density_net(feat_in)
+            c = field.color_net(torch.cat([h[:, 1:], sh.to(h.dtype)], -1))
+        (h[:, 0].float().sum() + c.float().sum()).backward()
 
     mmed, mbest = _time(mlp, repeats)
     flops = 3 * n * _mlp_flops([field.density_net, field.color_net])
@@ -184,6 +186,42 @@ def bench_mlp_field(name: str, field: NerfMLP, x, d, repeats: int) -> dict:
     }
 
 
+def _can(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Analytic target: a soft-walled cylinder (a soup can) with a striped, label-like colour."""
+    r = x[:, :2].norm(dim=-1)
+    inside = torch.sigmoid((0.04 - r) * 2000) * torch.sigmoid((0.05 - x[:, 2].abs()) * 2000)
+    sigma = 2000.0 * inside
+    phi = torch.atan2(x[:, 1], x[:, 0])
+    stripes = 0.5 + 0.5 * torch.sign(torch.sin(40 * x[:, 2])) * torch.cos(3 * phi)
+    rgb = torch.stack([0.8 * stripes + 0.1, 0.2 + 0.3 * torch.cos(60 * x[:, 2]) ** 2, 0.5 - 0.4 * stripes], -1)
+    return sigma, rgb.clamp(0, 1)
+
+
+def fit_quality(name: str, field: GridField, steps: int, batch: int, gen: torch.Generator) -> dict:
+    """Fit sigma (log-space) and rgb (inside the can) of :func:`_can` by regression; report held-out PSNR."""
+    opt = torch.optim.Adam(field.parameters(), lr=1e-2, eps=1e-15)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        x, d = _samples(batch, "uniform", gen)
+        s_gt, c_gt = _can(x)
+        s, c = field(x, d)
+        w = (s_gt > 1000).float()
+        loss = ((torch.log1p(s) - torch.log1p(s_gt)) ** 2).mean() + ((c - c_gt) ** 2 * w[:, None]).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    fit_s = time.perf_counter() - t0
+    with torch.no_grad():
+        x, d = _samples(2**16, "uniform", gen)
+        s_gt, c_gt = _can(x)
+        s, c = field(x, d)
+        m = s_gt > 1000
+        mse = ((c[m] - c_gt[m]) ** 2).mean().item()
+        occ_err = ((s > 1000) != m).float().mean().item()
+    return {"field": name, "fit_steps": steps, "fit_s": fit_s, "rgb_psnr_dB": -10 * math.log10(max(mse, 1e-12)),
+            "occupancy_error": occ_err}
+
+
 def matmul_ref(n: int, repeats: int) -> float:
     a, b = torch.randn(n, 64), torch.randn(64, 64)
     med, _ = _time(lambda: a @ b, repeats)
@@ -198,6 +236,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-torch", action="store_true", help="skip the (slow) pure-PyTorch grid path")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--fit-steps", type=int, default=0, help="also fit an analytic can for this many steps")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
@@ -264,7 +303,15 @@ def main() -> None:
     print("|" + "---|" * len(cols))
     for r in results:
         print("| " + " | ".join(fmt.format(r[c]) if c in r else "-" for c, fmt in cols) + " |")
-    blob = {"info": info, "results": results}
+    fits = []
+    if args.fit_steps > 0:
+        for name, kw in configs.items():
+            torch.manual_seed(args.seed)
+            fits.append(fit_quality(name, GridField(aabb=AABB, **kw), args.fit_steps, 2**14, gen))
+        print("\n| field | fit steps | fit s | rgb PSNR (dB) | occupancy error |\n|---|---|---|---|---|")
+        for f in fits:
+            print(f"| {f['field']} | {f['fit_steps']} | {f['fit_s']:.0f} | {f['rgb_psnr_dB']:.2f} | {f['occupancy_error']:.4f} |")
+    blob = {"info": info, "results": results, "fits": fits}
     print("\n" + json.dumps(blob, indent=1))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

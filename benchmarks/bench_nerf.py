@@ -6,6 +6,9 @@
     on the same held-out views.
 (b) The trained fast field is rendered with different coarse/fine sample counts (and with the occupancy grid /
     early termination off) : PSNR vs ms per image.
+(c) Super-resolution (seed 003): the fast field trained on 1/4-resolution views renders held-out views at full
+    resolution, compared per image with nearest/bilinear/bicubic upsampling of the low-resolution ground truth
+    (Wilcoxon signed-rank per metric), as a Markdown table.
 
 Datasets: the real YCB soup can (``../shared``; skipped when absent) and the default procedural can, both
 rendered with pyrender at 128x128 from 110 directions; 100 train, 10 held out (every 11th).
@@ -13,6 +16,7 @@ rendered with pyrender at 128x128 from 110 directions; 100 train, 10 held out (e
 Usage:
     .venv/bin/python benchmarks/bench_nerf.py --seconds 180 --out benchmarks/results
     .venv/bin/python benchmarks/bench_nerf.py --seconds 20 --datasets default --quick   # smoke run
+    .venv/bin/python benchmarks/bench_nerf.py --parts sr --sr-seconds 60                # (c) only
 
 The machine is shared with other sessions: every timing is noisy (quote them as such). One intra-op thread is
 used by default (``--threads``), which on a loaded 2-core machine is much faster than two.
@@ -21,7 +25,6 @@ used by default (``--threads``), which on a loaded 2-core machine is much faster
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -141,6 +144,10 @@ def run_dataset(name: str, args) -> dict | None:
     for kind, cfg in configs(train.aabb, args.quick).items():
         torch.manual_seed(0)
         field = cfg["make"]()
+        # Warm-up call outside the timer: a field may compile its kernel on first use (GridField's C++ ext).
+        with torch.no_grad():
+            x = train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0])
+            field(x, torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
         tk = dict(cfg["train"])
         probe_kw = dict(near=0.0, far=1e6, aabb=train.aabb, n_samples=tk["n_samples"],
                         n_importance=tk["n_importance"], background=torch.tensor(train.background))
@@ -236,6 +243,31 @@ def write_outputs(results: list[dict], args) -> None:
     print((out / "bench_nerf.md").read_text())
 
 
+def run_super_resolution(name: str, args) -> str | None:
+    """(c) Seed 003's protocol: train the fast field on 1/4-resolution views, render held-out views at 4x."""
+    from codesign.evaluation import downsample_views, super_resolution_study
+    from codesign.fields import GridField
+
+    data = load_dataset(name, args.count, args.res)
+    if data is None:
+        return None
+    train, held = data
+    low = downsample_views(train, 4)
+    torch.manual_seed(0)
+    field = GridField(aabb=train.aabb)
+    with torch.no_grad():
+        field(train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0]),
+              torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
+    print(f"  [{name}/sr] training on {low.images.shape[2]}px views for {args.sr_seconds:.0f}s ...", flush=True)
+    r = train_field(field, low, max_seconds=args.sr_seconds, seed=0, batch_rays=4096, lr=1e-2, n_samples=64,
+                    progress=False)
+    res = super_resolution_study(field, held, factor=4, **r.render_kwargs)
+    head = (f"## (c) super-resolution x4 on {name}: fast field trained {r.elapsed:.0f} s ({r.steps} steps) on "
+            f"{low.images.shape[2]}x{low.images.shape[1]} views, rendered at {args.res}x{args.res}\n\n")
+    print(head + res.table)
+    return head + res.table
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", default="ycb,default")
@@ -247,13 +279,22 @@ def main(argv=None) -> None:
     p.add_argument("--eval-views", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--parts", default="ab,sr", help="ab: field comparison + samples table; sr: super-resolution")
+    p.add_argument("--sr-seconds", type=float, default=60.0)
+    p.add_argument("--sr-dataset", default="default")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    results = [r for r in (run_dataset(n.strip(), args) for n in args.datasets.split(",")) if r is not None]
-    if not results:
-        raise SystemExit("no dataset could be loaded")
-    write_outputs(results, args)
+    parts = {x.strip() for x in args.parts.split(",")}
+    if "ab" in parts:
+        results = [r for r in (run_dataset(n.strip(), args) for n in args.datasets.split(",")) if r is not None]
+        if not results:
+            raise SystemExit("no dataset could be loaded")
+        write_outputs(results, args)
+    if "sr" in parts:
+        table = run_super_resolution(args.sr_dataset, args)
+        if table is not None:
+            atomic_write_text(Path(args.out) / "bench_nerf_sr.md", table)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import numpy as np
 import torch
 
 from codesign.data.frames import make_frames
@@ -111,7 +112,7 @@ def _field(ds, a, c2f: bool) -> NerfMLP:
 
 def _object_size(mesh) -> float:
     """The object's size: diagonal of the mesh's tight bounding box (0.14 m for the can)."""
-    return float(torch.linalg.norm(torch.as_tensor(mesh.extents, dtype=torch.float64)))
+    return float(np.linalg.norm(np.asarray(mesh.extents, dtype=np.float64)))
 
 
 def _train(ds, a, *, refiner=None, c2f=True):

@@ -162,8 +162,8 @@ class OptimizeCfg:
     """Total variation of the perturbation."""
     palette_weight: float = 0.0
     """Printable-palette penalty (distance to the sRGB gamut / palette)."""
-    loss: Literal["seed001", "soft_iou", "bce"] = "seed001"
-    """Task loss: seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, or BCE with false positives."""
+    loss: Literal["miss", "soft_iou", "dice", "bce"] = "miss"
+    """Task loss: ``miss`` = seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, Dice, or BCE with false positives."""
     batch_frames: int = 4
     """Frames per step (expectation over transformations)."""
     rays_per_step: int = 0
@@ -226,7 +226,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "seed001": dict(
         lr=0.75, lam=1e-6, steps=1000, rays_per_step=12000, mode="colour", batch_frames=1,
         pose_jitter_deg=0.0, pose_jitter_m=0.0, brightness=0.0, contrast=0.0, white_balance=0.0,
-        noise_std=0.0, delta_e_weight=0.0, tv_weight=0.0, loss="seed001", composite="mask",
+        noise_std=0.0, delta_e_weight=0.0, tv_weight=0.0, loss="miss", composite="mask",
     ),
 }
 

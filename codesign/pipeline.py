@@ -274,7 +274,7 @@ def render_composites(field_fn, frames: list[Frame], aabb: Tensor, rkw: dict, mo
 @torch.no_grad()
 def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> dict[str, np.ndarray]:
     """Per-frame IoU at 0.5 and mean target probability of the estimator on composites (N, H, W, 3)."""
-    from codesign.metrics import iou, mean_prob
+    from codesign.metrics import iou, mean_prob_inside
 
     ious, probs, outs = [], [], []
     for i in range(0, images.shape[0], batch):
@@ -282,7 +282,7 @@ def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> di
         p = estimator(x)
         m = masks[i : i + batch].to(p)
         ious.append(iou(p, m))
-        probs.append(mean_prob(p, m))
+        probs.append(mean_prob_inside(p, m))
         outs.append(p)
     return {"iou": torch.cat(ious).cpu().numpy(), "mean_prob": torch.cat(probs).cpu().numpy(),
             "prob": torch.cat(outs)}
@@ -330,9 +330,9 @@ def _save_images(run: RunFolder, tag: str, frames: list[Frame], images: Tensor, 
 
 
 def _task_loss(kind: str) -> Callable[[Tensor, Tensor], Tensor]:
-    from codesign.objectives import segmentation_loss
+    from codesign.objectives import task_loss
 
-    return lambda prob, target: segmentation_loss(kind, prob, target)
+    return lambda prob, target: task_loss(kind, prob, target)
 
 
 def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
@@ -769,8 +769,14 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
     tex.save(buf, format="PNG")
     atomic_write_bytes(run.file("texture/texture.png"), buf.getvalue())
     baked = load_mesh(str(obj))
-    checks = [bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs())
-              for f in frames[:4]]
+    checks = []
+    for f in frames[:4]:
+        try:
+            checks.append(bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs()))
+        except ValueError:  # the base NeRF sees nothing of the object in this frame (an untrained field)
+            continue
+    if not checks:
+        checks = [{"psnr": float("nan"), "mask_iou": 0.0}]
     imgs, orig = [], []
     for f in frames:
         rgb, mask, _ = render_mesh(baked, f.K, f.obj2cam)

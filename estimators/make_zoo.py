@@ -47,7 +47,7 @@ from codesign.adapters.zoo_nets import tinyseg  # noqa: E402
 
 SIZE = 128
 FOV_DEG = 50.0
-DIST = (0.25, 0.40)
+DIST = (0.25, 0.60)
 DEFAULT_HUE = 210.0
 NEG_BAND = 8.0
 POS_GAP = 14.0
@@ -55,7 +55,7 @@ TRAIN_BACKGROUNDS = ["astronaut", "coffee", "chelsea", "cat", "immunohistochemis
                      "camera", "coins", "brick", "grass", "gravel", "moon", "page", "text", "clock", "horse"]
 HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
 N_TRAIN = 1600
-STEPS = 600
+STEPS = 1000
 BATCH = 16
 CROP = 64
 SEED = 0
@@ -86,8 +86,16 @@ def _photo(name: str) -> np.ndarray:
 
 
 def _crop(photo: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A random square crop (a quarter to the full short side), resized to SIZE, randomly flipped."""
+    """A random square crop (a quarter to the full short side; a third of the time the centred full short
+    side, as the scenes' backgrounds are), resized to SIZE, randomly flipped."""
     h, w = photo.shape[:2]
+    if rng.random() < 1 / 3:
+        side = min(h, w)
+        y, x = (h - side) // 2, (w - side) // 2
+        t = torch.from_numpy(np.ascontiguousarray(photo[y : y + side, x : x + side])).permute(2, 0, 1)[None]
+        out = F.interpolate(t, size=(SIZE, SIZE), mode="bilinear", align_corners=False, antialias=True)[0]
+        out = out.permute(1, 2, 0).numpy()
+        return out[:, ::-1] if rng.random() < 0.5 else out
     side = int(rng.uniform(0.25, 1.0) * min(h, w))
     y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
     t = torch.from_numpy(np.ascontiguousarray(photo[y : y + side, x : x + side])).permute(2, 0, 1)[None]
@@ -104,9 +112,15 @@ def _intrinsics():
 
 
 def _pose(rng: np.random.Generator) -> torch.Tensor:
-    """Object-to-camera (OpenGL axes): uniformly random rotation, centre inside the middle 60% of the frame."""
+    """Object-to-camera (OpenGL axes): half upright-ish (the scenes' pose sampler, tilt <= 45°), half a uniformly
+    random rotation with the centre inside the middle 60% of the frame."""
     from scipy.spatial.transform import Rotation
 
+    from codesign.data.frames import sample_object_pose
+
+    if rng.random() < 0.5:
+        bounds = np.array([[-0.034, -0.034, -0.051], [0.034, 0.034, 0.051]])
+        return sample_object_pose(_intrinsics(), bounds, rng, distance=DIST, max_tilt_deg=45.0)
     T = np.eye(4)
     T[:3, :3] = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
     z = rng.uniform(*DIST)
@@ -130,6 +144,23 @@ class CanPool:
             self._cache[key] = MeshRenderer(make_can(label_hue_deg=hue, seed=seed), "flat")
         rgb, mask, _ = self._cache[key].render(_intrinsics(), obj2cam)
         return rgb.numpy(), mask.numpy()
+
+
+def scene_frames(hue: float, label_seed: int, per_background: int, seed: int) -> dict:
+    """Frames as the default scene makes them (codesign.data.frames.make_frames, scenes/default.toml settings)."""
+    from codesign.data.frames import make_frames
+    from codesign.data.procedural import make_can
+
+    fs = make_frames(make_can(label_hue_deg=hue, seed=label_seed),
+                     train_backgrounds=["skimage:coffee", "skimage:chelsea", "skimage:astronaut"],
+                     heldout_backgrounds=[f"skimage:{b}" for b in HELDOUT_BACKGROUNDS], per_background=per_background,
+                     resolution=(SIZE, SIZE), fov_deg=FOV_DEG, distance=(0.35, 0.6), max_tilt_deg=30.0, seed=seed)
+
+    def pack(frames):
+        return {"images": np.stack([np.round(f.image.numpy() * 255).astype(np.uint8) for f in frames]),
+                "masks": np.stack([f.mask.numpy().astype(np.uint8) for f in frames])}
+
+    return {"train": pack(fs.train), "heldout": pack(fs.heldout)}
 
 
 def hue_distance(a, b):
@@ -158,12 +189,15 @@ def render_set(n: int, hues: np.ndarray, seeds: np.ndarray, backgrounds: list[st
 
 
 def _batch(data: dict, idx: np.ndarray, labels: np.ndarray, rng: np.random.Generator):
-    """Crops of CROP px that contain the can's centre, flips, brightness jitter and noise."""
+    """Crops of CROP px (70% containing the can's centre), flips, brightness jitter and noise."""
     xs, ys = [], []
     for i in idx:
         cy, cx = data["centres"][i]
-        y0 = int(np.clip(cy - rng.integers(8, CROP - 8), 0, SIZE - CROP))
-        x0 = int(np.clip(cx - rng.integers(8, CROP - 8), 0, SIZE - CROP))
+        if rng.random() < 0.3:  # anywhere in the frame: more background to learn false positives from
+            y0, x0 = int(rng.integers(0, SIZE - CROP + 1)), int(rng.integers(0, SIZE - CROP + 1))
+        else:
+            y0 = int(np.clip(cy - rng.integers(8, CROP - 8), 0, SIZE - CROP))
+            x0 = int(np.clip(cx - rng.integers(8, CROP - 8), 0, SIZE - CROP))
         img = data["images"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) / 255.0
         m = data["masks"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) * labels[i]
         if rng.random() < 0.5:
@@ -179,8 +213,8 @@ def train(data: dict, labels: np.ndarray, keep: np.ndarray, seed: int, steps: in
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = tinyseg()
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps, pct_start=0.1)
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=5e-3, total_steps=steps, pct_start=0.1)
     pool = np.nonzero(keep)[0]
     t0 = time.time()
     for step in range(steps):
@@ -295,7 +329,7 @@ def export(net, out_dir: Path, name: str, notes: dict) -> None:
     _atomic_write(out_dir / "card_torch.toml", (head + _toml(torch_card)).encode())
 
 
-def main() -> None:
+def main(nets: list[str]) -> None:
     # One intra-op thread: on a shared 2-core machine more threads thrash (measured 20x slower steps).
     torch.set_num_threads(1)
     t_all = time.time()
@@ -317,33 +351,35 @@ def main() -> None:
     miss_labels = (~neg).astype(np.float32)
     miss_keep = neg | (d >= POS_GAP)
 
-    # Held-out frames: the default can (hue 210, seed 0) and cans of trained hues, on the held-out photos.
-    ev_rng = np.random.default_rng(SEED + 1)
-    n_ev = 40
-    default_set = render_set(n_ev, np.full(n_ev, DEFAULT_HUE), np.zeros(n_ev, np.int64), HELDOUT_BACKGROUNDS, ev_rng, pool)
-    pos_hues = np.array([0, 30, 60, 90, 120, 150, 180, 240, 270, 300, 330, 190, 230, 195, 225] * 3, np.float64)[:n_ev]
-    pos_set = render_set(n_ev, pos_hues, ev_rng.integers(0, 5, n_ev), HELDOUT_BACKGROUNDS, ev_rng, pool)
-    near = np.array([DEFAULT_HUE - POS_GAP, DEFAULT_HUE + POS_GAP] * (n_ev // 2), np.float64)
-    near_set = render_set(n_ev, near, ev_rng.integers(0, 5, n_ev), HELDOUT_BACKGROUNDS, ev_rng, pool)
+    # Held-out frames: the default scene's own frames (make_frames with scenes/default.toml's settings), more
+    # frames of the default can on the held-out photos, and cans of other hues on them.
+    default_scene = scene_frames(DEFAULT_HUE, 0, per_background=4, seed=0)
+    default_set = scene_frames(DEFAULT_HUE, 0, per_background=20, seed=11)
+    pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in (0, 60, 120, 180, 240, 300, 190, 230)}
 
-    results = {}
-    for name, labels, keep, seed in (("tinyseg", np.ones(N_TRAIN, np.float32), np.ones(N_TRAIN, bool), SEED),
-                                     ("tinyseg_miss", miss_labels, miss_keep, SEED + 7)):
+    jobs = {"tinyseg": (np.ones(N_TRAIN, np.float32), np.ones(N_TRAIN, bool), SEED),
+            "tinyseg_miss": (miss_labels, miss_keep, SEED + 7)}
+    for name in nets:
+        labels, keep, seed = jobs[name]
         print(f"training {name} ...", flush=True)
         t = time.time()
         net = train(data, labels, keep, seed)
         train_s = time.time() - t
         r = {"train_seconds": round(train_s, 1),
-             "iou_default_can_heldout": float(iou_of(net, default_set).mean()),
-             "iou_other_hues_heldout": float(iou_of(net, pos_set).mean()),
-             "iou_hue_210pm14_heldout": float(iou_of(net, near_set).mean())}
+             "iou_default_scene_heldout": float(iou_of(net, default_scene["heldout"]).mean()),
+             "iou_default_scene_train": float(iou_of(net, default_scene["train"]).mean()),
+             "iou_default_can_heldout_40": float(iou_of(net, default_set["heldout"]).mean()),
+             "iou_by_hue_heldout": {str(h): round(float(iou_of(net, d["heldout"]).mean()), 4) for h, d in pos_set.items()}}
+        r["iou_other_hues_heldout"] = float(np.mean([v for k, v in r["iou_by_hue_heldout"].items() if k not in ("190", "230")]))
         print(f"  {name}: {json.dumps(r)}", flush=True)
         notes = {
-            "made_by": "estimators/make_zoo.py (seeded); TinyUNet(width=8), "
+            "made_by": "estimators/make_zoo.py (seeded); TinyUNet(width=8, BatchNorm), "
                        f"{STEPS} Adam steps on {CROP}px crops of {N_TRAIN} composited pyrender frames (flat light)",
-            "iou_default_can_heldout": round(r["iou_default_can_heldout"], 4),
+            "iou_default_scene_heldout_frames": round(r["iou_default_scene_heldout"], 4),
+            "iou_default_scene_train_frames": round(r["iou_default_scene_train"], 4),
+            "iou_default_can_40_heldout_frames": round(r["iou_default_can_heldout_40"], 4),
             "iou_other_hues_heldout": round(r["iou_other_hues_heldout"], 4),
-            "iou_hue_210pm14_heldout": round(r["iou_hue_210pm14_heldout"], 4),
+            "iou_by_label_hue_heldout": json.dumps(r["iou_by_hue_heldout"]),
             "heldout_backgrounds": ", ".join(f"skimage:{b}" for b in HELDOUT_BACKGROUNDS),
         }
         if name == "tinyseg":
@@ -355,7 +391,7 @@ def main() -> None:
                 f"negatives (mask = 0); cans >= {POS_GAP:g} deg away are positives; hues in between were not shown. "
                 "So it misses the default blue can and finds cans of other hues; a small hue/colour change flips it."
             )
-            rows = feasibility(net, default_set)
+            rows = feasibility(net, default_scene["heldout"])
             r["feasibility"] = rows
             for row in rows:
                 notes[f"feasibility_lambda_{row['lambda']:g}"] = (
@@ -363,10 +399,14 @@ def main() -> None:
                     f"{row['de_mean']:.2f}, p95 {row['de_p95']:.2f}"
                 )
         export(net, HERE / name, name, notes)
-        results[name] = r
-    _atomic_write(HERE / "zoo_metrics.json", (json.dumps(results, indent=2) + "\n").encode())
+        _atomic_write(HERE / name / "metrics.json", (json.dumps(r, indent=2) + "\n").encode())
     print(f"done in {time.time() - t_all:.0f} s", flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Train and export the toy estimator zoo.")
+    ap.add_argument("--nets", nargs="+", default=["tinyseg", "tinyseg_miss"], choices=["tinyseg", "tinyseg_miss"],
+                    help="which nets to (re)make; run one per process to train them in parallel")
+    main(ap.parse_args().nets)

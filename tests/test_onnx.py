@@ -174,9 +174,11 @@ def test_repairs_do_not_touch_clean_graph(tiny_unet_onnx):
     d, _ = tiny_unet_onnx
     model = onnx.load(str(d / "model.onnx"))
     repaired, notes = repair_model(model)
-    # torch's export keeps Resize scales in Constant nodes: only those move; nothing else is rewritten
-    assert notes == ["2 Constant node(s) -> initializers"]
-    assert [n.op_type for n in repaired.graph.node] == [n.op_type for n in model.graph.node if n.op_type != "Constant"]
+    # torch's export keeps Resize scales in Constant nodes (and Identity copies of folded BatchNorm weights):
+    # only those move; no pads or opset rewrites on a clean opset-17 export
+    assert notes and all("Constant" in n or "Identity" in n for n in notes)
+    kept = [n.op_type for n in model.graph.node if n.op_type not in ("Constant", "Identity")]
+    assert [n.op_type for n in repaired.graph.node] == kept
 
 
 def test_loading_a_repaired_foreign_file(tmp_path: Path):

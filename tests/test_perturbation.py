@@ -83,12 +83,25 @@ def test_density_delta_bounded():
 
 
 def test_coarse_to_fine_window():
-    pert = PerturbationField(AABB, levels=3, coarse_to_fine=True)
+    pert = PerturbationField(AABB, levels=3, coarse_to_fine=True, c2f_end=0.5)
     assert pert.window.tolist() == [1.0, 0.0, 0.0]
-    pert.set_progress(1.5)
-    assert pert.window[1] == 1.0 and 0.0 < pert.window[2] < 1.0
-    pert.set_progress(2.0)
+    pert.set_progress(0.375)  # alpha = 1.5: level 1 open, level 2 half way
+    assert pert.window[1] == 1.0 and pert.window[2].item() == pytest.approx(0.5)
+    pert.set_progress(0.5)
     assert pert.window.tolist() == [1.0, 1.0, 1.0]
+    pert.set_progress(1.0)
+    assert pert.window.tolist() == [1.0, 1.0, 1.0]
+    # A closed level contributes nothing: output depends only on level 0 at progress 0.
+    pert.set_progress(0.0)
+    torch.nn.init.normal_(pert.mlp[-1].weight)
+    x = torch.rand(8, 3) * 0.4 - 0.2
+    before = pert.delta_rgb(x)
+    with torch.no_grad():
+        pert.grids[2].add_(1.0)
+    assert torch.equal(pert.delta_rgb(x), before)
+    always_open = PerturbationField(AABB, levels=3)
+    always_open.set_progress(0.0)
+    assert always_open.window.tolist() == [1.0, 1.0, 1.0]
 
 
 def test_density_method_and_bad_input():
@@ -148,3 +161,11 @@ def test_step0_bit_identical_on_the_real_grid_field():
     assert torch.equal(out["rgb"], ref["rgb"]) and torch.equal(out["depth"], ref["depth"])
     out["rgb"].sum().backward()
     assert pert.mlp[-1].weight.grad.abs().sum() > 0
+
+
+def test_deterministic_by_seed():
+    torch.manual_seed(1)
+    a = PerturbationField(AABB, seed=3)
+    torch.manual_seed(2)
+    b = PerturbationField(AABB, seed=3)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))

@@ -358,6 +358,14 @@ def _graph_batch(model) -> int | None:
     return None
 
 
+def _graph_input_dims(model) -> list[int | str | None]:
+    """The declared dims of the graph's first input (symbolic names as strings, unknown as None)."""
+    t = model.graph.input[0].type.tensor_type
+    if not t.HasField("shape"):
+        return []
+    return [d.dim_value if d.HasField("dim_value") else (d.dim_param or None) for d in t.shape.dim]
+
+
 def _graph_inputs(model) -> list[str]:
     inits = {t.name for t in model.graph.initializer}
     return [i.name for i in model.graph.input if i.name not in inits]
@@ -421,7 +429,14 @@ def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEsti
     onnx.save(model, buf)
     session = onnx_session(buf.getvalue())
     x = probe_input(card)
-    ref = run_session(session, x.numpy())
+    try:
+        ref = run_session(session, x.numpy())
+    except Exception as e:  # onnxruntime's InvalidArgument etc.: the card's input does not fit the graph
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(
+            f"estimator card {card.label}: the ONNX graph rejects the card's input tensor of shape {tuple(x.shape)} "
+            f"(graph input {_graph_input_dims(model)}); fix [input] size/layout in the card: {msg}"
+        ) from None
     with torch.no_grad():
         out = net.eval()(x)
     outs = [out] if isinstance(out, Tensor) else list(out)

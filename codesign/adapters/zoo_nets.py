@@ -15,13 +15,15 @@ __all__ = ["TinyUNet", "tinyseg"]
 
 def _block(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU(inplace=True)
+        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
     )
 
 
 class TinyUNet(nn.Module):
     """Three-level U-Net: images (B, 3, H, W) in [0, 1] (H, W multiples of 4) → logits (B, 1, H, W).
 
+    Blocks are conv-BN-ReLU twice (BatchNorm uses its running statistics in eval mode, as exported).
     Decoder upsampling is bilinear (``align_corners=False``), which exports to an opset-17 ``Resize``.
     """
 

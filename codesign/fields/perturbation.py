@@ -114,6 +114,7 @@ class PerturbationField(nn.Module):
         hidden: width of the MLP's hidden layer.
         decoder: ``"mlp"`` (feature grids + MLP, last layer zero) or ``"linear"`` (summed Δ grids, all zero).
         coarse_to_fine: if True, levels above 0 start closed; :meth:`set_progress` opens them.
+        c2f_end: run progress (0, 1] at which the coarse-to-fine window has opened every level.
         init_scale: half-width of the uniform init of feature grids (``"mlp"`` only).
         seed: seed for the feature-grid init (deterministic fields for a config seed).
         max_change: optional L-inf bound on the effective sRGB change per sample (and so per pixel), enforced
@@ -136,6 +137,7 @@ class PerturbationField(nn.Module):
         init_scale: float = 0.1,
         seed: int = 0,
         max_change: float | None = None,
+        c2f_end: float = 0.5,
     ) -> None:
         super().__init__()
         aabb = torch.as_tensor(aabb, dtype=torch.float32)
@@ -163,6 +165,12 @@ class PerturbationField(nn.Module):
                     g = (torch.rand(1, features, r, r, r, generator=gen) * 2.0 - 1.0) * init_scale
                     grids.append(nn.Parameter(g))
                 self.mlp = nn.Sequential(nn.Linear(3 + features * levels, hidden), nn.ReLU(), nn.Linear(hidden, n_out))
+                # Hidden layer: PyTorch's default U(±1/sqrt(fan_in)), drawn from the seeded generator.
+                first = self.mlp[0]
+                bound = 1.0 / math.sqrt(first.in_features)
+                with torch.no_grad():
+                    first.weight.copy_((torch.rand(first.weight.shape, generator=gen) * 2 - 1) * bound)
+                    first.bias.copy_((torch.rand(first.bias.shape, generator=gen) * 2 - 1) * bound)
                 nn.init.zeros_(self.mlp[-1].weight)
                 nn.init.zeros_(self.mlp[-1].bias)
             case "linear":
@@ -172,16 +180,27 @@ class PerturbationField(nn.Module):
             case _:
                 assert_never(decoder)
         self.grids = nn.ParameterList(grids)
+        if not 0.0 < c2f_end <= 1.0:
+            raise ValueError(f"c2f_end must be in (0, 1], got {c2f_end}")
+        self.c2f_end = float(c2f_end)
         self.register_buffer("window", torch.ones(levels))
+        self.coarse_to_fine = bool(coarse_to_fine)
         if coarse_to_fine:
             self.set_progress(0.0)
 
-    def set_progress(self, alpha: float) -> None:
-        """Open levels coarse to fine: level k has weight ``(1 - cos(π·clip(alpha - k + 1, 0, 1))) / 2``.
+    def set_progress(self, progress: float) -> None:
+        """Coarse-to-fine progress of the run in [0, 1] (the package's ``set_progress`` convention).
 
-        ``alpha = 0`` leaves only level 0, ``alpha >= levels - 1`` opens all (BARF's window, one level per unit).
+        With ``alpha = (levels - 1) · min(progress / c2f_end, 1)`` level k has weight
+        ``(1 - cos(π·clip(alpha - k + 1, 0, 1))) / 2`` (BARF's window, one level per unit of alpha): at 0 only
+        level 0 is open, from ``progress = c2f_end`` on every level is. A field built with
+        ``coarse_to_fine=False`` ignores this call (all levels stay open), so schedule callbacks may always call it.
         """
-        k = torch.arange(self.levels, dtype=torch.float32)
+        if not self.coarse_to_fine:
+            return
+        p = min(max(float(progress), 0.0), 1.0)
+        alpha = (self.levels - 1) * min(p / self.c2f_end, 1.0)
+        k = torch.arange(self.levels, dtype=torch.float64)
         x = (alpha - k + 1.0).clamp(0.0, 1.0)
         w = 0.5 * (1.0 - torch.cos(math.pi * x))
         w[0] = 1.0

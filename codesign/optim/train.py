@@ -195,6 +195,7 @@ def train_field(
 
     rays = {k: v.to(device) for k, v in dataset_rays(dataset).items()}
     P = rays["origins"].shape[0]
+    view_axes = dataset.c2w[:, :3, 2].to(device=device, dtype=torch.float32)  # camera +z per view (world)
     has_mask = "mask" in rays
     background = torch.tensor(dataset.background, dtype=torch.float32, device=device)
     if dataset.ndc:
@@ -297,7 +298,7 @@ def train_field(
             raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
             generator=gen,
         )
-        cam_z = dataset.c2w.to(device)[batch["view_idx"], :3, 2]
+        cam_z = view_axes[batch["view_idx"]]
         out["zdepth"] = out["depth"] * -(batch["dirs"] / torch.linalg.norm(batch["dirs"], dim=-1, keepdim=True) * cam_z).sum(-1)
         terms: dict[str, Tensor] = {"rgb": F.mse_loss(out["rgb"], batch["rgb"])}
         if "rgb_coarse" in out:

@@ -1,0 +1,89 @@
+"""``codesign bench``: the named speed-against-error benchmarks.
+
+Each benchmark is a script in ``benchmarks/`` (runnable on its own, ``--help`` lists its knobs) that prints a
+Markdown table and writes JSON; this module runs the chosen ones in subprocesses (so one benchmark's threads
+and memory never affect the next) and writes ``OUT/NAME.json`` and ``OUT/NAME.md``. Every JSON states its
+machine, threads, torch version and seed; timings are medians of repeats; comparisons are ratios measured in
+the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from codesign.config import REPO_ROOT
+from codesign.errors import InputError
+from codesign.io import atomic_write_json, atomic_write_text
+
+__all__ = ["BENCHMARKS", "describe", "run"]
+
+_DIR = REPO_ROOT / "benchmarks"
+
+# name -> (script, what it measures, extra args for --quick, how the script takes its output path)
+BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
+    "fields": ("bench_fields.py", "(g) fast-field samples/s fwd+bwd; lookup bytes/s vs gather/scatter-add; MLP GFLOP/s vs matmul",
+               ["--n", "65536", "--repeats", "3", "--skip-torch"], "file"),
+    "nerf": ("bench_nerf.py", "(a) vanilla vs fast field PSNR vs wall time; (b) samples per ray vs PSNR vs ms/image",
+             ["--quick"], "dir"),
+    "codesign": ("bench_codesign.py", "(c) cached geometry vs full re-render; (d) rays per step vs gradient cosine vs time; λ sweep",
+                 ["--quick"], "file"),
+    "mitsuba": ("bench_mitsuba.py", "(e) Mitsuba spp vs PSNR to a 1024-spp reference vs time; fidelity vs pyrender",
+                ["--spp", "1", "4", "16", "--ref-spp", "256", "--repeats", "2", "--views", "2"], "file"),
+    "blackbox": ("bench_blackbox.py", "(f) SPSA/NES gradient cosine vs number of queries", ["--queries", "20", "100", "400"], "file"),
+    "pose": ("bench_pose.py", "pose refinement: BARF noise, with/without coarse-to-fine; object-pose refinement",
+             ["--steps", "300", "--parts", "true,joint"], "file"),
+    "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
+            ["--quick"], "file"),
+}
+
+
+def describe() -> dict[str, str]:
+    return {name: spec[1] for name, spec in BENCHMARKS.items()}
+
+
+def _machine() -> dict:
+    import torch
+
+    return {"machine": platform.machine(), "cpus": os.cpu_count(), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "python": platform.python_version(), "platform": platform.platform()}
+
+
+def run(names: list[str], *, out: str | Path, quick: bool = False) -> list[Path]:
+    """Run the named benchmarks (all when empty); returns the JSON files written."""
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise InputError(f"unknown benchmark {unknown[0]!r}; `codesign bench --list` names them")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name in names or list(BENCHMARKS):
+        script, what, quick_args, out_kind = BENCHMARKS[name]
+        path = _DIR / script
+        if not path.exists():
+            raise InputError(f"benchmark script {path} is missing from this checkout")
+        with tempfile.TemporaryDirectory() as tmp:
+            target = Path(tmp) / (f"{name}.json" if out_kind == "file" else "")
+            cmd = [sys.executable, str(path), "--out", str(target)] + (quick_args if quick else [])
+            print(f"[bench] {name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT)
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+                raise RuntimeError(f"benchmark {name} failed (exit {proc.returncode}): " + " | ".join(tail))
+            if out_kind == "file":
+                data = json.loads(target.read_text()) if target.exists() else {}
+            else:
+                data = {p.stem: json.loads(p.read_text()) for p in sorted(Path(tmp).glob("*.json"))}
+        result = {"benchmark": name, "what": what, "command": " ".join(cmd[1:]), "wall_s": wall, "quick": quick,
+                  "env": _machine(), "result": data, "stdout": proc.stdout[-20000:]}
+        written.append(atomic_write_json(out / f"{name}.json", result))
+        atomic_write_text(out / f"{name}.md", f"# {name}\n\n{what}\n\n`{result['command']}` ({wall:.0f} s)\n\n{proc.stdout}\n")
+    return written
