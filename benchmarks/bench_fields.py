@@ -243,9 +243,9 @@ def main() -> None:
     x, d = _samples(args.n, args.points, gen)
     load_grid_ext()
     configs = {
-        "GridField() default: dense L8 F4 16..128": dict(),
-        "dense L8 F4 16..128, MLP bf16": dict(mlp_precision="bfloat16"),
-        "dense L8 F2 16..128": dict(n_levels=8, n_features=2, finest_res=128),
+        "GridField() default: dense L8 F2 16..128": dict(),
+        "default, MLP bf16": dict(mlp_precision="bfloat16"),
+        "dense L8 F4 16..128": dict(n_levels=8, n_features=4, finest_res=128),
         "hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
     }
     results = []

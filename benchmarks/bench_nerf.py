@@ -111,8 +111,14 @@ class Probe:
             self._measure(s)
 
 
-def configs(aabb: torch.Tensor, quick: bool) -> dict[str, dict]:
-    from codesign.fields import GridField, NerfMLP
+def configs(train: ViewDataset, quick: bool) -> dict[str, dict]:
+    from codesign.fields import GridField, NerfMLP, finest_grid_resolution
+
+    aabb = train.aabb
+    # Field capacity follows the data: finest grid = the finest pixel footprint on the object (closest camera
+    # to the box surface, largest focal length); small hash tables keep Adam's per-step cost low on a CPU.
+    dist = float(train.c2w[:, :3, 3].norm(dim=-1).min() - 0.5 * (aabb[1] - aabb[0]).norm())
+    finest = finest_grid_resolution(aabb, max(K.fx for K in train.intrinsics), max(dist, 1e-3))
 
     return {
         # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for
@@ -124,7 +130,7 @@ def configs(aabb: torch.Tensor, quick: bool) -> dict[str, dict]:
         ),
         # The fast field: multi-resolution grid + tiny MLPs, occupancy grid, early termination.
         "fast": dict(
-            make=lambda: GridField(aabb=aabb),
+            make=lambda: GridField(aabb=aabb, finest_res=finest, log2_table_size=19),
             train=dict(batch_rays=4096 if not quick else 1024, lr=1e-2, n_samples=64, n_importance=0),
         ),
     }
@@ -141,7 +147,7 @@ def run_dataset(name: str, args) -> dict | None:
     eval_views = held.subset(list(range(min(args.eval_views, len(held)))))
     res = {"dataset": name, "train_views": len(train), "heldout_views": len(held), "fields": {}}
     trained = {}
-    for kind, cfg in configs(train.aabb, args.quick).items():
+    for kind, cfg in configs(train, args.quick).items():
         torch.manual_seed(0)
         field = cfg["make"]()
         # Warm-up call outside the timer: a field may compile its kernel on first use (GridField's C++ ext).
@@ -178,7 +184,7 @@ def samples_table(field, r, views: ViewDataset) -> list[dict]:
     grid = base.pop("occupancy")
     base.pop("n_samples"), base.pop("n_importance"), base.pop("early_stop_eps")
     for ns, ni, occ, es in [(16, 0, True, 1e-4), (32, 0, True, 1e-4), (64, 0, True, 1e-4), (128, 0, True, 1e-4),
-                            (256, 0, True, 1e-4), (32, 32, True, 1e-4), (64, 64, True, 1e-4), (64, 0, False, 1e-4),
+                            (32, 32, True, 1e-4), (64, 64, True, 1e-4), (64, 0, False, 1e-4),
                             (64, 0, False, 0.0)]:
         t = time.time()
         ev = evaluate_views(field, views, n_samples=ns, n_importance=ni, occupancy=grid if occ else None,
@@ -254,7 +260,7 @@ def run_super_resolution(name: str, args) -> str | None:
     train, held = data
     low = downsample_views(train, 4)
     torch.manual_seed(0)
-    field = GridField(aabb=train.aabb)
+    field = configs(low, True)["fast"]["make"]()
     with torch.no_grad():
         field(train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0]),
               torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
@@ -276,7 +282,7 @@ def main(argv=None) -> None:
     p.add_argument("--res", type=int, default=128)
     p.add_argument("--probe-rays", type=int, default=1024)
     p.add_argument("--probe-every", type=float, default=20.0)
-    p.add_argument("--eval-views", type=int, default=3)
+    p.add_argument("--eval-views", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true")
     p.add_argument("--parts", default="ab,sr", help="ab: field comparison + samples table; sr: super-resolution")

@@ -75,8 +75,9 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=32)
     p.add_argument("--width", type=int, default=64, help="NerfMLP width")
     p.add_argument("--layers", type=int, default=4, help="NerfMLP depth")
-    p.add_argument("--lr", type=float, default=1e-3, help="field learning rate (decays 10x)")
-    p.add_argument("--pose-lr", type=float, default=3e-3, help="pose learning rate (decays 10x with the field's)")
+    p.add_argument("--lr", type=float, default=2e-3, help="field learning rate (decays 10x)")
+    p.add_argument("--pose-lr", type=float, default=1e-3,
+                   help="pose learning rate (BARF's 1e-3; translation in units of --distance; decays 10x with the field's)")
     p.add_argument("--tto-steps", type=int, default=100, help="test-time pose optimisation steps per held-out set")
     p.add_argument("--obj-frames", type=int, default=4)
     p.add_argument("--obj-rot", type=float, default=5.0, help="object-pose rotation noise (deg, about a random axis)")
@@ -178,7 +179,7 @@ def part_joint(a, mesh, train, test, *, c2f: bool) -> dict:
     size = _object_size(mesh)
     before = pose_metrics(noisy, train.c2w, object_size=size)
     centre = 0.5 * (train.aabb[0] + train.aabb[1])
-    refiner = PoseRefiner(len(ds), mode="camera", poses=noisy, pivot=centre)
+    refiner = PoseRefiner(len(ds), mode="camera", poses=noisy, pivot=centre, translation_scale=a.distance)
     field, res, secs = _train(ds, a, refiner=refiner, c2f=c2f)
     refined = refiner.corrected_poses().detach()
     after = pose_metrics(refined, train.c2w, object_size=size)
@@ -186,7 +187,8 @@ def part_joint(a, mesh, train, test, *, c2f: bool) -> dict:
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
     tto_kw = {k: kw[k] for k in ("near", "far", "aabb", "n_samples")}
-    opt = test_time_optimize(field, test, init, steps=a.tto_steps, lr=1e-3, lr_end=1e-4, render_kw=tto_kw, seed=a.seed)
+    opt = test_time_optimize(field, test, init, steps=a.tto_steps, lr=1e-3, lr_end=1e-4, render_kw=tto_kw, seed=a.seed,
+                             pivot=centre, translation_scale=a.distance)
     psnr = heldout_psnr(field, test, opt, render_kw=kw)
     return {
         "part": "joint" if c2f else "noc2f", "c2f": c2f, "train_seconds": secs, "steps": res.steps,

@@ -9,15 +9,18 @@
    error (deg), camera-centre error (fraction of the camera distance), share registered, focal error, and the
    automatic masks' IoU against the rendered ground-truth masks.
 4. Train the base field (GridField, ``--train-seconds`` each) on (a) true poses, (b) recovered poses aligned to
-   the true frame (true aabb), (c) the dataset as written (SfM frame, SfM aabb, SfM intrinsics); held-out views
-   are every 8th view (their poses come from the same source as the training poses). All three use the same
-   images composited on black by the ground-truth masks, so only the cameras differ.
+   the true frame (true aabb), (c) true poses moved into the dataset's frame (inverse similarity; SfM aabb),
+   (d) the dataset as written (SfM frame, SfM aabb, SfM intrinsics); (b) is compared with (a), (d) with (c), as
+   the trainer's speed depends on the scene's scale. Held-out views are every 8th view (posed by the same source
+   as the training views). All variants use the same images composited on black by the ground-truth masks, so
+   only the cameras differ.
 
 Goals: >= 95 % registered, median rotation error <= 0.5 deg, centre error <= 1 % of the distance, held-out
 PSNR on recovered poses within 1 dB of true poses.
 
 Usage:
     .venv/bin/python benchmarks/bench_sfm.py --out benchmarks/results/sfm.json
+    .venv/bin/python benchmarks/bench_sfm.py --train-steps 250 --train-seconds 500 --train-res 128 --batch-rays 2048
     .venv/bin/python benchmarks/bench_sfm.py --count 20 --res 160 --train-seconds 0   # poses only
 
 The machine is shared with other sessions: timings are noisy.
@@ -59,11 +62,32 @@ def _save_png(arr: np.ndarray, path: Path) -> None:
     Image.fromarray((np.asarray(arr) * 255.0).round().astype(np.uint8)).save(path)
 
 
+def _inverse_similarity(c2w: torch.Tensor, s: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Poses (N, 4, 4) moved by the inverse of ``x -> s R x + t``: centres ``R^T (c - t) / s``, rotations ``R^T R_c``."""
+    out = c2w.clone()
+    out[:, :3, :3] = R.T @ c2w[:, :3, :3]
+    out[:, :3, 3] = (c2w[:, :3, 3] - t) @ R / s
+    return out
+
+
 def _composited(ds: ViewDataset) -> torch.Tensor:
     return ds.images * ds.masks[..., None]
 
 
-def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float) -> dict:
+def _downscale(ds: ViewDataset, res: int) -> ViewDataset:
+    """The views at ``res`` x ``res`` px (box filter; masks averaged), intrinsics scaled alike."""
+    import torch.nn.functional as F
+
+    if ds.images.shape[1] == res:
+        return ds
+    f = res / ds.images.shape[1]
+    img = F.interpolate(ds.images.permute(0, 3, 1, 2), size=(res, res), mode="area").permute(0, 2, 3, 1).contiguous()
+    m = F.interpolate(ds.masks[:, None], size=(res, res), mode="area")[:, 0]
+    return ViewDataset(images=img, intrinsics=[K.scaled(f) for K in ds.intrinsics], c2w=ds.c2w, masks=m,
+                       names=ds.names, aabb=ds.aabb)
+
+
+def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float, steps: int | None, batch: int) -> dict:
     from codesign.evaluation import evaluate_views
     from codesign.fields import GridField
     from codesign.optim.train import train_field
@@ -73,10 +97,12 @@ def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float
     with torch.no_grad():  # warm-up outside the timer (the grid may compile its kernel on first use)
         x = train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0])
         field(x, torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
-    print(f"  [{name}] training GridField {seconds:.0f}s on {len(train)} views ...", flush=True)
-    r = train_field(field, train, max_seconds=seconds, seed=0, progress=False, batch_rays=4096, lr=1e-2)
+    print(f"  [{name}] training GridField ({steps} steps, at most {seconds:.0f}s) on {len(train)} views ...", flush=True)
+    t0 = time.perf_counter()
+    r = train_field(field, train, steps=steps, max_seconds=seconds, seed=0, progress=False, batch_rays=batch, lr=1e-2)
+    train_s = time.perf_counter() - t0
     ev = evaluate_views(field, held, use_lpips=False, **r.render_kwargs)
-    out = {"steps": r.steps, "train_psnr": r.psnr, **{k: ev["mean"][k] for k in ("psnr_object", "psnr_full", "ssim")}}
+    out = {"steps": r.steps, "train_seconds": train_s, "stopped_by": r.stopped_by, "train_psnr": r.psnr, **{k: ev["mean"][k] for k in ("psnr_object", "psnr_full", "ssim")}}
     print(f"  [{name}] {r.steps} steps, held-out object PSNR {out['psnr_object']:.2f} dB", flush=True)
     return out
 
@@ -85,7 +111,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--count", type=int, default=40)
     ap.add_argument("--res", type=int, default=256)
-    ap.add_argument("--train-seconds", type=float, default=90.0, help="per NeRF run; 0 skips the NeRF part")
+    ap.add_argument("--train-seconds", type=float, default=90.0, help="per NeRF run (a cap when --train-steps is given); 0 skips the NeRF part")
+    ap.add_argument("--train-steps", type=int, default=None,
+                    help="fixed optimiser steps per NeRF run (fair on a loaded machine: every variant gets the same steps)")
+    ap.add_argument("--train-res", type=int, default=None, help="train/evaluate the NeRF on views downscaled to this size")
+    ap.add_argument("--batch-rays", type=int, default=4096)
     ap.add_argument("--camera", default="OPENCV", choices=["PINHOLE", "OPENCV"])
     ap.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential"])
     ap.add_argument("--mesh", default="auto", help="'auto' (YCB can if present, else procedural), 'procedural' or a file")
@@ -166,17 +196,28 @@ def main() -> int:
                                       names=list(ds.names), aabb=gt.aabb),
             "recovered_aligned": ViewDataset(images=imgs, intrinsics=list(ds.intrinsics), c2w=aligned.float(), masks=masks,
                                              names=list(ds.names), aabb=gt.aabb),
+            # The true cameras moved into the dataset's frame by the inverse similarity (x -> R^T (x - t) / s):
+            # the reference for "recovered_as_written" at the same scene scale and box.
+            "true_poses_in_dataset_frame": ViewDataset(images=imgs, intrinsics=[K_true] * len(idx),
+                                                       c2w=_inverse_similarity(c2w_true, s, R, t).float(), masks=masks,
+                                                       names=list(ds.names), aabb=ds.aabb),
             "recovered_as_written": ViewDataset(images=imgs, intrinsics=list(ds.intrinsics), c2w=ds.c2w.float(),
                                                 masks=masks, names=list(ds.names), aabb=ds.aabb),
         }
-        res["nerf"] = {"train_seconds": args.train_seconds, "train_views": len(train_i), "heldout_views": len(held_i)}
+        tres = args.train_res or args.res
+        res["nerf"] = {"max_train_seconds": args.train_seconds, "train_steps": args.train_steps, "train_res": tres,
+                       "batch_rays": args.batch_rays, "train_views": len(train_i), "heldout_views": len(held_i)}
         for name, v in variants.items():
-            res["nerf"][name] = _train_eval(name, v.subset(train_i), v.subset(held_i), args.train_seconds)
-        p_true = res["nerf"]["true_poses"]["psnr_object"]
+            v = _downscale(v, tres)
+            res["nerf"][name] = _train_eval(name, v.subset(train_i), v.subset(held_i), args.train_seconds,
+                                            args.train_steps, args.batch_rays)
         for name in variants:
+            ref = "true_poses_in_dataset_frame" if name == "recovered_as_written" else "true_poses"
+            p_true = res["nerf"][ref]["psnr_object"]
             p = res["nerf"][name]["psnr_object"]
-            rows.append((f"held-out object PSNR, {name} (dB)", f"{p:.2f} ({p - p_true:+.2f})",
-                         "within 1 dB" if name != "true_poses" else ""))
+            st = res["nerf"][name]["steps"]
+            rows.append((f"held-out object PSNR, {name} (dB)", f"{p:.2f} ({p - p_true:+.2f}), {st} steps",
+                         "within 1 dB" if name.startswith("recovered") else ""))
 
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)

@@ -182,6 +182,8 @@ class OptimizeCfg:
     """Photometric jitter: per-channel gain range."""
     noise_std: float = 0.01
     """Photometric jitter: Gaussian pixel noise."""
+    coarse_to_fine: bool = True
+    """Open the perturbation's finer grid levels progressively (smooth changes first)."""
     use_cache: bool = True
     """Cache the frozen base geometry per frame (colour mode only)."""
     composite: Literal["opacity", "mask"] = "opacity"
@@ -226,7 +228,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "seed001": dict(
         lr=0.75, lam=1e-6, steps=1000, rays_per_step=12000, mode="colour", batch_frames=1,
         pose_jitter_deg=0.0, pose_jitter_m=0.0, brightness=0.0, contrast=0.0, white_balance=0.0,
-        noise_std=0.0, delta_e_weight=0.0, tv_weight=0.0, loss="miss", composite="mask",
+        noise_std=0.0, delta_e_weight=0.0, tv_weight=0.0, loss="miss", composite="mask", coarse_to_fine=False,
     ),
 }
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import pickle
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -71,7 +72,16 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist; train first or pass resume=False")
-    state = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, AttributeError, ImportError) as exc:
+        # weights_only refuses anything but tensors and plain values: a truncated file, a file that is not a
+        # torch checkpoint, or one holding arbitrary objects (which could run code when unpickled) ends here.
+        kind = type(exc).__name__
+        raise ValueError(
+            f"checkpoint {path} is not a codesign checkpoint of tensors and plain values ({kind}); it was refused "
+            "unread (files are loaded with weights_only=True) - use a checkpoint written by codesign"
+        ) from None
     if not isinstance(state, dict):
         raise ValueError(f"checkpoint {path} does not hold a dict; was it written by codesign.io.save_checkpoint?")
     return state

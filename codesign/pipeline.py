@@ -339,7 +339,7 @@ def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
     from codesign.fields.perturbation import PerturbationField
 
     o = scene.cfg.optimize
-    kw = {"mode": o.mode}
+    kw = {"mode": o.mode, "coarse_to_fine": o.coarse_to_fine}
     if o.linf > 0:
         kw["max_change"] = o.linf
     return PerturbationField(aabb, **kw)
@@ -390,6 +390,7 @@ class _Progress:
 def optimise_perturbation(
     scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, run: RunFolder | None = None,
     lam: float | None = None, tag: str = "perturbation", quiet: bool = False, steps: int | None = None,
+    heldout: list[Frame] = (),
 ) -> tuple[nn.Module, dict, list[dict]]:
     """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history)."""
     from codesign.optim.loop import codesign_loop
@@ -406,7 +407,7 @@ def optimise_perturbation(
         use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
         pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
         photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-        rays_per_step=o.rays_per_step, seed=seed,
+        rays_per_step=o.rays_per_step, seed=seed, heldout=heldout,
     )
     t_prep = time.perf_counter() - t0
     total = steps or o.steps
@@ -525,7 +526,8 @@ def run_optimize(
     _say(quiet, f"held-out IoU before: {before['iou'].mean():.3f}")
 
     # Co-design.
-    pert, metrics, history = optimise_perturbation(scene, base, aabb, train_frames, estimator, run=run, quiet=quiet)
+    pert, metrics, history = optimise_perturbation(scene, base, aabb, train_frames, estimator, run=run, quiet=quiet,
+                                                   heldout=frames.heldout)
     run.update_metrics(metrics)
     write_json(run.file("history.json"), history)
 

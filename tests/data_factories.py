@@ -34,6 +34,7 @@ __all__ = [
     "onnx_nan_model",
     "write_card",
     "codesign_subprocess",
+    "cached_base_checkpoint",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -270,3 +271,11 @@ def codesign_subprocess(args: list[str], cwd: Path, timeout: float = 300, **pope
     if popen.pop("background", False):
         return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen)
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, **popen)
+
+
+def cached_base_checkpoint(tmp_path_factory, density_bias: float = 5.0) -> Path:
+    """:func:`base_checkpoint` written once per test session (the file is ~60 MB: the grid's hash table)."""
+    path = tmp_path_factory.getbasetemp() / f"base_bias{density_bias:g}.pt"
+    if not path.exists():
+        base_checkpoint(path, density_bias)
+    return path

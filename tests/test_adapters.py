@@ -248,5 +248,7 @@ def test_wrong_input_size_errors(python_card):
         est(torch.rand(1, 3, 8, 8))
     with pytest.raises(ValueError, match=r"card\.toml: images tensor has shape \(1, 8, 8, 3\), expected \(B, 3, H, W\)"):
         est(torch.rand(1, 8, 8, 3))
+    with pytest.raises(ValueError, match=r"images tensor \(1, 3, 8, 8\) has 1 NaN/inf"):
+        est(torch.full((1, 3, 8, 8), 0.5).index_put_((torch.tensor(0),) * 4, torch.tensor(float("inf"))))
     with pytest.raises(ValueError, match="images tensor has dtype torch.uint8"):
         est(torch.zeros(1, 3, 8, 8, dtype=torch.uint8))

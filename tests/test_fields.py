@@ -94,8 +94,9 @@ def _ext_or_skip():
 @pytest.mark.parametrize("hashed", [False, True], ids=["dense", "hashed"])
 @pytest.mark.parametrize("n_features", [2, 3, 4])
 def test_cpp_matches_torch_values_and_gradients(dtype, hashed, n_features):
-    """Max abs differences: float64 ~1e-15 (values), ~1e-13 (gradients); float32 ~1e-7 / ~1e-5 (grads w.r.t.
-    points scale with the resolution)."""
+    """Measured max abs differences (1000 points, resolution up to 40, N(0,1) table): values 0 (f32) / 9e-16
+    (f64); table gradient 0 (same summation order per level); point gradient 9e-5 (f32) / 1e-13 (f64) on
+    gradients of size ~4e2 (they carry a factor of the resolution)."""
     _ext_or_skip()
     enc = GridEncoding(
         n_levels=4, n_features=n_features, base_res=4, finest_res=40, log2_table_size=12 if hashed else None

@@ -99,15 +99,20 @@ def test_refiner_starts_as_exact_identity_with_finite_gradient(mode, pivot, dtyp
 
 @pytest.mark.parametrize("mode", ["camera", "object"])
 @pytest.mark.parametrize("pivot", [None, [0.01, -0.02, 0.03]])
-def test_corrected_rays_are_those_of_the_corrected_poses(mode, pivot):
+@pytest.mark.parametrize("tscale", [1.0, 0.3])
+def test_corrected_rays_are_those_of_the_corrected_poses(mode, pivot, tscale):
     """The ray transform and corrected_poses() describe the same cameras (the convention is consistent)."""
     K = Intrinsics.from_fov(0.8, 6, 5)
     c2w = orbit(3, dtype=torch.float64)
     poses = c2w if mode == "camera" else invert_pose(c2w)  # object mode stores obj2cam; rays use cam2obj
-    ref = PoseRefiner(3, mode=mode, poses=poses, pivot=None if pivot is None else torch.tensor(pivot)).double()
+    ref = PoseRefiner(3, mode=mode, poses=poses, pivot=None if pivot is None else torch.tensor(pivot),
+                      translation_scale=tscale).double()
     with torch.no_grad():
         ref.delta.copy_(torch.randn(3, 6, dtype=torch.float64) * 0.2)
     new = ref.corrected_poses()
+    if pivot is None and mode == "camera":  # plain BARF form: c2w @ exp([tscale * rho, w])
+        xi = torch.cat([ref.delta[:, :3] * tscale, ref.delta[:, 3:]], -1).detach()
+        torch.testing.assert_close(new, c2w @ se3_exp(xi), atol=1e-12, rtol=0)
     for i in range(3):
         o, d = pixel_rays(K, c2w[i])
         o2, d2 = ref(torch.full((o.numel() // 3,), i), o.reshape(-1, 3), d.reshape(-1, 3))
@@ -351,4 +356,5 @@ def test_appearance_transform_starts_at_identity_and_fits_a_colour_change():
         loss.backward()
         opt.step()
     assert float(loss.detach()) < 1e-5
-    assert float(app.matrix[0].abs().max()) < 1e-2 and float(app.matrix[1].abs().max()) > 0.05
+    A = app.matrix.detach()
+    assert float(A[0].abs().max()) < 1e-2 and float(A[1].abs().max()) > 0.05

@@ -214,3 +214,12 @@ def test_grabcut_mask_recovers_a_disc():
     iou = (m & disc).sum() / (m | disc).sum()
     assert iou > 0.9
     assert not grabcut_mask(img, pts[:2]).any()
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    from codesign.cli import main
+
+    code = main(["photos2dataset", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("codesign: error: found 0 photos in")

@@ -45,7 +45,7 @@ def _frames(hue: float, per_background: int, seed: int):
     from codesign.data.frames import make_frames
     from codesign.data.procedural import make_can
 
-    fs = make_frames(make_can(label_hue_deg=hue, texture_size=256), train_backgrounds=["skimage:coffee"],
+    fs = make_frames(make_can(label_hue_deg=hue), train_backgrounds=["skimage:coffee"],
                      heldout_backgrounds=["skimage:stereo_motorcycle", "skimage:rocket"], per_background=per_background,
                      resolution=(128, 128), fov_deg=50.0, distance=(0.35, 0.6), max_tilt_deg=30.0, seed=seed)
     images = torch.stack([f.image for f in fs.heldout]).permute(0, 3, 1, 2)

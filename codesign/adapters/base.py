@@ -88,6 +88,9 @@ class Estimator(nn.Module):
             raise ValueError(f"estimator {label}: images tensor has dtype {images.dtype}, expected float in [0, 1]")
         if images.shape[0] == 0 or images.shape[2] < 2 or images.shape[3] < 2:
             raise ValueError(f"estimator {label}: images tensor has shape {tuple(images.shape)}, too small")
+        bad = ~torch.isfinite(images.detach())
+        if bool(bad.any()):
+            raise ValueError(f"estimator {label}: images tensor {tuple(images.shape)} has {int(bad.sum())} NaN/inf value(s)")
 
     def forward(self, images: Float[Tensor, "b 3 h w"]) -> Tensor:
         """Images (B, 3, H, W) sRGB [0, 1] → (B, H, W) probabilities or (B, C) class probabilities."""

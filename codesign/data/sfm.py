@@ -30,13 +30,16 @@ capture looks at the object), and ``s`` makes the median camera distance to it 1
 from COLMAP's OpenCV world-to-camera ``[R | t]`` to OpenGL camera-to-world: ``c2w = inv([R | t]) diag(1, -1,
 -1, 1)``. COLMAP and we both put pixel centres at +0.5, so fx, fy, cx, cy carry over unchanged.
 
-Object points (for the aabb and automatic masks): with masks, the sparse points that project inside the
+Object points (for the aabb): with masks (given or automatic), the sparse points that project inside the
 mask in at least half the images that see them; without masks, the points within ``object_radius`` x (median
-camera distance) of the focus point.
+camera distance) of the focus point. The aabb spans their 1st..99th percentiles per axis, padded by 10 % of
+its largest side.
 
-Automatic masks (``auto_masks=True``): the object points projected into each view, their convex hull
-dilated by 6 % of the image size as "probably object", everything outside it as "surely background", then
-OpenCV's GrabCut (5 iterations) decides, and the largest connected component is kept.
+Automatic masks (``auto_masks=True``): the points near the focus point (as above) projected into each view,
+their convex hull dilated by 6 % of the image size as "probably object", everything outside it as "surely
+background", then OpenCV's GrabCut (5 iterations) decides, and the largest connected component is kept
+(on the 40-view benchmark scene: IoU ~0.98 median against the true masks; it fails when few sparse points
+land on the object, e.g. small or textureless objects in low-resolution photos).
 
 :func:`render_textured_room` synthesises the check scene: a textured mesh inside a room whose floor, walls
 and ceiling carry photos (so SIFT has static texture to match), with exact poses and object masks.
@@ -340,16 +343,18 @@ def _check_modes(matcher: str, camera_model: str) -> None:
         raise InputError(f"camera model must be 'PINHOLE' or 'OPENCV', got {camera_model!r}")
 
 
-def _match(pycolmap, db: Path, matcher: Matcher, overlap: int) -> None:
+def _match(pycolmap, db: Path, matcher: Matcher, overlap: int, seed: int) -> None:
     device = pycolmap.Device.cpu
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(seed)
     match matcher:
         case "exhaustive":
-            pycolmap.match_exhaustive(db, device=device)
+            pycolmap.match_exhaustive(db, verification_options=verification, device=device)
         case "sequential":
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = overlap
             pairing.loop_detection = False  # needs a vocabulary tree file, which is never downloaded
-            pycolmap.match_sequential(db, pairing_options=pairing, device=device)
+            pycolmap.match_sequential(db, pairing_options=pairing, verification_options=verification, device=device)
         case _:
             assert_never(matcher)
 
@@ -420,7 +425,7 @@ def build_dataset(
         seconds["features"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         _log(f"matching ({matcher}) ...", verbose)
-        _match(pycolmap, db, matcher, overlap)
+        _match(pycolmap, db, matcher, overlap, seed)
         seconds["matching"] = time.perf_counter() - t0
         with pycolmap.Database.open(db) as database:
             n_kp = [database.num_keypoints_for_image(im.image_id) for im in database.read_all_images()]
@@ -446,8 +451,8 @@ def build_dataset(
         seconds["mapping"] = time.perf_counter() - t0
         if not models:
             raise InputError(
-                f"{len(names)} photos in {src}, {n_pairs} verified pairs ({n_inl} inlier matches), but COLMAP "
-                "registered none (no initial pair with enough parallax): take photos from more distinct viewpoints"
+                f"{len(names)} photos in {src}, {n_pairs} verified pairs ({n_inl} inlier matches), but 0 registered "
+                "(no initial pair with enough matches and parallax): take more, overlapping photos from distinct viewpoints"
             )
         rec = max(models.values(), key=lambda r: r.num_reg_images())
         n_reg = rec.num_reg_images()

@@ -8,6 +8,7 @@ unchanged; the first build takes tens of seconds. If the compiler or ninja is mi
 
 from __future__ import annotations
 
+import logging
 import threading
 import warnings
 from pathlib import Path
@@ -28,6 +29,11 @@ def load_grid_ext() -> ModuleType | None:
         if "module" in _state:
             return _state["module"]  # type: ignore[return-value]
         module: ModuleType | None
+        # torch logs "No CUDA runtime is found" on CPU-only machines when cpp_extension is imported; it is
+        # noise for a CPU build and would break the CLI's one-line error contract, so it is silenced here.
+        ext_log = logging.getLogger("torch.utils.cpp_extension")
+        old_level = ext_log.level
+        ext_log.setLevel(logging.ERROR)
         try:
             from torch.utils.cpp_extension import load
 
@@ -48,6 +54,8 @@ def load_grid_ext() -> ModuleType | None:
                 stacklevel=2,
             )
             module = None
+        finally:
+            ext_log.setLevel(old_level)
         _state["module"] = module
         return module
 

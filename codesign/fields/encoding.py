@@ -56,7 +56,7 @@ def c2f_weights(rho: float | Tensor, n_freqs: int) -> Tensor:
         (n_freqs,) float64 weights in [0, 1] (cast by the caller).
 
     Example:
-        >>> c2f_weights(1.5, 3).tolist()
+        >>> [round(w, 9) for w in c2f_weights(1.5, 3).tolist()]
         [1.0, 0.5, 0.0]
     """
     rho_t = torch.as_tensor(rho, dtype=torch.float64)

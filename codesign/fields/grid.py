@@ -19,6 +19,16 @@ Two implementations of the lookup, which must agree in values and gradients (tes
   atomic adds; it also gives the points' gradient (pose refinement needs it). CPU tensors only.
 * ``"auto"`` (default): ``"cpp"`` on CPU when the extension compiled, else ``"torch"`` (with one warning).
 
+Why this field (measured on the 2-core dev machine, shared and heavily loaded, so see
+``benchmarks/bench_fields.py`` for the numbers and their noise): a pure-PyTorch lookup spends most of its time
+in gather/scatter-add autograd ops (~20k samples/s); the fused kernel's forward and backward move bytes at
+or above the rate of a plain ``index_select`` / ``index_add_`` of the same rows, so the lookup sits at the
+memory-bound limit and the tiny MLPs dominate. Dense beats hashed at equal resolution (no hash arithmetic,
+neighbouring vertices share cache lines), and 8 levels x 2 features (16..128, 7.3M parameters) fitted a
+test object as well as 8 x 4 in the same steps while each Adam step over the table costs half as much.
+The default finest resolution suits a ~0.1 m object seen at ~1 mm per pixel; use
+:func:`finest_grid_resolution` to set it from the views.
+
 Field heads: density MLP ``enc -> hidden -> (1 + geo_feat_dim)`` whose first output is the raw density
 (bounded activation, truncated exp by default, see :mod:`codesign.fields.activation`), and a colour MLP
 ``[geo_feat, SH(d)] -> hidden -> hidden -> 3`` (sigmoid) with degree-4 real spherical harmonics of the view
@@ -38,6 +48,7 @@ from typing import Literal, assert_never
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from codesign.fields.activation import DensityActivation, density_activation
 from codesign.fields.encoding import SphericalHarmonics, check_aabb
@@ -76,7 +87,9 @@ def finest_grid_resolution(
         )
     extent = float((box[1] - box[0]).max())
     footprint = distance / fx
-    return int(min(max(math.ceil(oversample * extent / footprint - 1e-9), 1), max_res))
+    cells = oversample * extent / footprint
+    # The relative slack keeps float32 box sizes (0.1 -> 0.10000000149) from rounding up a whole cell.
+    return int(min(max(math.ceil(cells * (1 - 1e-6)), 1), max_res))
 
 
 def _level_layout(
@@ -151,6 +164,7 @@ class _GridLookupCpp(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_out):
         from codesign.fields._ext import load_grid_ext
 
@@ -180,7 +194,7 @@ class GridEncoding(nn.Module):
         self,
         *,
         n_levels: int = 8,
-        n_features: int = 4,
+        n_features: int = 2,
         base_res: int = 16,
         finest_res: int = 128,
         log2_table_size: int | None = 22,
@@ -259,7 +273,7 @@ class GridField(nn.Module):
         *,
         aabb: Tensor | list | tuple,
         n_levels: int = 8,
-        n_features: int = 4,
+        n_features: int = 2,
         base_res: int = 16,
         finest_res: int = 128,
         log2_table_size: int | None = 22,

@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from codesign.data.types import Frame
 from codesign.geometry.lie import se3_exp
 from codesign.optim.constraints import Budget, BudgetInputs
+from codesign.optim.eot import Photometric, check_finite_image, photometric_jitter
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, render_frame
 
@@ -50,11 +51,11 @@ def jitter_pose(obj2cam: Tensor, rot_deg: float, trans_m: float, generator: torc
 
 @dataclass(frozen=True)
 class PhotometricJitter:
-    """Differentiable colour jitter of composites (B, 3, H, W): brightness, contrast, white balance, noise.
+    """Ranges of the colour jitter of composites (see :mod:`codesign.optim.eot` for the model).
 
-    Each image gets its own factors, drawn uniformly in ``±brightness`` (additive), ``1 ± contrast`` (about the
-    image mean), ``1 ± white_balance`` per channel (gain), plus Gaussian noise of std ``noise_std``; the result
-    is clamped to [0, 1] as a camera would.
+    Each image of a step gets its own :class:`~codesign.optim.eot.Photometric` drawn from the step's generator
+    (so a resumed run draws the same jitter): brightness offset in ``±brightness``, contrast ``1 ± contrast``,
+    per-channel white-balance gains ``1 ± white_balance``, Gaussian noise of std ``noise_std``.
     """
 
     brightness: float = 0.0
@@ -66,20 +67,17 @@ class PhotometricJitter:
     def active(self) -> bool:
         return any(v > 0 for v in (self.brightness, self.contrast, self.white_balance, self.noise_std))
 
+    def draw(self, generator: torch.Generator) -> Photometric:
+        u = lambda n=1: (torch.rand(n, generator=generator, dtype=torch.float64) * 2.0 - 1.0)  # noqa: E731
+        gains = tuple(float(1.0 + self.white_balance * g) for g in u(3))
+        return Photometric(gains, 1.0 + self.contrast * float(u()), self.brightness * float(u()), self.noise_std,
+                           int(torch.randint(2**31 - 1, (1,), generator=generator)))
+
     def __call__(self, x: Tensor, generator: torch.Generator) -> Tensor:
+        """Jitter a batch (B, 3, H, W); identity when no range is set."""
         if not self.active:
-            return x
-        B = x.shape[0]
-
-        def u(*shape: int) -> Tensor:
-            return (torch.rand(*shape, generator=generator) * 2.0 - 1.0).to(x)
-
-        mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = (x - mean) * (1.0 + self.contrast * u(B, 1, 1, 1)) + mean
-        x = x * (1.0 + self.white_balance * u(B, 3, 1, 1)) + self.brightness * u(B, 1, 1, 1)
-        if self.noise_std > 0:
-            x = x + self.noise_std * torch.randn(x.shape, generator=generator).to(x)
-        return x.clamp(0.0, 1.0)
+            return check_finite_image(x, "composite")
+        return torch.stack([photometric_jitter(img, self.draw(generator), channel_dim=0) for img in x])
 
 
 @dataclass
@@ -108,6 +106,7 @@ class CodesignObjective:
         pose_jitter_deg, pose_jitter_m: object-pose jitter; photometric: colour jitter of the composites.
         rays_per_step: full path only: random rays inside the mask per frame (0: the whole box).
         weight_eps: cache: keep samples with compositing weight above this.
+        heldout: the held-out frames, only to refuse them if they appear among ``frames``.
     """
 
     def __init__(
@@ -132,9 +131,14 @@ class CodesignObjective:
         weight_eps: float = 1e-4,
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
+        heldout: Sequence[Frame] = (),
     ) -> None:
         if not frames:
             raise ValueError("co-design needs at least one optimisation frame")
+        held = {id(f) for f in heldout} | {f.name for f in heldout if f.name}
+        leaked = [f.name for f in frames if id(f) in held or (f.name and f.name in held)]
+        if leaked:
+            raise ValueError(f"held-out frames must never be optimised on; found {leaked[:3]} among the optimisation frames")
         mode = getattr(perturbation, "mode", "colour")
         if use_cache and mode != "colour":
             use_cache = False  # geometry changes: the cache would be stale

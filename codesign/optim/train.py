@@ -220,7 +220,10 @@ def train_field(
         if "params" not in g:
             raise ValueError("each extra_param_groups entry must be a dict with 'params' (and usually 'lr')")
         groups.append(dict(g, params=list(g["params"])))
-    opt = torch.optim.Adam(groups, lr=lr, betas=adam_betas, eps=adam_eps)
+    # The fused kernel is several times faster on large tables (grid fields); it needs floating-point
+    # parameters on a device that has it, else the per-tensor implementation is used.
+    fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for g in groups for p in g["params"])
+    opt = torch.optim.Adam(groups, lr=lr, betas=adam_betas, eps=adam_eps, fused=fused)
     base_lrs = [g["lr"] for g in opt.param_groups]
 
     gen = torch.Generator(device=device).manual_seed(int(seed))

@@ -131,6 +131,8 @@ def test_time_optimize(
     lr: float = 1e-3,
     lr_end: float | None = 1e-4,
     n_rays: int = 1024,
+    pivot: Tensor | None = None,
+    translation_scale: float = 1.0,
     render_kw: dict | None = None,
     seed: int = 0,
 ) -> Tensor:
@@ -139,6 +141,8 @@ def test_time_optimize(
     Args:
         views: held-out views (images, intrinsics, background colour, masks if any).
         init_c2w: (M, 4, 4) initial poses (see :func:`init_test_poses`).
+        pivot, translation_scale: parametrisation of the corrections (see
+            :class:`~codesign.pose.refine.PoseRefiner`): e.g. the object centre and the camera distance.
         render_kw: :func:`~codesign.render.renderer.render_rays` keywords (``near``, ``far``, ``aabb``,
             ``n_samples``, ...); ``background`` defaults to the views' background colour.
 
@@ -160,6 +164,8 @@ def test_time_optimize(
         lr=lr,
         lr_end=lr_end,
         n_rays=n_rays,
+        pivot=pivot,
+        translation_scale=translation_scale,
         render_kw=kw,
         seed=seed,
     )

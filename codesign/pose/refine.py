@@ -83,6 +83,12 @@ class PoseRefiner(nn.Module):
             mode (then :meth:`corrected_poses` needs them passed).
         pivot: (3,) point the correction rotates about: world point in ``"camera"`` mode (default the camera
             centre, as BARF), object-frame point in ``"object"`` mode (default the object origin).
+        translation_scale: metres per unit of ``delta``'s translation part (``rho = translation_scale *
+            delta[:, :3]``). Adam moves every component by about its learning rate per step, so with the
+            camera distance here one rate suits both parts: a rotation step ``lr`` (radians) about a pivot
+            at that distance moves the camera as far as a translation step. BARF's rates are for scenes
+            ~4 units across; in metres on a 0.1 m object, ``translation_scale=1`` makes translation steps
+            ~10x too large.
 
     Attributes:
         delta: ``nn.Parameter`` (n, 6), zeros: twists ``[rho, w]``.
@@ -95,8 +101,12 @@ class PoseRefiner(nn.Module):
         mode: PoseMode = "camera",
         poses: Tensor | None = None,
         pivot: Tensor | None = None,
+        translation_scale: float = 1.0,
     ) -> None:
         super().__init__()
+        if not translation_scale > 0:
+            raise ValueError(f"PoseRefiner: translation_scale must be > 0, got {translation_scale}")
+        self.translation_scale = float(translation_scale)
         if int(n_cameras) < 1:
             raise ValueError(f"PoseRefiner: n_cameras must be >= 1, got {n_cameras}")
         self.n_cameras = int(n_cameras)
@@ -147,8 +157,11 @@ class PoseRefiner(nn.Module):
         return out
 
     def transforms(self) -> Tensor:
-        """(n, 4, 4) ``exp(delta)`` in the parameter's dtype."""
-        return se3_exp(self.delta)
+        """(n, 4, 4) ``exp(xi)``, ``xi = [translation_scale * delta[:, :3], delta[:, 3:]]``, in the parameter's dtype."""
+        if self.translation_scale == 1.0:
+            return se3_exp(self.delta)
+        xi = torch.cat([self.delta[:, :3] * self.translation_scale, self.delta[:, 3:]], dim=-1)
+        return se3_exp(xi)
 
     def forward(self, view_idx: Tensor, origins: Tensor, dirs: Tensor) -> tuple[Tensor, Tensor]:
         """Corrected rays.
@@ -275,6 +288,7 @@ def optimize_poses_photometric(
     lr_end: float | None = None,
     n_rays: int = 1024,
     pivot: Tensor | None = None,
+    translation_scale: float = 1.0,
     render_kw: dict | None = None,
     seed: int = 0,
 ) -> PhotometricResult:
@@ -293,7 +307,8 @@ def optimize_poses_photometric(
         backgrounds: colour (3,) behind the field, or per-view (H, W, 3) background images.
         steps, lr, n_rays: Adam steps, learning rate, rays per step (spread over all poses).
         lr_end: decay the learning rate exponentially to this by the last step (default: constant).
-        pivot: object rotation pivot (object mode), e.g. the AABB centre.
+        pivot: rotation pivot (see :class:`PoseRefiner`), e.g. the object's AABB centre.
+        translation_scale: see :class:`PoseRefiner` (e.g. the camera-to-object distance).
         render_kw: keyword arguments of :func:`codesign.render.renderer.render_rays` (``near``, ``far``,
             ``aabb``, ``n_samples``, ...).
         seed: seeds the ray sampler.
@@ -311,7 +326,7 @@ def optimize_poses_photometric(
     render_kw.setdefault("far", 1e3)
     device, dtype = poses.device, poses.dtype
     c2w = poses if mode == "camera" else invert_pose(poses)
-    refiner = PoseRefiner(n, mode=mode, poses=poses, pivot=pivot).to(device)
+    refiner = PoseRefiner(n, mode=mode, poses=poses, pivot=pivot, translation_scale=translation_scale).to(device)
     shapes = [(int(img.shape[0]), int(img.shape[1])) for img in images]
     pix_sets = _pixel_sets(masks, shapes, device)
     gen = torch.Generator(device="cpu").manual_seed(int(seed))
@@ -394,7 +409,8 @@ def refine_object_pose(
 
     The field is rendered over the frame's background photo, only for rays inside the box of the frame's
     mask grown by ``dilate`` pixels (where the object can be, given a small pose error); the loss is the
-    squared error to ``frame.image`` there. The object rotates about the centre of ``aabb``.
+    squared error to ``frame.image`` there. The object rotates about the centre of ``aabb``, and translation
+    steps are scaled by the camera's distance to it (see :class:`PoseRefiner`).
 
     Args:
         field_fn: the frozen base field (object frame).
@@ -437,6 +453,7 @@ def refine_object_pose(
         lr_end=lr_end,
         n_rays=n_rays,
         pivot=centre,
+        translation_scale=dist,
         render_kw=dict(near=near, far=far, aabb=aabb, n_samples=n_samples),
         seed=seed,
     )

@@ -1,0 +1,183 @@
+"""The command line: --help for every command, the exit-code contract, and an end-to-end optimize smoke run.
+
+Exit codes: 0 success; 2 bad input (one line on stderr starting ``codesign: error:``, no traceback); 1 an
+internal error (one line naming the exception, pointing at ``--debug``). The smoke test runs
+``codesign optimize`` in a subprocess on a tiny scene (48x48 frames, 3 co-design steps, no Mitsuba) with a
+base-field checkpoint that needs no training (``--base``), and checks the run folder a user reads.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+from codesign import cli
+from codesign.config import load_config
+from tests import data_factories as F
+
+COMMANDS = ["optimize", "train", "evaluate", "crosscheck", "synth", "bench", "photos2dataset"]
+
+
+def _run(argv, capsys) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_for_each_command(command, capsys):
+    rc, out, err = _run([command, "--help"], capsys)
+    assert rc == 0 and err == ""
+    assert "Usage:" in out and command in out and "--help" in out
+    doc = cli.app.registered_commands[COMMANDS.index(command)].callback.__doc__.split()[0]
+    assert doc in out  # the command's docstring is its help
+
+
+def test_root_help_lists_every_command(capsys):
+    rc, out, err = _run(["--help"], capsys)
+    assert rc == 0
+    for command in COMMANDS:
+        assert command in out
+    assert "--debug" in out
+
+
+def test_console_script_and_module_in_a_subprocess(tmp_path):
+    """The installed entry point: --help exits 0; a missing scene exits 2 with one line and no traceback."""
+    res = F.codesign_subprocess(["--help"], cwd=tmp_path, timeout=120)
+    assert res.returncode == 0 and "optimize" in res.stdout
+    res = F.codesign_subprocess(["optimize", "missing.toml", "--out", str(tmp_path / "out")], cwd=tmp_path, timeout=120)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert lines == [f"codesign: error: scene file not found: missing.toml"], res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_usage_errors_are_exit_2(capsys):
+    for argv in (["optimize"], ["optimize", "a.toml", "--steps", "many"], ["no-such-command"]):
+        rc, out, err = _run(argv, capsys)
+        assert rc == 2, argv
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("codesign: error: ") and "Traceback" not in err, (argv, err)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "cli.main: `codesign` with no arguments prints the help and then an empty 'codesign: error: ' line "
+    "(click's NoArgsIsHelpError has no message); print the error line only when the message is non-empty"))
+def test_no_arguments_prints_help_without_an_empty_error(capsys):
+    rc, out, err = _run([], capsys)
+    assert "Usage:" in out
+    assert "codesign: error:" not in err
+
+
+def test_internal_error_is_exit_1_with_one_line(monkeypatch, tmp_path, capsys):
+    from codesign import pipeline
+
+    def crash(*a, **k):
+        raise RuntimeError("something broke inside\nsecond line")
+
+    monkeypatch.setattr(pipeline, "run_optimize", crash)
+    rc, out, err = _run(["optimize", "x.toml", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 1
+    assert err.strip().splitlines() == [
+        "codesign: internal error: RuntimeError: something broke inside (rerun with --debug for the traceback)"]
+    with pytest.raises(RuntimeError, match="something broke"):
+        cli.main(["--debug", "optimize", "x.toml", "--out", str(tmp_path / "o")])
+
+
+def test_debug_shows_the_traceback_of_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="scene file not found"):
+        cli.main(["--debug", "optimize", str(tmp_path / "missing.toml")])
+
+
+def test_cli_options_override_the_scene(tmp_path, capsys, monkeypatch):
+    """--seed/--steps/--train-seconds/--no-crosscheck reach the config; --mesh/--estimator are CLI paths."""
+    from codesign import pipeline
+
+    seen = {}
+    monkeypatch.setattr(pipeline, "run_optimize", lambda scene, **kw: seen.update(kw) or Path("r.html"))
+    rc, out, err = _run(["optimize", "s.toml", "--seed", "3", "--steps", "7", "--train-seconds", "2.5",
+                         "--no-crosscheck", "--mesh", "m.obj", "--estimator", "zoo:x", "--force"], capsys)
+    assert rc == 0, err
+    assert seen["overrides"] == {"scene": {"seed": 3}, "optimize": {"steps": 7}, "train": {"max_seconds": 2.5},
+                                 "crosscheck": {"enabled": False}}
+    assert seen["cli_paths"] == {"mesh": "m.obj", "estimator": "zoo:x"} and seen["force"] is True
+
+
+# ------------------------------------------------------------------------------------------ smoke test
+
+
+@pytest.mark.slow
+def test_optimize_smoke_run_folder(tmp_path, tmp_path_factory):
+    base = F.cached_base_checkpoint(tmp_path_factory)
+    scene = F.write_scene(tmp_path / "scene")
+    out = tmp_path / "run"
+    res = F.codesign_subprocess(["optimize", str(scene), "--out", str(out), "--base", str(base), "--quiet"],
+                                cwd=tmp_path, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip() == f"report: {out / 'report.html'}"
+
+    # The resolved config reruns as a scene file.
+    cfg = load_config(out / "config.toml")
+    assert cfg.optimize.steps == 3 and cfg.frames.resolution == (48, 48)
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("heldout.before.iou", "heldout.after.iou", "heldout.before.mean_prob", "heldout.after.mean_prob",
+                "change.delta_e2000.mean", "change.delta_e2000.p95", "timing.optimize_s"):
+        node = m
+        for part in key.split("."):
+            assert part in node, f"metrics.json has no {key}"
+            node = node[part]
+        assert isinstance(node, float) and node == node, f"{key} = {node!r}"
+    assert 0.0 <= m["heldout"]["after"]["iou"] <= 1.0 and m["change"]["delta_e2000"]["mean"] >= 0.0
+    assert m["optimize"]["steps"] == 3
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+    assert sorted(p.name for p in (out / "images").glob("heldout_00_*.png")) == [
+        "heldout_00_after.png", "heldout_00_baked.png", "heldout_00_before.png",
+        "heldout_00_prob_after.png", "heldout_00_prob_baked.png", "heldout_00_prob_before.png"]
+    assert {"baked.obj", "texture.png", "texture_before.png"} <= {p.name for p in (out / "texture").iterdir()}
+    pert = torch.load(out / "checkpoints" / "perturbation.pt", map_location="cpu", weights_only=True)
+    assert pert["step"] == 3
+    html = (out / "report.html").read_text()
+    assert html.startswith("<!DOCTYPE html>") or html.lstrip().lower().startswith("<!doctype html>")
+    assert "data:image/png;base64," in html
+    # Rerunning into the finished folder is refused and leaves it alone.
+    digest = F.tree_digest(out)
+    assert cli.main(["optimize", str(scene), "--out", str(out), "-q"]) == 2
+    assert F.tree_digest(out) == digest
+
+
+# ------------------------------------------------------------------------------- bugs found by the suite
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "pipeline.change_size names a metric 'change.delta_e2000.share_above_2.3'; RunFolder.update_metrics splits "
+    "dotted keys, so metrics.json gets {'share_above_2': {'3': ...}}; rename the key (e.g. share_above_2_3)"))
+def test_metric_names_survive_metrics_json(tmp_path):
+    from codesign.pipeline import change_size
+    from codesign.runfolder import RunFolder
+
+    before = torch.rand(1, 8, 8, 3)
+    masks = torch.ones(1, 8, 8)
+    flat = change_size(before, (before + 0.1).clamp(0, 1), masks)
+    run = RunFolder.open(tmp_path / "run")
+    m = run.update_metrics(flat)
+    node = m["change"]["delta_e2000"]
+    assert set(node) == {k.split(".", 2)[2] for k in flat if k.startswith("change.delta_e2000.")}
+
+
+@pytest.mark.slow
+def test_optimize_with_an_empty_base_field_completes(tmp_path, tmp_path_factory, capsys):
+    """An under-trained base NeRF (no opaque pixel) is a poor result, not bad input: the run completes and the
+    bake-vs-NeRF figure is missing (null) rather than the command failing after all the work."""
+    base = F.cached_base_checkpoint(tmp_path_factory, density_bias=-30.0)
+    scene = F.write_scene(tmp_path / "scene", optimize={"steps": 1})
+    out = tmp_path / "run"
+    rc, _, err = _run(["optimize", str(scene), "--out", str(out), "--base", str(base), "-q"], capsys)
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["bake"]["psnr_vs_nerf"] is None and m["heldout"]["before"]["iou"] == 0.0
+    assert (out / "report.html").is_file()
