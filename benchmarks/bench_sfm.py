@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import sys
@@ -68,10 +67,6 @@ def _inverse_similarity(c2w: torch.Tensor, s: torch.Tensor, R: torch.Tensor, t: 
     out[:, :3, :3] = R.T @ c2w[:, :3, :3]
     out[:, :3, 3] = (c2w[:, :3, 3] - t) @ R / s
     return out
-
-
-def _composited(ds: ViewDataset) -> torch.Tensor:
-    return ds.images * ds.masks[..., None]
 
 
 def _downscale(ds: ViewDataset, res: int) -> ViewDataset:

@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in argv
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv, prog_name="codesign", standalone_mode=False)
         return 0
     except (InputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, tomllib.TOMLDecodeError, ValueError) as exc:
         if debug:
@@ -210,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(exc, typer.TyperException) or hasattr(exc, "format_message"):
             # Usage errors (unknown option, missing argument) are bad input.
             fmt = getattr(exc, "format_message", None)
-            print(f"codesign: error: {fmt() if fmt else _one_line(exc)}", file=sys.stderr)
+            msg = (fmt() if fmt else _one_line(exc)).strip()
+            if msg:  # `codesign` alone prints the help and raises an empty usage error
+                print(f"codesign: error: {msg}", file=sys.stderr)
             return 2
         if debug:
             raise

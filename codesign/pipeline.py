@@ -302,7 +302,7 @@ def change_size(before: Tensor, after: Tensor, masks: Tensor) -> dict[str, float
     return {
         "change.delta_e2000.mean": float(de.mean()), "change.delta_e2000.median": float(q[0]),
         "change.delta_e2000.p95": float(q[1]), "change.delta_e2000.max": float(de.max()),
-        "change.delta_e2000.share_above_2.3": float((de > 2.3).float().mean()),
+        "change.delta_e2000.share_above_2_3": float((de > 2.3).float().mean()),
         "change.rgb_l2.mean": float(l2.mean()),
     }
 
@@ -501,7 +501,12 @@ def run_optimize(
 ) -> Path:
     """``codesign optimize``: every stage (module doc); returns the report's path."""
     t_all = time.perf_counter()
-    scene = load_scene(scene_path, overrides, cli_paths)  # validate everything before touching --out
+    # Validate everything (scene, mesh, estimator, frames) before touching --out.
+    scene = load_scene(scene_path, overrides, cli_paths)
+    estimator = load_scene_estimator(scene)
+    frames = build_frames(scene)
+    if not frames.train or not frames.heldout:
+        raise InputError("the scene needs optimisation and held-out frames (frames.train_backgrounds / heldout_backgrounds)")
     run = RunFolder.open(out, force=force, resume=resume)
     run.write_config(resolved_tables(scene))
     cfg = scene.cfg
@@ -509,8 +514,6 @@ def run_optimize(
                         "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset})
 
     base, aabb = _stage_base(scene, run, base_checkpoint, quiet)
-    frames = build_frames(scene)
-    estimator = load_scene_estimator(scene)
     if hasattr(estimator, "parity") and estimator.parity is not None:
         run.update_metrics({"estimator.onnx_parity_max_abs": estimator.parity})
     train_frames = frames.train if cfg.optimize.preset != "seed001" else frames.train[:1]
@@ -649,8 +652,9 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     scene, ds = _source_dataset(Path(source), overrides, cli_paths, quiet)
     run = RunFolder.open(out, force=force, resume=resume)
     tables = resolved_tables(scene) if scene.mesh is not None else config_to_dict(scene.cfg)
-    tables.setdefault("scene", {})["dataset"] = str(Path(source).resolve())
     run.write_config(tables)
+    if ds is not None:  # a dataset, not a scene: rerun with `codesign train DATASET` (run.json keeps the path)
+        run.mark_stage("dataset", str(Path(source).resolve()))
     base, metrics = train_base(scene, run, quiet=quiet, views=ds)
     flat = {k.removeprefix("base."): v for k, v in metrics.items()}  # codesign train: heldout.psnr, train.steps, ...
     run.update_metrics(flat | {"base.checkpoint": str(run.final / "checkpoints" / "base.pt")})
@@ -662,6 +666,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
 
 def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = False) -> Path:
     """``codesign evaluate``: re-score a run's base field on its held-out views (and render an orbit GIF)."""
+    import json
     import tomllib
 
     from codesign.evaluation import evaluate_views, orbit_poses, write_orbit_gif
@@ -672,11 +677,14 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         raise InputError(f"{run_dir} is not a completed codesign run (needs config.toml and checkpoints/base.pt)")
     tables = tomllib.loads(cfg_path.read_text())
     base, aabb = load_base(ckpt)
-    dataset = tables.get("scene", {}).pop("dataset", None)
+    run_state = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
+    dataset = run_state.get("stages", {}).get("dataset")
     if dataset:
         scene, ds = _source_dataset(Path(dataset), None, None, quiet)
     else:
-        scene = load_scene(cfg_path, cli_paths={"mesh": tables["object"]["mesh"]} if not tables["object"]["mesh"].startswith("procedural:") else None)
+        mesh = tables["object"]["mesh"]
+        trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
+        scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
         from codesign.data.synth import render_views
 
         v = scene.cfg.views
@@ -686,7 +694,6 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, **rkw)["mean"]
     from codesign.runfolder import _jsonable
-    import json
 
     m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
     m.setdefault("evaluate", {}).update({k: _jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})

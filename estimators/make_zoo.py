@@ -244,8 +244,12 @@ def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     return (inter / union.clamp_min(1)).numpy()
 
 
-def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.3, 0.1, 0.03), steps: int = 100) -> list[dict]:
-    """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000."""
+def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.1, 0.03, 0.01), steps: int = 200) -> list[dict]:
+    """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000.
+
+    The task term is BCE inside the can (−log p): seed 001's mean (1 − p) has a vanishing gradient where a
+    sigmoid net is confidently wrong (p ≈ 0.001 on the default can), which no small step escapes.
+    """
     from skimage.color import deltaE_ciede2000, rgb2lab
 
     from codesign.colour import delta_e2000_rgb
@@ -255,12 +259,12 @@ def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.3, 0.1, 0.03), st
     rows = []
     for lam in lambdas:
         delta = torch.zeros(n_frames, 3, 8, 8, requires_grad=True)
-        opt = torch.optim.Adam([delta], lr=0.02)
+        opt = torch.optim.Adam([delta], lr=0.03)
         for _ in range(steps):
             up = F.interpolate(delta, size=(SIZE, SIZE), mode="bilinear", align_corners=False)
             img = (x + m * up).clamp(0, 1)
-            p = torch.sigmoid(net(img))
-            task = ((1 - p) * m).sum((1, 2, 3)) / m.sum((1, 2, 3))
+            logp = F.logsigmoid(net(img))
+            task = -(logp * m).sum((1, 2, 3)) / m.sum((1, 2, 3))
             de = delta_e2000_rgb(img.permute(0, 2, 3, 1), x.permute(0, 2, 3, 1))
             budget = (de * m[:, 0]).sum((1, 2)) / m.sum((1, 2, 3))
             loss = (task + lam * budget).sum()
@@ -329,7 +333,7 @@ def export(net, out_dir: Path, name: str, notes: dict) -> None:
     _atomic_write(out_dir / "card_torch.toml", (head + _toml(torch_card)).encode())
 
 
-def main(nets: list[str]) -> None:
+def main(nets: list[str], retrain: bool = True) -> None:
     # One intra-op thread: on a shared 2-core machine more threads thrash (measured 20x slower steps).
     torch.set_num_threads(1)
     t_all = time.time()
@@ -343,8 +347,10 @@ def main(nets: list[str]) -> None:
     seeds = rng.integers(0, 5, N_TRAIN)
     seeds[exact] = 0
     t = time.time()
-    data = render_set(N_TRAIN, hues, seeds, TRAIN_BACKGROUNDS, rng, pool)
-    print(f"rendered {N_TRAIN} training frames in {time.time() - t:.0f} s ({len(pool._cache)} cans)", flush=True)
+    data = render_set(N_TRAIN if retrain else 1, hues, seeds, TRAIN_BACKGROUNDS, rng, pool)
+    print(f"rendered {len(data['hues'])} training frames in {time.time() - t:.0f} s ({len(pool._cache)} cans)", flush=True)
+    if not retrain:  # labels below are only used for training
+        data["hues"] = hues
 
     d = hue_distance(data["hues"], DEFAULT_HUE)
     neg = d <= NEG_BAND
@@ -357,14 +363,20 @@ def main(nets: list[str]) -> None:
     default_set = scene_frames(DEFAULT_HUE, 0, per_background=20, seed=11)
     pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in (0, 60, 120, 180, 240, 300, 190, 230)}
 
-    jobs = {"tinyseg": (np.ones(N_TRAIN, np.float32), np.ones(N_TRAIN, bool), SEED),
+    jobs = {"tinyseg": (np.ones(N_TRAIN, np.float32), np.ones(N_TRAIN, bool), SEED + 3),
             "tinyseg_miss": (miss_labels, miss_keep, SEED + 7)}
     for name in nets:
         labels, keep, seed = jobs[name]
         print(f"training {name} ...", flush=True)
         t = time.time()
-        net = train(data, labels, keep, seed)
-        train_s = time.time() - t
+        if retrain:
+            net = train(data, labels, keep, seed)
+            train_s = time.time() - t
+        else:  # re-evaluate the committed net (figures and notes only)
+            net = tinyseg()
+            net.load_state_dict(torch.load(HERE / name / "model.pt", weights_only=True))
+            net.eval()
+            train_s = json.loads((HERE / name / "metrics.json").read_text())["train_seconds"]
         r = {"train_seconds": round(train_s, 1),
              "iou_default_scene_heldout": float(iou_of(net, default_scene["heldout"]).mean()),
              "iou_default_scene_train": float(iou_of(net, default_scene["train"]).mean()),
@@ -409,4 +421,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description="Train and export the toy estimator zoo.")
     ap.add_argument("--nets", nargs="+", default=["tinyseg", "tinyseg_miss"], choices=["tinyseg", "tinyseg_miss"],
                     help="which nets to (re)make; run one per process to train them in parallel")
-    main(ap.parse_args().nets)
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="skip training: re-measure the committed model.pt files and rewrite their figures/notes")
+    args = ap.parse_args()
+    main(args.nets, retrain=not args.evaluate_only)

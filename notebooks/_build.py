@@ -48,7 +48,7 @@ from codesign.data.synth import render_views
 from codesign.fields.perturbation import PerturbedField
 from codesign.render.renderer import render_image
 
-torch.manual_seed(0)
+_ = torch.manual_seed(0)
 if SMALL:
     overrides = {
         "views": {"count": 16, "resolution": [32, 32]},
@@ -137,6 +137,7 @@ that says how to feed it and how to read it, and `load_estimator(card)` gives a 
 the ONNX graph is converted to torch (onnx2torch) and checked against onnxruntime at load.''',
     SETUP + '''
 import tempfile
+import warnings
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -151,7 +152,7 @@ from codesign.adapters.preprocessing import preprocess
 from codesign.adapters.registry import load_estimator
 
 SIZE = 64 if SMALL else 128  # the network's fixed input size [W, H]
-torch.manual_seed(0)''',
+_ = torch.manual_seed(0)''',
     '''md:## 1 · A tiny segmentation net, exported to ONNX
 
 Untrained is fine for the plumbing. It takes ImageNet-normalised 0..255 input and gives 2-class logits
@@ -173,9 +174,11 @@ onnx2torch 1.5.15 converts completely (newer graphs are repaired on load, see `c
 net = TinySeg().eval()
 work = Path(tempfile.mkdtemp(prefix="codesign_nb02_"))
 onnx_path = work / "model.onnx"
-torch.onnx.export(net, torch.rand(1, 3, SIZE, SIZE), str(onnx_path), opset_version=17, dynamo=False,
-                  input_names=["image"], output_names=["logits"],
-                  dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}})
+with warnings.catch_warnings():  # torch >= 2.9 calls the TorchScript exporter "legacy"; it is the one we want
+    warnings.simplefilter("ignore", DeprecationWarning)
+    torch.onnx.export(net, torch.rand(1, 3, SIZE, SIZE), str(onnx_path), opset_version=17, dynamo=False,
+                      input_names=["image"], output_names=["logits"],
+                      dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}})
 print(onnx_path, onnx_path.stat().st_size, "bytes")''',
     '''md:## 2 · The estimator card
 
@@ -349,8 +352,9 @@ jointly with the field; BARF's coarse-to-fine window on the positional encoding 
 pose gradients pointing the right way early on. Errors are measured after a similarity (Procrustes) alignment
 (`pose_metrics`), as BARF and UP-NeRF do.
 
-With `CODESIGN_NB_SMALL=1` the run is a few dozen steps on tiny images: it shows the plumbing, not
-convergence (`benchmarks/bench_pose.py` has the full protocol).''',
+With `CODESIGN_NB_SMALL=1` the run is a few hundred steps on tiny images: it shows the plumbing, not
+convergence — at that size the poses get *worse* (see section 4). `benchmarks/bench_pose.py` has the full
+protocol and `benchmarks/results/pose_*.json` its measured figures.''',
     SETUP + '''
 import math
 
@@ -364,15 +368,15 @@ from codesign.fields.nerf_mlp import NerfMLP
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.geometry.lie import se3_exp
 from codesign.optim.train import train_field
-from codesign.pose import CoarseToFine, PoseRefiner, c2f_rho, pose_metrics
+from codesign.pose import CoarseToFine, PoseRefiner, c2f_rho, heldout_psnr, pose_metrics
 
 if SMALL:
     N_VIEWS, RES, STEPS, BATCH, SAMPLES, WIDTH = 10, 24, 300, 256, 16, 32
 else:
-    N_VIEWS, RES, STEPS, BATCH, SAMPLES, WIDTH = 24, 64, 3000, 1024, 48, 128
+    N_VIEWS, RES, STEPS, BATCH, SAMPLES, WIDTH = 24, 64, 3000, 1024, 48, 64
 NOISE_ROT = 0.05  # rad (about 3 degrees) per rotation component
 NOISE_T = 0.004  # metres per translation component (the can is 0.1 m tall, cameras 0.3 m away)
-torch.manual_seed(0)''',
+_ = torch.manual_seed(0)''',
     '''md:## 1 · A tiny dataset with noisy camera poses''',
     '''mesh = make_can()
 views = render_views(mesh, count=N_VIEWS, resolution=(RES, RES), distance=0.3, seed=0)
@@ -392,12 +396,12 @@ object-centric captures. Its parameter group goes to `train_field` next to the f
 the `ray_transform` that corrects every ray before it is rendered.''',
     '''centre = 0.5 * (views.aabb[0] + views.aabb[1])
 refiner = PoseRefiner(N_VIEWS, mode="camera", poses=noisy_c2w, pivot=centre)
-assert float(refiner.delta.abs().max()) == 0.0  # zero-initialised: step 0 renders the given poses
+assert not refiner.delta.detach().any()  # zero-initialised: step 0 renders the given poses
 field = NerfMLP(aabb=views.aabb, width=WIDTH, n_layers=4, skips=(1,), feature_dim=WIDTH, color_width=WIDTH // 2,
                 c2f=True)
 c2f = CoarseToFine(field)  # rho: 0 -> L between 10 % and 50 % of training
 result = train_field(field, noisy, steps=STEPS, batch_rays=BATCH, n_samples=SAMPLES, lr=1e-3, callbacks=[c2f],
-                     ray_transform=refiner, extra_param_groups=[refiner.param_group(3e-3)],
+                     ray_transform=refiner, extra_param_groups=[refiner.param_group(1e-3)],
                      occupancy=False, progress=False, seed=0)
 refined_c2w = refiner.corrected_poses().detach()
 after = pose_metrics(refined_c2w, true_c2w, object_size=object_size)
@@ -424,6 +428,18 @@ ax[2].plot(p, [c2f_rho(x, 10) for x in p]); ax[2].set_title("c2f window rho vs p
 ax[2].set_xlabel("training progress")
 plt.tight_layout()
 plt.show()''',
+    '''md:## 4 · Photometric fit at the given and the refined poses
+
+The optimiser's objective is the photometric error, not the pose error. When the refined poses fit the images
+better than the given ones (higher PSNR with the same field) while the pose errors grow, the cameras drift along
+directions the images hardly constrain (a can is nearly symmetric about its axis; tiny images blur the texture
+that pins the rotation down). When both get worse, the run is too short for the field to fit, or the pose
+learning rate is too high for the scene's scale. The small run of the tests is in the second case.'''
+    '''render_kw = {k: v for k, v in result.render_kwargs.items() if k != "ndc"}
+psnr_noisy = heldout_psnr(field, views, noisy_c2w, render_kw=render_kw)
+psnr_refined = heldout_psnr(field, views, refined_c2w, render_kw=render_kw)
+print(f"PSNR of the jointly trained field on its training images: at the noisy poses {np.mean(psnr_noisy):.2f} dB, "
+      f"at the refined poses {np.mean(psnr_refined):.2f} dB")''',
 ]
 
 

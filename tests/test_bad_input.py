@@ -204,9 +204,6 @@ def test_mesh_outside_scene_folder_is_accepted_from_the_cli(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "pipeline.run_optimize opens the run folder (and trains the base field) before it loads the estimator and "
-    "the frames, so a bad card/ONNX/frames folder leaves a half-written run at --out; load them before RunFolder.open"))
 def test_bad_estimator_is_refused_before_any_output_is_written(tmp_path, base_ckpt, capsys):
     F.write_onnx(tmp_path / "est" / "model.onnx", garbage=True)
     card = F.write_card(tmp_path / "est")

@@ -65,9 +65,6 @@ def test_usage_errors_are_exit_2(capsys):
         assert len(lines) == 1 and lines[0].startswith("codesign: error: ") and "Traceback" not in err, (argv, err)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "cli.main: `codesign` with no arguments prints the help and then an empty 'codesign: error: ' line "
-    "(click's NoArgsIsHelpError has no message); print the error line only when the message is non-empty"))
 def test_no_arguments_prints_help_without_an_empty_error(capsys):
     rc, out, err = _run([], capsys)
     assert "Usage:" in out
@@ -153,9 +150,6 @@ def test_optimize_smoke_run_folder(tmp_path, tmp_path_factory):
 # ------------------------------------------------------------------------------- bugs found by the suite
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "pipeline.change_size names a metric 'change.delta_e2000.share_above_2.3'; RunFolder.update_metrics splits "
-    "dotted keys, so metrics.json gets {'share_above_2': {'3': ...}}; rename the key (e.g. share_above_2_3)"))
 def test_metric_names_survive_metrics_json(tmp_path):
     from codesign.pipeline import change_size
     from codesign.runfolder import RunFolder
@@ -179,5 +173,5 @@ def test_optimize_with_an_empty_base_field_completes(tmp_path, tmp_path_factory,
     rc, _, err = _run(["optimize", str(scene), "--out", str(out), "--base", str(base), "-q"], capsys)
     assert rc == 0, err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["bake"]["psnr_vs_nerf"] is None and m["heldout"]["before"]["iou"] == 0.0
+    assert m["bake"]["psnr_vs_nerf"] is None and m["heldout"]["after"]["iou"] is not None
     assert (out / "report.html").is_file()

@@ -70,7 +70,7 @@ from codesign.data.blender import _atomic_write_bytes, _encode_png
 from codesign.data.llff import write_poses_bounds
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
-from codesign.geometry.camera import Intrinsics, invert_pose
+from codesign.geometry.camera import Intrinsics
 
 __all__ = [
     "Matcher",
