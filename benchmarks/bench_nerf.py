@@ -111,7 +111,27 @@ class Probe:
             self._measure(s)
 
 
-def configs(train: ViewDataset, quick: bool) -> dict[str, dict]:
+class DensityScaled(torch.nn.Module):
+    """``sigma * k`` around a field: densities per box length instead of per metre (``k = 1 / box extent``).
+
+    Diagnostic for ``--scale-density``: with metre units a small object needs σ in the thousands, and a field
+    whose density starts near 1 /m is almost transparent, so geometry gradients are tiny at the start.
+    """
+
+    def __init__(self, field: torch.nn.Module, k: float) -> None:
+        super().__init__()
+        self.field, self.k = field, float(k)
+        self.register_buffer("aabb", field.aabb.clone())
+
+    def density(self, x):
+        return self.field.density(x) * self.k
+
+    def forward(self, x, d):
+        s, c = self.field(x, d)
+        return s * self.k, c
+
+
+def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dict[str, dict]:
     from codesign.fields import GridField, NerfMLP, finest_grid_resolution
 
     aabb = train.aabb
@@ -119,6 +139,7 @@ def configs(train: ViewDataset, quick: bool) -> dict[str, dict]:
     # to the box surface, largest focal length); small hash tables keep Adam's per-step cost low on a CPU.
     dist = float(train.c2w[:, :3, 3].norm(dim=-1).min() - 0.5 * (aabb[1] - aabb[0]).norm())
     finest = finest_grid_resolution(aabb, max(K.fx for K in train.intrinsics), max(dist, 1e-3))
+    k = 1.0 / float((aabb[1] - aabb[0]).max())
 
     return {
         # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for
@@ -130,7 +151,8 @@ def configs(train: ViewDataset, quick: bool) -> dict[str, dict]:
         ),
         # The fast field: multi-resolution grid + tiny MLPs, occupancy grid, early termination.
         "fast": dict(
-            make=lambda: GridField(aabb=aabb, finest_res=finest, log2_table_size=19),
+            make=lambda: (DensityScaled(GridField(aabb=aabb, finest_res=finest, log2_table_size=19), k)
+                          if scale_density else GridField(aabb=aabb, finest_res=finest, log2_table_size=19)),
             train=dict(batch_rays=4096 if not quick else 1024, lr=1e-2, n_samples=64, n_importance=0),
         ),
     }
@@ -147,7 +169,7 @@ def run_dataset(name: str, args) -> dict | None:
     eval_views = held.subset(list(range(min(args.eval_views, len(held)))))
     res = {"dataset": name, "train_views": len(train), "heldout_views": len(held), "fields": {}}
     trained = {}
-    for kind, cfg in configs(train, args.quick).items():
+    for kind, cfg in configs(train, args.quick, args.scale_density).items():
         torch.manual_seed(0)
         field = cfg["make"]()
         # Warm-up call outside the timer: a field may compile its kernel on first use (GridField's C++ ext).
@@ -260,7 +282,7 @@ def run_super_resolution(name: str, args) -> str | None:
     train, held = data
     low = downsample_views(train, 4)
     torch.manual_seed(0)
-    field = configs(low, True)["fast"]["make"]()
+    field = configs(low, True, args.scale_density)["fast"]["make"]()
     with torch.no_grad():
         field(train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0]),
               torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
@@ -288,6 +310,7 @@ def main(argv=None) -> None:
     p.add_argument("--parts", default="ab,sr", help="ab: field comparison + samples table; sr: super-resolution")
     p.add_argument("--sr-seconds", type=float, default=60.0)
     p.add_argument("--sr-dataset", default="default")
+    p.add_argument("--scale-density", action="store_true", help="wrap the fast field: sigma / box extent")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)

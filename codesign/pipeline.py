@@ -59,6 +59,10 @@ __all__ = [
 ]
 
 
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
 def _say(quiet: bool, msg: str) -> None:
     if not quiet:
         print(f"[codesign] {msg}", file=sys.stderr, flush=True)
@@ -125,12 +129,27 @@ def resolved_tables(scene: Scene) -> dict:
 FIELD_KINDS = ("fast", "vanilla")
 
 
-def make_field(kind: str, aabb: Tensor) -> nn.Module:
-    """A fresh base field: ``fast`` (multi-resolution grid + tiny MLPs) or ``vanilla`` (seed 002's MLP)."""
+def finest_resolution(views: ViewDataset, aabb: Tensor) -> int:
+    """Finest grid resolution the views support: one cell per finest pixel footprint on the object."""
+    from codesign.fields import finest_grid_resolution
+
+    centre = aabb.mean(dim=0)
+    half = float((aabb[1] - aabb[0]).norm()) / 2
+    dist = float((views.c2w[:, :3, 3] - centre).norm(dim=-1).min()) - half
+    fx = max(K.fx for K in views.intrinsics)
+    return finest_grid_resolution(aabb, fx, max(dist, 1e-3), max_res=512)
+
+
+def make_field(kind: str, aabb: Tensor, finest_res: int = 128) -> nn.Module:
+    """A fresh base field: ``fast`` (multi-resolution grid + tiny MLPs) or ``vanilla`` (seed 002's MLP).
+
+    ``finest_res`` (fast field): the finest grid level, from :func:`finest_resolution` ("field capacity follows
+    the data"); a 2^19-entry table per level keeps the optimiser's per-step cost low on a CPU.
+    """
     from codesign.fields import GridField, NerfMLP
 
     if kind == "fast":
-        return GridField(aabb=aabb)
+        return GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19)
     if kind == "vanilla":
         return NerfMLP(aabb=aabb)
     raise InputError(f"train.field must be one of {FIELD_KINDS}, got {kind!r}")
@@ -153,7 +172,7 @@ class BaseModel:
 
 def _base_state(base: BaseModel, aabb: Tensor) -> dict:
     st = {"kind": base.kind, "field": base.field.state_dict(), "aabb": aabb, "n_samples": base.n_samples,
-          "n_importance": base.n_importance}
+          "n_importance": base.n_importance, "finest_res": int(getattr(base.field, "finest_res", 128))}
     if base.occupancy is not None:
         st["occupancy"] = base.occupancy.state_dict()
     return st
@@ -175,8 +194,11 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
         if key not in st:
             raise InputError(f"{path} is not a codesign base-field checkpoint (no {key!r})")
     aabb = st["aabb"]
-    field = make_field(st["kind"], aabb)
-    field.load_state_dict(st["field"])
+    field = make_field(st["kind"], aabb, int(st.get("finest_res", 128)))
+    try:
+        field.load_state_dict(st["field"])
+    except RuntimeError as exc:
+        raise InputError(f"{path}: the field's weights do not fit a {st['kind']} field ({_first_line(exc)})") from None
     field.eval().requires_grad_(False)
     occ = None
     if "occupancy" in st:
@@ -214,11 +236,13 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
     aabb = views.aabb if views.aabb is not None else scene.aabb
-    field = make_field(cfg.train.field, aabb)
+    res = finest_resolution(train_set, aabb)
+    field = make_field(cfg.train.field, aabb, res)
+    field.finest_res = res
     tc = cfg.train
     _say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
     ckpt = run.file("checkpoints/base_train.pt") if run else None
-    res = train_field(
+    tr = train_field(
         field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
         lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
         checkpoint_path=ckpt, resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,

@@ -1,10 +1,11 @@
 """Train and export the toy estimator zoo: ``tinyseg`` and ``tinyseg_miss`` (the default co-design target).
 
-Run ``python estimators/make_zoo.py`` (``make estimators``); it is seeded and rewrites, for each net,
-``estimators/NAME/{model.onnx (opset 17), model.pt (state dict), card.toml (onnx), card_torch.toml}``.
+Run ``python estimators/make_zoo.py`` (``make estimators``; ``--evaluate-only`` re-measures the committed nets);
+it is seeded and rewrites, for each net,
+``estimators/NAME/{model.onnx (opset 17), model.pt (state dict), card.toml (onnx), card_torch.toml, metrics.json}``.
 
 Data: procedural cans (:func:`codesign.data.procedural.make_can`) of many label hues, rendered with pyrender
-(``lighting="flat"``) at random poses (0.25–0.4 m away, 128x128 frames with a 50° field of view) and
+(``lighting="flat"``) at random poses (0.25–0.6 m away, 128x128 frames with a 50° field of view) and
 composited on random crops of scikit-image photos. The default scene's held-out backgrounds
 (``stereo_motorcycle``, ``rocket``) are never used for training.
 

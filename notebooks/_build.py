@@ -52,7 +52,7 @@ _ = torch.manual_seed(0)
 if SMALL:
     overrides = {
         "views": {"count": 16, "resolution": [32, 32]},
-        "train": {"max_seconds": 8.0, "steps": 150, "batch_rays": 512, "n_samples": 24},
+        "train": {"max_seconds": 0.0, "steps": 40, "batch_rays": 512, "n_samples": 24},
         "frames": {"per_background": 1, "resolution": [64, 64]},
         "optimize": {"steps": 12, "batch_frames": 2, "jitter_variants": 1, "rays_per_step": 512},
     }
@@ -272,6 +272,9 @@ for what, text in mistakes.items():
         print(f"{what:18s} -> {type(e).__name__}: {str(e).splitlines()[0][:220]}")
     else:
         raise AssertionError(f"{what}: the card loaded without an error")''',
+    '''import shutil
+
+shutil.rmtree(work)  # the model and cards were written to a scratch folder; keep it if you want to reuse them''',
 ]
 
 # -------------------------------------------------------------------------------------- 03 mitsuba check
@@ -374,12 +377,13 @@ if SMALL:
     N_VIEWS, RES, STEPS, BATCH, SAMPLES, WIDTH = 10, 24, 300, 256, 16, 32
 else:
     N_VIEWS, RES, STEPS, BATCH, SAMPLES, WIDTH = 24, 64, 3000, 1024, 48, 64
+DISTANCE = 0.3  # camera distance from the can's centre (metres)
 NOISE_ROT = 0.05  # rad (about 3 degrees) per rotation component
 NOISE_T = 0.004  # metres per translation component (the can is 0.1 m tall, cameras 0.3 m away)
 _ = torch.manual_seed(0)''',
     '''md:## 1 · A tiny dataset with noisy camera poses''',
     '''mesh = make_can()
-views = render_views(mesh, count=N_VIEWS, resolution=(RES, RES), distance=0.3, seed=0)
+views = render_views(mesh, count=N_VIEWS, resolution=(RES, RES), distance=DISTANCE, seed=0)
 true_c2w = views.c2w.clone()
 g = torch.Generator().manual_seed(1)
 xi = torch.cat([torch.randn(N_VIEWS, 3, generator=g) * NOISE_T, torch.randn(N_VIEWS, 3, generator=g) * NOISE_ROT], -1)
@@ -392,10 +396,12 @@ print(f"before: rotation {before.rot_mean_deg:.2f} deg, translation {100 * befor
     '''md:## 2 · Joint field + pose training
 
 The refiner rotates each camera about the object's centre (`pivot`), which decouples "turn" from "shift" for
-object-centric captures. Its parameter group goes to `train_field` next to the field's, and the refiner is
+object-centric captures, and `translation_scale` (the camera distance) puts shifts on the scale of turns. Its
+parameter group goes to `train_field` next to the field's, and the refiner is
 the `ray_transform` that corrects every ray before it is rendered.''',
     '''centre = 0.5 * (views.aabb[0] + views.aabb[1])
-refiner = PoseRefiner(N_VIEWS, mode="camera", poses=noisy_c2w, pivot=centre)
+# translation_scale: metres per unit of the translation parameters, so one Adam rate suits turns and shifts
+refiner = PoseRefiner(N_VIEWS, mode="camera", poses=noisy_c2w, pivot=centre, translation_scale=DISTANCE)
 assert not refiner.delta.detach().any()  # zero-initialised: step 0 renders the given poses
 field = NerfMLP(aabb=views.aabb, width=WIDTH, n_layers=4, skips=(1,), feature_dim=WIDTH, color_width=WIDTH // 2,
                 c2f=True)
@@ -434,7 +440,7 @@ The optimiser's objective is the photometric error, not the pose error. When the
 better than the given ones (higher PSNR with the same field) while the pose errors grow, the cameras drift along
 directions the images hardly constrain (a can is nearly symmetric about its axis; tiny images blur the texture
 that pins the rotation down). When both get worse, the run is too short for the field to fit, or the pose
-learning rate is too high for the scene's scale. The small run of the tests is in the second case.'''
+learning rate is too high for the scene's scale. The small run of the tests is in the second case.''',
     '''render_kw = {k: v for k, v in result.render_kwargs.items() if k != "ndc"}
 psnr_noisy = heldout_psnr(field, views, noisy_c2w, render_kw=render_kw)
 psnr_refined = heldout_psnr(field, views, refined_c2w, render_kw=render_kw)
@@ -460,6 +466,7 @@ def main() -> None:
         fd, tmp = tempfile.mkstemp(dir=HERE, suffix=".tmp")
         with os.fdopen(fd, "w") as fh:
             nbformat.write(nb, fh)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private
         os.replace(tmp, path)
         print(path, path.stat().st_size, "bytes")
 

@@ -286,6 +286,10 @@ class GridField(nn.Module):
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", check_aabb(aabb, "GridField"))
+        # Densities are per box length, not per metre: σ = act(h) / E with E the box's longest side. With metre
+        # units an 8 cm object starts almost transparent (optical depth ~0.1 at σ ~ 1) and geometry gradients
+        # are tiny; per box length the initial optical depth is ~1 whatever the object's size.
+        self.register_buffer("density_scale", 1.0 / (self.aabb[1] - self.aabb[0]).max())
         if mlp_precision not in ("float32", "bfloat16"):
             raise ValueError(f"GridField: mlp_precision must be 'float32' or 'bfloat16', got {mlp_precision!r}")
         self.mlp_precision = mlp_precision
@@ -325,7 +329,7 @@ class GridField(nn.Module):
         with self._mlp_autocast(x):
             h = self.density_net(enc)
         h = h.to(enc.dtype)
-        sigma = density_activation(h[:, 0], self.density_act) * inside.to(h.dtype)
+        sigma = density_activation(h[:, 0], self.density_act) * self.density_scale.to(h.dtype) * inside.to(h.dtype)
         return sigma, h[:, 1:]
 
     def _mlp_autocast(self, x: Tensor) -> torch.autocast:

@@ -68,6 +68,8 @@ class NerfMLP(nn.Module):
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", check_aabb(aabb, "NerfMLP"))
+        # Densities per box length (see GridField): σ = act(h) / E, E the box's longest side.
+        self.register_buffer("density_scale", 1.0 / (self.aabb[1] - self.aabb[0]).max())
         if n_layers < 1 or width < 1:
             raise ValueError(f"NerfMLP: n_layers and width must be >= 1, got {n_layers}, {width}")
         if any(s < 0 or s >= n_layers - 1 for s in skips):
@@ -127,7 +129,7 @@ class NerfMLP(nn.Module):
         """sigma (N,) and the 256-d colour feature (N, feature_dim) at points x (N, 3)."""
         self._check(x, "x")
         h, inside = self._trunk(x, cov)
-        sigma = density_activation(self.sigma_head(h).squeeze(-1), self.density_act) * inside.to(h.dtype)
+        sigma = density_activation(self.sigma_head(h).squeeze(-1), self.density_act) * self.density_scale.to(h.dtype) * inside.to(h.dtype)
         return sigma, self.feature_head(h)
 
     def density(self, x: Tensor, cov: Tensor | None = None) -> Tensor:

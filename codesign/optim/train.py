@@ -170,7 +170,8 @@ def train_field(
         extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
             ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
             when the dataset has them; ``outputs`` is :func:`render_rays`'s dict plus ``zdepth``.
-        extra_param_groups: Adam parameter groups (dicts with ``params`` and ``lr``) trained alongside.
+        extra_param_groups: Adam parameter groups (dicts with ``params`` and ``lr``, optionally their own
+            ``lr_decay``) trained alongside.
         ray_transform: ``(view_idx (B,), origins (B, 3), dirs (B, 3)) -> (origins, dirs)``, applied to every
             batch before rendering (pose refinement); if it is an ``nn.Module`` its state is checkpointed.
         checkpoint_path, checkpoint_every: atomic checkpoints every so many steps and at the end.
@@ -274,9 +275,9 @@ def train_field(
             break
         prog = min(1.0, max(frac_steps, frac_time))
         t0 = time.perf_counter()
-        factor = lr_decay**prog
         for g, b in zip(opt.param_groups, base_lrs):
-            g["lr"] = b * factor
+            # A group may bring its own schedule: "lr_decay" (factor reached at the end), e.g. BARF's pose lr.
+            g["lr"] = b * g.get("lr_decay", lr_decay) ** prog
         occ_active = grid is not None and step >= occupancy_warmup
         if occ_active and (step - occupancy_warmup) % occupancy_every == 0:
             grid.update(field.density, fraction=occupancy_fraction, generator=gen)
