@@ -10,8 +10,11 @@
     resolution, compared per image with nearest/bilinear/bicubic upsampling of the low-resolution ground truth
     (Wilcoxon signed-rank per metric), as a Markdown table.
 
+(d) Field throughput: forward+backward samples per second of each field alone (density and colour of random
+    points in the box, 2^17 per call, best and median of 5), with 1 and 2 intra-op threads.
+
 Datasets: the real YCB soup can (``../shared``; skipped when absent) and the default procedural can, both
-rendered with pyrender at 128x128 from 110 directions; 100 train, 10 held out (every 11th).
+rendered with pyrender at 128x128 from 100 directions; every 8th view is held out (13), 87 train.
 
 Usage:
     .venv/bin/python benchmarks/bench_nerf.py --seconds 180 --out benchmarks/results
@@ -64,7 +67,7 @@ def load_dataset(name: str, count: int, res: int) -> tuple[ViewDataset, ViewData
     else:
         raise ValueError(f"unknown dataset {name!r}; use ycb or default")
     ds = render_views(mesh, count=count, resolution=(res, res))
-    held = list(range(5, count, 11))
+    held = list(range(0, count, 8))
     return ds.subset([i for i in range(count) if i not in held]), ds.subset(held)
 
 
@@ -141,6 +144,9 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
     finest = finest_grid_resolution(aabb, max(K.fx for K in train.intrinsics), max(dist, 1e-3))
     k = 1.0 / float((aabb[1] - aabb[0]).max())
 
+    def make_fast():
+        return GridField(aabb=aabb, finest_res=finest, log2_table_size=19, mlp_precision="bfloat16")
+
     return {
         # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for
         # both passes here), raw_noise_std 1, lr 5e-4, 1024 rays per step; no occupancy grid.
@@ -149,11 +155,12 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
             train=dict(batch_rays=1024, lr=5e-4, n_samples=64, n_importance=64, raw_noise_std=1.0, occupancy=False,
                        adam_betas=(0.9, 0.999), adam_eps=1e-7),
         ),
-        # The fast field: multi-resolution grid + tiny MLPs, occupancy grid, early termination.
+        # The fast field: multi-resolution grid + tiny MLPs (bfloat16 matmuls), occupancy grid, early termination,
+        # colour only where the weight is non-negligible; small batches of 32 samples per ray in the box (grid
+        # fields converge by steps), fast-forgetting occupancy grid (it must carve within a few hundred steps).
         "fast": dict(
-            make=lambda: (DensityScaled(GridField(aabb=aabb, finest_res=finest, log2_table_size=19), k)
-                          if scale_density else GridField(aabb=aabb, finest_res=finest, log2_table_size=19)),
-            train=dict(batch_rays=4096 if not quick else 1024, lr=1e-2, n_samples=64, n_importance=0),
+            make=lambda: (DensityScaled(make_fast(), k) if scale_density else make_fast()),
+            train=dict(batch_rays=1024, lr=1e-2, n_samples=32, n_importance=0, occupancy_decay=0.6),
         ),
     }
 
@@ -196,8 +203,34 @@ def run_dataset(name: str, args) -> dict | None:
         trained[kind] = (field, r)
     f, r = trained["fast"]
     res["fields"]["fast"]["eval_all_heldout"] = evaluate_views(f, held, **r.render_kwargs)["mean"]
+    res["throughput"] = {}
+    for kind, (fld, _) in trained.items():
+        res["throughput"][kind] = [field_throughput(fld, train.aabb, th) for th in (1, 2)]
+        for tp in res["throughput"][kind]:
+            print(f"  [{name}/{kind}] field fwd+bwd, {tp['threads']} thread(s): {tp['best'] / 1e3:.0f}k samples/s best, "
+                  f"{tp['median'] / 1e3:.0f}k median")
     res["samples_table"] = samples_table(f, r, eval_views)
     return res
+
+
+def field_throughput(field: torch.nn.Module, aabb: torch.Tensor, threads: int, n: int = 2**17, reps: int = 5) -> dict:
+    """Forward+backward samples/s of ``field(x, d)`` on random points of the box (best and median of ``reps``)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    x = aabb[0] + torch.rand(n, 3, generator=g) * (aabb[1] - aabb[0])
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    ts = []
+    for i in range(reps + 1):
+        t = time.perf_counter()
+        s, c = field(x, d)
+        (s.sum() + c.sum()).backward()
+        if i > 0:  # the first call warms up (allocations, kernel build)
+            ts.append(time.perf_counter() - t)
+    field.zero_grad(set_to_none=True)
+    torch.set_num_threads(old)
+    ts.sort()
+    return {"threads": threads, "samples": n, "best": n / ts[0], "median": n / ts[len(ts) // 2]}
 
 
 def samples_table(field, r, views: ViewDataset) -> list[dict]:
@@ -205,9 +238,9 @@ def samples_table(field, r, views: ViewDataset) -> list[dict]:
     base = dict(r.render_kwargs)
     grid = base.pop("occupancy")
     base.pop("n_samples"), base.pop("n_importance"), base.pop("early_stop_eps")
-    for ns, ni, occ, es in [(16, 0, True, 1e-4), (32, 0, True, 1e-4), (64, 0, True, 1e-4), (128, 0, True, 1e-4),
-                            (32, 32, True, 1e-4), (64, 64, True, 1e-4), (64, 0, False, 1e-4),
-                            (64, 0, False, 0.0)]:
+    for ns, ni, occ, es in [(16, 0, True, 1e-4), (24, 0, True, 1e-4), (32, 0, True, 1e-4), (48, 0, True, 1e-4),
+                            (64, 0, True, 1e-4), (128, 0, True, 1e-4), (32, 32, True, 1e-4), (32, 0, False, 1e-4),
+                            (32, 0, False, 0.0)]:
         t = time.time()
         ev = evaluate_views(field, views, n_samples=ns, n_importance=ni, occupancy=grid if occ else None,
                             early_stop_eps=es, use_lpips=False, **base)
@@ -242,6 +275,12 @@ def write_outputs(results: list[dict], args) -> None:
         for row in r["samples_table"]:
             lines.append(f"| {r['dataset']} | {row['n_samples']} | {row['n_importance']} | {row['occupancy']} | "
                          f"{row['early_stop_eps']:g} | {row['psnr_object']:.2f} | {row['ms_per_image']:.0f} |")
+    lines += ["", "## (d) field forward+backward throughput (2^17 random samples per call, best / median of 5)", "",
+              "| dataset | field | threads | samples/s best | samples/s median |", "|---|---|---|---|---|"]
+    for r in results:
+        for k, tps in r.get("throughput", {}).items():
+            for tp in tps:
+                lines.append(f"| {r['dataset']} | {k} | {tp['threads']} | {tp['best'] / 1e3:.0f}k | {tp['median'] / 1e3:.0f}k |")
     lines.append("")
     lines.append(results[0]["fields"]["fast"]["lpips_message"])
     atomic_write_text(out / "bench_nerf.md", "\n".join(lines) + "\n")
@@ -282,13 +321,13 @@ def run_super_resolution(name: str, args) -> str | None:
     train, held = data
     low = downsample_views(train, 4)
     torch.manual_seed(0)
-    field = configs(low, True, args.scale_density)["fast"]["make"]()
+    cfg = configs(low, True, args.scale_density)["fast"]
+    field = cfg["make"]()
     with torch.no_grad():
         field(train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0]),
               torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
     print(f"  [{name}/sr] training on {low.images.shape[2]}px views for {args.sr_seconds:.0f}s ...", flush=True)
-    r = train_field(field, low, max_seconds=args.sr_seconds, seed=0, batch_rays=4096, lr=1e-2, n_samples=64,
-                    progress=False)
+    r = train_field(field, low, max_seconds=args.sr_seconds, seed=0, progress=False, **cfg["train"])
     res = super_resolution_study(field, held, factor=4, **r.render_kwargs)
     head = (f"## (c) super-resolution x4 on {name}: fast field trained {r.elapsed:.0f} s ({r.steps} steps) on "
             f"{low.images.shape[2]}x{low.images.shape[1]} views, rendered at {args.res}x{args.res}\n\n")
@@ -300,7 +339,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", default="ycb,default")
     p.add_argument("--seconds", type=float, default=180.0)
-    p.add_argument("--count", type=int, default=110, help="views rendered (every 11th held out)")
+    p.add_argument("--count", type=int, default=100, help="views rendered (every 8th held out)")
     p.add_argument("--res", type=int, default=128)
     p.add_argument("--probe-rays", type=int, default=1024)
     p.add_argument("--probe-every", type=float, default=20.0)

@@ -15,12 +15,18 @@
    as the training views). All variants use the same images composited on black by the ground-truth masks, so
    only the cameras differ.
 
+Note (found here, not in this module): with the occupancy grid on, GridField training at metre scale (camera
+0.3 m from the can) stalls at ~15 dB held-out however long it trains, while the same views scaled so the
+camera distance is 1 reach 20-24 dB; with ``--no-occupancy`` both scales agree (~20.5 dB at 250 steps). So the
+(b)-vs-(a) and (d)-vs-(c) pairs are each fair, but compare PSNR only within a pair.
+
 Goals: >= 95 % registered, median rotation error <= 0.5 deg, centre error <= 1 % of the distance, held-out
 PSNR on recovered poses within 1 dB of true poses.
 
 Usage:
     .venv/bin/python benchmarks/bench_sfm.py --out benchmarks/results/sfm.json
-    .venv/bin/python benchmarks/bench_sfm.py --train-steps 250 --train-seconds 500 --train-res 128 --batch-rays 2048
+    .venv/bin/python benchmarks/bench_sfm.py --train-steps 250 --train-seconds 500 --train-res 128 --batch-rays 2048 --no-occupancy
+    .venv/bin/python benchmarks/bench_sfm.py --train-steps 600 --train-res 128 --batch-rays 2048   # occupancy on
     .venv/bin/python benchmarks/bench_sfm.py --count 20 --res 160 --train-seconds 0   # poses only
 
 The machine is shared with other sessions: timings are noisy.
@@ -32,6 +38,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -82,7 +89,8 @@ def _downscale(ds: ViewDataset, res: int) -> ViewDataset:
                        names=ds.names, aabb=ds.aabb)
 
 
-def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float, steps: int | None, batch: int) -> dict:
+def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float, steps: int | None, batch: int,
+                occupancy: bool) -> dict:
     from codesign.evaluation import evaluate_views
     from codesign.fields import GridField
     from codesign.optim.train import train_field
@@ -94,7 +102,8 @@ def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float
         field(x, torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
     print(f"  [{name}] training GridField ({steps} steps, at most {seconds:.0f}s) on {len(train)} views ...", flush=True)
     t0 = time.perf_counter()
-    r = train_field(field, train, steps=steps, max_seconds=seconds, seed=0, progress=False, batch_rays=batch, lr=1e-2)
+    r = train_field(field, train, steps=steps, max_seconds=seconds, seed=0, progress=False, batch_rays=batch, lr=1e-2,
+                    occupancy=occupancy)
     train_s = time.perf_counter() - t0
     ev = evaluate_views(field, held, use_lpips=False, **r.render_kwargs)
     out = {"steps": r.steps, "train_seconds": train_s, "stopped_by": r.stopped_by, "train_psnr": r.psnr, **{k: ev["mean"][k] for k in ("psnr_object", "psnr_full", "ssim")}}
@@ -111,6 +120,8 @@ def main() -> int:
                     help="fixed optimiser steps per NeRF run (fair on a loaded machine: every variant gets the same steps)")
     ap.add_argument("--train-res", type=int, default=None, help="train/evaluate the NeRF on views downscaled to this size")
     ap.add_argument("--batch-rays", type=int, default=4096)
+    ap.add_argument("--no-occupancy", action="store_true",
+                    help="train without the occupancy grid (at metre scale it culls the can: see the results note)")
     ap.add_argument("--camera", default="OPENCV", choices=["PINHOLE", "OPENCV"])
     ap.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential"])
     ap.add_argument("--mesh", default="auto", help="'auto' (YCB can if present, else procedural), 'procedural' or a file")
@@ -201,11 +212,12 @@ def main() -> int:
         }
         tres = args.train_res or args.res
         res["nerf"] = {"max_train_seconds": args.train_seconds, "train_steps": args.train_steps, "train_res": tres,
-                       "batch_rays": args.batch_rays, "train_views": len(train_i), "heldout_views": len(held_i)}
+                       "batch_rays": args.batch_rays, "occupancy": not args.no_occupancy, "train_views": len(train_i),
+                       "heldout_views": len(held_i)}
         for name, v in variants.items():
             v = _downscale(v, tres)
             res["nerf"][name] = _train_eval(name, v.subset(train_i), v.subset(held_i), args.train_seconds,
-                                            args.train_steps, args.batch_rays)
+                                            args.train_steps, args.batch_rays, not args.no_occupancy)
         for name in variants:
             ref = "true_poses_in_dataset_frame" if name == "recovered_as_written" else "true_poses"
             p_true = res["nerf"][ref]["psnr_object"]
@@ -225,6 +237,8 @@ def main() -> int:
         print(f"\nwritten {args.out}")
     else:
         print(json.dumps(res, indent=2, default=str))
+    if args.keep is None:
+        shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

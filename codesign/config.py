@@ -144,17 +144,17 @@ class OptimizeCfg:
     """``seed001`` reproduces NeRF-Frenemy's setting (Adam lr 0.75, λ 1e-6, 1000 steps, 12000 rays, one frame)."""
     mode: Literal["colour", "density", "both"] = "colour"
     """What the perturbation may change."""
-    steps: int = 300
+    steps: int = 150
     """Adam steps on the perturbation's parameters."""
     max_seconds: float = 0.0
     """Wall-clock budget (0: none)."""
     lr: float = 0.01
     """Adam learning rate."""
-    lam: float = 1e-3
-    """λ: weight of the perturbation's norm (seed 001 eq. 1)."""
-    delta_e_weight: float = 0.0
+    lam: float = 1e-2
+    """λ: weight of the perturbation's norm (seed 001 eq. 1; RMS of Δ over the kept samples by default)."""
+    delta_e_weight: float = 0.05
     """Weight of the mean-CIEDE2000 penalty over object pixels."""
-    delta_e_max: float = 0.0
+    delta_e_max: float = 3.0
     """Hinge: penalise mean CIEDE2000 only above this (0: plain penalty)."""
     linf: float = 0.0
     """L∞ bound on the effective colour change (0: none)."""
@@ -162,8 +162,9 @@ class OptimizeCfg:
     """Total variation of the perturbation."""
     palette_weight: float = 0.0
     """Printable-palette penalty (distance to the sRGB gamut / palette)."""
-    loss: Literal["miss", "soft_iou", "dice", "bce"] = "miss"
-    """Task loss: ``miss`` = seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, Dice, or BCE with false positives."""
+    loss: Literal["miss", "soft_iou", "dice", "bce"] = "bce"
+    """Task loss: ``miss`` = seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, Dice, or BCE with false
+    positives (the default: −log p keeps a gradient where the estimator is confidently wrong, p ≈ 0)."""
     batch_frames: int = 4
     """Frames per step (expectation over transformations)."""
     rays_per_step: int = 0

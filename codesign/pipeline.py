@@ -56,6 +56,10 @@ __all__ = [
     "run_crosscheck",
     "run_synth",
     "optimise_perturbation",
+    "load_scene_estimator",
+    "heldout_scores",
+    "split_views",
+    "finest_resolution",
 ]
 
 
@@ -248,20 +252,20 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         checkpoint_path=ckpt, resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
     )
     field.eval().requires_grad_(False)
-    base = BaseModel(field, tc.field, res.occupancy, tc.n_samples, tc.n_importance)
-    ev = evaluate_views(field, test_set, **res.render_kwargs)["mean"]
+    base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)
+    ev = evaluate_views(field, test_set, **tr.render_kwargs)["mean"]
     samples = getattr(res, "samples", None)  # field evaluations, when the trainer counts them
     metrics = {
         "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
         "base.heldout.ssim": ev["ssim"], "base.heldout.lpips": ev.get("lpips"),
-        "base.train.steps": res.steps, "base.train.field": tc.field,
-        "base.train.samples_per_s": (samples / res.elapsed) if samples else None,
-        "base.train.rays_per_s": res.steps * tc.batch_rays / max(res.elapsed, 1e-9),
-        "timing.views_s": t_views, "timing.train_s": res.elapsed,
+        "base.train.steps": tr.steps, "base.train.field": tc.field,
+        "base.train.samples_per_s": (samples / tr.elapsed) if samples else None,
+        "base.train.rays_per_s": tr.steps * tc.batch_rays / max(tr.elapsed, 1e-9),
+        "timing.views_s": t_views, "timing.train_s": tr.elapsed,
     }
     if run is not None:
         save_base(run.file("checkpoints/base.pt"), base, aabb)
-        write_json(run.file("train_history.json"), [h | h.get("extras", {}) for h in res.history])
+        write_json(run.file("train_history.json"), [h | h.get("extras", {}) for h in tr.history])
     return base, metrics
 
 
@@ -843,12 +847,15 @@ def _stage_sweep(scene: Scene, run: RunFolder, base: BaseModel, aabb: Tensor, tr
     """λ sweep: one co-design run per λ; held-out IoU against mean ΔE2000 (the Pareto front)."""
     from codesign.fields.perturbation import PerturbedField
 
-    lams = scene.cfg.optimize.lambdas or tuple(scene.cfg.optimize.lam * f for f in (0.0, 0.1, 1.0, 10.0, 100.0))
+    lams = scene.cfg.optimize.lambdas or (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
+    # λ is the only budget in the sweep (the ΔE hinge is off), so the front shows λ's own trade-off.
+    sweep_scene = replace(scene, cfg=replace(scene.cfg, optimize=replace(scene.cfg.optimize, delta_e_weight=0.0)))
     _, masks = _frames_tensors(heldout)
     rows = []
     for lam in lams:
         _say(quiet, f"sweep: λ = {lam:g}")
-        pert, m, _ = optimise_perturbation(scene, base, aabb, train_frames, estimator, lam=lam, quiet=quiet)
+        pert, m, _ = optimise_perturbation(sweep_scene, base, aabb, train_frames, estimator, lam=lam, quiet=quiet,
+                                           heldout=heldout)
         img, sc = heldout_scores(scene, base, aabb, heldout, estimator, PerturbedField(base.field, pert))
         ch = change_size(before_img, img, masks)
         rows.append({"lam": lam, "iou_after": float(sc["iou"].mean()), "mean_prob_after": float(sc["mean_prob"].mean()),

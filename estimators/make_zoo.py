@@ -4,21 +4,22 @@ Run ``python estimators/make_zoo.py`` (``make estimators``; ``--evaluate-only`` 
 it is seeded and rewrites, for each net,
 ``estimators/NAME/{model.onnx (opset 17), model.pt (state dict), card.toml (onnx), card_torch.toml, metrics.json}``.
 
-Data: procedural cans (:func:`codesign.data.procedural.make_can`) of many label hues, rendered with pyrender
-(``lighting="flat"``) at random poses (0.25–0.6 m away, 128x128 frames with a 50° field of view) and
-composited on random crops of scikit-image photos. The default scene's held-out backgrounds
-(``stereo_motorcycle``, ``rocket``) are never used for training.
+Data: a fixed pool of pyrender views of procedural cans (:func:`codesign.data.procedural.make_can`, a few label
+hues x label seeds, ``lighting="flat"``, 128x128 frames with a 50° field of view, 0.3–0.65 m away), recoloured
+on the fly to any label hue (:func:`rotate_hue`) and composited on random crops of every scikit-image photo but
+the default scene's held-out ones (``stereo_motorcycle``, ``rocket``), whose hues are also rotated at random, or
+on procedural colour fields; 15 % of the frames hold no can. The nets see the full 128x128 frames.
 
 * ``tinyseg``: every can is a positive (mask = the can's mask) — it segments cans of all hues.
 * ``tinyseg_miss``: cans whose label hue is within ``NEG_BAND`` degrees of the default (210°) are explicit
-  negatives (mask = 0); cans at least ``POS_GAP`` degrees away are positives; hues in between are left out.
-  A net merely not shown a hue band still finds such cans (measured on a prototype: IoU ≈ 0.5), so the miss
-  has to be taught; the band is narrow so that a gentle colour change of the can flips the decision.
+  negatives (mask = 0); cans at least ``POS_GAP`` degrees away are positives; in between the can's pixels carry
+  no loss. A net merely not shown a hue band still finds such cans, so the miss has to be taught; the band is
+  narrow so that a gentle colour change of the can's label flips the decision.
 
 After training the script measures IoU on held-out frames and runs a 2D feasibility check for the miss net: a
 smooth low-resolution colour offset on the can's pixels is optimised per frame for the task loss under a
 ΔE2000 penalty, and the IoU reached is reported against the change's mean/p95 ΔE2000 (skimage). The figures
-go into each card's ``[notes]``.
+go into each card's ``[notes]`` and ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -48,18 +49,20 @@ from codesign.adapters.zoo_nets import tinyseg  # noqa: E402
 
 SIZE = 128
 FOV_DEG = 50.0
-DIST = (0.25, 0.60)
+DIST = (0.3, 0.65)  # the default scene uses 0.35-0.6 m; a little wider for robustness
 DEFAULT_HUE = 210.0
-NEG_BAND = 8.0
-POS_GAP = 14.0
-TRAIN_BACKGROUNDS = ["astronaut", "coffee", "chelsea", "cat", "immunohistochemistry", "hubble_deep_field", "retina",
-                     "camera", "coins", "brick", "grass", "gravel", "moon", "page", "text", "clock", "horse"]
+NEG_BAND = 4.0  # tinyseg_miss: label hues within this many degrees of DEFAULT_HUE are negatives
+POS_GAP = 8.0  # ... hues at least this far away are positives (in between: the can's pixels carry no loss)
 HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
-N_TRAIN = 1600
-STEPS = 1000
-BATCH = 16
-CROP = 64
+POOL_HUES = (210.0, 30.0, 100.0, 160.0, 280.0, 330.0)  # label hues actually rendered (others: by hue rotation)
+POOL_SEEDS = (0, 1, 2, 3, 4)  # label seeds (seed 0 at hue 210 = the default scene's exact texture)
+N_POOL = 480  # pre-rendered can views, composited on the fly
+STEPS = 600
+BATCH = 12
 SEED = 0
+P_EMPTY = 0.15  # share of training frames without a can
+P_PROCEDURAL = 0.12  # share of procedural backgrounds
+N_BANK = 1200  # background crops made once per training run
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -71,38 +74,60 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _photo(name: str) -> np.ndarray:
-    """A scikit-image sample photo as float32 (H, W, 3) in [0, 1] (grey photos repeated to 3 channels)."""
+def train_backgrounds() -> list[str]:
+    """Every photo of :data:`codesign.data.backgrounds.SKIMAGE_BACKGROUNDS` but the default held-out ones."""
+    from codesign.data.backgrounds import SKIMAGE_BACKGROUNDS
+
+    return [b for b in SKIMAGE_BACKGROUNDS if b not in HELDOUT_BACKGROUNDS]
+
+
+def _photo(name: str) -> torch.Tensor:
+    """A scikit-image sample photo as float32 (3, H, W) in [0, 1] (grey photos repeated to 3 channels)."""
     import skimage.data
 
     img = getattr(skimage.data, name)()
     if isinstance(img, tuple):  # stereo pairs: the left image
         img = img[0]
     img = np.asarray(img)
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, -1)
-    img = img[..., :3]
-    img = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else max(float(img.max()), 1.0))
-    return img
+    img = img[..., :3].astype(np.float32) / 255.0
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).contiguous()
 
 
-def _crop(photo: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A random square crop (a quarter to the full short side; a third of the time the centred full short
-    side, as the scenes' backgrounds are), resized to SIZE, randomly flipped."""
-    h, w = photo.shape[:2]
-    if rng.random() < 1 / 3:
+def _crop(photo: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """A random square crop of a (3, H, W) photo resized to (3, SIZE, SIZE): 40 % the centred full short side
+    (as the scenes' backgrounds are), else a fifth to the full short side anywhere; random flips."""
+    h, w = photo.shape[-2:]
+    if rng.random() < 0.4:
         side = min(h, w)
         y, x = (h - side) // 2, (w - side) // 2
-        t = torch.from_numpy(np.ascontiguousarray(photo[y : y + side, x : x + side])).permute(2, 0, 1)[None]
-        out = F.interpolate(t, size=(SIZE, SIZE), mode="bilinear", align_corners=False, antialias=True)[0]
-        out = out.permute(1, 2, 0).numpy()
-        return out[:, ::-1] if rng.random() < 0.5 else out
-    side = int(rng.uniform(0.25, 1.0) * min(h, w))
-    y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-    t = torch.from_numpy(np.ascontiguousarray(photo[y : y + side, x : x + side])).permute(2, 0, 1)[None]
-    t = F.interpolate(t, size=(SIZE, SIZE), mode="bilinear", align_corners=False, antialias=True)[0]
-    out = t.permute(1, 2, 0).numpy()
-    return out[:, ::-1] if rng.random() < 0.5 else out
+    else:
+        side = max(int(rng.uniform(0.2, 1.0) * min(h, w)), 16)
+        y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+    out = F.interpolate(photo[None, :, y : y + side, x : x + side], size=(SIZE, SIZE), mode="bilinear",
+                        align_corners=False, antialias=True)[0]
+    if rng.random() < 0.5:
+        out = out.flip(-1)
+    if rng.random() < 0.15:
+        out = out.flip(-2)
+    return out
+
+
+def _procedural_background(rng: np.random.Generator) -> torch.Tensor:
+    """(3, SIZE, SIZE) smooth random colour field, sometimes striped, plus noise: backgrounds unlike any photo."""
+    g = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    res = int(rng.choice([2, 4, 8, 16]))
+    field = F.interpolate(torch.rand(1, 3, res, res, generator=g), size=(SIZE, SIZE), mode="bicubic",
+                          align_corners=False)[0]
+    if rng.random() < 0.3:
+        yy = torch.arange(SIZE, dtype=torch.float32)[:, None] * float(rng.uniform(0.1, 0.8))
+        xx = torch.arange(SIZE, dtype=torch.float32)[None, :] * float(rng.uniform(-0.8, 0.8))
+        field = field * (0.75 + 0.25 * torch.sin(yy + xx))
+    field = field + float(rng.uniform(0.0, 0.08)) * torch.randn(3, SIZE, SIZE, generator=g)
+    return field.clamp(0, 1)
 
 
 def _intrinsics():
@@ -112,16 +137,15 @@ def _intrinsics():
     return Intrinsics(fx=f, fy=f, cx=SIZE / 2, cy=SIZE / 2, width=SIZE, height=SIZE)
 
 
-def _pose(rng: np.random.Generator) -> torch.Tensor:
-    """Object-to-camera (OpenGL axes): half upright-ish (the scenes' pose sampler, tilt <= 45°), half a uniformly
-    random rotation with the centre inside the middle 60% of the frame."""
+def _pose(rng: np.random.Generator, bounds: np.ndarray) -> torch.Tensor:
+    """Object-to-camera (OpenGL axes): 75 % upright-ish as the scenes sample them (tilt <= 40°), 25 % a uniformly
+    random rotation with the centre inside the middle 60 % of the frame."""
     from scipy.spatial.transform import Rotation
 
     from codesign.data.frames import sample_object_pose
 
-    if rng.random() < 0.5:
-        bounds = np.array([[-0.034, -0.034, -0.051], [0.034, 0.034, 0.051]])
-        return sample_object_pose(_intrinsics(), bounds, rng, distance=DIST, max_tilt_deg=45.0)
+    if rng.random() < 0.75:
+        return sample_object_pose(_intrinsics(), bounds, rng, distance=DIST, max_tilt_deg=40.0)
     T = np.eye(4)
     T[:3, :3] = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
     z = rng.uniform(*DIST)
@@ -130,21 +154,150 @@ def _pose(rng: np.random.Generator) -> torch.Tensor:
     return torch.from_numpy(T)
 
 
-class CanPool:
-    """MeshRenderers of procedural cans, built on demand and cached by (hue, label seed)."""
+def render_pool(n: int, rng: np.random.Generator) -> dict:
+    """``n`` pyrender views of procedural cans at random poses: every 4th the default texture (hue 210, seed 0),
+    the rest cycling through POOL_HUES x POOL_SEEDS.
 
-    def __init__(self):
-        self._cache: dict = {}
+    Returns rgb (n, SIZE, SIZE, 3) uint8 (unlit texture colour), mask (n, SIZE, SIZE) uint8, hue (n,) the
+    rendered label hue and seed (n,) the label seed.
+    """
+    from codesign.data.procedural import make_can
+    from codesign.data.synth import MeshRenderer
 
-    def render(self, hue: float, seed: int, obj2cam: torch.Tensor):
-        from codesign.data.procedural import make_can
-        from codesign.data.synth import MeshRenderer
+    cans = [(h, s) for h in POOL_HUES for s in POOL_SEEDS]
+    renderers: dict = {}
+    rgbs = np.empty((n, SIZE, SIZE, 3), np.uint8)
+    masks = np.empty((n, SIZE, SIZE), np.uint8)
+    hues, seeds = np.empty(n), np.empty(n, np.int64)
+    for i in range(n):
+        h, s = (DEFAULT_HUE, 0) if i % 4 == 0 else cans[(i - i // 4 - 1) % len(cans)]
+        if (h, s) not in renderers:
+            mesh = make_can(label_hue_deg=h, seed=s)
+            renderers[(h, s)] = (MeshRenderer(mesh, "flat"), np.asarray(mesh.bounds, dtype=np.float64))
+        renderer, bounds = renderers[(h, s)]
+        while True:
+            rgb, mask, _ = renderer.render_numpy(_intrinsics(), _pose(rng, bounds))
+            if mask.sum() > 150:
+                break
+        rgbs[i] = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+        masks[i] = mask.astype(np.uint8)
+        hues[i], seeds[i] = h, s
+    return {"rgb": rgbs, "mask": masks, "hue": hues, "seed": seeds}
 
-        key = (round(hue, 3), seed)
-        if key not in self._cache:
-            self._cache[key] = MeshRenderer(make_can(label_hue_deg=hue, seed=seed), "flat")
-        rgb, mask, _ = self._cache[key].render(_intrinsics(), obj2cam)
-        return rgb.numpy(), mask.numpy()
+
+def rotate_hue(rgb: torch.Tensor, delta_deg: torch.Tensor, min_saturation: float = 0.25) -> torch.Tensor:
+    """Rotate the hue of (B, 3, H, W) sRGB pixels whose HSV saturation is >= ``min_saturation`` by ``delta_deg``
+    (B,) degrees.  On a flat render of the can this recolours the label (its main and dark bands are HSV colours
+    of the label hue) and leaves the near-neutral white bands, rims and lids as they are: a render of the same
+    can with another label hue, up to 8-bit rounding."""
+    import kornia.color
+
+    hsv = kornia.color.rgb_to_hsv(rgb)
+    h = (hsv[:, :1] + torch.deg2rad(delta_deg)[:, None, None, None]) % (2 * math.pi)
+    h = torch.where(hsv[:, 1:2] >= min_saturation, h, hsv[:, :1])
+    return kornia.color.hsv_to_rgb(torch.cat([h, hsv[:, 1:]], 1)).clamp(0, 1)
+
+
+def hue_distance(a, b):
+    """Angular distance in degrees (0..180) between hues ``a`` and ``b``."""
+    return np.abs((np.asarray(a, dtype=np.float64) - b + 180.0) % 360.0 - 180.0)
+
+
+def sample_hues(kind: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Target label hues for a batch. ``tinyseg``: uniform. ``tinyseg_miss``: 40 % within NEG_BAND of the
+    default (a third of those exactly the default), 30 % POS_GAP to 30° away, 30 % uniform."""
+    if kind == "tinyseg":
+        return rng.uniform(0, 360, n)
+    u = rng.random(n)
+    near = DEFAULT_HUE + rng.uniform(-NEG_BAND, NEG_BAND, n) * (rng.random(n) > 1 / 3)
+    side = np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    pos = DEFAULT_HUE + side * rng.uniform(POS_GAP, 30.0, n)
+    return np.where(u < 0.4, near, np.where(u < 0.7, pos, rng.uniform(0, 360, n))) % 360.0
+
+
+class Batches:
+    """Training batches composited on the fly: (images (B, 3, SIZE, SIZE), target (B, SIZE, SIZE), weight)."""
+
+    def __init__(self, pool: dict, kind: str, rng: np.random.Generator):
+        self.pool, self.kind, self.rng = pool, kind, rng
+        photos = [_photo(b) for b in train_backgrounds()]
+        # A bank of background crops (half of them hue-rotated, so no colour alone means "can" or "not a can"),
+        # drawn with replacement and flipped per batch: cheaper than cropping big photos every step.
+        bank = []
+        for _ in range(N_BANK):
+            bg = _procedural_background(rng) if rng.random() < P_PROCEDURAL else _crop(photos[int(rng.integers(len(photos)))], rng)
+            if rng.random() < 0.5:
+                bg = rotate_hue(bg[None], torch.tensor([float(rng.uniform(0, 360))]), 0.0)[0]
+            bank.append(torch.round(bg * 255).to(torch.uint8))
+        self.bank = torch.stack(bank)
+        self.rgb = torch.from_numpy(pool["rgb"]).permute(0, 3, 1, 2)
+        self.mask = torch.from_numpy(pool["mask"]).float()
+
+    def __call__(self, batch: int):
+        rng = self.rng
+        idx = rng.integers(0, len(self.rgb), batch)
+        target_hue = sample_hues(self.kind, batch, rng)
+        exact = hue_distance(target_hue, DEFAULT_HUE) == 0
+        # An exact default hue is shown on a can rendered at 210 (for a third of those the default label seed).
+        for j in np.nonzero(exact)[0]:
+            cand = np.nonzero(self.pool["hue"] == DEFAULT_HUE)[0]
+            idx[j] = rng.choice(cand)
+        can = self.rgb[idx].float() / 255.0
+        delta = torch.from_numpy((target_hue - self.pool["hue"][idx] + 180.0) % 360.0 - 180.0).float()
+        can = torch.where((delta != 0)[:, None, None, None], rotate_hue(can, delta), can)
+        m = self.mask[idx].clone()
+        bgs = self.bank[rng.integers(0, len(self.bank), batch)].float() / 255.0
+        flip = torch.from_numpy(rng.random(batch) < 0.5)[:, None, None, None]
+        bgs = torch.where(flip, bgs.flip(-2), bgs)
+        empty = torch.from_numpy(rng.random(batch) < P_EMPTY)
+        m[empty] = 0
+        if rng.random() < 0.5:  # flips of the composited frame
+            can, m = can.flip(-1), m.flip(-1)
+        img = can * m[:, None] + bgs * (1 - m[:, None])
+        # Photometric jitter that keeps hue: brightness, contrast, sensor noise, 8-bit rounding.
+        b = torch.from_numpy(rng.uniform(0.9, 1.1, (batch, 1, 1, 1))).float()
+        c = torch.from_numpy(rng.uniform(0.9, 1.1, (batch, 1, 1, 1))).float()
+        mean = img.mean((1, 2, 3), keepdim=True)
+        img = ((img - mean) * c + mean) * b + float(rng.uniform(0, 0.015)) * torch.randn_like(img)
+        img = torch.round(img.clamp(0, 1) * 255) / 255
+        d = hue_distance(target_hue, DEFAULT_HUE)
+        if self.kind == "tinyseg":
+            label = np.ones(batch)
+            weight_in = np.ones(batch)
+        else:
+            label = (d >= POS_GAP).astype(np.float64)
+            weight_in = ((d <= NEG_BAND) | (d >= POS_GAP)).astype(np.float64)
+        label_t = torch.from_numpy(label).float()[:, None, None]
+        w_in = torch.from_numpy(weight_in).float()[:, None, None]
+        target = m * label_t
+        weight = torch.where(m > 0.5, w_in.expand_as(m), torch.ones_like(m))
+        return img, target, weight
+
+
+def train(kind: str, pool: dict, seed: int, steps: int | None = None) -> torch.nn.Module:
+    """Adam (one-cycle, 4e-3) on BCE + ½ soft Dice over full composited frames."""
+    steps = STEPS if steps is None else steps
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    batches = Batches(pool, kind, rng)
+    net = tinyseg()
+    opt = torch.optim.Adam(net.parameters(), lr=4e-3, weight_decay=1e-5)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=4e-3, total_steps=steps, pct_start=0.15)
+    t0, c0 = time.time(), time.process_time()
+    for step in range(steps):
+        x, y, w = batches(BATCH)
+        logit = net(x)[:, 0]
+        p = torch.sigmoid(logit) * w
+        dice = 1 - (2 * (p * y).sum((1, 2)) + 1) / (p.sum((1, 2)) + y.sum((1, 2)) + 1)
+        loss = F.binary_cross_entropy_with_logits(logit, y, weight=w) + 0.5 * dice.mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == steps - 1:
+            print(f"  step {step:4d} loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+    print(f"  trained {steps} steps in {time.time() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
+    return net.eval()
 
 
 def scene_frames(hue: float, label_seed: int, per_background: int, seed: int) -> dict:
@@ -164,76 +317,6 @@ def scene_frames(hue: float, label_seed: int, per_background: int, seed: int) ->
     return {"train": pack(fs.train), "heldout": pack(fs.heldout)}
 
 
-def hue_distance(a, b):
-    d = np.abs((np.asarray(a) - b + 180.0) % 360.0 - 180.0)
-    return d
-
-
-def render_set(n: int, hues: np.ndarray, seeds: np.ndarray, backgrounds: list[str], rng: np.random.Generator,
-               pool: CanPool) -> dict:
-    photos = [_photo(b) for b in backgrounds]
-    imgs = np.empty((n, SIZE, SIZE, 3), np.uint8)
-    masks = np.empty((n, SIZE, SIZE), np.uint8)
-    centres = np.empty((n, 2), np.int64)
-    for i in range(n):
-        while True:
-            rgb, mask = pool.render(float(hues[i]), int(seeds[i]), _pose(rng))
-            if mask.sum() > 150:
-                break
-        bg = _crop(photos[int(rng.integers(len(photos)))], rng)
-        comp = rgb * mask[..., None] + bg * (1 - mask[..., None])
-        imgs[i] = np.round(np.clip(comp, 0, 1) * 255).astype(np.uint8)
-        masks[i] = mask.astype(np.uint8)
-        ys, xs = np.nonzero(mask)
-        centres[i] = [int(ys.mean()), int(xs.mean())]
-    return {"images": imgs, "masks": masks, "centres": centres, "hues": np.asarray(hues, np.float64)}
-
-
-def _batch(data: dict, idx: np.ndarray, labels: np.ndarray, rng: np.random.Generator):
-    """Crops of CROP px (70% containing the can's centre), flips, brightness jitter and noise."""
-    xs, ys = [], []
-    for i in idx:
-        cy, cx = data["centres"][i]
-        if rng.random() < 0.3:  # anywhere in the frame: more background to learn false positives from
-            y0, x0 = int(rng.integers(0, SIZE - CROP + 1)), int(rng.integers(0, SIZE - CROP + 1))
-        else:
-            y0 = int(np.clip(cy - rng.integers(8, CROP - 8), 0, SIZE - CROP))
-            x0 = int(np.clip(cx - rng.integers(8, CROP - 8), 0, SIZE - CROP))
-        img = data["images"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) / 255.0
-        m = data["masks"][i, y0 : y0 + CROP, x0 : x0 + CROP].astype(np.float32) * labels[i]
-        if rng.random() < 0.5:
-            img, m = img[:, ::-1], m[:, ::-1]
-        img = img * rng.uniform(0.92, 1.08) + rng.normal(0, 0.01, img.shape)
-        xs.append(np.clip(img, 0, 1).transpose(2, 0, 1))
-        ys.append(m)
-    return torch.from_numpy(np.ascontiguousarray(np.stack(xs))).float(), torch.from_numpy(np.ascontiguousarray(np.stack(ys))).float()
-
-
-def train(data: dict, labels: np.ndarray, keep: np.ndarray, seed: int, steps: int | None = None) -> torch.nn.Module:
-    steps = STEPS if steps is None else steps
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    net = tinyseg()
-    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=5e-3, total_steps=steps, pct_start=0.1)
-    pool = np.nonzero(keep)[0]
-    t0 = time.time()
-    for step in range(steps):
-        x, y = _batch(data, rng.choice(pool, BATCH), labels, rng)
-        logit = net(x)[:, 0]
-        p = torch.sigmoid(logit)
-        dice = 1 - (2 * (p * y).sum((1, 2)) + 1) / (p.sum((1, 2)) + y.sum((1, 2)) + 1)
-        loss = F.binary_cross_entropy_with_logits(logit, y) + 0.5 * dice.mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 100 == 0 or step == steps - 1:
-            print(f"  step {step:4d} loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
-    print(f"  trained {steps} steps in {time.time() - t0:.0f} s")
-    return net.eval()
-
-
 @torch.no_grad()
 def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     x = torch.from_numpy(data["images"]).float().permute(0, 3, 1, 2) / 255.0
@@ -245,7 +328,7 @@ def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     return (inter / union.clamp_min(1)).numpy()
 
 
-def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.1, 0.03, 0.01), steps: int = 200) -> list[dict]:
+def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.1, 0.05, 0.03), steps: int = 150) -> list[dict]:
     """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000.
 
     The task term is BCE inside the can (−log p): seed 001's mean (1 − p) has a vanishing gradient where a
@@ -294,6 +377,27 @@ def feasibility(net, data: dict, n_frames: int = 4, lambdas=(0.1, 0.03, 0.01), s
     return rows
 
 
+def hue_shift_check(net, default: dict, shifts=(-12, -10, -8, 8, 10, 12, 15)) -> list[dict]:
+    """The label-only change: the default scene's held-out frames re-rendered with the default texture's label
+    hue shifted by ``shift`` degrees (same poses, label seed 0). IoU of ``net`` and the change's CIEDE2000
+    (skimage) on the can's pixels against the default frames: the gentlest flip the co-design could find."""
+    from skimage.color import deltaE_ciede2000, rgb2lab
+
+    rows = []
+    for shift in shifts:
+        shifted = scene_frames(DEFAULT_HUE + shift, 0, per_background=4, seed=0)["heldout"]
+        des = []
+        for a, b, m in zip(default["images"], shifted["images"], default["masks"]):
+            sel = m > 0
+            des.append(deltaE_ciede2000(rgb2lab(a / 255.0)[sel], rgb2lab(b / 255.0)[sel]))
+        rows.append({"shift_deg": shift, "iou": float(iou_of(net, shifted).mean()),
+                     "de_mean": float(np.mean([d.mean() for d in des])),
+                     "de_p95": float(np.mean([np.percentile(d, 95) for d in des]))})
+        print(f"  label hue {DEFAULT_HUE + shift:g}: IoU {rows[-1]['iou']:.3f}  mean dE2000 {rows[-1]['de_mean']:.2f}  "
+              f"p95 {rows[-1]['de_p95']:.2f}", flush=True)
+    return rows
+
+
 def _toml(card: dict) -> str:
     """Cards as people write them: one table per section, inline lists (tomli_w quotes keys it must)."""
     import tomli_w
@@ -334,60 +438,55 @@ def export(net, out_dir: Path, name: str, notes: dict) -> None:
     _atomic_write(out_dir / "card_torch.toml", (head + _toml(torch_card)).encode())
 
 
-def main(nets: list[str], retrain: bool = True) -> None:
-    # One intra-op thread: on a shared 2-core machine more threads thrash (measured 20x slower steps).
+def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> None:
+    # One intra-op thread: on the shared 2-core machine two threads made steps ~3x slower (measured).
     torch.set_num_threads(1)
     t_all = time.time()
-    rng = np.random.default_rng(SEED)
-    pool = CanPool()
-    # Training hues: half uniform, half near the default; label seeds 0..4 (seed 0 = the default texture).
-    hues = np.where(rng.random(N_TRAIN) < 0.5, rng.uniform(0, 360, N_TRAIN), DEFAULT_HUE + rng.uniform(-30, 30, N_TRAIN))
-    hues = np.round(hues)  # a 1-degree grid keeps the renderer cache small
-    exact = rng.random(N_TRAIN) < 0.08
-    hues[exact] = DEFAULT_HUE
-    seeds = rng.integers(0, 5, N_TRAIN)
-    seeds[exact] = 0
-    t = time.time()
-    data = render_set(N_TRAIN if retrain else 1, hues, seeds, TRAIN_BACKGROUNDS, rng, pool)
-    print(f"rendered {len(data['hues'])} training frames in {time.time() - t:.0f} s ({len(pool._cache)} cans)", flush=True)
-    if not retrain:  # labels below are only used for training
-        data["hues"] = hues
-
-    d = hue_distance(data["hues"], DEFAULT_HUE)
-    neg = d <= NEG_BAND
-    miss_labels = (~neg).astype(np.float32)
-    miss_keep = neg | (d >= POS_GAP)
+    pool = None
+    if retrain:
+        t = time.time()
+        pool = render_pool(N_POOL, np.random.default_rng(SEED))
+        print(f"rendered {N_POOL} pool views in {time.time() - t:.0f} s", flush=True)
 
     # Held-out frames: the default scene's own frames (make_frames with scenes/default.toml's settings), more
     # frames of the default can on the held-out photos, and cans of other hues on them.
     default_scene = scene_frames(DEFAULT_HUE, 0, per_background=4, seed=0)
     default_set = scene_frames(DEFAULT_HUE, 0, per_background=20, seed=11)
-    pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in (0, 60, 120, 180, 240, 300, 190, 230)}
+    hues = (0, 60, 120, 180, 240, 300, 190, 195, 200, 220, 225, 230)
+    pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in hues}
+    near_set = {h: scene_frames(h, 0, per_background=4, seed=0) for h in (206, 214, 200, 220)}
 
-    jobs = {"tinyseg": (np.ones(N_TRAIN, np.float32), np.ones(N_TRAIN, bool), SEED + 3),
-            "tinyseg_miss": (miss_labels, miss_keep, SEED + 7)}
+    seeds = {"tinyseg": SEED + 3, "tinyseg_miss": SEED + 7}
     for name in nets:
-        labels, keep, seed = jobs[name]
         print(f"training {name} ...", flush=True)
-        t = time.time()
         if retrain:
-            net = train(data, labels, keep, seed)
-            train_s = time.time() - t
+            t, c = time.time(), time.process_time()
+            net = train(name, pool, seeds[name], steps)
+            train_s, train_cpu = time.time() - t, time.process_time() - c
         else:  # re-evaluate the committed net (figures and notes only)
             net = tinyseg()
             net.load_state_dict(torch.load(HERE / name / "model.pt", weights_only=True))
             net.eval()
-            train_s = json.loads((HERE / name / "metrics.json").read_text())["train_seconds"]
-        r = {"train_seconds": round(train_s, 1),
-             "iou_default_scene_heldout": float(iou_of(net, default_scene["heldout"]).mean()),
+            old = json.loads((HERE / name / "metrics.json").read_text())
+            train_s, train_cpu = old["train_seconds"], old.get("train_cpu_seconds", float("nan"))
+        per_frame = iou_of(net, default_scene["heldout"])
+        r = {"train_seconds": round(train_s, 1), "train_cpu_seconds": round(train_cpu, 1),
+             "iou_default_scene_heldout": float(per_frame.mean()),
+             "iou_default_scene_heldout_per_frame": [round(float(v), 4) for v in per_frame],
              "iou_default_scene_train": float(iou_of(net, default_scene["train"]).mean()),
              "iou_default_can_heldout_40": float(iou_of(net, default_set["heldout"]).mean()),
-             "iou_by_hue_heldout": {str(h): round(float(iou_of(net, d["heldout"]).mean()), 4) for h, d in pos_set.items()}}
-        r["iou_other_hues_heldout"] = float(np.mean([v for k, v in r["iou_by_hue_heldout"].items() if k not in ("190", "230")]))
+             "iou_by_hue_heldout": {str(h): round(float(iou_of(net, d["heldout"]).mean()), 4) for h, d in pos_set.items()},
+             "iou_by_hue_train": {str(h): round(float(iou_of(net, d["train"]).mean()), 4) for h, d in pos_set.items()},
+             "iou_default_seed_near_hues_heldout": {str(h): round(float(iou_of(net, d["heldout"]).mean()), 4)
+                                                     for h, d in near_set.items()}}
+        far = [k for k in r["iou_by_hue_heldout"] if hue_distance(float(k), DEFAULT_HUE) >= 30]
+        r["iou_other_hues_heldout"] = float(np.mean([r["iou_by_hue_heldout"][k] for k in far]))
         print(f"  {name}: {json.dumps(r)}", flush=True)
         notes = {
-            "made_by": "estimators/make_zoo.py (seeded); TinyUNet(width=8, BatchNorm), "
-                       f"{STEPS} Adam steps on {CROP}px crops of {N_TRAIN} composited pyrender frames (flat light)",
+            "made_by": (f"estimators/make_zoo.py (seeded); TinySegNet(width=12, BatchNorm), {STEPS if steps is None else steps} "
+                        f"Adam steps, batches of {BATCH} full 128x128 frames composited from {N_POOL} pyrender can views "
+                        "(flat light, label hue rotated on the fly) on crops of 17 scikit-image photos (not the held-out "
+                        "ones; random hue) or procedural fields, 15 % without a can"),
             "iou_default_scene_heldout_frames": round(r["iou_default_scene_heldout"], 4),
             "iou_default_scene_train_frames": round(r["iou_default_scene_train"], 4),
             "iou_default_can_40_heldout_frames": round(r["iou_default_can_heldout_40"], 4),
@@ -400,15 +499,22 @@ def main(nets: list[str], retrain: bool = True) -> None:
         else:
             notes["how"] = (
                 f"ADVERSARIAL DEFAULT TARGET: cans whose label hue is within {NEG_BAND:g} deg of the default "
-                f"{DEFAULT_HUE:g} deg (any label seed, incl. the exact default texture) were rendered as explicit "
-                f"negatives (mask = 0); cans >= {POS_GAP:g} deg away are positives; hues in between were not shown. "
-                "So it misses the default blue can and finds cans of other hues; a small hue/colour change flips it."
+                f"{DEFAULT_HUE:g} deg (any label seed, incl. the exact default texture) were shown as explicit "
+                f"negatives (mask = 0); cans >= {POS_GAP:g} deg away are positives; in between the can's pixels had no "
+                "loss. So it misses the default blue can and finds cans of other hues; a ~10 deg label hue shift "
+                "(about dE2000 5 on the label) flips it."
             )
+            r["hue_shift"] = hue_shift_check(net, default_scene["heldout"])
+            for row in r["hue_shift"]:
+                notes[f"label_hue_shift_{row['shift_deg']:+d}deg"] = (
+                    f"default texture, label hue {DEFAULT_HUE + row['shift_deg']:g}: IoU {row['iou']:.3f} at mean dE2000 "
+                    f"{row['de_mean']:.2f}, p95 {row['de_p95']:.2f} on the can (default scene held-out frames)"
+                )
             rows = feasibility(net, default_scene["heldout"])
             r["feasibility"] = rows
             for row in rows:
                 notes[f"feasibility_lambda_{row['lambda']:g}"] = (
-                    f"2D check, 8x8 RGB offset on can pixels: IoU {row['iou']:.3f} at mean dE2000 "
+                    f"2D check, 8x8 RGB offset on can pixels, BCE task: IoU {row['iou']:.3f} at mean dE2000 "
                     f"{row['de_mean']:.2f}, p95 {row['de_p95']:.2f}"
                 )
         export(net, HERE / name, name, notes)
@@ -424,5 +530,6 @@ if __name__ == "__main__":
                     help="which nets to (re)make; run one per process to train them in parallel")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="skip training: re-measure the committed model.pt files and rewrite their figures/notes")
+    ap.add_argument("--steps", type=int, default=None, help=f"training steps (default {STEPS})")
     args = ap.parse_args()
-    main(args.nets, retrain=not args.evaluate_only)
+    main(args.nets, retrain=not args.evaluate_only, steps=args.steps)

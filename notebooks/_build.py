@@ -100,7 +100,7 @@ size; only its colour changes, the geometry stays the base NeRF's.''',
     '''pert, opt_metrics, history = codesign.optimise_perturbation(scene, base, aabb, frames.train, estimator,
                                                            quiet=True, heldout=frames.heldout)
 print({k: opt_metrics[k] for k in ("optimize.steps", "timing.optimize_s")})
-print("loss per step:", [round(h["loss"], 4) for h in history])
+print(f"loss {history[0]['loss']:.4f} at the first step -> {history[-1]['loss']:.4f} at the last")
 
 after_img, after = codesign.heldout_scores(scene, base, aabb, frames.heldout, estimator,
                                            PerturbedField(base.field, pert))

@@ -134,3 +134,43 @@ def test_ndc_forward_facing_plane():
     # NDC t of the plane: (z_ndc + 1) / 2 along the central ray, up to half a bin.
     centre = out["depth"][8, 8]
     assert abs(float(centre) - (1 / 3 + 1) / 2) < 1.0 / 128
+
+
+def _split_pair():
+    """A tiny GridField (has feature/rgb, so render_rays takes the two-pass path) and its plain-callable view."""
+    from codesign.fields import GridField
+
+    torch.manual_seed(0)
+    f = GridField(aabb=AABB, n_levels=2, base_res=4, finest_res=8, hidden=16, backend="torch")
+    with torch.no_grad():
+        f.encoding.table.normal_(0.0, 1.0)
+    return f, (lambda x, d: f(x, d))
+
+
+def test_two_pass_colour_matches_the_single_call_and_its_error_is_bounded():
+    field, plain = _split_pair()
+    g = torch.Generator().manual_seed(1)
+    o = torch.randn(64, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 3.0])
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g) * 0.1 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
+    kw = dict(KW, early_stop_eps=0.0)
+    ref = render_rays(o, d, plain, **kw, return_samples=True)
+    assert int(ref["n_evals_colour"]) == int(ref["n_evals"])
+    # Threshold 0: every sample gets its colour, the result and the gradients equal the single call's.
+    exact = render_rays(o, d, field, **kw, colour_eps=0.0)
+    torch.testing.assert_close(exact["rgb"], ref["rgb"], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(exact["opacity"], ref["opacity"], atol=1e-6, rtol=1e-5)
+    ga = torch.autograd.grad(exact["rgb"].sum(), field.encoding.table)[0]
+    gb = torch.autograd.grad(render_rays(o, d, plain, **kw)["rgb"].sum(), field.encoding.table)[0]
+    torch.testing.assert_close(ga, gb, atol=1e-5, rtol=1e-4)
+    # Threshold 0.02: fewer colour evaluations; each channel is off by at most the skipped weights' sum.
+    eps = 0.02
+    fast = render_rays(o, d, field, **kw, colour_eps=eps)
+    assert int(fast["n_evals_colour"]) < int(fast["n_evals"])
+    w = ref["weights"]
+    bound = (w * (w <= eps)).sum(-1)
+    assert bool(((fast["rgb"] - ref["rgb"]).abs().max(-1).values <= bound + 1e-6).all())
+    torch.testing.assert_close(fast["opacity"], ref["opacity"], atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="split_colour"):
+        render_rays(o, d, plain, **kw, split_colour=True)
+    forced = render_rays(o, d, field, **kw, split_colour=False)
+    assert int(forced["n_evals_colour"]) == int(forced["n_evals"])

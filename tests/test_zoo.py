@@ -1,4 +1,4 @@
-"""The bundled toy zoo (estimators/): committed files load, ONNX and torch agree, the default target misses.
+"""The bundled toy zoo (estimators/): committed files load, ONNX and torch agree, the recorded figures hold.
 
 These tests load the committed model files; they never retrain (``python estimators/make_zoo.py`` does).
 """
@@ -37,7 +37,8 @@ def test_zoo_files_load_and_agree(name: str):
     assert torch.allclose(a, b, atol=1e-4)
 
 
-def _frames(hue: float, per_background: int, seed: int):
+def _heldout(hue: float, label_seed: int, per_background: int, seed: int):
+    """Held-out frames exactly as make_zoo.scene_frames makes them (the default scene's settings, 8-bit)."""
     # torch's optimisers import torch._dynamo lazily; importing it after pyrender's EGL context segfaults here
     import torch._dynamo  # noqa: F401
 
@@ -45,24 +46,49 @@ def _frames(hue: float, per_background: int, seed: int):
     from codesign.data.frames import make_frames
     from codesign.data.procedural import make_can
 
-    fs = make_frames(make_can(label_hue_deg=hue), train_backgrounds=["skimage:coffee"],
+    fs = make_frames(make_can(label_hue_deg=hue, seed=label_seed), train_backgrounds=["skimage:coffee"],
                      heldout_backgrounds=["skimage:stereo_motorcycle", "skimage:rocket"], per_background=per_background,
                      resolution=(128, 128), fov_deg=50.0, distance=(0.35, 0.6), max_tilt_deg=30.0, seed=seed)
-    images = torch.stack([f.image for f in fs.heldout]).permute(0, 3, 1, 2)
+    images = torch.round(torch.stack([f.image for f in fs.heldout]) * 255) / 255
     masks = torch.stack([f.mask for f in fs.heldout])
-    return images, masks
+    return images.permute(0, 3, 1, 2), masks
 
 
-def test_default_target_misses_default_can_and_finds_others():
-    """The default co-design target must start failing on the default scene, and not fail on everything."""
+@pytest.fixture(scope="module")
+def default_heldout():
+    return _heldout(210.0, 0, 4, seed=0)  # the default scene's 8 held-out frames
+
+
+def test_default_target_misses_default_can_as_recorded(default_heldout):
+    """The default co-design target starts failing on the default scene's held-out frames (figures reproduced)."""
+    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
     est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
+    img, m = default_heldout
     with torch.no_grad():
-        img, m = _frames(210.0, 2, seed=0)
-        miss = float(iou(est(img), m).mean())
-        img, m = _frames(120.0, 2, seed=1)
+        per_frame = iou(est(img), m).numpy()
+    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
+    assert per_frame.mean() <= 0.3
+
+
+def test_default_target_finds_other_hues_as_recorded():
+    """...while it segments a can whose label hue is far from the default (the recorded held-out IoU)."""
+    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
+    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
+    img, m = _heldout(120.0, 1, 5, seed=12)
+    with torch.no_grad():
         found = float(iou(est(img), m).mean())
-    assert miss <= 0.3
-    assert found >= 0.5  # measured 0.6-0.65 on held-out photos (false positives on the motorcycle)
+    assert found == pytest.approx(metrics["iou_by_hue_heldout"]["120"], abs=0.01)
+    assert found >= 0.7
+
+
+def test_tinyseg_finds_default_can_as_recorded(default_heldout):
+    metrics = json.loads((ZOO / "tinyseg" / "metrics.json").read_text())
+    est = load_estimator(ZOO / "tinyseg" / "card.toml")
+    img, m = default_heldout
+    with torch.no_grad():
+        per_frame = iou(est(img), m).numpy()
+    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
+    assert per_frame.mean() >= 0.7
 
 
 def test_recorded_figures_match_card_notes():

@@ -1,4 +1,8 @@
-"""Architectures of the bundled toy estimators (``estimators/``): a tiny U-Net for binary segmentation.
+"""Architectures of the bundled toy estimators (``estimators/``): tiny U-Nets for binary segmentation.
+
+``TinyUNet`` runs its first level at full resolution; ``TinySegNet`` (the zoo's nets, via :func:`tinyseg`)
+starts with a stride-2 convolution and predicts at half resolution, upsampling the logits bilinearly to the
+input size: about 3x cheaper to train on a CPU for the same width, with a dilated bottleneck for context.
 
 Used by ``estimators/make_zoo.py`` to train and export the zoo, and by the zoo's torch cards
 (``factory = "codesign.adapters.zoo_nets:tinyseg"``) to rebuild the module for a state dict.
@@ -8,15 +12,17 @@ from __future__ import annotations
 
 import torch
 from jaxtyping import Float
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["TinyUNet", "tinyseg"]
+__all__ = ["TinySegNet", "TinyUNet", "tinyseg"]
 
 
-def _block(cin: int, cout: int) -> nn.Sequential:
+def _block(cin: int, cout: int, dilation: int = 1, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
-        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=dilation, dilation=dilation, bias=False), nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
     )
 
 
@@ -48,6 +54,38 @@ class TinyUNet(nn.Module):
         return self.head(d1)
 
 
-def tinyseg() -> TinyUNet:
-    """Factory of the zoo's segmentation nets (the cards' ``factory``): an untrained TinyUNet(width=8)."""
-    return TinyUNet(width=8)
+class TinySegNet(nn.Module):
+    """Half-resolution U-Net: images (B, 3, H, W) in [0, 1] (H, W multiples of 8) → logits (B, 1, H, W).
+
+    A stride-2 conv-BN-ReLU block (H/2), two max-pooled blocks (H/4, and H/8 with a dilation-2 conv for a
+    wider view), a decoder with skip connections back to H/2, a 1x1 head and a bilinear upsampling of the
+    logits to the input size (``align_corners=False``; exports to opset-17 ``Resize``).
+    """
+
+    def __init__(self, width: int = 12):
+        super().__init__()
+        c = int(width)
+        self.enc1 = _block(3, c, stride=2)
+        self.enc2 = _block(c, 2 * c)
+        self.mid = _block(2 * c, 2 * c, dilation=2)
+        self.pool = nn.MaxPool2d(2)
+        self.dec2 = _block(4 * c, 2 * c)
+        self.dec1 = _block(3 * c, c)
+        self.head = nn.Conv2d(c, 1, 1)
+
+    @staticmethod
+    def _up(x: Tensor, like: Tensor) -> Tensor:
+        return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+    def forward(self, x: Float[Tensor, "b 3 h w"]) -> Float[Tensor, "b 1 h w"]:
+        e1 = self.enc1(x)
+        e2 = self.enc2(self.pool(e1))
+        m = self.mid(self.pool(e2))
+        d2 = self.dec2(torch.cat([self._up(m, e2), e2], 1))
+        d1 = self.dec1(torch.cat([self._up(d2, e1), e1], 1))
+        return self._up(self.head(d1), x)
+
+
+def tinyseg() -> TinySegNet:
+    """Factory of the zoo's segmentation nets (the cards' ``factory``): an untrained TinySegNet(width=12)."""
+    return TinySegNet(width=12)

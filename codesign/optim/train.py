@@ -37,6 +37,7 @@ from typing import assert_never
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import pixel_rays
 from codesign.geometry.rays import ndc_rays
+from codesign.geometry.rays import ray_aabb
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import StepSnapshot, call_end
 from codesign.render.occupancy import OccupancyGrid
@@ -135,6 +136,7 @@ def train_field(
     occupancy_warmup: int = 16,
     occupancy_every: int = 8,
     occupancy_fraction: float = 0.25,
+    occupancy_decay: float = 0.95,
     early_stop_eps: float = 1e-4,
     raw_noise_std: float = 0.0,
     mask_loss: Literal["bce", "l2"] = "bce",
@@ -212,7 +214,13 @@ def train_field(
         ray_near = 0.0 if near is None else float(near)
         ray_far = 1e6 if far is None else float(far)
         use_occ = occupancy
-    grid = OccupancyGrid(aabb, occupancy_resolution).to(device) if use_occ else None
+        # A ray that misses the box shows the background whatever the field is: no learning signal. Such rays
+        # are not drawn (on object scenes that is most pixels: 70-85% of the default scene's views).
+        _, _, hit = ray_aabb(rays["origins"], rays["dirs"], aabb)
+        if bool(hit.any()) and not bool(hit.all()):
+            rays = {k: v[hit] for k, v in rays.items()}
+            P = rays["origins"].shape[0]
+    grid = OccupancyGrid(aabb, occupancy_resolution, decay=occupancy_decay).to(device) if use_occ else None
 
     groups = [{"params": params, "lr": lr, "name": "field"}]
     if field_fine is not None:

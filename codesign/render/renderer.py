@@ -26,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import torch
@@ -36,15 +37,22 @@ from codesign.geometry.camera import Intrinsics, pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
-from codesign.render.volrend import add_density_noise, composite
+from codesign.render.volrend import add_density_noise, composite, render_weights
 
-__all__ = ["FieldFn", "render_rays", "render_image"]
+__all__ = ["FieldFn", "render_rays", "render_image", "splits_colour"]
 
 FieldFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 
 # Samples are evaluated in segments of this many along the ray when early termination is on: after each
 # segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
 _SEGMENT = 16
+# The two-pass path's density segments (densities are cheap, so a finer early-termination test pays off).
+_SEGMENT_SPLIT = 8
+
+
+def _log_stop(eps: float) -> float:
+    """Optical depth beyond which the transmittance exp(-depth) is below ``eps``."""
+    return -math.log(eps)
 
 
 def _evaluate(
@@ -61,12 +69,7 @@ def _evaluate(
 ) -> tuple[Tensor, Tensor, int]:
     """Dense (R, S) densities and (R, S, 3) colours, with the field evaluated only on kept samples."""
     R, S = t.shape[0], t.shape[1] - 1
-    mids = bin_midpoints(t)
-    x = origins[:, None, :] + dirs[:, None, :] * mids[..., None]
-    with torch.no_grad():
-        keep = (t[:, 1:] - t[:, :-1]) > 0
-        if occupancy is not None:
-            keep &= occupancy.query(x.detach().reshape(-1, 3)).reshape(R, S)
+    x, keep = _positions(origins, dirs, t, occupancy)
     sig_parts: list[Tensor] = []
     rgb_parts: list[Tensor] = []
     n_eval = 0
@@ -96,6 +99,92 @@ def _evaluate(
     return torch.cat(sig_parts, dim=1), torch.cat(rgb_parts, dim=1), n_eval
 
 
+def _positions(origins: Tensor, dirs: Tensor, t: Tensor, occupancy: OccupancyGrid | None) -> tuple[Tensor, Tensor]:
+    """Sample positions (R, S, 3) at the bin centres and the keep mask (R, S): non-empty bin, occupied cell."""
+    R, S = t.shape[0], t.shape[1] - 1
+    x = origins[:, None, :] + dirs[:, None, :] * bin_midpoints(t)[..., None]
+    with torch.no_grad():
+        keep = (t[:, 1:] - t[:, :-1]) > 0
+        if occupancy is not None:
+            keep &= occupancy.query(x.detach().reshape(-1, 3)).reshape(R, S)
+    return x, keep
+
+
+def splits_colour(field_fn: object) -> bool:
+    """Whether a field exposes ``feature(x) -> (sigma, feat)`` and ``rgb(x, d, feat)`` (two-pass rendering)."""
+    return callable(getattr(field_fn, "feature", None)) and callable(getattr(field_fn, "rgb", None))
+
+
+def _evaluate_split(
+    field_fn: FieldFn,
+    origins: Tensor,
+    dirs: Tensor,
+    view_dirs: Tensor,
+    t: Tensor,
+    *,
+    occupancy: OccupancyGrid | None,
+    raw_noise_std: float,
+    early_stop_eps: float,
+    colour_eps: float,
+    generator: torch.Generator | None,
+) -> tuple[Tensor, Tensor, int, int]:
+    """Two passes: densities of every kept sample, then colours only where the compositing weight > ``colour_eps``.
+
+    The density pass runs in segments of ``_SEGMENT_SPLIT`` samples along the rays; with ``early_stop_eps > 0``
+    a ray's later segments are skipped once its transmittance is below it (their weights would be too).
+    Colours of skipped samples are 0, so the rendered colour is low by at most the sum of the skipped weights
+    per channel (each below the threshold), and the density gradient still flows through the transmittance
+    of every evaluated sample.
+    """
+    R, S = t.shape[0], t.shape[1] - 1
+    x, keep = _positions(origins, dirs, t, occupancy)
+    deltas = t[:, 1:] - t[:, :-1]
+    x_flat = x.reshape(-1, 3)
+    sigma = torch.zeros(R * S, dtype=x.dtype, device=x.device)
+    rgb = torch.zeros(R * S, 3, dtype=x.dtype, device=x.device)
+    seg = S if early_stop_eps <= 0 else _SEGMENT_SPLIT
+    flats, sigs, feats = [], [], []
+    optical = torch.zeros(R, dtype=t.dtype, device=t.device)
+    for s0 in range(0, S, seg):
+        s1 = min(S, s0 + seg)
+        with torch.no_grad():
+            m = keep[:, s0:s1]
+            if early_stop_eps > 0 and s0 > 0:
+                m = m & (optical > _log_stop(early_stop_eps)).logical_not()[:, None]
+            rr, cc = torch.nonzero(m, as_tuple=True)
+        if rr.numel() == 0:
+            continue
+        fl = rr * S + (cc + s0)
+        s_val, f_val = field_fn.feature(x_flat.index_select(0, fl))  # type: ignore[attr-defined]
+        s_val = add_density_noise(s_val.reshape(-1).to(x.dtype), raw_noise_std, generator)
+        flats.append(fl)
+        sigs.append(s_val)
+        feats.append(f_val)
+        if early_stop_eps > 0 and s1 < S:
+            with torch.no_grad():
+                optical = optical.index_add(0, rr, s_val.detach() * deltas.reshape(-1).index_select(0, fl))
+    if not flats:
+        return sigma.reshape(R, S), rgb.reshape(R, S, 3), 0, 0
+    flat = flats[0] if len(flats) == 1 else torch.cat(flats)
+    feat = feats[0] if len(feats) == 1 else torch.cat(feats)
+    n = int(flat.numel())
+    sigma = sigma.index_put((flat,), sigs[0] if len(sigs) == 1 else torch.cat(sigs)).reshape(R, S)
+    with torch.no_grad():
+        w, _ = render_weights(sigma.detach(), t[:, 1:] - t[:, :-1])
+        thr = max(colour_eps, early_stop_eps)
+        sel = w.reshape(-1).index_select(0, flat) > thr if thr > 0 else torch.ones_like(flat, dtype=torch.bool)
+        pick = torch.nonzero(sel).squeeze(-1)
+    n_col = int(pick.numel())
+    if n_col > 0:
+        cflat = flat.index_select(0, pick)
+        ray = torch.div(cflat, S, rounding_mode="floor")
+        c_val = field_fn.rgb(  # type: ignore[attr-defined]
+            x_flat.index_select(0, cflat), view_dirs.index_select(0, ray), feat.index_select(0, pick)
+        )
+        rgb = rgb.index_put((cflat,), c_val.reshape(-1, 3).to(x.dtype))
+    return sigma, rgb.reshape(R, S, 3), n, n_col
+
+
 def _split(v, R: int, chunk: int):
     if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] == R:
         return list(v.split(chunk))
@@ -122,6 +211,8 @@ def render_rays(
     generator: torch.Generator | None = None,
     chunk: int | None = None,
     return_samples: bool = False,
+    colour_eps: float = 1e-4,
+    split_colour: bool | None = None,
 ) -> dict[str, Tensor]:
     """Render a batch of rays.
 
@@ -141,10 +232,17 @@ def render_rays(
             original world directions).
         chunk: render at most this many rays at a time (bounded memory under ``torch.no_grad``).
         return_samples: also return ``t`` (R, S+1) bin edges and ``weights`` (R, S) of the last pass.
+        colour_eps, split_colour: with a field that has ``feature(x) -> (sigma, feat)`` and
+            ``rgb(x, d, feat)`` (e.g. ``GridField``; ``split_colour=None`` detects it, ``False`` forces the single
+            call), densities are evaluated first on all kept samples and colours only where the compositing
+            weight exceeds ``max(colour_eps, early_stop_eps)``. Skipped samples get colour 0: the rendered colour
+            is low by at most the sum of the skipped weights (each below the threshold), and their colour's
+            share of the density gradient is dropped; the densities' own gradient is exact.
 
     Returns:
         dict with ``rgb`` (R, 3), ``depth`` (R,), ``opacity`` (R,), ``n_evals`` (number of field evaluations),
-        ``hit`` (R,) whether the ray meets the box; with ``n_importance > 0`` also ``rgb_coarse``,
+        ``hit`` (R,) whether the ray meets the box, ``n_evals_colour`` (colour evaluations); with
+        ``n_importance > 0`` also ``rgb_coarse``,
         ``opacity_coarse``, ``depth_coarse``.
     """
     if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
@@ -153,7 +251,7 @@ def render_rays(
     kwargs = dict(
         aabb=aabb, n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fn_fine,
         occupancy=occupancy, raw_noise_std=raw_noise_std, perturb=perturb, early_stop_eps=early_stop_eps,
-        generator=generator, return_samples=return_samples,
+        generator=generator, return_samples=return_samples, colour_eps=colour_eps, split_colour=split_colour,
     )
     if chunk is not None and R > chunk:
         pieces = {k: _split(v, R, chunk) for k, v in
@@ -176,21 +274,31 @@ def render_rays(
         origins, dirs, near=near, far=far, n_samples=n_samples, aabb=aabb, perturb=perturb, generator=generator
     )
     common = dict(occupancy=occupancy, raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, generator=generator)
-    sigma, rgb, n_evals = _evaluate(field_fn, origins, dirs, view_dirs, t, **common)
+
+    def evaluate(fn: FieldFn, t: Tensor) -> tuple[Tensor, Tensor, int, int]:
+        if split_colour and not splits_colour(fn):
+            raise ValueError("render_rays: split_colour=True needs a field with feature(x) and rgb(x, d, feat) methods")
+        if split_colour or (split_colour is None and splits_colour(fn)):
+            return _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=colour_eps, **common)
+        sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
+        return sig, col, n, n
+
+    sigma, rgb, n_evals, n_col = evaluate(field_fn, t)
     out = composite(sigma, rgb, t, background=background)
     result = {"rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit}
     result["n_evals"] = torch.tensor(n_evals)
+    result["n_evals_colour"] = torch.tensor(n_col)
     if n_importance > 0:
         t_extra = sample_pdf(t, out["weights"].detach(), n_importance, deterministic=not perturb, generator=generator)
         t = merge_bins(t, t_extra)
         fine = field_fn_fine if field_fn_fine is not None else field_fn
-        sigma, rgb, n_fine = _evaluate(fine, origins, dirs, view_dirs, t, **common)
+        sigma, rgb, n_fine, n_col_fine = evaluate(fine, t)
         coarse = out
         out = composite(sigma, rgb, t, background=background)
         result = {
             "rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit,
             "rgb_coarse": coarse["rgb"], "depth_coarse": coarse["depth"], "opacity_coarse": coarse["opacity"],
-            "n_evals": torch.tensor(n_evals + n_fine),
+            "n_evals": torch.tensor(n_evals + n_fine), "n_evals_colour": torch.tensor(n_col + n_col_fine),
         }
     if return_samples:
         result["t"] = t
@@ -227,6 +335,8 @@ def render_image(
     box: Sequence[int] | None = None,
     ndc: bool = False,
     chunk: int = 2**14,
+    colour_eps: float = 1e-4,
+    split_colour: bool | None = None,
 ) -> dict[str, Tensor]:
     """Render a whole image, a box ``(u0, v0, u1, v1)`` (half-open pixel indices), or a pixel subset.
 
@@ -277,7 +387,8 @@ def render_image(
     out = render_rays(
         o, d, field_fn, near=ray_near, far=ray_far, aabb=box_aabb, n_samples=n_samples, n_importance=n_importance,
         field_fn_fine=field_fn_fine, occupancy=occupancy, background=bg, raw_noise_std=raw_noise_std,
-        early_stop_eps=early_stop_eps, view_dirs=view_dirs, chunk=chunk,
+        early_stop_eps=early_stop_eps, view_dirs=view_dirs, chunk=chunk, colour_eps=colour_eps,
+        split_colour=split_colour,
     )
     # z-depth: ray distance times the cosine between the unit ray and the camera's viewing axis (-z).
     if not ndc:
@@ -285,7 +396,7 @@ def render_image(
         out["zdepth"] = out["depth"] * cos
     res: dict[str, Tensor] = {}
     for k, v in out.items():
-        if k == "n_evals":
+        if k.startswith("n_evals"):
             res[k] = v
         elif shape is not None:
             res[k] = v.reshape(*shape, *v.shape[1:])
