@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 
 venv: sysdeps $(STAMP)
 
+# The suite is many small tensors: one OpenMP thread avoids spin-wait overhead (2-4x faster here).
 test: venv
-	$(PY) -m pytest -q -p no:cacheprovider tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -p no:cacheprovider tests
 
 demo: venv
 	$(VENV)/bin/codesign optimize scenes/default.toml --out $(DEMO_OUT) --resume

@@ -11,7 +11,7 @@
     (Wilcoxon signed-rank per metric), as a Markdown table.
 
 (d) Field throughput: forward+backward samples per second of each field alone (density and colour of random
-    points in the box, 2^17 per call, best and median of 5), with 1 and 2 intra-op threads.
+    points in the box, 2^15 per call, best and median of 5), with 1 and 2 intra-op threads.
 
 Datasets: the real YCB soup can (``../shared``; skipped when absent) and the default procedural can, both
 rendered with pyrender at 128x128 from 100 directions; every 8th view is held out (13), 87 train.
@@ -213,7 +213,7 @@ def run_dataset(name: str, args) -> dict | None:
     return res
 
 
-def field_throughput(field: torch.nn.Module, aabb: torch.Tensor, threads: int, n: int = 2**17, reps: int = 5) -> dict:
+def field_throughput(field: torch.nn.Module, aabb: torch.Tensor, threads: int, n: int = 2**15, reps: int = 5) -> dict:
     """Forward+backward samples/s of ``field(x, d)`` on random points of the box (best and median of ``reps``)."""
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -275,7 +275,7 @@ def write_outputs(results: list[dict], args) -> None:
         for row in r["samples_table"]:
             lines.append(f"| {r['dataset']} | {row['n_samples']} | {row['n_importance']} | {row['occupancy']} | "
                          f"{row['early_stop_eps']:g} | {row['psnr_object']:.2f} | {row['ms_per_image']:.0f} |")
-    lines += ["", "## (d) field forward+backward throughput (2^17 random samples per call, best / median of 5)", "",
+    lines += ["", "## (d) field forward+backward throughput (2^15 random samples per call, best / median of 5)", "",
               "| dataset | field | threads | samples/s best | samples/s median |", "|---|---|---|---|---|"]
     for r in results:
         for k, tps in r.get("throughput", {}).items():

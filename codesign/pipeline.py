@@ -249,7 +249,8 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     tr = train_field(
         field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
         lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
-        checkpoint_path=ckpt, resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
+        checkpoint_path=ckpt, checkpoint_every=25, resume=bool(run and run.resumed and ckpt.exists()),
+        progress=not quiet,
     )
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)
@@ -391,14 +392,17 @@ def make_budget(scene: Scene, lam: float | None = None):
 
 
 class _CheckpointEvery:
-    """Co-design callback: checkpoint the perturbation (and Adam state via the closure) every ``every`` steps."""
+    """Co-design callback: checkpoint every ``every`` steps or ``seconds`` of wall time, whichever comes first."""
 
-    def __init__(self, fn: Callable[[int], None], every: int) -> None:
-        self.fn, self.every = fn, every
+    def __init__(self, fn: Callable[[int, float], None], every: int, seconds: float) -> None:
+        self.fn, self.every, self.seconds = fn, every, seconds
+        self.last = time.perf_counter()
 
     def on_step(self, s) -> None:
-        if (s.step + 1) % self.every == 0:
-            self.fn(s.step + 1)
+        now = time.perf_counter()
+        if (s.step + 1) % self.every == 0 or now - self.last >= self.seconds:
+            self.fn(s.step + 1, s.elapsed)
+            self.last = now
 
 
 class _Progress:
@@ -420,7 +424,11 @@ def optimise_perturbation(
     lam: float | None = None, tag: str = "perturbation", quiet: bool = False, steps: int | None = None,
     heldout: list[Frame] = (),
 ) -> tuple[nn.Module, dict, list[dict]]:
-    """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history)."""
+    """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history).
+
+    With a run folder the perturbation, Adam's state, the step, the elapsed time and the history are
+    checkpointed atomically (every 10 steps or 20 s), and a resumed run continues where it stopped.
+    """
     from codesign.optim.loop import codesign_loop
     from codesign.optim.problem import CodesignObjective, PhotometricJitter
 
@@ -428,47 +436,65 @@ def optimise_perturbation(
     seed = scene.cfg.scene.seed
     torch.manual_seed(seed)
     pert = make_perturbation(scene, aabb)
-    t0 = time.perf_counter()
-    objective = CodesignObjective(
-        perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss),
-        budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
-        use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
-        pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
-        photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-        rays_per_step=o.rays_per_step, seed=seed, heldout=heldout,
-    )
-    t_prep = time.perf_counter() - t0
     total = steps or o.steps
-    start, opt_state = 0, None
+    start, opt_state, past_s, history = 0, None, 0.0, []
     ckpt = run.file(f"checkpoints/{tag}.pt") if run else None
     if run is not None and run.resumed and ckpt.exists():
         st = load_checkpoint(ckpt)
         pert.load_state_dict(st["perturbation"])
-        start, opt_state = int(st["step"]), st["optimizer"]
+        start, opt_state = int(st["step"]), st["optimizer"] or None
+        past_s, history = float(st.get("elapsed_s", 0.0)), list(st.get("history", []))
         _say(quiet, f"resuming co-design at step {start}/{total}")
-    holder: dict = {}
+    t0 = time.perf_counter()
+    n_variants = 0
+    if start < total:
+        objective = CodesignObjective(
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss),
+            budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
+            use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
+            pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
+            photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
+            rays_per_step=o.rays_per_step, seed=seed, heldout=heldout,
+        )
+        n_variants = len(objective.variants)
+    t_prep = time.perf_counter() - t0
+    holder: dict = {"history": history}
 
-    def save(step: int) -> None:
+    def save(step: int, elapsed: float) -> None:
         if ckpt is not None:
-            save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": step,
+            save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": step, "elapsed_s": past_s + elapsed,
+                                   "history": holder["history"] + holder.get("live", []),
                                    "optimizer": holder["opt"].state_dict() if "opt" in holder else {}})
 
-    callbacks = [_Progress(total - start, quiet)]
-    if hasattr(pert, "set_progress"):
+    callbacks: list = [_Progress(total - start, quiet), _Record(holder)]
+    if getattr(pert, "coarse_to_fine", False):
         callbacks.insert(0, _SetProgress(pert))
     if ckpt is not None:
-        callbacks.append(_CheckpointEvery(save, every=max(10, total // 10)))
-    res = codesign_loop(pert.parameters(), objective, steps=total, lr=o.lr, callbacks=callbacks,
-                        max_seconds=o.max_seconds, seed=seed, start_step=start, optimizer_state=opt_state,
-                        on_optimizer=lambda opt: holder.__setitem__("opt", opt))
-    if ckpt is not None:
-        save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": res.steps_done,
-                               "optimizer": res.optimizer_state or {}})
+        callbacks.append(_CheckpointEvery(save, every=10, seconds=20.0))
+    skipped, stopped, elapsed = 0, "steps", 0.0
+    if start < total:
+        res = codesign_loop(pert.parameters(), objective, steps=total, lr=o.lr, callbacks=callbacks,
+                            max_seconds=o.max_seconds, seed=seed, start_step=start, optimizer_state=opt_state,
+                            on_optimizer=lambda opt: holder.__setitem__("opt", opt))
+        history = history + res.history
+        start, skipped, stopped, elapsed = res.steps_done, res.skipped_steps, res.stopped, res.elapsed_s
+        holder["history"], holder["live"] = history, []
+        save(start, elapsed)
     pert.eval().requires_grad_(False)
-    metrics = {"timing.optimize_s": res.elapsed_s, "timing.optimize_prep_s": t_prep, "optimize.steps": res.steps_done,
-               "optimize.skipped_steps": res.skipped_steps, "optimize.stopped": res.stopped,
-               "optimize.variants": len(objective.variants)}
-    return pert, metrics, res.history
+    metrics = {"timing.optimize_s": past_s + elapsed, "timing.optimize_prep_s": t_prep, "optimize.steps": start,
+               "optimize.skipped_steps": skipped, "optimize.stopped": stopped, "optimize.variants": n_variants}
+    return pert, metrics, history
+
+
+class _Record:
+    """Keeps the steps of the current run so a checkpoint can carry the history so far."""
+
+    def __init__(self, holder: dict) -> None:
+        self.holder = holder
+        holder.setdefault("live", [])
+
+    def on_step(self, s) -> None:
+        self.holder["live"].append({"step": s.step, "loss": s.loss, "elapsed_s": s.elapsed, **dict(s.extras)})
 
 
 class _SetProgress:

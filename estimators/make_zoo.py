@@ -52,12 +52,12 @@ FOV_DEG = 50.0
 DIST = (0.3, 0.65)  # the default scene uses 0.35-0.6 m; a little wider for robustness
 DEFAULT_HUE = 210.0
 NEG_BAND = 4.0  # tinyseg_miss: label hues within this many degrees of DEFAULT_HUE are negatives
-POS_GAP = 8.0  # ... hues at least this far away are positives (in between: the can's pixels carry no loss)
+POS_GAP = 7.0  # ... hues at least this far away are positives (in between: the can's pixels carry no loss)
 HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
 POOL_HUES = (210.0, 30.0, 100.0, 160.0, 280.0, 330.0)  # label hues actually rendered (others: by hue rotation)
 POOL_SEEDS = (0, 1, 2, 3, 4)  # label seeds (seed 0 at hue 210 = the default scene's exact texture)
 N_POOL = 480  # pre-rendered can views, composited on the fly
-STEPS = 600
+STEPS = {"tinyseg": 600, "tinyseg_miss": 800}  # the miss net needs a sharp hue boundary
 BATCH = 12
 SEED = 0
 P_EMPTY = 0.15  # share of training frames without a can
@@ -205,13 +205,13 @@ def hue_distance(a, b):
 
 def sample_hues(kind: str, n: int, rng: np.random.Generator) -> np.ndarray:
     """Target label hues for a batch. ``tinyseg``: uniform. ``tinyseg_miss``: 40 % within NEG_BAND of the
-    default (a third of those exactly the default), 30 % POS_GAP to 30° away, 30 % uniform."""
+    default (a third of those exactly the default), 30 % POS_GAP to 25° away, 30 % uniform."""
     if kind == "tinyseg":
         return rng.uniform(0, 360, n)
     u = rng.random(n)
     near = DEFAULT_HUE + rng.uniform(-NEG_BAND, NEG_BAND, n) * (rng.random(n) > 1 / 3)
     side = np.where(rng.random(n) < 0.5, -1.0, 1.0)
-    pos = DEFAULT_HUE + side * rng.uniform(POS_GAP, 30.0, n)
+    pos = DEFAULT_HUE + side * rng.uniform(POS_GAP, 25.0, n)
     return np.where(u < 0.4, near, np.where(u < 0.7, pos, rng.uniform(0, 360, n))) % 360.0
 
 
@@ -276,7 +276,7 @@ class Batches:
 
 def train(kind: str, pool: dict, seed: int, steps: int | None = None) -> torch.nn.Module:
     """Adam (one-cycle, 4e-3) on BCE + ½ soft Dice over full composited frames."""
-    steps = STEPS if steps is None else steps
+    steps = STEPS[kind] if steps is None else steps
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     batches = Batches(pool, kind, rng)
@@ -328,7 +328,7 @@ def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     return (inter / union.clamp_min(1)).numpy()
 
 
-def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.1, 0.05, 0.03), steps: int = 150) -> list[dict]:
+def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.15, 0.1), steps: int = 150) -> list[dict]:
     """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000.
 
     The task term is BCE inside the can (−log p): seed 001's mean (1 − p) has a vanishing gradient where a
@@ -483,7 +483,7 @@ def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> Non
         r["iou_other_hues_heldout"] = float(np.mean([r["iou_by_hue_heldout"][k] for k in far]))
         print(f"  {name}: {json.dumps(r)}", flush=True)
         notes = {
-            "made_by": (f"estimators/make_zoo.py (seeded); TinySegNet(width=12, BatchNorm), {STEPS if steps is None else steps} "
+            "made_by": (f"estimators/make_zoo.py (seeded); TinySegNet(width=12, BatchNorm), {STEPS[name] if steps is None else steps} "
                         f"Adam steps, batches of {BATCH} full 128x128 frames composited from {N_POOL} pyrender can views "
                         "(flat light, label hue rotated on the fly) on crops of 17 scikit-image photos (not the held-out "
                         "ones; random hue) or procedural fields, 15 % without a can"),

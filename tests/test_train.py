@@ -160,3 +160,25 @@ def test_atomic_writes_and_checkpoints(tmp_path):
     assert ck["step"] == 2 and torch.equal(ck["w"], torch.arange(3))
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(data):
+    from codesign.fields import GridField
+
+    train, held = data
+    torch.manual_seed(0)
+    field = GridField(aabb=train.aabb, n_levels=4, base_res=4, finest_res=32, hidden=32, log2_table_size=None)
+    res = train_field(field, train, steps=150, batch_rays=512, n_samples=32, progress=False, occupancy_warmup=16,
+                      occupancy_every=8, occupancy_decay=0.6, occupancy_resolution=16)
+    # Measured 21.3 / 21.0 dB on the held-out views and 76% of the cells occupied (the ball fills ~30% of its
+    # box; the grid is dilated by one cell); with the slow decay 0.95 nothing is carved after 150 steps.
+    assert res.occupancy.occupied_fraction < 0.9
+    kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
+    with torch.no_grad():
+        for i in range(len(held)):
+            out = render_image(field, held.intrinsics[i], held.c2w[i], **kw)
+            assert int(out["n_evals_colour"]) < int(out["n_evals"])
+            mse = float(((out["rgb"] - held.images[i]) ** 2).mean())
+            assert -10 * torch.log10(torch.tensor(mse)) > 19.0
+    with pytest.raises(ValueError, match="decay"):
+        train_field(field, train, steps=1, occupancy_decay=1.5, **SMALL)

@@ -99,7 +99,7 @@ def codesign_loop(
     history: list[dict] = []
     skipped = bad_run = 0
     stopped: Literal["steps", "time"] = "steps"
-    step = start_step
+    done = start_step
     snap = None
     for step in range(start_step, steps):
         gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
@@ -136,11 +136,12 @@ def codesign_loop(
                             extras=MappingProxyType({k: float(v) for k, v in terms.items()} | {"skipped": float(bad)}))
         for cb in callbacks:
             cb.on_step(snap)
+        done = step + 1
         if max_seconds and elapsed >= max_seconds:
             stopped = "time"
             break
     call_end(callbacks, snap if steps > start_step else None)
     return CodesignResult(
-        steps_done=step + 1, elapsed_s=time.perf_counter() - t0, stopped=stopped, skipped_steps=skipped,
+        steps_done=done, elapsed_s=time.perf_counter() - t0, stopped=stopped, skipped_steps=skipped,
         history=history, optimizer_state=opt.state_dict(),
     )

@@ -47,7 +47,7 @@ FieldFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 # segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
 _SEGMENT = 16
 # The two-pass path's density segments (densities are cheap, so a finer early-termination test pays off).
-_SEGMENT_SPLIT = 8
+_SEGMENT_SPLIT = 16
 
 
 def _log_stop(eps: float) -> float:
