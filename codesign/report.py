@@ -147,7 +147,7 @@ def _delta_e_heatmap(before: Path, after: Path) -> str:
 
 
 def _heldout_grid(images: Path) -> str:
-    names = sorted({m.group(1) for p in images.glob("heldout_*_before.png") if (m := re.match(r"heldout_(.+)_before\.png", p.name))})
+    names = sorted({m.group(1) for p in images.glob("heldout_*_before.png") if (m := re.match(r"heldout_(\d+)_before\.png", p.name))})
     if not names:
         return '<p class="note">no held-out images in this run</p>'
     kinds = [("before", "composite before"), ("prob_before", "estimator before"),
