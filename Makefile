@@ -2,7 +2,7 @@
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-DEMO_OUT ?= runs/demo
+DEMO_OUT ?= runs/demo-$(shell date +%Y%m%d-%H%M%S)
 
 .PHONY: demo test bench sysdeps venv clean-venv estimators
 
@@ -22,7 +22,7 @@ test: venv
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -p no:cacheprovider tests
 
 demo: venv
-	$(VENV)/bin/codesign optimize scenes/default.toml --out $(DEMO_OUT) --resume
+	$(VENV)/bin/codesign optimize scenes/default.toml --out $(DEMO_OUT)
 
 bench: venv
 	$(VENV)/bin/codesign bench --out benchmarks/results

@@ -145,7 +145,7 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
     k = 1.0 / float((aabb[1] - aabb[0]).max())
 
     def make_fast():
-        return GridField(aabb=aabb, finest_res=finest, log2_table_size=19, mlp_precision="bfloat16")
+        return GridField(aabb=aabb, finest_res=finest, log2_table_size=19, hidden=32, mlp_precision="bfloat16")
 
     return {
         # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for
@@ -155,12 +155,12 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
             train=dict(batch_rays=1024, lr=5e-4, n_samples=64, n_importance=64, raw_noise_std=1.0, occupancy=False,
                        adam_betas=(0.9, 0.999), adam_eps=1e-7),
         ),
-        # The fast field: multi-resolution grid + tiny MLPs (bfloat16 matmuls), occupancy grid, early termination,
+        # The fast field: multi-resolution grid + tiny 32-wide MLPs (bfloat16 matmuls), occupancy grid, early termination,
         # colour only where the weight is non-negligible; small batches of 32 samples per ray in the box (grid
         # fields converge by steps), fast-forgetting occupancy grid (it must carve within a few hundred steps).
         "fast": dict(
             make=lambda: (DensityScaled(make_fast(), k) if scale_density else make_fast()),
-            train=dict(batch_rays=1024, lr=1e-2, n_samples=32, n_importance=0, occupancy_decay=0.6),
+            train=dict(batch_rays=256, lr=3e-2, n_samples=32, n_importance=0, occupancy_decay=0.6),
         ),
     }
 

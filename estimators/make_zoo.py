@@ -238,7 +238,7 @@ class Batches:
         idx = rng.integers(0, len(self.rgb), batch)
         target_hue = sample_hues(self.kind, batch, rng)
         exact = hue_distance(target_hue, DEFAULT_HUE) == 0
-        # An exact default hue is shown on a can rendered at 210 (for a third of those the default label seed).
+        # An exact default hue is shown unrotated on a can rendered at 210 (most of those views: the default texture).
         for j in np.nonzero(exact)[0]:
             cand = np.nonzero(self.pool["hue"] == DEFAULT_HUE)[0]
             idx[j] = rng.choice(cand)
@@ -318,7 +318,8 @@ def scene_frames(hue: float, label_seed: int, per_background: int, seed: int) ->
 
 
 @torch.no_grad()
-def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
+def iou_of(net, data: dict) -> np.ndarray:
+    """Per-frame IoU (threshold 0.5) of ``net`` on uint8 frames ``data`` (images (N, H, W, 3), masks (N, H, W))."""
     x = torch.from_numpy(data["images"]).float().permute(0, 3, 1, 2) / 255.0
     m = torch.from_numpy(data["masks"]).float()
     p = torch.cat([torch.sigmoid(net(x[i : i + 32]))[:, 0] for i in range(0, len(x), 32)])
@@ -328,7 +329,7 @@ def iou_of(net, data: dict, labels: np.ndarray | None = None) -> np.ndarray:
     return (inter / union.clamp_min(1)).numpy()
 
 
-def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.15, 0.1), steps: int = 150) -> list[dict]:
+def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.1, 0.05), steps: int = 150) -> list[dict]:
     """Optimise a smooth 8x8 RGB offset on the can's pixels of a few frames: IoU reached vs ΔE2000.
 
     The task term is BCE inside the can (−log p): seed 001's mean (1 − p) has a vanishing gradient where a

@@ -39,6 +39,11 @@ from codesign.adapters.base import Estimator, freeze
 from codesign.adapters.card import EstimatorCard
 from codesign.adapters.preprocessing import network_size, preprocess
 
+# onnx2torch 1.5.15's Slice converter indexes with a list, which torch deprecates with a UserWarning on every
+# forward pass; the result is correct, and the warning would bury the CLI's own output.
+warnings.filterwarnings("ignore", message="Using a non-tuple sequence for multidimensional indexing",
+                        category=UserWarning, module=r"onnx2torch\.")
+
 __all__ = [
     "OnnxEstimator",
     "load_onnx_estimator",

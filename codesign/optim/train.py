@@ -164,7 +164,9 @@ def train_field(
         n_samples, n_importance, field_fine: coarse samples, fine samples (hierarchical), optional fine field.
         near, far: ray bounds (default: per-view ``dataset.near_far`` or [0, ∞) clipped to the AABB).
         occupancy: use an occupancy grid (``occupancy_resolution``³, EMA-updated from ``field.density`` every
-            ``occupancy_every`` steps after ``occupancy_warmup``; ``occupancy_fraction`` of cells per update).
+            ``occupancy_every`` steps after ``occupancy_warmup``; ``occupancy_fraction`` of cells per update;
+            ``occupancy_decay`` per update of a cell's running max: 0.95 is instant-ngp's, made for tens of
+            thousands of steps; a CPU run of a few hundred steps needs ~0.6 to carve empty space at all).
         early_stop_eps: early ray termination threshold on transmittance (0 disables).
         raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
         mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).

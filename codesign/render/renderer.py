@@ -7,8 +7,10 @@ Pipeline per ray: stratified bins on ``[near, far]`` clipped to the AABB → sam
 in empty occupancy cells (and, with ``early_stop_eps > 0``, samples behind an already opaque prefix of the ray)
 are dropped → the field is evaluated on the remaining samples only, packed into one (N, 3) batch → densities
 and colours are scattered back into the dense (R, S) layout (zeros where dropped) → log-space compositing
-(:func:`codesign.render.volrend.composite`). With ``n_importance > 0`` a fine pass resamples by inverse CDF of
-the coarse weights (``field_fn_fine`` or the same field) and both results are returned.
+(:func:`codesign.render.volrend.composite`). A field that exposes ``feature(x) -> (sigma, feat)`` and
+``rgb(x, d, feat)`` (the grid field) is evaluated in two passes instead: densities of the kept samples, then
+colours only where the compositing weight exceeds ``colour_eps`` (see :func:`render_rays`). With
+``n_importance > 0`` a fine pass resamples by inverse CDF of the coarse weights (``field_fn_fine`` or the same field) and both results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
 distances ``t`` and the masks are not differentiated.
