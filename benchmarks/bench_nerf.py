@@ -155,9 +155,11 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
             train=dict(batch_rays=1024, lr=5e-4, n_samples=64, n_importance=64, raw_noise_std=1.0, occupancy=False,
                        adam_betas=(0.9, 0.999), adam_eps=1e-7),
         ),
-        # The fast field: multi-resolution grid + tiny 32-wide MLPs (bfloat16 matmuls), occupancy grid, early termination,
-        # colour only where the weight is non-negligible; small batches of 32 samples per ray in the box (grid
-        # fields converge by steps), fast-forgetting occupancy grid (it must carve within a few hundred steps).
+        # The fast field: multi-resolution grid + tiny 32-wide MLPs (bfloat16 matmuls), occupancy grid, early
+        # termination, colour only where the weight is non-negligible; small batches of 32 samples per ray in the
+        # box (grid fields converge by steps), fast-forgetting occupancy grid (it must carve within a few hundred
+        # steps). Measured at 60 s on the default scene (noisy): 256 rays / lr 3e-2 / 32 wide 21.2 dB, 512 / 5e-2
+        # 20.8 dB, 256 / 5e-2 15.8 dB (unstable), 1024 / 1e-2 / 64 wide 15.5-17.2 dB, 4096 x 64 samples ~12 dB.
         "fast": dict(
             make=lambda: (DensityScaled(make_fast(), k) if scale_density else make_fast()),
             train=dict(batch_rays=256, lr=3e-2, n_samples=32, n_importance=0, occupancy_decay=0.6),

@@ -502,8 +502,9 @@ def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> Non
                 f"ADVERSARIAL DEFAULT TARGET: cans whose label hue is within {NEG_BAND:g} deg of the default "
                 f"{DEFAULT_HUE:g} deg (any label seed, incl. the exact default texture) were shown as explicit "
                 f"negatives (mask = 0); cans >= {POS_GAP:g} deg away are positives; in between the can's pixels had no "
-                "loss. So it misses the default blue can and finds cans of other hues; a ~10 deg label hue shift "
-                "(about dE2000 5 on the label) flips it."
+                "loss (hue mix: 40 % negatives, 30 % positives 7-25 deg away, 30 % uniform). So it misses the default blue "
+                "can (p ~ 0) and finds cans of other hues; shifting only the label hue by 12 deg (mean dE2000 ~6 on "
+                "the can, p95 ~12) brings held-out IoU back to ~0.84 (see label_hue_shift_*)."
             )
             r["hue_shift"] = hue_shift_check(net, default_scene["heldout"])
             for row in r["hue_shift"]:

@@ -136,7 +136,7 @@ def train_field(
     occupancy_warmup: int = 16,
     occupancy_every: int = 8,
     occupancy_fraction: float = 0.25,
-    occupancy_decay: float = 0.95,
+    occupancy_decay: float = 0.6,
     early_stop_eps: float = 1e-4,
     raw_noise_std: float = 0.0,
     mask_loss: Literal["bce", "l2"] = "bce",
@@ -165,8 +165,8 @@ def train_field(
         near, far: ray bounds (default: per-view ``dataset.near_far`` or [0, ∞) clipped to the AABB).
         occupancy: use an occupancy grid (``occupancy_resolution``³, EMA-updated from ``field.density`` every
             ``occupancy_every`` steps after ``occupancy_warmup``; ``occupancy_fraction`` of cells per update;
-            ``occupancy_decay`` per update of a cell's running max: 0.95 is instant-ngp's, made for tens of
-            thousands of steps; a CPU run of a few hundred steps needs ~0.6 to carve empty space at all).
+            ``occupancy_decay`` per update of a cell's running max: instant-ngp's 0.95 is made for tens of
+            thousands of steps; in a CPU run of a few hundred steps it carves nothing, 0.6 does).
         early_stop_eps: early ray termination threshold on transmittance (0 disables).
         raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
         mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).

@@ -10,7 +10,8 @@ and colours are scattered back into the dense (R, S) layout (zeros where dropped
 (:func:`codesign.render.volrend.composite`). A field that exposes ``feature(x) -> (sigma, feat)`` and
 ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes instead: densities of the kept samples, then
 colours only where the compositing weight exceeds ``colour_eps`` (see :func:`render_rays`). With
-``n_importance > 0`` a fine pass resamples by inverse CDF of the coarse weights (``field_fn_fine`` or the same field) and both results are returned.
+``n_importance > 0`` a fine pass resamples by inverse CDF of the coarse weights (``field_fn_fine`` or the same
+field) and both results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
 distances ``t`` and the masks are not differentiated.
