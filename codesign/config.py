@@ -156,6 +156,8 @@ class OptimizeCfg:
     """Weight of the mean-CIEDE2000 penalty over object pixels."""
     delta_e_max: float = 3.0
     """Hinge: penalise mean CIEDE2000 only above this (0: plain penalty)."""
+    delta_e_pixel_max: float = 10.0
+    """Soft bound on each object pixel's CIEDE2000 (penalty above it; 0: none), so the change spreads out."""
     linf: float = 0.0
     """L∞ bound on the effective colour change (0: none)."""
     tv_weight: float = 0.0
@@ -229,7 +231,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "seed001": dict(
         lr=0.75, lam=1e-6, steps=1000, rays_per_step=12000, mode="colour", batch_frames=1,
         pose_jitter_deg=0.0, pose_jitter_m=0.0, brightness=0.0, contrast=0.0, white_balance=0.0,
-        noise_std=0.0, delta_e_weight=0.0, tv_weight=0.0, loss="miss", composite="mask", coarse_to_fine=False,
+        noise_std=0.0, delta_e_weight=0.0, delta_e_pixel_max=0.0, tv_weight=0.0, loss="miss", composite="mask", coarse_to_fine=False,
     ),
 }
 

@@ -383,7 +383,8 @@ def make_budget(scene: Scene, lam: float | None = None):
     if lam > 0:
         terms["norm"] = PerturbationNorm(weight=lam, reduce="rms" if o.preset == "default" else "norm")
     if o.delta_e_weight > 0:
-        terms["delta_e"] = DeltaE2000Budget(weight=o.delta_e_weight, max_mean=o.delta_e_max or None)
+        terms["delta_e"] = DeltaE2000Budget(weight=o.delta_e_weight, max_mean=o.delta_e_max or None,
+                                            max_pixel=o.delta_e_pixel_max or None)
     if o.tv_weight > 0:
         terms["tv"] = TotalVariation(weight=o.tv_weight, on="grid")
     if o.palette_weight > 0:

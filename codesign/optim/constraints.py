@@ -165,10 +165,14 @@ class LinfBound:
 
 
 class DeltaE2000Budget:
-    """Mean CIEDE2000 between before/after over object pixels: ``w·mean`` or ``w·relu(mean - max_mean)²``."""
+    """Mean CIEDE2000 between before/after over object pixels: ``w·mean`` or ``w·relu(mean - max_mean)²``.
 
-    def __init__(self, *, weight: float = 1.0, max_mean: float | None = None) -> None:
-        self.weight, self.max_mean = float(weight), max_mean
+    ``max_pixel``: also ``w·mean_i relu(ΔE_i - max_pixel)²`` over object pixels, a soft bound on the *largest*
+    changes (a mean bound alone lets the change concentrate into a few strongly recoloured patches).
+    """
+
+    def __init__(self, *, weight: float = 1.0, max_mean: float | None = None, max_pixel: float | None = None) -> None:
+        self.weight, self.max_mean, self.max_pixel = float(weight), max_mean, max_pixel
 
     @staticmethod
     def mean_delta_e(before: Tensor, after: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -177,8 +181,12 @@ class DeltaE2000Budget:
         return masked_mean(de, mask)
 
     def value(self, before: Tensor, after: Tensor, mask: Tensor | None = None) -> Tensor:
-        m = self.mean_delta_e(before, after, mask)
-        return m if self.max_mean is None else torch.relu(m - self.max_mean).pow(2)
+        de = delta_e2000(rgb_to_lab(before), rgb_to_lab(_finite(after, "after image")))
+        m = masked_mean(de, mask)
+        out = m if self.max_mean is None else torch.relu(m - self.max_mean).pow(2)
+        if self.max_pixel is not None:
+            out = out + masked_mean(torch.relu(de - self.max_pixel).pow(2), mask)
+        return out
 
     def __call__(self, inp: BudgetInputs) -> Tensor:
         before, after = inp.need("before", "after", term="DeltaE2000Budget")
