@@ -874,7 +874,7 @@ def _stage_sweep(scene: Scene, run: RunFolder, base: BaseModel, aabb: Tensor, tr
     """λ sweep: one co-design run per λ; held-out IoU against mean ΔE2000 (the Pareto front)."""
     from codesign.fields.perturbation import PerturbedField
 
-    lams = scene.cfg.optimize.lambdas or (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
+    lams = scene.cfg.optimize.lambdas or (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)
     # λ is the only budget in the sweep (the ΔE hinge is off), so the front shows λ's own trade-off.
     sweep_scene = replace(scene, cfg=replace(scene.cfg, optimize=replace(scene.cfg.optimize, delta_e_weight=0.0)))
     _, masks = _frames_tensors(heldout)
