@@ -105,7 +105,8 @@ class CodesignObjective:
         batch_frames: frames per step; jitter_variants: cached pose variants per frame (incl. the original).
         pose_jitter_deg, pose_jitter_m: object-pose jitter; photometric: colour jitter of the composites.
         rays_per_step: full path only: random rays inside the mask per frame (0: the whole box).
-        weight_eps: cache: keep samples with compositing weight above this.
+        weight_eps: cache: keep samples with compositing weight above this (1e-3: max colour error 0.3/255
+            against a full re-render on the default scene, 10x faster; see benchmarks/bench_codesign.py).
         heldout: the held-out frames, only to refuse them if they appear among ``frames``.
     """
 
@@ -128,7 +129,7 @@ class CodesignObjective:
         pose_jitter_m: float = 0.0,
         photometric: PhotometricJitter = PhotometricJitter(),
         rays_per_step: int = 0,
-        weight_eps: float = 1e-4,
+        weight_eps: float = 1e-3,
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
         heldout: Sequence[Frame] = (),
