@@ -1,6 +1,6 @@
 """The two co-design backends on the same frames: NeRF perturbation field vs texture optimised through Mitsuba.
 
-    python benchmarks/bench_backends.py --base CKPT [--steps 60] [--out results.json]
+    python benchmarks/bench_backends.py [--base CKPT | --train-seconds 90] [--steps 60] [--out results.json]
 
 Both optimise on the default scene's optimisation frames against the same estimator (``zoo:tinyseg_miss``)
 with a BCE task loss and a ΔE2000 penalty; both are scored the same way on the held-out frames: the changed
@@ -27,7 +27,8 @@ sys.path.insert(0, str(REPO))
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--base", type=Path, required=True, help="base-field checkpoint of the default scene")
+    ap.add_argument("--base", type=Path, default=None, help="base-field checkpoint of the default scene (else trained here)")
+    ap.add_argument("--train-seconds", type=float, default=90.0)
     ap.add_argument("--steps", type=int, default=60, help="Mitsuba backend Adam steps")
     ap.add_argument("--spp", type=int, default=8)
     ap.add_argument("--frames", type=int, default=6, help="optimisation frames for the Mitsuba backend")
@@ -42,10 +43,16 @@ def main(argv=None) -> int:
     from codesign.objectives import task_loss
     from codesign.pipeline import build_frames, change_size, load_base, load_scene, load_scene_estimator, optimise_perturbation, score_frames
 
-    scene = load_scene(DEFAULT_SCENE)
+    scene = load_scene(DEFAULT_SCENE, {"train": {"max_seconds": args.train_seconds}})
     frames = build_frames(scene)
     est = load_scene_estimator(scene)
-    base, aabb = load_base(args.base)
+    if args.base is not None:
+        base, aabb = load_base(args.base)
+    else:
+        from codesign.pipeline import train_base
+
+        base, _ = train_base(scene, None, quiet=True)
+        aabb = base.field.aabb
     tex0 = mesh_texture(scene.mesh)
 
     @torch.no_grad()

@@ -39,8 +39,8 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
     "blackbox": ("bench_blackbox.py", "(f) SPSA/NES gradient cosine vs number of queries", ["--queries", "20", "100", "400"], "file"),
     "pose": ("bench_pose.py", "pose refinement: BARF noise, with/without coarse-to-fine; object-pose refinement",
              ["--steps", "300", "--parts", "true,joint"], "file"),
-    "backends": ("bench_backends.py", "NeRF perturbation vs texture optimised through Mitsuba: held-out IoU, ΔE2000, time (needs --base)",
-                 ["--steps", "20"], "file"),
+    "backends": ("bench_backends.py", "NeRF perturbation vs texture optimised through Mitsuba: held-out IoU, ΔE2000, time",
+                 ["--steps", "20", "--train-seconds", "40"], "file"),
     "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
             ["--quick"], "file"),
 }
