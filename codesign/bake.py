@@ -31,8 +31,6 @@ Example:
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Literal
 
@@ -44,6 +42,7 @@ from PIL import Image
 from torch import Tensor
 from typing_extensions import assert_never
 
+from codesign.io import atomic_write_bytes
 from codesign.fields.perturbation import apply_delta
 
 __all__ = ["texel_surface_points", "bake_texture", "export_textured_mesh", "bake_check", "mesh_texture"]
@@ -297,20 +296,10 @@ def export_textured_mesh(mesh: trimesh.Trimesh, texture: Image.Image, out_dir: s
     text, files = trimesh.exchange.obj.export_obj(baked, include_texture=True, return_texture=True,
                                                   mtl_name=f"{name}.mtl")
 
-    def _atomic(path: Path, data: bytes) -> None:
-        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
     for fname, data in files.items():
-        _atomic(out / fname, data)
+        atomic_write_bytes(out / fname, data)
     obj = out / f"{name}.obj"
-    _atomic(obj, text.encode("utf-8"))
+    atomic_write_bytes(obj, text.encode("utf-8"))
     return obj
 
 

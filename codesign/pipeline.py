@@ -17,8 +17,6 @@ its checkpoint. Stages of ``codesign optimize``:
 from __future__ import annotations
 
 import io
-import math
-import os
 import sys
 import time
 from dataclasses import dataclass, replace

@@ -35,7 +35,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any, Literal, assert_never
 
@@ -44,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from codesign.io import atomic_write_bytes
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 
@@ -62,19 +62,8 @@ _DEFAULT_BACKGROUND = (1.0, 1.0, 1.0)
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Atomic write (see :func:`codesign.io.atomic_write_bytes`)."""
+    atomic_write_bytes(path, data)
 
 
 def _read_image(path: Path) -> np.ndarray:

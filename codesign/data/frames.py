@@ -38,9 +38,7 @@ import hashlib
 import io
 import json
 import math
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +48,7 @@ import trimesh
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
+from codesign.io import atomic_write_bytes
 from codesign.data.backgrounds import load_background
 from codesign.data.synth import Lighting, MeshRenderer
 from codesign.data.types import Frame, FrameSet
@@ -207,15 +206,7 @@ def make_frames(
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, data)
 
 
 def _png(x: Tensor, what: str) -> bytes:
