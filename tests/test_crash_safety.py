@@ -178,26 +178,30 @@ def test_train_killed_mid_run_resumes_to_completion(tmp_path):
     _check_files_whole(out)
 
 
+# Enough steps that the kill lands mid-run even when a step takes a few milliseconds.
+STEPS = 300
+
+
 @pytest.mark.slow
 def test_optimize_killed_during_codesign_resumes_to_completion(tmp_path, tmp_path_factory):
     base = F.cached_base_checkpoint(tmp_path_factory)
-    scene = F.write_scene(tmp_path / "scene", optimize={"steps": 11})
+    scene = F.write_scene(tmp_path / "scene", optimize={"steps": STEPS})
     out = tmp_path / "run"
     args = ["optimize", str(scene), "--out", str(out), "--base", str(base), "--no-crosscheck"]
     proc = F.codesign_subprocess([*args, "--quiet"], cwd=tmp_path, background=True)
-    ckpt = out / "checkpoints" / "perturbation.pt"  # written every max(10, steps // 10) co-design steps
+    ckpt = out / "checkpoints" / "perturbation.pt"  # written every 10 co-design steps (or 20 s)
     _wait_for(proc, ckpt, timeout=240)
     _kill(proc)
     assert json.loads((out / "run.json").read_text())["status"] == "running"
     step_at_kill = int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"])
-    assert 1 <= step_at_kill < 11
+    assert 1 <= step_at_kill < STEPS
 
     res = F.codesign_subprocess([*args, "--resume"], cwd=tmp_path, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert f"resuming co-design at step {step_at_kill}/11" in res.stderr
+    assert f"resuming co-design at step {step_at_kill}/{STEPS}" in res.stderr
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
     m = json.loads((out / "metrics.json").read_text())
-    assert m["optimize"]["steps"] == 11
+    assert m["optimize"]["steps"] == STEPS
     assert m["heldout"]["after"]["iou"] is not None and (out / "report.html").is_file()
-    assert int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"]) == 11
+    assert int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"]) == STEPS
     _check_files_whole(out)
