@@ -42,6 +42,7 @@ from PIL import Image
 from torch import Tensor
 from typing_extensions import assert_never
 
+from codesign.data.procedural import mesh_texture as _mesh_texture
 from codesign.io import atomic_write_bytes
 from codesign.fields.perturbation import apply_delta
 
@@ -57,18 +58,9 @@ _CHUNK = 2_000_000
 
 def mesh_texture(mesh: trimesh.Trimesh) -> Image.Image:
     """The mesh's base-colour texture (PIL, RGB), or a ValueError naming what is missing."""
-    visual = mesh.visual
-    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
-        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with codesign.data.procedural.load_mesh")
-    if len(visual.uv) != len(mesh.vertices):
-        raise ValueError(f"mesh has {len(visual.uv)} UVs for {len(mesh.vertices)} vertices; load it with process=False")
-    mat = visual.material
-    image = getattr(mat, "image", None)
-    if image is None:
-        image = getattr(mat, "baseColorTexture", None)
-    if image is None:
-        raise ValueError("mesh's material has no texture image")
-    return image.convert("RGB")
+    if getattr(mesh.visual, "uv", None) is not None and len(mesh.visual.uv) != len(mesh.vertices):
+        raise ValueError(f"mesh has {len(mesh.visual.uv)} UVs for {len(mesh.vertices)} vertices; load it with process=False")
+    return _mesh_texture(mesh).convert("RGB")
 
 
 def texel_surface_points(

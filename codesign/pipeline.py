@@ -625,6 +625,8 @@ def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Fra
                       base: BaseModel | None = None, aabb: Tensor | None = None, quiet: bool = False,
                       spp: int | None = None) -> dict:
     """Mitsuba renders of the original and the baked texture under each light; transfer ratio; fidelity."""
+    from codesign.data.procedural import mesh_texture
+
     try:
         from codesign.crosscheck import compare
         from codesign.crosscheck.mitsuba import available_variant
@@ -637,8 +639,8 @@ def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Fra
     sel = frames[: cc.max_frames] if cc.max_frames else frames
     t0 = time.perf_counter()
     _say(quiet, f"Mitsuba cross-check ({variant}): {len(sel)} frames x {len(cc.lights)} lights")
-    tex_before = scene.mesh.visual.material.image
-    tex_after = baked_mesh.visual.material.image
+    tex_before = mesh_texture(scene.mesh)
+    tex_after = mesh_texture(baked_mesh)
     m = compare.crosscheck(sel, scene.mesh, tex_before, tex_after, estimator, lights=cc.lights, spp=spp or cc.spp,
                            nerf_gain=nerf_gain, out_dir=run.file("images/mitsuba"), seed=scene.cfg.scene.seed)
     flat = {f"crosscheck.{k}" if not k.startswith("crosscheck.") else k: v for k, v in m.items()}
@@ -655,10 +657,11 @@ def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], 
     """Mitsuba render of the original mesh under the training light vs the base NeRF render of the same frame."""
     from codesign.crosscheck.compare import fidelity
     from codesign.crosscheck.mitsuba import mitsuba_scene, render
+    from codesign.data.procedural import mesh_texture
 
     rows = []
     for f in frames[:4]:
-        rgb, alpha = render(mitsuba_scene(scene.mesh, scene.mesh.visual.material.image, f.K, f.obj2cam,
+        rgb, alpha = render(mitsuba_scene(scene.mesh, mesh_texture(scene.mesh), f.K, f.obj2cam,
                                           light="uniform", spp=spp), spp=spp)
         fr = render_composites(base.field, [f], aabb, base.renderer_kwargs(), "opacity")[0]
         nerf_rgb = torch.zeros(f.K.height, f.K.width, 3)

@@ -71,6 +71,7 @@ import trimesh
 from PIL import Image
 from torch import Tensor
 
+from codesign.data.procedural import mesh_texture
 from codesign.colour import linear_to_srgb
 from codesign.geometry.camera import Intrinsics
 
@@ -231,20 +232,6 @@ def texture_array(texture: Image.Image | np.ndarray | Tensor, *, max_size: int |
     if max_size is not None and max(arr.shape[:2]) > max_size:
         return texture_array(Image.fromarray(np.round(arr * 255.0).astype(np.uint8)), max_size=max_size)
     return np.ascontiguousarray(arr)
-
-
-def mesh_texture(mesh: trimesh.Trimesh) -> Image.Image:
-    """The texture image of a mesh's ``TextureVisuals`` material, or a ValueError saying what is missing."""
-    visual = mesh.visual
-    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
-        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with trimesh.load(path, process=False)")
-    mat = visual.material
-    image = getattr(mat, "image", None)
-    if image is None:
-        image = getattr(mat, "baseColorTexture", None)
-    if image is None:
-        raise ValueError("mesh's material has no texture image: pass texture= explicitly")
-    return image
 
 
 def _use_vertex_normals(mesh: trimesh.Trimesh, max_angle_deg: float = 35.0) -> bool:

@@ -31,7 +31,7 @@ import trimesh
 from PIL import Image
 from torch import Tensor
 
-__all__ = ["make_can", "can_texture", "load_mesh", "mesh_aabb", "DEFAULT_LABEL_HUE_DEG"]
+__all__ = ["make_can", "can_texture", "load_mesh", "mesh_aabb", "material_image", "mesh_texture", "DEFAULT_LABEL_HUE_DEG"]
 
 DEFAULT_LABEL_HUE_DEG = 210.0
 """Hue (degrees) of the default can's main label band: a blue can."""
@@ -220,6 +220,24 @@ def _parse_procedural(spec: str) -> trimesh.Trimesh:
     return make_can(**kwargs)
 
 
+def material_image(mesh: trimesh.Trimesh) -> Image.Image | None:
+    """The base-colour texture of the mesh's material (OBJ ``map_Kd`` or glTF ``baseColorTexture``), or None."""
+    mat = getattr(mesh.visual, "material", None)
+    image = getattr(mat, "image", None)
+    return image if image is not None else getattr(mat, "baseColorTexture", None)
+
+
+def mesh_texture(mesh: trimesh.Trimesh) -> Image.Image:
+    """The texture image of a UV-textured mesh, or a ValueError saying what is missing."""
+    visual = mesh.visual
+    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
+        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with codesign.data.procedural.load_mesh")
+    image = material_image(mesh)
+    if image is None:
+        raise ValueError("mesh's material has no texture image")
+    return image
+
+
 def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
     """A UV-textured triangle mesh from a scene file's ``object.mesh`` entry.
 
@@ -252,10 +270,7 @@ def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
         raise ValueError(f"mesh file {path} holds no triangle mesh")
     visual = loaded.visual
     has_uv = isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(loaded.vertices)
-    image = getattr(getattr(visual, "material", None), "image", None) if has_uv else None
-    if image is None:
-        image = getattr(getattr(visual, "material", None), "baseColorTexture", None) if has_uv else None
-    if not has_uv or image is None:
+    if not has_uv or material_image(loaded) is None:
         raise ValueError(f"mesh file {path} has no UV texture (need per-vertex UVs and a texture image, e.g. OBJ + MTL map_Kd)")
     return loaded
 

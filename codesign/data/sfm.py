@@ -66,6 +66,7 @@ import numpy as np
 import torch
 import trimesh
 
+from codesign.data.procedural import material_image
 from codesign.data.blender import _atomic_write_bytes, _encode_png
 from codesign.data.llff import write_poses_bounds
 from codesign.data.types import ViewDataset
@@ -645,9 +646,7 @@ def _room_quads(lo: np.ndarray, hi: np.ndarray, textures: tuple[str, ...], textu
 
 
 def _pyrender_primitive(pyrender, mesh: trimesh.Trimesh):
-    image = getattr(mesh.visual.material, "image", None)
-    if image is None:
-        image = getattr(mesh.visual.material, "baseColorTexture", None)
+    image = material_image(mesh)
     if image is None:
         raise ValueError("mesh has no texture image")
     tex = pyrender.Texture(source=np.ascontiguousarray(np.asarray(image.convert("RGB"))), source_channels="RGB")

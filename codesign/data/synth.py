@@ -43,7 +43,7 @@ import torch
 import trimesh
 from torch import Tensor
 
-from codesign.data.procedural import mesh_aabb
+from codesign.data.procedural import material_image, mesh_aabb, mesh_texture
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics, invert_pose
 
@@ -100,15 +100,7 @@ atexit.register(release_renderer)
 
 def _texture_image(mesh: trimesh.Trimesh) -> np.ndarray:
     """The mesh's base-colour texture as (h, w, 3|4) uint8, or raise naming what is missing."""
-    visual = mesh.visual
-    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
-        raise ValueError("mesh has no UV texture (TextureVisuals with uv); load it with codesign.data.procedural.load_mesh")
-    mat = visual.material
-    image = getattr(mat, "image", None)
-    if image is None:
-        image = getattr(mat, "baseColorTexture", None)
-    if image is None:
-        raise ValueError("mesh's material has no texture image")
+    image = mesh_texture(mesh)
     arr = np.asarray(image.convert("RGBA") if image.mode not in ("RGB", "RGBA") else image)
     return np.ascontiguousarray(arr[..., :3])
 
@@ -240,11 +232,7 @@ def _mesh_key(mesh: trimesh.Trimesh, lighting: str) -> tuple:
     for a in (mesh.vertices, mesh.faces, getattr(mesh.visual, "uv", None)):
         if a is not None:
             h.update(np.ascontiguousarray(a).tobytes())
-    mat = getattr(mesh.visual, "material", None)
-    image = getattr(mat, "image", None) if mat is not None else None
-    if image is None and mat is not None:
-        image = getattr(mat, "baseColorTexture", None)
-    return (id(mesh), lighting, h.hexdigest(), id(image))
+    return (id(mesh), lighting, h.hexdigest(), id(material_image(mesh)))
 
 
 _LAST: dict = {}  # the most recent (key, mesh weakref, MeshRenderer) of render_mesh
