@@ -1,33 +1,49 @@
 """Benchmark of the pose-refinement plug-in (BARF-style joint refinement, c2f ablation, object-pose refinement).
 
 Scene: the default procedural can (``make_can()``), ``--views`` training views + ``--heldout`` held-out views
-rendered with pyrender around it (``render_views``: cameras ``--distance`` m from the can, 40 deg fov).
+rendered with pyrender around it (``render_views``: cameras ``--distance`` m from the can, 40 deg fov; at the
+default 0.2 m the can spans ~45 % of the image width, ~70 % of its height).
 
 Noise (BARF's synthetic protocol on Blender scenes): each training camera is perturbed by
-``c2w_noisy = c2w @ exp(xi)``, ``xi ~ N(0, sigma^2)`` per component, ``sigma = --noise`` (0.15, BARF's value)
-for the rotation part (radians). BARF's translation noise is 0.15 scene units with cameras ~4 units from a
-Blender object; ours is scaled to our geometry: ``sigma_t = --noise * distance / 4`` metres (1.1 cm at
-0.3 m, ~11 % of the can's 0.1 m height).
+``c2w_noisy = c2w @ exp(xi)``, ``xi ~ N(0, sigma^2)`` per component, ``sigma`` from ``--noise`` (a comma list,
+one joint run each; 0.15 is BARF's value) for the rotation part (radians). BARF's translation noise is 0.15
+scene units with cameras ~4 units from a Blender object; ours is scaled to our geometry:
+``sigma_t = noise * distance / 4`` metres. What makes a noise level hard is the image shift it causes relative
+to the object's image size: a rotation of 0.15 rad shifts the image by ~8.6 deg, a third of the can's angular
+width at 0.2 m.
+
+Recipe (see ``codesign.pose``): the fast grid field (``--field grid``; BARF's window acts on its levels,
+:class:`~codesign.pose.GridCoarseToFine`), poses about the can's centre with translation in units of the camera
+distance, frozen for the first ``--warmup`` of training (:class:`~codesign.pose.PoseWarmup`), pose lr
+``--pose-lr`` -> ``--pose-lr-end`` (exponential), opacity-vs-mask BCE weight ``--mask-weight``.
 
 Parts (``--parts``, default all, each printed and written to ``benchmarks/results/pose_<part>.json``):
 
 * ``true``   — the field trained on the true poses (reference for held-out PSNR); then object-pose refinement
-  on scene frames from ``--obj-rot`` deg / ``--obj-trans`` m noise with that field (``refine_object_pose``).
-* ``joint``  — joint field + pose training from the noisy poses with BARF's coarse-to-fine PE window
+  on ``--obj-res`` px scene frames from ``--obj-rot`` deg / ``--obj-trans`` m noise with that field
+  (``refine_object_pose``), with the error of the can's axis (tilt, spin excluded) beside the full rotation error.
+* ``joint``  — joint field + pose training from the noisy poses with BARF's coarse-to-fine window
   (rho 0 -> L over 10-50 % of training): mean/median rotation error (deg) and translation error (fraction of
-  the object size = diagonal of the can's bounding box, 0.14 m) after Procrustes alignment; held-out PSNR after test-time pose
-  optimisation (held-out poses initialised through the train alignment).
+  the object size = diagonal of the can's bounding box, 0.14 m) after Procrustes alignment, also "modulo spin"
+  (each camera turned about the can's axis of symmetry to its true azimuth first: the can looks the same when
+  spun, so that angle is only pinned by the label's print); held-out PSNR after test-time pose optimisation
+  (held-out poses initialised through the train alignment); error curve every 100 steps.
 * ``noc2f``  — the same without the c2f window (ablation).
+* ``codesign`` (not in the default list) — the default scene (``scenes/default.toml``, base trained
+  ``--cd-train-seconds``): co-design on the optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``)
+  and refined (``refine_frame_poses``) object poses, each scored by the held-out IoU of the frozen estimator.
 
 Goals (issue 7): rotation <= 0.5 deg, translation <= 1 % of object size, held-out PSNR within 1 dB of ``true``.
 CPU timings on a shared machine are noisy; quote them as such.
 
-Run:  ``.venv/bin/python benchmarks/bench_pose.py --steps 1500``  (``--help`` for sizes).
+Run:  ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pose.py --parts true --threads 1`` then
+``--parts joint`` and ``--parts noc2f`` (each a few minutes at the defaults; ``--help`` for sizes).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -44,6 +60,7 @@ from codesign.data.frames import make_frames
 from codesign.data.procedural import make_can
 from codesign.data.synth import render_views
 from codesign.data.types import Frame
+from codesign.fields.grid import GridField
 from codesign.fields.nerf_mlp import NerfMLP
 from codesign.geometry.align import pose_errors
 from codesign.geometry.lie import se3_exp
@@ -51,10 +68,13 @@ from codesign.io import atomic_write_text
 from codesign.optim.train import train_field
 from codesign.pose import (
     CoarseToFine,
+    GridCoarseToFine,
     PoseRefiner,
+    PoseWarmup,
     heldout_psnr,
     init_test_poses,
     pose_metrics,
+    pose_metrics_modulo_spin,
     refine_object_pose,
     test_time_optimize,
 )
@@ -64,25 +84,40 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def _args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--parts", default="true,joint,noc2f", help="comma list of true, joint, noc2f")
-    p.add_argument("--views", type=int, default=20)
+    p.add_argument("--parts", default="true,joint,noc2f", help="comma list of true, joint, noc2f, codesign")
+    p.add_argument("--views", type=int, default=24)
     p.add_argument("--heldout", type=int, default=4)
-    p.add_argument("--res", type=int, default=40, help="image width = height (pixels)")
-    p.add_argument("--distance", type=float, default=0.3)
-    p.add_argument("--noise", type=float, default=0.15, help="BARF se(3) noise std (rotation rad; translation scaled)")
-    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--res", type=int, default=64, help="image width = height (pixels)")
+    p.add_argument("--distance", type=float, default=0.2)
+    p.add_argument("--noise", default="0.02,0.05,0.15",
+                   help="comma list of BARF se(3) noise stds (rotation rad; translation scaled), one joint run each")
+    p.add_argument("--field", choices=("grid", "mlp"), default="grid", help="GridField (level c2f) or NerfMLP (PE c2f)")
+    p.add_argument("--steps", type=int, default=800)
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--samples", type=int, default=32)
+    p.add_argument("--grid-levels", type=int, default=6)
+    p.add_argument("--grid-base", type=int, default=8)
+    p.add_argument("--grid-finest", type=int, default=64)
     p.add_argument("--width", type=int, default=64, help="NerfMLP width")
     p.add_argument("--layers", type=int, default=4, help="NerfMLP depth")
-    p.add_argument("--lr", type=float, default=2e-3, help="field learning rate (decays 10x)")
+    p.add_argument("--lr", type=float, default=0.0, help="field learning rate, decays 10x (0: 1e-2 grid, 2e-3 MLP)")
+    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the opacity-vs-mask BCE")
     p.add_argument("--pose-lr", type=float, default=1e-3,
-                   help="pose learning rate (BARF's 1e-3; translation in units of --distance; decays 10x with the field's)")
+                   help="pose learning rate (BARF's 1e-3; translation in units of --distance)")
+    p.add_argument("--pose-lr-end", type=float, default=1e-4, help="pose learning rate at the end (exponential)")
+    p.add_argument("--warmup", type=float, default=0.2, help="fraction of training before the poses move")
+    p.add_argument("--c2f-start", type=float, default=0.1)
+    p.add_argument("--c2f-end", type=float, default=0.5)
     p.add_argument("--tto-steps", type=int, default=100, help="test-time pose optimisation steps per held-out set")
     p.add_argument("--obj-frames", type=int, default=4)
+    p.add_argument("--obj-res", type=int, default=128, help="scene frame size (pixels)")
     p.add_argument("--obj-rot", type=float, default=5.0, help="object-pose rotation noise (deg, about a random axis)")
     p.add_argument("--obj-trans", type=float, default=0.01, help="object-pose translation noise (m, random direction)")
-    p.add_argument("--obj-steps", type=int, default=150)
+    p.add_argument("--obj-steps", type=int, default=300)
+    p.add_argument("--cd-train-seconds", type=float, default=90.0, help="codesign part: base-field training budget")
+    p.add_argument("--cd-steps", type=int, default=60, help="codesign part: co-design steps per run")
+    p.add_argument("--cd-per-background", type=int, default=2, help="codesign part: frames per background photo")
+    p.add_argument("--suffix", default="", help="appended to the result file names (pose_<part><suffix>.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     return p.parse_args(argv)
@@ -97,18 +132,24 @@ def _scene(a):
     return mesh, ds.subset(train_idx), ds.subset(test_idx)
 
 
-def _noisy(c2w: torch.Tensor, a) -> torch.Tensor:
+def _noisy(c2w: torch.Tensor, a, noise: float) -> torch.Tensor:
     g = torch.Generator().manual_seed(a.seed + 1)
     n = c2w.shape[0]
-    sig_t = a.noise * a.distance / 4.0
-    xi = torch.cat([torch.randn(n, 3, generator=g) * sig_t, torch.randn(n, 3, generator=g) * a.noise], -1)
+    sig_t = noise * a.distance / 4.0
+    xi = torch.cat([torch.randn(n, 3, generator=g) * sig_t, torch.randn(n, 3, generator=g) * noise], -1)
     return c2w @ se3_exp(xi.to(c2w.dtype))
 
 
-def _field(ds, a, c2f: bool) -> NerfMLP:
+def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
+    """The field and its coarse-to-fine callback (none without c2f)."""
     torch.manual_seed(a.seed)
-    return NerfMLP(aabb=ds.aabb, width=a.width, n_layers=a.layers, skips=(a.layers // 2 - 1,) if a.layers > 2 else (),
-                   feature_dim=a.width, color_width=a.width // 2, c2f=c2f)
+    if a.field == "grid":
+        field = GridField(aabb=ds.aabb, n_levels=a.grid_levels, base_res=a.grid_base, finest_res=a.grid_finest,
+                          log2_table_size=None)
+        return field, ([GridCoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
+    field = NerfMLP(aabb=ds.aabb, width=a.width, n_layers=a.layers, skips=(a.layers // 2 - 1,) if a.layers > 2 else (),
+                    feature_dim=a.width, color_width=a.width // 2, c2f=c2f)
+    return field, ([CoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
 
 
 def _object_size(mesh) -> float:
@@ -116,16 +157,33 @@ def _object_size(mesh) -> float:
     return float(np.linalg.norm(np.asarray(mesh.extents, dtype=np.float64)))
 
 
-def _train(ds, a, *, refiner=None, c2f=True):
-    field = _field(ds, a, c2f)
-    cbs = [CoarseToFine(field)] if c2f else []
+def _train(ds, a, *, refiner=None, c2f=True, log=None):
+    field, cbs = _field(ds, a, c2f)
     kw = {}
     if refiner is not None:
-        kw = dict(ray_transform=refiner, extra_param_groups=[refiner.param_group(a.pose_lr)])
+        group = refiner.param_group(a.pose_lr, lr_decay=a.pose_lr_end / a.pose_lr)
+        kw = dict(ray_transform=refiner, extra_param_groups=[group])
+        cbs = cbs + [PoseWarmup(refiner, until=a.warmup)]
+    if log is not None:
+        cbs = cbs + [log]
+    lr = a.lr if a.lr > 0 else (1e-2 if a.field == "grid" else 2e-3)
     t0 = time.perf_counter()
-    res = train_field(field, ds, steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=a.lr, callbacks=cbs,
-                      progress=False, seed=a.seed, **kw)
+    res = train_field(field, ds, steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=lr, callbacks=cbs,
+                      mask_loss_weight=a.mask_weight, occupancy=False, progress=False, seed=a.seed, **kw)
     return field, res, time.perf_counter() - t0
+
+
+class _PoseLog:
+    """Callback: pose errors (after alignment) every ``every`` steps, for the curve in the JSON."""
+
+    def __init__(self, refiner, true_c2w, size, every: int = 100) -> None:
+        self.refiner, self.true, self.size, self.every, self.rows = refiner, true_c2w, size, every, []
+
+    def on_step(self, s) -> None:
+        if s.step % self.every == 0:
+            m = pose_metrics(self.refiner.corrected_poses().detach(), self.true, object_size=self.size)
+            self.rows.append({"step": s.step, "psnr_batch": s.psnr, "rot_mean_deg": m.rot_mean_deg,
+                              "trans_mean": m.trans_mean})
 
 
 def _render_kw(res) -> dict:
@@ -134,18 +192,67 @@ def _render_kw(res) -> dict:
     return kw
 
 
+def _axis_error_deg(T: torch.Tensor, T_true: torch.Tensor) -> float:
+    """Angle (deg) between the object's z axis (the can's axis of symmetry) in two object-to-camera poses."""
+    z, z_true = T[:3, 2].double(), T_true[:3, 2].double()
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(z @ z_true / (z.norm() * z_true.norm()))))))
+
+
+def _gradient_check(field, train, a, views=(0, 5, 10), noise: float = 0.02, eps: float = 1e-4) -> dict:
+    """Autograd vs central finite differences of the photometric + mask loss w.r.t. the pose twists, through the
+    real rendering of the trained field (float64, fixed stratified bins), on a few views at small noise."""
+    from codesign.geometry.camera import pixel_rays
+    from codesign.render.renderer import render_rays
+
+    views = [v for v in views if v < len(train)]
+    f64 = copy.deepcopy(field).double().requires_grad_(False)
+    start = _noisy(train.c2w, a, noise)[views].double()
+    centre = (0.5 * (train.aabb[0] + train.aabb[1])).double()
+    ref = PoseRefiner(len(views), mode="camera", poses=start, pivot=centre, translation_scale=a.distance).double()
+    rays = [pixel_rays(train.intrinsics[v], start[j]) for j, v in enumerate(views)]
+    o = torch.cat([r[0].reshape(-1, 3) for r in rays])
+    d = torch.cat([r[1].reshape(-1, 3) for r in rays])
+    idx = torch.arange(len(views)).repeat_interleave(rays[0][0].reshape(-1, 3).shape[0])
+    rgb = train.images[views].reshape(-1, 3).double()
+    mask = train.masks[views].reshape(-1).double()
+    kw = dict(near=0.0, far=10.0, aabb=train.aabb.double(), n_samples=64, early_stop_eps=0.0,
+              background=torch.zeros(3, dtype=torch.float64))
+
+    def loss():
+        oo, dd = ref(idx, o, d)
+        out = render_rays(oo, dd, f64, **kw)
+        return ((out["rgb"] - rgb) ** 2).mean() + a.mask_weight * ((out["opacity"] - mask) ** 2).mean()
+
+    loss().backward()
+    fd = torch.zeros_like(ref.delta)
+    with torch.no_grad():
+        for i in range(len(views)):
+            for k in range(6):
+                ref.delta[i, k] += eps
+                up = loss()
+                ref.delta[i, k] -= 2 * eps
+                down = loss()
+                ref.delta[i, k] += eps
+                fd[i, k] = (up - down) / (2 * eps)
+    g = ref.delta.grad
+    cos = torch.nn.functional.cosine_similarity(g, fd, dim=1)
+    return {"views": list(views), "noise": noise, "cosine_per_view": [float(c) for c in cos],
+            "autograd": g.tolist(), "finite_difference": fd.tolist()}
+
+
 def part_true(a, mesh, train, test) -> dict:
     field, res, secs = _train(train, a)
     kw = _render_kw(res)
     psnr = heldout_psnr(field, test, test.c2w, render_kw=kw)
-    out = {"part": "true", "train_seconds": secs, "steps": res.steps, "train_psnr_last_batch": res.psnr,
-           "heldout_psnr_mean": sum(psnr) / len(psnr), "heldout_psnr": psnr}
+    out = {"part": "true", "field": a.field, "train_seconds": secs, "steps": res.steps,
+           "train_psnr_last_batch": res.psnr, "heldout_psnr_mean": sum(psnr) / len(psnr), "heldout_psnr": psnr,
+           "gradient_check": _gradient_check(field, train, a)}
     # Object-pose refinement in scene frames, with the field trained on true poses.
     frames = make_frames(mesh, train_backgrounds=["skimage:coffee", "skimage:chelsea"], heldout_backgrounds=[],
-                         per_background=max(1, a.obj_frames // 2), resolution=(a.res * 2, a.res * 2),
+                         per_background=max(1, (a.obj_frames + 1) // 2), resolution=(a.obj_res, a.obj_res),
                          distance=(0.3, 0.4), seed=a.seed).train[: a.obj_frames]
     g = torch.Generator().manual_seed(a.seed + 7)
-    rot0, tr0, rot1, tr1 = [], [], [], []
+    rows = []
     centre = 0.5 * (train.aabb[0] + train.aabb[1])
     t0 = time.perf_counter()
     for f in frames:
@@ -159,30 +266,37 @@ def part_true(a, mesh, train, test) -> dict:
         start = f.obj2cam @ P @ E @ torch.linalg.inv(P)
         noisy = Frame(background=f.background, K=f.K, obj2cam=start, mask=f.mask, image=f.image, name=f.name)
         refined = refine_object_pose(field, noisy, steps=a.obj_steps, aabb=train.aabb, n_samples=a.samples)
-        for T, r_list, t_list in ((start, rot0, tr0), (refined, rot1, tr1)):
+        row = {"frame": f.name}
+        for tag, T in (("before", start), ("after", refined)):
             r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
-            r_list.append(float(r))
-            t_list.append(float(t))
+            row.update({f"rot_deg_{tag}": float(r), f"trans_m_{tag}": float(t),
+                        f"axis_deg_{tag}": _axis_error_deg(T, f.obj2cam)})
+        rows.append(row)
+    mean = lambda k: sum(r[k] for r in rows) / len(rows)  # noqa: E731
     out["object_pose"] = {
-        "frames": len(frames), "noise_deg": a.obj_rot, "noise_m": a.obj_trans,
-        "rot_deg_before": rot0, "rot_deg_after": rot1, "trans_m_before": tr0, "trans_m_after": tr1,
-        "rot_deg_after_mean": sum(rot1) / len(rot1), "trans_m_after_mean": sum(tr1) / len(tr1),
+        "frames": len(frames), "frame_res": a.obj_res, "noise_deg": a.obj_rot, "noise_m": a.obj_trans,
+        "steps": a.obj_steps, "per_frame": rows,
+        "rot_deg_after_mean": mean("rot_deg_after"), "trans_m_after_mean": mean("trans_m_after"),
+        "axis_deg_after_mean": mean("axis_deg_after"), "axis_deg_before_mean": mean("axis_deg_before"),
         "seconds": time.perf_counter() - t0,
     }
     return out
 
 
-def part_joint(a, mesh, train, test, *, c2f: bool) -> dict:
-    noisy = _noisy(train.c2w, a)
+def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
+    noisy = _noisy(train.c2w, a, noise)
     ds = train.subset(list(range(len(train))))
     ds.c2w = noisy
     size = _object_size(mesh)
-    before = pose_metrics(noisy, train.c2w, object_size=size)
     centre = 0.5 * (train.aabb[0] + train.aabb[1])
+    before = pose_metrics(noisy, train.c2w, object_size=size)
+    before_spin = pose_metrics_modulo_spin(noisy, train.c2w, object_size=size, centre=centre)
     refiner = PoseRefiner(len(ds), mode="camera", poses=noisy, pivot=centre, translation_scale=a.distance)
-    field, res, secs = _train(ds, a, refiner=refiner, c2f=c2f)
+    log = _PoseLog(refiner, train.c2w, size)
+    field, res, secs = _train(ds, a, refiner=refiner, c2f=c2f, log=log)
     refined = refiner.corrected_poses().detach()
     after = pose_metrics(refined, train.c2w, object_size=size)
+    after_spin = pose_metrics_modulo_spin(refined, train.c2w, object_size=size, centre=centre)
     kw = _render_kw(res)
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
@@ -191,12 +305,79 @@ def part_joint(a, mesh, train, test, *, c2f: bool) -> dict:
                              pivot=centre, translation_scale=a.distance)
     psnr = heldout_psnr(field, test, opt, render_kw=kw)
     return {
-        "part": "joint" if c2f else "noc2f", "c2f": c2f, "train_seconds": secs, "steps": res.steps,
-        "object_size_m": size, "noise": a.noise, "noise_trans_m": a.noise * a.distance / 4.0,
+        "part": "joint" if c2f else "noc2f", "c2f": c2f, "field": a.field, "train_seconds": secs, "steps": res.steps,
+        "object_size_m": size, "noise": noise, "noise_trans_m": noise * a.distance / 4.0,
         "before": before.as_dict(), "after": after.as_dict(),
+        "before_modulo_spin": before_spin.as_dict(), "after_modulo_spin": after_spin.as_dict(), "curve": log.rows,
+        "train_psnr_last_batch": res.psnr,
         "heldout_psnr_at_aligned_init_mean": sum(psnr_init) / len(psnr_init),
         "heldout_psnr_mean": sum(psnr) / len(psnr), "heldout_psnr": psnr,
+        "refined_c2w": [[round(float(x), 6) for x in T[:3].reshape(-1)] for T in refined],  # 3x4 rows, for re-analysis
     }
+
+
+def _perturb_object_pose(f: Frame, centre: torch.Tensor, a, g: torch.Generator) -> Frame:
+    """The frame with its object pose turned by ``a.obj_rot`` deg about a random axis through ``centre`` (object
+    axes) and shifted by ``a.obj_trans`` m in a random direction; image, mask and background unchanged."""
+    axis = torch.nn.functional.normalize(torch.randn(3, generator=g), dim=0)
+    shift = torch.nn.functional.normalize(torch.randn(3, generator=g), dim=0) * a.obj_trans
+    P = torch.eye(4)
+    P[:3, 3] = centre
+    T = f.obj2cam @ P @ se3_exp(torch.cat([shift, axis * math.radians(a.obj_rot)])) @ torch.linalg.inv(P)
+    return Frame(background=f.background, K=f.K, obj2cam=T, mask=f.mask, image=f.image, name=f.name)
+
+
+def part_codesign(a) -> dict:
+    """Co-design on the default scene's optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``) and
+    refined object poses; every run is scored on the same held-out frames (true poses)."""
+    from codesign import pipeline
+    from codesign.config import DEFAULT_SCENE
+    from codesign.fields.perturbation import PerturbedField
+    from codesign.pose import refine_frame_poses
+
+    ov = {"train": {"max_seconds": a.cd_train_seconds}, "optimize": {"steps": a.cd_steps},
+          "frames": {"per_background": a.cd_per_background}, "scene": {"seed": a.seed}}
+    scene = pipeline.load_scene(DEFAULT_SCENE, ov)
+    estimator = pipeline.load_scene_estimator(scene)
+    t0 = time.perf_counter()
+    base, base_metrics = pipeline.train_base(scene, None, quiet=True)
+    aabb = base.field.aabb
+    frames = pipeline.build_frames(scene)
+    centre = 0.5 * (aabb[0] + aabb[1])
+    g = torch.Generator().manual_seed(a.seed + 11)
+    noisy = [_perturb_object_pose(f, centre, a, g) for f in frames.train]
+    t1 = time.perf_counter()
+    refined, _ = refine_frame_poses(base.field, noisy, aabb=aabb, steps=a.obj_steps, seed=a.seed)
+    refine_s = time.perf_counter() - t1
+
+    def errors(fs):
+        r, t = zip(*[(float(x), float(y)) for f, true in zip(fs, frames.train)
+                     for x, y in [pose_errors(f.obj2cam[None].double(), true.obj2cam[None].double())]])
+        return {"rot_deg_mean": sum(r) / len(r), "trans_m_mean": sum(t) / len(t)}
+
+    _, before = pipeline.heldout_scores(scene, base, aabb, frames.heldout, estimator)
+    out = {"part": "codesign", "base_heldout_psnr": base_metrics["base.heldout.psnr"],
+           "base_seconds": t1 - t0, "refine_seconds": refine_s, "train_frames": len(frames.train),
+           "heldout_frames": len(frames.heldout), "heldout_iou_before": float(before["iou"].mean()),
+           "pose_noisy": errors(noisy), "pose_refined": errors(refined)}
+    for tag, fs in (("true_poses", frames.train), ("noisy_poses", noisy), ("refined_poses", refined)):
+        t2 = time.perf_counter()
+        pert, _, _ = pipeline.optimise_perturbation(scene, base, aabb, fs, estimator, quiet=True)
+        _, after = pipeline.heldout_scores(scene, base, aabb, frames.heldout, estimator, PerturbedField(base.field, pert))
+        out[tag] = {"heldout_iou_after": float(after["iou"].mean()),
+                    "heldout_mean_prob_after": float(after["mean_prob"].mean()),
+                    "seconds": time.perf_counter() - t2}
+    return out
+
+
+def _summary(out: dict) -> dict:
+    """What is printed: everything but the arguments, per-step curves and per-frame rows."""
+    drop = ("args", "curve", "per_frame")
+    clean = lambda d: {k: (clean(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in drop}  # noqa: E731
+    res = clean(out)
+    if "runs" in out:
+        res["runs"] = [clean(r) for r in out["runs"]]
+    return res
 
 
 def main(argv=None) -> int:
@@ -208,19 +389,21 @@ def main(argv=None) -> int:
     print(f"scene: {len(train)} train + {len(test)} held-out views at {a.res}px, object size "
           f"{_object_size(mesh):.4f} m; steps {a.steps}, batch {a.batch}, samples {a.samples}", flush=True)
     parts = [p.strip() for p in a.parts.split(",") if p.strip()]
+    noises = [float(x) for x in a.noise.split(",") if x.strip()]
     for part in parts:
         if part == "true":
             out = part_true(a, mesh, train, test)
-        elif part == "joint":
-            out = part_joint(a, mesh, train, test, c2f=True)
-        elif part == "noc2f":
-            out = part_joint(a, mesh, train, test, c2f=False)
+        elif part == "codesign":
+            out = part_codesign(a)
+        elif part in ("joint", "noc2f"):
+            runs = [part_joint(a, mesh, train, test, c2f=part == "joint", noise=n) for n in noises]
+            out = {"part": part, "runs": runs}
         else:
-            print(f"unknown part {part!r}; use true, joint, noc2f", file=sys.stderr)
+            print(f"unknown part {part!r}; use true, joint, noc2f, codesign", file=sys.stderr)
             return 2
         out["args"] = vars(a)
-        atomic_write_text(RESULTS / f"pose_{part}.json", json.dumps(out, indent=2))
-        print(json.dumps({k: v for k, v in out.items() if k != "args"}, indent=2), flush=True)
+        atomic_write_text(RESULTS / f"pose_{part}{a.suffix}.json", json.dumps(out, indent=2))
+        print(json.dumps(_summary(out), indent=2), flush=True)
     return 0
 
 

@@ -22,7 +22,9 @@ from codesign.pose import (
     AppearanceTransform,
     CoarseToFine,
     DepthPriorLoss,
+    GridCoarseToFine,
     PoseLRSchedule,
+    PoseWarmup,
     PoseRefiner,
     align_scale_shift,
     c2f_rho,
@@ -31,10 +33,12 @@ from codesign.pose import (
     init_test_poses,
     optimize_poses_photometric,
     pose_metrics,
+    pose_metrics_modulo_spin,
+    refine_frame_poses,
     refine_object_pose,
     scale_shift_invariant_depth_loss,
 )
-from codesign.render.renderer import render_image
+from codesign.render.renderer import render_image, render_rays
 
 # An analytic textured ellipsoid: the exact "field" the refinement tests align to.
 _AXES = torch.tensor([0.05, 0.035, 0.025])
@@ -358,3 +362,196 @@ def test_appearance_transform_starts_at_identity_and_fits_a_colour_change():
     assert float(loss.detach()) < 1e-5
     A = app.matrix.detach()
     assert float(A[0].abs().max()) < 1e-2 and float(A[1].abs().max()) > 0.05
+
+
+# --- grid coarse-to-fine, pose warm-up ----------------------------------------------------------------------
+
+
+def _snap(progress: float) -> StepSnapshot:
+    return StepSnapshot(step=0, progress=progress, loss=0.0, psnr=0.0, elapsed=0.0, lr=1e-3)
+
+
+def test_grid_coarse_to_fine_closes_the_fine_levels_then_restores_the_field():
+    torch.manual_seed(0)
+    field = GridField(aabb=AABB, n_levels=4, n_features=2, base_res=4, finest_res=16, backend="torch")
+    with torch.no_grad():
+        field.encoding.table.uniform_(-1.0, 1.0)
+    u = torch.rand(50, 3)
+    full = field.encoding(u)
+    c2f = GridCoarseToFine(field, start=0.1, end=0.5)
+    coarse = field.encoding(u)
+    torch.testing.assert_close(coarse[:, :2], full[:, :2])  # the coarsest level is always on
+    assert float(coarse[:, 2:].detach().abs().max()) == 0.0  # the finer levels are closed at step 0
+    c2f.on_step(_snap(0.3))  # rho = 1.5 of 3: level 1 open, level 2 half open, level 3 closed
+    half = field.encoding(u)
+    torch.testing.assert_close(half[:, :4], full[:, :4])
+    torch.testing.assert_close(half[:, 4:6], 0.5 * full[:, 4:6])
+    assert float(half[:, 6:].detach().abs().max()) == 0.0
+    c2f.on_end(None)
+    assert field.encoding(u).equal(full)  # hooks removed: exactly the unwindowed field
+    with pytest.raises(ValueError, match="no GridEncoding"):
+        GridCoarseToFine(NerfMLP(aabb=AABB, width=8, n_layers=2, skips=()))
+
+
+def test_pose_warmup_keeps_the_poses_fixed_then_frees_them():
+    c2w = orbit(2)
+    ref = PoseRefiner(2, mode="camera", poses=c2w)
+    warm = PoseWarmup(ref, until=0.25)
+    o, d = torch.randn(4, 3), torch.nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    idx = torch.tensor([0, 1, 0, 1])
+    o2, _ = ref(idx, o, d)
+    assert ref.frozen and not o2.requires_grad  # no gradient reaches delta while frozen
+    warm.on_step(_snap(0.25))
+    o3, d3 = ref(idx, o, d)
+    (o3.sum() + d3.sum()).backward()
+    assert not ref.frozen and ref.delta.grad is not None and bool(torch.isfinite(ref.delta.grad).all())
+    with pytest.raises(ValueError, match="until"):
+        PoseWarmup(ref, until=1.0)
+
+
+# --- object-pose refinement of scene frames (the pipeline hook) -----------------------------------------------
+
+
+def _frames(n: int, res: int = 20) -> tuple[list[Frame], list[Frame]]:
+    K = Intrinsics.from_fov(math.radians(40), res, res)
+    g = torch.Generator().manual_seed(4)
+    true, noisy_frames = [], []
+    for i, cam2obj in enumerate(orbit(n)):
+        background = torch.rand(res, res, 3, generator=g) * 0.3 + 0.6
+        out = render_image(blob, K, cam2obj, background=background, **KW)
+        obj2cam = invert_pose(cam2obj)
+        mask = (out["opacity"] > 0.5).float()
+        xi = torch.cat([(torch.rand(3, generator=g) - 0.5) * 0.008, (torch.rand(3, generator=g) - 0.5) * 0.08])
+        true.append(Frame(background=background, K=K, obj2cam=obj2cam, mask=mask, image=out["rgb"], name=f"f{i}"))
+        noisy_frames.append(Frame(background=background, K=K, obj2cam=obj2cam @ se3_exp(xi), mask=mask,
+                                  image=out["rgb"], name=f"f{i}"))
+    return true, noisy_frames
+
+
+def test_refine_frame_poses_brings_noisy_frames_closer_to_the_true_pose():
+    true, noisy_frames = _frames(2)
+    refined, summary = refine_frame_poses(blob, noisy_frames, aabb=AABB, steps=45, lr=1e-2, lr_end=1e-3,
+                                          n_rays=256, n_samples=24)
+    assert summary["frames"] == 2 and summary["mean_change_deg"] > 0
+    for t, n, r in zip(true, noisy_frames, refined):
+        rot0, tr0 = pose_errors(n.obj2cam[None], t.obj2cam[None])
+        rot1, tr1 = pose_errors(r.obj2cam[None], t.obj2cam[None])
+        assert float(rot1[0]) < 0.7 * float(rot0[0]) and float(tr1[0]) < 0.7 * float(tr0[0])
+        assert r.name == n.name and r.image is n.image and r.mask is n.mask  # only the pose changes
+    no_image = [Frame(background=n.background, K=n.K, obj2cam=n.obj2cam, mask=n.mask, name="bare")]
+    with pytest.raises(ValueError, match="bare.*no image"):
+        refine_frame_poses(blob, no_image, aabb=AABB, steps=1)
+
+
+def test_refine_object_pose_config_option_and_cli_flag(monkeypatch, capsys):
+    from codesign import cli, pipeline
+    from codesign.config import config_from_dict
+    from codesign.errors import InputError
+
+    assert config_from_dict({}).optimize.refine_object_pose is False  # off by default
+    cfg = config_from_dict({"optimize": {"refine_object_pose": True, "refine_object_pose_steps": 40}})
+    assert cfg.optimize.refine_object_pose is True and cfg.optimize.refine_object_pose_steps == 40
+    with pytest.raises(InputError, match="refine_object_pose"):
+        config_from_dict({"optimize": {"refine_object_pose": "yes"}})
+    with pytest.raises(InputError, match="refine_object_pose_steps"):
+        config_from_dict({"optimize": {"refine_object_pose_steps": 0}})
+    seen = {}
+    monkeypatch.setattr(pipeline, "run_optimize", lambda scene, **kw: seen.update(kw) or "r.html")
+    assert cli.main(["optimize", "s.toml", "--refine-object-pose"]) == 0
+    assert seen["overrides"]["optimize"] == {"refine_object_pose": True}
+
+
+def test_optimize_pipeline_refines_the_frames_object_poses_before_codesign(tmp_path, monkeypatch):
+    """``[optimize] refine_object_pose = true``: the frames co-design and evaluation see are the refined ones."""
+    import json
+
+    from codesign import pipeline
+    from codesign.config import DEFAULT_SCENE
+    from codesign.data.types import FrameSet
+
+    true, noisy_frames = _frames(2)
+
+    class _Stop(Exception):
+        pass
+
+    seen = {}
+
+    def stop(scene, base, aabb, frames, estimator, *args, **kw):
+        seen["heldout"] = frames
+        raise _Stop
+
+    base = pipeline.BaseModel(field=blob, kind="fast", occupancy=None, n_samples=24, n_importance=0)
+    monkeypatch.setattr(pipeline, "build_frames", lambda scene: FrameSet(train=noisy_frames[:1], heldout=noisy_frames[1:]))
+    monkeypatch.setattr(pipeline, "load_scene_estimator", lambda scene: object())
+    monkeypatch.setattr(pipeline, "_stage_base", lambda scene, run, ckpt, quiet: (base, AABB))
+    monkeypatch.setattr(pipeline, "heldout_scores", stop)
+    ov = {"optimize": {"refine_object_pose": True, "refine_object_pose_steps": 45}}
+    with pytest.raises(_Stop):
+        pipeline.run_optimize(DEFAULT_SCENE, out=tmp_path / "run", quiet=True, overrides=ov)
+    (got,) = seen["heldout"]
+    rot0, tr0 = pose_errors(noisy_frames[1].obj2cam[None], true[1].obj2cam[None])
+    rot1, tr1 = pose_errors(got.obj2cam[None], true[1].obj2cam[None])
+    assert float(rot1[0]) < 0.7 * float(rot0[0]) and float(tr1[0]) < 0.7 * float(tr0[0])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["pose"]["train"]["frames"] == 1 and metrics["pose"]["heldout"]["mean_change_deg"] > 0
+    # Off (the default): the frames pass through untouched.
+    with pytest.raises(_Stop):
+        pipeline.run_optimize(DEFAULT_SCENE, out=tmp_path / "run2", quiet=True)
+    assert seen["heldout"][0].obj2cam.equal(noisy_frames[1].obj2cam)
+
+
+def test_pose_metrics_modulo_spin_forgives_only_turns_about_the_symmetry_axis():
+    c2w = orbit(6, dtype=torch.float64)  # cameras around the origin, world z up
+    centre = torch.zeros(3, dtype=torch.float64)
+    angles = torch.tensor([0.0, 0.05, -0.04, 0.08, 0.02, -0.06], dtype=torch.float64)
+    spun = []
+    for a, T in zip(angles, c2w):
+        Rz = torch.eye(4, dtype=torch.float64)
+        Rz[:2, :2] = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)
+        spun.append(Rz @ T)  # each camera orbited about the z axis by its own angle
+    spun = torch.stack(spun)
+    plain = pose_metrics(spun, c2w, object_size=0.1)
+    mod = pose_metrics_modulo_spin(spun, c2w, object_size=0.1, centre=centre)
+    assert plain.rot_mean_deg > 1.0 and plain.trans_mean > 0.02
+    # Alternating alignment and despin leaves a small bias (~0.07 deg here, for spins of up to 4.6 deg).
+    assert mod.rot_mean_deg < 0.1 and mod.trans_mean < 0.002
+    # A tilt (about a horizontal axis) is not forgiven.
+    tilted = c2w @ se3_exp(torch.tensor([0.0, 0.0, 0.0, 0.03, 0.0, 0.0], dtype=torch.float64))
+    assert pose_metrics_modulo_spin(tilted, c2w, object_size=0.1, centre=centre).rot_mean_deg > 0.5
+    with pytest.raises(ValueError, match="axis"):
+        pose_metrics_modulo_spin(spun, c2w, object_size=0.1, centre=centre, axis=(0.0, 0.0, 0.0))
+
+
+def test_pose_gradient_through_the_renderer_matches_finite_differences():
+    """The photometric loss's gradient w.r.t. the pose twists (autograd through rays, sampling and compositing)
+    agrees with central finite differences of the same rendering (float64, pivot and translation scale on)."""
+    K = Intrinsics.from_fov(math.radians(40), 12, 12)
+    c2w = orbit(2)
+    images, _ = render_set(c2w, K)
+    start = noisy(c2w, rot=0.02, trans=0.002, seed=5).double()
+    ref = PoseRefiner(2, mode="camera", poses=start, pivot=torch.zeros(3, dtype=torch.float64),
+                      translation_scale=0.16).double()
+    rays = [pixel_rays(K, start[i]) for i in range(2)]
+    o = torch.cat([r[0].reshape(-1, 3) for r in rays])
+    d = torch.cat([r[1].reshape(-1, 3) for r in rays])
+    idx = torch.arange(2).repeat_interleave(144)
+    target = images.reshape(-1, 3).double()
+    kw = dict(near=0.0, far=10.0, aabb=AABB.double(), n_samples=64, early_stop_eps=0.0)
+
+    def loss() -> torch.Tensor:
+        oo, dd = ref(idx, o, d)
+        return ((render_rays(oo, dd, blob, **kw)["rgb"] - target) ** 2).mean()
+
+    loss().backward()
+    fd = torch.zeros(2, 6, dtype=torch.float64)
+    with torch.no_grad():
+        for i in range(2):
+            for k in range(6):
+                ref.delta[i, k] += 1e-5
+                up = loss()
+                ref.delta[i, k] -= 2e-5
+                down = loss()
+                ref.delta[i, k] += 1e-5
+                fd[i, k] = (up - down) / 2e-5
+    cos = torch.nn.functional.cosine_similarity(ref.delta.grad, fd, dim=1)
+    assert bool((cos > 0.99).all()), (ref.delta.grad, fd)

@@ -1,14 +1,23 @@
 """Pose-refinement plug-in (BARF / UP-NeRF style): per-camera or per-object se(3) corrections applied to rays,
-coarse-to-fine and learning-rate schedules as callbacks, evaluation after Procrustes alignment with test-time
-pose optimisation, and optional depth / appearance priors.
+coarse-to-fine, warm-up and learning-rate schedules as callbacks, evaluation after Procrustes alignment with
+test-time pose optimisation, and optional depth / appearance priors.
 
-Typical joint refinement of noisy training cameras::
+Typical joint refinement of noisy training cameras (the recipe of ``benchmarks/bench_pose.py``)::
 
-    refiner = PoseRefiner(len(ds), mode="camera", poses=ds.c2w)
-    result = train_field(field, ds, steps=..., ray_transform=refiner,
-                         extra_param_groups=[refiner.param_group(lr=3e-3)],
-                         callbacks=[CoarseToFine(field)])
+    centre = 0.5 * (ds.aabb[0] + ds.aabb[1])
+    refiner = PoseRefiner(len(ds), mode="camera", poses=ds.c2w, pivot=centre, translation_scale=distance)
+    field = GridField(aabb=ds.aabb, n_levels=6, base_res=8, finest_res=64, log2_table_size=None)
+    result = train_field(field, ds, steps=800, lr=1e-2, occupancy=False, mask_loss_weight=1.0,
+                         ray_transform=refiner,
+                         extra_param_groups=[refiner.param_group(1e-3, lr_decay=0.1)],
+                         callbacks=[GridCoarseToFine(field), PoseWarmup(refiner, until=0.2)])
     metrics = pose_metrics(refiner.corrected_poses(), true_c2w, object_size=...)
+
+What the measurements behind it showed: autograd pose gradients through the real renderer agree with central
+finite differences (cosine > 0.99 per camera); poses refined from step 0 drift while the field is still
+empty (Adam makes full-size steps of near-random gradients), hence the warm-up; on an object with a symmetry
+axis (the can) each camera's spin about that axis is only pinned by fine print, which dominates the standard
+errors (see :func:`pose_metrics_modulo_spin`).
 """
 
 from codesign.pose.evaluate import (
@@ -16,6 +25,7 @@ from codesign.pose.evaluate import (
     heldout_psnr,
     init_test_poses,
     pose_metrics,
+    pose_metrics_modulo_spin,
     psnr,
     similarity_inverse_apply,
     test_time_optimize,
@@ -33,9 +43,19 @@ from codesign.pose.refine import (
     PoseRefiner,
     mask_box,
     optimize_poses_photometric,
+    refine_frame_poses,
     refine_object_pose,
 )
-from codesign.pose.schedule import CoarseToFine, PoseLRSchedule, c2f_rho, exponential_lr, find_encodings
+from codesign.pose.schedule import (
+    CoarseToFine,
+    GridCoarseToFine,
+    PoseLRSchedule,
+    PoseWarmup,
+    c2f_rho,
+    exponential_lr,
+    find_encodings,
+    grid_level_weights,
+)
 
 __all__ = [
     "PoseRefiner",
@@ -44,13 +64,18 @@ __all__ = [
     "optimize_poses_photometric",
     "mask_box",
     "refine_object_pose",
+    "refine_frame_poses",
     "CoarseToFine",
+    "GridCoarseToFine",
+    "grid_level_weights",
+    "PoseWarmup",
     "PoseLRSchedule",
     "c2f_rho",
     "exponential_lr",
     "find_encodings",
     "PoseMetrics",
     "pose_metrics",
+    "pose_metrics_modulo_spin",
     "similarity_inverse_apply",
     "init_test_poses",
     "test_time_optimize",

@@ -29,12 +29,13 @@ from torch import Tensor
 
 from codesign.data.types import ViewDataset
 from codesign.geometry.align import align_cameras, pose_errors
-from codesign.pose.refine import optimize_poses_photometric
+from codesign.pose.refine import mask_box, optimize_poses_photometric
 from codesign.render.renderer import FieldFn, render_image
 
 __all__ = [
     "PoseMetrics",
     "pose_metrics",
+    "pose_metrics_modulo_spin",
     "similarity_inverse_apply",
     "init_test_poses",
     "test_time_optimize",
@@ -77,6 +78,73 @@ def pose_metrics(
     est, true = c2w_est.detach().to(torch.float64), c2w_true.detach().to(torch.float64)
     aligned, (s, _, _) = align_cameras(est, true, with_scale=with_scale)
     rot, trans = pose_errors(aligned, true)
+    trans = trans / float(object_size)
+    return PoseMetrics(
+        rot_mean_deg=float(rot.mean()),
+        rot_median_deg=float(rot.median()),
+        trans_mean=float(trans.mean()),
+        trans_median=float(trans.median()),
+        object_size=float(object_size),
+        scale=float(s),
+    )
+
+
+def pose_metrics_modulo_spin(
+    c2w_est: Tensor,
+    c2w_true: Tensor,
+    *,
+    object_size: float,
+    centre: Tensor,
+    axis: Tensor | tuple[float, float, float] = (0.0, 0.0, 1.0),
+    with_scale: bool = True,
+    spin_iterations: int = 20,
+) -> PoseMetrics:
+    """Pose errors up to each camera's spin about an object's axis of rotational symmetry.
+
+    For an object that looks (nearly) the same when turned about ``axis`` through ``centre`` (a can about its
+    axis), a camera orbited about that axis sees almost the same image, so photometric refinement cannot pin
+    that angle per camera. After the similarity alignment of :func:`pose_metrics`, each aligned camera is
+    rotated about the axis by the angle that brings its centre's projection (on the plane normal to the axis)
+    onto the true one; alignment and spin are alternated ``spin_iterations`` times (the similarity fitted to
+    individually spun cameras is off by their mean spin), and the errors are measured then. That fixed point
+    is not exact: on six cameras spun by up to 4.6 deg each it leaves ~0.07 deg / 0.1 mm (tests/test_pose.py). Report it beside :func:`pose_metrics`, never instead.
+
+    Args:
+        centre: (3,) a point on the axis (world frame of ``c2w_true``); axis: (3,) its direction.
+    """
+    if not object_size > 0:
+        raise ValueError(f"pose_metrics_modulo_spin: object_size must be > 0, got {object_size}")
+    est, true = c2w_est.detach().to(torch.float64), c2w_true.detach().to(torch.float64)
+    aligned, (s, _, _) = align_cameras(est, true, with_scale=with_scale)
+    k = torch.as_tensor(axis, dtype=torch.float64)
+    if k.shape != (3,) or float(k.norm()) == 0.0:
+        raise ValueError(f"pose_metrics_modulo_spin: axis must be a non-zero (3,) vector, got {tuple(k.shape)}")
+    k = k / k.norm()
+    p = torch.as_tensor(centre, dtype=torch.float64).reshape(3)
+    # Two in-plane axes e1, e2 normal to k; the spin angle is the difference of the centres' polar angles.
+    e1 = torch.linalg.cross(k, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    if float(e1.norm()) < 1e-6:
+        e1 = torch.linalg.cross(k, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    e1 = e1 / e1.norm()
+    e2 = torch.linalg.cross(k, e1)
+    K = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
+
+    def despin(c2w: Tensor) -> Tensor:
+        a, b = c2w[:, :3, 3] - p, true[:, :3, 3] - p
+        theta = torch.atan2(b @ e2, b @ e1) - torch.atan2(a @ e2, a @ e1)
+        st, ct = torch.sin(theta)[:, None, None], torch.cos(theta)[:, None, None]
+        R = torch.eye(3, dtype=torch.float64) + st * K + (1.0 - ct) * (K @ K)  # Rodrigues about k
+        out = c2w.clone()
+        out[:, :3, :3] = R @ c2w[:, :3, :3]
+        out[:, :3, 3] = (R @ a[..., None])[..., 0] + p
+        return out
+
+    # The alignment fitted to spun cameras is itself off by their mean spin (and tilt): alternate the two.
+    spun = despin(aligned)
+    for _ in range(spin_iterations):
+        spun, _ = align_cameras(spun, true, with_scale=with_scale)
+        spun = despin(spun)
+    rot, trans = pose_errors(spun, true)
     trans = trans / float(object_size)
     return PoseMetrics(
         rot_mean_deg=float(rot.mean()),
@@ -135,6 +203,7 @@ def test_time_optimize(
     translation_scale: float = 1.0,
     render_kw: dict | None = None,
     seed: int = 0,
+    dilate: int | None = 8,
 ) -> Tensor:
     """Optimise each held-out pose photometrically against its image with the field frozen.
 
@@ -145,6 +214,8 @@ def test_time_optimize(
             :class:`~codesign.pose.refine.PoseRefiner`): e.g. the object centre and the camera distance.
         render_kw: :func:`~codesign.render.renderer.render_rays` keywords (``near``, ``far``, ``aabb``,
             ``n_samples``, ...); ``background`` defaults to the views' background colour.
+        dilate: with ``views.masks``, rays are drawn only in each mask's box grown by this many pixels
+            (``None``: over the whole image).
 
     Returns:
         (M, 4, 4) refined c2w.
@@ -153,12 +224,22 @@ def test_time_optimize(
         raise ValueError(f"test_time_optimize: init_c2w must be ({len(views)}, 4, 4), got {tuple(init_c2w.shape)}")
     kw = {k: v for k, v in dict(render_kw or {}).items() if k not in ("background", "ndc", "field_fn_fine", "occupancy")}
     bg = torch.tensor(views.background, dtype=init_c2w.dtype)
+    boxes = None
+    if views.masks is not None and dilate is not None:
+        # Rays only around the object: on object-centric views most pixels are background whatever the pose.
+        boxes = []
+        for m in views.masks:
+            u0, v0, u1, v1 = mask_box(m, dilate)
+            b = torch.zeros(m.shape, dtype=init_c2w.dtype)
+            b[v0:v1, u0:u1] = 1.0
+            boxes.append(b)
     res = optimize_poses_photometric(
         field_fn,
         list(views.intrinsics),
         init_c2w,
         list(views.images),
         mode="camera",
+        masks=boxes,
         backgrounds=bg,
         steps=steps,
         lr=lr,

@@ -43,13 +43,14 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, assert_never
 
 import torch
 from torch import Tensor, nn
 
 from codesign.data.types import Frame
+from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import invert_pose, pixel_rays
 from codesign.geometry.lie import se3_exp
 from codesign.render.renderer import FieldFn, render_rays
@@ -61,6 +62,7 @@ __all__ = [
     "optimize_poses_photometric",
     "mask_box",
     "refine_object_pose",
+    "refine_frame_poses",
 ]
 
 PoseMode = Literal["camera", "object"]
@@ -92,6 +94,7 @@ class PoseRefiner(nn.Module):
 
     Attributes:
         delta: ``nn.Parameter`` (n, 6), zeros: twists ``[rho, w]``.
+        frozen: when ``True`` the correction is applied but gets no gradient (default ``False``).
     """
 
     def __init__(
@@ -130,6 +133,7 @@ class PoseRefiner(nn.Module):
             raise ValueError(f"PoseRefiner: pivot must be (3,), got {tuple(p.shape)}")
         self.register_buffer("pivot", p)
         self.delta = nn.Parameter(torch.zeros(self.n_cameras, 6))
+        self.frozen = False
 
     def param_group(self, lr: float, **extra) -> dict:
         """A torch optimiser parameter group for ``delta`` (named ``"pose"``), e.g. for ``train_field``'s
@@ -157,10 +161,15 @@ class PoseRefiner(nn.Module):
         return out
 
     def transforms(self) -> Tensor:
-        """(n, 4, 4) ``exp(xi)``, ``xi = [translation_scale * delta[:, :3], delta[:, 3:]]``, in the parameter's dtype."""
+        """(n, 4, 4) ``exp(xi)``, ``xi = [translation_scale * delta[:, :3], delta[:, 3:]]``, in the parameter's dtype.
+
+        While :attr:`frozen` is set, ``delta`` enters detached: the rays carry the current correction but no
+        gradient reaches it, so an optimiser skips it (warm-up, see :class:`codesign.pose.schedule.PoseWarmup`).
+        """
+        delta = self.delta.detach() if self.frozen else self.delta
         if self.translation_scale == 1.0:
-            return se3_exp(self.delta)
-        xi = torch.cat([self.delta[:, :3] * self.translation_scale, self.delta[:, 3:]], dim=-1)
+            return se3_exp(delta)
+        xi = torch.cat([delta[:, :3] * self.translation_scale, delta[:, 3:]], dim=-1)
         return se3_exp(xi)
 
     def forward(self, view_idx: Tensor, origins: Tensor, dirs: Tensor) -> tuple[Tensor, Tensor]:
@@ -324,7 +333,7 @@ def optimize_poses_photometric(
     render_kw = dict(render_kw or {})
     render_kw.setdefault("near", 0.0)
     render_kw.setdefault("far", 1e3)
-    device, dtype = poses.device, poses.dtype
+    device = poses.device
     c2w = poses if mode == "camera" else invert_pose(poses)
     refiner = PoseRefiner(n, mode=mode, poses=poses, pivot=pivot, translation_scale=translation_scale).to(device)
     shapes = [(int(img.shape[0]), int(img.shape[1])) for img in images]
@@ -460,3 +469,45 @@ def refine_object_pose(
     if not math.isfinite(res.losses[-1] if res.losses else 0.0):
         raise ValueError(f"refine_object_pose: the photometric loss became non-finite on frame {frame.name!r}")
     return res.poses[0]
+
+
+def refine_frame_poses(
+    field_fn: FieldFn,
+    frames: list[Frame],
+    *,
+    aabb: Tensor | None = None,
+    steps: int = 150,
+    **kwargs,
+) -> tuple[list[Frame], dict[str, float]]:
+    """Refine the object pose of every frame (:func:`refine_object_pose`), e.g. before co-design.
+
+    Args:
+        frames: frames with ``image`` (the photo with the object) whose ``obj2cam`` may be noisy.
+        aabb, steps, kwargs: passed to :func:`refine_object_pose`.
+
+    Returns:
+        New frames (same background, intrinsics, mask, image, name) with the refined ``obj2cam``, and a
+        summary: ``frames``, ``mean_change_deg`` / ``max_change_deg`` (rotation applied) and
+        ``mean_change_m`` (translation applied).
+    """
+    missing = [f.name or str(i) for i, f in enumerate(frames) if f.image is None]
+    if missing:
+        raise ValueError(
+            f"refine_frame_poses: frame(s) {', '.join(missing[:3])} have no image (photo with the object) to align "
+            "the object pose to; give frames with images or turn object-pose refinement off"
+        )
+    out, rot, trans = [], [], []
+    for f in frames:
+        T = refine_object_pose(field_fn, f, aabb=aabb, steps=steps, **kwargs).to(f.obj2cam.dtype)
+        r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
+        rot.append(float(r))
+        trans.append(float(t))
+        out.append(replace(f, obj2cam=T))
+    n = max(len(frames), 1)
+    summary = {
+        "frames": float(len(frames)),
+        "mean_change_deg": sum(rot) / n,
+        "max_change_deg": max(rot, default=0.0),
+        "mean_change_m": sum(trans) / n,
+    }
+    return out, summary

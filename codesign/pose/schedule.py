@@ -4,6 +4,12 @@
   ``rho`` rises linearly from 0 to ``L`` between ``start`` (10 %) and ``end`` (50 %) of training, then all
   bands stay open. Early on the field sees only low frequencies, so the photometric loss is smooth in the
   poses and the pose gradients point the right way; the high frequencies come in once the poses are close.
+* :class:`GridCoarseToFine` — the same window for a multi-resolution grid encoding
+  (:class:`codesign.fields.grid.GridEncoding`): level ``l >= 1`` of ``L`` is weighted by ``w_{l-1}(rho)``
+  (eq. 3 with ``L - 1`` bands), the coarsest level always on, ``rho`` rising from 0 to ``L - 1``.
+* :class:`PoseWarmup` — keep a :class:`codesign.pose.refine.PoseRefiner` frozen for the first part of
+  training: a freshly initialised field gives pose gradients of arbitrary direction, and Adam turns even tiny
+  gradients into full ``lr``-sized steps, so poses refined from step 0 drift before the field shows anything.
 * :class:`PoseLRSchedule` — exponential decay of the pose learning rate (BARF: 1e-3 -> 1e-5 over training).
 
 Both read ``snapshot.progress`` (fraction of the run done, in [0, 1]) of
@@ -23,11 +29,22 @@ from __future__ import annotations
 import math
 from typing import Iterable
 
+import torch
 from torch import nn
 
-from codesign.fields.encoding import PositionalEncoding
+from codesign.fields.encoding import PositionalEncoding, c2f_weights
+from codesign.fields.grid import GridEncoding
 
-__all__ = ["c2f_rho", "find_encodings", "CoarseToFine", "PoseLRSchedule", "exponential_lr"]
+__all__ = [
+    "c2f_rho",
+    "find_encodings",
+    "CoarseToFine",
+    "GridCoarseToFine",
+    "grid_level_weights",
+    "PoseWarmup",
+    "PoseLRSchedule",
+    "exponential_lr",
+]
 
 
 def c2f_rho(progress: float, L: float, start: float = 0.1, end: float = 0.5) -> float:
@@ -85,6 +102,88 @@ class CoarseToFine:
     def on_end(self, snapshot) -> None:
         """Leave every band open after training (the field is then evaluated at full frequency)."""
         self._apply(1.0)
+
+
+def grid_level_weights(rho: float, n_levels: int) -> torch.Tensor:
+    """(n_levels,) weights of a grid's levels at ``rho`` in ``[0, n_levels - 1]``: 1 for level 0, then
+    ``c2f_weights(rho, n_levels - 1)`` (seed 000 eq. 3) for the finer levels."""
+    if n_levels < 1:
+        raise ValueError(f"grid_level_weights: n_levels must be >= 1, got {n_levels}")
+    return torch.cat([torch.ones(1, dtype=torch.float64), c2f_weights(rho, n_levels - 1)])
+
+
+class GridCoarseToFine:
+    """Callback: BARF's coarse-to-fine window on the levels of multi-resolution grid encodings.
+
+    A forward hook on each :class:`~codesign.fields.grid.GridEncoding` multiplies level ``l``'s features by
+    :func:`grid_level_weights` (so the finer levels get neither output nor gradient while closed). ``rho``
+    rises linearly from 0 to ``L - 1`` between ``start`` and ``end``; :meth:`on_end` removes the hooks, so
+    the trained field is afterwards exactly the unwindowed one.
+
+    Args:
+        field: a module containing grid encodings (e.g. a ``GridField``).
+        start, end: fractions of training where the ramp starts and ends (seed 000: 0.1 and 0.5).
+
+    Attributes:
+        fraction: current ``rho / (L - 1)`` in [0, 1].
+    """
+
+    def __init__(self, field: nn.Module, start: float = 0.1, end: float = 0.5) -> None:
+        encs = [m for m in field.modules() if isinstance(m, GridEncoding)]
+        if not encs:
+            raise ValueError(f"GridCoarseToFine: {type(field).__name__} has no GridEncoding to window")
+        c2f_rho(0.0, 1.0, start, end)  # validates start/end
+        self.start, self.end = float(start), float(end)
+        self.fraction = 0.0
+        self._weights: dict[int, torch.Tensor] = {}
+        self._handles = []
+        for e in encs:
+            self._handles.append(e.register_forward_hook(self._hook))
+        self.encodings = encs
+        self._apply(0.0)
+
+    def _hook(self, module, inputs, output):
+        w = self._weights[id(module)].to(dtype=output.dtype, device=output.device)
+        return output * w.repeat_interleave(module.n_features)
+
+    def _apply(self, progress: float) -> None:
+        self.fraction = c2f_rho(progress, 1.0, self.start, self.end)
+        for e in self.encodings:
+            self._weights[id(e)] = grid_level_weights(self.fraction * (e.n_levels - 1), e.n_levels)
+
+    def on_step(self, snapshot) -> None:
+        self._apply(float(snapshot.progress))
+
+    def on_end(self, snapshot) -> None:
+        """Open every level and remove the hooks."""
+        self._apply(1.0)
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+
+
+class PoseWarmup:
+    """Callback: keep a pose refiner frozen (applied, no gradient) until ``until`` of training, then free it.
+
+    Args:
+        refiner: a :class:`codesign.pose.refine.PoseRefiner` (anything with a ``frozen`` attribute).
+        until: fraction of training in [0, 1) during which the poses stay fixed.
+    """
+
+    def __init__(self, refiner, until: float = 0.2) -> None:
+        if not hasattr(refiner, "frozen"):
+            raise ValueError(f"PoseWarmup: {type(refiner).__name__} has no 'frozen' attribute (use a PoseRefiner)")
+        if not 0.0 <= until < 1.0:
+            raise ValueError(f"PoseWarmup: until must be in [0, 1), got {until}")
+        self.refiner, self.until = refiner, float(until)
+        refiner.frozen = self.until > 0.0
+
+    def on_step(self, snapshot) -> None:
+        # Runs after step k: sets whether step k + 1 may move the poses.
+        self.refiner.frozen = float(snapshot.progress) < self.until
+
+    def on_end(self, snapshot) -> None:
+        self.refiner.frozen = False
 
 
 def exponential_lr(progress: float, lr_start: float, lr_end: float) -> float:
