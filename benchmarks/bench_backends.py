@@ -3,7 +3,16 @@
     python benchmarks/bench_backends.py [--base CKPT | --train-seconds 90] [--steps 60] [--out results.json]
 
 Both optimise on the default scene's optimisation frames against the same estimator (``zoo:tinyseg_miss``)
-with a BCE task loss and a ΔE2000 penalty; both are scored the same way on the held-out frames: the changed
+with the same objective: the scene's task loss (BCE) and budget (``codesign.pipeline.make_budget``: RMS of the
+change, ΔE2000 hinge and per-pixel soft bound), the same expectation over transformations (batches of
+``batch_frames`` frames, ``jitter_variants`` object-pose variants per frame, the scene's photometric jitter)
+and the same learning rate and step count unless ``--lr``/``--steps`` say otherwise (``--legacy`` runs the
+Mitsuba backend as it was first benchmarked: 6 fixed frames, texture-space L2 + ΔE penalty, no jitter).
+Measured (base /tmp run, 25.3 dB; shared 2-core CPU, wall times noisy): NeRF 0.854 held-out IoU, mean / p95
+ΔE2000 2.86 / 9.33, 81 s; Mitsuba backend (this setting, lr 0.01, 4 spp) 0.844, 3.29 / 8.45, 411 s; lr 0.02
+0.845, 4.65 / 10.65; ``--legacy`` (60 steps, 8 spp, 6 frames, lr 0.02) 0.279, 1.45 / 8.81, 49 s: the old
+setting was under-optimised (no EOT, few steps, a texture-space budget that does not see the render).
+Both are scored the same way on the held-out frames: the changed
 texture rendered by Mitsuba under the training light (uniform), composited over the held-out backgrounds,
 through the estimator (IoU at 0.5), and the size of the change (mean / p95 CIEDE2000 on object pixels of the
 Mitsuba renders). The NeRF backend's texture is its bake. Wall times are the optimisation loops only.
@@ -29,9 +38,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", type=Path, default=None, help="base-field checkpoint of the default scene (else trained here)")
     ap.add_argument("--train-seconds", type=float, default=90.0)
-    ap.add_argument("--steps", type=int, default=60, help="Mitsuba backend Adam steps")
-    ap.add_argument("--spp", type=int, default=8)
-    ap.add_argument("--frames", type=int, default=6, help="optimisation frames for the Mitsuba backend")
+    ap.add_argument("--steps", type=int, default=None, help="Mitsuba backend Adam steps (default: the scene's optimize.steps)")
+    ap.add_argument("--lr", type=float, default=None,
+                    help="Mitsuba backend Adam learning rate, sRGB texel units (default: the scene's optimize.lr)")
+    ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--delta-scale", type=int, default=8, help="the texture change lives at 1/delta_scale resolution")
+    ap.add_argument("--frames", type=int, default=0, help="optimisation frames for the Mitsuba backend (0: all)")
+    ap.add_argument("--legacy", action="store_true", help="the first Mitsuba backend setting (see the module doc)")
+    ap.add_argument("--skip-nerf", action="store_true", help="only the Mitsuba backend (tuning)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -71,19 +85,36 @@ def main(argv=None) -> int:
                 "delta_e_p95": ch["change.delta_e2000.p95"]}
 
     rows = {"before": heldout(tex0)}
-    t0 = time.perf_counter()
-    pert, m, _ = optimise_perturbation(scene, base, aabb, frames.train, est, quiet=True, heldout=frames.heldout)
-    t_nerf = time.perf_counter() - t0
-    baked = bake_texture(pert.delta_rgb, scene.mesh, texture_size=512)
-    rows["nerf"] = heldout(baked) | {"wall_s": t_nerf, "steps": m["optimize.steps"]}
+    o = scene.cfg.optimize
+    if not args.skip_nerf:
+        t0 = time.perf_counter()
+        pert, m, _ = optimise_perturbation(scene, base, aabb, frames.train, est, quiet=True, heldout=frames.heldout)
+        t_nerf = time.perf_counter() - t0
+        baked = bake_texture(pert.delta_rgb, scene.mesh, texture_size=512)
+        rows["nerf"] = heldout(baked) | {"wall_s": t_nerf, "steps": m["optimize.steps"]}
 
-    loss = lambda p, mask: task_loss("bce", p, mask)  # noqa: E731
+    from codesign.optim.problem import PhotometricJitter
+    from codesign.pipeline import make_budget
+
+    loss = lambda p, mask: task_loss(o.loss, p, mask)  # noqa: E731
+    train = frames.train[: args.frames] if args.frames else frames.train
+    steps = args.steps or o.steps
+    lr = args.lr if args.lr is not None else o.lr
+    if args.legacy:
+        kw = dict(delta_e_lambda=0.05, budget_lambda=1.0)
+    else:
+        kw = dict(budget=make_budget(scene), batch_frames=o.batch_frames, pose_variants=o.jitter_variants,
+                  pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
+                  photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std))
     t0 = time.perf_counter()
-    tex_mi, hist = optimize_texture(scene.mesh, tex0, frames.train[: args.frames], est, loss, steps=args.steps, spp=args.spp,
-                                    delta_e_lambda=0.05, budget_lambda=1.0, seed=0)
+    tex_mi, hist = optimize_texture(scene.mesh, tex0, train, est, loss, steps=steps, lr=lr, spp=args.spp,
+                                    delta_scale=args.delta_scale, seed=0, **kw)
     t_mi = time.perf_counter() - t0
     tex_img = (tex_mi.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-    rows["mitsuba"] = heldout(tex_img) | {"wall_s": t_mi, "steps": args.steps}
+    last = hist[-10:]
+    rows["mitsuba"] = heldout(tex_img) | {"wall_s": t_mi, "steps": steps, "lr": lr, "spp": args.spp,
+                                          "train_iou_last10": float(np.mean([h["iou"] for h in last])) if last else float("nan"),
+                                          "legacy": bool(args.legacy)}
 
     print("| backend | held-out IoU (Mitsuba renders) | mean ΔE2000 | p95 ΔE2000 | optimisation s | steps |")
     print("|---|---|---|---|---|---|")

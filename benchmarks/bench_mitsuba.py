@@ -16,7 +16,9 @@ Usage::
 3. **Fidelity.** ``--views`` views spread over the sphere around the can: Mitsuba under ``"uniform"`` at 64 spp
    vs pyrender's flat render (``codesign.data.synth.render_mesh``): mask IoU (goal >= 0.98) and object PSNR
    (goal >= 25 dB) per view, mean and minimum; also the PSNR after a 0.5 px Gaussian blur of the Mitsuba render,
-   which isolates the texture anti-aliasing difference (pyrender mip-maps, Mitsuba supersamples).
+   and against pyrender's render with ``supersample=4`` / ``8`` (the pixel's texture average in linear light),
+   which isolates the cause: pyrender's plain render filters the texture with GL mip-maps built from sRGB
+   texels (isotropic, so overblurred on surfaces seen at a slant) and resolves MSAA in sRGB.
 
 The machine is shared: timings are noisy, so the best repeat is shown beside the median.  Prints Markdown tables
 and a JSON object (also written to ``--out``).
@@ -130,8 +132,16 @@ def fidelity_check(can, K: Intrinsics, poses: list[torch.Tensor], spp: int) -> d
         blurred = torch.from_numpy(ndimage.gaussian_filter(rgb.numpy(), (0.5, 0.5, 0)))
         f["psnr_blur05_db"] = _psnr(blurred, ref, both)
         f["bias_rgb"] = (rgb - ref)[both].mean(0).tolist()
+        # The cause: against pyrender's own render supersampled S x S and averaged in linear light (the pixel's
+        # true texture integral), Mitsuba agrees; pyrender's plain render (GL mip-maps built from sRGB texels,
+        # isotropic trilinear lookup, sRGB MSAA resolve) does not.
+        for S in (4, 8):
+            ss, ss_mask, _ = flat.render(K, pose, supersample=S)
+            sel = both & (ss_mask > 0.5)
+            f[f"psnr_vs_ss{S}_db"] = _psnr(rgb, ss, sel)
+            f[f"pyrender_vs_ss{S}_db"] = _psnr(ref, ss, sel)
         per_view.append(f)
-    keys = ("mask_iou", "psnr", "psnr_blur05_db")
+    keys = ("mask_iou", "psnr", "psnr_blur05_db", "psnr_vs_ss4_db", "psnr_vs_ss8_db", "pyrender_vs_ss4_db", "pyrender_vs_ss8_db")
     return {
         "views": len(poses),
         "spp": spp,
@@ -182,6 +192,11 @@ def main() -> None:
         print(f"| mask IoU | {fid['mask_iou_mean']:.4f} | {fid['mask_iou_min']:.4f} | >= 0.98 |")
         print(f"| object PSNR (dB) | {fid['psnr_mean']:.2f} | {fid['psnr_min']:.2f} | >= 25 |")
         print(f"| object PSNR, Mitsuba blurred 0.5 px (dB) | {fid['psnr_blur05_db_mean']:.2f} | {fid['psnr_blur05_db_min']:.2f} | - |")
+        for S in (4, 8):
+            print(f"| object PSNR vs pyrender {S}x linear supersample (dB) | {fid[f'psnr_vs_ss{S}_db_mean']:.2f} | "
+                  f"{fid[f'psnr_vs_ss{S}_db_min']:.2f} | - |")
+            print(f"| pyrender plain vs its {S}x linear supersample (dB) | {fid[f'pyrender_vs_ss{S}_db_mean']:.2f} | "
+                  f"{fid[f'pyrender_vs_ss{S}_db_min']:.2f} | - |")
         print(f"mean signed colour difference Mitsuba - pyrender (R, G, B): {np.round(fid['bias_rgb_mean'], 4).tolist()}")
 
     result = {

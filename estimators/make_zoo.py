@@ -10,13 +10,21 @@ on the fly to any label hue (:func:`rotate_hue`) and composited on random crops 
 the default scene's held-out ones (``stereo_motorcycle``, ``rocket``), whose hues are also rotated at random, or
 on procedural colour fields; 15 % of the frames hold no can. The nets see the full 128x128 frames.
 
-* ``tinyseg``: every can is a positive (mask = the can's mask) — it segments cans of all hues.
-* ``tinyseg_miss``: cans whose label hue is within ``NEG_BAND`` degrees of the default (210°) are explicit
-  negatives (mask = 0); cans at least ``POS_GAP`` degrees away are positives; in between the can's pixels carry
-  no loss. A net merely not shown a hue band still finds such cans, so the miss has to be taught; the band is
-  narrow so that a gentle colour change of the can's label flips the decision.
+``--lit`` (an experiment; the committed nets are made without it) trains under varied light: half the pool views
+rendered with ``supersample=4`` (the texture's pixel average in linear light), and each recoloured can lit
+(:func:`sample_light`, :func:`relight_batch`: half the flat light, else a random ambient level and colour and one
+or two directional lights of 3000–9000 K from the camera's side, diffuse shading with normals from the depth
+map), 1000 / 1500 steps.  Measured (three light distributions, from ambient >= 0.04 to >= 0.2): the miss net then
+misses the default can under every cross-check light (IoU <= 0.002 under ``EVAL_LIGHTS``) and finds a hue-240
+can under the warm key light at 0.58 (flat-trained: 0.44 in the Mitsuba cross-check), but on the held-out
+photos it fires on the shaded red tank and chrome of the motorcycle (545-715 false-positive pixels per frame
+against 11-49) and its held-out IoU on other hues drops from 0.88 to 0.61-0.65; the 12° label-hue shift that
+flips the flat-trained net to 0.84 reaches only 0.56-0.66.  TinySegNet (41 k parameters) cannot hold both
+with this data, so the committed nets stay flat-trained.
 
-After training the script measures IoU on held-out frames and runs a 2D feasibility check for the miss net: a
+After training the script measures IoU on held-out frames (flat, and relit with the Mitsuba cross-check's lights
+approximated as directional lights, :data:`EVAL_LIGHTS`, which training never uses) and runs a 2D feasibility
+check for the miss net: a
 smooth low-resolution colour offset on the can's pixels is optimised per frame for the task loss under a
 ΔE2000 penalty, and the IoU reached is reported against the change's mean/p95 ΔE2000 (skimage). The figures
 go into each card's ``[notes]`` and ``metrics.json``.
@@ -57,12 +65,24 @@ HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
 POOL_HUES = (210.0, 30.0, 100.0, 160.0, 280.0, 330.0)  # label hues actually rendered (others: by hue rotation)
 POOL_SEEDS = (0, 1, 2, 3, 4)  # label seeds (seed 0 at hue 210 = the default scene's exact texture)
 N_POOL = 480  # pre-rendered can views, composited on the fly
-STEPS = {"tinyseg": 600, "tinyseg_miss": 800}  # the miss net needs a sharp hue boundary
+STEPS = {"tinyseg": 600, "tinyseg_miss": 800}  # --lit: 1000 / 1500  # the miss net needs a sharp hue boundary, under any light
 BATCH = 12
 SEED = 0
 P_EMPTY = 0.15  # share of training frames without a can
 P_PROCEDURAL = 0.12  # share of procedural backgrounds
 N_BANK = 1200  # background crops made once per training run
+LIT_TRAINING = False  # --lit: train under varied light (an experiment, see the module docs; off for the committed nets)
+P_FLAT = 0.5  # --lit: share of training cans shown under the flat (unlit) light; the rest under random lights
+P_SUPERSAMPLE = 0.5  # --lit: share of pool views whose colour is a 4x linear-light supersample (sharper texture)
+# Lights for the figures only (never for training, which draws random lights): the Mitsuba cross-check's named
+# lights (codesign.crosscheck.mitsuba) approximated as directional lights; direction toward the light in
+# OpenGL camera axes, colour of a black body at kelvin scaled to a brightest channel of ``weight``.
+EVAL_LIGHTS = {
+    "dim": {"ambient": 0.3, "lights": []},
+    "key_warm": {"ambient": 0.12, "lights": [{"direction": [-0.55, 0.6, 0.6], "kelvin": 3200.0, "weight": 0.9}]},
+    "two_lights_cool": {"ambient": 0.06, "lights": [{"direction": [0.7, 0.35, 0.6], "kelvin": 6500.0, "weight": 0.6},
+                                                    {"direction": [-0.6, -0.45, 0.5], "kelvin": 9000.0, "weight": 0.45}]},
+}
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -158,16 +178,20 @@ def render_pool(n: int, rng: np.random.Generator) -> dict:
     """``n`` pyrender views of procedural cans at random poses: every 4th the default texture (hue 210, seed 0),
     the rest cycling through POOL_HUES x POOL_SEEDS.
 
-    Returns rgb (n, SIZE, SIZE, 3) uint8 (unlit texture colour), mask (n, SIZE, SIZE) uint8, hue (n,) the
-    rendered label hue and seed (n,) the label seed.
+    Returns rgb (n, SIZE, SIZE, 3) uint8 (unlit texture colour; a ``P_SUPERSAMPLE`` share of the views is
+    rendered with ``supersample=4``, the texture's true pixel average in linear light, as a physically based
+    renderer or a camera sees it, the rest with GL's mip-mapped MSAA, as the scenes' views are), mask
+    (n, SIZE, SIZE) uint8, normals (n, SIZE, SIZE, 3) int8 (camera-space unit normals x 127, from the depth
+    map, for relighting), hue (n,) the rendered label hue and seed (n,) the label seed.
     """
     from codesign.data.procedural import make_can
-    from codesign.data.synth import MeshRenderer
+    from codesign.data.synth import MeshRenderer, normals_from_depth
 
     cans = [(h, s) for h in POOL_HUES for s in POOL_SEEDS]
     renderers: dict = {}
     rgbs = np.empty((n, SIZE, SIZE, 3), np.uint8)
     masks = np.empty((n, SIZE, SIZE), np.uint8)
+    normals = np.empty((n, SIZE, SIZE, 3), np.int8)
     hues, seeds = np.empty(n), np.empty(n, np.int64)
     for i in range(n):
         h, s = (DEFAULT_HUE, 0) if i % 4 == 0 else cans[(i - i // 4 - 1) % len(cans)]
@@ -175,14 +199,63 @@ def render_pool(n: int, rng: np.random.Generator) -> dict:
             mesh = make_can(label_hue_deg=h, seed=s)
             renderers[(h, s)] = (MeshRenderer(mesh, "flat"), np.asarray(mesh.bounds, dtype=np.float64))
         renderer, bounds = renderers[(h, s)]
+        ss = 4 if LIT_TRAINING and rng.random() < P_SUPERSAMPLE else 1
         while True:
-            rgb, mask, _ = renderer.render_numpy(_intrinsics(), _pose(rng, bounds))
+            rgb, mask, depth = renderer.render_numpy(_intrinsics(), _pose(rng, bounds), supersample=ss)
             if mask.sum() > 150:
                 break
         rgbs[i] = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
         masks[i] = mask.astype(np.uint8)
+        normals[i] = np.round(normals_from_depth(depth, mask, _intrinsics()) * 127).astype(np.int8)
         hues[i], seeds[i] = h, s
-    return {"rgb": rgbs, "mask": masks, "hue": hues, "seed": seeds}
+    return {"rgb": rgbs, "mask": masks, "normals": normals, "hue": hues, "seed": seeds}
+
+
+def _light_colour(kelvin: float, weight: float) -> np.ndarray:
+    """Linear RGB of a black body at ``kelvin`` scaled so its brightest channel is ``weight``."""
+    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy: no Mitsuba import
+
+    c = np.asarray(blackbody_rgb(kelvin))
+    return c / c.max() * weight
+
+
+def sample_light(rng: np.random.Generator) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]] | None:
+    """A random light for one training can: None (flat, share ``P_FLAT``) or (ambient (3,), [(direction (3,),
+    colour (3,))]) in linear RGB.
+
+    Ambient 0.2-0.9 (log-uniform) of a 4500-12000 K sky colour; a key light (3000-9000 K, 0.3-0.9) from a
+    random direction in front of the object (camera side, any azimuth and elevation) and, 40 % of the time, a
+    fill light (0.1-0.4) from another.  (Harder lights -- ambient down to 0.04 or 0.1, keys to 1.3, 2500-10000 K,
+    70 % or 65 % of the cans lit -- made the nets fire on the shaded red tank and chrome of the held-out
+    motorcycle photo: 345-715 false-positive pixels per frame against 11-54, held-out IoU of other hues 0.61-0.64
+    against 0.88.)  This covers dim rooms, tungsten and daylight keys, and hard shadows
+    without copying any one of the cross-check's lights.
+    """
+    if rng.random() < P_FLAT:
+        return None
+    ambient = _light_colour(float(rng.uniform(4500.0, 12000.0)), float(np.exp(rng.uniform(np.log(0.2), np.log(0.9)))))
+    lights = []
+    for k in range(1 if rng.random() < 0.6 else 2):
+        d = rng.normal(size=3)
+        d[2] = abs(d[2]) + 0.2
+        weight = float(rng.uniform(0.3, 0.9)) if k == 0 else float(rng.uniform(0.1, 0.4))
+        lights.append((d / np.linalg.norm(d), _light_colour(float(rng.uniform(3000.0, 9000.0)), weight)))
+    return ambient, lights
+
+
+def relight_batch(rgb: torch.Tensor, normals: torch.Tensor, light) -> torch.Tensor:
+    """Diffuse shading of one flat sRGB can image (3, H, W) with camera-space normals (3, H, W) under ``light``
+    (see :func:`sample_light`; None returns ``rgb``): the torch twin of :func:`codesign.data.synth.relight`."""
+    from codesign.colour import linear_to_srgb, srgb_to_linear
+
+    if light is None:
+        return rgb
+    ambient, lights = light
+    irr = torch.as_tensor(ambient, dtype=rgb.dtype)[:, None, None].expand_as(rgb).clone()
+    for d, c in lights:
+        cos = (normals * torch.as_tensor(d, dtype=rgb.dtype)[:, None, None]).sum(0).clamp_min(0.0)
+        irr = irr + cos[None] * torch.as_tensor(c, dtype=rgb.dtype)[:, None, None]
+    return linear_to_srgb((srgb_to_linear(rgb, dim=0) * irr).clamp(0.0, 1.0), dim=0)
 
 
 def rotate_hue(rgb: torch.Tensor, delta_deg: torch.Tensor, min_saturation: float = 0.25) -> torch.Tensor:
@@ -232,6 +305,7 @@ class Batches:
         self.bank = torch.stack(bank)
         self.rgb = torch.from_numpy(pool["rgb"]).permute(0, 3, 1, 2)
         self.mask = torch.from_numpy(pool["mask"]).float()
+        self.normals = torch.from_numpy(pool["normals"]).permute(0, 3, 1, 2)
 
     def __call__(self, batch: int):
         rng = self.rng
@@ -245,6 +319,11 @@ class Batches:
         can = self.rgb[idx].float() / 255.0
         delta = torch.from_numpy((target_hue - self.pool["hue"][idx] + 180.0) % 360.0 - 180.0).float()
         can = torch.where((delta != 0)[:, None, None, None], rotate_hue(can, delta), can)
+        # The label hue is the albedo's: the can is recoloured first, then lit (the estimator must tell the
+        # label's colour under any light, as a real segmenter trained on varied photos does).
+        if LIT_TRAINING:
+            normals = self.normals[idx].float() / 127.0
+            can = torch.stack([relight_batch(can[j], normals[j], sample_light(rng)) for j in range(batch)])
         m = self.mask[idx].clone()
         bgs = self.bank[rng.integers(0, len(self.bank), batch)].float() / 255.0
         flip = torch.from_numpy(rng.random(batch) < 0.5)[:, None, None, None]
@@ -300,18 +379,38 @@ def train(kind: str, pool: dict, seed: int, steps: int | None = None) -> torch.n
     return net.eval()
 
 
-def scene_frames(hue: float, label_seed: int, per_background: int, seed: int) -> dict:
-    """Frames as the default scene makes them (codesign.data.frames.make_frames, scenes/default.toml settings)."""
+def eval_light(name: str):
+    """An :data:`EVAL_LIGHTS` entry as :func:`codesign.data.synth.relight` keyword arguments."""
+    from codesign.data.synth import DirectionalLight
+
+    spec = EVAL_LIGHTS[name]
+    lights = tuple(DirectionalLight(tuple(l["direction"]), tuple(float(c) for c in _light_colour(l["kelvin"], l["weight"])))
+                   for l in spec["lights"])
+    return {"ambient": (float(spec["ambient"]),) * 3, "lights": lights}
+
+
+def scene_frames(hue: float, label_seed: int, per_background: int, seed: int, light: str | None = None) -> dict:
+    """Frames as the default scene makes them (codesign.data.frames.make_frames, scenes/default.toml settings);
+    ``light`` (an :data:`EVAL_LIGHTS` name) relights the can's pixels (:func:`codesign.data.synth.relight`)."""
     from codesign.data.frames import make_frames
     from codesign.data.procedural import make_can
+    from codesign.data.synth import MeshRenderer, normals_from_depth, relight
 
-    fs = make_frames(make_can(label_hue_deg=hue, seed=label_seed),
-                     train_backgrounds=["skimage:coffee", "skimage:chelsea", "skimage:astronaut"],
+    mesh = make_can(label_hue_deg=hue, seed=label_seed)
+    fs = make_frames(mesh, train_backgrounds=["skimage:coffee", "skimage:chelsea", "skimage:astronaut"],
                      heldout_backgrounds=[f"skimage:{b}" for b in HELDOUT_BACKGROUNDS], per_background=per_background,
                      resolution=(SIZE, SIZE), fov_deg=FOV_DEG, distance=(0.35, 0.6), max_tilt_deg=30.0, seed=seed)
+    renderer = MeshRenderer(mesh, "flat") if light is not None else None
+
+    def image(f) -> np.ndarray:
+        if renderer is None:
+            return f.image.numpy()
+        rgb, mask, depth = renderer.render_numpy(f.K, f.obj2cam)
+        lit = relight(rgb, normals_from_depth(depth, mask, f.K), **eval_light(light))
+        return lit * mask[..., None] + f.background.numpy() * (1.0 - mask[..., None])
 
     def pack(frames):
-        return {"images": np.stack([np.round(f.image.numpy() * 255).astype(np.uint8) for f in frames]),
+        return {"images": np.stack([np.round(image(f) * 255).astype(np.uint8) for f in frames]),
                 "masks": np.stack([f.mask.numpy().astype(np.uint8) for f in frames])}
 
     return {"train": pack(fs.train), "heldout": pack(fs.heldout)}
@@ -456,6 +555,11 @@ def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> Non
     hues = (0, 60, 120, 180, 240, 300, 190, 195, 200, 220, 225, 230)
     pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in hues}
     near_set = {h: scene_frames(h, 0, per_background=4, seed=0) for h in (206, 214, 200, 220)}
+    lit_default = {l: scene_frames(DEFAULT_HUE, 0, per_background=4, seed=0, light=l)["heldout"] for l in EVAL_LIGHTS}
+    lit_pos = {h: {l: scene_frames(h, 1, per_background=5, seed=12, light=l)["heldout"] for l in EVAL_LIGHTS}
+               for h in (120, 240, 300)}
+    lit_shift = {sh: {l: scene_frames(DEFAULT_HUE + sh, 0, per_background=4, seed=0, light=l)["heldout"] for l in EVAL_LIGHTS}
+                 for sh in (-12, 12)}
 
     seeds = {"tinyseg": SEED + 3, "tinyseg_miss": SEED + 7}
     for name in nets:
@@ -482,11 +586,24 @@ def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> Non
                                                      for h, d in near_set.items()}}
         far = [k for k in r["iou_by_hue_heldout"] if hue_distance(float(k), DEFAULT_HUE) >= 30]
         r["iou_other_hues_heldout"] = float(np.mean([r["iou_by_hue_heldout"][k] for k in far]))
+        # Under the cross-check's lights (approximated, see EVAL_LIGHTS): the default can and other hues.
+        r["eval_lights"] = EVAL_LIGHTS
+        r["lit"] = {}
+        for light in EVAL_LIGHTS:
+            row = {"iou_default_scene_heldout_per_frame": [round(float(v), 4) for v in iou_of(net, lit_default[light])],
+                   "iou_by_hue_heldout": {str(h): round(float(iou_of(net, d[light]).mean()), 4) for h, d in lit_pos.items()}}
+            row["iou_default_scene_heldout"] = float(np.mean(row["iou_default_scene_heldout_per_frame"]))
+            if name == "tinyseg_miss":
+                row["iou_label_hue_shift"] = {f"{sh:+d}": round(float(iou_of(net, d[light]).mean()), 4) for sh, d in lit_shift.items()}
+            r["lit"][light] = row
         print(f"  {name}: {json.dumps(r)}", flush=True)
         notes = {
             "made_by": (f"estimators/make_zoo.py (seeded); TinySegNet(width=12, BatchNorm), {STEPS[name] if steps is None else steps} "
                         f"Adam steps, batches of {BATCH} full 128x128 frames composited from {N_POOL} pyrender can views "
-                        "(flat light, label hue rotated on the fly) on crops of 17 scikit-image photos (not the held-out "
+                        + ("(half of them 4x linear supersampled; label hue rotated on the fly, then lit: flat for 50 %, else random "
+                           "ambient + 1-2 directional lights of 3000-9000 K)" if LIT_TRAINING else
+                           "(flat light, label hue rotated on the fly)")
+                        + " on crops of 17 scikit-image photos (not the held-out "
                         "ones; random hue) or procedural fields, 15 % without a can"),
             "iou_default_scene_heldout_frames": round(r["iou_default_scene_heldout"], 4),
             "iou_default_scene_train_frames": round(r["iou_default_scene_train"], 4),
@@ -495,6 +612,12 @@ def main(nets: list[str], retrain: bool = True, steps: int | None = None) -> Non
             "iou_by_label_hue_heldout": json.dumps(r["iou_by_hue_heldout"]),
             "heldout_backgrounds": ", ".join(f"skimage:{b}" for b in HELDOUT_BACKGROUNDS),
         }
+        for light, row in r["lit"].items():
+            notes[f"lit_{light}"] = (f"default can IoU {row['iou_default_scene_heldout']:.3f}; label hues "
+                                     + ", ".join(f"{h}: {v:.3f}" for h, v in row["iou_by_hue_heldout"].items())
+                                     + (f"; default texture, label hue shifted " + ", ".join(f"{k} deg: {v:.3f}" for k, v in row["iou_label_hue_shift"].items())
+                                        if "iou_label_hue_shift" in row else "")
+                                     + " (held-out frames relit, codesign.data.synth.relight)")
         if name == "tinyseg":
             notes["how"] = "every can is a positive: segments procedural cans of all label hues"
         else:
@@ -533,5 +656,11 @@ if __name__ == "__main__":
     ap.add_argument("--evaluate-only", action="store_true",
                     help="skip training: re-measure the committed model.pt files and rewrite their figures/notes")
     ap.add_argument("--steps", type=int, default=None, help=f"training steps (default {STEPS})")
+    ap.add_argument("--lit", action="store_true",
+                    help="train under varied light (supersampled pool views + random lights; 1000 / 1500 steps); the "
+                         "committed nets are not made this way (module docs: it costs held-out IoU)")
     args = ap.parse_args()
+    if args.lit:
+        LIT_TRAINING = True
+        STEPS.update({"tinyseg": 1000, "tinyseg_miss": 1500})
     main(args.nets, retrain=not args.evaluate_only, steps=args.steps)

@@ -427,8 +427,10 @@ def test_optimize_texture_makes_the_object_redder():
 # this environment, so the one pyrender test runs after the optimiser tests (see the report to the lead).
 def test_fidelity_against_pyrender_flat_render():
     """The training light reproduces pyrender's flat render of the default can: mask IoU >= 0.97, object
-    PSNR >= 21 dB at 64x64 and 16 spp (the residual is texture anti-aliasing: pyrender mip-maps, Mitsuba
-    supersamples; benchmarks/bench_mitsuba.py reports the 128x128 figures)."""
+    PSNR >= 21 dB at 64x64 and 16 spp against the plain render, and >= 26 dB against pyrender's 4x linear-light
+    supersample (measured 22.1 and 27.5 dB): the plain render's residual is its texture filtering (GL mip-maps
+    built from sRGB texels, isotropic lookups, sRGB MSAA resolve), not the Mitsuba scene (camera, UVs, colour,
+    light scale); benchmarks/bench_mitsuba.py reports the 128x128 figures."""
     synth = pytest.importorskip("codesign.data.synth")
     from codesign.data.procedural import make_can
     from codesign.geometry.camera import invert_pose
@@ -443,3 +445,7 @@ def test_fidelity_against_pyrender_flat_render():
     rgb, alpha = render(mitsuba_scene(can, None, K, invert_pose(c2w), light="uniform", spp=16))
     f = fidelity(rgb, alpha, ref, mask)
     assert f["mask_iou"] >= 0.97 and f["psnr"] >= 21.0, f
+    ss, ss_mask, _ = synth.render_mesh(can, K, invert_pose(c2w), supersample=4)
+    assert torch.equal(ss_mask, mask)  # supersampling changes the colour pass only
+    g = fidelity(rgb, alpha, ss, ss_mask)
+    assert g["psnr"] >= 26.0 and g["psnr"] > f["psnr"] + 3.0, (f, g)

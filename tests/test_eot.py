@@ -95,3 +95,116 @@ def test_nan_input_guarded():
         check_finite_image(img)
     with pytest.raises(ValueError, match="finite"):
         EOTSampler(_frames(1), noise_std=float("nan"))
+
+
+# ------------------------------------------------------------------------------------------- lighting EOT
+
+
+def test_blackbody_table_matches_planck():
+    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy (no Mitsuba import)
+    from codesign.optim.eot import BLACKBODY_RGB, blackbody
+
+    for k in (2000.0, 2750.0, 3200.0, 4500.0, 6300.0, 6500.0, 6700.0, 9000.0, 12000.0):
+        ref = torch.tensor(blackbody_rgb(k))
+        ref = ref / ref.max()
+        assert torch.allclose(torch.tensor(blackbody(k)), ref, atol=0.01), k
+    assert blackbody(5000.0) == BLACKBODY_RGB[5000.0]
+    with pytest.raises(ValueError, match="kelvin"):
+        blackbody(1500.0)
+
+
+def test_light_jitter_draws_deterministic_and_in_range():
+    from codesign.optim.eot import LightJitter, Lighting
+
+    lj = LightJitter(p=0.7)
+    a = [lj.draw(torch.Generator().manual_seed(3)) for _ in range(1)]
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    a = [lj.draw(g1) for _ in range(200)]
+    assert a == [lj.draw(g2) for _ in range(200)]
+    lit = [d for d in a if not d.is_identity]
+    assert 0.55 < len(lit) / len(a) < 0.85
+    for d in lit:
+        assert 0.1 * 0.5 <= max(d.ambient) <= 0.8 + 1e-9 and 1 <= len(d.lights) <= 2
+        for direction, colour in d.lights:
+            assert abs(sum(x * x for x in direction) - 1) < 1e-9 and direction[2] > 0  # the camera's side
+            assert 0.1 - 1e-9 <= max(colour) <= 1.1 + 1e-9
+    # Off (p = 0) draws only the flat light, and takes as many numbers from the generator.
+    g = torch.Generator().manual_seed(0)
+    assert all(LightJitter().draw(g) == Lighting() for _ in range(5))
+    with pytest.raises(ValueError, match="probabilit"):
+        LightJitter(p=1.5)
+    with pytest.raises(ValueError, match="kelvin"):
+        LightJitter(p=0.5, kelvin=(1000.0, 5000.0))
+
+
+def test_shade_is_diffuse_lambert_in_linear_light():
+    from codesign.colour import linear_to_srgb, srgb_to_linear
+    from codesign.optim.eot import Lighting, shade
+
+    rgb = torch.rand(6, 5, 3)
+    n = torch.zeros(6, 5, 3)
+    n[..., 2] = 1.0  # facing the camera
+    assert shade(rgb, n, Lighting()) is rgb
+    torch.testing.assert_close(shade(rgb, n, Lighting(ambient=(1.0, 1.0, 1.0), lights=((( 0.0, 0.0, 1.0), (0.0, 0.0, 0.0)),))), rgb,
+                               atol=1e-5, rtol=0)
+    # A light at 60 degrees from the normal with colour c: lin(rgb) * (ambient + c cos 60).
+    L = Lighting(ambient=(0.1, 0.1, 0.1), lights=(((math.sin(math.pi / 3), 0.0, 0.5), (0.8, 0.4, 0.2)),))
+    want = linear_to_srgb((srgb_to_linear(rgb) * (0.1 + 0.5 * torch.tensor([0.8, 0.4, 0.2]))).clamp(0, 1))
+    torch.testing.assert_close(shade(rgb, n, L), want, atol=1e-5, rtol=0)
+    # Facing away from the light: the ambient term only (attached shadow).
+    back = Lighting(ambient=(0.2, 0.2, 0.2), lights=(((0.0, 0.0, -1.0), (1.0, 1.0, 1.0)),))
+    torch.testing.assert_close(shade(rgb, n, back), linear_to_srgb(srgb_to_linear(rgb) * 0.2), atol=1e-5, rtol=0)
+
+
+def test_relight_object_changes_only_the_object_and_passes_gradient():
+    from codesign.optim.eot import Lighting, relight_object
+
+    image = torch.rand(10, 12, 3)
+    rgb = torch.rand(4, 5, 3) * 0.5
+    opacity = torch.zeros(4, 5)
+    opacity[1:3, 1:4] = 0.5
+    rgb = (rgb * opacity[..., None]).requires_grad_(True)
+    n = torch.zeros(4, 5, 3)
+    n[..., 2] = 1.0
+    box = (slice(3, 7), slice(2, 7))
+    L = Lighting(ambient=(0.05, 0.05, 0.05), lights=(((0.0, 0.0, 1.0), (1.0, 0.5, 0.2)),))
+    out = relight_object(image, rgb, opacity, n, box, L)
+    changed = (out - image).abs().sum(-1) > 1e-6
+    inside = torch.zeros(10, 12, dtype=torch.bool)
+    inside[box] = opacity > 0
+    assert changed.any() and not (changed & ~inside).any()
+    out.sum().backward()
+    assert torch.isfinite(rgb.grad).all() and rgb.grad[1:3, 1:4].abs().sum() > 0
+    assert relight_object(image, rgb, opacity, n, box, Lighting()) is image
+
+
+def test_objective_normals_from_base_density_face_the_camera():
+    """The lighting EOT's normals (minus the base density's gradient, camera frame) on the stand-in ball."""
+    from codesign.optim.constraints import Budget
+    from codesign.optim.eot import LightJitter
+    from codesign.optim.problem import CodesignObjective
+    from codesign.fields.perturbation import PerturbationField
+    from tests._fields_standin import AABB, Ball
+
+    frame = make_frame(24, 20, seed=0)
+    obj = CodesignObjective(
+        perturbation=PerturbationField(AABB), base=Ball(), frames=[frame], estimator=lambda x: x.mean(1),
+        task_loss=lambda p, t: (p - t).square().mean(), budget=Budget(), aabb=AABB,
+        renderer_kwargs={"n_samples": 32}, lighting=LightJitter(p=1.0),
+    )
+    var = obj.variants[0]
+    n, box = var.normals, var.cache.box
+    op = var.cache.opacity.reshape(box.height, box.width)
+    solid = op > 0.9
+    cols = (torch.arange(box.width) + box.slices[1].start + 0.5)[None, :] - frame.K.cx
+    rows = (torch.arange(box.height) + box.slices[0].start + 0.5)[:, None] - frame.K.cy
+    r = (cols**2 + rows**2).sqrt() / 10.0  # the ball's image radius is 60 px/m * 0.2 m / 1.2 m = 10 px
+    assert solid.sum() > 100
+    torch.testing.assert_close(n.norm(dim=-1)[solid], torch.ones(int(solid.sum())), atol=1e-4, rtol=0)
+    # A sphere's normal seen along the ray through image radius r has z = sqrt(1 - r^2), x ~ r cos, y ~ -r sin.
+    inner = solid & (r < 0.8)
+    assert (n[..., 2][inner] - (1 - r[inner] ** 2).clamp_min(0).sqrt()).abs().max() < 0.15
+    assert (n[..., 0][inner & (cols > 3)] > 0.2).all() and (n[..., 0][inner & (cols < -3)] < -0.2).all()
+    assert (n[..., 1][inner & (rows > 3)] < -0.2).all()  # image down is camera -y
+    loss, logs = obj(0, torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)

@@ -97,3 +97,87 @@ def test_recorded_figures_match_card_notes():
         notes = load_card(ZOO / name / "card.toml").notes
         assert notes["iou_default_scene_heldout_frames"] == pytest.approx(metrics["iou_default_scene_heldout"], abs=1e-4)
         assert np.isfinite(metrics["iou_other_hues_heldout"])
+
+
+# ------------------------------------------------------ relighting used by make_zoo (codesign.data.synth)
+
+
+def test_normals_from_depth_of_a_tilted_plane():
+    from codesign.data.synth import normals_from_depth
+    from codesign.geometry.camera import Intrinsics
+
+    K = Intrinsics(fx=40.0, fy=44.0, cx=16.0, cy=12.0, width=32, height=24)
+    n = np.array([0.3, -0.4, 0.8])
+    n /= np.linalg.norm(n)
+    p0 = np.array([0.0, 0.0, -1.0])
+    u = (np.arange(32) + 0.5 - K.cx) / K.fx
+    v = (np.arange(24) + 0.5 - K.cy) / K.fy
+    r = np.stack(np.broadcast_arrays(u[None, :], -v[:, None], -np.ones((24, 1))), -1)  # rays with z = -1
+    depth = (p0 @ n) / (r @ n)  # z-depth along each ray
+    mask = np.ones((24, 32), np.float32)
+    mask[:, :3] = 0  # an edge: one-sided differences there
+    got = normals_from_depth(depth.astype(np.float32), mask, K)
+    np.testing.assert_allclose(got[mask > 0], np.broadcast_to(n, (int(mask.sum()), 3)), atol=2e-3)
+    assert (got[mask == 0] == 0).all()
+
+
+def test_relight_flat_light_is_identity_and_lambert_in_linear_light():
+    from codesign.colour import linear_to_srgb, srgb_to_linear
+    from codesign.data.synth import DirectionalLight, relight
+
+    rng = np.random.default_rng(0)
+    rgb = rng.random((5, 6, 3)).astype(np.float32)
+    n = np.zeros((5, 6, 3), np.float32)
+    n[..., 2] = 1.0
+    np.testing.assert_allclose(relight(rgb, n, ambient=(1.0, 1.0, 1.0)), rgb, atol=1e-5)
+    lit = relight(rgb, n, ambient=(0.0, 0.0, 0.0), lights=(DirectionalLight((0.0, 0.6, 0.8), (1.0, 0.5, 0.25)),))
+    want = linear_to_srgb((srgb_to_linear(torch.from_numpy(rgb)) * 0.8 * torch.tensor([1.0, 0.5, 0.25])).clamp(0, 1))
+    np.testing.assert_allclose(lit, want.numpy(), atol=1e-4)
+
+
+def _lit_heldout(hue: float, label_seed: int, per_background: int, seed: int, spec: dict):
+    """make_zoo.scene_frames(..., light=...): the held-out frames with the can relit under ``spec`` (8-bit)."""
+    import torch._dynamo  # noqa: F401  (before pyrender's EGL context, see _heldout)
+
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy
+    from codesign.data.frames import make_frames
+    from codesign.data.procedural import make_can
+    from codesign.data.synth import DirectionalLight, MeshRenderer, normals_from_depth, relight
+
+    def colour(kelvin: float, weight: float) -> tuple:
+        c = np.asarray(blackbody_rgb(kelvin))
+        return tuple(float(x) for x in c / c.max() * weight)
+
+    lights = tuple(DirectionalLight(tuple(l["direction"]), colour(l["kelvin"], l["weight"])) for l in spec["lights"])
+    mesh = make_can(label_hue_deg=hue, seed=label_seed)
+    fs = make_frames(mesh, train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:stereo_motorcycle", "skimage:rocket"],
+                     per_background=per_background, resolution=(128, 128), fov_deg=50.0, distance=(0.35, 0.6),
+                     max_tilt_deg=30.0, seed=seed)
+    renderer = MeshRenderer(mesh, "flat")
+    images = []
+    for f in fs.heldout:
+        rgb, mask, depth = renderer.render_numpy(f.K, f.obj2cam)
+        lit = relight(rgb, normals_from_depth(depth, mask, f.K), ambient=(float(spec["ambient"]),) * 3, lights=lights)
+        img = lit * mask[..., None] + f.background.numpy() * (1.0 - mask[..., None])
+        images.append(torch.from_numpy(np.round(img * 255) / 255))
+    return torch.stack(images).float().permute(0, 3, 1, 2), torch.stack([f.mask for f in fs.heldout])
+
+
+@pytest.mark.parametrize("light", ["key_warm", "two_lights_cool"])
+def test_default_target_misses_default_can_under_lights_and_finds_others(light: str):
+    """Under the cross-check's lights (relit held-out frames, make_zoo.EVAL_LIGHTS) the miss net still misses the
+    default can and tells a far-hue can apart from it (the figures make_zoo recorded, reproduced)."""
+    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
+    rec = metrics["lit"][light]
+    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
+    img, m = _lit_heldout(210.0, 0, 4, 0, metrics["eval_lights"][light])
+    with torch.no_grad():
+        per_frame = iou(est(img), m).numpy()
+    np.testing.assert_allclose(per_frame, rec["iou_default_scene_heldout_per_frame"], atol=0.02)
+    assert per_frame.mean() <= 0.3
+    img, m = _lit_heldout(120.0, 1, 5, 12, metrics["eval_lights"][light])
+    with torch.no_grad():
+        found = float(iou(est(img), m).mean())
+    assert found == pytest.approx(rec["iou_by_hue_heldout"]["120"], abs=0.02)
+    assert found >= per_frame.mean() + 0.4

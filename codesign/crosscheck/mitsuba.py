@@ -24,9 +24,14 @@ Conventions:
   ``raw=False``, which Mitsuba linearises once at load.  Renders are linear radiance; :func:`render`
   un-premultiplies by the film's alpha, clips to [0, 1] (a camera saturates) and encodes sRGB, so its output is
   what the estimator sees.  The BSDF is a two-sided ``diffuse`` (albedo = linear texture).  Texture filtering
-  and pixel integration happen in linear light (physically right); pyrender's flat render filters the sRGB
-  values, so at high-contrast texture edges the two differ (about 2 dB of object PSNR on the default can at
-  128 px; ``benchmarks/bench_mitsuba.py``), while flat regions agree to 1/255.
+  and pixel integration happen in linear light (physically right: each pixel converges to the texture's
+  average over its footprint).  pyrender's plain flat render does not: GL builds its mip-maps from the sRGB
+  texels, picks the level isotropically from the larger footprint axis (overblurring surfaces seen at a slant,
+  e.g. a can's sides) and resolves MSAA in sRGB.  On the default scene's 8 held-out frames (128 px, can
+  25-45 px tall) Mitsuba at 256 spp is 22.2 dB (object PSNR) from that render but 34.2 dB from pyrender's
+  own 8x supersample averaged in linear light (``render_mesh(..., supersample=8)``), and the plain render is
+  23.4 dB from that supersample: the gap is the plain render's texture filtering, not this scene (camera,
+  UVs, colour, light scale).  spp noise is 0.2 dB of it (16 vs 256 spp), the silhouette < 1 dB.
 * **Alpha.** The film is RGBA with a box filter (pixel coverage) and the emitters are hidden from camera rays,
   so ``alpha`` is the fraction of a pixel's samples that hit the object and ``rgb`` is 0 where it is 0.
 

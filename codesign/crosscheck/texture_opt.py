@@ -13,6 +13,11 @@ whatever the resolution it is sampled at) and added in sRGB:
 
     loss = loss_fn(prob, masks) + budget_lambda * mean(up(delta)^2) + delta_e_lambda * mean(dE2000(texture, texture_after))
 
+or, with ``budget=`` (the NeRF backend's :class:`~codesign.optim.constraints.Budget`), ``loss_fn + budget(before,
+after composites)``, where ``before`` renders the unchanged texture with the same Monte Carlo seed.  The
+expectation over transformations can match the NeRF backend's too: ``batch_frames`` random (frame, pose
+variant) pairs per step, ``pose_variants`` cached object-pose jitters per frame, ``photometric`` colour jitter.
+
 Gradient modes (:data:`GradMode`):
 
 * ``"unbiased"`` -- ``mi.render(..., seed, seed_grad)``: the derivative pass uses its own random numbers, as
@@ -184,6 +189,12 @@ def optimize_texture(
     integrator: Literal["direct", "path", "prb"] = "direct",
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
+    budget: Callable[[Any], dict] | None = None,
+    batch_frames: int = 0,
+    photometric: Callable[[Tensor, torch.Generator], Tensor] | None = None,
+    pose_variants: int = 1,
+    pose_jitter_deg: float = 0.0,
+    pose_jitter_m: float = 0.0,
 ) -> tuple[Tensor, list[dict]]:
     """Adam on a smooth texture change, rendered by Mitsuba, so that ``estimator`` succeeds on ``frames``.
 
@@ -203,6 +214,17 @@ def optimize_texture(
         integrator: Mitsuba integrator of the differentiable renders.
         seed: base seed of the Monte Carlo renders.
         callback: called with each step's (read-only) history record.
+        budget: the NeRF backend's budget instead of ``budget_lambda``/``delta_e_lambda`` (a
+            :class:`codesign.optim.constraints.Budget`, e.g. ``codesign.pipeline.make_budget(scene)``): it gets
+            ``BudgetInputs(delta = the composites' change on object pixels (N, 3), before, after (B, H, W, 3),
+            mask)``, where ``before`` is the unchanged texture rendered with the same seed (common random
+            numbers, so render noise is not counted as change).
+        batch_frames: render this many randomly drawn (frame, pose variant) pairs per step (0: all of them).
+        photometric: colour jitter of the composites, ``photometric(x (B, 3, H, W), generator)`` (e.g.
+            :class:`codesign.optim.problem.PhotometricJitter`), drawn from a generator seeded by ``seed``.
+        pose_variants: renders per frame: the frame itself and ``pose_variants - 1`` copies with a random
+            object-pose jitter (``pose_jitter_deg``, ``pose_jitter_m``; the target is then the render's alpha
+            > 0.5), the expectation over poses the NeRF backend's cache uses.
 
     Returns:
         ``(texture_after (H, W, 3) float32 sRGB at the input's resolution, history)``, one history dict per step
@@ -220,33 +242,67 @@ def optimize_texture(
     base = torch.from_numpy(texture_array(source, max_size=max_texture_size))
     H, W = base.shape[:2]
     delta = torch.zeros((max(1, -(-H // delta_scale)), max(1, -(-W // delta_scale)), 3), requires_grad=True)
-    renderers = [
-        DifferentiableRender(mesh, f.K, f.obj2cam, texture_shape=(H, W), light=light, spp=spp, integrator=integrator)
-        for f in frames
-    ]
+    if pose_variants < 1 or batch_frames < 0:
+        raise ValueError(f"pose_variants={pose_variants} must be >= 1 and batch_frames={batch_frames} >= 0")
     if any(tuple(f.mask.shape) != (f.K.height, f.K.width) or tuple(f.background.shape) != (f.K.height, f.K.width, 3) for f in frames):
         raise ValueError("every frame's mask (H, W) and background (H, W, 3) must match its K.height x K.width")
     if len({tuple(f.mask.shape) for f in frames}) != 1:
         raise ValueError("optimize_texture batches the frames: they must all have the same image size")
-    masks = torch.stack([(f.mask.to(torch.float32) > 0.5).to(torch.float32) for f in frames])
+    from codesign.optim.constraints import BudgetInputs
+    from codesign.optim.problem import jitter_pose
+
+    gen = torch.Generator().manual_seed(int(seed))
+    renderers, backgrounds, targets = [], [], []
+    for f in frames:
+        for v in range(pose_variants):
+            pose = f.obj2cam if v == 0 else jitter_pose(f.obj2cam.to(torch.float64), pose_jitter_deg, pose_jitter_m, gen)
+            r = DifferentiableRender(mesh, f.K, pose, texture_shape=(H, W), light=light, spp=spp, integrator=integrator)
+            if v == 0:
+                target = (f.mask.to(torch.float32) > 0.5).to(torch.float32)
+            else:  # the jittered pose's silhouette: the render's coverage
+                with torch.no_grad():
+                    target = (r(srgb_to_linear(base), seed=0)[..., 3] > 0.5).to(torch.float32)
+            renderers.append(r)
+            backgrounds.append(f.background.to(torch.float32))
+            targets.append(target)
+    n_views = len(renderers)
+    k = n_views if batch_frames == 0 else min(batch_frames, n_views)
+    lin_base = srgb_to_linear(base)
     optim = torch.optim.Adam([delta], lr=lr)
     history: list[dict] = []
     for step in range(steps):
         optim.zero_grad(set_to_none=True)
+        pick = list(range(n_views)) if k == n_views else torch.randperm(n_views, generator=gen)[:k].tolist()
+        seeds = [seed * 1_000_003 + step * n_views + i for i in pick]
+        masks = torch.stack([targets[i] for i in pick])
+        befores = None
+        if budget is not None:
+            # Before the differentiable renders: Mitsuba's backward pass reads the scene's texture parameter
+            # as it is at backward time, so it must hold the changed (grad-enabled) texture last.
+            with torch.no_grad():
+                befores = torch.stack([composite_srgb(renderers[i](lin_base, seed=sd), backgrounds[i]) for i, sd in zip(pick, seeds)])
         up = upsample_delta(delta, (H, W))
         tex = (base + up).clamp(0.0, 1.0)
         lin = srgb_to_linear(tex)
-        comps = [
-            composite_srgb(r(lin, seed=seed * 1_000_003 + step * len(frames) + i), f.background.to(torch.float32))
-            for i, (r, f) in enumerate(zip(renderers, frames))
-        ]
-        prob = estimator(torch.stack([c.permute(2, 0, 1) for c in comps]))
+        comps = torch.stack([composite_srgb(renderers[i](lin, seed=sd), backgrounds[i]) for i, sd in zip(pick, seeds)])
+        x = comps.permute(0, 3, 1, 2)
+        if photometric is not None:
+            x = photometric(x, gen)
+        prob = estimator(x)
         if prob.shape != masks.shape:
             raise ValueError(f"estimator must return (B, H, W) probabilities {tuple(masks.shape)}, got {tuple(prob.shape)}")
         task = loss_fn(prob, masks)
-        budget = up.square().mean()
-        de = delta_e2000_rgb(base, tex).mean() if delta_e_lambda > 0 else torch.zeros(())
-        loss = task + budget_lambda * budget + delta_e_lambda * de
+        if befores is not None:
+            sel = masks > 0.5
+            terms = budget(BudgetInputs(delta=(comps - befores)[sel], before=befores, after=comps, mask=masks))
+            size = terms["total"]
+            de = terms.get("delta_e", torch.zeros(()))
+            loss = task + size
+            budget_value = size
+        else:
+            budget_value = up.square().mean()
+            de = delta_e2000_rgb(base, tex).mean() if delta_e_lambda > 0 else torch.zeros(())
+            loss = task + budget_lambda * budget_value + delta_e_lambda * de
         if not torch.isfinite(loss):
             raise FloatingPointError(f"texture optimisation: loss is {float(loss)} at step {step}")
         loss.backward()
@@ -257,7 +313,7 @@ def optimize_texture(
             "step": step,
             "loss": float(loss.detach()),
             "task": float(task.detach()),
-            "budget": float(budget.detach()),
+            "budget": float(budget_value.detach()),
             "delta_e": float(de.detach()),
             "delta_rms": float(up.detach().square().mean().sqrt()),
             "iou": float(np.mean(ious)),

@@ -17,6 +17,15 @@ Conventions:
   Mask and depth come from a second pass without multisampling, so they are sampled exactly at pixel centres
   (what a ray through ``(u + 0.5, v + 0.5)`` sees).  The mask is binary.
 * Depth is z-depth in metres (distance along the viewing axis), 0 where the mask is 0.
+* ``supersample=S`` (default 1: the behaviour above) renders the colour pass at S x the resolution and
+  averages each pixel's S x S block in *linear* light, then encodes sRGB: the pixel's true area integral of
+  the texture, which GL's mip-mapping (built from the sRGB texels, sampled isotropically, so overblurred
+  where a surface is seen at a slant) and its sRGB-space MSAA resolve only approximate.  Measured on the
+  default scene's 8 held-out frames: the default render is 23.4 dB from an 8x linear supersample, Mitsuba's
+  physically based render (256 spp) 34.2 dB (``benchmarks/bench_mitsuba.py``).  Mask and depth stay
+  pixel-centre samples.
+* :func:`normals_from_depth` turns a depth map into camera-space unit normals (for relighting a flat render,
+  :func:`relight`: diffuse shading of the unlit texture colour under an ambient term and directional lights).
 
 One OffscreenRenderer (one GL context) is kept per process and resized to each request's image size, so GL
 objects never cross contexts; :func:`release_renderer` frees it (also called at exit).
@@ -35,6 +44,7 @@ import hashlib
 import math
 import os
 import weakref
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, assert_never
 
@@ -56,6 +66,9 @@ __all__ = [
     "look_at",
     "fibonacci_directions",
     "release_renderer",
+    "DirectionalLight",
+    "normals_from_depth",
+    "relight",
 ]
 
 Lighting = Literal["flat", "lit"]
@@ -143,17 +156,27 @@ class MeshRenderer:
         self._camera_node = None
         self._light_node = None
 
-    def render(self, K: Intrinsics, obj2cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def render(self, K: Intrinsics, obj2cam: Tensor, *, supersample: int = 1) -> tuple[Tensor, Tensor, Tensor]:
         """(rgb (H, W, 3) float32 in [0, 1], mask (H, W) float32 in {0, 1}, depth (H, W) float32 metres).
 
         ``obj2cam``: (4, 4) object-to-camera pose, OpenGL camera axes.  No gradient flows (rasterised).
+        ``supersample``: see the module docs (1: plain MSAA render).
         """
-        rgb, mask, depth = self.render_numpy(K, obj2cam)
+        rgb, mask, depth = self.render_numpy(K, obj2cam, supersample=supersample)
         return torch.from_numpy(rgb), torch.from_numpy(mask), torch.from_numpy(depth)
 
-    def render_numpy(self, K: Intrinsics, obj2cam: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`render` as numpy float32 arrays (no torch ops: cheaper inside long loops)."""
+    def render_numpy(
+        self, K: Intrinsics, obj2cam: Tensor | np.ndarray, *, supersample: int = 1
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`render` as numpy float32 arrays (no torch ops: cheaper inside long loops).
+
+        ``supersample`` > 1 renders the colour at that many times the resolution and averages in linear
+        light (see the module docs); 1 is the plain MSAA render.
+        """
         pyrender = _pyrender()
+        supersample = int(supersample)
+        if supersample < 1:
+            raise ValueError(f"supersample={supersample} must be an integer >= 1")
         if K.has_distortion:
             raise ValueError("render_mesh renders ideal pinhole images; K has lens distortion (undistort the photo first)")
         if isinstance(obj2cam, Tensor):
@@ -185,14 +208,123 @@ class MeshRenderer:
                 self._light_node = self.scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose @ tilt)
             case _:
                 assert_never(self.lighting)
+        if supersample > 1:
+            S = supersample
+            self.scene.remove_node(self._camera_node)
+            cam_hi = pyrender.IntrinsicsCamera(fx=K.fx * S, fy=K.fy * S, cx=K.cx * S, cy=K.cy * S, znear=znear, zfar=zfar)
+            self._camera_node = self.scene.add(cam_hi, pose=pose)
+            color_hi, _ = _offscreen(K.width * S, K.height * S).render(self.scene, flags=flags)
+            self.scene.remove_node(self._camera_node)
+            self._camera_node = self.scene.add(cam, pose=pose)
         r = _offscreen(K.width, K.height)
-        color, _ = r.render(self.scene, flags=flags)
+        if supersample == 1:
+            color, _ = r.render(self.scene, flags=flags)
         # Second pass for mask and depth with multisampling off (pyrender's SEG mode): coverage and depth are
         # then sampled at the pixel centre, as a ray through (u + 0.5, v + 0.5) sees them.
         seg, depth = r.render(self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)})
         depth = np.asarray(depth, dtype=np.float32)
         mask = ((np.asarray(seg)[..., 0] > 0) & (depth > 0)).astype(np.float32)
+        if supersample > 1:
+            return _linear_box_average(np.asarray(color_hi), mask, supersample), mask, depth * mask
         return _unpremultiply(np.asarray(color), mask), mask, depth * mask
+
+
+def _srgb_to_linear_np(x: np.ndarray) -> np.ndarray:
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def _linear_to_srgb_np(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def _linear_box_average(rgba_hi: np.ndarray, mask: np.ndarray, S: int) -> np.ndarray:
+    """(H S, W S, 4) uint8 MSAA render over transparency -> object colour (H, W, 3) averaged in linear light.
+
+    Each high-resolution pixel's straight colour is linearised, weighted by its coverage and averaged over its
+    S x S block; dividing by the block's coverage gives the object's own colour (no background fringe).
+    Masked pixels whose block saw nothing take their covered neighbours' mean (as :func:`_unpremultiply`).
+    """
+    h, w = mask.shape
+    rgba = rgba_hi.astype(np.float32) / 255.0
+    alpha = rgba[..., 3:]
+    straight = np.where(alpha > 0, rgba[..., :3] / np.maximum(alpha, 1.0 / 255.0), 0.0).clip(0.0, 1.0)
+    prem = (_srgb_to_linear_np(straight) * alpha).reshape(h, S, w, S, 3).mean(axis=(1, 3))
+    cov = alpha.reshape(h, S, w, S, 1).mean(axis=(1, 3))
+    covered = cov > 0
+    rgb = np.where(covered, _linear_to_srgb_np(prem / np.maximum(cov, 1e-8)), 0.0).astype(np.float32)
+    holes = (mask > 0) & ~covered[..., 0]
+    if holes.any():
+        wgt = covered.astype(np.float32)
+        fill = _box3(rgb * wgt) / np.maximum(_box3(wgt), 1e-6)
+        rgb = np.where(holes[..., None], fill, rgb)
+    return _quantise(rgb * mask[..., None]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DirectionalLight:
+    """A light from direction ``direction`` (camera frame, OpenGL axes, pointing *toward* the light; +z is
+    toward the camera) with linear RGB ``colour`` (irradiance on a surface facing it, relative to the flat
+    render's 1)."""
+
+    direction: tuple[float, float, float]
+    colour: tuple[float, float, float]
+
+
+def normals_from_depth(depth: np.ndarray, mask: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """Camera-space unit normals (H, W, 3) float32 (OpenGL axes, facing the camera) from a z-depth map.
+
+    The pixel centres are back-projected with ``K`` and the normal is the cross product of the horizontal and
+    vertical differences of neighbouring surface points (central where both neighbours are on the object,
+    one-sided at its edge); 0 outside ``mask`` and where no neighbour is on the object.  Exact for planes,
+    and to the pixel footprint for smooth surfaces; a crease gets the mean of its sides' normals.
+    """
+    z = np.asarray(depth, np.float64)
+    m = (np.asarray(mask) > 0.5) & (z > 0)
+    h, w = z.shape
+    u = (np.arange(w) + 0.5 - K.cx) / K.fx
+    v = (np.arange(h) + 0.5 - K.cy) / K.fy
+    P = np.stack([u[None, :] * z, -v[:, None] * z, -z], axis=-1)  # OpenGL camera coordinates
+
+    def diff(axis: int) -> np.ndarray:
+        fwd = np.zeros_like(P)
+        bwd = np.zeros_like(P)
+        mf = np.zeros_like(m)
+        mb = np.zeros_like(m)
+        sl = lambda a, b: (slice(a, b), slice(None)) if axis == 0 else (slice(None), slice(a, b))  # noqa: E731
+        fwd[sl(0, -1)] = P[sl(1, None)] - P[sl(0, -1)]
+        mf[sl(0, -1)] = m[sl(1, None)] & m[sl(0, -1)]
+        bwd[sl(1, None)] = P[sl(1, None)] - P[sl(0, -1)]
+        mb[sl(1, None)] = m[sl(1, None)] & m[sl(0, -1)]
+        both = (mf & mb)[..., None]
+        return np.where(both, 0.5 * (fwd + bwd), np.where(mf[..., None], fwd, np.where(mb[..., None], bwd, 0.0)))
+
+    du, dv = diff(1), diff(0)  # +u is image right (+x), +v is image down (-y)
+    n = np.cross(dv, du)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-20), 0.0)
+    n = np.where((np.einsum("hwc,hwc->hw", n, P) > 0)[..., None], -n, n)  # face the camera (n . P < 0)
+    return (n * m[..., None]).astype(np.float32)
+
+
+def relight(
+    rgb: np.ndarray, normals: np.ndarray, *, ambient: tuple[float, float, float], lights: tuple[DirectionalLight, ...] = ()
+) -> np.ndarray:
+    """Diffuse shading of a flat render: sRGB (H, W, 3) albedo x (ambient + sum of colour x max(0, n . l)).
+
+    The flat render's colour is the texture's sRGB value, i.e. the diffuse albedo; it is linearised, multiplied
+    by the irradiance, clipped to [0, 1] (a camera saturates) and encoded sRGB again.  ``ambient = (1, 1, 1)``
+    with no lights gives the flat render back (a convex object under a uniform environment of radiance 1).
+    Attached shadows only (n . l < 0); no cast shadows, no inter-reflection: exact for a convex object.
+    """
+    n = np.asarray(normals, np.float64)
+    irr = np.broadcast_to(np.asarray(ambient, np.float64), n.shape).copy()
+    for light in lights:
+        d = np.asarray(light.direction, np.float64)
+        d = d / np.linalg.norm(d)
+        irr += np.maximum(n @ d, 0.0)[..., None] * np.asarray(light.colour, np.float64)
+    lin = _srgb_to_linear_np(np.asarray(rgb, np.float64)) * irr
+    return _linear_to_srgb_np(lin).astype(np.float32)
 
 
 def _box3(x: np.ndarray) -> np.ndarray:
@@ -239,7 +371,7 @@ _LAST: dict = {}  # the most recent (key, mesh weakref, MeshRenderer) of render_
 
 
 def render_mesh(
-    mesh: trimesh.Trimesh, K: Intrinsics, obj2cam: Tensor, *, lighting: Lighting = "flat"
+    mesh: trimesh.Trimesh, K: Intrinsics, obj2cam: Tensor, *, lighting: Lighting = "flat", supersample: int = 1
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Render one view of a textured mesh: (rgb (H, W, 3), mask (H, W), depth (H, W)); see the module docs.
 
@@ -254,7 +386,7 @@ def render_mesh(
     else:
         renderer = MeshRenderer(mesh, lighting)
         _LAST["entry"] = (key, weakref.ref(mesh), renderer)
-    return renderer.render(K, obj2cam)
+    return renderer.render(K, obj2cam, supersample=supersample)
 
 
 def fibonacci_directions(count: int, layout: Literal["sphere", "hemisphere"] = "sphere") -> Tensor:
@@ -308,6 +440,7 @@ def render_views(
     seed: int = 0,
     lighting: Lighting = "flat",
     background: tuple[float, float, float] | list[float] = (0.0, 0.0, 0.0),
+    supersample: int = 1,
 ) -> ViewDataset:
     """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres.
 
@@ -317,6 +450,7 @@ def render_views(
         layout: whole sphere, or the upper (+z) hemisphere only.
         seed: rotates the Fibonacci lattice about the axis by a seeded random angle.
         background: colour (3,) in [0, 1] shown where the mask is 0.
+        supersample: colour pass at this many times the resolution, averaged in linear light (module docs).
 
     Returns:
         :class:`ViewDataset` with images (N, H, W, 3) on 8-bit levels (k / 255), masks, z-depths, c2w
@@ -346,7 +480,7 @@ def render_views(
     c2ws = torch.empty((count, 4, 4), dtype=torch.float32)
     for i, d in enumerate(dirs):
         c2w = look_at(centre + distance * d, centre)
-        rgb, masks[i], depths[i] = renderer.render_numpy(K, invert_pose(c2w))
+        rgb, masks[i], depths[i] = renderer.render_numpy(K, invert_pose(c2w), supersample=supersample)
         images[i] = _quantise(rgb + (1.0 - masks[i][..., None]) * bg)
         c2ws[i] = c2w
     return ViewDataset(

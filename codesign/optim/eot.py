@@ -14,6 +14,16 @@ change found does not depend on one exact pose or exposure. Per draw:
   ``adjust_contrast``/``adjust_brightness`` (the clip is a camera's saturation; it passes no gradient where it
   clips).
 
+Lighting EOT (opt-in, :class:`LightJitter`; the scene's views are unlit, but the change has to survive a lamp):
+the *object's* pixels of a composite are relit, the background photo is left as it is.  A draw is, with
+probability ``p``, an ambient term of a 4500-12000 K sky colour (level log-uniform in ``ambient``), a key light
+(``key`` intensity, ``kelvin`` colour temperature) from a random direction on the camera's side and, with
+probability ``fill_prob``, a weaker fill light; else the flat light (identity).  :func:`shade` is diffuse
+shading of the object's sRGB colour (its albedo under the flat light) in linear light,
+``srgb(clip(lin(rgb) * (ambient + sum_k colour_k max(0, n . l_k))))``, with camera-space normals ``n``;
+:func:`relight_object` applies it to a composite given the object's premultiplied colour, opacity and normals.
+Black-body colours come from :data:`BLACKBODY_RGB` (linear sRGB, brightest channel 1, interpolated in mired).
+
 Everything is drawn from one ``torch.Generator`` seeded by ``seed`` on the CPU, so the same seed gives the same
 draws on any device. Non-finite images are refused with a clear error before they reach the estimator.
 
@@ -40,7 +50,45 @@ from torch import Tensor
 from codesign.data.types import Frame, FrameSet
 from codesign.geometry.lie import so3_exp
 
-__all__ = ["EOTSampler", "EOTDraw", "Photometric", "photometric_jitter", "check_finite_image"]
+__all__ = [
+    "EOTSampler",
+    "EOTDraw",
+    "Photometric",
+    "photometric_jitter",
+    "check_finite_image",
+    "BLACKBODY_RGB",
+    "blackbody",
+    "Lighting",
+    "LightJitter",
+    "shade",
+    "relight_object",
+]
+
+BLACKBODY_RGB: dict[float, tuple[float, float, float]] = {
+    2000.0: (1.0000, 0.2663, 0.0077),
+    2500.0: (1.0000, 0.3803, 0.0677),
+    3000.0: (1.0000, 0.4839, 0.1545),
+    3500.0: (1.0000, 0.5767, 0.2606),
+    4000.0: (1.0000, 0.6590, 0.3789),
+    4500.0: (1.0000, 0.7315, 0.5035),
+    5000.0: (1.0000, 0.7954, 0.6300),
+    5500.0: (1.0000, 0.8516, 0.7551),
+    6000.0: (1.0000, 0.9010, 0.8766),
+    6500.0: (1.0000, 0.9445, 0.9931),
+    7000.0: (0.9061, 0.8905, 1.0000),
+    7500.0: (0.8278, 0.8417, 1.0000),
+    8000.0: (0.7656, 0.8016, 1.0000),
+    8500.0: (0.7153, 0.7682, 1.0000),
+    9000.0: (0.6739, 0.7399, 1.0000),
+    9500.0: (0.6394, 0.7158, 1.0000),
+    10000.0: (0.6102, 0.6950, 1.0000),
+    10500.0: (0.5852, 0.6768, 1.0000),
+    11000.0: (0.5637, 0.6609, 1.0000),
+    11500.0: (0.5450, 0.6469, 1.0000),
+    12000.0: (0.5286, 0.6344, 1.0000),
+}
+"""Linear-sRGB colour of a black body (brightest channel 1) by temperature in kelvin: Planck's law against the
+CIE 1931 matching functions (values from :func:`codesign.crosscheck.mitsuba.blackbody_rgb`; a test checks them)."""
 
 
 @dataclass(frozen=True)
@@ -191,3 +239,114 @@ class EOTSampler:
     def photometric(image: Tensor, draw: EOTDraw, *, channel_dim: int = -1) -> Tensor:
         """Apply a draw's photometric jitter to its composited image (differentiable, finite-checked)."""
         return photometric_jitter(image, draw.photometric, channel_dim=channel_dim)
+
+
+def blackbody(kelvin: float) -> tuple[float, float, float]:
+    """:data:`BLACKBODY_RGB` interpolated linearly in mired (1e6 / K) and rescaled to a brightest channel of 1,
+    for 2000-12000 K (within 0.01 of Planck's law)."""
+    if not 2000.0 <= kelvin <= 12000.0:
+        raise ValueError(f"kelvin={kelvin} must be within 2000-12000 K")
+    ks = sorted(BLACKBODY_RGB)
+    hi = next(k for k in ks if k >= kelvin)
+    lo = max(k for k in ks if k <= kelvin)
+    if hi == lo:
+        return BLACKBODY_RGB[hi]
+    t = (1e6 / lo - 1e6 / kelvin) / (1e6 / lo - 1e6 / hi)
+    c = [(1 - t) * a + t * b for a, b in zip(BLACKBODY_RGB[lo], BLACKBODY_RGB[hi])]
+    return tuple(float(x / max(c)) for x in c)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """One lighting draw: linear-RGB ambient (3,) and directional lights ((direction toward the light (3,), camera
+    frame, OpenGL axes, +z toward the camera), colour (3,)).  The default is the flat light (identity)."""
+
+    ambient: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    lights: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+
+    @property
+    def is_identity(self) -> bool:
+        return self.ambient == (1.0, 1.0, 1.0) and not self.lights
+
+
+@dataclass(frozen=True)
+class LightJitter:
+    """Ranges of the lighting EOT (module docs); ``p = 0`` (the default) is off."""
+
+    p: float = 0.0
+    ambient: tuple[float, float] = (0.1, 0.8)
+    key: tuple[float, float] = (0.4, 1.1)
+    fill: tuple[float, float] = (0.1, 0.5)
+    fill_prob: float = 0.4
+    kelvin: tuple[float, float] = (2700.0, 9500.0)
+    sky_kelvin: tuple[float, float] = (4500.0, 12000.0)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p <= 1.0 or not 0.0 <= self.fill_prob <= 1.0:
+            raise ValueError(f"LightJitter: p={self.p} and fill_prob={self.fill_prob} must be probabilities in [0, 1]")
+        for name in ("ambient", "key", "fill", "kelvin", "sky_kelvin"):
+            lo, hi = getattr(self, name)
+            if not (0.0 < lo <= hi and math.isfinite(hi)):
+                raise ValueError(f"LightJitter.{name}={(lo, hi)} must be a finite range 0 < lo <= hi")
+        for name in ("kelvin", "sky_kelvin"):
+            lo, hi = getattr(self, name)
+            if lo < 2000.0 or hi > 12000.0:
+                raise ValueError(f"LightJitter.{name}={(lo, hi)} must lie within 2000-12000 K")
+
+    @property
+    def active(self) -> bool:
+        return self.p > 0.0
+
+    def draw(self, generator: torch.Generator) -> Lighting:
+        """One :class:`Lighting`, drawn from ``generator`` (the same number of draws whether lit or not)."""
+        u = torch.rand(8, generator=generator, dtype=torch.float64).tolist()
+        dirs = torch.randn(2, 3, generator=generator, dtype=torch.float64)
+        if u[0] >= self.p:
+            return Lighting()
+        uni = lambda r, x: r[0] + (r[1] - r[0]) * x  # noqa: E731
+        level = math.exp(uni((math.log(self.ambient[0]), math.log(self.ambient[1])), u[1]))
+        ambient = tuple(level * c for c in blackbody(uni(self.sky_kelvin, u[2])))
+        lights = []
+        for k in range(1 if u[3] >= self.fill_prob else 2):
+            d = dirs[k].clone()
+            d[2] = d[2].abs() + 0.2
+            d = d / d.norm()
+            weight = uni(self.key if k == 0 else self.fill, u[4 + k])
+            colour = tuple(weight * c for c in blackbody(uni(self.kelvin, u[6 + k])))
+            lights.append((tuple(float(x) for x in d), colour))
+        return Lighting(ambient, tuple(lights))  # type: ignore[arg-type]
+
+
+def shade(rgb: Tensor, normals: Tensor, lighting: Lighting) -> Tensor:
+    """Diffuse shading of sRGB albedo (..., 3) with camera-space unit normals (..., 3); see the module docs.
+
+    Differentiable w.r.t. ``rgb``; the identity lighting returns ``rgb`` itself.
+    """
+    from codesign.colour import linear_to_srgb, srgb_to_linear
+
+    if lighting.is_identity:
+        return rgb
+    if normals.shape != rgb.shape:
+        raise ValueError(f"normals {tuple(normals.shape)} must match rgb {tuple(rgb.shape)}")
+    irr = torch.tensor(lighting.ambient, dtype=rgb.dtype, device=rgb.device).expand_as(rgb)
+    for d, c in lighting.lights:
+        cos = (normals.to(rgb) * torch.tensor(d, dtype=rgb.dtype, device=rgb.device)).sum(-1, keepdim=True).clamp_min(0.0)
+        irr = irr + cos * torch.tensor(c, dtype=rgb.dtype, device=rgb.device)
+    # The clamps keep the result a camera's (saturated) sRGB value; linear_to_srgb's gradient is finite at 0.
+    return linear_to_srgb((srgb_to_linear(rgb.clamp(0.0, 1.0)) * irr).clamp(0.0, 1.0))
+
+
+def relight_object(image: Tensor, rgb: Tensor, opacity: Tensor, normals: Tensor, box_slices, lighting: Lighting) -> Tensor:
+    """Relight the object in a composite (H, W, 3): ``rgb`` (h, w, 3) is its premultiplied colour and ``opacity``
+    (h, w) its opacity inside the pixel box ``box_slices`` (a (rows, cols) slice pair), ``normals`` (h, w, 3)
+    its camera-space normals.  The box becomes ``image + opacity * (shade(rgb / opacity) - rgb / opacity)``,
+    i.e. the relit object over the same background; pixels the object does not cover are unchanged."""
+    if lighting.is_identity:
+        return image
+    a = opacity[..., None]
+    covered = a > 1e-4
+    straight = torch.where(covered, rgb / a.clamp_min(1e-4), torch.zeros_like(rgb))
+    change = torch.where(covered, a * (shade(straight, normals, lighting) - straight), torch.zeros_like(rgb))
+    out = image.clone()
+    out[box_slices] = image[box_slices] + change
+    return out.clamp(0.0, 1.0)

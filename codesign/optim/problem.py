@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from codesign.data.types import Frame
 from codesign.geometry.lie import se3_exp
 from codesign.optim.constraints import Budget, BudgetInputs
-from codesign.optim.eot import Photometric, check_finite_image, photometric_jitter
+from codesign.optim.eot import LightJitter, Photometric, check_finite_image, photometric_jitter, relight_object
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, render_frame
 
@@ -87,6 +87,7 @@ class _Variant:
     before: Tensor  # (H, W, 3) composite with the unperturbed object
     cache: FrameCache | None = None
     last_full: FrameRender | None = None
+    normals: Tensor | None = None  # (h, w, 3) camera-space normals in the cache's box (lighting EOT only)
 
 
 class CodesignObjective:
@@ -108,6 +109,8 @@ class CodesignObjective:
         weight_eps: cache: keep samples with compositing weight above this (1e-3: max colour error 0.3/255
             against a full re-render on the default scene, 10x faster; see benchmarks/bench_codesign.py).
         heldout: the held-out frames, only to refuse them if they appear among ``frames``.
+        lighting: lighting EOT (:class:`~codesign.optim.eot.LightJitter`, off by default): the object's pixels
+            are relit with normals from the base field's density gradient (cached path only).
     """
 
     def __init__(
@@ -133,6 +136,7 @@ class CodesignObjective:
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
         heldout: Sequence[Frame] = (),
+        lighting: LightJitter = LightJitter(),
     ) -> None:
         if not frames:
             raise ValueError("co-design needs at least one optimisation frame")
@@ -149,6 +153,7 @@ class CodesignObjective:
         self.batch_frames = batch_frames
         self.pose_jitter = (pose_jitter_deg, pose_jitter_m)
         self.photometric, self.rays_per_step, self.weight_eps = photometric, rays_per_step, weight_eps
+        self.lighting = lighting
         if field_factory is None:
             from codesign.fields.perturbation import PerturbedField
 
@@ -191,13 +196,33 @@ class CodesignObjective:
             target = (frame.mask > 0.5).to(before.dtype)
         if float(target.sum()) <= 0:
             return None
-        return _Variant(frame, target, before, cache)
+        normals = self._normals(cache, frame) if cache is not None and self.lighting.active else None
+        return _Variant(frame, target, before, cache, normals=normals)
+
+    def _normals(self, cache: FrameCache, frame: Frame) -> Tensor:
+        """(h, w, 3) camera-space unit normals in the cache's box: minus the base density's gradient at the kept
+        samples, weighted by their compositing weights (0 where the ray kept nothing)."""
+        with torch.enable_grad():
+            x = cache.points.detach().clone().requires_grad_(True)
+            d = torch.zeros_like(x)
+            d[:, 2] = 1.0
+            sigma = self.base(x, d)[0]
+            (g,) = torch.autograd.grad(sigma.sum(), x)
+        # Unnormalised: samples where the density is flat (deep inside, or empty space) carry little direction.
+        n = -g
+        pix = torch.zeros(cache.opacity.shape[0], 3, dtype=n.dtype, device=n.device).index_add_(0, cache.ray, cache.weights[:, None] * n)
+        pix = pix @ frame.obj2cam[:3, :3].to(pix).T
+        pix = pix / pix.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return pix.reshape(cache.box.height, cache.box.width, 3).detach()
 
     def _render(self, var: _Variant, gen: torch.Generator) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """(image (H, W, 3), Δ at samples or None, their weights or None)."""
         if var.cache is not None:
             out = var.cache.render(self.perturbation.delta_rgb)
-            return out.image, out.delta, out.weights
+            image = out.image
+            if var.normals is not None:
+                image = relight_object(image, out.rgb, out.opacity, var.normals, out.box.slices, self.lighting.draw(gen))
+            return image, out.delta, out.weights
         frame = var.frame
         if any(j > 0 for j in self.pose_jitter):
             frame = replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen))
