@@ -69,6 +69,9 @@ def optimize(
     base: Annotated[Optional[Path], typer.Option("--base", help="Reuse a base-field checkpoint (from codesign train).")] = None,
     sweep: Annotated[bool, typer.Option("--sweep", help="Also run the λ sweep of [optimize] lambdas (Pareto front).")] = False,
     crosscheck: Annotated[Optional[bool], typer.Option("--crosscheck/--no-crosscheck", help="Mitsuba cross-check.")] = None,
+    refine_object_pose: Annotated[Optional[bool], typer.Option(
+        "--refine-object-pose/--no-refine-object-pose",
+        help="Override [optimize] refine_object_pose: align each frame's object pose to its photo before co-design.")] = None,
     resume: Resume = False,
     force: Force = False,
     quiet: Quiet = False,
@@ -76,7 +79,7 @@ def optimize(
     """Train the base NeRF, optimise the perturbation, evaluate, bake, cross-check and write the report."""
     from codesign import pipeline
 
-    ov = _overrides(seed, mesh, estimator, optimize={"preset": preset, "steps": steps},
+    ov = _overrides(seed, mesh, estimator, optimize={"preset": preset, "steps": steps, "refine_object_pose": refine_object_pose},
                     train={"max_seconds": train_seconds}, crosscheck={"enabled": crosscheck})
     report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume,
                                    force=force, quiet=quiet, **ov)
@@ -90,6 +93,7 @@ def train(
     max_seconds: Annotated[Optional[float], typer.Option("--max-seconds", help="Training time budget.")] = None,
     steps: Annotated[Optional[int], typer.Option("--steps", help="Training step budget.")] = None,
     field: Annotated[Optional[str], typer.Option("--field", help="fast | vanilla")] = None,
+    views: Annotated[Optional[int], typer.Option("--views", help="Override [views] count (scene files).")] = None,
     mesh: Mesh = None,
     seed: Seed = None,
     resume: Resume = False,
@@ -99,7 +103,8 @@ def train(
     """Train a base field and write metrics.json (held-out PSNR/SSIM) and a checkpoint."""
     from codesign import pipeline
 
-    ov = _overrides(seed, mesh, None, train={"max_seconds": max_seconds, "steps": steps, "field": field})
+    ov = _overrides(seed, mesh, None, train={"max_seconds": max_seconds, "steps": steps, "field": field},
+                    views={"count": views})
     path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, **ov)
     typer.echo(f"metrics: {path}")
 

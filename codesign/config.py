@@ -78,8 +78,8 @@ class ObjectCfg:
 
 @dataclass(frozen=True)
 class ViewsCfg:
-    count: int = 100
-    """Number of synthesised views of the object for training the base NeRF."""
+    count: int = 500
+    """Number of synthesised views of the object for training the base NeRF (and held out from it)."""
     resolution: tuple[int, int] = (128, 128)
     """View size [W, H] in pixels."""
     fov_deg: float = 40.0
@@ -88,8 +88,11 @@ class ViewsCfg:
     """Camera distance from the object's centre (metres)."""
     layout: Literal["sphere", "hemisphere"] = "sphere"
     """Where the view cameras sit around the object."""
-    heldout_every: int = 8
+    heldout_every: int = 25
     """Every k-th view is held out for evaluation (LLFF's llffhold)."""
+    supersample: int = 1
+    """Render each view's colour at S x S samples per pixel averaged in linear light (the pixel's area integral;
+    GL's sRGB mip-mapping blurs slanted surfaces view-dependently). Masks stay pixel-centre samples."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,9 @@ class TrainCfg:
     """Stratified samples per ray."""
     n_importance: int = 0
     """Extra hierarchical samples per ray."""
+    density_levels: int = 4
+    """Fast field: how many of its 8 grid levels (coarsest first) feed the density; the rest feed colour only
+    (smoother geometry, better held-out silhouettes). 0: all 8."""
 
 
 @dataclass(frozen=True)
@@ -185,6 +191,9 @@ class OptimizeCfg:
     """Photometric jitter: per-channel gain range."""
     noise_std: float = 0.01
     """Photometric jitter: Gaussian pixel noise."""
+    light_jitter: float = 0.0
+    """Lighting EOT: share of composites whose object is relit by a random ambient + 1-2 directional lights of
+    2700-9500 K (``codesign.optim.eot.LightJitter``; 0: off, the scene's flat light only)."""
     coarse_to_fine: bool = True
     """Open the perturbation's finer grid levels progressively (smooth changes first)."""
     use_cache: bool = True
@@ -193,6 +202,11 @@ class OptimizeCfg:
     """Composite the render over the photo by rendered opacity or by the frame's GT mask."""
     lambdas: tuple[float, ...] = ()
     """λ values for a Pareto sweep (``codesign optimize --sweep``)."""
+    refine_object_pose: bool = False
+    """Before co-design, refine each frame's object pose by photometric alignment of the base render to the
+    frame's photo inside its mask (pose plug-in; for frames whose object poses are noisy; needs frame images)."""
+    refine_object_pose_steps: int = 150
+    """Adam steps of that refinement per frame."""
 
 
 @dataclass(frozen=True)
@@ -289,6 +303,7 @@ def _validate(cfg: Config, where: str) -> None:
         (0.0 < cfg.views.fov_deg < 170.0, "views.fov_deg must be in (0, 170)"),
         (cfg.views.distance > 0.0, "views.distance must be positive"),
         (cfg.views.heldout_every >= 2, "views.heldout_every must be at least 2"),
+        (1 <= cfg.views.supersample <= 8, "views.supersample must be in 1..8"),
         (all(r >= 16 for r in cfg.frames.resolution), "frames.resolution must be at least 16 x 16"),
         (0.0 < cfg.frames.fov_deg < 170.0, "frames.fov_deg must be in (0, 170)"),
         (0.0 < cfg.frames.distance[0] <= cfg.frames.distance[1], "frames.distance must be [near, far] with 0 < near <= far"),
@@ -300,11 +315,13 @@ def _validate(cfg: Config, where: str) -> None:
         (cfg.train.max_seconds > 0 or cfg.train.steps > 0, "train: give max_seconds or steps"),
         (cfg.train.batch_rays >= 1, "train.batch_rays must be positive"),
         (cfg.train.n_samples >= 2, "train.n_samples must be at least 2"),
+        (0 <= cfg.train.density_levels <= 8, "train.density_levels must be in 0..8 (0: all levels)"),
         (cfg.optimize.steps >= 1, "optimize.steps must be at least 1"),
         (cfg.optimize.lr > 0.0, "optimize.lr must be positive"),
         (cfg.optimize.lam >= 0.0, "optimize.lam must be >= 0"),
         (cfg.optimize.batch_frames >= 1, "optimize.batch_frames must be at least 1"),
         (cfg.optimize.rays_per_step >= 0, "optimize.rays_per_step must be >= 0"),
+        (cfg.optimize.refine_object_pose_steps >= 1, "optimize.refine_object_pose_steps must be at least 1"),
         (cfg.crosscheck.spp >= 1, "crosscheck.spp must be at least 1"),
     ]
     for ok, msg in checks:

@@ -142,16 +142,20 @@ def finest_resolution(views: ViewDataset, aabb: Tensor) -> int:
     return finest_grid_resolution(aabb, fx, max(dist, 1e-3), max_res=512)
 
 
-def make_field(kind: str, aabb: Tensor, finest_res: int = 128) -> nn.Module:
+def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: int = 0) -> nn.Module:
     """A fresh base field: ``fast`` (multi-resolution grid + tiny MLPs) or ``vanilla`` (seed 002's MLP).
 
     ``finest_res`` (fast field): the finest grid level, from :func:`finest_resolution` ("field capacity follows
     the data"); a 2^19-entry table per level keeps the optimiser's per-step cost low on a CPU.
+    ``density_levels`` (fast field): coarsest levels feeding the density, 0 = all (see ``GridField``).
     """
     from codesign.fields import GridField, NerfMLP
 
     if kind == "fast":
-        return GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19)
+        field = GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19,
+                          density_levels=int(density_levels) or None)
+        field.finest_res = int(finest_res)  # what save_base records, so load_base rebuilds the same grid
+        return field
     if kind == "vanilla":
         return NerfMLP(aabb=aabb)
     raise InputError(f"train.field must be one of {FIELD_KINDS}, got {kind!r}")
@@ -174,7 +178,8 @@ class BaseModel:
 
 def _base_state(base: BaseModel, aabb: Tensor) -> dict:
     st = {"kind": base.kind, "field": base.field.state_dict(), "aabb": aabb, "n_samples": base.n_samples,
-          "n_importance": base.n_importance, "finest_res": int(getattr(base.field, "finest_res", 128))}
+          "n_importance": base.n_importance, "finest_res": int(getattr(base.field, "finest_res", 128)),
+          "density_levels": int(getattr(base.field, "density_levels", 0))}
     if base.occupancy is not None:
         st["occupancy"] = base.occupancy.state_dict()
     return st
@@ -196,7 +201,7 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
         if key not in st:
             raise InputError(f"{path} is not a codesign base-field checkpoint (no {key!r})")
     aabb = st["aabb"]
-    field = make_field(st["kind"], aabb, int(st.get("finest_res", 128)))
+    field = make_field(st["kind"], aabb, int(st.get("finest_res", 128)), int(st.get("density_levels", 0)))
     try:
         field.load_state_dict(st["field"])
     except RuntimeError as exc:
@@ -207,6 +212,15 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
         occ = OccupancyGrid(st["occupancy"]["aabb"], int(st["occupancy"]["density"].shape[0]))
         occ.load_state_dict(st["occupancy"])
     return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0))), aabb
+
+
+def scene_views(scene: Scene) -> ViewDataset:
+    """The scene's synthesised training + held-out views of the object (``[views]`` of the scene file)."""
+    from codesign.data.synth import render_views
+
+    v = scene.cfg.views
+    return render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
+                        layout=v.layout, seed=scene.cfg.scene.seed, supersample=v.supersample)
 
 
 def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDataset]:
@@ -223,7 +237,6 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     Returns the model and flat metrics (``base.heldout.psnr`` ...). With a run folder, the checkpoint goes
     to ``checkpoints/base.pt`` (training checkpoints to ``checkpoints/base_train.pt`` for ``--resume``).
     """
-    from codesign.data.synth import render_views
     from codesign.evaluation import evaluate_views
     from codesign.optim.train import train_field
 
@@ -231,15 +244,15 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     t0 = time.perf_counter()
     if views is None:
         v = cfg.views
-        _say(quiet, f"rendering {v.count} views of the object at {v.resolution[0]}x{v.resolution[1]}")
-        views = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg,
-                             distance=v.distance, layout=v.layout, seed=cfg.scene.seed)
+        _say(quiet, f"rendering {v.count} views of the object at {v.resolution[0]}x{v.resolution[1]}"
+                    + (f" ({v.supersample}x{v.supersample} supersampled)" if v.supersample > 1 else ""))
+        views = scene_views(scene)
     train_set, test_set = split_views(views, cfg.views.heldout_every)
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
     aabb = views.aabb if views.aabb is not None else scene.aabb
     res = finest_resolution(train_set, aabb)
-    field = make_field(cfg.train.field, aabb, res)
+    field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels)
     field.finest_res = res
     tc = cfg.train
     _say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
@@ -253,12 +266,11 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)
     ev = evaluate_views(field, test_set, **tr.render_kwargs)["mean"]
-    samples = getattr(res, "samples", None)  # field evaluations, when the trainer counts them
     metrics = {
         "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
         "base.heldout.ssim": ev["ssim"], "base.heldout.lpips": ev.get("lpips"),
         "base.train.steps": tr.steps, "base.train.field": tc.field,
-        "base.train.samples_per_s": (samples / tr.elapsed) if samples else None,
+        "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
         "base.train.rays_per_s": tr.steps * tc.batch_rays / max(tr.elapsed, 1e-9),
         "timing.views_s": t_views, "timing.train_s": tr.elapsed,
     }
@@ -429,6 +441,7 @@ def optimise_perturbation(
     checkpointed atomically (every 10 steps or 20 s), and a resumed run continues where it stopped.
     """
     from codesign.optim.loop import codesign_loop
+    from codesign.optim.eot import LightJitter
     from codesign.optim.problem import CodesignObjective, PhotometricJitter
 
     o = scene.cfg.optimize
@@ -453,7 +466,7 @@ def optimise_perturbation(
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
             photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-            rays_per_step=o.rays_per_step, seed=seed, heldout=heldout,
+            rays_per_step=o.rays_per_step, seed=seed, heldout=heldout, lighting=LightJitter(p=o.light_jitter),
         )
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0
@@ -567,6 +580,16 @@ def run_optimize(
                         "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset})
 
     base, aabb = _stage_base(scene, run, base_checkpoint, quiet)
+    if cfg.optimize.refine_object_pose:  # pose plug-in (issue 7): align each frame's object pose to its photo first
+        from codesign.pose import refine_frame_poses
+
+        _say(quiet, f"refining the object pose of {len(frames.train) + len(frames.heldout)} frames")
+        pose_kw = dict(aabb=aabb, steps=cfg.optimize.refine_object_pose_steps, seed=cfg.scene.seed)
+        refined_train, pose_train = refine_frame_poses(base.field, frames.train, **pose_kw)
+        refined_heldout, pose_heldout = refine_frame_poses(base.field, frames.heldout, **pose_kw)
+        frames = replace(frames, train=refined_train, heldout=refined_heldout)
+        run.update_metrics({**{f"pose.train.{k}": v for k, v in pose_train.items()},
+                            **{f"pose.heldout.{k}": v for k, v in pose_heldout.items()}})
     if hasattr(estimator, "parity") and estimator.parity is not None:
         run.update_metrics({"estimator.onnx_parity_max_abs": estimator.parity})
     train_frames = frames.train if cfg.optimize.preset != "seed001" else frames.train[:1]
@@ -653,27 +676,54 @@ def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Fra
 
 
 @torch.no_grad()
-def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], spp: int) -> dict:
-    """Mitsuba render of the original mesh under the training light vs the base NeRF render of the same frame."""
+def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], spp: int, aa: int = 4) -> dict:
+    """Mitsuba render of the original mesh under the training light vs the base NeRF render of the same frame.
+
+    Both are pixel integrals: Mitsuba's box filter averages its ``spp`` samples over each pixel, so the NeRF is
+    rendered with ``aa x aa`` rays per pixel and averaged in linear light (premultiplied).  One ray through the
+    pixel centre point-samples a field fitted at the training views' (finer) footprint and aliases: that
+    figure is kept as ``psnr_point``.
+    """
+    from dataclasses import replace
+
+    from codesign.colour import linear_to_srgb, srgb_to_linear
     from codesign.crosscheck.compare import fidelity
     from codesign.crosscheck.mitsuba import mitsuba_scene, render
     from codesign.data.procedural import mesh_texture
+    from codesign.geometry.camera import Intrinsics
+
+    def nerf(f: Frame, s: int) -> tuple[Tensor, Tensor]:
+        K = f.K
+        Ks = Intrinsics(fx=K.fx * s, fy=K.fy * s, cx=K.cx * s, cy=K.cy * s, width=K.width * s, height=K.height * s)
+        hs, ws = K.height * s, K.width * s
+        fs = f if s == 1 else replace(f, K=Ks, background=torch.zeros(hs, ws, 3), mask=torch.zeros(hs, ws))
+        fr = render_composites(base.field, [fs], aabb, base.renderer_kwargs(), "opacity")[0]
+        rgb, a = torch.zeros(hs, ws, 3), torch.zeros(hs, ws)
+        if not fr.empty:
+            rgb[fr.box.slices] = fr.rgb
+            a[fr.box.slices] = fr.opacity
+        if s == 1:
+            return rgb, a
+        lin = srgb_to_linear((rgb / a.clamp_min(1e-6)[..., None]).clamp(0.0, 1.0)) * a[..., None]
+        lin = lin.reshape(K.height, s, K.width, s, 3).mean((1, 3))
+        a = a.reshape(K.height, s, K.width, s).mean((1, 3))
+        return linear_to_srgb((lin / a.clamp_min(1e-6)[..., None]).clamp(0.0, 1.0)) * a[..., None], a
 
     rows = []
     for f in frames[:4]:
         rgb, alpha = render(mitsuba_scene(scene.mesh, mesh_texture(scene.mesh), f.K, f.obj2cam,
                                           light="uniform", spp=spp), spp=spp)
-        fr = render_composites(base.field, [f], aabb, base.renderer_kwargs(), "opacity")[0]
-        nerf_rgb = torch.zeros(f.K.height, f.K.width, 3)
-        nerf_a = torch.zeros(f.K.height, f.K.width)
-        if not fr.empty:
-            nerf_rgb[fr.box.slices] = fr.rgb
-            nerf_a[fr.box.slices] = fr.opacity
-        # Both premultiplied on black; compare on the union of the silhouettes.
-        rows.append(fidelity(torch.as_tensor(rgb) * torch.as_tensor(alpha)[..., None], torch.as_tensor(alpha),
-                             nerf_rgb, (nerf_a > 0.5).float()))
+        mi_prem, mi_a = torch.as_tensor(rgb) * torch.as_tensor(alpha)[..., None], torch.as_tensor(alpha)
+        # Both premultiplied on black; compared where both call the pixel object.
+        nerf_rgb, nerf_a = nerf(f, aa)
+        row = fidelity(mi_prem, mi_a, nerf_rgb, (nerf_a > 0.5).float())
+        point_rgb, point_a = nerf(f, 1)
+        row["psnr_point"] = fidelity(mi_prem, mi_a, point_rgb, (point_a > 0.5).float())["psnr"]
+        rows.append(row)
     keys = rows[0].keys() if rows else []
-    return {f"crosscheck.fidelity.{k}": float(np.mean([r[k] for r in rows])) for k in keys}
+    out = {f"crosscheck.fidelity.{k}": float(np.mean([r[k] for r in rows])) for k in keys}
+    out["crosscheck.fidelity.nerf_rays_per_pixel"] = aa * aa
+    return out
 
 
 # --------------------------------------------------------------------------------------- the other commands
@@ -741,11 +791,7 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         mesh = tables["object"]["mesh"]
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
         scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
-        from codesign.data.synth import render_views
-
-        v = scene.cfg.views
-        ds = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
-                          layout=v.layout, seed=scene.cfg.scene.seed)
+        ds = scene_views(scene)
     _, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, **rkw)["mean"]
@@ -799,13 +845,10 @@ def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, o
     """``codesign synth``: the scene's views as a transforms.json dataset and its frames as frames.json."""
     from codesign.data.blender import write_transforms
     from codesign.data.frames import save_frames
-    from codesign.data.synth import render_views
 
     scene = load_scene(scene_path, overrides, cli_paths, need_estimator=False)
     run = RunFolder.open(out, force=force)
-    v = scene.cfg.views
-    ds = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
-                      layout=v.layout, seed=scene.cfg.scene.seed)
+    ds = scene_views(scene)
     path = write_transforms(ds, run.path / "views")
     save_frames(build_frames(scene), run.path / "frames")
     run.write_config(resolved_tables(scene))

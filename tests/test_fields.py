@@ -217,3 +217,38 @@ def test_bad_inputs_raise_clear_errors():
         GridField(aabb=[[0, 0, 0], [0, 1, 1]])
     with pytest.raises(ValueError, match="aabb must be"):
         NerfMLP(aabb=torch.zeros(3))
+
+
+def test_density_levels_keep_fine_levels_out_of_the_geometry():
+    """With density_levels=k the density depends on the k coarsest levels only; colour still sees every level."""
+    torch.manual_seed(0)
+    f = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=2, backend="torch")
+    with torch.no_grad():
+        f.encoding.table.normal_(std=0.5)
+    x, d = _inputs(300, torch.float32)
+    s0, c0 = f(x, d)
+    fine = int(f.encoding.offsets[2])  # rows of levels 2 and 3
+    with torch.no_grad():
+        f.encoding.table[fine:] += torch.randn_like(f.encoding.table[fine:])
+    s1, c1 = f(x, d)
+    torch.testing.assert_close(s0, s1)
+    assert (c0 - c1).abs().max() > 1e-3
+    g = torch.autograd.grad(f(x, d)[0].sum(), f.encoding.table)[0]
+    assert g[:fine].abs().sum() > 0 and g[fine:].abs().sum() == 0
+    full = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, backend="torch")
+    assert full.density_levels == 4
+    with pytest.raises(ValueError, match="density_levels"):
+        GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=5)
+
+
+def test_base_checkpoint_keeps_density_levels(tmp_path):
+    from codesign import pipeline
+
+    torch.manual_seed(0)
+    field = pipeline.make_field("fast", AABB, 32, density_levels=3)
+    base = pipeline.BaseModel(field.eval(), "fast", None, 16, 0)
+    loaded, _ = pipeline.load_base(pipeline.save_base(tmp_path / "base.pt", base, AABB))
+    assert loaded.field.density_levels == 3
+    x, d = _inputs(50, torch.float32)
+    for a, b in zip(field(x, d), loaded.field(x, d)):
+        torch.testing.assert_close(a, b)

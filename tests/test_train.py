@@ -140,6 +140,8 @@ def test_time_budget_and_bad_arguments(data):
     train, _ = data
     res = train_field(VoxelField(res=8), train, max_seconds=0.5, **SMALL)
     assert res.stopped_by == "time" and res.elapsed >= 0.5 and res.steps >= 1
+    # Every step evaluates the field somewhere (the toy's rays hit it): the throughput users read is counted.
+    assert res.samples >= res.steps and res.samples_per_s == pytest.approx(res.samples / res.elapsed, rel=1e-6)
     with pytest.raises(ValueError, match="steps or max_seconds"):
         train_field(VoxelField(res=8), train)
     with pytest.raises(ValueError, match="resume"):

@@ -63,6 +63,8 @@ class TrainResult:
         history: list of snapshot dicts every ``log_every`` steps.
         occupancy: the occupancy grid (``None`` when disabled).
         stopped_by: ``"steps"`` or ``"time"``.
+        samples: field evaluations (ray samples, forward + backward) in the steps of this call (not those before
+            a resume); ``samples_per_s``: the same per training second of this call.
         render_kwargs: keyword arguments for :func:`codesign.render.renderer.render_image` that reproduce
             the training renders (near, far, aabb, samples, occupancy, background, ndc).
     """
@@ -76,6 +78,8 @@ class TrainResult:
     occupancy: OccupancyGrid | None
     stopped_by: Literal["steps", "time"]
     render_kwargs: dict[str, Any] = dc_field(default_factory=dict)
+    samples: int = 0
+    samples_per_s: float = 0.0
 
 
 def dataset_rays(dataset: ViewDataset) -> dict[str, Tensor]:
@@ -270,6 +274,8 @@ def train_field(
         bar = None
 
     step = start
+    n_samples_done = 0
+    elapsed_start = elapsed
     last: StepSnapshot | None = None
     loss_v, psnr_v = float("nan"), float("nan")
     stopped_by: Literal["steps", "time"] = "steps"
@@ -335,6 +341,7 @@ def train_field(
         if loss.requires_grad:
             loss.backward()
             opt.step()
+        n_samples_done += int(out["n_evals"])
         mse = float(terms["rgb"].detach())
         loss_v = float(loss.detach())
         psnr_v = -10.0 * math.log10(max(mse, _MSE_FLOOR))
@@ -374,5 +381,6 @@ def train_field(
     )
     return TrainResult(
         field=field, steps=step, elapsed=elapsed, loss=loss_v, psnr=psnr_v, history=history,
-        occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs,
+        occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs, samples=n_samples_done,
+        samples_per_s=n_samples_done / max(elapsed - elapsed_start, 1e-9),
     )
