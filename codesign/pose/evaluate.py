@@ -66,6 +66,20 @@ class PoseMetrics:
         return asdict(self)
 
 
+def _metrics(aligned: Tensor, true: Tensor, object_size: float, scale) -> PoseMetrics:
+    """Rotation (degrees) and translation (fraction of ``object_size``) errors of aligned vs true cameras."""
+    rot, trans = pose_errors(aligned, true)
+    trans = trans / float(object_size)
+    return PoseMetrics(
+        rot_mean_deg=float(rot.mean()),
+        rot_median_deg=float(rot.median()),
+        trans_mean=float(trans.mean()),
+        trans_median=float(trans.median()),
+        object_size=float(object_size),
+        scale=float(scale),
+    )
+
+
 def pose_metrics(
     c2w_est: Tensor, c2w_true: Tensor, *, object_size: float, with_scale: bool = True
 ) -> PoseMetrics:
@@ -77,16 +91,7 @@ def pose_metrics(
         raise ValueError(f"pose_metrics: object_size must be > 0, got {object_size}")
     est, true = c2w_est.detach().to(torch.float64), c2w_true.detach().to(torch.float64)
     aligned, (s, _, _) = align_cameras(est, true, with_scale=with_scale)
-    rot, trans = pose_errors(aligned, true)
-    trans = trans / float(object_size)
-    return PoseMetrics(
-        rot_mean_deg=float(rot.mean()),
-        rot_median_deg=float(rot.median()),
-        trans_mean=float(trans.mean()),
-        trans_median=float(trans.median()),
-        object_size=float(object_size),
-        scale=float(s),
-    )
+    return _metrics(aligned, true, object_size, s)
 
 
 def pose_metrics_modulo_spin(
@@ -144,16 +149,7 @@ def pose_metrics_modulo_spin(
     for _ in range(spin_iterations):
         spun, _ = align_cameras(spun, true, with_scale=with_scale)
         spun = despin(spun)
-    rot, trans = pose_errors(spun, true)
-    trans = trans / float(object_size)
-    return PoseMetrics(
-        rot_mean_deg=float(rot.mean()),
-        rot_median_deg=float(rot.median()),
-        trans_mean=float(trans.mean()),
-        trans_median=float(trans.median()),
-        object_size=float(object_size),
-        scale=float(s),
-    )
+    return _metrics(spun, true, object_size, s)
 
 
 def similarity_inverse_apply(c2w: Tensor, s: Tensor | float, R: Tensor, t: Tensor) -> Tensor:
