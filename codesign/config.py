@@ -131,8 +131,8 @@ class TrainCfg:
     """Wall-clock budget for training the base NeRF."""
     steps: int = 0
     """Step budget (0: only the time budget counts)."""
-    batch_rays: int = 4096
-    """Rays per training step."""
+    batch_rays: int = 2048
+    """Rays per training step (default scene, 180 s: 1024 → 29.1 dB, 2048 → 29.5, 4096 → 28.9, 8192 → 27.3)."""
     lr: float = 0.0
     """Learning rate (0: the field type's default)."""
     n_samples: int = 64
