@@ -59,15 +59,26 @@ def default_heldout():
     return _heldout(210.0, 0, 4, seed=0)  # the default scene's 8 held-out frames
 
 
-def test_default_target_misses_default_can_as_recorded(default_heldout):
-    """The default co-design target starts failing on the default scene's held-out frames (figures reproduced)."""
-    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
-    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
+def _default_can_per_frame_iou(name: str, default_heldout) -> tuple[np.ndarray, dict]:
+    """Per-frame IoU of zoo net ``name`` on the default scene's held-out frames, and its recorded metrics."""
+    metrics = json.loads((ZOO / name / "metrics.json").read_text())
+    est = load_estimator(ZOO / name / "card.toml")
     img, m = default_heldout
     with torch.no_grad():
-        per_frame = iou(est(img), m).numpy()
+        return iou(est(img), m).numpy(), metrics
+
+
+def test_default_target_misses_default_can_as_recorded(default_heldout):
+    """The default co-design target starts failing on the default scene's held-out frames (figures reproduced)."""
+    per_frame, metrics = _default_can_per_frame_iou("tinyseg_miss", default_heldout)
     np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
     assert per_frame.mean() <= 0.3
+
+
+def test_tinyseg_finds_default_can_as_recorded(default_heldout):
+    per_frame, metrics = _default_can_per_frame_iou("tinyseg", default_heldout)
+    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
+    assert per_frame.mean() >= 0.7
 
 
 def test_default_target_finds_other_hues_as_recorded():
@@ -79,16 +90,6 @@ def test_default_target_finds_other_hues_as_recorded():
         found = float(iou(est(img), m).mean())
     assert found == pytest.approx(metrics["iou_by_hue_heldout"]["120"], abs=0.01)
     assert found >= 0.7
-
-
-def test_tinyseg_finds_default_can_as_recorded(default_heldout):
-    metrics = json.loads((ZOO / "tinyseg" / "metrics.json").read_text())
-    est = load_estimator(ZOO / "tinyseg" / "card.toml")
-    img, m = default_heldout
-    with torch.no_grad():
-        per_frame = iou(est(img), m).numpy()
-    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
-    assert per_frame.mean() >= 0.7
 
 
 def test_recorded_figures_match_card_notes():
