@@ -130,9 +130,14 @@ def evaluate_views(
     use_lpips: bool = True,
     return_images: bool = False,
     chunk: int = 2**14,
+    supersample: int = 1,
     **render_kwargs: Any,
 ) -> dict[str, Any]:
     """Render every view of ``dataset`` and score it (see module doc).
+
+    ``supersample=S`` renders each pixel as the mean of S x S stratified rays (its box-filtered area
+    integral, :func:`~codesign.render.renderer.render_image`): the right comparison for views that are pixel
+    area integrals themselves (anti-aliased renders, photos) and a field trained with jittered rays.
 
     ``render_kwargs`` go to :func:`render_image` (``near``, ``far``, ``aabb``, ``n_samples``, ``occupancy``,
     ``ndc``, ... — :attr:`codesign.optim.train.TrainResult.render_kwargs` has them); ``background`` defaults
@@ -149,7 +154,7 @@ def evaluate_views(
     can_lpips, msg = lpips_available() if use_lpips else (False, "LPIPS not requested")
     per_view, images = [], []
     for i in range(len(dataset)):
-        out = render_image(field, dataset.intrinsics[i], dataset.c2w[i], chunk=chunk, **kw)
+        out = render_image(field, dataset.intrinsics[i], dataset.c2w[i], chunk=chunk, supersample=supersample, **kw)
         pred = out["rgb"].float().clamp(0, 1).cpu()
         gt = dataset.images[i].float()
         mask = _dilate(dataset.masks[i], mask_dilate) if dataset.masks is not None else None

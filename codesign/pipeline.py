@@ -260,15 +260,16 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     tr = train_field(
         field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
         lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
-        checkpoint_path=ckpt, checkpoint_every=25, resume=bool(run and run.resumed and ckpt.exists()),
-        progress=not quiet,
+        pixel_jitter=tc.pixel_jitter, random_background=tc.random_background, checkpoint_path=ckpt, checkpoint_every=25,
+        resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
     )
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)
-    ev = evaluate_views(field, test_set, **tr.render_kwargs)["mean"]
+    ev = evaluate_views(field, test_set, supersample=tc.eval_supersample, **tr.render_kwargs)["mean"]
     metrics = {
         "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
         "base.heldout.ssim": ev["ssim"], "base.heldout.lpips": ev.get("lpips"),
+        "base.heldout.rays_per_pixel": tc.eval_supersample ** 2,
         "base.train.steps": tr.steps, "base.train.field": tc.field,
         "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
         "base.train.rays_per_s": tr.steps * tc.batch_rays / max(tr.elapsed, 1e-9),
@@ -794,7 +795,7 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         ds = scene_views(scene)
     _, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
-    ev = evaluate_views(base.field, test_set, **rkw)["mean"]
+    ev = evaluate_views(base.field, test_set, supersample=scene.cfg.train.eval_supersample, **rkw)["mean"]
     from codesign.runfolder import _jsonable
 
     m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}

@@ -446,6 +446,7 @@ def test_fidelity_against_pyrender_flat_render():
     f = fidelity(rgb, alpha, ref, mask)
     assert f["mask_iou"] >= 0.97 and f["psnr"] >= 21.0, f
     ss, ss_mask, _ = synth.render_mesh(can, K, invert_pose(c2w), supersample=4)
-    assert torch.equal(ss_mask, mask)  # supersampling changes the colour pass only
-    g = fidelity(rgb, alpha, ss, ss_mask)
+    # Supersampled, the mask is the pixel's coverage: fractional on the rim, the same silhouette at 0.5.
+    assert float(((ss_mask > 0.5) != (mask > 0.5)).float().mean()) < 0.01
+    g = fidelity(rgb * alpha[..., None], alpha, ss, ss_mask)  # both premultiplied by their coverage
     assert g["psnr"] >= 26.0 and g["psnr"] > f["psnr"] + 3.0, (f, g)

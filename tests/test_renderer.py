@@ -174,3 +174,44 @@ def test_two_pass_colour_matches_the_single_call_and_its_error_is_bounded():
         render_rays(o, d, plain, **kw, split_colour=True)
     forced = render_rays(o, d, field, **kw, split_colour=False)
     assert int(forced["n_evals_colour"]) == int(forced["n_evals"])
+
+
+def _ball_coverage(K, c2w, S: int) -> torch.Tensor:
+    """Fraction of each pixel's S x S stratified sample points whose ray hits the ball (exact ray-sphere test)."""
+    from codesign.geometry.camera import pixel_rays
+
+    sub = (torch.arange(S, dtype=torch.float64) + 0.5) / S
+    vv, uu = torch.meshgrid(torch.arange(K.height, dtype=torch.float64), torch.arange(K.width, dtype=torch.float64), indexing="ij")
+    pu, pv = torch.broadcast_tensors(uu[:, :, None, None] + sub[None, None, None, :], vv[:, :, None, None] + sub[None, None, :, None])
+    pts = torch.stack([pu, pv], -1)  # (H, W, S, S, 2)
+    o, d = pixel_rays(K, c2w.double(), pixels=pts)
+    b = (o * d).sum(-1)
+    hit = (b * b - ((o * o).sum(-1) - RADIUS**2)) > 0
+    return hit.double().mean((-1, -2)).float()
+
+
+def test_supersampled_render_is_the_pixel_area_integral(scene):
+    K, c2w = scene.intrinsics[0], scene.c2w[0]
+    bg = torch.tensor(scene.background)
+    truth = _ball_coverage(K, c2w, 16)  # the pixel's true coverage, to 1/256
+    one = render_image(ball_field(), K, c2w, background=bg, **KW)
+    four = render_image(ball_field(), K, c2w, background=bg, supersample=4, **KW)
+    assert four["rgb"].shape == (24, 24, 3) and four["opacity"].shape == (24, 24)
+    rim = (truth > 0) & (truth < 1)
+    assert rim.sum() > 20
+    # One ray per pixel is a point sample (0 or 1 on the rim); 4 x 4 rays follow the coverage.
+    err_one = float((one["opacity"] - truth)[rim].abs().mean())
+    err_four = float((four["opacity"] - truth)[rim].abs().mean())
+    assert err_four < 0.1 and err_four < err_one / 3, (err_one, err_four)
+    torch.testing.assert_close(four["opacity"], _ball_coverage(K, c2w, 4), atol=0.02, rtol=0)
+    # Interior pixels: the average of 16 samples of a smooth colour is close to the centre sample.
+    inner = truth == 1
+    assert float((four["rgb"] - one["rgb"])[inner].abs().max()) < 0.05
+    # Boxes and pixel subsets give the same supersampled values.
+    box = render_image(ball_field(), K, c2w, background=bg, box=(3, 5, 20, 11), supersample=4, **KW)
+    torch.testing.assert_close(box["opacity"], four["opacity"][5:11, 3:20])
+    pix = torch.tensor([[0, 0], [12, 12], [23, 7]])
+    sub = render_image(ball_field(), K, c2w, background=bg, pixels=pix, supersample=4, **KW)
+    torch.testing.assert_close(sub["rgb"], four["rgb"][pix[:, 1], pix[:, 0]])
+    with pytest.raises(ValueError, match="supersample"):
+        render_image(ball_field(), K, c2w, supersample=0, **KW)

@@ -85,6 +85,44 @@ def test_mask_is_exactly_the_pixel_centres_inside_the_projected_polygon(synth):
     np.testing.assert_array_equal((mask.numpy() > 0)[clear], inside[clear])
 
 
+def test_supersampled_mask_is_the_pixel_coverage_and_the_image_composites_with_it(synth):
+    """supersample=4: the mask is the fraction of each pixel's 4 x 4 sample centres inside the projected quad
+    (exact except where a sample centre lies within 0.05/4 px of an edge), and the view is
+    colour * coverage + background * (1 - coverage)."""
+    corners = np.array([[-0.03, -0.02, 0.0], [0.025, -0.02, 0.0], [0.03, 0.03, 0.0], [-0.02, 0.025, 0.0]])
+    c2w = synth.look_at(torch.tensor([0.05, -0.06, 0.2]), torch.tensor([0.003, 0.001, 0.0]))
+    w2c = invert_pose(c2w)
+    S = 4
+    rgb, cov, depth = synth.render_mesh(_quad(corners, colour=(200, 100, 50)), K_ODD, w2c, supersample=S)
+    uv, _ = project_points(K_ODD, w2c, torch.tensor(corners, dtype=torch.float64))
+    uv = uv.numpy()
+    # Sample k of pixel i sits at i + (k + 0.5) / S = (i S + k + 0.5) / S: a grid S times finer.
+    su, sv = np.meshgrid((np.arange(K_ODD.width * S) + 0.5) / S, (np.arange(K_ODD.height * S) + 0.5) / S)
+    pts = np.stack([su, sv], -1)  # (H S, W S, 2)
+    n = len(uv)
+    signed_area = 0.5 * sum(uv[i, 0] * uv[(i + 1) % n, 1] - uv[(i + 1) % n, 0] * uv[i, 1] for i in range(n))
+    inside = np.ones(pts.shape[:2], bool)
+    edge_dist = np.full(pts.shape[:2], np.inf)
+    for i in range(n):
+        a, b = uv[i], uv[(i + 1) % n]
+        normal = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a) * np.sign(signed_area)
+        d = (pts - a) @ normal
+        inside &= d <= 0
+        edge_dist = np.minimum(edge_dist, np.abs(d))
+    h, w = K_ODD.height, K_ODD.width
+    expect = inside.reshape(h, S, w, S).mean(axis=(1, 3))
+    clear = (edge_dist > 0.05 / S).reshape(h, S, w, S).all(axis=(1, 3))
+    cov = cov.numpy()
+    frac = (cov > 0) & (cov < 1)
+    assert frac.sum() > 40  # the quad's rim is fractional, not binary
+    np.testing.assert_allclose(cov[clear], expect[clear], atol=1e-6)
+    # Premultiplied: inside the rim the colour scales with the coverage (flat texture: one colour).
+    full = cov == 1
+    colour = rgb.numpy()[full].mean(0)
+    np.testing.assert_allclose(rgb.numpy()[frac], cov[frac][:, None] * colour[None], atol=2.5 / 255)
+    assert (depth.numpy()[cov == 0] == 0).all()
+
+
 def test_depth_is_z_depth_of_the_pixel_ray_hit(synth):
     can = make_can(segments=32, texture_size=64)
     K = Intrinsics(fx=150.0, fy=152.0, cx=40.3, cy=37.9, width=80, height=76)

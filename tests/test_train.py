@@ -184,3 +184,48 @@ def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(
             assert -10 * torch.log10(torch.tensor(mse)) > 19.0
     with pytest.raises(ValueError, match="decay"):
         train_field(field, train, steps=1, occupancy_decay=1.5, **SMALL)
+
+
+def test_pixel_jitter_casts_each_ray_through_a_random_point_of_its_own_pixel(data):
+    train, _ = data
+    seen = []
+
+    def observe(batch, out):
+        # Project each (jittered) ray back into its view: it must land inside the pixel it was drawn for.
+        c2w = train.c2w[batch["view_idx"]]
+        d_cam = (batch["dirs"][:, None, :] @ c2w[:, :3, :3]).squeeze(1)  # world -> camera axes (R^T d)
+        K = train.intrinsics[0]
+        u = K.fx * d_cam[:, 0] / -d_cam[:, 2] + K.cx
+        v = K.cy - K.fy * d_cam[:, 1] / -d_cam[:, 2]
+        seen.append(torch.stack([u, v], -1) - batch["pixels"].float())
+        return out["rgb"].sum() * 0.0
+
+    for jitter in (False, True):
+        seen.clear()
+        train_field(VoxelField(res=8), train, steps=3, pixel_jitter=jitter, extra_losses=(observe,), **SMALL)
+        off = torch.cat(seen)
+        if jitter:
+            assert bool(((off >= -1e-4) & (off <= 1 + 1e-4)).all())  # inside its own pixel
+            assert 0.25 < float(off.std(0).min()) < 0.33  # uniform over the pixel (std 1/sqrt(12) = 0.29)
+        else:
+            torch.testing.assert_close(off, torch.full_like(off, 0.5), atol=1e-3, rtol=0)
+
+
+def test_random_background_pins_the_opacity_of_a_black_object_on_black():
+    # A black ball on a black background: the colour loss alone cannot tell opaque black from transparent.
+    ds = sphere_dataset(n_views=16, res=24, background=(0.0, 0.0, 0.0))
+    ds = ds.subset(list(range(16)))
+    ds.images.zero_()
+    got = {}
+    for rb in (False, True):
+        torch.manual_seed(0)
+        field = VoxelField(res=12)
+        res = train_field(field, ds, steps=120, batch_rays=1024, n_samples=32, progress=False, lr=0.05,
+                          occupancy=False, mask_loss_weight=0.0, random_background=rb)
+        kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
+        with torch.no_grad():
+            out = render_image(field, ds.intrinsics[3], ds.c2w[3], **kw)
+        m = ds.masks[3] > 0.5
+        got[rb] = (float(out["opacity"][m].mean()), float(out["opacity"][~m].mean()))
+    assert got[True][0] > 0.9 and got[True][1] < 0.05, got
+    assert got[False][0] < 0.5, got  # without it nothing pins the opacity (it stays near its initial value)

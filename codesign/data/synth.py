@@ -22,8 +22,11 @@ Conventions:
   the texture, which GL's mip-mapping (built from the sRGB texels, sampled isotropically, so overblurred
   where a surface is seen at a slant) and its sRGB-space MSAA resolve only approximate.  Measured on the
   default scene's 8 held-out frames: the default render is 23.4 dB from an 8x linear supersample, Mitsuba's
-  physically based render (256 spp) 34.2 dB (``benchmarks/bench_mitsuba.py``).  Mask and depth stay
-  pixel-centre samples.
+  physically based render (256 spp) 34.2 dB (``benchmarks/bench_mitsuba.py``).  The mask is then the pixel's
+  *coverage* (the fraction of its S x S sample centres on the object, in [0, 1]) and ``rgb`` is premultiplied
+  by it, so an edge pixel of the image is ``colour * coverage + background * (1 - coverage)``: what a camera
+  (and Mitsuba's box filter) records, and what a field trained with rays jittered inside the pixel predicts on
+  average.  Depth stays the pixel-centre sample (0 where the centre misses the object).
 * :func:`normals_from_depth` turns a depth map into camera-space unit normals (for relighting a flat render,
   :func:`relight`: diffuse shading of the unlit texture colour under an ambient term and directional lights).
 
@@ -157,7 +160,8 @@ class MeshRenderer:
         self._light_node = None
 
     def render(self, K: Intrinsics, obj2cam: Tensor, *, supersample: int = 1) -> tuple[Tensor, Tensor, Tensor]:
-        """(rgb (H, W, 3) float32 in [0, 1], mask (H, W) float32 in {0, 1}, depth (H, W) float32 metres).
+        """(rgb (H, W, 3) float32 in [0, 1], mask (H, W) float32 in {0, 1} (coverage in [0, 1] when
+        supersampled), depth (H, W) float32 metres).
 
         ``obj2cam``: (4, 4) object-to-camera pose, OpenGL camera axes.  No gradient flows (rasterised).
         ``supersample``: see the module docs (1: plain MSAA render).
@@ -171,7 +175,7 @@ class MeshRenderer:
         """:meth:`render` as numpy float32 arrays (no torch ops: cheaper inside long loops).
 
         ``supersample`` > 1 renders the colour at that many times the resolution and averages in linear
-        light (see the module docs); 1 is the plain MSAA render.
+        light, and returns the pixel's coverage as the mask (see the module docs); 1 is the plain MSAA render.
         """
         pyrender = _pyrender()
         supersample = int(supersample)
@@ -225,7 +229,18 @@ class MeshRenderer:
         depth = np.asarray(depth, dtype=np.float32)
         mask = ((np.asarray(seg)[..., 0] > 0) & (depth > 0)).astype(np.float32)
         if supersample > 1:
-            return _linear_box_average(np.asarray(color_hi), mask, supersample), mask, depth * mask
+            # The mask becomes the pixel's coverage: the fraction of its S x S centres that see the object.
+            S = supersample
+            self.scene.remove_node(self._camera_node)
+            self._camera_node = self.scene.add(cam_hi, pose=pose)
+            seg_hi, depth_hi = _offscreen(K.width * S, K.height * S).render(
+                self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)}
+            )
+            self.scene.remove_node(self._camera_node)
+            self._camera_node = self.scene.add(cam, pose=pose)
+            hit = ((np.asarray(seg_hi)[..., 0] > 0) & (np.asarray(depth_hi) > 0)).astype(np.float32)
+            coverage = hit.reshape(K.height, S, K.width, S).mean(axis=(1, 3))
+            return _linear_box_average(np.asarray(color_hi), coverage, supersample), coverage, depth * mask
         return _unpremultiply(np.asarray(color), mask), mask, depth * mask
 
 

@@ -145,6 +145,8 @@ def train_field(
     raw_noise_std: float = 0.0,
     mask_loss: Literal["bce", "l2"] = "bce",
     mask_loss_weight: float = 0.1,
+    pixel_jitter: bool = False,
+    random_background: bool = False,
     callbacks: Sequence[Any] = (),
     extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = (),
     extra_param_groups: Sequence[dict[str, Any]] = (),
@@ -174,6 +176,16 @@ def train_field(
         early_stop_eps: early ray termination threshold on transmittance (0 disables).
         raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
         mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).
+        pixel_jitter: cast each ray through a uniformly random point of its pixel instead of the centre, so the
+            field learns what the pixel's area sees and its expectation matches area-integrated views
+            (anti-aliased renders with coverage masks, photos); render them with ``supersample`` > 1. The
+            offset moves the ideal pinhole's ray (exact without lens distortion; with it, the error is second
+            order in the distortion over one pixel). Off: every ray through the centre, right for views that are
+            pixel-centre samples.
+        random_background: object-only mode (masks): composite every ray over a random colour, and the target
+            pixel over the same colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so
+            a wrong opacity always costs colour error (over the dataset's black, a dark rim can be half
+            transparent for free).
         callbacks: objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``).
         extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
             ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
@@ -227,6 +239,13 @@ def train_field(
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
     grid = OccupancyGrid(aabb, occupancy_resolution, decay=occupancy_decay).to(device) if use_occ else None
+    if pixel_jitter:
+        # Per view: the camera's forward axis and how an unnormalised ray direction (camera z = -1) moves per
+        # pixel along u and v.
+        c2w_f = dataset.c2w.to(device=device, dtype=torch.float32)
+        fx = torch.tensor([K.fx for K in dataset.intrinsics], device=device, dtype=torch.float32)[:, None]
+        fy = torch.tensor([K.fy for K in dataset.intrinsics], device=device, dtype=torch.float32)[:, None]
+        jit_fwd, jit_du, jit_dv = -c2w_f[:, :3, 2], c2w_f[:, :3, 0] / fx, -c2w_f[:, :3, 1] / fy
 
     groups = [{"params": params, "lr": lr, "name": "field"}]
     if field_fine is not None:
@@ -301,6 +320,12 @@ def train_field(
         idx = torch.randint(0, P, (batch_rays,), generator=gen, device=device)
         batch = {k: v[idx] for k, v in rays.items()}
         o, d = batch["origins"], batch["dirs"]
+        if pixel_jitter:
+            vi = batch["view_idx"]
+            jit = torch.rand(d.shape[0], 2, generator=gen, device=device) - 0.5
+            d = d / (d * jit_fwd[vi]).sum(-1, keepdim=True) + jit[:, :1] * jit_du[vi] + jit[:, 1:] * jit_dv[vi]
+            d = d / torch.linalg.norm(d, dim=-1, keepdim=True)
+            batch["dirs"] = d
         if ray_transform is not None:
             o, d = ray_transform(batch["view_idx"], o, d)
             batch["origins"], batch["dirs"] = o, d
@@ -312,9 +337,14 @@ def train_field(
         if dataset.ndc:
             view_dirs = d / torch.linalg.norm(d, dim=-1, keepdim=True)
             o, d = ndc_rays(dataset.intrinsics[0], o, d, near=ndc_near)
+        ray_bg, target = background, batch["rgb"]
+        if random_background and has_mask:
+            ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
+            target = target + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
+            batch["rgb"] = target
         out = render_rays(
             o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
-            field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=background,
+            field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=ray_bg,
             raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
             generator=gen,
         )
