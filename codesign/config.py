@@ -90,9 +90,11 @@ class ViewsCfg:
     """Where the view cameras sit around the object."""
     heldout_every: int = 25
     """Every k-th view is held out for evaluation (LLFF's llffhold)."""
-    supersample: int = 1
-    """Render each view's colour at S x S samples per pixel averaged in linear light (the pixel's area integral;
-    GL's sRGB mip-mapping blurs slanted surfaces view-dependently). Masks stay pixel-centre samples."""
+    supersample: int = 2
+    """Render each view at S x S samples per pixel: colour averaged in linear light, the mask the pixel's
+    coverage (a camera's pixel integral, what Mitsuba's box filter renders; GL's sRGB mip-mapping blurs slanted
+    surfaces view-dependently). 1: one MSAA colour sample and a binary pixel-centre mask. Default scene, 1500
+    steps: 1 → 28.72, 2 → 29.09 dB held-out object PSNR; Mitsuba fidelity 2 → 25.5 dB."""
 
 
 @dataclass(frozen=True)
@@ -139,9 +141,10 @@ class TrainCfg:
     """Stratified samples per ray."""
     n_importance: int = 0
     """Extra hierarchical samples per ray."""
-    density_levels: int = 4
+    density_levels: int = 5
     """Fast field: how many of its 8 grid levels (coarsest first) feed the density; the rest feed colour only
-    (smoother geometry, better held-out silhouettes). 0: all 8."""
+    (smoother geometry, better held-out silhouettes). 0: all 8. Default scene, 1500 steps, random backgrounds,
+    two seeds: 4 → 28.31 dB, 5 → 28.85 dB held-out object PSNR (6: 28.46, one seed)."""
     random_background: bool = True
     """Composite each training ray (and its target pixel, through the mask) over a random colour, so a wrong
     opacity always costs colour error (default scene, 1500 steps: held-out object PSNR 28.14 → 28.46 dB)."""
