@@ -16,6 +16,10 @@ Recipe (see ``codesign.pose``): the fast grid field (``--field grid``; BARF's wi
 :class:`~codesign.pose.GridCoarseToFine`), poses about the can's centre with translation in units of the camera
 distance, frozen for the first ``--warmup`` of training (:class:`~codesign.pose.PoseWarmup`), pose lr
 ``--pose-lr`` -> ``--pose-lr-end`` (exponential), opacity-vs-mask BCE weight ``--mask-weight``.
+``--recipe staged`` instead trains through :func:`codesign.pose.joint.train_joint` with
+:func:`~codesign.pose.joint.default_stages` (targets blurred 4 -> 2 -> 1 -> 0 px while the grid's levels open,
+pose lr ``--pose-lr`` -> 1 % of it; ``noc2f`` keeps the blur but opens every level), in a box grown by
+``--pad`` (the blur's halo must fit in it); ``--sh-degree`` sets the field's view dependence.
 
 Parts (``--parts``, default all, each printed and written to ``benchmarks/results/pose_<part>.json``):
 
@@ -78,6 +82,7 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
+from codesign.pose.joint import default_stages, train_joint
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -106,6 +111,14 @@ def _args(argv=None) -> argparse.Namespace:
                    help="pose learning rate (BARF's 1e-3; translation in units of --distance)")
     p.add_argument("--pose-lr-end", type=float, default=1e-4, help="pose learning rate at the end (exponential)")
     p.add_argument("--warmup", type=float, default=0.2, help="fraction of training before the poses move")
+    p.add_argument("--recipe", choices=("barf", "staged"), default="barf",
+                   help="barf: one run, BARF's window + warm-up; staged: codesign.pose.joint.train_joint with "
+                        "default_stages (blurred targets + grid levels opening, --pose-lr as its start rate)")
+    p.add_argument("--pad", type=float, default=-1.0,
+                   help="grow the field's box by this many metres per side (-1: 0.02 for staged, 0 for barf); "
+                        "blurred targets need room for their halo, and so do the back-projected silhouettes of "
+                        "noisy cameras (barf recipe, sigma 0.05: 6.2 deg unpadded vs 3.1 deg with 0.02)")
+    p.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
     p.add_argument("--c2f-start", type=float, default=0.1)
     p.add_argument("--c2f-end", type=float, default=0.5)
     p.add_argument("--tto-steps", type=int, default=100, help="test-time pose optimisation steps per held-out set")
@@ -145,7 +158,7 @@ def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
     torch.manual_seed(a.seed)
     if a.field == "grid":
         field = GridField(aabb=ds.aabb, n_levels=a.grid_levels, base_res=a.grid_base, finest_res=a.grid_finest,
-                          log2_table_size=None)
+                          log2_table_size=None, sh_degree=a.sh_degree)
         return field, ([GridCoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
     field = NerfMLP(aabb=ds.aabb, width=a.width, n_layers=a.layers, skips=(a.layers // 2 - 1,) if a.layers > 2 else (),
                     feature_dim=a.width, color_width=a.width // 2, c2f=c2f)
@@ -157,7 +170,30 @@ def _object_size(mesh) -> float:
     return float(np.linalg.norm(np.asarray(mesh.extents, dtype=np.float64)))
 
 
+def _padded(ds, a):
+    """The views with their box grown by ``--pad`` (the field is built on ``ds.aabb``)."""
+    pad = a.pad if a.pad >= 0 else (0.02 if a.recipe == "staged" else 0.0)
+    if pad == 0:
+        return ds
+    out = ds.subset(list(range(len(ds))))
+    out.aabb = torch.stack([ds.aabb[0] - pad, ds.aabb[1] + pad])
+    return out
+
+
 def _train(ds, a, *, refiner=None, c2f=True, log=None):
+    ds = _padded(ds, a)
+    lr = a.lr if a.lr > 0 else (1e-2 if a.field == "grid" else 2e-3)
+    if refiner is not None and a.recipe == "staged":
+        if a.field != "grid":
+            raise ValueError("bench_pose: --recipe staged needs --field grid")
+        field, _ = _field(ds, a, False)
+        t0 = time.perf_counter()
+        results = train_joint(field, ds, refiner, default_stages(a.steps, pose_lr=a.pose_lr, field_lr=lr), c2f=c2f,
+                              callbacks=[log] if log is not None else [], batch_rays=a.batch, n_samples=a.samples,
+                              occupancy=False, progress=False, seed=a.seed)
+        res = results[-1]
+        res.steps = sum(r.steps for r in results)
+        return field, res, time.perf_counter() - t0
     field, cbs = _field(ds, a, c2f)
     kw = {}
     if refiner is not None:
@@ -166,7 +202,6 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
         cbs = cbs + [PoseWarmup(refiner, until=a.warmup)]
     if log is not None:
         cbs = cbs + [log]
-    lr = a.lr if a.lr > 0 else (1e-2 if a.field == "grid" else 2e-3)
     t0 = time.perf_counter()
     res = train_field(field, ds, steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=lr, callbacks=cbs,
                       mask_loss_weight=a.mask_weight, occupancy=False, progress=False, seed=a.seed, **kw)

@@ -18,6 +18,10 @@ finite differences (cosine > 0.99 per camera); poses refined from step 0 drift w
 empty (Adam makes full-size steps of near-random gradients), hence the warm-up; on an object with a symmetry
 axis (the can) each camera's spin about that axis is only pinned by fine print, which dominates the standard
 errors (see :func:`pose_metrics_modulo_spin`).
+
+A staged alternative (:func:`train_joint`, :mod:`codesign.pose.joint`): blurred targets with the grid's
+coarse levels first, sharpening over stages. Its targets' halo must fit inside the field's box (grow the box
+by ~3 blur sigmas at the object's distance), or the poses run away to make room for it.
 """
 
 from codesign.pose.evaluate import (
@@ -30,6 +34,7 @@ from codesign.pose.evaluate import (
     similarity_inverse_apply,
     test_time_optimize,
 )
+from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
 from codesign.pose.priors import (
     AppearanceTransform,
     DepthPriorLoss,
@@ -81,6 +86,10 @@ __all__ = [
     "test_time_optimize",
     "psnr",
     "heldout_psnr",
+    "JointStage",
+    "default_stages",
+    "blur_views",
+    "train_joint",
     "align_scale_shift",
     "scale_shift_invariant_depth_loss",
     "grouped_scale_shift_invariant_depth_loss",

@@ -123,17 +123,22 @@ class GridCoarseToFine:
     Args:
         field: a module containing grid encodings (e.g. a ``GridField``).
         start, end: fractions of training where the ramp starts and ends (seed 000: 0.1 and 0.5).
+        lo, hi: the window's ``rho / (L - 1)`` before ``start`` and after ``end`` (default 0 and 1: BARF's
+            full ramp); a stage of a staged schedule (:mod:`codesign.pose.joint`) opens only part of it.
 
     Attributes:
         fraction: current ``rho / (L - 1)`` in [0, 1].
     """
 
-    def __init__(self, field: nn.Module, start: float = 0.1, end: float = 0.5) -> None:
+    def __init__(self, field: nn.Module, start: float = 0.1, end: float = 0.5, lo: float = 0.0, hi: float = 1.0) -> None:
         encs = [m for m in field.modules() if isinstance(m, GridEncoding)]
         if not encs:
             raise ValueError(f"GridCoarseToFine: {type(field).__name__} has no GridEncoding to window")
         c2f_rho(0.0, 1.0, start, end)  # validates start/end
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"GridCoarseToFine: need 0 <= lo <= hi <= 1, got lo={lo}, hi={hi}")
         self.start, self.end = float(start), float(end)
+        self.lo, self.hi = float(lo), float(hi)
         self.fraction = 0.0
         self._weights: dict[int, torch.Tensor] = {}
         self._handles = []
@@ -147,7 +152,7 @@ class GridCoarseToFine:
         return output * w.repeat_interleave(module.n_features)
 
     def _apply(self, progress: float) -> None:
-        self.fraction = c2f_rho(progress, 1.0, self.start, self.end)
+        self.fraction = self.lo + (self.hi - self.lo) * c2f_rho(progress, 1.0, self.start, self.end)
         for e in self.encodings:
             self._weights[id(e)] = grid_level_weights(self.fraction * (e.n_levels - 1), e.n_levels)
 

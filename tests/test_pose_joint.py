@@ -1,0 +1,115 @@
+"""Staged joint field + pose training (codesign.pose.joint) and the partial grid window it uses."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from codesign.data.types import ViewDataset
+from codesign.fields.grid import GridField
+from codesign.geometry.camera import Intrinsics
+from codesign.optim.callbacks import StepSnapshot
+from codesign.pose import GridCoarseToFine, PoseRefiner
+from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
+
+from tests.test_pose import AABB, orbit, render_set
+
+
+def _snap(progress: float) -> StepSnapshot:
+    return StepSnapshot(step=0, progress=progress, loss=0.0, psnr=0.0, elapsed=0.0, lr=0.0)
+
+
+def _views(n: int = 3, res: int = 10) -> ViewDataset:
+    K = Intrinsics.from_fov(math.radians(40), res, res)
+    c2w = orbit(n)
+    images, masks = render_set(c2w, K)
+    return ViewDataset(images=images, intrinsics=[K] * n, c2w=c2w, masks=masks, aabb=AABB)
+
+
+def _field() -> GridField:
+    torch.manual_seed(0)
+    return GridField(aabb=AABB, n_levels=3, n_features=2, base_res=4, finest_res=16, hidden=8,
+                     log2_table_size=None, backend="torch")
+
+
+def test_blur_views_keeps_mass_and_background_and_zero_is_a_copy():
+    ds = _views()
+    same = blur_views(ds, 0.0)
+    assert same.images.equal(ds.images) and same.masks.equal(ds.masks) and same.images is not ds.images
+    soft = blur_views(ds, 1.5)
+    assert soft.images.shape == ds.images.shape and soft.masks.shape == ds.masks.shape
+    assert soft.depths is None and soft.c2w.equal(ds.c2w)
+    # A small square away from the border: the blur spreads it, keeps its total, and is symmetric.
+    K = Intrinsics.from_fov(1.0, 21, 21)
+    m = torch.zeros(1, 21, 21)
+    m[0, 9:12, 9:12] = 1.0
+    box = ViewDataset(images=m[..., None].expand(1, 21, 21, 3).clone(), intrinsics=[K], c2w=torch.eye(4)[None],
+                      masks=m, aabb=AABB)
+    b = blur_views(box, 1.5)
+    torch.testing.assert_close(b.masks.sum(), m.sum(), rtol=1e-4, atol=0.0)
+    assert float(b.masks.max()) < 1.0 and float(b.masks[0, 10, 6]) > 0.0 and float(b.masks[0, 10, 0]) == 0.0
+    torch.testing.assert_close(b.masks[0], b.masks[0].T)
+    torch.testing.assert_close(b.images[..., 0], b.masks)
+    with pytest.raises(ValueError, match="sigma_px"):
+        blur_views(ds, -1.0)
+
+
+def test_partial_grid_window_opens_only_its_range():
+    field = _field()
+    with torch.no_grad():
+        field.encoding.table.uniform_(-1.0, 1.0)
+    u = torch.rand(20, 3)
+    full = field.encoding(u)
+    # levels 0..2, rho in [0, 2]: lo=0.5 -> level 1 fully open at the start, level 2 closed; hi=1 -> all open.
+    c2f = GridCoarseToFine(field, start=0.0, end=1.0, lo=0.5, hi=1.0)
+    start = field.encoding(u)
+    torch.testing.assert_close(start[:, :4], full[:, :4])
+    assert float(start[:, 4:].detach().abs().max()) == 0.0
+    c2f.on_step(_snap(1.0))
+    torch.testing.assert_close(field.encoding(u), full)
+    c2f.on_end(None)
+    with pytest.raises(ValueError, match="lo <= hi"):
+        GridCoarseToFine(field, lo=0.8, hi=0.2)
+
+
+def test_stage_validation_and_default_recipe():
+    stages = default_stages(1000)
+    assert sum(s.steps for s in stages) == 1000
+    assert [s.blur_px for s in stages] == sorted((s.blur_px for s in stages), reverse=True)
+    assert stages[-1].levels == (1.0, 1.0) and stages[-1].pose_lr_end < stages[0].pose_lr
+    for bad in (dict(steps=0), dict(steps=5, blur_px=-1.0), dict(steps=5, levels=(0.6, 0.2)),
+                dict(steps=5, pose_lr=0.0), dict(steps=5, pose_warmup=1.0), dict(steps=5, pose_dofs=(1.0,) * 5)):
+        with pytest.raises(ValueError, match="JointStage"):
+            JointStage(**bad)
+
+
+def test_train_joint_runs_stages_moves_only_the_free_dofs_and_rejects_bad_input():
+    ds = _views()
+    field = _field()
+    ref = PoseRefiner(len(ds), mode="camera", poses=ds.c2w, pivot=torch.zeros(3), translation_scale=0.16)
+    seen = []
+
+    class Log:
+        def on_step(self, s):
+            seen.append(s.step)
+
+    dofs = (1.0, 1.0, 1.0, 0.0, 0.0, 1.0)  # orbit (w_x, w_y) fixed
+    stages = [JointStage(3, blur_px=1.0, levels=(0.0, 0.5), pose_lr=1e-3, pose_lr_end=1e-3, pose_dofs=dofs),
+              JointStage(2, pose_lr=1e-3, pose_lr_end=1e-4, pose_dofs=dofs)]
+    results = train_joint(field, ds, ref, stages, callbacks=[Log()], batch_rays=64, n_samples=8, occupancy=False,
+                          progress=False)
+    assert [r.steps for r in results] == [3, 2]
+    assert seen == list(range(5))  # steps numbered across stages
+    d = ref.delta.detach()
+    assert bool(torch.isfinite(d).all()) and float(d[:, :3].abs().max()) > 0
+    assert float(d[:, 3:5].abs().max()) == 0.0 and float(d[:, 5].abs().max()) > 0
+    assert not ref.delta._backward_hooks  # the dof hook is removed after its stage
+    assert not field.encoding._forward_hooks  # and so are the window's hooks
+    with pytest.raises(ValueError, match="set per stage"):
+        train_joint(field, ds, ref, stages, steps=3)
+    with pytest.raises(ValueError, match="camera-mode PoseRefiner"):
+        train_joint(field, ds, PoseRefiner(2, mode="camera", poses=ds.c2w[:2]), stages)
+    with pytest.raises(ValueError, match="at least one"):
+        train_joint(field, ds, ref, [])
