@@ -304,11 +304,14 @@ def bake_check(
     aabb: Tensor,
     renderer_kwargs: dict | None = None,
     min_opacity: float = 0.5,
+    supersample: int = 1,
 ) -> dict[str, float]:
     """Render the baked mesh (pyrender, flat/unlit) and the perturbed NeRF from one view and compare them.
 
-    PSNR (dB) over object pixels: pixels in the mesh's mask where the NeRF's opacity is at least
-    ``min_opacity``; the NeRF colour is un-premultiplied by its opacity. The goal for a good bake is >= 28 dB.
+    PSNR (dB) over object pixels: pixels the mesh covers by more than half where the NeRF's opacity is at least
+    ``min_opacity``; both colours are un-premultiplied by their coverage/opacity. ``supersample``: render the
+    mesh as the base field's training views were rendered (``[views] supersample``: the field learned those
+    pixel integrals). The goal for a good bake is >= 28 dB.
 
     Returns ``psnr``, ``mse``, ``max_abs`` (over object pixels), ``pixels`` (how many), ``mask_iou`` (mesh mask
     vs NeRF opacity > ``min_opacity``).
@@ -317,7 +320,8 @@ def bake_check(
     from codesign.geometry.camera import invert_pose
     from codesign.render.renderer import render_image
 
-    rgb_m, mask, _ = render_mesh(baked_mesh, K, obj2cam)
+    rgb_m, mask, _ = render_mesh(baked_mesh, K, obj2cam, supersample=supersample)
+    rgb_m = rgb_m / mask.clamp_min(1e-6)[..., None]  # straight colour (coverage-premultiplied when supersampled)
     kw = {"near": 0.0, "far": 1e3, "n_samples": 128, **(renderer_kwargs or {})}
     dev = _field_device(field_fn)
     c2w = invert_pose(torch.as_tensor(obj2cam, dtype=torch.float32)).to(dev)
@@ -326,13 +330,13 @@ def bake_check(
     alpha = out["opacity"].cpu()
     nerf = out["rgb"].cpu() / alpha.clamp_min(1e-6)[..., None]
     nerf_mask = alpha >= min_opacity
-    sel = (mask > 0) & nerf_mask
+    sel = (mask > 0.5) & nerf_mask
     n = int(sel.sum())
     if n == 0:
         raise ValueError("bake_check: the baked mesh and the NeRF share no object pixel in this view; pick a view that sees the object")
     diff = (rgb_m[sel] - nerf[sel].clamp(0, 1)).float()
     mse = float((diff**2).mean())
-    union = int(((mask > 0) | nerf_mask).sum())
+    union = int(((mask > 0.5) | nerf_mask).sum())
     return {
         "psnr": 10.0 * math.log10(1.0 / max(mse, 1e-12)),
         "mse": mse,

@@ -881,7 +881,8 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
     checks = []
     for f in frames[:4]:
         try:
-            checks.append(bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs()))
+            checks.append(bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs(),
+                                     supersample=scene.cfg.views.supersample))
         except ValueError:  # the base NeRF sees nothing of the object in this frame (an untrained field)
             continue
     if not checks:
