@@ -136,8 +136,8 @@ def evaluate_views(
     """Render every view of ``dataset`` and score it (see module doc).
 
     ``supersample=S`` renders each pixel as the mean of S x S stratified rays (its box-filtered area
-    integral, :func:`~codesign.render.renderer.render_image`): the right comparison for views that are pixel
-    area integrals themselves (anti-aliased renders, photos) and a field trained with jittered rays.
+    integral, :func:`~codesign.render.renderer.render_image`): for a field trained at a finer footprint than
+    these views'. A field trained on views like these already holds their pixel integrals: keep 1.
 
     ``render_kwargs`` go to :func:`render_image` (``near``, ``far``, ``aabb``, ``n_samples``, ``occupancy``,
     ``ndc``, ... — :attr:`codesign.optim.train.TrainResult.render_kwargs` has them); ``background`` defaults

@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 from PIL import Image
+from torch import Tensor
 
 from codesign.data.procedural import make_can
 from codesign.geometry.camera import Intrinsics, invert_pose, pixel_grid, pixel_rays, project_points
@@ -62,24 +63,37 @@ def _first_hits(mesh: trimesh.Trimesh, o: np.ndarray, d: np.ndarray) -> tuple[np
 K_ODD = Intrinsics(fx=90.3, fy=95.1, cx=30.7, cy=36.2, width=64, height=72)
 
 
-def test_mask_is_exactly_the_pixel_centres_inside_the_projected_polygon(synth):
-    corners = np.array([[-0.03, -0.02, 0.0], [0.025, -0.02, 0.0], [0.03, 0.03, 0.0], [-0.02, 0.025, 0.0]])
-    c2w = synth.look_at(torch.tensor([0.05, -0.06, 0.2]), torch.tensor([0.003, 0.001, 0.0]))
-    w2c = invert_pose(c2w)
-    _, mask, _ = synth.render_mesh(_quad(corners), K_ODD, w2c)
-    uv, _ = project_points(K_ODD, w2c, torch.tensor(corners, dtype=torch.float64))
-    uv = uv.numpy()
-    pix = pixel_grid(K_ODD, dtype=torch.float64).numpy()
+# A quad seen obliquely through K_ODD.
+QUAD = np.array([[-0.03, -0.02, 0.0], [0.025, -0.02, 0.0], [0.03, 0.03, 0.0], [-0.02, 0.025, 0.0]])
+
+
+def _quad_view(synth) -> tuple[Tensor, np.ndarray]:
+    """The quad's camera (w2c) and its corners projected to pixels (4, 2)."""
+    w2c = invert_pose(synth.look_at(torch.tensor([0.05, -0.06, 0.2]), torch.tensor([0.003, 0.001, 0.0])))
+    uv, _ = project_points(K_ODD, w2c, torch.tensor(QUAD, dtype=torch.float64))
+    return w2c, uv.numpy()
+
+
+def _inside_polygon(uv: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each point (..., 2) lies inside the convex polygon ``uv`` (n, 2), and its distance to the
+    nearest edge line."""
     n = len(uv)
     signed_area = 0.5 * sum(uv[i, 0] * uv[(i + 1) % n, 1] - uv[(i + 1) % n, 0] * uv[i, 1] for i in range(n))
-    inside = np.ones(pix.shape[:2], bool)
-    edge_dist = np.full(pix.shape[:2], np.inf)
+    inside = np.ones(pts.shape[:-1], bool)
+    edge_dist = np.full(pts.shape[:-1], np.inf)
     for i in range(n):
         a, b = uv[i], uv[(i + 1) % n]
         normal = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a) * np.sign(signed_area)
-        s = (pix - a) @ normal
+        s = (pts - a) @ normal
         inside &= s <= 0
         edge_dist = np.minimum(edge_dist, np.abs(s))
+    return inside, edge_dist
+
+
+def test_mask_is_exactly_the_pixel_centres_inside_the_projected_polygon(synth):
+    w2c, uv = _quad_view(synth)
+    _, mask, _ = synth.render_mesh(_quad(QUAD), K_ODD, w2c)
+    inside, edge_dist = _inside_polygon(uv, pixel_grid(K_ODD, dtype=torch.float64).numpy())
     clear = edge_dist > 0.05  # pixel centres within 0.05 px of an edge may fall either way
     assert inside.sum() > 200
     np.testing.assert_array_equal((mask.numpy() > 0)[clear], inside[clear])
@@ -89,26 +103,12 @@ def test_supersampled_mask_is_the_pixel_coverage_and_the_image_composites_with_i
     """supersample=4: the mask is the fraction of each pixel's 4 x 4 sample centres inside the projected quad
     (exact except where a sample centre lies within 0.05/4 px of an edge), and the view is
     colour * coverage + background * (1 - coverage)."""
-    corners = np.array([[-0.03, -0.02, 0.0], [0.025, -0.02, 0.0], [0.03, 0.03, 0.0], [-0.02, 0.025, 0.0]])
-    c2w = synth.look_at(torch.tensor([0.05, -0.06, 0.2]), torch.tensor([0.003, 0.001, 0.0]))
-    w2c = invert_pose(c2w)
+    w2c, uv = _quad_view(synth)
     S = 4
-    rgb, cov, depth = synth.render_mesh(_quad(corners, colour=(200, 100, 50)), K_ODD, w2c, supersample=S)
-    uv, _ = project_points(K_ODD, w2c, torch.tensor(corners, dtype=torch.float64))
-    uv = uv.numpy()
+    rgb, cov, depth = synth.render_mesh(_quad(QUAD, colour=(200, 100, 50)), K_ODD, w2c, supersample=S)
     # Sample k of pixel i sits at i + (k + 0.5) / S = (i S + k + 0.5) / S: a grid S times finer.
     su, sv = np.meshgrid((np.arange(K_ODD.width * S) + 0.5) / S, (np.arange(K_ODD.height * S) + 0.5) / S)
-    pts = np.stack([su, sv], -1)  # (H S, W S, 2)
-    n = len(uv)
-    signed_area = 0.5 * sum(uv[i, 0] * uv[(i + 1) % n, 1] - uv[(i + 1) % n, 0] * uv[i, 1] for i in range(n))
-    inside = np.ones(pts.shape[:2], bool)
-    edge_dist = np.full(pts.shape[:2], np.inf)
-    for i in range(n):
-        a, b = uv[i], uv[(i + 1) % n]
-        normal = np.array([b[1] - a[1], a[0] - b[0]]) / np.linalg.norm(b - a) * np.sign(signed_area)
-        d = (pts - a) @ normal
-        inside &= d <= 0
-        edge_dist = np.minimum(edge_dist, np.abs(d))
+    inside, edge_dist = _inside_polygon(uv, np.stack([su, sv], -1))  # (H S, W S)
     h, w = K_ODD.height, K_ODD.width
     expect = inside.reshape(h, S, w, S).mean(axis=(1, 3))
     clear = (edge_dist > 0.05 / S).reshape(h, S, w, S).all(axis=(1, 3))

@@ -25,8 +25,8 @@ Conventions:
   physically based render (256 spp) 34.2 dB (``benchmarks/bench_mitsuba.py``).  The mask is then the pixel's
   *coverage* (the fraction of its S x S sample centres on the object, in [0, 1]) and ``rgb`` is premultiplied
   by it, so an edge pixel of the image is ``colour * coverage + background * (1 - coverage)``: what a camera
-  (and Mitsuba's box filter) records, and what a field trained with rays jittered inside the pixel predicts on
-  average.  Depth stays the pixel-centre sample (0 where the centre misses the object).
+  (and Mitsuba's box filter) records.  Depth stays the pixel-centre sample (0 where the centre misses the
+  object).
 * :func:`normals_from_depth` turns a depth map into camera-space unit normals (for relighting a flat render,
   :func:`relight`: diffuse shading of the unlit texture colour under an ambient term and directional lights).
 
@@ -212,12 +212,19 @@ class MeshRenderer:
                 self._light_node = self.scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose @ tilt)
             case _:
                 assert_never(self.lighting)
+        seg_flags = pyrender.RenderFlags.SEG
+        seg_map = {self._mesh_node: (255, 255, 255)}
         if supersample > 1:
+            # Colour and coverage at S x the resolution: the pixel's mask is the fraction of its S x S sample
+            # centres that see the object.
             S = supersample
             self.scene.remove_node(self._camera_node)
             cam_hi = pyrender.IntrinsicsCamera(fx=K.fx * S, fy=K.fy * S, cx=K.cx * S, cy=K.cy * S, znear=znear, zfar=zfar)
             self._camera_node = self.scene.add(cam_hi, pose=pose)
-            color_hi, _ = _offscreen(K.width * S, K.height * S).render(self.scene, flags=flags)
+            r_hi = _offscreen(K.width * S, K.height * S)
+            color_hi, _ = r_hi.render(self.scene, flags=flags)
+            coverage = _hit(*r_hi.render(self.scene, flags=seg_flags, seg_node_map=seg_map))
+            coverage = coverage.reshape(K.height, S, K.width, S).mean(axis=(1, 3))
             self.scene.remove_node(self._camera_node)
             self._camera_node = self.scene.add(cam, pose=pose)
         r = _offscreen(K.width, K.height)
@@ -225,23 +232,17 @@ class MeshRenderer:
             color, _ = r.render(self.scene, flags=flags)
         # Second pass for mask and depth with multisampling off (pyrender's SEG mode): coverage and depth are
         # then sampled at the pixel centre, as a ray through (u + 0.5, v + 0.5) sees them.
-        seg, depth = r.render(self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)})
-        depth = np.asarray(depth, dtype=np.float32)
-        mask = ((np.asarray(seg)[..., 0] > 0) & (depth > 0)).astype(np.float32)
+        seg, depth = r.render(self.scene, flags=seg_flags, seg_node_map=seg_map)
+        mask = _hit(seg, depth)
+        depth = np.asarray(depth, dtype=np.float32) * mask
         if supersample > 1:
-            # The mask becomes the pixel's coverage: the fraction of its S x S centres that see the object.
-            S = supersample
-            self.scene.remove_node(self._camera_node)
-            self._camera_node = self.scene.add(cam_hi, pose=pose)
-            seg_hi, depth_hi = _offscreen(K.width * S, K.height * S).render(
-                self.scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._mesh_node: (255, 255, 255)}
-            )
-            self.scene.remove_node(self._camera_node)
-            self._camera_node = self.scene.add(cam, pose=pose)
-            hit = ((np.asarray(seg_hi)[..., 0] > 0) & (np.asarray(depth_hi) > 0)).astype(np.float32)
-            coverage = hit.reshape(K.height, S, K.width, S).mean(axis=(1, 3))
-            return _linear_box_average(np.asarray(color_hi), coverage, supersample), coverage, depth * mask
-        return _unpremultiply(np.asarray(color), mask), mask, depth * mask
+            return _linear_box_average(np.asarray(color_hi), coverage, supersample), coverage, depth
+        return _unpremultiply(np.asarray(color), mask), mask, depth
+
+
+def _hit(seg, depth) -> np.ndarray:
+    """(H, W) float32 1 where a SEG pass saw the mesh (non-zero label and depth), else 0."""
+    return ((np.asarray(seg)[..., 0] > 0) & (np.asarray(depth) > 0)).astype(np.float32)
 
 
 def _srgb_to_linear_np(x: np.ndarray) -> np.ndarray:
@@ -268,12 +269,7 @@ def _linear_box_average(rgba_hi: np.ndarray, mask: np.ndarray, S: int) -> np.nda
     cov = alpha.reshape(h, S, w, S, 1).mean(axis=(1, 3))
     covered = cov > 0
     rgb = np.where(covered, _linear_to_srgb_np(prem / np.maximum(cov, 1e-8)), 0.0).astype(np.float32)
-    holes = (mask > 0) & ~covered[..., 0]
-    if holes.any():
-        wgt = covered.astype(np.float32)
-        fill = _box3(rgb * wgt) / np.maximum(_box3(wgt), 1e-6)
-        rgb = np.where(holes[..., None], fill, rgb)
-    return _quantise(rgb * mask[..., None]).astype(np.float32)
+    return _fill_and_premultiply(rgb, covered, mask)
 
 
 @dataclass(frozen=True)
@@ -360,6 +356,12 @@ def _unpremultiply(rgba: np.ndarray, mask: np.ndarray) -> np.ndarray:
     alpha = rgba[..., 3:]
     covered = alpha > 0
     rgb = np.where(covered, rgba[..., :3] / np.maximum(alpha, 1.0 / 255.0), 0.0).clip(0.0, 1.0)
+    return _fill_and_premultiply(rgb, covered, mask)
+
+
+def _fill_and_premultiply(rgb: np.ndarray, covered: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Straight colour (H, W, 3) -> ``rgb * mask`` on 8-bit levels; masked pixels the colour pass did not cover
+    (``covered`` (H, W, 1) false) take their covered 3x3 neighbours' mean colour first."""
     holes = (mask > 0) & ~covered[..., 0]
     if holes.any():
         w = covered.astype(np.float32)

@@ -176,12 +176,13 @@ def train_field(
         early_stop_eps: early ray termination threshold on transmittance (0 disables).
         raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
         mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).
-        pixel_jitter: cast each ray through a uniformly random point of its pixel instead of the centre, so the
-            field learns what the pixel's area sees and its expectation matches area-integrated views
-            (anti-aliased renders with coverage masks, photos); render them with ``supersample`` > 1. The
-            offset moves the ideal pinhole's ray (exact without lens distortion; with it, the error is second
-            order in the distortion over one pixel). Off: every ray through the centre, right for views that are
-            pixel-centre samples.
+        pixel_jitter: cast each ray through a uniformly random point of its pixel instead of the centre. The
+            field then fits every point of a pixel to that pixel's value, i.e. it learns the views blurred by
+            the pixel box (render it with one ray per pixel; supersampling blurs again), at the price of noisier
+            targets (default scene, 1500 steps: 27.1 dB with it on 4 x 4 anti-aliased views, 28.1 dB for
+            centre rays on point-sampled views; centre rays on those views were not run). The offset moves
+            the ideal pinhole's ray (exact without lens distortion; with it, second order in the distortion
+            over one pixel).
         random_background: object-only mode (masks): composite every ray over a random colour, and the target
             pixel over the same colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so
             a wrong opacity always costs colour error (over the dataset's black, a dark rim can be half
@@ -337,11 +338,10 @@ def train_field(
         if dataset.ndc:
             view_dirs = d / torch.linalg.norm(d, dim=-1, keepdim=True)
             o, d = ndc_rays(dataset.intrinsics[0], o, d, near=ndc_near)
-        ray_bg, target = background, batch["rgb"]
+        ray_bg = background
         if random_background and has_mask:
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
-            target = target + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
-            batch["rgb"] = target
+            batch["rgb"] = batch["rgb"] + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
         out = render_rays(
             o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
             field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=ray_bg,

@@ -36,7 +36,7 @@ import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
 
-from codesign.geometry.camera import Intrinsics, pixel_rays
+from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
@@ -346,9 +346,11 @@ def render_image(
 
     ``pixels`` are integer pixel indices (P, 2) as (u, v) columns/rows; the ray goes through the pixel centre.
     ``supersample=S`` > 1 renders S x S rays per pixel on a stratified grid (offsets ``(k + 0.5) / S``) and
-    averages every map: the pixel's box-filtered area integral, what a camera records and what a field trained
-    with rays jittered inside the pixel (``train_field(pixel_jitter=True)``) predicts on average. Colour is
-    averaged as composited (in the images' sRGB values, as backgrounds are composited).
+    averages every map: the field's box-filtered area integral over the pixel, for a view whose pixels are
+    coarser than the field's (the cross-check's frames). A field trained on area-integrated views (anti-aliased
+    renders, or ``train_field(pixel_jitter=True)``) already holds the pixel integral at each centre: filtering
+    it again blurs (default scene: 27.1 dB at 1 ray, 26.3 at 4 x 4). Colour is averaged as composited (in the
+    images' sRGB values, as backgrounds are composited).
     ``background`` is a colour (3,) or a full (H, W, 3) image (indexed at the rendered pixels). With ``ndc``
     the rays are mapped to NDC (near plane ``near``) and sampled on t ∈ [0, 1] without AABB.
 
@@ -372,57 +374,47 @@ def render_image(
     supersample = int(supersample)
     if supersample < 1:
         raise ValueError(f"supersample={supersample} must be an integer >= 1 (rays per pixel along each axis)")
-    if supersample > 1:
+    kw = dict(near=near, far=far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
+              field_fn_fine=field_fn_fine, occupancy=occupancy, background=background,
+              raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, ndc=ndc, chunk=chunk,
+              colour_eps=colour_eps, split_colour=split_colour)
+    if supersample == 1:
         if pix is None:
-            vv, uu = torch.meshgrid(torch.arange(K.height), torch.arange(K.width), indexing="ij")
-            pix_all = torch.stack([uu, vv], dim=-1).reshape(-1, 2)
+            o, d = pixel_rays(K, c2w)
+            o, d = o.reshape(-1, 3), d.reshape(-1, 3)
         else:
-            pix_all = pix
-        kw = dict(near=near, far=far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
-                  field_fn_fine=field_fn_fine, occupancy=occupancy, background=background,
-                  raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, ndc=ndc, chunk=chunk,
-                  colour_eps=colour_eps, split_colour=split_colour)
+            o, d = pixel_rays(K, c2w, pixels=pix.to(c2w.dtype) + 0.5)
+        res = _render_flat(field_fn, K, c2w, o, d, pix, **kw)
+    else:
+        if pix is None:
+            grid = pixel_grid(K, dtype=c2w.dtype, device=c2w.device).reshape(-1, 2) - 0.5
+        else:
+            grid = pix.to(c2w.dtype)
         acc: dict[str, Tensor] = {}
         for k in range(supersample * supersample):
-            off = torch.tensor([(k % supersample + 0.5) / supersample, (k // supersample + 0.5) / supersample])
-            part = _render_pixels(field_fn, K, c2w, pix_all, off, **kw)
-            for key, v in part.items():
+            off = torch.tensor([(k % supersample + 0.5) / supersample, (k // supersample + 0.5) / supersample],
+                               dtype=c2w.dtype)
+            o, d = pixel_rays(K, c2w, pixels=grid + off.to(grid.device))
+            for key, v in _render_flat(field_fn, K, c2w, o, d, pix, **kw).items():
                 v = v.float() if v.dtype == torch.bool else v
                 acc[key] = acc[key] + v if key in acc else v
         n = float(supersample * supersample)
-        res = {k: (v if k.startswith("n_evals") else v / n) for k, v in acc.items()}
-        if "hit" in res:
-            res["hit"] = res["hit"] > 0
-        if shape is not None:
-            res = {k: (v if k.startswith("n_evals") else v.reshape(*shape, *v.shape[1:])) for k, v in res.items()}
-        if box is not None:
-            res["box"] = torch.tensor([int(b) for b in box])
-        return res
-    if pix is None:
-        o, d = pixel_rays(K, c2w)
-        o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-    else:
-        o, d = pixel_rays(K, c2w, pixels=pix.to(c2w.dtype) + 0.5)
-    return _finish(field_fn, K, c2w, o, d, pix, shape, box, near=near, far=far, aabb=aabb, n_samples=n_samples,
-                   n_importance=n_importance, field_fn_fine=field_fn_fine, occupancy=occupancy,
-                   background=background, raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, ndc=ndc,
-                   chunk=chunk, colour_eps=colour_eps, split_colour=split_colour)
+        res = {key: (v if key.startswith("n_evals") else v / n) for key, v in acc.items()}
+        res["hit"] = res["hit"] > 0
+    if shape is not None:
+        res = {key: (v if key.startswith("n_evals") else v.reshape(*shape, *v.shape[1:])) for key, v in res.items()}
+    if box is not None:
+        res["box"] = torch.tensor([int(b) for b in box])
+    return res
 
 
-def _render_pixels(field_fn: FieldFn, K: Intrinsics, c2w: Tensor, pix: Tensor, offset: Tensor, **kw) -> dict[str, Tensor]:
-    """Flat (P, ...) maps of the rays through ``pix + offset`` (one sub-pixel position of every pixel)."""
-    o, d = pixel_rays(K, c2w, pixels=pix.to(c2w.dtype) + offset.to(c2w.dtype))
-    return _finish(field_fn, K, c2w, o, d, pix, None, None, **kw)
-
-
-def _finish(
-    field_fn: FieldFn, K: Intrinsics, c2w: Tensor, o: Tensor, d: Tensor, pix: Tensor | None,
-    shape: tuple[int, int] | None, box: Sequence[int] | None, *, near: float, far: float,
-    aabb: Tensor | None, n_samples: int, n_importance: int, field_fn_fine: FieldFn | None,
+def _render_flat(
+    field_fn: FieldFn, K: Intrinsics, c2w: Tensor, o: Tensor, d: Tensor, pix: Tensor | None, *, near: float,
+    far: float, aabb: Tensor | None, n_samples: int, n_importance: int, field_fn_fine: FieldFn | None,
     occupancy: OccupancyGrid | None, background: Tensor | None, raw_noise_std: float, early_stop_eps: float,
     ndc: bool, chunk: int, colour_eps: float, split_colour: bool | None,
 ) -> dict[str, Tensor]:
-    """Render the rays ``(o, d)`` of pixels ``pix`` (None: every pixel) and reshape the maps to ``shape``."""
+    """Flat (P, ...) maps of the rays ``(o, d)`` through pixels ``pix`` (None: every pixel, row-major)."""
     bg = None
     if background is not None:
         background = torch.as_tensor(background)
@@ -451,14 +443,4 @@ def _finish(
     if not ndc:
         cos = -(d @ c2w[:3, 2].to(d))
         out["zdepth"] = out["depth"] * cos
-    res: dict[str, Tensor] = {}
-    for k, v in out.items():
-        if k.startswith("n_evals"):
-            res[k] = v
-        elif shape is not None:
-            res[k] = v.reshape(*shape, *v.shape[1:])
-        else:
-            res[k] = v
-    if box is not None:
-        res["box"] = torch.tensor([int(b) for b in box])
-    return res
+    return out
