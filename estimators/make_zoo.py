@@ -213,7 +213,7 @@ def render_pool(n: int, rng: np.random.Generator) -> dict:
 
 def _light_colour(kelvin: float, weight: float) -> np.ndarray:
     """Linear RGB of a black body at ``kelvin`` scaled so its brightest channel is ``weight``."""
-    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy: no Mitsuba import
+    from codesign.colour import blackbody_rgb
 
     c = np.asarray(blackbody_rgb(kelvin))
     return c / c.max() * weight

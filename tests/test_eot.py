@@ -100,15 +100,15 @@ def test_nan_input_guarded():
 # ------------------------------------------------------------------------------------------- lighting EOT
 
 
-def test_blackbody_table_matches_planck():
-    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy (no Mitsuba import)
-    from codesign.optim.eot import BLACKBODY_RGB, blackbody
+def test_blackbody_light_colours_follow_planck():
+    from codesign.colour import blackbody_rgb
+    from codesign.optim.eot import blackbody
 
     for k in (2000.0, 2750.0, 3200.0, 4500.0, 6300.0, 6500.0, 6700.0, 9000.0, 12000.0):
         ref = torch.tensor(blackbody_rgb(k))
         ref = ref / ref.max()
         assert torch.allclose(torch.tensor(blackbody(k)), ref, atol=0.01), k
-    assert blackbody(5000.0) == BLACKBODY_RGB[5000.0]
+        assert max(blackbody(k)) == 1.0
     with pytest.raises(ValueError, match="kelvin"):
         blackbody(1500.0)
 

@@ -141,7 +141,7 @@ def _lit_heldout(hue: float, label_seed: int, per_background: int, seed: int, sp
     import torch._dynamo  # noqa: F401  (before pyrender's EGL context, see _heldout)
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from codesign.crosscheck.mitsuba import blackbody_rgb  # pure numpy
+    from codesign.colour import blackbody_rgb
     from codesign.data.frames import make_frames
     from codesign.data.procedural import make_can
     from codesign.data.synth import DirectionalLight, MeshRenderer, normals_from_depth, relight

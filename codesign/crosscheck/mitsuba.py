@@ -76,6 +76,8 @@ import trimesh
 from PIL import Image
 from torch import Tensor
 
+from codesign.colour import blackbody_rgb
+
 from codesign.data.procedural import mesh_texture
 from codesign.colour import linear_to_srgb
 from codesign.geometry.camera import Intrinsics
@@ -172,40 +174,7 @@ def has_ad_variant() -> bool:
 # ------------------------------------------------------------------------------------------------------ colour
 
 
-def _cie1931_xyz(lam_nm: np.ndarray) -> np.ndarray:
-    """CIE 1931 2-degree colour matching functions (N, 3), the multi-lobe Gaussian fit of Wyman, Sloan and
-    Shirley (2013), accurate to about 1% of the peak -- ample for a light's colour."""
-
-    def g(x: np.ndarray, mu: float, s1: float, s2: float) -> np.ndarray:
-        return np.exp(-0.5 * ((x - mu) / np.where(x < mu, s1, s2)) ** 2)
-
-    x = 1.056 * g(lam_nm, 599.8, 37.9, 31.0) + 0.362 * g(lam_nm, 442.0, 16.0, 26.7) - 0.065 * g(lam_nm, 501.1, 20.4, 26.2)
-    y = 0.821 * g(lam_nm, 568.8, 46.9, 40.5) + 0.286 * g(lam_nm, 530.9, 16.3, 31.1)
-    z = 1.217 * g(lam_nm, 437.0, 11.8, 36.0) + 0.681 * g(lam_nm, 459.0, 26.0, 13.8)
-    return np.stack([x, y, z], axis=-1)
-
-
-# XYZ (D65) -> linear sRGB (IEC 61966-2-1).
-_XYZ_TO_SRGB = np.array(
-    [[3.2404542, -1.5371385, -0.4985314], [-0.9692660, 1.8760108, 0.0415560], [0.0556434, -0.2040259, 1.0572252]]
-)
-
-
-def blackbody_rgb(kelvin: float) -> tuple[float, float, float]:
-    """Linear-sRGB colour of a black body at ``kelvin``, scaled to luminance Y = 1 (out-of-gamut parts clipped).
-
-    Planck's law integrated against the CIE 1931 matching functions over 360-830 nm.  6500 K is near white,
-    3200 K (tungsten) is orange, 9000 K (overcast sky) is blue.
-    """
-    if not kelvin > 0:
-        raise ValueError(f"kelvin={kelvin} must be positive")
-    lam = np.linspace(360.0, 830.0, 471)
-    lam_m = lam * 1e-9
-    c2 = 1.4387769e-2  # second radiation constant h c / k_B, m K
-    planck = 1.0 / (lam_m**5 * np.expm1(c2 / (lam_m * kelvin)))
-    xyz = (_cie1931_xyz(lam) * planck[:, None]).sum(0)
-    rgb = np.clip(_XYZ_TO_SRGB @ (xyz / xyz[1]), 0.0, None)
-    return (float(rgb[0]), float(rgb[1]), float(rgb[2]))
+# blackbody_rgb lives in codesign.colour (pure numpy, shared with the lighting EOT); re-exported here.
 
 
 # ----------------------------------------------------------------------------------------------------- inputs

@@ -22,7 +22,7 @@ probability ``fill_prob``, a weaker fill light; else the flat light (identity). 
 shading of the object's sRGB colour (its albedo under the flat light) in linear light,
 ``srgb(clip(lin(rgb) * (ambient + sum_k colour_k max(0, n . l_k))))``, with camera-space normals ``n``;
 :func:`relight_object` applies it to a composite given the object's premultiplied colour, opacity and normals.
-Black-body colours come from :data:`BLACKBODY_RGB` (linear sRGB, brightest channel 1, interpolated in mired).
+Black-body colours come from :func:`codesign.colour.blackbody_rgb` (linear sRGB), brightest channel 1.
 
 Everything is drawn from one ``torch.Generator`` seeded by ``seed`` on the CPU, so the same seed gives the same
 draws on any device. Non-finite images are refused with a clear error before they reach the estimator.
@@ -56,39 +56,12 @@ __all__ = [
     "Photometric",
     "photometric_jitter",
     "check_finite_image",
-    "BLACKBODY_RGB",
     "blackbody",
     "Lighting",
     "LightJitter",
     "shade",
     "relight_object",
 ]
-
-BLACKBODY_RGB: dict[float, tuple[float, float, float]] = {
-    2000.0: (1.0000, 0.2663, 0.0077),
-    2500.0: (1.0000, 0.3803, 0.0677),
-    3000.0: (1.0000, 0.4839, 0.1545),
-    3500.0: (1.0000, 0.5767, 0.2606),
-    4000.0: (1.0000, 0.6590, 0.3789),
-    4500.0: (1.0000, 0.7315, 0.5035),
-    5000.0: (1.0000, 0.7954, 0.6300),
-    5500.0: (1.0000, 0.8516, 0.7551),
-    6000.0: (1.0000, 0.9010, 0.8766),
-    6500.0: (1.0000, 0.9445, 0.9931),
-    7000.0: (0.9061, 0.8905, 1.0000),
-    7500.0: (0.8278, 0.8417, 1.0000),
-    8000.0: (0.7656, 0.8016, 1.0000),
-    8500.0: (0.7153, 0.7682, 1.0000),
-    9000.0: (0.6739, 0.7399, 1.0000),
-    9500.0: (0.6394, 0.7158, 1.0000),
-    10000.0: (0.6102, 0.6950, 1.0000),
-    10500.0: (0.5852, 0.6768, 1.0000),
-    11000.0: (0.5637, 0.6609, 1.0000),
-    11500.0: (0.5450, 0.6469, 1.0000),
-    12000.0: (0.5286, 0.6344, 1.0000),
-}
-"""Linear-sRGB colour of a black body (brightest channel 1) by temperature in kelvin: Planck's law against the
-CIE 1931 matching functions (values from :func:`codesign.crosscheck.mitsuba.blackbody_rgb`; a test checks them)."""
 
 
 @dataclass(frozen=True)
@@ -242,17 +215,13 @@ class EOTSampler:
 
 
 def blackbody(kelvin: float) -> tuple[float, float, float]:
-    """:data:`BLACKBODY_RGB` interpolated linearly in mired (1e6 / K) and rescaled to a brightest channel of 1,
-    for 2000-12000 K (within 0.01 of Planck's law)."""
+    """Linear-sRGB colour of a black body at 2000-12000 K (:func:`codesign.colour.blackbody_rgb`), rescaled to
+    a brightest channel of 1."""
+    from codesign.colour import blackbody_rgb
+
     if not 2000.0 <= kelvin <= 12000.0:
         raise ValueError(f"kelvin={kelvin} must be within 2000-12000 K")
-    ks = sorted(BLACKBODY_RGB)
-    hi = next(k for k in ks if k >= kelvin)
-    lo = max(k for k in ks if k <= kelvin)
-    if hi == lo:
-        return BLACKBODY_RGB[hi]
-    t = (1e6 / lo - 1e6 / kelvin) / (1e6 / lo - 1e6 / hi)
-    c = [(1 - t) * a + t * b for a, b in zip(BLACKBODY_RGB[lo], BLACKBODY_RGB[hi])]
+    c = blackbody_rgb(kelvin)
     return tuple(float(x / max(c)) for x in c)  # type: ignore[return-value]
 
 

@@ -128,16 +128,11 @@ def default_stages(steps: int = 3000, *, pose_lr: float = 3e-3, field_lr: float 
 
 
 def _gaussian(x: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(N, C, H, W) blurred by a separable Gaussian of std ``sigma`` pixels, edges replicated."""
-    r = max(1, int(math.ceil(3.0 * sigma)))
-    t = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
-    k = torch.exp(-0.5 * (t / sigma) ** 2)
-    k = k / k.sum()
-    c = x.shape[1]
-    x = torch.nn.functional.pad(x, (r, r, 0, 0), mode="replicate")
-    x = torch.nn.functional.conv2d(x, k.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
-    x = torch.nn.functional.pad(x, (0, 0, r, r), mode="replicate")
-    return torch.nn.functional.conv2d(x, k.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+    """(N, C, H, W) blurred by a Gaussian of std ``sigma`` pixels (radius 3 sigma), edges replicated."""
+    from kornia.filters import gaussian_blur2d
+
+    k = 2 * max(1, int(math.ceil(3.0 * sigma))) + 1
+    return gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
 
 
 def blur_views(dataset: ViewDataset, sigma_px: float) -> ViewDataset:
