@@ -19,7 +19,13 @@ distance, frozen for the first ``--warmup`` of training (:class:`~codesign.pose.
 ``--recipe staged`` instead trains through :func:`codesign.pose.joint.train_joint` with
 :func:`~codesign.pose.joint.default_stages` (targets blurred 4 -> 2 -> 1 -> 0 px while the grid's levels open,
 pose lr ``--pose-lr`` -> 1 % of it; ``noc2f`` keeps the blur but opens every level), in a box grown by
-``--pad`` (the blur's halo must fit in it); ``--sh-degree`` sets the field's view dependence.
+``--pad`` (the blur's halo must fit in it); ``--sh-degree`` sets the field's view dependence. Large-noise
+options: ``--init silhouette`` aims every noisy camera at the box centre through its mask's centroid first
+(:func:`~codesign.pose.init.aim_at_silhouettes`), ``--hold-orbit K`` keeps the cameras' orbit fixed in the
+first K (blurred) stages, ``--polish R`` ends with R Levenberg-Marquardt pose rounds against the frozen field
+with field refits between them (:func:`~codesign.pose.gauss_newton.polish_poses`). ``--field scene`` uses the
+pipeline's base field (with ``--random-background --occupancy`` trained as ``codesign train`` trains it);
+``--res 128 --distance 0.3 --supersample 2`` are the default scene's views.
 
 Parts (``--parts``, default all, each printed and written to ``benchmarks/results/pose_<part>.json``):
 
@@ -42,6 +48,15 @@ CPU timings on a shared machine are noisy; quote them as such.
 
 Run:  ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pose.py --parts true --threads 1`` then
 ``--parts joint`` and ``--parts noc2f`` (each a few minutes at the defaults; ``--help`` for sizes).
+The default scene's views at BARF's noise (~25 min on 2 cores for the three parts)::
+
+    .venv/bin/python benchmarks/bench_pose.py --parts true,joint,noc2f --recipe staged --noise 0.15 \
+        --steps 3000 --pad 0.02 --res 128 --distance 0.3 --supersample 2 --views 100 --heldout 10 \
+        --field scene --samples 64 --batch 2048 --random-background --occupancy --init silhouette \
+        --hold-orbit 2 --polish 2 --pose-lr 3e-3 --threads 2 --suffix _scene128
+
+Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
+the cameras' spin errors about the can's axis before and after refinement.
 """
 
 from __future__ import annotations
@@ -82,6 +97,8 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
+from codesign.pose.gauss_newton import polish_poses
+from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -96,7 +113,13 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--distance", type=float, default=0.2)
     p.add_argument("--noise", default="0.02,0.05,0.15",
                    help="comma list of BARF se(3) noise stds (rotation rad; translation scaled), one joint run each")
-    p.add_argument("--field", choices=("grid", "mlp"), default="grid", help="GridField (level c2f) or NerfMLP (PE c2f)")
+    p.add_argument("--field", choices=("grid", "scene", "mlp"), default="grid",
+                   help="grid: a small GridField (--grid-*); scene: the pipeline's base field for these views "
+                        "(codesign.pipeline.make_field: 8 levels up to the views' finest resolution, "
+                        "--density-levels for density); mlp: NerfMLP (PE c2f)")
+    p.add_argument("--density-levels", type=int, default=5, help="--field scene: grid levels feeding the density")
+    p.add_argument("--random-background", action="store_true",
+                   help="train over random background colours (the base field's default, [train] random_background)")
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--samples", type=int, default=32)
@@ -118,6 +141,19 @@ def _args(argv=None) -> argparse.Namespace:
                    help="grow the field's box by this many metres per side (-1: 0.02 for staged, 0 for barf); "
                         "blurred targets need room for their halo, and so do the back-projected silhouettes of "
                         "noisy cameras (barf recipe, sigma 0.05: 6.2 deg unpadded vs 3.1 deg with 0.02)")
+    p.add_argument("--init", choices=("none", "silhouette"), default="none",
+                   help="silhouette: aim each noisy camera at the masks' common centre first "
+                        "(codesign.pose.init.aim_at_silhouettes), then refine")
+    p.add_argument("--hold-orbit", type=int, default=0,
+                   help="staged recipe: the first this many stages keep each camera's orbit (w_x, w_y) fixed")
+    p.add_argument("--polish", type=int, default=0,
+                   help="after joint training: this many Levenberg-Marquardt pose rounds against the frozen field, "
+                        "with --polish-steps of field training at the new poses between them (polish_poses)")
+    p.add_argument("--polish-steps", type=int, default=400)
+    p.add_argument("--polish-iterations", type=int, default=6, help="LM iterations per polish round")
+    p.add_argument("--polish-rays", type=int, default=1024, help="rays per view in each LM round")
+    p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
+    p.add_argument("--supersample", type=int, default=1, help="render_views supersample (anti-aliased views)")
     p.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
     p.add_argument("--c2f-start", type=float, default=0.1)
     p.add_argument("--c2f-end", type=float, default=0.5)
@@ -138,7 +174,8 @@ def _args(argv=None) -> argparse.Namespace:
 
 def _scene(a):
     mesh = make_can()
-    ds = render_views(mesh, count=a.views + a.heldout, resolution=(a.res, a.res), distance=a.distance, seed=a.seed)
+    ds = render_views(mesh, count=a.views + a.heldout, resolution=(a.res, a.res), distance=a.distance, seed=a.seed,
+                      supersample=a.supersample)
     every = max(1, (a.views + a.heldout) // max(a.heldout, 1))
     test_idx = [i for i in range(len(ds)) if i % every == every - 1][: a.heldout]
     train_idx = [i for i in range(len(ds)) if i not in test_idx]
@@ -156,6 +193,11 @@ def _noisy(c2w: torch.Tensor, a, noise: float) -> torch.Tensor:
 def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
     """The field and its coarse-to-fine callback (none without c2f)."""
     torch.manual_seed(a.seed)
+    if a.field == "scene":
+        from codesign.pipeline import finest_resolution, make_field
+
+        field = make_field("fast", ds.aabb, finest_resolution(ds, ds.aabb), density_levels=a.density_levels)
+        return field, ([GridCoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
     if a.field == "grid":
         field = GridField(aabb=ds.aabb, n_levels=a.grid_levels, base_res=a.grid_base, finest_res=a.grid_finest,
                           log2_table_size=None, sh_degree=a.sh_degree)
@@ -182,18 +224,32 @@ def _padded(ds, a):
 
 def _train(ds, a, *, refiner=None, c2f=True, log=None):
     ds = _padded(ds, a)
-    lr = a.lr if a.lr > 0 else (1e-2 if a.field == "grid" else 2e-3)
+    lr = a.lr if a.lr > 0 else (2e-3 if a.field == "mlp" else 1e-2)
     if refiner is not None and a.recipe == "staged":
-        if a.field != "grid":
-            raise ValueError("bench_pose: --recipe staged needs --field grid")
+        if a.field == "mlp":
+            raise ValueError("bench_pose: --recipe staged needs a grid field (--field grid or scene)")
         field, _ = _field(ds, a, False)
         t0 = time.perf_counter()
-        results = train_joint(field, ds, refiner, default_stages(a.steps, pose_lr=a.pose_lr, field_lr=lr), c2f=c2f,
-                              callbacks=[log] if log is not None else [], batch_rays=a.batch, n_samples=a.samples,
-                              occupancy=False, progress=False, seed=a.seed)
+        stages = default_stages(a.steps, pose_lr=a.pose_lr, field_lr=lr, hold_orbit=a.hold_orbit)
+        kw = dict(batch_rays=a.batch, n_samples=a.samples, occupancy=a.occupancy, progress=False, seed=a.seed,
+                  random_background=a.random_background)
+        results = train_joint(field, ds, refiner, stages, c2f=c2f, callbacks=[log] if log is not None else [], **kw)
         res = results[-1]
         res.steps = sum(r.steps for r in results)
-        return field, res, time.perf_counter() - t0
+        poses = refiner.corrected_poses().detach()
+        if a.polish > 0:
+            if log is not None:
+                log.rows.append(log.row(res.steps, res.psnr, poses, "joint"))
+            rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+            out = polish_poses(field, ds, poses, pivot=refiner.pivot, translation_scale=a.distance, render_kw=rkw,
+                               rounds=a.polish, lm_iterations=a.polish_iterations, field_steps=a.polish_steps,
+                               rays_per_view=a.polish_rays, **kw)
+            poses = out.c2w
+            if log is not None:  # one row per LM round (its field refit's steps counted before it)
+                for k, lm in enumerate(out.rounds):
+                    log.rows.append(log.row(res.steps + k * a.polish_steps, None, lm.c2w, f"polish {k}",
+                                            lm_losses=lm.losses, lm_accepted=lm.accepted))
+        return field, res, time.perf_counter() - t0, poses
     field, cbs = _field(ds, a, c2f)
     kw = {}
     if refiner is not None:
@@ -204,8 +260,10 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
         cbs = cbs + [log]
     t0 = time.perf_counter()
     res = train_field(field, ds, steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=lr, callbacks=cbs,
-                      mask_loss_weight=a.mask_weight, occupancy=False, progress=False, seed=a.seed, **kw)
-    return field, res, time.perf_counter() - t0
+                      mask_loss_weight=a.mask_weight, occupancy=a.occupancy, progress=False, seed=a.seed,
+                      random_background=a.random_background, **kw)
+    poses = refiner.corrected_poses().detach() if refiner is not None else None
+    return field, res, time.perf_counter() - t0, poses
 
 
 class _PoseLog:
@@ -214,17 +272,32 @@ class _PoseLog:
     def __init__(self, refiner, true_c2w, size, every: int = 100) -> None:
         self.refiner, self.true, self.size, self.every, self.rows = refiner, true_c2w, size, every, []
 
+    def row(self, step, psnr, poses, phase: str, **extra) -> dict:
+        out = {"step": step, "psnr_batch": psnr, "phase": phase, **extra}
+        if poses is not None:
+            m = pose_metrics(poses, self.true, object_size=self.size)
+            out.update(rot_mean_deg=m.rot_mean_deg, trans_mean=m.trans_mean)
+        return out
+
     def on_step(self, s) -> None:
         if s.step % self.every == 0:
-            m = pose_metrics(self.refiner.corrected_poses().detach(), self.true, object_size=self.size)
-            self.rows.append({"step": s.step, "psnr_batch": s.psnr, "rot_mean_deg": m.rot_mean_deg,
-                              "trans_mean": m.trans_mean})
+            self.rows.append(self.row(s.step, s.psnr, self.refiner.corrected_poses().detach(), "joint"))
 
 
 def _render_kw(res) -> dict:
     kw = dict(res.render_kwargs)
     kw.pop("ndc", None)
     return kw
+
+
+def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """(N,) each camera's spin error (deg) about the can's axis (world z through ``centre``) after alignment."""
+    from codesign.geometry.align import align_cameras
+
+    al, _ = align_cameras(c2w.double(), true.double())
+    a_, b_ = (al[:, :3, 3] - centre.double()), (true[:, :3, 3].double() - centre.double())
+    d = torch.atan2(a_[:, 1], a_[:, 0]) - torch.atan2(b_[:, 1], b_[:, 0])
+    return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
 
 
 def _axis_error_deg(T: torch.Tensor, T_true: torch.Tensor) -> float:
@@ -276,7 +349,7 @@ def _gradient_check(field, train, a, views=(0, 5, 10), noise: float = 0.02, eps:
 
 
 def part_true(a, mesh, train, test) -> dict:
-    field, res, secs = _train(train, a)
+    field, res, secs, _ = _train(train, a)
     kw = _render_kw(res)
     psnr = heldout_psnr(field, test, test.c2w, render_kw=kw)
     out = {"part": "true", "field": a.field, "train_seconds": secs, "steps": res.steps,
@@ -326,12 +399,22 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     centre = 0.5 * (train.aabb[0] + train.aabb[1])
     before = pose_metrics(noisy, train.c2w, object_size=size)
     before_spin = pose_metrics_modulo_spin(noisy, train.c2w, object_size=size, centre=centre)
+    aimed = {}
+    if a.init == "silhouette":
+        aim = aim_at_silhouettes(noisy, train.masks, train.intrinsics, point=centre)
+        noisy = aim.c2w
+        ds.c2w = noisy
+        aimed = {"after_init": pose_metrics(noisy, train.c2w, object_size=size).as_dict(),
+                "after_init_modulo_spin": pose_metrics_modulo_spin(noisy, train.c2w, object_size=size,
+                                                                   centre=centre).as_dict()}
     refiner = PoseRefiner(len(ds), mode="camera", poses=noisy, pivot=centre, translation_scale=a.distance)
     log = _PoseLog(refiner, train.c2w, size)
-    field, res, secs = _train(ds, a, refiner=refiner, c2f=c2f, log=log)
-    refined = refiner.corrected_poses().detach()
+    field, res, secs, refined = _train(ds, a, refiner=refiner, c2f=c2f, log=log)
     after = pose_metrics(refined, train.c2w, object_size=size)
     after_spin = pose_metrics_modulo_spin(refined, train.c2w, object_size=size, centre=centre)
+    s0, s1 = _spin_deg(noisy, train.c2w, centre), _spin_deg(refined, train.c2w, centre)
+    spin = {"spin_std_deg_start": float(s0.std()), "spin_std_deg_after": float(s1.std()),
+            "spin_corr_start_after": float(torch.corrcoef(torch.stack([s0, s1]))[0, 1])}
     kw = _render_kw(res)
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
@@ -343,7 +426,7 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
         "part": "joint" if c2f else "noc2f", "c2f": c2f, "field": a.field, "train_seconds": secs, "steps": res.steps,
         "object_size_m": size, "noise": noise, "noise_trans_m": noise * a.distance / 4.0,
         "before": before.as_dict(), "after": after.as_dict(),
-        "before_modulo_spin": before_spin.as_dict(), "after_modulo_spin": after_spin.as_dict(), "curve": log.rows,
+        "before_modulo_spin": before_spin.as_dict(), "init": a.init, **aimed, "after_modulo_spin": after_spin.as_dict(), **spin, "curve": log.rows,
         "train_psnr_last_batch": res.psnr,
         "heldout_psnr_at_aligned_init_mean": sum(psnr_init) / len(psnr_init),
         "heldout_psnr_mean": sum(psnr) / len(psnr), "heldout_psnr": psnr,
@@ -407,7 +490,7 @@ def part_codesign(a) -> dict:
 
 def _summary(out: dict) -> dict:
     """What is printed: everything but the arguments, per-step curves and per-frame rows."""
-    drop = ("args", "curve", "per_frame")
+    drop = ("args", "curve", "per_frame", "refined_c2w")
     clean = lambda d: {k: (clean(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in drop}  # noqa: E731
     res = clean(out)
     if "runs" in out:

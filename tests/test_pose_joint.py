@@ -113,3 +113,37 @@ def test_train_joint_runs_stages_moves_only_the_free_dofs_and_rejects_bad_input(
         train_joint(field, ds, PoseRefiner(2, mode="camera", poses=ds.c2w[:2]), stages)
     with pytest.raises(ValueError, match="at least one"):
         train_joint(field, ds, ref, [])
+
+
+def test_default_stages_hold_the_orbit_in_their_first_stages_only():
+    stages = default_stages(1000, hold_orbit=2)
+    assert [s.pose_dofs for s in stages[:2]] == [(1.0, 1.0, 1.0, 0.0, 0.0, 1.0)] * 2
+    assert all(s.pose_dofs == (1.0,) * 6 for s in stages[2:])
+    assert [s.steps for s in stages] == [s.steps for s in default_stages(1000)]
+    with pytest.raises(ValueError, match="hold_orbit"):
+        default_stages(1000, hold_orbit=5)
+
+
+def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_closer():
+    from codesign.geometry.align import pose_errors
+    from codesign.geometry.lie import se3_exp
+    from codesign.optim.train import train_field
+    from codesign.pose.gauss_newton import polish_poses
+
+    ds = _views(3, 20)
+    field = _field()
+    train_field(field, ds, steps=150, batch_rays=256, n_samples=16, lr=2e-2, occupancy=False, progress=False)
+    g = torch.Generator().manual_seed(2)
+    start = ds.c2w @ se3_exp(torch.cat([torch.randn(3, 3, generator=g) * 0.002, torch.randn(3, 3, generator=g) * 0.04], -1))
+    kw = dict(near=0.0, far=10.0, aabb=AABB, n_samples=16)
+    out = polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, rounds=2,
+                       lm_iterations=4, field_steps=10, rays_per_view=None, batch_rays=128, n_samples=16,
+                       occupancy=False, progress=False)
+    assert len(out.rounds) == 2 and len(out.refits) == 1 and out.refits[0].steps == 10
+    assert torch.equal(out.c2w, out.rounds[-1].c2w)
+    before, after = pose_errors(start, ds.c2w)[0].mean(), pose_errors(out.c2w, ds.c2w)[0].mean()
+    assert float(after) < 0.5 * float(before)  # from ~3 deg against a field fitted to the true poses
+    with pytest.raises(ValueError, match="set by polish_poses"):
+        polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, steps=3)
+    with pytest.raises(ValueError, match="rounds >= 1"):
+        polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, rounds=0)

@@ -22,6 +22,11 @@ errors (see :func:`pose_metrics_modulo_spin`).
 A staged alternative (:func:`train_joint`, :mod:`codesign.pose.joint`): blurred targets with the grid's
 coarse levels first, sharpening over stages. Its targets' halo must fit inside the field's box (grow the box
 by ~3 blur sigmas at the object's distance), or the poses run away to make room for it.
+
+For large noise (BARF's 0.15): :func:`aim_at_silhouettes` (:mod:`codesign.pose.init`) first turns each camera
+onto the object as its mask places it (closed form; removes pan and tilt), and :func:`polish_poses`
+(:mod:`codesign.pose.gauss_newton`) ends with Levenberg-Marquardt pose rounds over every pixel against the
+frozen field, alternated with field refits (``benchmarks/bench_pose.py --init silhouette --polish 2``).
 """
 
 from codesign.pose.evaluate import (
@@ -34,6 +39,8 @@ from codesign.pose.evaluate import (
     similarity_inverse_apply,
     test_time_optimize,
 )
+from codesign.pose.gauss_newton import LMResult, PolishResult, levenberg_marquardt_poses, polish_poses
+from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
 from codesign.pose.priors import (
     AppearanceTransform,
@@ -90,6 +97,12 @@ __all__ = [
     "default_stages",
     "blur_views",
     "train_joint",
+    "SilhouetteAim",
+    "aim_at_silhouettes",
+    "LMResult",
+    "PolishResult",
+    "levenberg_marquardt_poses",
+    "polish_poses",
     "align_scale_shift",
     "scale_shift_invariant_depth_loss",
     "grouped_scale_shift_invariant_depth_loss",

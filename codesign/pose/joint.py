@@ -104,18 +104,29 @@ class JointStage:
             raise ValueError(f"JointStage: pose_warmup must be in [0, 1), got {self.pose_warmup}")
 
 
-def default_stages(steps: int = 3000, *, pose_lr: float = 3e-3, field_lr: float = 1e-2) -> list[JointStage]:
+_NO_ORBIT = (1.0, 1.0, 1.0, 0.0, 0.0, 1.0)
+
+
+def default_stages(
+    steps: int = 3000, *, pose_lr: float = 3e-3, field_lr: float = 1e-2, hold_orbit: int = 0
+) -> list[JointStage]:
     """The recipe measured in ``benchmarks/bench_pose.py``: 15 % / 15 % / 20 % / 50 % of ``steps``.
 
     Blur 4 -> 2 -> 1 -> 0 px with the grid's levels opening from the coarsest to all over the first three
     stages, pose lr ``pose_lr`` decaying to ``pose_lr / 100`` at the end, the mask weight high while blurred.
+    ``hold_orbit``: the first this many stages move only image shift, scale and roll (``pose_dofs`` without
+    ``w_x, w_y``, which a blurred field does not pin; see :class:`JointStage`). At BARF's 0.15 noise after
+    :func:`codesign.pose.init.aim_at_silhouettes` (24 views, 64 px, 1000 steps) holding it for two stages
+    gave 4.03 deg against 5.18 deg.
     """
     if steps < 4:
         raise ValueError(f"default_stages: steps must be >= 4, got {steps}")
+    if not 0 <= hold_orbit <= 4:
+        raise ValueError(f"default_stages: hold_orbit must be 0..4 stages, got {hold_orbit}")
     n = [round(0.15 * steps), round(0.15 * steps), round(0.2 * steps)]
     n.append(steps - sum(n))
     p = [pose_lr * (0.01 ** f) for f in (0.0, 0.15, 0.3, 0.5, 1.0)]
-    return [
+    stages = [
         JointStage(n[0], blur_px=4.0, levels=(0.0, 0.2), field_lr=field_lr, field_lr_end=field_lr,
                    pose_lr=p[0], pose_lr_end=p[1], mask_weight=1.0, pose_warmup=0.15),
         JointStage(n[1], blur_px=2.0, levels=(0.2, 0.5), field_lr=field_lr, field_lr_end=field_lr,
@@ -125,6 +136,7 @@ def default_stages(steps: int = 3000, *, pose_lr: float = 3e-3, field_lr: float 
         JointStage(n[3], blur_px=0.0, levels=(1.0, 1.0), field_lr=0.5 * field_lr, field_lr_end=0.1 * field_lr,
                    pose_lr=p[3], pose_lr_end=p[4], mask_weight=1.0),
     ]
+    return [replace(st, pose_dofs=_NO_ORBIT) if i < hold_orbit else st for i, st in enumerate(stages)]
 
 
 def _gaussian(x: torch.Tensor, sigma: float) -> torch.Tensor:
