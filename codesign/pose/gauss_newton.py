@@ -2,9 +2,9 @@
 
 Adam on the poses during joint training (:func:`codesign.pose.joint.train_joint`) sees a few dozen rays per
 camera per step and moves every twist component by about its learning rate. Along a direction the images pin
-only weakly (a can's spin about its axis, seen through its fine print), the gradient's signal is smaller than
-its sampling noise, and the decaying rate stops the pose wherever it is. A camera's pose given the field is
-instead a 6-parameter least-squares problem over all its pixels, cheap to solve exactly:
+only weakly, the gradient's signal is smaller than its sampling noise, and the decaying rate stops the pose
+wherever it is. A camera's pose given the field is instead a 6-parameter least-squares problem over all its
+pixels, cheap to solve exactly:
 
 * residuals ``r = [rgb - image, sqrt(mask_weight) (opacity - mask)]`` per ray, for the rays of every pixel
   of the view's mask box (grown by ``dilate``), or a seeded subset of ``rays_per_view``;
@@ -244,6 +244,11 @@ def polish_poses(
     rounds, ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr`` between them), after
     :func:`codesign.pose.joint.train_joint`. ``train_kw`` go to ``train_field`` (``batch_rays``, ``n_samples``,
     ``occupancy``, ``random_background``, ...); ``field`` is trained in place.
+
+    Measured (``bench_pose.py``, 100 views at 128 px, BARF noise 0.15, after :func:`train_joint`): mean rotation
+    error 2.75 -> 2.39 -> 2.33 deg over two rounds of 6 iterations (~160 s each on 2 cores). What it does not
+    fix is a can's spin: a field fitted to cameras spun by a few degrees each learns the label's print blurred,
+    and then pins no camera's spin (LM against a field trained on views spun by 3.5 deg: 3.49 -> 3.33 deg spread).
     """
     from codesign.optim.train import train_field
 
