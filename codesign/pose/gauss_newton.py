@@ -248,7 +248,8 @@ def polish_poses(
     Measured (``bench_pose.py``, 100 views at 128 px, BARF noise 0.15, after :func:`train_joint`): mean rotation
     error 2.75 -> 2.39 -> 2.33 deg over two rounds of 6 iterations (~160 s each on 2 cores). What it does not
     fix is a can's spin: a field fitted to cameras spun by a few degrees each learns the label's print blurred,
-    and then pins no camera's spin (LM against a field trained on views spun by 3.5 deg: 3.49 -> 3.33 deg spread).
+    and then pins no camera's spin (64 px, 24 views, cameras spun by N(0, 3 deg) about the can's axis, a field
+    trained at those poses: LM takes their spread of 3.49 deg only to 3.33 deg).
     """
     from codesign.optim.train import train_field
 

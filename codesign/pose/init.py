@@ -10,14 +10,13 @@ camera-to-world poses and the views' masks, :func:`aim_at_silhouettes`
 3. turns each camera about its own centre by the smallest rotation that puts ``X`` on its centroid ray.
 
 Step 3 is a correction on the right of each pose (``c2w @ [Q 0; 0 1]``), like the noise it undoes: it removes a
-camera's pan and tilt error (its image shift), which is most of BARF's rotation noise, whatever its size. It
-leaves roll, the camera centre and the viewpoint to the photometric refinement
-(:func:`codesign.pose.joint.train_joint`), whose basin at the remaining error is ~4x wider than at the start
-(``benchmarks/bench_pose.py --init silhouette``).
+camera's pan and tilt error (its image shift), whatever its size. It leaves roll, the camera centre and the
+viewpoint to the photometric refinement (:func:`codesign.pose.joint.train_joint`). Measured
+(``benchmarks/bench_pose.py --init silhouette``, 100 views of the can at BARF's 0.15): mean rotation error
+12.96 -> 7.42 deg before any training.
 
 The centroid of a silhouette is the projection of the object's centre exactly for a centrally symmetric object
-under orthographic projection, and nearly so under perspective; a residual bias is shared by all cameras with the
-object at the same distance, and what is left of it the refinement removes.
+under orthographic projection, and only nearly so under perspective.
 
 Example:
     >>> import torch
@@ -39,6 +38,7 @@ import torch
 from torch import Tensor
 
 from codesign.geometry.camera import Intrinsics, pixel_rays
+from codesign.geometry.lie import so3_exp
 
 __all__ = ["SilhouetteAim", "silhouette_rays", "nearest_point", "aim_at_silhouettes"]
 
@@ -101,16 +101,12 @@ def nearest_point(origins: Tensor, dirs: Tensor) -> Tensor:
 
 
 def _turn(a: Tensor, b: Tensor) -> Tensor:
-    """(N, 3, 3) the smallest rotations taking unit vectors ``a`` to unit vectors ``b`` (Rodrigues)."""
+    """(N, 3, 3) the smallest rotations taking unit vectors ``a`` to unit vectors ``b``: about ``a x b`` by
+    their angle (``so3_exp``; exactly ``I`` where they coincide)."""
     v = torch.linalg.cross(a, b)
-    c = (a * b).sum(-1)
-    s = v.norm(dim=-1)
-    k = v / s.clamp_min(1e-300)[:, None]
-    K = torch.zeros(a.shape[0], 3, 3, dtype=a.dtype, device=a.device)
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(1, 2)
-    eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(K)
-    return eye + s[:, None, None] * K + (1 - c)[:, None, None] * (K @ K)
+    s = v.norm(dim=-1, keepdim=True)
+    angle = torch.atan2(s, (a * b).sum(-1, keepdim=True))
+    return so3_exp(torch.where(s > 0, v * angle / s.clamp_min(1e-300), torch.zeros_like(v)))
 
 
 def aim_at_silhouettes(
@@ -124,9 +120,9 @@ def aim_at_silhouettes(
         intrinsics: one per view.
         point: (3,) the object's centre in world axes where it is known (the centre of the box the field is
             built in); ``None``: the point nearest to the noisy centroid rays. That estimate carries the
-            rays' noise: each misses by about (camera distance) x (rotation noise), so from N cameras it is
-            off by roughly that over sqrt(N) (~5 mm from 24 cameras 0.2 m away at BARF's 0.15 rad), and every
-            camera is then aimed that far off.
+            rays' noise: each misses by about (camera distance) x (rotation noise), and the point averages
+            those misses (13 mm off from 24 cameras 0.2 m away at BARF's 0.15 rad, measured), and every camera
+            is then aimed that far off.
 
     Returns:
         :class:`SilhouetteAim`; ``c2w`` in the input's dtype.

@@ -116,8 +116,8 @@ def default_stages(
     stages, pose lr ``pose_lr`` decaying to ``pose_lr / 100`` at the end, the mask weight high while blurred.
     ``hold_orbit``: the first this many stages move only image shift, scale and roll (``pose_dofs`` without
     ``w_x, w_y``, which a blurred field does not pin; see :class:`JointStage`). At BARF's 0.15 noise after
-    :func:`codesign.pose.init.aim_at_silhouettes` (aimed at the rays' own point; 24 views, 64 px, 1000 steps)
-    holding it for two stages gave 4.03 deg against 5.18 deg.
+    :func:`codesign.pose.init.aim_at_silhouettes` (24 views, 64 px, 1000 steps, ``pose_lr=3e-3``; 6.31 deg after
+    the aim) holding it for two stages gave 2.55 deg / 4.7 % against 5.26 deg / 10.9 % with ``hold_orbit=0``.
     """
     if steps < 4:
         raise ValueError(f"default_stages: steps must be >= 4, got {steps}")
