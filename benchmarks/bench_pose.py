@@ -23,7 +23,11 @@ pose lr ``--pose-lr`` -> 1 % of it; ``noc2f`` keeps the blur but opens every lev
 options: ``--init silhouette`` aims every noisy camera at the box centre through its mask's centroid first
 (:func:`~codesign.pose.init.aim_at_silhouettes`), ``--hold-orbit K`` keeps the cameras' orbit fixed in the
 first K (blurred) stages, ``--polish R`` ends with R Levenberg-Marquardt pose rounds against the frozen field
-with field refits between them (:func:`~codesign.pose.gauss_newton.polish_poses`). ``--field scene`` uses the
+with field refits between them (:func:`~codesign.pose.gauss_newton.polish_poses`), ``--cross-fit R`` then
+runs R rounds in which every fold (``--folds``) of cameras is refined by LM against a fresh field trained
+without it (:func:`~codesign.pose.gauss_newton.cross_fit_poses`; ``--spin-rounds S``: the first S of them
+search each camera's spin about the can's axis first, :func:`~codesign.pose.gauss_newton.search_spin`), and
+the reported field is trained afresh on all views at the final poses. ``--field scene`` uses the
 pipeline's base field (with ``--random-background --occupancy`` trained as ``codesign train`` trains it);
 ``--res 128 --distance 0.3 --supersample 2`` are the default scene's views.
 
@@ -55,8 +59,12 @@ The default scene's views at BARF's noise (~25 min on 2 cores for the three part
         --field scene --samples 64 --batch 2048 --random-background --occupancy --init silhouette \
         --hold-orbit 2 --polish 2 --pose-lr 3e-3 --threads 2 --suffix _scene128
 
+and with cross-fitting after the polish (``--parts joint``, ~50 min more): ``--cross-fit 3 --spin-rounds 2
+--suffix _scene128_cf``.
+
 Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
-the cameras' spin errors about the can's axis before and after refinement.
+the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
+errors of the cameras below and above 55 deg elevation (those above see mostly the can's lid or base).
 """
 
 from __future__ import annotations
@@ -97,7 +105,7 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import polish_poses
+from codesign.pose.gauss_newton import cross_fit_poses, polish_poses
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -152,6 +160,16 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--polish-steps", type=int, default=400)
     p.add_argument("--polish-iterations", type=int, default=6, help="LM iterations per polish round")
     p.add_argument("--polish-rays", type=int, default=1024, help="rays per view in each LM round")
+    p.add_argument("--cross-fit", type=int, default=0,
+                   help="after joint training (and polish): this many cross-fitting rounds, each camera refined by LM "
+                        "against fresh fields trained without its fold (cross_fit_poses); the reported field is then "
+                        "trained afresh for --steps on all views at the final poses")
+    p.add_argument("--folds", type=int, default=2, help="--cross-fit: number of camera folds")
+    p.add_argument("--cross-fit-steps", type=int, default=2000, help="--cross-fit: training steps of each fold's field")
+    p.add_argument("--cross-fit-rays", type=int, default=2048, help="--cross-fit: rays per view in each LM round")
+    p.add_argument("--spin-rounds", type=int, default=0,
+                   help="--cross-fit: in its first this many rounds, search each camera's spin about the can's axis "
+                        "(+-25 deg, search_spin) before LM")
     p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
     p.add_argument("--supersample", type=int, default=1, help="render_views supersample (anti-aliased views)")
     p.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
@@ -249,6 +267,28 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
                 for k, lm in enumerate(out.rounds):
                     log.rows.append(log.row(res.steps + k * a.polish_steps, None, lm.c2w, f"polish {k}",
                                             lm_losses=lm.losses, lm_accepted=lm.accepted))
+        if a.cross_fit > 0:
+            if log is not None and a.polish == 0:
+                log.rows.append(log.row(res.steps, res.psnr, poses, "joint"))
+
+            def _round(r, P):
+                if log is not None:
+                    log.rows.append(log.row(res.steps + a.polish * a.polish_steps + (r + 1) * a.folds * a.cross_fit_steps,
+                                            None, P, f"cross-fit {r}"))
+
+            out = cross_fit_poses(lambda: _field(ds, a, False)[0], ds, poses, pivot=refiner.pivot,
+                                  translation_scale=a.distance, folds=a.folds, rounds=a.cross_fit,
+                                  field_steps=a.cross_fit_steps, field_lr=lr, lm_iterations=a.polish_iterations,
+                                  rays_per_view=a.cross_fit_rays, callback=_round,
+                                  spin_axis=(0.0, 0.0, 1.0) if a.spin_rounds > 0 else None, spin_rounds=a.spin_rounds,
+                                  **kw)
+            poses = out.c2w
+            # The reported field: trained afresh on every view at the final poses, as the reference is.
+            ds_final = ds.subset(list(range(len(ds))))
+            ds_final.c2w = poses.to(ds.c2w.dtype)
+            field, _ = _field(ds, a, False)
+            res = train_field(field, ds_final, steps=a.steps, lr=lr, mask_loss_weight=a.mask_weight, **kw)
+            res.steps = a.steps
         return field, res, time.perf_counter() - t0, poses
     field, cbs = _field(ds, a, c2f)
     kw = {}
@@ -298,6 +338,24 @@ def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> to
     a_, b_ = (al[:, :3, 3] - centre.double()), (true[:, :3, 3].double() - centre.double())
     d = torch.atan2(a_[:, 1], a_[:, 0]) - torch.atan2(b_[:, 1], b_[:, 0])
     return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
+
+
+def _by_elevation(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor, size: float, limit: float = 55.0) -> dict:
+    """Mean errors after the all-camera alignment, split by each true camera's elevation above the can's
+    equator: beyond ``limit`` deg a camera sees mostly the can's lid or base, whose rings look the same when it
+    spins about the can's axis, so that angle is barely pinned there."""
+    from codesign.geometry.align import align_cameras
+
+    al, (s, _, _) = align_cameras(c2w.double(), true.double())
+    rot, dist = pose_errors(al, true.double())
+    c = true[:, :3, 3].double() - centre.double()
+    el = torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
+    out = {}
+    for name, sel in ((f"below_{limit:g}_deg", el < limit), (f"above_{limit:g}_deg", el >= limit)):
+        if sel.any():
+            out[name] = {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
+                         "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
+    return out
 
 
 def _axis_error_deg(T: torch.Tensor, T_true: torch.Tensor) -> float:
@@ -414,7 +472,8 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     after_spin = pose_metrics_modulo_spin(refined, train.c2w, object_size=size, centre=centre)
     s0, s1 = _spin_deg(noisy, train.c2w, centre), _spin_deg(refined, train.c2w, centre)
     spin = {"spin_std_deg_start": float(s0.std()), "spin_std_deg_after": float(s1.std()),
-            "spin_corr_start_after": float(torch.corrcoef(torch.stack([s0, s1]))[0, 1])}
+            "spin_corr_start_after": float(torch.corrcoef(torch.stack([s0, s1]))[0, 1]),
+            "after_by_elevation": _by_elevation(refined, train.c2w, centre, size)}
     kw = _render_kw(res)
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)

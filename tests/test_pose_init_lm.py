@@ -133,3 +133,29 @@ def test_levenberg_marquardt_bad_input():
     with pytest.raises(ValueError, match="damping > 0"):
         levenberg_marquardt_poses(blob, views, views.c2w, pivot=torch.zeros(3), translation_scale=1.0, render_kw=KW,
                                   damping=0.0)
+
+
+def test_search_spin_orbits_cameras_back_by_angles_beyond_lm_reach_and_leaves_good_ones():
+    from codesign.pose.gauss_newton import search_spin, turn_about_axis
+
+    K = Intrinsics.from_fov(math.radians(40), 24, 24)
+    c2w = orbit(3)
+    images, masks = render_set(c2w, K)
+    views = ViewDataset(images=images, intrinsics=[K] * 3, c2w=c2w, masks=masks, aabb=AABB)
+    turns = torch.tensor([12.0, -8.0, 0.0])
+    start = turn_about_axis(c2w, torch.deg2rad(turns), torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3))
+    assert float(pose_errors(start, c2w)[0][0]) > 11.0  # the first camera is 12 deg off
+    out = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, span_deg=20.0, step_deg=1.0,
+                      rays_per_view=None)
+    assert out.offsets_deg.numel() == 41 and out.losses.shape == (3, 41)
+    assert torch.allclose(out.turn_deg, -turns.double(), atol=1.0)  # to the grid step
+    assert float(pose_errors(out.c2w, c2w)[0].max()) <= 1.0
+    assert float(out.turn_deg[2]) == 0.0 and torch.equal(out.c2w[2], start[2])  # already right: left alone
+    # A gain threshold nothing reaches leaves every camera where it was.
+    same = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, span_deg=4.0, step_deg=2.0,
+                       min_gain=0.99, rays_per_view=64)
+    assert torch.equal(same.c2w, start) and not same.turn_deg.any()
+    with pytest.raises(ValueError, match="span_deg > 0"):
+        search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, step_deg=0.0)
+    with pytest.raises(ValueError, match=r"c2w must be \(3, 4, 4\)"):
+        search_spin(blob, views, start[:1], pivot=torch.zeros(3), render_kw=KW)

@@ -147,3 +147,53 @@ def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_
         polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, steps=3)
     with pytest.raises(ValueError, match="rounds >= 1"):
         polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, rounds=0)
+
+
+
+def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monkeypatch):
+    import codesign.optim.train as train_mod
+    from codesign.geometry.align import pose_errors
+    from codesign.geometry.lie import se3_exp
+    from codesign.optim.train import TrainResult
+    from codesign.pose.gauss_newton import cross_fit_poses
+    from tests.test_pose import KW, blob
+
+    ds = _views(6, 20)
+    g = torch.Generator().manual_seed(2)
+    start = ds.c2w @ se3_exp(torch.cat([torch.randn(6, 3, generator=g) * 0.002, torch.randn(6, 3, generator=g) * 0.04], -1))
+    trained_on = []
+
+    def record(field, data, **kw):  # stands in for training: which images each fold's field was given
+        trained_on.append([int(torch.nonzero((ds.images == im).flatten(1).all(1))[0]) for im in data.images])
+        assert torch.equal(data.c2w, poses_now[0][trained_on[-1]])  # at the current poses
+        return TrainResult(field=field, steps=kw["steps"], elapsed=0.0, loss=0.0, psnr=30.0, history=[], occupancy=None,
+                           stopped_by="steps",
+                           render_kwargs=dict(KW))
+
+    class Exact(torch.nn.Module):  # the analytic scene: what a perfectly trained field would be
+        def forward(self, x, d):
+            return blob(x, d)
+
+    monkeypatch.setattr(train_mod, "train_field", record)
+    poses_now = [start]
+    rounds = []
+
+    def after_round(r, P):
+        rounds.append(r)
+        poses_now[0] = P.clone()
+
+    out = cross_fit_poses(Exact, ds, start, pivot=torch.zeros(3), translation_scale=0.16, folds=2, rounds=2,
+                          field_steps=5, lm_iterations=10, rays_per_view=None, callback=after_round)
+    assert out.folds == [[0, 2, 4], [1, 3, 5]]  # interleaved, disjoint, covering every camera
+    assert trained_on == [[1, 3, 5], [0, 2, 4]] * 2  # each fold's field saw only the other fold
+    assert rounds == [0, 1] and len(out.rounds) == 2 and all(len(lms) == 2 for lms in out.rounds)
+    assert out.fold_psnr == [[30.0, 30.0]] * 2 and out.searches == []
+    before, after = pose_errors(start, ds.c2w)[0].mean(), pose_errors(out.c2w, ds.c2w)[0].mean()
+    assert float(after) < 0.2 * float(before)  # from ~3 deg
+    kw = dict(pivot=torch.zeros(3), translation_scale=0.16)
+    with pytest.raises(ValueError, match="folds must be between 2"):
+        cross_fit_poses(Exact, ds, start, folds=1, **kw)
+    with pytest.raises(ValueError, match="set by cross_fit_poses"):
+        cross_fit_poses(Exact, ds, start, steps=3, **kw)
+    with pytest.raises(ValueError, match=r"c2w must be \(6, 4, 4\)"):
+        cross_fit_poses(Exact, ds, start[:2], **kw)

@@ -27,6 +27,10 @@ For large noise (BARF's 0.15): :func:`aim_at_silhouettes` (:mod:`codesign.pose.i
 onto the object as its mask places it (closed form; removes pan and tilt), and :func:`polish_poses`
 (:mod:`codesign.pose.gauss_newton`) ends with Levenberg-Marquardt pose rounds over every pixel against the
 frozen field, alternated with field refits (``benchmarks/bench_pose.py --init silhouette --polish 2``).
+A field trained on a camera memorises that camera's image at whatever pose it was given, so LM against it
+leaves the error in place; :func:`cross_fit_poses` refines each fold of cameras against fresh fields trained
+without it, and :func:`search_spin` orbits a camera about an object's symmetry axis to the best of a grid of
+angles when the spin error is beyond the print's basin (``--cross-fit 3 --spin-rounds 2``).
 """
 
 from codesign.pose.evaluate import (
@@ -39,7 +43,17 @@ from codesign.pose.evaluate import (
     similarity_inverse_apply,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import LMResult, PolishResult, levenberg_marquardt_poses, polish_poses
+from codesign.pose.gauss_newton import (
+    CrossFitResult,
+    LMResult,
+    PolishResult,
+    SpinSearchResult,
+    cross_fit_poses,
+    levenberg_marquardt_poses,
+    polish_poses,
+    search_spin,
+    turn_about_axis,
+)
 from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
 from codesign.pose.priors import (
@@ -103,6 +117,11 @@ __all__ = [
     "PolishResult",
     "levenberg_marquardt_poses",
     "polish_poses",
+    "CrossFitResult",
+    "cross_fit_poses",
+    "SpinSearchResult",
+    "search_spin",
+    "turn_about_axis",
     "align_scale_shift",
     "scale_shift_invariant_depth_loss",
     "grouped_scale_shift_invariant_depth_loss",

@@ -19,6 +19,14 @@ Cameras are independent given the field, so each keeps its own ``lambda`` and st
 this with field training is block-coordinate descent of the joint problem (``benchmarks/bench_pose.py
 --polish``): the field re-fits the poses, the poses re-fit the field.
 
+That alternation stalls because a field memorises every camera it is trained on at the pose it was given.
+Measured on the default can (128 px, 100 views, each camera orbited about the can's axis by N(0, 3 deg), a
+field trained 2000 steps at those poses): the loss of a camera over turns of +-10 deg has its minimum at the
+pose it was trained at (5 of 10 cameras exactly there), while a field trained on the other half of the
+cameras puts the minimum near the true pose. :func:`cross_fit_poses` therefore refines each fold of cameras
+against fresh fields trained without it, and :func:`search_spin` gives cameras whose spin about an object's
+symmetry axis is beyond the print's basin (those that see mostly a can's ringed lid) a global 1-D search.
+
 Example:
     >>> from codesign.pose.gauss_newton import levenberg_marquardt_poses
     >>> # res = levenberg_marquardt_poses(field, views, views.c2w, pivot=centre, translation_scale=0.2,
@@ -37,7 +45,10 @@ from codesign.geometry.camera import pixel_rays
 from codesign.pose.refine import PoseRefiner, _frozen, mask_box
 from codesign.render.renderer import render_rays
 
-__all__ = ["LMResult", "PolishResult", "levenberg_marquardt_poses", "polish_poses"]
+__all__ = [
+    "CrossFitResult", "LMResult", "PolishResult", "SpinSearchResult", "cross_fit_poses", "levenberg_marquardt_poses",
+    "polish_poses", "search_spin",
+]
 
 
 @dataclass
@@ -249,7 +260,8 @@ def polish_poses(
     error 2.75 -> 2.39 -> 2.33 deg over two rounds of 6 iterations (~160 s each on 2 cores). What it does not
     fix is a can's spin: a field fitted to cameras spun by a few degrees each learns the label's print blurred,
     and then pins no camera's spin (64 px, 24 views, cameras spun by N(0, 3 deg) about the can's axis, a field
-    trained at those poses: LM takes their spread of 3.49 deg only to 3.33 deg).
+    trained at those poses: LM takes their spread of 3.49 deg only to 3.33 deg). :func:`cross_fit_poses` does
+    better (module docs).
     """
     from codesign.optim.train import train_field
 
@@ -273,3 +285,211 @@ def polish_poses(
         poses = out.c2w
         lms.append(out)
     return PolishResult(c2w=poses, rounds=lms, refits=refits)
+
+
+@dataclass
+class SpinSearchResult:
+    """Outcome of :func:`search_spin`.
+
+    Attributes:
+        c2w: (N, 4, 4) the cameras turned to their chosen angles.
+        turn_deg: (N,) the chosen turn of every camera (0 where no candidate beat the current pose enough).
+        offsets_deg: (A,) the candidate turns.
+        losses: (N, A) each camera's mean squared residual at every candidate.
+    """
+
+    c2w: Tensor
+    turn_deg: Tensor
+    offsets_deg: Tensor
+    losses: Tensor
+
+
+def turn_about_axis(c2w: Tensor, angle: Tensor, axis: Tensor, pivot: Tensor) -> Tensor:
+    """(..., 4, 4) cameras orbited by ``angle`` (radians, broadcast against ``c2w``'s batch) about the world
+    ``axis`` through ``pivot``: orientation and centre turn together, so the object is seen from another side."""
+    from codesign.geometry.lie import so3_exp
+
+    axis = torch.nn.functional.normalize(torch.as_tensor(axis, dtype=c2w.dtype), dim=0)
+    R = so3_exp(angle.to(c2w.dtype)[..., None] * axis)
+    out = c2w.clone()
+    out[..., :3, :3] = R @ c2w[..., :3, :3]
+    out[..., :3, 3] = (R @ (c2w[..., :3, 3] - pivot)[..., None])[..., 0] + pivot
+    return out
+
+
+def search_spin(
+    field_fn,
+    views: ViewDataset,
+    c2w: Tensor,
+    *,
+    pivot: Tensor,
+    render_kw: dict,
+    axis=(0.0, 0.0, 1.0),
+    span_deg: float = 25.0,
+    step_deg: float = 1.0,
+    min_gain: float = 0.03,
+    rays_per_view: int | None = 1024,
+    mask_weight: float = 1.0,
+    dilate: int | None = 4,
+    offsets_per_batch: int = 8,
+    seed: int = 0,
+) -> SpinSearchResult:
+    """Orbit each camera about the object's ``axis`` through ``pivot`` to the angle where the frozen field best
+    explains its image: an exhaustive 1-D search over ``[-span_deg, span_deg]`` in ``step_deg`` steps.
+
+    For an object that is nearly symmetric about an axis (a can), the turn about that axis is the pose error
+    that local refinement cannot remove once it exceeds the width of the print's basin: a camera that sees
+    mostly the can's ringed lid keeps a spin error of 15-20 deg through joint training and LM. The search
+    scores every candidate on the same rays (colour and opacity-vs-mask residuals as in
+    :func:`levenberg_marquardt_poses`, forward passes only) and takes the best one only if it lowers the
+    camera's loss by more than the fraction ``min_gain``; otherwise the camera stays where it is. Follow it
+    with :func:`levenberg_marquardt_poses` for the remaining sub-step error. Against a field that has seen the
+    camera the search finds the pose it was trained at (:func:`cross_fit_poses` gives it one that has not).
+    """
+    n = len(views)
+    if c2w.shape != (n, 4, 4):
+        raise ValueError(f"search_spin: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
+    if not (span_deg > 0 and step_deg > 0 and min_gain >= 0 and offsets_per_batch >= 1):
+        raise ValueError("search_spin: need span_deg > 0, step_deg > 0, min_gain >= 0 and offsets_per_batch >= 1")
+    kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "ndc")}
+    dtype = c2w.dtype
+    bg = torch.tensor(views.background, dtype=dtype)
+    pivot = torch.as_tensor(pivot, dtype=dtype)
+    axis = torch.as_tensor(axis, dtype=dtype)
+    k = int(round(span_deg / step_deg))
+    offsets = torch.arange(-k, k + 1, dtype=torch.float64) * float(step_deg)
+    gen = torch.Generator().manual_seed(int(seed))
+    losses = torch.zeros(n, offsets.numel(), dtype=torch.float64)
+    with _frozen(field_fn), torch.no_grad():
+        for i in range(n):
+            pix = _view_pixels(views, i, dilate, rays_per_view, gen)
+            for s0 in range(0, offsets.numel(), int(offsets_per_batch)):
+                off = offsets[s0:s0 + int(offsets_per_batch)]
+                P = turn_about_axis(c2w[i].expand(off.numel(), 4, 4), torch.deg2rad(off), axis, pivot)
+                b = _Batch(views, [i] * off.numel(), [pix] * off.numel(),
+                           mask_weight if views.masks is not None else 0.0, dtype)
+                o, d = b.rays(views, P)
+                r = b.residual(render_rays(o, d, field_fn, background=bg, early_stop_eps=0.0, **kw))
+                losses[i, s0:s0 + off.numel()] = b.per_view_loss(r).to(torch.float64)
+    here = losses[:, k]
+    best, arg = losses.min(-1)
+    take = best < (1.0 - float(min_gain)) * here
+    turn = torch.where(take, offsets[arg], torch.zeros_like(here))
+    out = turn_about_axis(c2w.detach(), torch.deg2rad(turn), axis, pivot)
+    return SpinSearchResult(c2w=out, turn_deg=turn, offsets_deg=offsets, losses=losses)
+
+
+@dataclass
+class CrossFitResult:
+    """Outcome of :func:`cross_fit_poses`: the final poses, the folds, per round each fold's LM result
+    (``rounds[r][k]`` refined the cameras ``folds[k]``) and its field's training PSNR, and the spin searches
+    (fold by fold, for the rounds that ran one)."""
+
+    c2w: Tensor
+    folds: list[list[int]]
+    rounds: list[list[LMResult]]
+    fold_psnr: list[list[float]]
+    searches: list[SpinSearchResult] = dc_field(default_factory=list)
+
+
+def cross_fit_poses(
+    make_field,
+    views: ViewDataset,
+    c2w: Tensor,
+    *,
+    pivot: Tensor,
+    translation_scale: float,
+    folds: int = 2,
+    rounds: int = 2,
+    field_steps: int = 2000,
+    field_lr: float = 1e-2,
+    lm_iterations: int = 6,
+    rays_per_view: int | None = 2048,
+    mask_weight: float = 1.0,
+    seed: int = 0,
+    callback=None,
+    spin_axis=None,
+    spin_span_deg: float = 25.0,
+    spin_rounds: int = 1,
+    **train_kw,
+) -> CrossFitResult:
+    """Refine every camera against a field that never saw it: K-fold cross-fitting of the poses.
+
+    A field trained on a camera memorises that camera's image at whatever pose it is given: the loss of the
+    frozen field over small turns of the camera is lowest at the pose it was trained with, so
+    :func:`levenberg_marquardt_poses` against it leaves the error where it is. The cameras are split into
+    ``folds`` interleaved groups; each round trains, for every fold, a fresh field (``make_field()``,
+    ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr``) on the other folds' cameras at
+    the current poses, then moves the fold's cameras by LM against it. The fields only ever see other cameras,
+    so each camera is pulled toward the consensus of the rest. ``train_kw`` go to ``train_field``
+    (``batch_rays``, ``n_samples``, ``occupancy``, ``random_background``, ...). After the last round train the
+    final field on all views at ``result.c2w``.
+
+    Measured (default can, 100 views at 128 px, BARF noise 0.15, from the poses after joint training and two
+    :func:`polish_poses` rounds; 2 folds, fields of 2000 steps, LM on 2048 rays per view): mean rotation error
+    2.33 -> 2.17 -> 2.02 -> 1.92 deg over three rounds (~9.5 min each on 2 cores), up to each camera's spin
+    about the can's axis 0.67 -> 0.34 deg and 2.28 -> 1.20 % of the object size. A fourth round with
+    :func:`search_spin` first: 1.92 -> 1.46 deg (cameras above 55 deg elevation 5.58 -> 3.22 deg).
+
+    Args:
+        make_field: a callable returning a fresh, untrained field (called ``folds * rounds`` times).
+        views: every camera's image and mask.
+        c2w: (N, 4, 4) the current poses (e.g. after :func:`codesign.pose.joint.train_joint`).
+        pivot, translation_scale: the twist's parametrisation (:func:`levenberg_marquardt_poses`).
+        folds: number of groups (>= 2); each field is trained on ``(folds - 1) / folds`` of the cameras.
+        rounds: cross-fitting rounds.
+        callback: called as ``callback(round, poses)`` after every round.
+        spin_axis: an object's axis of (near) symmetry, e.g. ``(0, 0, 1)`` for a can standing on z: in the
+            first ``spin_rounds`` rounds every fold's cameras are first orbited about it by
+            :func:`search_spin` (``+-spin_span_deg``) against the fold's field, then refined by LM.
+    """
+    from codesign.optim.train import train_field
+
+    n = len(views)
+    if c2w.shape != (n, 4, 4):
+        raise ValueError(f"cross_fit_poses: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
+    if not 2 <= int(folds) <= n:
+        raise ValueError(f"cross_fit_poses: folds must be between 2 and the number of views ({n}), got {folds}")
+    if rounds < 1 or field_steps < 1:
+        raise ValueError(f"cross_fit_poses: need rounds >= 1 and field_steps >= 1, got {rounds}, {field_steps}")
+    taken = {"steps", "lr", "mask_loss_weight", "ray_transform", "extra_param_groups"}
+    bad = sorted(taken & set(train_kw))
+    if bad:
+        raise ValueError(f"cross_fit_poses: {', '.join(bad)} are set by cross_fit_poses, not as keywords")
+    train_kw.setdefault("progress", False)
+    groups = [list(range(k, n, int(folds))) for k in range(int(folds))]
+    poses = c2w.detach().clone()
+    out = CrossFitResult(c2w=poses, folds=groups, rounds=[], fold_psnr=[])
+    searches = out.searches
+    for r in range(int(rounds)):
+        lms, psnrs = [], []
+        new = poses.clone()
+        for k, held in enumerate(groups):
+            seen = [i for i in range(n) if i % int(folds) != k]
+            ds = views.subset(seen)
+            ds.c2w = poses[seen].to(views.c2w.dtype)
+            field = make_field()
+            res = train_field(field, ds, steps=int(field_steps), lr=field_lr, mask_loss_weight=mask_weight,
+                              seed=seed + 1000 * r + k, **train_kw)
+            rkw = {key: res.render_kwargs[key] for key in ("near", "far", "aabb", "n_samples") if key in res.render_kwargs}
+            start = poses[held]
+            if spin_axis is not None and r < int(spin_rounds):
+                found = search_spin(field, views.subset(held), start, pivot=pivot, axis=spin_axis,
+                                    span_deg=spin_span_deg, mask_weight=mask_weight, seed=seed + r,
+                                    render_kw={**rkw, "occupancy": res.render_kwargs.get("occupancy")})
+                start = found.c2w
+                searches.append(found)
+            lm = levenberg_marquardt_poses(field, views.subset(held), start, pivot=pivot,
+                                           translation_scale=translation_scale, render_kw=rkw,
+                                           iterations=lm_iterations, rays_per_view=rays_per_view,
+                                           mask_weight=mask_weight, seed=seed + r)
+            new[held] = lm.c2w
+            lms.append(lm)
+            psnrs.append(float(res.psnr))
+        poses = new
+        out.rounds.append(lms)
+        out.fold_psnr.append(psnrs)
+        if callback is not None:
+            callback(r, poses)
+    out.c2w = poses
+    return out
