@@ -429,7 +429,9 @@ def cross_fit_poses(
     :func:`polish_poses` rounds; 2 folds, fields of 2000 steps, LM on 2048 rays per view): mean rotation error
     2.33 -> 2.17 -> 2.02 -> 1.92 deg over three rounds (~9.5 min each on 2 cores), up to each camera's spin
     about the can's axis 0.67 -> 0.34 deg and 2.28 -> 1.20 % of the object size. A fourth round with
-    :func:`search_spin` first: 1.92 -> 1.46 deg (cameras above 55 deg elevation 5.58 -> 3.22 deg).
+    :func:`search_spin` first: 1.92 -> 1.46 deg (cameras above 55 deg elevation 5.58 -> 3.22 deg). The whole
+    benchmark (``--polish 2 --cross-fit 3 --spin-rounds 2``): 2.28 -> 1.82 -> 1.69 -> 1.63 deg, camera centres
+    5.46 -> 3.77 %, modulo spin 0.33 deg / 1.09 %, held-out PSNR 33.61 dB (33.88 with the true poses).
 
     Args:
         make_field: a callable returning a fresh, untrained field (called ``folds * rounds`` times).
