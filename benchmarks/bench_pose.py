@@ -162,7 +162,8 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--polish-rays", type=int, default=1024, help="rays per view in each LM round")
     p.add_argument("--cross-fit", type=int, default=0,
                    help="after joint training (and polish): this many cross-fitting rounds, each camera refined by LM "
-                        "against fresh fields trained without its fold (cross_fit_poses); the reported field is then "
+                        "against fresh fields trained without its fold (cross_fit_poses; --polish-iterations LM "
+                        "iterations); the reported field is then "
                         "trained afresh for --steps on all views at the final poses")
     p.add_argument("--folds", type=int, default=2, help="--cross-fit: number of camera folds")
     p.add_argument("--cross-fit-steps", type=int, default=2000, help="--cross-fit: training steps of each fold's field")
@@ -288,7 +289,6 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
             ds_final.c2w = poses.to(ds.c2w.dtype)
             field, _ = _field(ds, a, False)
             res = train_field(field, ds_final, steps=a.steps, lr=lr, mask_loss_weight=a.mask_weight, **kw)
-            res.steps = a.steps
         return field, res, time.perf_counter() - t0, poses
     field, cbs = _field(ds, a, c2f)
     kw = {}

@@ -462,7 +462,6 @@ def cross_fit_poses(
     groups = [list(range(k, n, int(folds))) for k in range(int(folds))]
     poses = c2w.detach().clone()
     out = CrossFitResult(c2w=poses, folds=groups, rounds=[], fold_psnr=[])
-    searches = out.searches
     for r in range(int(rounds)):
         lms, psnrs = [], []
         new = poses.clone()
@@ -474,14 +473,14 @@ def cross_fit_poses(
             res = train_field(field, ds, steps=int(field_steps), lr=field_lr, mask_loss_weight=mask_weight,
                               seed=seed + 1000 * r + k, **train_kw)
             rkw = {key: res.render_kwargs[key] for key in ("near", "far", "aabb", "n_samples") if key in res.render_kwargs}
-            start = poses[held]
+            start, held_views = poses[held], views.subset(held)
             if spin_axis is not None and r < int(spin_rounds):
-                found = search_spin(field, views.subset(held), start, pivot=pivot, axis=spin_axis,
+                found = search_spin(field, held_views, start, pivot=pivot, axis=spin_axis,
                                     span_deg=spin_span_deg, mask_weight=mask_weight, seed=seed + r,
                                     render_kw={**rkw, "occupancy": res.render_kwargs.get("occupancy")})
                 start = found.c2w
-                searches.append(found)
-            lm = levenberg_marquardt_poses(field, views.subset(held), start, pivot=pivot,
+                out.searches.append(found)
+            lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot,
                                            translation_scale=translation_scale, render_kw=rkw,
                                            iterations=lm_iterations, rays_per_view=rays_per_view,
                                            mask_weight=mask_weight, seed=seed + r)
