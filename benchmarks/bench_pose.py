@@ -43,6 +43,11 @@ Parts (``--parts``, default all, each printed and written to ``benchmarks/result
   spun, so that angle is only pinned by the label's print); held-out PSNR after test-time pose optimisation
   (held-out poses initialised through the train alignment); error curve every 100 steps.
 * ``noc2f``  — the same without the c2f window (ablation).
+* ``ident`` (not in the default list) — which cameras' poses the views pin at all: per camera the rotation
+  standard deviation along its least-pinned axis from :func:`~codesign.pose.gauss_newton.pose_information`
+  (Cramer-Rao, against a field trained on the other half of the cameras at the true poses: a field that saw a
+  camera has memorised its pose), at the true poses; ``--ident-from`` a ``joint`` / ``noc2f`` result does the
+  same at its refined poses and splits its errors into cameras at most ``--pinned-deg`` and the rest.
 * ``codesign`` (not in the default list) — the default scene (``scenes/default.toml``, base trained
   ``--cd-train-seconds``): co-design on the optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``)
   and refined (``refine_frame_poses``) object poses, each scored by the held-out IoU of the frozen estimator.
@@ -59,8 +64,10 @@ The default scene's views at BARF's noise (~25 min on 2 cores for the three part
         --field scene --samples 64 --batch 2048 --random-background --occupancy --init silhouette \
         --hold-orbit 2 --polish 2 --pose-lr 3e-3 --threads 2 --suffix _scene128
 
-and with cross-fitting after the polish (``--parts joint``, ~50 min more): ``--cross-fit 3 --spin-rounds 2
---suffix _scene128_cf``.
+and with cross-fitting after the polish (``--parts joint``, ~50 min more; ``--parts noc2f`` for the ablation,
+~75 min): ``--cross-fit 3 --spin-rounds 2 --suffix _scene128_cf``. Identifiability of the true and of those
+refined poses (~10 min): the same scene options with ``--parts ident --ident-rays 2048 --ident-from
+benchmarks/results/pose_joint_scene128_cf.json --suffix _scene128``.
 
 Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
 the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
@@ -105,7 +112,7 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import cross_fit_poses, polish_poses
+from codesign.pose.gauss_newton import cross_fit_poses, polish_poses, pose_information
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -171,6 +178,12 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--spin-rounds", type=int, default=0,
                    help="--cross-fit: in its first this many rounds, search each camera's spin about the can's axis "
                         "(+-25 deg, search_spin) before LM")
+    p.add_argument("--pinned-deg", type=float, default=1.0,
+                   help="identifiability: a camera counts as pinned when its rotation std (pose_information) is "
+                        "at most this (deg)")
+    p.add_argument("--ident-rays", type=int, default=4096, help="identifiability: rays per view")
+    p.add_argument("--ident-from", default="",
+                   help="ident part: a joint/noc2f result JSON whose refined poses are split by the true field's flags")
     p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
     p.add_argument("--supersample", type=int, default=1, help="render_views supersample (anti-aliased views)")
     p.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
@@ -449,6 +462,91 @@ def part_true(a, mesh, train, test) -> dict:
     return out
 
 
+def _information(field, views, c2w: torch.Tensor, res, a):
+    """:func:`pose_information` of ``views`` at ``c2w`` with ``field`` (the render settings it was trained with)."""
+    rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+    centre = 0.5 * (views.aabb[0] + views.aabb[1])
+    return pose_information(field, views, c2w, pivot=centre, translation_scale=a.distance, render_kw=rkw,
+                            mask_weight=a.mask_weight, rays_per_view=a.ident_rays)
+
+
+def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, size: float, limit: float) -> dict:
+    """Errors of ``c2w`` (after the all-camera alignment) over the cameras whose rotation std is at most ``limit``
+    deg and over the rest, and the rank correlation of std with the error."""
+    from scipy.stats import spearmanr
+
+    from codesign.geometry.align import align_cameras
+
+    al, _ = align_cameras(c2w.double(), true.double())
+    rot, dist = pose_errors(al, true.double())
+    pinned = std <= limit
+    out = {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0])}
+    for name, sel in (("pinned", pinned), ("not_pinned", ~pinned)):
+        if sel.any():
+            out[name] = {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
+                         "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
+    return out
+
+
+def _fold_information(views, c2w: torch.Tensor, a) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
+    a field trained (``--cross-fit-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
+    a camera has memorised it at its pose, so its bound measures that memory, not what the image pins."""
+    n = len(views)
+    std, axis, noise = torch.empty(n, dtype=torch.float64), torch.empty(n, 3, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
+    lr = a.lr if a.lr > 0 else 1e-2
+    for k in range(2):
+        held = list(range(k, n, 2))
+        seen = [i for i in range(n) if i % 2 != k]
+        ds = _padded(views.subset(seen), a)
+        ds.c2w = c2w[seen].to(views.c2w.dtype)
+        field, _ = _field(ds, a, False)
+        res = train_field(field, ds, steps=a.cross_fit_steps, lr=lr, mask_loss_weight=a.mask_weight, batch_rays=a.batch,
+                          n_samples=a.samples, occupancy=a.occupancy, random_background=a.random_background,
+                          seed=a.seed + k, progress=False)
+        info = _information(field, views.subset(held), c2w[held].to(views.c2w.dtype), res, a)
+        std[held] = info.rotation_std_deg()
+        axis[held] = info.weakest_rotation_axis(c2w[held].double())
+        noise[held] = info.noise
+    return std, axis, noise
+
+
+def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor, views) -> dict:
+    """Summary of :func:`_fold_information`: rotation std per camera (deg), its quantiles below / above 55 deg
+    elevation, the weakest axis' z component (1: the can's axis), and the held-out residual variance."""
+    c = views.c2w[:, :3, 3].double() - (0.5 * (views.aabb[0] + views.aabb[1])).double()
+    el = torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
+    q = lambda x: {f"q{int(p * 100)}": float(x.quantile(p)) for p in (0.1, 0.5, 0.9)}  # noqa: E731
+    return {"rotation_std_deg": [round(float(x), 4) for x in std], "weakest_axis_z": [round(float(x), 3) for x in axis[:, 2].abs()],
+            "std_deg_below_55": q(std[el < 55]), "std_deg_above_55": q(std[el >= 55]),
+            "weakest_axis_z_median": float(axis[:, 2].abs().median()),
+            "heldout_residual_variance_mean": float(noise.mean())}
+
+
+def part_ident(a, mesh, train, test) -> dict:
+    """Which cameras' poses the default views pin: :func:`pose_information` of each camera against a field
+    trained on the other half of the cameras (true poses), at its true pose. With ``--ident-from`` the same at
+    that result's refined poses (their held-out residual variance against the truth's says whether the images
+    tell the two apart), and the refined errors split by the true-pose flags."""
+    t0 = time.perf_counter()
+    std, axis, noise = _fold_information(train, train.c2w, a)
+    out = {"part": "ident", "true_poses": _identifiability(std, axis, noise, train)}
+    out["true_poses"]["pinned_count"] = int((std <= a.pinned_deg).sum())
+    if a.ident_from:
+        run = json.loads(Path(a.ident_from).read_text())["runs"][0]
+        rows = torch.tensor(run["refined_c2w"], dtype=torch.float64).reshape(-1, 3, 4)
+        if rows.shape[0] != len(train):
+            raise SystemExit(f"bench_pose: {a.ident_from} has {rows.shape[0]} cameras, the scene {len(train)}")
+        est = torch.eye(4, dtype=torch.float64).repeat(len(rows), 1, 1)
+        est[:, :3] = rows
+        s2, ax2, n2 = _fold_information(train, est, a)
+        out["from"] = a.ident_from
+        out["refined_poses"] = _identifiability(s2, ax2, n2, train)
+        out["refined_split_by_true_field"] = _split_by_pinned(std, est, train.c2w, _object_size(mesh), a.pinned_deg)
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
 def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     noisy = _noisy(train.c2w, a, noise)
     ds = train.subset(list(range(len(train))))
@@ -549,7 +647,7 @@ def part_codesign(a) -> dict:
 
 def _summary(out: dict) -> dict:
     """What is printed: everything but the arguments, per-step curves and per-frame rows."""
-    drop = ("args", "curve", "per_frame", "refined_c2w")
+    drop = ("args", "curve", "per_frame", "refined_c2w", "rotation_std_deg", "weakest_axis_z")
     clean = lambda d: {k: (clean(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in drop}  # noqa: E731
     res = clean(out)
     if "runs" in out:
@@ -572,11 +670,13 @@ def main(argv=None) -> int:
             out = part_true(a, mesh, train, test)
         elif part == "codesign":
             out = part_codesign(a)
+        elif part == "ident":
+            out = part_ident(a, mesh, train, test)
         elif part in ("joint", "noc2f"):
             runs = [part_joint(a, mesh, train, test, c2f=part == "joint", noise=n) for n in noises]
             out = {"part": part, "runs": runs}
         else:
-            print(f"unknown part {part!r}; use true, joint, noc2f, codesign", file=sys.stderr)
+            print(f"unknown part {part!r}; use true, joint, noc2f, codesign, ident", file=sys.stderr)
             return 2
         out["args"] = vars(a)
         atomic_write_text(RESULTS / f"pose_{part}{a.suffix}.json", json.dumps(out, indent=2))

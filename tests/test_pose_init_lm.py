@@ -13,6 +13,7 @@ from codesign.geometry.camera import Intrinsics, invert_pose, project_points
 from codesign.geometry.lie import se3_exp
 from codesign.pose.gauss_newton import levenberg_marquardt_poses
 from codesign.pose.init import aim_at_silhouettes, nearest_point
+from codesign.render.renderer import render_image
 from tests.test_pose import AABB, KW, blob, orbit, render_set
 
 
@@ -159,3 +160,58 @@ def test_search_spin_orbits_cameras_back_by_angles_beyond_lm_reach_and_leaves_go
         search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, step_deg=0.0)
     with pytest.raises(ValueError, match=r"c2w must be \(3, 4, 4\)"):
         search_spin(blob, views, start[:1], pivot=torch.zeros(3), render_kw=KW)
+
+
+def _with_noise(views: ViewDataset, sigma: float, seed: int) -> ViewDataset:
+    """The views with N(0, sigma^2) added to every pixel channel (the noise the Cramer-Rao bound assumes)."""
+    g = torch.Generator().manual_seed(seed)
+    out = views.subset(list(range(len(views))))
+    out.images = views.images + sigma * torch.randn(views.images.shape, generator=g)
+    return out
+
+
+def _ringed(x, d):
+    """An ellipsoid symmetric about z, coloured by height only: a camera's spin about z is not in its image."""
+    r = ((x[:, 0] ** 2 + x[:, 1] ** 2) / 0.04**2 + x[:, 2] ** 2 / 0.05**2).sqrt()
+    sigma = 300.0 * torch.sigmoid((1.0 - r) / 0.05)
+    rgb = 0.5 + 0.4 * torch.sin(150.0 * x[:, 2:3] + torch.tensor([0.0, 2.0, 4.0], dtype=x.dtype))
+    return sigma, rgb
+
+
+def test_pose_information_predicts_the_scatter_of_lm_poses_on_noisy_images():
+    """The Cramer-Rao covariance matches how far LM's poses scatter over noise draws (colour residuals only)."""
+    from codesign.pose.gauss_newton import pose_information
+
+    views, _ = _views(2, 16)
+    sigma = 0.02
+    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, mask_weight=0.0, rays_per_view=None)
+    info = pose_information(blob, _with_noise(views, sigma, 0), views.c2w, **kw)
+    assert info.covariance.shape == (2, 6, 6) and info.rays.tolist() == [256, 256]
+    assert torch.allclose(info.noise, torch.full((2,), sigma**2, dtype=torch.float64), rtol=0.2)
+    predicted = torch.diagonal(info.covariance[:, 3:, 3:], dim1=1, dim2=2).sum(-1)  # E[angle^2] (rad^2)
+    sq = []
+    for s in range(1, 9):
+        out = levenberg_marquardt_poses(blob, _with_noise(views, sigma, s), views.c2w, iterations=4, **kw)
+        sq.append(torch.deg2rad(pose_errors(out.c2w.double(), views.c2w.double())[0]) ** 2)
+    measured = torch.stack(sq).mean(0)  # (2,) per camera over 8 draws
+    ratio = (measured / predicted).sqrt()
+    assert float(ratio.min()) > 0.6 and float(ratio.max()) < 1.6, ratio
+    assert float(info.rotation_std_deg().max()) < 0.5
+
+
+def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
+    from codesign.pose.gauss_newton import pose_information
+
+    K = Intrinsics.from_fov(math.radians(40), 16, 16)
+    c2w = orbit(2)
+    images = torch.stack([render_image(_ringed, K, c, **KW)["rgb"] for c in c2w])
+    views = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
+    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, rays_per_view=None)
+    sym = pose_information(_ringed, _with_noise(views, 0.02, 0), c2w, **kw)
+    tex_views, _ = _views(2, 16)
+    tex = pose_information(blob, _with_noise(tex_views, 0.02, 0), tex_views.c2w, **kw)
+    assert float(sym.rotation_std_deg().min()) > 100 * float(tex.rotation_std_deg().max())
+    axis = sym.weakest_rotation_axis(c2w)
+    assert float(axis[:, 2].abs().min()) > 0.99  # about the object's axis
+    with pytest.raises(ValueError, match=r"c2w must be \(2, 4, 4\)"):
+        pose_information(blob, views, c2w[:1], **kw)

@@ -31,6 +31,8 @@ A field trained on a camera memorises that camera's image at whatever pose it wa
 leaves the error in place; :func:`cross_fit_poses` refines each fold of cameras against fresh fields trained
 without it, and :func:`search_spin` orbits a camera about an object's symmetry axis to the best of a grid of
 angles when the spin error is beyond the print's basin (``--cross-fit 3 --spin-rounds 2``).
+:func:`pose_information` says, per camera, how far its image pins its pose at all (the Cramer-Rao covariance
+of the twist given a field) and along which axis it does not, so that unpinned cameras are flagged, not trusted.
 """
 
 from codesign.pose.evaluate import (
@@ -47,10 +49,12 @@ from codesign.pose.gauss_newton import (
     CrossFitResult,
     LMResult,
     PolishResult,
+    PoseInformation,
     SpinSearchResult,
     cross_fit_poses,
     levenberg_marquardt_poses,
     polish_poses,
+    pose_information,
     search_spin,
     turn_about_axis,
 )
@@ -122,6 +126,8 @@ __all__ = [
     "SpinSearchResult",
     "search_spin",
     "turn_about_axis",
+    "PoseInformation",
+    "pose_information",
     "align_scale_shift",
     "scale_shift_invariant_depth_loss",
     "grouped_scale_shift_invariant_depth_loss",

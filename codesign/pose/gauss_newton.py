@@ -26,6 +26,8 @@ pose it was trained at (5 of 10 cameras exactly there), while a field trained on
 cameras puts the minimum near the true pose. :func:`cross_fit_poses` therefore refines each fold of cameras
 against fresh fields trained without it, and :func:`search_spin` gives cameras whose spin about an object's
 symmetry axis is beyond the print's basin (those that see mostly a can's ringed lid) a global 1-D search.
+:func:`pose_information` turns the same residuals and Jacobians into each camera's Cramer-Rao covariance: which
+cameras the images pin at all, and along which axis they do not.
 
 Example:
     >>> from codesign.pose.gauss_newton import levenberg_marquardt_poses
@@ -46,8 +48,8 @@ from codesign.pose.refine import PoseRefiner, _frozen, mask_box
 from codesign.render.renderer import render_rays
 
 __all__ = [
-    "CrossFitResult", "LMResult", "PolishResult", "SpinSearchResult", "cross_fit_poses", "levenberg_marquardt_poses",
-    "polish_poses", "search_spin",
+    "CrossFitResult", "LMResult", "PolishResult", "PoseInformation", "SpinSearchResult", "cross_fit_poses",
+    "levenberg_marquardt_poses", "polish_poses", "pose_information", "search_spin",
 ]
 
 
@@ -116,6 +118,35 @@ class _Batch:
         return torch.zeros(n, dtype=sq.dtype).index_add_(0, self.view, sq) / torch.bincount(self.view, minlength=n).to(sq.dtype)
 
 
+def _render_residual(field_fn, views: ViewDataset, b: _Batch, P: Tensor, bg: Tensor, kw: dict, pivot: Tensor,
+                     translation_scale: float, grad: bool):
+    """Residuals of batch ``b`` at poses ``P``; with ``grad`` also the per-ray refiner whose ``delta`` they depend
+    on (every ray has its own copy of its view's twist, so a summed gradient is the per-ray Jacobian)."""
+    o, d = b.rays(views, P)
+    if not grad:
+        with torch.no_grad():
+            return b.residual(render_rays(o, d, field_fn, background=bg, early_stop_eps=0.0, **kw)), None
+    per_ray = PoseRefiner(o.shape[0], mode="camera", poses=P[b.view], pivot=pivot,
+                          translation_scale=translation_scale).to(P.dtype)
+    o2, d2 = per_ray(torch.arange(o.shape[0]), o, d)
+    return b.residual(render_rays(o2, d2, field_fn, background=bg, early_stop_eps=0.0, **kw)), per_ray
+
+
+def _normal_equations(b: _Batch, r: Tensor, per_ray: PoseRefiner) -> tuple[Tensor, Tensor, Tensor]:
+    """Per view of ``b``: ``J^T J`` (m, 6, 6), ``J^T r`` (m, 6) and the sum of squared residuals (m,), float64;
+    one backward pass per residual channel."""
+    J = torch.empty(r.shape[0], r.shape[1], 6, dtype=torch.float64)
+    for k in range(r.shape[1]):
+        (g,) = torch.autograd.grad(r[:, k].sum(), per_ray.delta, retain_graph=k + 1 < r.shape[1])
+        J[:, k] = g.to(torch.float64)
+    rr = r.detach().to(torch.float64)
+    m = len(b.idx)
+    H = torch.zeros(m, 6, 6, dtype=torch.float64).index_add_(0, b.view, J.transpose(1, 2) @ J)
+    gvec = torch.zeros(m, 6, dtype=torch.float64).index_add_(0, b.view, (J.transpose(1, 2) @ rr[..., None])[..., 0])
+    sq = torch.zeros(m, dtype=torch.float64).index_add_(0, b.view, (rr**2).sum(-1))
+    return H, gvec, sq
+
+
 def levenberg_marquardt_poses(
     field_fn,
     views: ViewDataset,
@@ -173,14 +204,7 @@ def levenberg_marquardt_poses(
     res = LMResult(c2w=poses)
 
     def render(b: _Batch, P: Tensor, grad: bool):
-        o, d = b.rays(views, P)
-        if not grad:
-            with torch.no_grad():
-                return b.residual(render_rays(o, d, field_fn, background=bg, early_stop_eps=0.0, **kw)), None
-        per_ray = PoseRefiner(o.shape[0], mode="camera", poses=P[b.view], pivot=pivot,
-                              translation_scale=translation_scale).to(dtype)
-        o2, d2 = per_ray(torch.arange(o.shape[0]), o, d)
-        return b.residual(render_rays(o2, d2, field_fn, background=bg, early_stop_eps=0.0, **kw)), per_ray
+        return _render_residual(field_fn, views, b, P, bg, kw, pivot, translation_scale, grad)
 
     with _frozen(field_fn):
         loss_now = torch.zeros(n, dtype=torch.float64)
@@ -193,14 +217,8 @@ def levenberg_marquardt_poses(
             for b in batches:
                 P = poses[b.idx]
                 r, per_ray = render(b, P, True)
-                J = torch.empty(r.shape[0], r.shape[1], 6, dtype=torch.float64)
-                for k in range(r.shape[1]):
-                    (g,) = torch.autograd.grad(r[:, k].sum(), per_ray.delta, retain_graph=k + 1 < r.shape[1])
-                    J[:, k] = g.to(torch.float64)
-                rr = r.detach().to(torch.float64)
+                H, gvec, _ = _normal_equations(b, r, per_ray)
                 m = len(b.idx)
-                H = torch.zeros(m, 6, 6, dtype=torch.float64).index_add_(0, b.view, J.transpose(1, 2) @ J)
-                gvec = torch.zeros(m, 6, dtype=torch.float64).index_add_(0, b.view, (J.transpose(1, 2) @ rr[..., None])[..., 0])
                 # Levenberg-Marquardt: damp each component by its own curvature (Marquardt's scaling).
                 diag = torch.diagonal(H, dim1=1, dim2=2).clamp_min(1e-12)
                 A = H + (lam[b.idx][:, None] * diag)[..., None] * torch.eye(6, dtype=torch.float64)
@@ -377,6 +395,104 @@ def search_spin(
     turn = torch.where(take, offsets[arg], torch.zeros_like(here))
     out = turn_about_axis(c2w.detach(), torch.deg2rad(turn), axis, pivot)
     return SpinSearchResult(c2w=out, turn_deg=turn, offsets_deg=offsets, losses=losses)
+
+
+@dataclass
+class PoseInformation:
+    """Outcome of :func:`pose_information`: how well each camera's image pins its pose, given the field.
+
+    Attributes:
+        information: (N, 6, 6) Fisher information of the twist ``[rho, w]`` (:class:`PoseRefiner`'s, about the
+            pivot; rotation in radians, translation in units of ``translation_scale``): ``J^T J / noise``.
+        noise: (N,) the residual variance per channel at the given pose (squared residuals over rays x
+            channels - 6), the noise level the bound assumes.
+        covariance: (N, 6, 6) its inverse (eigenvalues below ``1e-12`` of the largest count as that floor, so a
+            direction the image does not pin gets a huge but finite variance).
+        rays: (N,) rays that entered each camera's sums.
+    """
+
+    information: Tensor
+    noise: Tensor
+    covariance: Tensor
+    rays: Tensor
+
+    @property
+    def std(self) -> Tensor:
+        """(N, 6) standard deviation of each twist component (radians; units of ``translation_scale``)."""
+        return torch.diagonal(self.covariance, dim1=1, dim2=2).clamp_min(0).sqrt()
+
+    def rotation_std_deg(self) -> Tensor:
+        """(N,) the standard deviation (deg) of the camera's rotation along its least-pinned axis (the largest
+        eigenvalue of the rotation block of the covariance: translation marginalised out)."""
+        return torch.rad2deg(torch.linalg.eigvalsh(self.covariance[:, 3:, 3:])[:, -1].clamp_min(0).sqrt())
+
+    def weakest_rotation_axis(self, c2w: Tensor) -> Tensor:
+        """(N, 3) the least-pinned rotation axis of each camera in world axes (the twist's rotation is in camera
+        axes): for a camera that sees only a can's lid, the can's axis."""
+        _, vec = torch.linalg.eigh(self.covariance[:, 3:, 3:])
+        return (c2w[:, :3, :3].to(vec.dtype) @ vec[:, :, -1:])[..., 0]
+
+
+def pose_information(
+    field_fn,
+    views: ViewDataset,
+    c2w: Tensor,
+    *,
+    pivot: Tensor,
+    translation_scale: float,
+    render_kw: dict,
+    mask_weight: float = 1.0,
+    dilate: int | None = 4,
+    rays_per_view: int | None = 4096,
+    views_per_batch: int = 8,
+    seed: int = 0,
+) -> PoseInformation:
+    """Each camera's pose uncertainty given the frozen field: the Gauss-Newton (Cramer-Rao) covariance
+    ``noise * (J^T J)^-1`` of its twist, from the residuals and Jacobians of :func:`levenberg_marquardt_poses`.
+
+    It says which cameras a photometric refinement can be trusted on and along which direction it cannot: a
+    camera that sees a symmetric part of the object (a can's ringed lid) has a rotation standard deviation
+    orders of magnitude above the others, about the symmetry axis (:meth:`PoseInformation.weakest_rotation_axis`).
+    The bound takes the field as exact and the residuals as independent noise, so it is a floor: the joint
+    problem, where the field can also move, pins poses less. Score cameras against a field that has not seen
+    them (a :func:`cross_fit_poses` fold's field): against the field a camera was trained with, the bound
+    measures how sharply that field memorised its pose (on the default can's 100 views, a median 0.017 deg for
+    every camera, lid views included). Even against fields trained on the other half of the cameras, the default
+    can's bound is 0.024 deg (median) for cameras below 55 deg elevation and 0.027 deg above, about the can's
+    axis (``|z|`` 0.999), while LM against such a true-pose field gets the former to 0.38 deg only and leaves
+    the lid views at 5.6 deg: there the error is set by the field's model error and the loss's local minima,
+    not by pixel noise. Read the values as a ranking and the axis as the weak direction, not as error bars;
+    the residual variance (``noise``) against a field that did not see the camera compares two sets of poses
+    (``benchmarks/bench_pose.py --parts ident``). Arguments as :func:`levenberg_marquardt_poses`.
+    """
+    n = len(views)
+    if c2w.shape != (n, 4, 4):
+        raise ValueError(f"pose_information: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
+    if views_per_batch < 1:
+        raise ValueError(f"pose_information: views_per_batch must be >= 1, got {views_per_batch}")
+    kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
+    dtype = c2w.dtype
+    bg = torch.tensor(views.background, dtype=dtype)
+    gen = torch.Generator().manual_seed(int(seed))
+    pix = [_view_pixels(views, i, dilate, rays_per_view, gen) for i in range(n)]
+    pivot = torch.as_tensor(pivot, dtype=dtype)
+    H = torch.zeros(n, 6, 6, dtype=torch.float64)
+    sq = torch.zeros(n, dtype=torch.float64)
+    dof = torch.zeros(n, dtype=torch.float64)
+    with _frozen(field_fn):
+        for s0 in range(0, n, int(views_per_batch)):
+            g = list(range(s0, min(s0 + int(views_per_batch), n)))
+            b = _Batch(views, g, [pix[i] for i in g], mask_weight if views.masks is not None else 0.0, dtype)
+            r, per_ray = _render_residual(field_fn, views, b, c2w.detach()[g], bg, kw, pivot, translation_scale, True)
+            H[g], _, sq[g] = _normal_equations(b, r, per_ray)
+            dof[g] = torch.bincount(b.view, minlength=len(g)).to(torch.float64) * r.shape[1]
+    noise = sq / (dof - 6.0).clamp_min(1.0)
+    info = H / noise.clamp_min(1e-30)[:, None, None]
+    val, vec = torch.linalg.eigh(info)
+    val = val.clamp_min(1e-12 * val[:, -1:].clamp_min(1e-30))
+    cov = vec @ torch.diag_embed(1.0 / val) @ vec.transpose(1, 2)
+    return PoseInformation(information=info, noise=noise, covariance=cov,
+                           rays=torch.tensor([p.shape[0] for p in pix]))
 
 
 @dataclass
