@@ -353,22 +353,34 @@ def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> to
     return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
 
 
+def _aligned_errors(c2w: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N,) rotation (deg) and centre (m) errors of ``c2w`` after the all-camera alignment to ``true``."""
+    from codesign.geometry.align import align_cameras
+
+    al, _ = align_cameras(c2w.double(), true.double())
+    return pose_errors(al, true.double())
+
+
+def _elevation_deg(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """(N,) each camera's elevation (deg, absolute) above the can's equator through ``centre``."""
+    c = c2w[:, :3, 3].double() - centre.double()
+    return torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
+
+
+def _split_errors(rot: torch.Tensor, dist: torch.Tensor, size: float, groups: dict) -> dict:
+    """Count, mean / median rotation error and mean centre error (fraction of ``size``) of each non-empty group."""
+    return {name: {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
+                   "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
+            for name, sel in groups.items() if sel.any()}
+
+
 def _by_elevation(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor, size: float, limit: float = 55.0) -> dict:
     """Mean errors after the all-camera alignment, split by each true camera's elevation above the can's
     equator: beyond ``limit`` deg a camera sees mostly the can's lid or base, whose rings look the same when it
     spins about the can's axis, so that angle is barely pinned there."""
-    from codesign.geometry.align import align_cameras
-
-    al, (s, _, _) = align_cameras(c2w.double(), true.double())
-    rot, dist = pose_errors(al, true.double())
-    c = true[:, :3, 3].double() - centre.double()
-    el = torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
-    out = {}
-    for name, sel in ((f"below_{limit:g}_deg", el < limit), (f"above_{limit:g}_deg", el >= limit)):
-        if sel.any():
-            out[name] = {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
-                         "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
-    return out
+    rot, dist = _aligned_errors(c2w, true)
+    el = _elevation_deg(true, centre)
+    return _split_errors(rot, dist, size, {f"below_{limit:g}_deg": el < limit, f"above_{limit:g}_deg": el >= limit})
 
 
 def _axis_error_deg(T: torch.Tensor, T_true: torch.Tensor) -> float:
@@ -475,18 +487,10 @@ def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, s
     deg and over the rest, and the rank correlation of std with the error."""
     from scipy.stats import spearmanr
 
-    from codesign.geometry.align import align_cameras
-
-    al, _ = align_cameras(c2w.double(), true.double())
-    rot, dist = pose_errors(al, true.double())
+    rot, dist = _aligned_errors(c2w, true)
     pinned = std <= limit
-    out = {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0])}
-    for name, sel in (("pinned", pinned), ("not_pinned", ~pinned)):
-        if sel.any():
-            out[name] = {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
-                         "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
-    return out
-
+    return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
+            **_split_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
 
 def _fold_information(views, c2w: torch.Tensor, a) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
@@ -514,8 +518,7 @@ def _fold_information(views, c2w: torch.Tensor, a) -> tuple[torch.Tensor, torch.
 def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor, views) -> dict:
     """Summary of :func:`_fold_information`: rotation std per camera (deg), its quantiles below / above 55 deg
     elevation, the weakest axis' z component (1: the can's axis), and the held-out residual variance."""
-    c = views.c2w[:, :3, 3].double() - (0.5 * (views.aabb[0] + views.aabb[1])).double()
-    el = torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
+    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
     q = lambda x: {f"q{int(p * 100)}": float(x.quantile(p)) for p in (0.1, 0.5, 0.9)}  # noqa: E731
     return {"rotation_std_deg": [round(float(x), 4) for x in std], "weakest_axis_z": [round(float(x), 3) for x in axis[:, 2].abs()],
             "std_deg_below_55": q(std[el < 55]), "std_deg_above_55": q(std[el >= 55]),

@@ -31,8 +31,9 @@ A field trained on a camera memorises that camera's image at whatever pose it wa
 leaves the error in place; :func:`cross_fit_poses` refines each fold of cameras against fresh fields trained
 without it, and :func:`search_spin` orbits a camera about an object's symmetry axis to the best of a grid of
 angles when the spin error is beyond the print's basin (``--cross-fit 3 --spin-rounds 2``).
-:func:`pose_information` says, per camera, how far its image pins its pose at all (the Cramer-Rao covariance
-of the twist given a field) and along which axis it does not, so that unpinned cameras are flagged, not trusted.
+:func:`pose_information` gives each camera's Cramer-Rao covariance of its twist given a field and its least
+pinned axis: it flags directions an image does not constrain at all, but on the default can its values are far
+below the errors reached (model error, not pixel noise, limits the poses there).
 """
 
 from codesign.pose.evaluate import (

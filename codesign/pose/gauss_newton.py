@@ -118,6 +118,23 @@ class _Batch:
         return torch.zeros(n, dtype=sq.dtype).index_add_(0, self.view, sq) / torch.bincount(self.view, minlength=n).to(sq.dtype)
 
 
+def _lm_render_kw(render_kw: dict) -> dict:
+    """``render_kw`` for the deterministic, differentiable renders of the pose steps (no jitter, no early stop,
+    no occupancy skipping: a skipped sample has no gradient)."""
+    return {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
+
+
+def _fixed_batches(views: ViewDataset, dtype, *, dilate, rays_per_view, views_per_batch: int, mask_weight: float,
+                   seed: int) -> list[_Batch]:
+    """Every view's rays (:func:`_view_pixels`, seeded once) in groups of ``views_per_batch`` views."""
+    n = len(views)
+    gen = torch.Generator().manual_seed(int(seed))
+    pix = [_view_pixels(views, i, dilate, rays_per_view, gen) for i in range(n)]
+    w = mask_weight if views.masks is not None else 0.0
+    return [_Batch(views, g, [pix[i] for i in g], w, dtype)
+            for g in (list(range(s, min(s + int(views_per_batch), n))) for s in range(0, n, int(views_per_batch)))]
+
+
 def _render_residual(field_fn, views: ViewDataset, b: _Batch, P: Tensor, bg: Tensor, kw: dict, pivot: Tensor,
                      translation_scale: float, grad: bool):
     """Residuals of batch ``b`` at poses ``P``; with ``grad`` also the per-ray refiner whose ``delta`` they depend
@@ -191,13 +208,11 @@ def levenberg_marquardt_poses(
         raise ValueError(
             "levenberg_marquardt_poses: need iterations >= 0, views_per_batch >= 1, damping > 0 and max_step > 0"
         )
-    kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
+    kw = _lm_render_kw(render_kw)
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
-    gen = torch.Generator().manual_seed(int(seed))
-    pix = [_view_pixels(views, i, dilate, rays_per_view, gen) for i in range(n)]
-    groups = [list(range(s, min(s + views_per_batch, n))) for s in range(0, n, views_per_batch)]
-    batches = [_Batch(views, g, [pix[i] for i in g], mask_weight if views.masks is not None else 0.0, dtype) for g in groups]
+    batches = _fixed_batches(views, dtype, dilate=dilate, rays_per_view=rays_per_view, views_per_batch=views_per_batch,
+                             mask_weight=mask_weight, seed=seed)
     pivot = torch.as_tensor(pivot, dtype=dtype)
     poses = c2w.detach().clone()
     lam = torch.full((n,), float(damping), dtype=torch.float64)
@@ -386,8 +401,7 @@ def search_spin(
                 P = turn_about_axis(c2w[i].expand(off.numel(), 4, 4), torch.deg2rad(off), axis, pivot)
                 b = _Batch(views, [i] * off.numel(), [pix] * off.numel(),
                            mask_weight if views.masks is not None else 0.0, dtype)
-                o, d = b.rays(views, P)
-                r = b.residual(render_rays(o, d, field_fn, background=bg, early_stop_eps=0.0, **kw))
+                r, _ = _render_residual(field_fn, views, b, P, bg, kw, pivot, 1.0, False)
                 losses[i, s0:s0 + off.numel()] = b.per_view_loss(r).to(torch.float64)
     here = losses[:, k]
     best, arg = losses.min(-1)
@@ -450,9 +464,9 @@ def pose_information(
     """Each camera's pose uncertainty given the frozen field: the Gauss-Newton (Cramer-Rao) covariance
     ``noise * (J^T J)^-1`` of its twist, from the residuals and Jacobians of :func:`levenberg_marquardt_poses`.
 
-    It says which cameras a photometric refinement can be trusted on and along which direction it cannot: a
-    camera that sees a symmetric part of the object (a can's ringed lid) has a rotation standard deviation
-    orders of magnitude above the others, about the symmetry axis (:meth:`PoseInformation.weakest_rotation_axis`).
+    A camera whose image does not change along some direction gets a standard deviation orders of magnitude
+    above the others along it (tested: an ellipsoid coloured by height only, spin about its axis ~7000 deg
+    against 0.14-0.21 deg for a textured blob; :meth:`PoseInformation.weakest_rotation_axis` is that axis).
     The bound takes the field as exact and the residuals as independent noise, so it is a floor: the joint
     problem, where the field can also move, pins poses less. Score cameras against a field that has not seen
     them (a :func:`cross_fit_poses` fold's field): against the field a camera was trained with, the bound
@@ -470,29 +484,27 @@ def pose_information(
         raise ValueError(f"pose_information: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
     if views_per_batch < 1:
         raise ValueError(f"pose_information: views_per_batch must be >= 1, got {views_per_batch}")
-    kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
-    gen = torch.Generator().manual_seed(int(seed))
-    pix = [_view_pixels(views, i, dilate, rays_per_view, gen) for i in range(n)]
     pivot = torch.as_tensor(pivot, dtype=dtype)
     H = torch.zeros(n, 6, 6, dtype=torch.float64)
     sq = torch.zeros(n, dtype=torch.float64)
-    dof = torch.zeros(n, dtype=torch.float64)
+    rays = torch.zeros(n, dtype=torch.long)
+    channels = 3
     with _frozen(field_fn):
-        for s0 in range(0, n, int(views_per_batch)):
-            g = list(range(s0, min(s0 + int(views_per_batch), n)))
-            b = _Batch(views, g, [pix[i] for i in g], mask_weight if views.masks is not None else 0.0, dtype)
-            r, per_ray = _render_residual(field_fn, views, b, c2w.detach()[g], bg, kw, pivot, translation_scale, True)
-            H[g], _, sq[g] = _normal_equations(b, r, per_ray)
-            dof[g] = torch.bincount(b.view, minlength=len(g)).to(torch.float64) * r.shape[1]
-    noise = sq / (dof - 6.0).clamp_min(1.0)
+        for b in _fixed_batches(views, dtype, dilate=dilate, rays_per_view=rays_per_view,
+                                views_per_batch=views_per_batch, mask_weight=mask_weight, seed=seed):
+            r, per_ray = _render_residual(field_fn, views, b, c2w.detach()[b.idx], bg, _lm_render_kw(render_kw), pivot,
+                                          translation_scale, True)
+            H[b.idx], _, sq[b.idx] = _normal_equations(b, r, per_ray)
+            rays[b.idx] = torch.tensor([p.shape[0] for p in b.pixels])
+            channels = r.shape[1]
+    noise = sq / (rays.to(torch.float64) * channels - 6.0).clamp_min(1.0)
     info = H / noise.clamp_min(1e-30)[:, None, None]
     val, vec = torch.linalg.eigh(info)
     val = val.clamp_min(1e-12 * val[:, -1:].clamp_min(1e-30))
     cov = vec @ torch.diag_embed(1.0 / val) @ vec.transpose(1, 2)
-    return PoseInformation(information=info, noise=noise, covariance=cov,
-                           rays=torch.tensor([p.shape[0] for p in pix]))
+    return PoseInformation(information=info, noise=noise, covariance=cov, rays=rays)
 
 
 @dataclass
