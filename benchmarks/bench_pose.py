@@ -47,7 +47,13 @@ Parts (``--parts``, default all, each printed and written to ``benchmarks/result
   standard deviation along its least-pinned axis from :func:`~codesign.pose.gauss_newton.pose_information`
   (Cramer-Rao, against a field trained on the other half of the cameras at the true poses: a field that saw a
   camera has memorised its pose), at the true poses; ``--ident-from`` a ``joint`` / ``noc2f`` result does the
-  same at its refined poses and splits its errors into cameras at most ``--pinned-deg`` and the rest.
+  same at its refined poses (aligned to the true ones) and splits its errors into cameras at most
+  ``--pinned-deg`` and the rest. ``heldout_residual``: the fold fields trained at the true and at the refined
+  poses each score their held-out cameras at both pose sets, below / above 55 deg elevation (can the images
+  tell the two configurations apart?). ``spin`` (``--ident-spin-span``): each camera's loss profile over
+  turns about the can's axis against its fold field, its margin (:meth:`SpinSearchResult.margin
+  <codesign.pose.gauss_newton.SpinSearchResult.margin>`: how much worse the best turn at least 3 deg away
+  explains the image) and the best turn, with the margin's rank correlation to the refined errors.
 * ``codesign`` (not in the default list) — the default scene (``scenes/default.toml``, base trained
   ``--cd-train-seconds``): co-design on the optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``)
   and refined (``refine_frame_poses``) object poses, each scored by the held-out IoU of the frozen estimator.
@@ -112,7 +118,7 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import cross_fit_poses, polish_poses, pose_information
+from codesign.pose.gauss_newton import cross_fit_poses, polish_poses, pose_information, search_spin
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -182,6 +188,9 @@ def _args(argv=None) -> argparse.Namespace:
                    help="identifiability: a camera counts as pinned when its rotation std (pose_information) is "
                         "at most this (deg)")
     p.add_argument("--ident-rays", type=int, default=4096, help="identifiability: rays per view")
+    p.add_argument("--ident-spin-span", type=float, default=20.0,
+                   help="identifiability: each camera's spin profile over +-this (deg, 1 deg steps) against its fold "
+                        "field, and its margin (SpinSearchResult.margin); 0: skip")
     p.add_argument("--ident-from", default="",
                    help="ident part: a joint/noc2f result JSON whose refined poses are split by the true field's flags")
     p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
@@ -492,12 +501,20 @@ def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, s
     return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
             **_split_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
 
-def _fold_information(views, c2w: torch.Tensor, a) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None):
     """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
     a field trained (``--cross-fit-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
-    a camera has memorised it at its pose, so its bound measures that memory, not what the image pins."""
+    a camera has memorised it at its pose, so its bound measures that memory, not what the image pins.
+
+    ``score_at``: another (N, 4, 4) pose set in the same frame; the same fields then also give each camera's
+    residual variance at those poses (the 4th value; ``None`` without it). With ``--ident-spin-span`` the 5th and
+    6th are each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``."""
     n = len(views)
     std, axis, noise = torch.empty(n, dtype=torch.float64), torch.empty(n, 3, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
+    other = None if score_at is None else torch.empty(n, dtype=torch.float64)
+    margin = best_turn = None
+    if a.ident_spin_span > 0:
+        margin, best_turn = torch.empty(n, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
     lr = a.lr if a.lr > 0 else 1e-2
     for k in range(2):
         held = list(range(k, n, 2))
@@ -512,7 +529,42 @@ def _fold_information(views, c2w: torch.Tensor, a) -> tuple[torch.Tensor, torch.
         std[held] = info.rotation_std_deg()
         axis[held] = info.weakest_rotation_axis(c2w[held].double())
         noise[held] = info.noise
-    return std, axis, noise
+        if other is not None:
+            other[held] = _information(field, views.subset(held), score_at[held].to(views.c2w.dtype), res, a).noise
+        if margin is not None:
+            rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+            spin = search_spin(field, views.subset(held), c2w[held].to(views.c2w.dtype), pivot=0.5 * (views.aabb[0] + views.aabb[1]),
+                               render_kw=rkw, span_deg=a.ident_spin_span, step_deg=1.0, min_gain=0.0,
+                               rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
+            margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
+    return std, axis, noise, other, margin, best_turn
+
+
+def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
+    """Per camera the spin margin and the best turn (deg) of its profile, and their summaries below / above 55 deg
+    elevation (median margin, mean |best turn|: the turn away from the poses scored that the field prefers)."""
+    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
+    out = {"margin": [round(float(x), 4) for x in margin], "best_turn_deg": [float(x) for x in turn]}
+    for name, sel in (("below_55_deg", el < 55), ("above_55_deg", el >= 55)):
+        if sel.any():
+            out[name] = {"margin_median": float(margin[sel].median()), "margin_q10": float(margin[sel].quantile(0.1)),
+                         "best_turn_abs_mean_deg": float(turn[sel].abs().mean())}
+    return out
+
+
+def _residual_table(fields_true: tuple, fields_refined: tuple, views) -> dict:
+    """Mean held-out residual variance of the cameras below / above 55 deg elevation (and all), for fold fields
+    trained at the true and at the refined poses, each scoring the cameras at both pose sets. ``fields_*``:
+    (at true poses, at refined poses) per-camera variances from :func:`_fold_information`."""
+    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
+    groups = {"below_55_deg": el < 55, "above_55_deg": el >= 55, "all": torch.ones_like(el, dtype=torch.bool)}
+
+    def row(v):
+        return {g: float(v[sel].mean()) for g, sel in groups.items() if sel.any()}
+
+    return {"fields_at_true_poses": {"cameras_at_true": row(fields_true[0]), "cameras_at_refined": row(fields_true[1])},
+            "fields_at_refined_poses": {"cameras_at_true": row(fields_refined[1]),
+                                        "cameras_at_refined": row(fields_refined[0])}}
 
 
 def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor, views) -> dict:
@@ -529,12 +581,14 @@ def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor,
 def part_ident(a, mesh, train, test) -> dict:
     """Which cameras' poses the default views pin: :func:`pose_information` of each camera against a field
     trained on the other half of the cameras (true poses), at its true pose. With ``--ident-from`` the same at
-    that result's refined poses (their held-out residual variance against the truth's says whether the images
-    tell the two apart), and the refined errors split by the true-pose flags."""
+    that result's refined poses (aligned to the true ones first), the refined errors split by the true-pose
+    flags, and ``heldout_residual``: every fold field (trained at the true or at the refined poses) scores its
+    held-out cameras at both pose sets, per elevation group. Where the refined fields at the refined poses
+    score as low as the true fields at the true poses, the images do not tell the two configurations apart."""
+    from codesign.geometry.align import align_cameras
+
     t0 = time.perf_counter()
-    std, axis, noise = _fold_information(train, train.c2w, a)
-    out = {"part": "ident", "true_poses": _identifiability(std, axis, noise, train)}
-    out["true_poses"]["pinned_count"] = int((std <= a.pinned_deg).sum())
+    est = None
     if a.ident_from:
         run = json.loads(Path(a.ident_from).read_text())["runs"][0]
         rows = torch.tensor(run["refined_c2w"], dtype=torch.float64).reshape(-1, 3, 4)
@@ -542,10 +596,24 @@ def part_ident(a, mesh, train, test) -> dict:
             raise SystemExit(f"bench_pose: {a.ident_from} has {rows.shape[0]} cameras, the scene {len(train)}")
         est = torch.eye(4, dtype=torch.float64).repeat(len(rows), 1, 1)
         est[:, :3] = rows
-        s2, ax2, n2 = _fold_information(train, est, a)
+        est, _ = align_cameras(est, train.c2w.double())  # into the true frame: both pose sets meet one field
+    std, axis, noise, noise_at_est, margin, turn = _fold_information(train, train.c2w, a, score_at=est)
+    out = {"part": "ident", "true_poses": _identifiability(std, axis, noise, train)}
+    out["true_poses"]["pinned_count"] = int((std <= a.pinned_deg).sum())
+    if margin is not None:
+        out["true_poses"]["spin"] = _spin_profile(margin, turn, train)
+    if est is not None:
+        s2, ax2, n2, n2_at_true, m2, t2 = _fold_information(train, est, a, score_at=train.c2w.double())
         out["from"] = a.ident_from
         out["refined_poses"] = _identifiability(s2, ax2, n2, train)
         out["refined_split_by_true_field"] = _split_by_pinned(std, est, train.c2w, _object_size(mesh), a.pinned_deg)
+        out["heldout_residual"] = _residual_table((noise, noise_at_est), (n2, n2_at_true), train)
+        if m2 is not None:
+            from scipy.stats import spearmanr
+
+            out["refined_poses"]["spin"] = _spin_profile(m2, t2, train)
+            rot, _ = _aligned_errors(est, train.c2w)
+            out["refined_poses"]["spin"]["spearman_margin_vs_rot_error"] = float(spearmanr(m2.numpy(), rot.numpy())[0])
     out["seconds"] = time.perf_counter() - t0
     return out
 

@@ -215,3 +215,23 @@ def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
     assert float(axis[:, 2].abs().min()) > 0.99  # about the object's axis
     with pytest.raises(ValueError, match=r"c2w must be \(2, 4, 4\)"):
         pose_information(blob, views, c2w[:1], **kw)
+
+
+def test_spin_margin_tells_a_pinned_spin_from_a_symmetric_one():
+    """The margin is large where the print pins the spin and ~0 where another turn explains the image as well
+    (images with pixel noise, so the best loss is the noise floor, as in real views)."""
+    from codesign.pose.gauss_newton import search_spin
+
+    K = Intrinsics.from_fov(math.radians(40), 16, 16)
+    c2w = orbit(2)
+    images = torch.stack([render_image(_ringed, K, c, **KW)["rgb"] for c in c2w])
+    ringed = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
+    textured, _ = _views(2, 16)
+    kw = dict(pivot=torch.zeros(3), render_kw=KW, span_deg=12.0, step_deg=2.0, rays_per_view=None)
+    sym = search_spin(_ringed, _with_noise(ringed, 0.02, 0), c2w, **kw)
+    tex = search_spin(blob, _with_noise(textured, 0.02, 1), textured.c2w, **kw)
+    assert float(sym.margin().max()) < 0.01, sym.margin()
+    assert float(tex.margin().min()) > 0.5, tex.margin()
+    assert torch.equal(tex.offsets_deg[tex.losses.argmin(-1)], torch.zeros(2, dtype=tex.offsets_deg.dtype))  # at the truth
+    with pytest.raises(ValueError, match="window_deg must be > 0"):
+        tex.margin(window_deg=12.0)  # no candidate outside the window

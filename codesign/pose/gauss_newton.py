@@ -336,6 +336,27 @@ class SpinSearchResult:
     offsets_deg: Tensor
     losses: Tensor
 
+    def margin(self, window_deg: float = 3.0) -> Tensor:
+        """(N,) how clearly each camera's image picks its spin: the lowest loss at least ``window_deg`` away
+        from the best candidate, over the best loss, minus 1 (0: another turn explains the image as well).
+
+        A camera that sees mostly a ringed lid has a flat, many-dipped profile, and its spin is then a guess
+        however well the optimiser converges. Measured (``bench_pose.py --parts ident``: default can, 100 views
+        at 128 px, each camera at its true pose against a field trained on the other half at the true poses):
+        median margin 0.60 below 55 deg elevation (lowest tenth 0.30) and the best turn 0.2 deg from the truth
+        on average; above 55 deg, median 0.08 (lowest tenth 0.014) and the best turn 2.6 deg away. At refined
+        poses the margin ranks the bad cameras (Spearman -0.39 against their errors), where the Cramer-Rao
+        bound of :func:`pose_information` does not (+0.15).
+        """
+        off = self.offsets_deg.to(self.losses.dtype)
+        if not window_deg > 0 or float(off.max() - off.min()) <= 2 * float(window_deg):
+            raise ValueError(f"margin: window_deg must be > 0 and leave candidates outside +-{window_deg} deg of the "
+                             f"best (the search spans {float(off.min()):g}..{float(off.max()):g} deg)")
+        best, arg = self.losses.min(-1)
+        far = (off[None, :] - off[arg][:, None]).abs() >= float(window_deg)
+        rival = torch.where(far, self.losses, torch.full_like(self.losses, float("inf"))).min(-1).values
+        return rival / best.clamp_min(torch.finfo(best.dtype).tiny) - 1.0
+
 
 def turn_about_axis(c2w: Tensor, angle: Tensor, axis: Tensor, pivot: Tensor) -> Tensor:
     """(..., 4, 4) cameras orbited by ``angle`` (radians, broadcast against ``c2w``'s batch) about the world
