@@ -72,8 +72,11 @@ The default scene's views at BARF's noise (~25 min on 2 cores for the three part
 
 and with cross-fitting after the polish (``--parts joint``, ~50 min more; ``--parts noc2f`` for the ablation,
 ~75 min): ``--cross-fit 3 --spin-rounds 2 --suffix _scene128_cf``. Identifiability of the true and of those
-refined poses (~10 min): the same scene options with ``--parts ident --ident-rays 2048 --ident-from
-benchmarks/results/pose_joint_scene128_cf.json --suffix _scene128``.
+refined poses (~17 min with the default ``--ident-spin-span 20``): the same scene options with ``--parts ident
+--ident-rays 2048 --ident-from benchmarks/results/pose_joint_scene128_cf.json --suffix _scene128``. Measured:
+held-out residual variance 2.16e-3 (true fields, true poses) vs 2.21e-3 (refined fields, refined poses) below
+55 deg, 1.69e-3 vs 1.60e-3 above (each field scores the other configuration at ~4.8e-3); spin margin median
+0.60 below 55 deg and 0.08 above at the true poses, Spearman -0.39 between margin and refined error.
 
 Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
 the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
@@ -533,9 +536,9 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
             other[held] = _information(field, views.subset(held), score_at[held].to(views.c2w.dtype), res, a).noise
         if margin is not None:
             rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
-            spin = search_spin(field, views.subset(held), c2w[held].to(views.c2w.dtype), pivot=0.5 * (views.aabb[0] + views.aabb[1]),
-                               render_kw=rkw, span_deg=a.ident_spin_span, step_deg=1.0, min_gain=0.0,
-                               rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
+            spin = search_spin(field, views.subset(held), c2w[held].to(views.c2w.dtype),
+                               pivot=0.5 * (views.aabb[0] + views.aabb[1]), render_kw=rkw, span_deg=a.ident_spin_span,
+                               step_deg=1.0, min_gain=0.0, rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
             margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
     return std, axis, noise, other, margin, best_turn
 
