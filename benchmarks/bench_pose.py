@@ -287,7 +287,7 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
         if a.polish > 0:
             if log is not None:
                 log.rows.append(log.row(res.steps, res.psnr, poses, "joint"))
-            rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+            rkw = _fixed_render_kw(res)
             out = polish_poses(field, ds, poses, pivot=refiner.pivot, translation_scale=a.distance, render_kw=rkw,
                                rounds=a.polish, lm_iterations=a.polish_iterations, field_steps=a.polish_steps,
                                rays_per_view=a.polish_rays, **kw)
@@ -358,6 +358,11 @@ def _render_kw(res) -> dict:
     return kw
 
 
+def _fixed_render_kw(res) -> dict:
+    """The render settings a frozen field is scored with by the pose steps (LM, search, information, TTO)."""
+    return {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+
+
 def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     """(N,) each camera's spin error (deg) about the can's axis (world z through ``centre``) after alignment."""
     from codesign.geometry.align import align_cameras
@@ -380,6 +385,12 @@ def _elevation_deg(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     """(N,) each camera's elevation (deg, absolute) above the can's equator through ``centre``."""
     c = c2w[:, :3, 3].double() - centre.double()
     return torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
+
+
+def _elevation_groups(views, limit: float = 55.0) -> dict:
+    """Boolean (N,) selections of the cameras below and above ``limit`` deg elevation (true poses of ``views``)."""
+    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
+    return {f"below_{limit:g}_deg": el < limit, f"above_{limit:g}_deg": el >= limit}
 
 
 def _split_errors(rot: torch.Tensor, dist: torch.Tensor, size: float, groups: dict) -> dict:
@@ -491,7 +502,7 @@ def part_true(a, mesh, train, test) -> dict:
 
 def _information(field, views, c2w: torch.Tensor, res, a):
     """:func:`pose_information` of ``views`` at ``c2w`` with ``field`` (the render settings it was trained with)."""
-    rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+    rkw = _fixed_render_kw(res)
     centre = 0.5 * (views.aabb[0] + views.aabb[1])
     return pose_information(field, views, c2w, pivot=centre, translation_scale=a.distance, render_kw=rkw,
                             mask_weight=a.mask_weight, rays_per_view=a.ident_rays)
@@ -538,7 +549,7 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         if other is not None:
             other[held] = _information(field, views.subset(held), score_at[held].to(views.c2w.dtype), res, a).noise
         if margin is not None:
-            rkw = {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
+            rkw = _fixed_render_kw(res)
             spin = search_spin(field, views.subset(held), c2w[held].to(views.c2w.dtype),
                                pivot=0.5 * (views.aabb[0] + views.aabb[1]), render_kw=rkw, span_deg=a.ident_spin_span,
                                step_deg=1.0, min_gain=0.0, rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
@@ -549,9 +560,8 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
 def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
     """Per camera the spin margin and the best turn (deg) of its profile, and their summaries below / above 55 deg
     elevation (median margin, mean |best turn|: the turn away from the poses scored that the field prefers)."""
-    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
     out = {"margin": [round(float(x), 4) for x in margin], "best_turn_deg": [float(x) for x in turn]}
-    for name, sel in (("below_55_deg", el < 55), ("above_55_deg", el >= 55)):
+    for name, sel in _elevation_groups(views).items():
         if sel.any():
             out[name] = {"margin_median": float(margin[sel].median()), "margin_q10": float(margin[sel].quantile(0.1)),
                          "best_turn_abs_mean_deg": float(turn[sel].abs().mean())}
@@ -562,8 +572,7 @@ def _residual_table(fields_true: tuple, fields_refined: tuple, views) -> dict:
     """Mean held-out residual variance of the cameras below / above 55 deg elevation (and all), for fold fields
     trained at the true and at the refined poses, each scoring the cameras at both pose sets. ``fields_*``:
     (at true poses, at refined poses) per-camera variances from :func:`_fold_information`."""
-    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
-    groups = {"below_55_deg": el < 55, "above_55_deg": el >= 55, "all": torch.ones_like(el, dtype=torch.bool)}
+    groups = {**_elevation_groups(views), "all": torch.ones(len(views), dtype=torch.bool)}
 
     def row(v):
         return {g: float(v[sel].mean()) for g, sel in groups.items() if sel.any()}
@@ -576,10 +585,10 @@ def _residual_table(fields_true: tuple, fields_refined: tuple, views) -> dict:
 def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor, views) -> dict:
     """Summary of :func:`_fold_information`: rotation std per camera (deg), its quantiles below / above 55 deg
     elevation, the weakest axis' z component (1: the can's axis), and the held-out residual variance."""
-    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
+    below, above = _elevation_groups(views).values()
     q = lambda x: {f"q{int(p * 100)}": float(x.quantile(p)) for p in (0.1, 0.5, 0.9)}  # noqa: E731
     return {"rotation_std_deg": [round(float(x), 4) for x in std], "weakest_axis_z": [round(float(x), 3) for x in axis[:, 2].abs()],
-            "std_deg_below_55": q(std[el < 55]), "std_deg_above_55": q(std[el >= 55]),
+            "std_deg_below_55": q(std[below]), "std_deg_above_55": q(std[above]),
             "weakest_axis_z_median": float(axis[:, 2].abs().median()),
             "heldout_residual_variance_mean": float(noise.mean())}
 
@@ -652,7 +661,7 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     kw = _render_kw(res)
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
-    tto_kw = {k: kw[k] for k in ("near", "far", "aabb", "n_samples")}
+    tto_kw = _fixed_render_kw(res)
     opt = test_time_optimize(field, test, init, steps=a.tto_steps, lr=1e-3, lr_end=1e-4, render_kw=tto_kw, seed=a.seed,
                              pivot=centre, translation_scale=a.distance)
     psnr = heldout_psnr(field, test, opt, render_kw=kw)
@@ -724,7 +733,7 @@ def part_codesign(a) -> dict:
 
 def _summary(out: dict) -> dict:
     """What is printed: everything but the arguments, per-step curves and per-frame rows."""
-    drop = ("args", "curve", "per_frame", "refined_c2w", "rotation_std_deg", "weakest_axis_z")
+    drop = ("args", "curve", "per_frame", "refined_c2w", "rotation_std_deg", "weakest_axis_z", "margin", "best_turn_deg")
     clean = lambda d: {k: (clean(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in drop}  # noqa: E731
     res = clean(out)
     if "runs" in out:
