@@ -54,6 +54,9 @@ Parts (``--parts``, default all, each printed and written to ``benchmarks/result
   turns about the can's axis against its fold field, its margin (:meth:`SpinSearchResult.margin
   <codesign.pose.gauss_newton.SpinSearchResult.margin>`: how much worse the best turn at least 3 deg away
   explains the image) and the best turn, with the margin's rank correlation to the refined errors.
+  ``floor`` (``--ident-floor``): every camera refined from its *true* pose against its fold field (the spin
+  search's best turn, then LM), the errors it ends with in the true frame: what cross-fitted refinement gives
+  even when it starts at the answer, i.e. the least error the images let it reach.
 * ``codesign`` (not in the default list) — the default scene (``scenes/default.toml``, base trained
   ``--cd-train-seconds``): co-design on the optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``)
   and refined (``refine_frame_poses``) object poses, each scored by the held-out IoU of the frozen estimator.
@@ -124,7 +127,13 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import cross_fit_poses, polish_poses, pose_information, search_spin
+from codesign.pose.gauss_newton import (
+    cross_fit_poses,
+    levenberg_marquardt_poses,
+    polish_poses,
+    pose_information,
+    search_spin,
+)
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -197,6 +206,9 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--ident-spin-span", type=float, default=20.0,
                    help="identifiability: each camera's spin profile over +-this (deg, 1 deg steps) against its fold "
                         "field, and its margin (SpinSearchResult.margin); 0: skip")
+    p.add_argument("--ident-floor", action="store_true",
+                   help="identifiability: also refine every camera from its true pose against its fold field (spin "
+                        "search, then LM) and report where it ends: the error floor of cross-fitted refinement")
     p.add_argument("--ident-from", default="",
                    help="ident part: a joint/noc2f result JSON whose refined poses are split by the true field's flags")
     p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
@@ -368,7 +380,13 @@ def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> to
     from codesign.geometry.align import align_cameras
 
     al, _ = align_cameras(c2w.double(), true.double())
-    a_, b_ = (al[:, :3, 3] - centre.double()), (true[:, :3, 3].double() - centre.double())
+    return _azimuth_diff_deg(al, true, centre)
+
+
+def _azimuth_diff_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """(N,) the azimuth (deg, about world z through ``centre``) of each camera centre of ``c2w`` minus that of
+    ``true``, wrapped to [-180, 180)."""
+    a_, b_ = (c2w[:, :3, 3].double() - centre.double()), (true[:, :3, 3].double() - centre.double())
     d = torch.atan2(a_[:, 1], a_[:, 0]) - torch.atan2(b_[:, 1], b_[:, 0])
     return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
 
@@ -518,18 +536,22 @@ def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, s
     return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
             **_split_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
 
-def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None):
+def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None, floor: bool = False):
     """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
     a field trained (``--cross-fit-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
     a camera has memorised it at its pose, so its bound measures that memory, not what the image pins.
 
     ``score_at``: another (N, 4, 4) pose set in the same frame; the same fields then also give each camera's
     residual variance at those poses (the 4th value; ``None`` without it). With ``--ident-spin-span`` the 5th and
-    6th are each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``."""
+    6th are each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``.
+    ``floor``: the 7th is every camera refined from ``c2w`` against its fold field (turned to its best spin when
+    the profile was taken, then ``--polish-iterations`` of LM on ``--ident-rays`` rays): where pose refinement
+    ends when it starts at ``c2w`` with a field that has not seen the camera (``None`` without it)."""
     n = len(views)
     std, axis, noise = torch.empty(n, dtype=torch.float64), torch.empty(n, 3, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
     other = None if score_at is None else torch.empty(n, dtype=torch.float64)
     margin = best_turn = None
+    settled = c2w.double().clone() if floor else None
     if a.ident_spin_span > 0:
         margin, best_turn = torch.empty(n, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
     lr = a.lr if a.lr > 0 else 1e-2
@@ -554,7 +576,15 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
                                pivot=0.5 * (views.aabb[0] + views.aabb[1]), render_kw=rkw, span_deg=a.ident_spin_span,
                                step_deg=1.0, min_gain=0.0, rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
             margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
-    return std, axis, noise, other, margin, best_turn
+            if settled is not None:
+                settled[held] = spin.c2w.double()
+        if settled is not None:
+            lm = levenberg_marquardt_poses(field, views.subset(held), settled[held].to(views.c2w.dtype),
+                                           pivot=0.5 * (views.aabb[0] + views.aabb[1]), translation_scale=a.distance,
+                                           render_kw=_fixed_render_kw(res), iterations=a.polish_iterations,
+                                           rays_per_view=a.ident_rays, mask_weight=a.mask_weight, seed=a.seed + k)
+            settled[held] = lm.c2w.double()
+    return std, axis, noise, other, margin, best_turn, settled
 
 
 def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
@@ -565,6 +595,24 @@ def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
         if sel.any():
             out[name] = {"margin_median": float(margin[sel].median()), "margin_q10": float(margin[sel].quantile(0.1)),
                          "best_turn_abs_mean_deg": float(turn[sel].abs().mean())}
+    return out
+
+
+def _floor(settled: torch.Tensor, views, size: float) -> dict:
+    """Errors of the cameras refined from their true poses against fold fields trained at the true poses
+    (:func:`_fold_information` ``floor``), in the true frame (no alignment: those fields are fixed to it), all
+    and below / above 55 deg elevation, with the spin part about the can's axis. No refinement that scores a
+    camera against a field which has not seen it can be expected to end closer to the truth than this."""
+    true = views.c2w.double()
+    rot, dist = pose_errors(settled, true)
+    spin = _azimuth_diff_deg(settled, true, 0.5 * (views.aabb[0] + views.aabb[1]))
+    groups = {"all": torch.ones(len(views), dtype=torch.bool), **_elevation_groups(views)}
+    out = _split_errors(rot, dist, size, groups)
+    for name, sel in groups.items():
+        if sel.any():
+            out[name]["spin_abs_mean_deg"] = float(spin[sel].abs().mean())
+    out["rot_deg"] = [round(float(x), 4) for x in rot]
+    out["spin_deg"] = [round(float(x), 4) for x in spin]
     return out
 
 
@@ -612,13 +660,16 @@ def part_ident(a, mesh, train, test) -> dict:
         est = torch.eye(4, dtype=torch.float64).repeat(len(rows), 1, 1)
         est[:, :3] = rows
         est, _ = align_cameras(est, train.c2w.double())  # into the true frame: both pose sets meet one field
-    std, axis, noise, noise_at_est, margin, turn = _fold_information(train, train.c2w, a, score_at=est)
+    std, axis, noise, noise_at_est, margin, turn, settled = _fold_information(train, train.c2w, a, score_at=est,
+                                                                             floor=a.ident_floor)
     out = {"part": "ident", "true_poses": _identifiability(std, axis, noise, train)}
     out["true_poses"]["pinned_count"] = int((std <= a.pinned_deg).sum())
     if margin is not None:
         out["true_poses"]["spin"] = _spin_profile(margin, turn, train)
+    if settled is not None:
+        out["floor"] = _floor(settled, train, _object_size(mesh))
     if est is not None:
-        s2, ax2, n2, n2_at_true, m2, t2 = _fold_information(train, est, a, score_at=train.c2w.double())
+        s2, ax2, n2, n2_at_true, m2, t2, _ = _fold_information(train, est, a, score_at=train.c2w.double())
         out["from"] = a.ident_from
         out["refined_poses"] = _identifiability(s2, ax2, n2, train)
         out["refined_split_by_true_field"] = _split_by_pinned(std, est, train.c2w, _object_size(mesh), a.pinned_deg)
@@ -733,7 +784,8 @@ def part_codesign(a) -> dict:
 
 def _summary(out: dict) -> dict:
     """What is printed: everything but the arguments, per-step curves and per-frame rows."""
-    drop = ("args", "curve", "per_frame", "refined_c2w", "rotation_std_deg", "weakest_axis_z", "margin", "best_turn_deg")
+    drop = ("args", "curve", "per_frame", "refined_c2w", "rotation_std_deg", "weakest_axis_z", "margin", "best_turn_deg",
+            "rot_deg", "spin_deg")
     clean = lambda d: {k: (clean(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in drop}  # noqa: E731
     res = clean(out)
     if "runs" in out:
