@@ -80,9 +80,15 @@ refined poses (~17 min with the default ``--ident-spin-span 20``): the same scen
 held-out residual variance 2.16e-3 (true fields, true poses) vs 2.21e-3 (refined fields, refined poses) below
 55 deg, 1.69e-3 vs 1.60e-3 above (each field scores the other configuration at ~4.8e-3); spin margin median
 0.60 below 55 deg and 0.08 above at the true poses, Spearman -0.39 between margin and refined error.
+The error floor (the same options with ``--parts ident --ident-rays 2048 --ident-floor``, no ``--ident-from``):
+0.74 deg mean (median 0.26), centres 1.30 % (800 s); with ``--views 500``, the default scene's count, 0.69 deg
+(median 0.27), 1.16 %: 0.28 deg / 0.92 % below 55 deg, 2.5 deg above (3140 s); at ``--res 256`` (100 views)
+0.50 deg, 0.90 % (873 s).
 At ``--res 256`` (otherwise the same options, ``--suffix _scene256``): ``ident`` margins 0.91 / 0.33 (512 s);
 ``joint`` with ``--polish 2`` and no cross-fitting 1.69 deg (median 0.76), centres 3.6 %, 0.82 deg below 55 deg
-and 5.39 deg above, modulo spin 0.32 deg / 1.09 % (585 s; 2.33 deg at 128 px).
+and 5.39 deg above, modulo spin 0.32 deg / 1.09 % (585 s; 2.33 deg at 128 px); with ``--cross-fit 1 --spin-rounds 1
+--suffix _scene256_cf`` 1.17 deg (median 0.62), 2.55 %, 0.66 / 3.34 deg below / above 55 deg, modulo spin 0.23 deg /
+0.80 %, held-out PSNR 32.48 dB (1468 s).
 
 Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
 the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
