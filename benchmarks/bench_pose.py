@@ -88,7 +88,7 @@ At ``--res 256`` (otherwise the same options, ``--suffix _scene256``): ``ident``
 ``joint`` with ``--polish 2`` and no cross-fitting 1.69 deg (median 0.76), centres 3.6 %, 0.82 deg below 55 deg
 and 5.39 deg above, modulo spin 0.32 deg / 1.09 % (585 s; 2.33 deg at 128 px); with ``--cross-fit 1 --spin-rounds 1
 --suffix _scene256_cf`` 1.17 deg (median 0.62), 2.55 %, 0.66 / 3.34 deg below / above 55 deg, modulo spin 0.23 deg /
-0.80 %, held-out PSNR 32.48 dB (1468 s).
+0.80 %, held-out PSNR 32.48 dB (1468 s) against 32.68 dB for ``--parts true`` at 256 px.
 
 Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
 the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
