@@ -105,6 +105,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -542,24 +543,39 @@ def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, s
     return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
             **_split_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
 
-def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None, floor: bool = False):
+class _FoldScores(NamedTuple):
+    """What :func:`_fold_information` measures per camera (``None`` where not asked for)."""
+
+    std: torch.Tensor  # (N,) rotation std (deg) along the least-pinned axis
+    axis: torch.Tensor  # (N, 3) that axis
+    noise: torch.Tensor  # (N,) held-out residual variance at the poses scored
+    other: torch.Tensor | None  # (N,) residual variance at ``score_at``
+    margin: torch.Tensor | None  # (N,) spin margin
+    best_turn: torch.Tensor | None  # (N,) best turn of the spin profile (deg)
+    settled: torch.Tensor | None  # (N, 4, 4) the poses refined from the ones scored (``floor``)
+
+
+def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None,
+                      floor: bool = False) -> _FoldScores:
     """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
     a field trained (``--cross-fit-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
     a camera has memorised it at its pose, so its bound measures that memory, not what the image pins.
 
     ``score_at``: another (N, 4, 4) pose set in the same frame; the same fields then also give each camera's
-    residual variance at those poses (the 4th value; ``None`` without it). With ``--ident-spin-span`` the 5th and
-    6th are each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``.
-    ``floor``: the 7th is every camera refined from ``c2w`` against its fold field (turned to its best spin when
-    the profile was taken, then ``--polish-iterations`` of LM on ``--ident-rays`` rays): where pose refinement
-    ends when it starts at ``c2w`` with a field that has not seen the camera (``None`` without it)."""
+    residual variance at those poses (``other``). With ``--ident-spin-span``, ``margin`` and ``best_turn`` are
+    each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``.
+    ``floor``: ``settled`` is every camera refined from ``c2w`` against its fold field (turned to its best spin
+    when the profile was taken, then ``--polish-iterations`` of LM on ``--ident-rays`` rays): where pose
+    refinement ends when it starts at ``c2w`` with a field that has not seen the camera."""
     n = len(views)
-    std, axis, noise = torch.empty(n, dtype=torch.float64), torch.empty(n, 3, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
-    other = None if score_at is None else torch.empty(n, dtype=torch.float64)
+    f64 = dict(dtype=torch.float64)
+    std, axis, noise = torch.empty(n, **f64), torch.empty(n, 3, **f64), torch.empty(n, **f64)
+    other = None if score_at is None else torch.empty(n, **f64)
     margin = best_turn = None
-    settled = c2w.double().clone() if floor else None
     if a.ident_spin_span > 0:
-        margin, best_turn = torch.empty(n, dtype=torch.float64), torch.empty(n, dtype=torch.float64)
+        margin, best_turn = torch.empty(n, **f64), torch.empty(n, **f64)
+    settled = c2w.double().clone() if floor else None
+    pivot = 0.5 * (views.aabb[0] + views.aabb[1])
     lr = a.lr if a.lr > 0 else 1e-2
     for k in range(2):
         held = list(range(k, n, 2))
@@ -570,27 +586,24 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         res = train_field(field, ds, steps=a.cross_fit_steps, lr=lr, mask_loss_weight=a.mask_weight, batch_rays=a.batch,
                           n_samples=a.samples, occupancy=a.occupancy, random_background=a.random_background,
                           seed=a.seed + k, progress=False)
-        info = _information(field, views.subset(held), c2w[held].to(views.c2w.dtype), res, a)
+        held_views, start, rkw = views.subset(held), c2w[held].to(views.c2w.dtype), _fixed_render_kw(res)
+        info = _information(field, held_views, start, res, a)
         std[held] = info.rotation_std_deg()
         axis[held] = info.weakest_rotation_axis(c2w[held].double())
         noise[held] = info.noise
         if other is not None:
-            other[held] = _information(field, views.subset(held), score_at[held].to(views.c2w.dtype), res, a).noise
+            other[held] = _information(field, held_views, score_at[held].to(views.c2w.dtype), res, a).noise
         if margin is not None:
-            rkw = _fixed_render_kw(res)
-            spin = search_spin(field, views.subset(held), c2w[held].to(views.c2w.dtype),
-                               pivot=0.5 * (views.aabb[0] + views.aabb[1]), render_kw=rkw, span_deg=a.ident_spin_span,
+            spin = search_spin(field, held_views, start, pivot=pivot, render_kw=rkw, span_deg=a.ident_spin_span,
                                step_deg=1.0, min_gain=0.0, rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
             margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
-            if settled is not None:
-                settled[held] = spin.c2w.double()
+            start = spin.c2w
         if settled is not None:
-            lm = levenberg_marquardt_poses(field, views.subset(held), settled[held].to(views.c2w.dtype),
-                                           pivot=0.5 * (views.aabb[0] + views.aabb[1]), translation_scale=a.distance,
-                                           render_kw=_fixed_render_kw(res), iterations=a.polish_iterations,
-                                           rays_per_view=a.ident_rays, mask_weight=a.mask_weight, seed=a.seed + k)
+            lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot, translation_scale=a.distance,
+                                           render_kw=rkw, iterations=a.polish_iterations, rays_per_view=a.ident_rays,
+                                           mask_weight=a.mask_weight, seed=a.seed + k)
             settled[held] = lm.c2w.double()
-    return std, axis, noise, other, margin, best_turn, settled
+    return _FoldScores(std, axis, noise, other, margin, best_turn, settled)
 
 
 def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
@@ -607,8 +620,9 @@ def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
 def _floor(settled: torch.Tensor, views, size: float) -> dict:
     """Errors of the cameras refined from their true poses against fold fields trained at the true poses
     (:func:`_fold_information` ``floor``), in the true frame (no alignment: those fields are fixed to it), all
-    and below / above 55 deg elevation, with the spin part about the can's axis. No refinement that scores a
-    camera against a field which has not seen it can be expected to end closer to the truth than this."""
+    and below / above 55 deg elevation, with the spin part about the can's axis. A refinement that scores a
+    camera against a field which has not seen it, started from noisy poses, has no more to go on than this
+    (it can only get lucky on cameras whose spin the image leaves open)."""
     true = views.c2w.double()
     rot, dist = pose_errors(settled, true)
     spin = _azimuth_diff_deg(settled, true, 0.5 * (views.aabb[0] + views.aabb[1]))
@@ -666,26 +680,27 @@ def part_ident(a, mesh, train, test) -> dict:
         est = torch.eye(4, dtype=torch.float64).repeat(len(rows), 1, 1)
         est[:, :3] = rows
         est, _ = align_cameras(est, train.c2w.double())  # into the true frame: both pose sets meet one field
-    std, axis, noise, noise_at_est, margin, turn, settled = _fold_information(train, train.c2w, a, score_at=est,
-                                                                             floor=a.ident_floor)
-    out = {"part": "ident", "true_poses": _identifiability(std, axis, noise, train)}
-    out["true_poses"]["pinned_count"] = int((std <= a.pinned_deg).sum())
-    if margin is not None:
-        out["true_poses"]["spin"] = _spin_profile(margin, turn, train)
-    if settled is not None:
-        out["floor"] = _floor(settled, train, _object_size(mesh))
+    size = _object_size(mesh)
+    t = _fold_information(train, train.c2w, a, score_at=est, floor=a.ident_floor)
+    out = {"part": "ident", "true_poses": _identifiability(t.std, t.axis, t.noise, train)}
+    out["true_poses"]["pinned_count"] = int((t.std <= a.pinned_deg).sum())
+    if t.margin is not None:
+        out["true_poses"]["spin"] = _spin_profile(t.margin, t.best_turn, train)
+    if t.settled is not None:
+        out["floor"] = _floor(t.settled, train, size)
     if est is not None:
-        s2, ax2, n2, n2_at_true, m2, t2, _ = _fold_information(train, est, a, score_at=train.c2w.double())
+        r = _fold_information(train, est, a, score_at=train.c2w.double())
         out["from"] = a.ident_from
-        out["refined_poses"] = _identifiability(s2, ax2, n2, train)
-        out["refined_split_by_true_field"] = _split_by_pinned(std, est, train.c2w, _object_size(mesh), a.pinned_deg)
-        out["heldout_residual"] = _residual_table((noise, noise_at_est), (n2, n2_at_true), train)
-        if m2 is not None:
+        out["refined_poses"] = _identifiability(r.std, r.axis, r.noise, train)
+        out["refined_split_by_true_field"] = _split_by_pinned(t.std, est, train.c2w, size, a.pinned_deg)
+        out["heldout_residual"] = _residual_table((t.noise, t.other), (r.noise, r.other), train)
+        if r.margin is not None:
             from scipy.stats import spearmanr
 
-            out["refined_poses"]["spin"] = _spin_profile(m2, t2, train)
+            out["refined_poses"]["spin"] = _spin_profile(r.margin, r.best_turn, train)
             rot, _ = _aligned_errors(est, train.c2w)
-            out["refined_poses"]["spin"]["spearman_margin_vs_rot_error"] = float(spearmanr(m2.numpy(), rot.numpy())[0])
+            out["refined_poses"]["spin"]["spearman_margin_vs_rot_error"] = float(
+                spearmanr(r.margin.numpy(), rot.numpy())[0])
     out["seconds"] = time.perf_counter() - t0
     return out
 
