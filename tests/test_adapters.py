@@ -158,7 +158,7 @@ def test_float64_gradcheck_through_adapter(tmp_path: Path):
         ({"estimator": {"kind": "onnx", "path": "x.onnx", "task": "segmentation", "colour": 1}}, "estimator.colour"),
         ({"estimator": {"kind": "tflite", "task": "segmentation"}}, "estimator.kind"),
         ({"estimator": {"kind": "torch", "factory": "nocolon", "task": "segmentation"}}, "estimator.factory"),
-        ({"estimator": {"kind": "python", "entry": "m:f", "task": "detection"}}, "estimator.task"),
+        ({"estimator": {"kind": "python", "entry": "m:f", "task": "tracking"}}, "estimator.task"),
         ({"estimator": {"kind": "python", "entry": "m:f", "task": "segmentation"}, "input": {"size": [128]}}, "input.size"),
         ({"estimator": {"kind": "python", "entry": "m:f", "task": "segmentation"}, "input": {"size": [8, 8], "multiple_of": 8}},
          "exactly one of size"),
@@ -225,27 +225,32 @@ def python_card(tmp_path: Path):
 
 
 def test_nan_output_error(python_card):
-    est = load_estimator(python_card("def make(card):\n    return lambda x: x[:, :1] * float('nan')\n"))
+    # Caught by the probe at load, before any work is done.
     with pytest.raises(ValueError, match=r"card\.toml: output tensor \(1, 1, 8, 8\) has 64 NaN/inf"):
-        est(torch.rand(1, 3, 8, 8))
+        load_estimator(python_card("def make(card):\n    return lambda x: x[:, :1] * float('nan')\n"))
+    # A model that goes NaN only on some inputs: caught when it does.
+    est = load_estimator(python_card("def make(card):\n    return lambda x: x[:, :1] / (x.std() > 0).float()\n"))
+    with pytest.raises(ValueError, match=r"card\.toml: output tensor \(1, 1, 8, 8\) has 64 NaN/inf"):
+        est(torch.full((1, 3, 8, 8), 0.5))
 
 
 def test_wrong_rank_error(python_card):
-    est = load_estimator(python_card("def make(card):\n    return lambda x: x.mean((1, 2, 3))\n"))
-    with pytest.raises(ValueError, match=r"card\.toml: segmentation output tensor has shape \(2,\)"):
-        est(torch.rand(2, 3, 8, 8))
-    est = load_estimator(python_card("def make(card):\n    return lambda x: x\n", task="classification"))
+    with pytest.raises(ValueError, match=r"card\.toml: segmentation output tensor has shape \(1,\)"):
+        load_estimator(python_card("def make(card):\n    return lambda x: x.mean((1, 2, 3))\n"))
     with pytest.raises(ValueError, match="classification output tensor has shape"):
-        est(torch.rand(2, 3, 8, 8))
+        load_estimator(python_card("def make(card):\n    return lambda x: x\n", task="classification"))
 
 
 def test_wrong_input_size_errors(python_card):
+    with pytest.raises(ValueError, match=r"card\.toml: the network rejected its input tensor of shape \(1, 3, 8, 8\)"):
+        load_estimator(python_card(
+            "def make(card):\n"
+            "    lin = torch.nn.Linear(3 * 10 * 10, 1)\n"
+            "    return lambda x: lin(x.flatten(1))\n", task="classification"))
     est = load_estimator(python_card(
         "def make(card):\n"
-        "    lin = torch.nn.Linear(3 * 10 * 10, 1)\n"
+        "    lin = torch.nn.Linear(3 * 8 * 8, 2)\n"
         "    return lambda x: lin(x.flatten(1))\n", task="classification"))
-    with pytest.raises(ValueError, match=r"card\.toml: the network rejected its input tensor of shape \(1, 3, 8, 8\)"):
-        est(torch.rand(1, 3, 8, 8))
     with pytest.raises(ValueError, match=r"card\.toml: images tensor has shape \(1, 8, 8, 3\), expected \(B, 3, H, W\)"):
         est(torch.rand(1, 8, 8, 3))
     with pytest.raises(ValueError, match=r"images tensor \(1, 3, 8, 8\) has 1 NaN/inf"):

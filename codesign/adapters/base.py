@@ -4,7 +4,13 @@ An :class:`Estimator` takes float images (B, 3, H, W), sRGB in [0, 1], at any si
 output:
 
 * segmentation: (B, H, W) per-pixel probability of the card's target channel, at the input resolution;
-* classification: (B, C) class probabilities (the card's ``channel`` is the target class).
+* classification: (B, C) class probabilities (the card's ``channel`` is the target class);
+* detection: (B, N) target-class score of each box.
+
+:meth:`Estimator.predict` returns the whole :class:`~codesign.adapters.preprocessing.TaskOutput`: the
+probabilities with their logarithms taken from the logits (what task losses use) and, for detectors, the
+boxes in xyxy pixels of the given image. :meth:`Estimator.check_contract` runs a probe image once at load and
+refuses outputs that contradict the card (a box format they do not follow, a class the model does not have).
 
 The adapter owns resizing, layout, value range, mean/std, channel order, output selection, activation and
 channel (:mod:`codesign.adapters.preprocessing`), so the optimiser never knows them. Parameters are frozen
@@ -31,7 +37,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from codesign.adapters.card import EstimatorCard
-from codesign.adapters.preprocessing import postprocess, preprocess, select_output
+from codesign.adapters.preprocessing import TaskOutput, network_size, postprocess_task, preprocess, select_output
 
 __all__ = ["Estimator", "freeze"]
 
@@ -93,7 +99,11 @@ class Estimator(nn.Module):
             raise ValueError(f"estimator {label}: images tensor {tuple(images.shape)} has {int(bad.sum())} NaN/inf value(s)")
 
     def forward(self, images: Float[Tensor, "b 3 h w"]) -> Tensor:
-        """Images (B, 3, H, W) sRGB [0, 1] → (B, H, W) probabilities or (B, C) class probabilities."""
+        """Images (B, 3, H, W) sRGB [0, 1] → (B, H, W) probabilities, (B, C) class probabilities or (B, N) box scores."""
+        return self.predict(images).prob
+
+    def predict(self, images: Float[Tensor, "b 3 h w"]) -> TaskOutput:
+        """Images (B, 3, H, W) sRGB [0, 1] → the task's :class:`TaskOutput` (probabilities, log-probabilities, boxes)."""
         self.check_images(images)
         b, _, h, w = images.shape
         x = preprocess(images, self.card.input)
@@ -106,7 +116,24 @@ class Estimator(nn.Module):
                 f"(check [input] size/layout in the card): {msg}"
             ) from e
         raw = select_output(outputs, self.card.output, self.card, self.output_names)
-        return postprocess(raw, self.card, h, w, b)
+        return postprocess_task(raw, self.card, h, w, b)
+
+    @torch.no_grad()
+    def check_contract(self, seed: int = 0) -> None:
+        """Run one seeded probe image through the model; raise a one-line ValueError naming the card where the
+        outputs contradict it (rank, classes, channels, and for detectors a box format no box follows)."""
+        spec = self.card.input
+        h, w = network_size(spec, 128, 128) if spec.size is None else (spec.size[1], spec.size[0])
+        g = torch.Generator().manual_seed(seed)
+        out = self.predict(torch.rand(1, 3, h, w, generator=g))
+        if out.boxes is not None and out.boxes.shape[1] > 0:
+            bx = out.boxes
+            det = self.card.output.detection
+            fmt = det.box_format if det is not None else "xyxy"
+            if bool((bx[..., 2] < bx[..., 0]).all()) or bool((bx[..., 3] < bx[..., 1]).all()):
+                what = "x2 < x1 or y2 < y1" if fmt == "xyxy" else "negative widths or heights"
+                raise ValueError(f"estimator card {self.card.label}: every box of the probe image has {what}: the outputs "
+                                 f"contradict output.box_format = {fmt!r}; set the format the model writes")
 
     def extra_repr(self) -> str:
         return f"card={self.card.label}, task={self.card.task}, kind={self.card.kind}"

@@ -160,6 +160,12 @@ class BlackBoxEstimator(Estimator):
         self.queries_used += arr.shape[0]
         return [torch.from_numpy(np.ascontiguousarray(o)).to(device=x.device, dtype=x.dtype) for o in outs]
 
+    def check_contract(self, seed: int = 0) -> None:
+        """The load-time probe (see :class:`Estimator`); its query is not counted and the directions restart."""
+        super().check_contract(seed)
+        self.queries_used = 0
+        self.reseed()
+
     def run_network(self, x: Tensor) -> Any:
         outs = _BlackBoxFn.apply(x, self)
         return outs[0] if len(outs) == 1 else outs

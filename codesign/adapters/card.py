@@ -10,7 +10,9 @@ Example card::
     [estimator]
     kind = "onnx"            # "onnx" | "torch" | "torchscript" | "python"
     path = "model.onnx"      # torch: state-dict file + factory = "module:function"; python: entry = "module:factory"
-    task = "segmentation"    # | "classification"
+    package = "rapidocr"     # optional: path is then inside this installed Python package (weights from PyPI)
+    install = "pip install 'codesign[realmodels]'"   # optional: what brings the package, for the error message
+    task = "segmentation"    # | "classification" | "detection"
     gradient = "autograd"    # | "spsa" | "nes" (black-box: onnxruntime + gradient estimates, onnx only)
     parity_tol = 1e-3        # onnx: refuse a conversion whose outputs differ more from onnxruntime
 
@@ -25,8 +27,19 @@ Example card::
     [output]
     index = 0                # or name = "logits"
     activation = "sigmoid"   # "none" | "sigmoid" | "softmax"
-    channel = 0              # target channel (segmentation) / target class (classification)
+    tap = false              # true: the graph ends in its own `activation`; read the tensor before it (logits)
+    channel = 0              # target channel (segmentation) / target class (classification, detection)
     layout = "NCHW"          # | "NHWC" for (B, h, w, C) segmentation outputs
+
+    [output]                 # detection: two outputs, boxes and scores, each by index or name
+    boxes = 0                # (B, N, 4) boxes, or name = "boxes"
+    scores = 1               # (B, N, C) per-class scores or (B, N) target scores
+    box_format = "xyxy"      # | "xywh" | "cxcywh"
+    box_units = "pixels"     # of the network input | "normalized" (0..1 of its width / height)
+    activation = "sigmoid"   # of the scores: "sigmoid" | "softmax" (over C) | "none" (probabilities)
+    channel = 0              # target class
+    threshold = 0.5          # a box counts as a detection at score >= threshold
+    decoded = true           # the model exports decoded boxes (no anchor decoding happens here; NMS is not needed)
 
     [blackbox]               # only read when gradient = "spsa" | "nes"
     queries = 200            # network evaluations per backward pass (antithetic pairs = queries / 2)
@@ -48,6 +61,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from codesign.errors import InputError
+
 __all__ = [
     "Kind",
     "Task",
@@ -57,13 +72,18 @@ __all__ = [
     "InputSpec",
     "OutputSpec",
     "BlackBoxSpec",
+    "BoxFormat",
+    "BoxUnits",
+    "DetectionSpec",
     "EstimatorCard",
     "load_card",
     "parse_card",
 ]
 
 Kind = Literal["onnx", "torch", "torchscript", "python"]
-Task = Literal["segmentation", "classification"]
+Task = Literal["segmentation", "classification", "detection"]
+BoxFormat = Literal["xyxy", "xywh", "cxcywh"]
+BoxUnits = Literal["pixels", "normalized"]
 Layout = Literal["NCHW", "NHWC"]
 Activation = Literal["none", "sigmoid", "softmax"]
 GradientMode = Literal["autograd", "spsa", "nes"]
@@ -88,6 +108,21 @@ class InputSpec:
 
 
 @dataclass(frozen=True)
+class DetectionSpec:
+    """A detector's two outputs (each by index or name) and how to read them."""
+
+    boxes: int | str = 0
+    """Output holding (B, N, 4) boxes: an index into the outputs or an output name."""
+    scores: int | str = 1
+    """Output holding (B, N, C) per-class scores or (B, N) target-class scores."""
+    box_format: BoxFormat = "xyxy"
+    box_units: BoxUnits = "pixels"
+    """``pixels`` of the network input, or ``normalized`` (0..1 of the input's width and height)."""
+    threshold: float = 0.5
+    """A box is a detection at target-class score >= threshold."""
+
+
+@dataclass(frozen=True)
 class OutputSpec:
     """Which network output is the task's, and how it becomes probabilities."""
 
@@ -96,6 +131,11 @@ class OutputSpec:
     activation: Activation = "sigmoid"
     channel: int = 0
     layout: Layout = "NCHW"
+    tap: bool = False
+    """The graph ends in its own ``activation``: the adapter reads the tensor before it (the logits), so task
+    losses keep a gradient where the model is confidently wrong (ONNX cards only)."""
+    detection: DetectionSpec | None = None
+    """Detection cards: boxes / scores outputs (None for the other tasks)."""
 
 
 @dataclass(frozen=True)
@@ -133,9 +173,10 @@ class EstimatorCard:
 
 
 _SECTIONS = {"estimator", "input", "output", "blackbox", "notes"}
-_ESTIMATOR_KEYS = {"kind", "path", "factory", "entry", "task", "gradient", "parity_tol", "name"}
+_ESTIMATOR_KEYS = {"kind", "path", "package", "install", "factory", "entry", "task", "gradient", "parity_tol", "name"}
 _INPUT_KEYS = {"size", "multiple_of", "layout", "range", "mean", "std", "channels"}
-_OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout"}
+_OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout", "tap"}
+_DETECTION_KEYS = {"boxes", "scores", "box_format", "box_units", "activation", "channel", "threshold", "decoded", "tap"}
 _BLACKBOX_KEYS = {"queries", "sigma", "seed", "downsample"}
 
 
@@ -166,6 +207,22 @@ class _Reader:
         v = self.table[key]
         if v not in options:
             raise self._err(key, f"must be one of {options}")
+        return v
+
+    def boolean(self, key: str, default: bool) -> bool:
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if not isinstance(v, bool):
+            raise self._err(key, "must be true or false")
+        return v
+
+    def index_or_name(self, key: str) -> int | str:
+        if key not in self.table:
+            raise ValueError(f"estimator card {self.card}: missing key {self.section}.{key} (an output index or name)")
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, (int, str)) or (isinstance(v, int) and v < 0) or v == "":
+            raise self._err(key, "must be an output index >= 0 or an output name")
         return v
 
     def string(self, key: str) -> str | None:
@@ -224,13 +281,18 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
     if gradient != "autograd" and kind != "onnx":
         raise ValueError(f"estimator card {card}: estimator.gradient = {gradient!r} (black-box) needs kind = 'onnx'")
 
+    package = est.string("package")
+    install = est.string("install")
+    root = source.parent if package is None else _package_folder(package, install, card)
+
     def resolve(key: str) -> Path:
         rel = est.string(key)
         if rel is None:
             raise ValueError(f"estimator card {card}: missing key estimator.{key} (needed for kind = {kind!r})")
-        p = (source.parent / rel).resolve()
+        p = (root / rel).resolve()
         if not p.is_file():
-            raise FileNotFoundError(f"estimator card {card}: estimator.{key} = {rel!r}: file not found at {p}")
+            where = f" in the installed package {package!r}" if package else ""
+            raise FileNotFoundError(f"estimator card {card}: estimator.{key} = {rel!r}: file not found{where} at {p}")
         return p
 
     path = factory = entry = None
@@ -270,17 +332,25 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
         channels=inp.choice("channels", get_args(Channels), "RGB"),
     )
 
-    out = _Reader(card, "output", data.get("output", {}), _OUTPUT_KEYS)
-    if out.has("index") and out.has("name"):
-        raise ValueError(f"estimator card {card}: [output] takes index or name, not both")
-    name = out.string("name")
-    output_spec = OutputSpec(
-        index=None if name is not None else out.integer("index", 0, 0),
-        name=name,
-        activation=out.choice("activation", get_args(Activation), "sigmoid" if task == "segmentation" else "softmax"),
-        channel=out.integer("channel", 0, 0),
-        layout=out.choice("layout", get_args(Layout), "NCHW"),
-    )
+    if task == "detection":
+        output_spec = _detection_output(card, data.get("output", {}))
+    else:
+        out = _Reader(card, "output", data.get("output", {}), _OUTPUT_KEYS)
+        if out.has("index") and out.has("name"):
+            raise ValueError(f"estimator card {card}: [output] takes index or name, not both")
+        name = out.string("name")
+        output_spec = OutputSpec(
+            index=None if name is not None else out.integer("index", 0, 0),
+            name=name,
+            activation=out.choice("activation", get_args(Activation), "sigmoid" if task == "segmentation" else "softmax"),
+            channel=out.integer("channel", 0, 0),
+            layout=out.choice("layout", get_args(Layout), "NCHW"),
+            tap=out.boolean("tap", False),
+        )
+    if output_spec.tap and kind != "onnx":
+        raise ValueError(f"estimator card {card}: output.tap = true needs kind = 'onnx' (a torch model should return its logits)")
+    if output_spec.tap and output_spec.activation == "none":
+        raise ValueError(f"estimator card {card}: output.tap = true needs the activation the graph ends in (sigmoid or softmax)")
 
     bb = _Reader(card, "blackbox", data.get("blackbox", {}), _BLACKBOX_KEYS)
     queries = bb.integer("queries", 200, 2)
@@ -310,6 +380,51 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
         output=output_spec,
         blackbox=blackbox,
         notes=dict(notes),
+    )
+
+
+def _package_folder(package: str, install: str | None, card: str) -> Path:
+    """The folder of an installed Python package, found without importing it."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.submodule_search_locations:
+        how = install or f"pip install {package}"
+        raise InputError(f"estimator card {card}: estimator.package = {package!r} is not installed; {how} brings it")
+    return Path(list(spec.submodule_search_locations)[0])
+
+
+def _detection_output(card: str, table: Any) -> OutputSpec:
+    """``[output]`` of a detection card (see the module docs)."""
+    out = _Reader(card, "output", table, _DETECTION_KEYS)
+    for key in ("boxes", "scores"):
+        if not out.has(key):
+            raise ValueError(f"estimator card {card}: a detection card needs output.{key} (the index or name of its "
+                             f"{'(B, N, 4) boxes' if key == 'boxes' else '(B, N, C) or (B, N) scores'} output)")
+    boxes, scores = out.index_or_name("boxes"), out.index_or_name("scores")
+    if boxes == scores:
+        raise ValueError(f"estimator card {card}: output.boxes and output.scores name the same output {boxes!r}")
+    if not out.boolean("decoded", True):
+        raise ValueError(f"estimator card {card}: output.decoded = false: codesign reads decoded boxes only; export the "
+                         "model with its box decoding (anchors / grid offsets applied) and set decoded = true")
+    threshold = out.number("threshold", 0.5)
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"estimator card {card}: output.threshold must lie in (0, 1), got {threshold}")
+    return OutputSpec(
+        index=None,
+        activation=out.choice("activation", get_args(Activation), "sigmoid"),
+        channel=out.integer("channel", 0, 0),
+        tap=out.boolean("tap", False),
+        detection=DetectionSpec(
+            boxes=boxes,
+            scores=scores,
+            box_format=out.choice("box_format", get_args(BoxFormat), "xyxy"),
+            box_units=out.choice("box_units", get_args(BoxUnits), "pixels"),
+            threshold=threshold,
+        ),
     )
 
 

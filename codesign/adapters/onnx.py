@@ -18,6 +18,12 @@ them, with the onnx package, into equivalent ones it can:
   ``Reduce*`` axes inputs become attributes, type-only op revisions are relabelled; anything else goes through
   ``onnx.version_converter``.
 
+Where the card says ``[output] tap = true`` (the graph ends in its own Sigmoid or Softmax), :func:`tap_logits`
+adds the tensor before that activation as an extra graph output (through any Reshape / Transpose / Squeeze /
+Unsqueeze / Flatten / Identity that follow it), and the estimator reads it in place of the probabilities:
+a model that is confidently wrong outputs probabilities of 1e-15 and less, whose logarithm no longer carries
+a gradient, while its logits do. Parity is still checked on the graph's own outputs.
+
 When a graph still cannot be converted, loading fails with a message naming the op and suggesting
 ``kind = "python"`` (a torch re-implementation) or ``gradient = "spsa"`` (black-box mode).
 Export your own torch models with ``torch.onnx.export(..., opset_version=17, dynamo=False)``.
@@ -53,6 +59,7 @@ __all__ = [
     "run_session",
     "probe_input",
     "TARGET_OPSET",
+    "tap_logits",
 ]
 
 TARGET_OPSET = 17
@@ -293,6 +300,46 @@ def _lower_opset(model, notes: list[str], source: str):
     return model
 
 
+_PASSTHROUGH = {"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
+TAP_SUFFIX = "__codesign_logits"
+
+
+def tap_logits(model, output: str, source: str = "<model>") -> str:
+    """Add the pre-activation tensor of graph output ``output`` as an extra output (in place); returns its name.
+
+    ``output`` must be produced by a Sigmoid or Softmax, possibly followed by shape-only ops, which are
+    replayed on the logits. Raises a one-line ValueError naming the graph otherwise.
+    """
+    onnx = _onnx()
+    producer = {o: n for n in model.graph.node for o in n.output}
+    chain, name = [], output
+    node = producer.get(name)
+    while node is not None and node.op_type in _PASSTHROUGH:
+        chain.append(node)
+        node = producer.get(node.input[0])
+    if node is None or node.op_type not in ("Sigmoid", "Softmax"):
+        found = "a graph input or initializer" if node is None else f"a {node.op_type} node"
+        raise ValueError(f"onnx graph {source}: output.tap = true but output {output!r} comes from {found}, not a Sigmoid "
+                         "or Softmax; set tap = false (the output already holds logits or probabilities)")
+    current = node.input[0]
+    for step in reversed(chain):
+        new = onnx.NodeProto()
+        new.CopyFrom(step)
+        new.name = (step.name or step.op_type) + TAP_SUFFIX
+        new.input[0] = current
+        del new.output[:]
+        new.output.append(step.output[0] + TAP_SUFFIX)
+        model.graph.node.append(new)
+        current = new.output[0]
+    if current == node.input[0]:  # no chain: expose the activation's input through an Identity, under a fresh name
+        ident = onnx.helper.make_node("Identity", [current], [output + TAP_SUFFIX], name=output + TAP_SUFFIX)
+        model.graph.node.append(ident)
+        current = ident.output[0]
+    elem = next(o.type.tensor_type.elem_type for o in model.graph.output if o.name == output)
+    model.graph.output.append(onnx.helper.make_tensor_value_info(current, elem, None))
+    return current
+
+
 def repair_model(model, source: str = "<model>"):
     """Rewrite a ModelProto into an equivalent one onnx2torch can convert; returns ``(model, notes)``.
 
@@ -404,16 +451,18 @@ class OnnxEstimator(Estimator):
     """
 
     def __init__(self, card: EstimatorCard, net: torch.nn.Module, output_names: list[str], parity: float,
-                 repairs: list[str], fixed_batch: int | None):
+                 repairs: list[str], fixed_batch: int | None, taps: dict[int, int] | None = None):
         super().__init__(card)
         self.net = freeze(net)
         self.output_names = tuple(output_names)
         self.parity = float(parity)
         self.repairs = list(repairs)
         self.fixed_batch = fixed_batch
+        self.taps = dict(taps or {})
+        """Graph output index → index of its tapped logits among the converted module's outputs."""
         self._freeze_all()
 
-    def run_network(self, x: Tensor) -> Any:
+    def _run(self, x: Tensor) -> Any:
         if self.fixed_batch == 1 and x.shape[0] > 1:
             outs = [self.net(x[i : i + 1]) for i in range(x.shape[0])]
             if isinstance(outs[0], Tensor):
@@ -421,14 +470,31 @@ class OnnxEstimator(Estimator):
             return tuple(torch.cat([o[k] for o in outs], 0) for k in range(len(outs[0])))
         return self.net(x)
 
+    def run_network(self, x: Tensor) -> Any:
+        out = self._run(x)
+        if not self.taps:
+            return out
+        outs = list(out)
+        graph = outs[: len(self.output_names)]
+        for k, j in self.taps.items():
+            graph[k] = outs[j]
+        return graph[0] if len(graph) == 1 else tuple(graph)
+
 
 def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEstimator:
     """Repair, convert and parity-check the card's ONNX model (see module docs)."""
     onnx = _onnx()
     model = load_onnx_model(card)
     repaired, notes = repair_model(model, card.label)
-    net = convert_onnx(repaired, card.label)
     names = [o.name for o in repaired.graph.output]
+    taps: dict[int, int] = {}
+    if card.output.tap:
+        for ref in _tapped_outputs(card):
+            k = _output_position(ref, names, card)
+            tap_logits(repaired, names[k], card.label)
+            taps[k] = len(repaired.graph.output) - 1
+            notes.append(f"tapped the logits before the graph's own activation of output {names[k]!r}")
+    net = convert_onnx(repaired, card.label)
     # onnxruntime runs the *original* file: parity also covers the repairs.
     buf = io.BytesIO()
     onnx.save(model, buf)
@@ -445,6 +511,7 @@ def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEsti
     with torch.no_grad():
         out = net.eval()(x)
     outs = [out] if isinstance(out, Tensor) else list(out)
+    outs = outs[: len(names)]  # tapped logits are extra outputs; parity is on the graph's own
     if len(outs) != len(ref):
         raise ValueError(f"estimator card {card.label}: converted model has {len(outs)} outputs, onnxruntime {len(ref)}")
     parity = 0.0
@@ -459,4 +526,23 @@ def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEsti
             f"estimator card {card.label}: converted model differs from onnxruntime by {parity:.3g} > "
             f"estimator.parity_tol = {card.parity_tol:g}; check the graph, raise the tolerance or load with force=True"
         )
-    return OnnxEstimator(card, net, names, parity, notes, _graph_batch(model))
+    return OnnxEstimator(card, net, names, parity, notes, _graph_batch(model), taps)
+
+
+def _tapped_outputs(card: EstimatorCard) -> list[int | str]:
+    """The outputs whose logits ``tap = true`` reads: a detector's scores, else the task's output."""
+    spec = card.output
+    if spec.detection is not None:
+        return [spec.detection.scores]
+    return [spec.name if spec.name is not None else spec.index]
+
+
+def _output_position(ref: int | str | None, names: list[str], card: EstimatorCard) -> int:
+    if isinstance(ref, str):
+        if ref not in names:
+            raise ValueError(f"estimator card {card.label}: output {ref!r} not among the graph's outputs {names}")
+        return names.index(ref)
+    assert ref is not None
+    if ref >= len(names):
+        raise ValueError(f"estimator card {card.label}: output index {ref} but the graph has {len(names)} output(s)")
+    return ref

@@ -19,7 +19,14 @@ __all__ = ["load_estimator", "estimator_from_card"]
 
 
 def estimator_from_card(card: EstimatorCard, *, force: bool = False) -> Estimator:
-    """Build the estimator a parsed card describes (``force`` accepts an ONNX conversion above parity_tol)."""
+    """Build the estimator a parsed card describes (``force`` accepts an ONNX conversion above parity_tol) and
+    check its outputs against the card on a probe image (:meth:`Estimator.check_contract`)."""
+    est = _build(card, force)
+    est.check_contract()
+    return est
+
+
+def _build(card: EstimatorCard, force: bool) -> Estimator:
     if card.kind == "onnx":
         if card.gradient in ("spsa", "nes"):
             from codesign.adapters.blackbox import load_blackbox_estimator

@@ -13,6 +13,7 @@ importable module. The network runs in its own dtype: images of another float dt
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import sys
@@ -35,7 +36,9 @@ def resolve_entry(spec: str, card: EstimatorCard, key: str) -> Callable[..., Any
     local = card.source.parent / rel
     try:
         if local.is_file():
-            unique = f"_codesign_card_{abs(hash(str(local.resolve())))}_{rel.stem}"
+            # Keyed by path and content: a file edited next to the card (say, in a notebook session) is reloaded.
+            digest = hashlib.sha1(str(local.resolve()).encode() + b"\0" + local.read_bytes()).hexdigest()[:16]
+            unique = f"_codesign_card_{digest}_{rel.stem}"
             module = sys.modules.get(unique)
             if module is None:
                 loader_spec = importlib.util.spec_from_file_location(unique, local)
