@@ -181,9 +181,12 @@ class OptimizeCfg:
     """Total variation of the perturbation."""
     palette_weight: float = 0.0
     """Printable-palette penalty (distance to the sRGB gamut / palette)."""
-    loss: Literal["miss", "soft_iou", "dice", "bce"] = "bce"
-    """Task loss: ``miss`` = seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, Dice, or BCE with false
-    positives (the default: −log p keeps a gradient where the estimator is confidently wrong, p ≈ 0)."""
+    loss: Literal["auto", "miss", "soft_iou", "dice", "bce", "ce", "det"] = "auto"
+    """Task loss. ``auto``: the estimator's task's default (segmentation ``bce``, classification ``ce``,
+    detection ``det``). Segmentation: ``miss`` = seed 001 eq. 2 (mean 1 − p on target pixels), soft IoU, Dice,
+    or BCE with false positives (−log p from the logits keeps a gradient where the estimator is confidently
+    wrong, p ≈ 1e-15); ``ce``: −log p of the target class; ``det``: −log P(some box with IoU ≥ 0.5 finds
+    the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
     batch_frames: int = 4
     """Frames per step (expectation over transformations)."""
     rays_per_step: int = 0

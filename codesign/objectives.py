@@ -11,26 +11,47 @@ Segmentation losses take ``prob`` (B, H, W) in [0, 1] (the estimator's target-ch
 * :func:`bce_loss` — binary cross-entropy inside the target plus ``fp_weight`` × BCE outside it (false
   positives), each averaged over its own pixels.
 * :func:`class_ce_loss` — ``−log p_target``.
-* :func:`task_loss` — dispatch by name.
+* :func:`detection_loss` — detection: ``−log P(some box finds the object)``, the noisy-or over boxes of the
+  target-class score times a soft IoU weight against the object's true box (from the frame's mask).
+* :func:`task_loss` — dispatch by name; takes an estimator's :class:`~codesign.adapters.preprocessing.TaskOutput`
+  or plain probabilities.
+
+Logarithms come from the estimator's logits where it has them (``TaskOutput.logp`` / ``log1mp``: log-sigmoid,
+log-softmax), so a model that is confidently wrong (p ≈ 1e-15) still gives a gradient that raises p. Given
+only probabilities, ``log p`` is clamped at float32's smallest normal (1e-38), not at 1e-7: a clamp at 1e-7
+has zero gradient below it, exactly where co-design is needed.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal, get_args
 
 import torch
+import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor
 from typing_extensions import assert_never
 
-__all__ = ["LossKind", "miss_loss", "soft_iou_loss", "dice_loss", "bce_loss", "class_ce_loss", "task_loss"]
+from codesign.adapters.preprocessing import TaskOutput, safe_log
 
-LossKind = Literal["miss", "soft_iou", "dice", "bce", "ce"]
+__all__ = ["LossKind", "TASK_LOSSES", "default_loss", "miss_loss", "soft_iou_loss", "dice_loss", "bce_loss",
+           "class_ce_loss", "detection_loss", "boxes_from_masks", "box_iou", "task_loss"]
+
+LossKind = Literal["miss", "soft_iou", "dice", "bce", "ce", "det"]
 Reduction = Literal["mean", "none"]
 
-# Probabilities are clamped this far from 0 and 1 before log(): float32 log(1e-7) ≈ -16 stays finite while
-# the clamp changes no probability a float32 sigmoid can resolve away from saturation.
-_LOG_EPS = 1e-7
+TASK_LOSSES: dict[str, tuple[str, ...]] = {
+    "segmentation": ("miss", "soft_iou", "dice", "bce"),
+    "classification": ("ce",),
+    "detection": ("det",),
+}
+"""The losses each task accepts (the first of each is :func:`default_loss`'s choice, except segmentation's bce)."""
+
+
+def default_loss(task: str) -> str:
+    """The task loss used when a scene does not name one: bce (segmentation), ce, det."""
+    return {"segmentation": "bce", "classification": "ce", "detection": "det"}[task]
 
 
 def _check_seg(prob: Tensor, target: Tensor, name: str) -> None:
@@ -95,35 +116,125 @@ def dice_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, r
     return _reduce(1 - dice, reduction)
 
 
+def _log1m_prob(p: Tensor) -> Tensor:
+    """``log(1 - p)`` from probabilities, finite at p = 1."""
+    return torch.log1p(-p.clamp(max=1.0 - torch.finfo(p.dtype).eps / 2))
+
+
 def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
-             reduction: Reduction = "mean") -> Tensor:
-    """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives)."""
+             reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None) -> Tensor:
+    """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
+
+    ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
+    """
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
-    p = prob.clamp(_LOG_EPS, 1 - _LOG_EPS)
-    inside = -(torch.log(p) * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
-    outside = -(torch.log1p(-p) * (1 - t)).sum((1, 2)) / (1 - t).sum((1, 2)).clamp_min(1.0)
+    lp = safe_log(prob) if logp is None else logp
+    l1 = _log1m_prob(prob) if log1mp is None else log1mp
+    inside = -(lp * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
+    outside = -(l1 * (1 - t)).sum((1, 2)) / (1 - t).sum((1, 2)).clamp_min(1.0)
     return _reduce(inside + fp_weight * outside, reduction)
 
 
-def class_ce_loss(probs: Float[Tensor, "b c"], target: int | Tensor, *, reduction: Reduction = "mean") -> Tensor:
-    """Cross-entropy toward ``target`` (a class index, or (B,) indices) from probabilities (B, C)."""
+def class_ce_loss(probs: Float[Tensor, "b c"], target: int | Tensor, *, reduction: Reduction = "mean",
+                  logp: Tensor | None = None) -> Tensor:
+    """Cross-entropy toward ``target`` (a class index, or (B,) indices) from probabilities (B, C), or from
+    log-probabilities ``logp`` (B, C) where given."""
     if probs.ndim != 2:
         raise ValueError(f"class_ce_loss: probs must be (B, C), got shape {tuple(probs.shape)}")
     tgt = torch.as_tensor(target, device=probs.device, dtype=torch.long).expand(probs.shape[0])
     if int(tgt.min()) < 0 or int(tgt.max()) >= probs.shape[1]:
         raise ValueError(f"class_ce_loss: target class {target} outside 0..{probs.shape[1] - 1}")
-    p = probs.gather(1, tgt[:, None])[:, 0].clamp_min(_LOG_EPS)
-    return _reduce(-torch.log(p), reduction)
+    lp = safe_log(probs) if logp is None else logp
+    return _reduce(-lp.gather(1, tgt[:, None])[:, 0], reduction)
 
 
-def task_loss(kind: LossKind, output: Tensor, target: Tensor | int, *, reduction: Reduction = "mean", **kwargs) -> Tensor:
-    """Dispatch to the loss named ``kind`` (``"miss" | "soft_iou" | "dice" | "bce" | "ce"``).
+def boxes_from_masks(masks: Float[Tensor, "b h w"], min_size: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Tight xyxy pixel boxes (B, 4) of ``masks > 0.5`` and which are valid (B,): non-empty, both sides >= ``min_size``.
 
-    ``kwargs`` go to the loss (``n_pixels``/``generator`` for miss, ``fp_weight`` for bce).
+    Pixel (i, j) covers [j, j + 1) x [i, i + 1): a one-pixel mask gives a 1 x 1 box.
+    """
+    m = masks > 0.5
+    rows, cols = m.any(2), m.any(1)
+    b = masks.shape[0]
+    boxes = torch.zeros(b, 4, dtype=torch.float32, device=masks.device)
+    valid = rows.any(1)
+    for i in range(b):
+        if valid[i]:
+            ys, xs = torch.nonzero(rows[i])[:, 0], torch.nonzero(cols[i])[:, 0]
+            boxes[i] = torch.tensor([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=torch.float32)
+    size_ok = ((boxes[:, 2] - boxes[:, 0]) >= min_size) & ((boxes[:, 3] - boxes[:, 1]) >= min_size)
+    return boxes, valid & size_ok
+
+
+def box_iou(boxes: Float[Tensor, "b n 4"], gt: Float[Tensor, "b 4"]) -> Tensor:
+    """IoU (B, N) of each xyxy box with its image's box; differentiable, 0 for degenerate or disjoint boxes.
+
+    Boxes with x2 < x1 (or y2 < y1) count as empty.
+    """
+    x1 = torch.maximum(boxes[..., 0], gt[:, None, 0])
+    y1 = torch.maximum(boxes[..., 1], gt[:, None, 1])
+    x2 = torch.minimum(boxes[..., 2], gt[:, None, 2])
+    y2 = torch.minimum(boxes[..., 3], gt[:, None, 3])
+    inter = (x2 - x1).clamp_min(0) * (y2 - y1).clamp_min(0)
+    area = (boxes[..., 2] - boxes[..., 0]).clamp_min(0) * (boxes[..., 3] - boxes[..., 1]).clamp_min(0)
+    area_gt = ((gt[:, 2] - gt[:, 0]).clamp_min(0) * (gt[:, 3] - gt[:, 1]).clamp_min(0))[:, None]
+    union = area + area_gt - inter
+    return torch.where(union > 0, inter / union.clamp_min(1e-12), torch.zeros_like(union))
+
+
+def detection_loss(out: TaskOutput, target: Float[Tensor, "b h w"], *, iou_at: float = 0.5, softness: float = 0.1,
+                   reduction: Reduction = "mean") -> Tensor:
+    """``−log P(some box finds the object)`` per image (module doc).
+
+    Box i finds the object with probability ``q_i = p_i · σ((IoU_i − iou_at) / softness)``: its target-class
+    score times a soft step at the IoU the success criterion asks (0.5). The step is soft, so while no box
+    overlaps the true box yet the best-placed boxes still get a gradient (σ(−5) ≈ 0.007 at IoU 0), on their
+    score and their coordinates. The boxes' events are combined by a noisy-or, ``1 − Π (1 − q_i)``, computed
+    in log space: finite for no boxes (loss = −log of float32's smallest normal), all-zero scores, boxes
+    outside the image and zero-area boxes. An image without a valid true box (empty mask) contributes 0.
+    """
+    if out.boxes is None:
+        raise ValueError("detection_loss needs a detector's output (boxes and scores); check the card's task")
+    boxes, logp = out.boxes, out.logp
+    gt, valid = boxes_from_masks(target)
+    gt = gt.to(boxes)
+    if boxes.shape[1] == 0:
+        per = torch.full((boxes.shape[0],), -math.log(torch.finfo(torch.float32).tiny), dtype=boxes.dtype,
+                         device=boxes.device) + 0.0 * logp.sum()
+        return _reduce(torch.where(valid, per, torch.zeros_like(per)), reduction)
+    iou = box_iou(boxes, gt)
+    lq = logp + F.logsigmoid((iou - iou_at) / softness)  # log q_i
+    lq = lq.clamp(max=math.log1p(-1e-6))  # q < 1: log1p(-q) stays finite
+    s = torch.log1p(-torch.exp(lq)).sum(1)  # log Π (1 − q_i)
+    lse = torch.logsumexp(lq, 1)  # log Σ q_i: P(some box) when every q_i is tiny
+    tiny = math.log(torch.finfo(torch.float32).tiny)
+    log_p_any = torch.where(lse < -10.0, lse, torch.log(-torch.expm1(s.clamp(max=-1e-30))))
+    per = -log_p_any.clamp_min(tiny)
+    return _reduce(torch.where(valid, per, torch.zeros_like(per)), reduction)
+
+
+def task_loss(kind: LossKind, output: Tensor | TaskOutput, target: Tensor | int, *, reduction: Reduction = "mean",
+              **kwargs) -> Tensor:
+    """Dispatch to the loss named ``kind`` (``"miss" | "soft_iou" | "dice" | "bce" | "ce" | "det"``).
+
+    ``output`` is an estimator's :class:`TaskOutput` (losses then use its log-probabilities) or plain
+    probabilities. ``kwargs`` go to the loss (``n_pixels``/``generator`` for miss, ``fp_weight`` for bce).
     """
     if kind not in get_args(LossKind):
         raise ValueError(f"task_loss: unknown kind {kind!r}; use one of {get_args(LossKind)}")
+    if isinstance(output, TaskOutput):
+        if kind not in TASK_LOSSES[output.task]:
+            raise ValueError(f"task_loss: loss {kind!r} does not apply to {output.task}; use one of {TASK_LOSSES[output.task]}")
+        if kind == "det":
+            return detection_loss(output, target, reduction=reduction, **kwargs)  # type: ignore[arg-type]
+        if kind == "bce":
+            return bce_loss(output.prob, target, reduction=reduction, logp=output.logp, log1mp=output.log1mp, **kwargs)  # type: ignore[arg-type]
+        if kind == "ce":
+            return class_ce_loss(output.prob, target, reduction=reduction, logp=output.logp, **kwargs)
+        output = output.prob
+    elif kind == "det":
+        raise ValueError("task_loss: 'det' needs the detector's TaskOutput (boxes and scores), not probabilities")
     if kind == "miss":
         return miss_loss(output, target, reduction=reduction, **kwargs)  # type: ignore[arg-type]
     if kind == "soft_iou":

@@ -313,19 +313,27 @@ def render_composites(field_fn, frames: list[Frame], aabb: Tensor, rkw: dict, mo
 
 @torch.no_grad()
 def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> dict[str, np.ndarray]:
-    """Per-frame IoU at 0.5 and mean target probability of the estimator on composites (N, H, W, 3)."""
-    from codesign.metrics import iou, mean_prob_inside
+    """Per-frame ``success``, ``iou`` and ``mean_prob`` (:func:`codesign.metrics.task_scores`) of the estimator
+    on composites (N, H, W, 3), and ``prob``: an (N, H, W) picture of its outputs."""
+    from codesign.metrics import output_image, task_scores
 
-    ious, probs, outs = [], [], []
+    rows: dict[str, list] = {"success": [], "iou": [], "mean_prob": [], "prob": []}
+    h, w = images.shape[1:3]
     for i in range(0, images.shape[0], batch):
         x = images[i : i + batch].permute(0, 3, 1, 2).float()
-        p = estimator(x)
-        m = masks[i : i + batch].to(p)
-        ious.append(iou(p, m))
-        probs.append(mean_prob_inside(p, m))
-        outs.append(p)
-    return {"iou": torch.cat(ious).cpu().numpy(), "mean_prob": torch.cat(probs).cpu().numpy(),
-            "prob": torch.cat(outs)}
+        out = estimator.predict(x)
+        sc = task_scores(out, masks[i : i + batch].to(out.prob.device, torch.float32))
+        for k in ("success", "iou", "mean_prob"):
+            rows[k].append(sc[k].cpu())
+        rows["prob"].append(torch.stack([output_image(out, j, h, w).cpu() for j in range(x.shape[0])]))
+    res = {k: torch.cat(v).numpy() for k, v in rows.items() if k != "prob"}
+    res["prob"] = torch.cat(rows["prob"])
+    return res
+
+
+def paired_score(scores: dict[str, np.ndarray], task: str) -> np.ndarray:
+    """The per-frame score the Wilcoxon test pairs: IoU (segmentation, detection) or target probability."""
+    return scores["mean_prob"] if task == "classification" else scores["iou"]
 
 
 @torch.no_grad()
@@ -369,10 +377,14 @@ def _save_images(run: RunFolder, tag: str, frames: list[Frame], images: Tensor, 
 # ---------------------------------------------------------------------------------------------- co-design
 
 
-def _task_loss(kind: str) -> Callable[[Tensor, Tensor], Tensor]:
-    from codesign.objectives import task_loss
+def _task_loss(kind: str, task: str) -> Callable[[Tensor, Tensor], Tensor]:
+    from codesign.objectives import TASK_LOSSES, default_loss, task_loss
 
-    return lambda prob, target: task_loss(kind, prob, target)
+    kind = default_loss(task) if kind == "auto" else kind
+    if kind not in TASK_LOSSES[task]:
+        raise InputError(f"optimize.loss = {kind!r} does not apply to a {task} estimator; use one of "
+                         f"{', '.join(TASK_LOSSES[task])} (or 'auto')")
+    return lambda out, target: task_loss(kind, out, target)
 
 
 def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
@@ -462,7 +474,7 @@ def optimise_perturbation(
     n_variants = 0
     if start < total:
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss),
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, estimator.task),
             budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
@@ -601,9 +613,10 @@ def run_optimize(
     bgs, masks = _frames_tensors(frames.heldout)
     run.update_metrics({"heldout.before.iou": float(before["iou"].mean()),
                         "heldout.before.mean_prob": float(before["mean_prob"].mean()),
-                        "heldout.frames": len(frames.heldout)})
+                        "heldout.before.success_rate": float(before["success"].mean()),
+                        "heldout.frames": len(frames.heldout), "estimator.task": estimator.task})
     _save_images(run, "before", frames.heldout, before_img, before["prob"])
-    _say(quiet, f"held-out IoU before: {before['iou'].mean():.3f}")
+    _say(quiet, f"held-out before: success rate {before['success'].mean():.3f}, IoU {before['iou'].mean():.3f}")
 
     # Co-design.
     pert, metrics, history = optimise_perturbation(scene, base, aabb, train_frames, estimator, run=run, quiet=quiet,
@@ -619,11 +632,18 @@ def run_optimize(
     change = change_size(before_img, after_img, masks)
     run.update_metrics({
         "heldout.after.iou": float(after["iou"].mean()), "heldout.after.mean_prob": float(after["mean_prob"].mean()),
+        "heldout.after.success_rate": float(after["success"].mean()),
         "heldout.per_frame.before_iou": before["iou"].tolist(), "heldout.per_frame.after_iou": after["iou"].tolist(),
-        "heldout.wilcoxon_p": _wilcoxon(after["iou"], before["iou"]), **change,
+        "heldout.per_frame.before_success": before["success"].tolist(),
+        "heldout.per_frame.after_success": after["success"].tolist(),
+        "heldout.per_frame.before_mean_prob": before["mean_prob"].tolist(),
+        "heldout.per_frame.after_mean_prob": after["mean_prob"].tolist(),
+        "heldout.wilcoxon_p": _wilcoxon(paired_score(after, estimator.task), paired_score(before, estimator.task)),
+        **change,
     })
     _save_images(run, "after", frames.heldout, after_img, after["prob"])
-    _say(quiet, f"held-out IoU after: {after['iou'].mean():.3f}; mean ΔE2000 {change['change.delta_e2000.mean']:.2f}")
+    _say(quiet, f"held-out after: success rate {after['success'].mean():.3f}, IoU {after['iou'].mean():.3f}; "
+                f"mean ΔE2000 {change['change.delta_e2000.mean']:.2f}")
 
     # Bake into the texture, check the baked mesh.
     baked_mesh = _stage_bake(scene, run, pert, perturbed, base, aabb, frames.heldout, estimator, after_img, quiet)
@@ -905,6 +925,8 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
         "bake.heldout.before.iou": float(mesh_before["iou"].mean()),
         "bake.heldout.after.iou": float(scores["iou"].mean()),
         "bake.heldout.after.mean_prob": float(scores["mean_prob"].mean()),
+        "bake.heldout.before.success_rate": float(mesh_before["success"].mean()),
+        "bake.heldout.after.success_rate": float(scores["success"].mean()),
         "bake.texture_eval_size": size,
         "bake.mesh": str(run.final / "texture" / obj.name),
         "timing.bake_s": time.perf_counter() - t0,
@@ -932,6 +954,7 @@ def _stage_sweep(scene: Scene, run: RunFolder, base: BaseModel, aabb: Tensor, tr
         img, sc = heldout_scores(scene, base, aabb, heldout, estimator, PerturbedField(base.field, pert))
         ch = change_size(before_img, img, masks)
         rows.append({"lam": lam, "iou_after": float(sc["iou"].mean()), "mean_prob_after": float(sc["mean_prob"].mean()),
+                     "success_rate_after": float(sc["success"].mean()),
                      "delta_e_mean": ch["change.delta_e2000.mean"], "delta_e_p95": ch["change.delta_e2000.p95"],
                      "optimize_s": m["timing.optimize_s"]})
     write_json(run.file("sweep.json"), rows)

@@ -9,6 +9,9 @@ Monte Carlo seeds (common random numbers), so their difference is not blurred by
 Metric keys (floats):
 
 * ``crosscheck.<light>.before.iou``, ``crosscheck.<light>.after.iou``: mean IoU over the frames;
+* ``crosscheck.<light>.{before,after}.{success_rate,mean_prob}``: the task's success criterion and soft score
+  (:func:`codesign.metrics.task_scores`; for a plain callable returning probability maps, IoU ≥ 0.5 and the
+  mean probability inside the mask);
 * ``crosscheck.<light>.gain`` = after - before; ``crosscheck.mean.{before.iou,after.iou,gain}`` over the lights;
 * with ``nerf_gain`` given: ``crosscheck.<light>.transfer_ratio`` and ``crosscheck.transfer_ratio``
   (:func:`transfer_ratio`).
@@ -114,19 +117,42 @@ def fidelity(mitsuba_rgb: Tensor, mitsuba_alpha: Tensor, ref_rgb: Tensor, ref_ma
     return {"mask_iou": iou, "psnr": psnr, "pixels": n}
 
 
-def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor]) -> list[Tensor]:
-    """Estimator on (H, W, 3) images -> one (H, W) probability each; one batch per image size."""
-    out: list[Tensor | None] = [None] * len(images)
+def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks: list[Tensor],
+              iou_fn: Callable[[Tensor, Tensor], float]) -> tuple[list[Tensor], dict[str, list[float]]]:
+    """Estimator on (H, W, 3) images, one batch per image size → (an (H, W) picture of each output,
+    per-frame ``iou`` / ``success`` / ``mean_prob``). Estimators with ``predict`` are scored by their task
+    (:func:`codesign.metrics.task_scores`); a plain callable must return (B, H, W) probabilities."""
+    from codesign.metrics import SUCCESS_IOU, mean_prob_inside, output_image, task_scores
+
+    pics: list[Tensor | None] = [None] * len(images)
+    scores = {k: [0.0] * len(images) for k in ("iou", "success", "mean_prob")}
     sizes = sorted({tuple(im.shape) for im in images})
     with torch.no_grad():
         for size in sizes:
             idx = [i for i, im in enumerate(images) if tuple(im.shape) == size]
-            prob = estimator(torch.stack([images[i].permute(2, 0, 1) for i in idx]))
+            x = torch.stack([images[i].permute(2, 0, 1) for i in idx])
+            m = torch.stack([masks[i].float() for i in idx])
+            if hasattr(estimator, "predict"):
+                out = estimator.predict(x)
+                sc = task_scores(out, m.to(out.prob.device))
+                for j, i in enumerate(idx):
+                    pics[i] = output_image(out, j, size[0], size[1]).cpu()
+                    if out.task == "segmentation" and iou_fn is not mask_iou:
+                        sc["iou"][j] = float(iou_fn(out.prob[j].float(), m[j].to(out.prob.device)))
+                        sc["success"][j] = float(sc["iou"][j] >= SUCCESS_IOU)
+                    for k in scores:
+                        scores[k][i] = float(sc[k][j])
+                continue
+            prob = estimator(x)
             if prob.shape != (len(idx), size[0], size[1]):
                 raise ValueError(f"estimator must return (B, H, W) = {(len(idx), size[0], size[1])} probabilities, got {tuple(prob.shape)}")
+            inside = mean_prob_inside(prob.float(), m.to(prob.device))
             for j, i in enumerate(idx):
-                out[i] = prob[j].detach().float()
-    return out  # type: ignore[return-value]
+                pics[i] = prob[j].detach().float()
+                scores["iou"][i] = float(iou_fn(pics[i], masks[i].detach().to(prob.device)))
+                scores["success"][i] = float(scores["iou"][i] >= SUCCESS_IOU)
+                scores["mean_prob"][i] = float(inside[j])
+    return pics, scores  # type: ignore[return-value]
 
 
 def _png_bytes(img: Tensor) -> bytes:
@@ -201,16 +227,17 @@ def crosscheck(
                 rgb, alpha = render(scene, seed=seed + i)
                 bg = f.background.detach().to(torch.float32)
                 comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
-            probs = _estimate(estimator, comps)
-            ious = [float(iou_fn(p, f.mask.detach().to(p.device))) for p, f in zip(probs, frames)]
-            metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(ious))
+            probs, sc = _estimate(estimator, comps, [f.mask.detach() for f in frames], iou_fn)
+            metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(sc["iou"]))
+            metrics[f"crosscheck.{light}.{version}.success_rate"] = float(np.mean(sc["success"]))
+            metrics[f"crosscheck.{light}.{version}.mean_prob"] = float(np.mean(sc["mean_prob"]))
             if out is not None:
                 for i, (f, c, p) in enumerate(zip(frames, comps, probs)):
                     stem = _safe_name(f.name, i)
                     atomic_write_bytes(out / light / f"{stem}_{version}.png", _png_bytes(c))
                     atomic_write_bytes(out / light / f"{stem}_{version}_prob.png", _png_bytes(p[..., None].expand(*p.shape, 3)))
         metrics[f"crosscheck.{light}.gain"] = metrics[f"crosscheck.{light}.after.iou"] - metrics[f"crosscheck.{light}.before.iou"]
-    for key in ("before.iou", "after.iou", "gain"):
+    for key in ("before.iou", "after.iou", "gain", "before.success_rate", "after.success_rate"):
         metrics[f"crosscheck.mean.{key}"] = float(np.mean([metrics[f"crosscheck.{l}.{key}"] for l in lights]))
     if nerf_gain is not None:
         ratios = transfer_ratio({l: metrics[f"crosscheck.{l}.gain"] for l in lights}, nerf_gain)

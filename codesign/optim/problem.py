@@ -97,8 +97,10 @@ class CodesignObjective:
         perturbation: the :class:`~codesign.fields.perturbation.PerturbationField` being optimised.
         base: the frozen base field callable.
         frames: optimisation frames (never held-out ones).
-        estimator: frozen estimator, images (B, 3, H, W) → probability (B, H, W).
-        task_loss: ``(prob (B, H, W), target (B, H, W)) -> scalar``.
+        estimator: frozen estimator: images (B, 3, H, W) → its :class:`~codesign.adapters.preprocessing.TaskOutput`
+            through ``estimator.predict`` (a plain callable returning (B, H, W) probabilities works too).
+        task_loss: ``(output, target (B, H, W)) -> scalar``: ``output`` is what the estimator gives (the
+            TaskOutput, whose log-probabilities keep a gradient where the model is confidently wrong).
         budget: :class:`~codesign.optim.constraints.Budget` of named terms.
         aabb: object box; renderer_kwargs: for the ray renderer (``n_samples``, ``occupancy``, ...).
         composite: ``"opacity"`` or ``"mask"`` (seed 001's two ways).
@@ -133,6 +135,7 @@ class CodesignObjective:
         photometric: PhotometricJitter = PhotometricJitter(),
         rays_per_step: int = 0,
         weight_eps: float = 1e-3,
+        min_box_px: float = 4.0,
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
         heldout: Sequence[Frame] = (),
@@ -154,6 +157,9 @@ class CodesignObjective:
         self.pose_jitter = (pose_jitter_deg, pose_jitter_m)
         self.photometric, self.rays_per_step, self.weight_eps = photometric, rays_per_step, weight_eps
         self.lighting = lighting
+        self.min_box_px = min_box_px
+        self.task = getattr(estimator, "task", "segmentation")
+        self.skipped_small: list[str] = []
         if field_factory is None:
             from codesign.fields.perturbation import PerturbedField
 
@@ -169,10 +175,17 @@ class CodesignObjective:
                 var = self._prepare(f, jittered=v > 0)
                 if var is not None:
                     self.variants.append(var)
+        if self.skipped_small:
+            import warnings
+
+            warnings.warn(f"{len(self.skipped_small)} optimisation frame(s) skipped: the object's box is under "
+                          f"{min_box_px:g} px ({', '.join(self.skipped_small[:3])}{' ...' if len(self.skipped_small) > 3 else ''})",
+                          stacklevel=2)
         if not self.variants:
             raise ValueError(
-                "every optimisation frame is empty (the object projects outside the image or the mask has zero "
-                "area); check the frames' obj2cam poses and masks"
+                "every optimisation frame is empty or too small (the object projects outside the image, the mask has "
+                f"zero area, or the detector's target box is under {min_box_px:g} px); check the frames' obj2cam poses "
+                "and masks"
             )
 
     @torch.no_grad()
@@ -196,6 +209,13 @@ class CodesignObjective:
             target = (frame.mask > 0.5).to(before.dtype)
         if float(target.sum()) <= 0:
             return None
+        if self.task == "detection":
+            from codesign.objectives import boxes_from_masks
+
+            _, ok = boxes_from_masks(target[None], min_size=self.min_box_px)
+            if not bool(ok[0]):
+                self.skipped_small.append(frame.name or "?")
+                return None
         normals = self._normals(cache, frame) if cache is not None and self.lighting.active else None
         return _Variant(frame, target, before, cache, normals=normals)
 
@@ -255,8 +275,9 @@ class CodesignObjective:
         before = torch.stack(befores)
         target = torch.stack(targets)
         x = self.photometric(after.permute(0, 3, 1, 2), generator)
-        prob = self.estimator(x)
-        task = self.task_loss(prob, target)
+        predict = getattr(self.estimator, "predict", None)
+        out = predict(x) if predict is not None else self.estimator(x)
+        task = self.task_loss(out, target)
         if deltas:
             delta, wts = torch.cat(deltas), torch.cat(weights)
         else:
@@ -266,11 +287,18 @@ class CodesignObjective:
                                          perturbation=self.perturbation))
         loss = task + terms["total"]
         with torch.no_grad():
-            hit = (prob > 0.5).to(target.dtype)
-            inter = (hit * target).sum(dim=(1, 2))
-            union = ((hit + target) > 0).to(target.dtype).sum(dim=(1, 2)).clamp_min(1.0)
-            train_iou = float((inter / union).mean())
-        logs = {"task_loss": float(task.detach()), "budget": float(terms["total"].detach()), "train_iou": train_iou}
+            if predict is not None:
+                from codesign.metrics import task_scores
+
+                sc = task_scores(out, target)
+                train_iou, train_success = float(sc["iou"].mean()), float(sc["success"].mean())
+            else:
+                from codesign.metrics import iou
+
+                i = iou(out, target)
+                train_iou, train_success = float(i.mean()), float((i >= 0.5).float().mean())
+        logs = {"task_loss": float(task.detach()), "budget": float(terms["total"].detach()), "train_iou": train_iou,
+                "train_success": train_success}
         logs.update({f"budget.{k}": float(v.detach()) for k, v in terms.items() if k != "total"})
         return loss, logs
 
