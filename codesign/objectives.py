@@ -187,12 +187,15 @@ def detection_loss(out: TaskOutput, target: Float[Tensor, "b h w"], *, iou_at: f
                    reduction: Reduction = "mean") -> Tensor:
     """``−log P(some box finds the object)`` per image (module doc).
 
-    Box i finds the object with probability ``q_i = p_i · σ((IoU_i − iou_at) / softness)``: its target-class
-    score times a soft step at the IoU the success criterion asks (0.5). The step is soft, so while no box
-    overlaps the true box yet the best-placed boxes still get a gradient (σ(−5) ≈ 0.007 at IoU 0), on their
-    score and their coordinates. The boxes' events are combined by a noisy-or, ``1 − Π (1 − q_i)``, computed
-    in log space: finite for no boxes (loss = −log of float32's smallest normal), all-zero scores, boxes
-    outside the image and zero-area boxes. An image without a valid true box (empty mask) contributes 0.
+    Box i finds the object with probability ``q_i = p_i · w(IoU_i)``: its target-class score times a soft step
+    at the IoU the success criterion asks (``iou_at`` = 0.5), ``w(u) ∝ σ((u − iou_at) / softness) − σ(−iou_at /
+    softness)``, scaled to w(1) = 1. The step is soft, so while no box overlaps the true box enough yet the
+    best-placed boxes still get a gradient, on their score and their coordinates (w(0.3) ≈ 0.11); and it is 0
+    at IoU 0, so a confident box elsewhere in the image (another object) neither counts nor drowns the
+    gradient of the boxes on the object. The boxes' events are combined by a noisy-or, ``1 − Π (1 − q_i)``,
+    computed in log space: finite for no boxes (loss = −log of float32's smallest normal, ≈ 87), all-zero
+    scores, boxes outside the image and zero-area boxes. An image without a valid true box (empty mask)
+    contributes 0.
     """
     if out.boxes is None:
         raise ValueError("detection_loss needs a detector's output (boxes and scores); check the card's task")
@@ -204,7 +207,9 @@ def detection_loss(out: TaskOutput, target: Float[Tensor, "b h w"], *, iou_at: f
                          device=boxes.device) + 0.0 * logp.sum()
         return _reduce(torch.where(valid, per, torch.zeros_like(per)), reduction)
     iou = box_iou(boxes, gt)
-    lq = logp + F.logsigmoid((iou - iou_at) / softness)  # log q_i
+    lo, hi = torch.sigmoid(torch.tensor(-iou_at / softness)), torch.sigmoid(torch.tensor((1 - iou_at) / softness))
+    w = (torch.sigmoid((iou - iou_at) / softness) - lo) / (hi - lo)
+    lq = logp + safe_log(w.clamp(0.0, 1.0))  # log q_i
     lq = lq.clamp(max=math.log1p(-1e-6))  # q < 1: log1p(-q) stays finite
     s = torch.log1p(-torch.exp(lq)).sum(1)  # log Π (1 − q_i)
     lse = torch.logsumexp(lq, 1)  # log Σ q_i: P(some box) when every q_i is tiny

@@ -1,4 +1,5 @@
-"""Architectures of the bundled toy estimators (``estimators/``): tiny U-Nets for binary segmentation.
+"""Architectures of the bundled toy estimators (``estimators/``): tiny U-Nets for binary segmentation and a
+tiny one-class box detector.
 
 ``TinyUNet`` runs its first level at full resolution; ``TinySegNet`` (the zoo's nets, via :func:`tinyseg`)
 starts with a stride-2 convolution and predicts at half resolution, upsampling the logits bilinearly to the
@@ -15,7 +16,7 @@ from jaxtyping import Float
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["TinySegNet", "TinyUNet", "tinyseg"]
+__all__ = ["TinySegNet", "TinyUNet", "TinyDetNet", "tinyseg", "tinydet", "tinydet_probs"]
 
 
 def _block(cin: int, cout: int, dilation: int = 1, stride: int = 1) -> nn.Sequential:
@@ -89,3 +90,59 @@ class TinySegNet(nn.Module):
 def tinyseg() -> TinySegNet:
     """Factory of the zoo's segmentation nets (the cards' ``factory``): an untrained TinySegNet(width=12)."""
     return TinySegNet(width=12)
+
+
+class TinyDetNet(nn.Module):
+    """Anchor-free one-class detector (FCOS-style): images (B, 3, 128, 128) in [0, 1] → decoded boxes.
+
+    The TinySegNet encoder (stride 2, then two max-pooled blocks, the deepest dilated) gives a 16x16 grid of
+    cells (stride 8) for a 128x128 input; each cell predicts an objectness logit and its distances to the
+    box's left, top, right and bottom edges (``softplus × 16`` px). The boxes are decoded in the module, so the
+    exported graph outputs what a detector's card reads:
+
+    * ``boxes`` (B, 256, 4): xyxy in pixels of the 128x128 input;
+    * ``scores`` (B, 256, 1): objectness logits, or probabilities with ``probabilities=True`` (the ONNX export:
+      the graph then ends in its own Sigmoid, as many exported detectors do, and its card sets ``tap = true``).
+
+    No NMS: the co-design loss and the success criterion read every box.
+    """
+
+    size = 128
+    stride = 8
+
+    def __init__(self, width: int = 12, probabilities: bool = False):
+        super().__init__()
+        c = int(width)
+        self.enc1 = _block(3, c, stride=2)
+        self.enc2 = _block(c, 2 * c)
+        self.mid = _block(2 * c, 2 * c, dilation=2)
+        self.pool = nn.MaxPool2d(2)
+        self.neck = _block(4 * c, 2 * c)
+        self.head = nn.Conv2d(2 * c, 5, 3, padding=1)
+        self.probabilities = probabilities
+        n = self.size // self.stride
+        ys, xs = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+        centres = (torch.stack([xs, ys], -1).reshape(-1, 2).float() + 0.5) * self.stride
+        self.register_buffer("centres", centres, persistent=False)
+
+    def forward(self, x: Float[Tensor, "b 3 h w"]) -> tuple[Tensor, Tensor]:
+        e1 = self.enc1(x)
+        e2 = self.enc2(self.pool(e1))  # stride 4
+        m = self.mid(self.pool(e2))  # stride 8
+        f = self.neck(torch.cat([m, F.max_pool2d(e2, 2)], 1))
+        out = self.head(f).flatten(2).transpose(1, 2)  # (B, cells, 5)
+        logit = out[..., :1]
+        dist = F.softplus(out[..., 1:]) * 16.0
+        c = self.centres
+        boxes = torch.cat([c - dist[..., :2], c + dist[..., 2:]], -1)
+        return boxes, (torch.sigmoid(logit) if self.probabilities else logit)
+
+
+def tinydet() -> TinyDetNet:
+    """Factory of the zoo's detector for its torch card: an untrained TinyDetNet(width=12) returning logits."""
+    return TinyDetNet(width=12)
+
+
+def tinydet_probs() -> TinyDetNet:
+    """The same detector with its own Sigmoid on the scores (what the ONNX export holds)."""
+    return TinyDetNet(width=12, probabilities=True)
