@@ -182,6 +182,10 @@ def write_report(run_dir: str | Path) -> Path:
     b_iou, a_iou = _get(m, "heldout.before.iou"), _get(m, "heldout.after.iou")
     if b_iou is not None:
         de_mean, de_p95 = _get(m, "change.delta_e2000.mean"), _get(m, "change.delta_e2000.p95")
+        b_sr, a_sr = _get(m, "heldout.before.success_rate"), _get(m, "heldout.after.success_rate")
+        if b_sr is not None:
+            parts.append(f"<p class='kpi'>Held-out success rate ({html.escape(str(_get(m, 'estimator.task', '')))}) "
+                         f"<b>{_fmt(b_sr)} → {_fmt(a_sr)}</b> over {_fmt(_get(m, 'heldout.frames'))} frames.</p>")
         parts.append(
             f"<p class='kpi'>Held-out IoU <b>{_fmt(b_iou)} → {_fmt(a_iou)}</b>, mean target probability "
             f"{_fmt(_get(m, 'heldout.before.mean_prob'))} → {_fmt(_get(m, 'heldout.after.mean_prob'))}; "
@@ -210,7 +214,7 @@ def write_report(run_dir: str | Path) -> Path:
 
     hist = _read_json(run / "history.json")
     if hist:
-        parts.append("<h2>Co-design curves</h2>" + _curves(hist, ["loss", "task_loss", "budget", "train_iou", "delta_e_mean"], "co-design"))
+        parts.append("<h2>Co-design curves</h2>" + _curves(hist, ["loss", "task_loss", "budget", "train_iou", "train_success", "delta_e_mean"], "co-design"))
     thist = _read_json(run / "train_history.json")
     if thist:
         parts.append("<h2>Base NeRF training</h2>" + _curves(thist, ["loss", "psnr"], "base field"))
@@ -226,7 +230,8 @@ def write_report(run_dir: str | Path) -> Path:
     cc = _get(m, "crosscheck", {}) or {}
     if cc:
         rows = [
-            {"light": k, "IoU before": _get(v, "before.iou"), "IoU after": _get(v, "after.iou"),
+            {"light": k, "success before": _get(v, "before.success_rate"), "success after": _get(v, "after.success_rate"),
+             "IoU before": _get(v, "before.iou"), "IoU after": _get(v, "after.iou"),
              "gain": (_get(v, "after.iou") - _get(v, "before.iou")) if _get(v, "after.iou") is not None and _get(v, "before.iou") is not None else None,
              "transfer": _get(v, "transfer_ratio")}
             for k, v in cc.items() if isinstance(v, dict) and "before" in v

@@ -1,4 +1,5 @@
-"""Train and export the toy estimator zoo: ``tinyseg`` and ``tinyseg_miss`` (the default co-design target).
+"""Train and export the toy estimator zoo: ``tinyseg``, ``tinyseg_miss`` (the default co-design target) and
+``tinydet_miss`` (a box detector that misses the default can the same way).
 
 Run ``python estimators/make_zoo.py`` (``make estimators``; ``--evaluate-only`` re-measures the committed nets);
 it is seeded and rewrites, for each net,
@@ -65,7 +66,7 @@ HELDOUT_BACKGROUNDS = ["stereo_motorcycle", "rocket"]
 POOL_HUES = (210.0, 30.0, 100.0, 160.0, 280.0, 330.0)  # label hues actually rendered (others: by hue rotation)
 POOL_SEEDS = (0, 1, 2, 3, 4)  # label seeds (seed 0 at hue 210 = the default scene's exact texture)
 N_POOL = 480  # pre-rendered can views, composited on the fly
-STEPS = {"tinyseg": 600, "tinyseg_miss": 800}  # --lit: 1000 / 1500  # the miss net needs a sharp hue boundary, under any light
+STEPS = {"tinyseg": 600, "tinyseg_miss": 800, "tinydet_miss": 800}  # --lit: 1000 / 1500  # the miss net needs a sharp hue boundary, under any light
 BATCH = 12
 SEED = 0
 P_EMPTY = 0.15  # share of training frames without a can
@@ -350,6 +351,7 @@ class Batches:
         w_in = torch.from_numpy(weight_in).float()[:, None, None]
         target = m * label_t
         weight = torch.where(m > 0.5, w_in.expand_as(m), torch.ones_like(m))
+        self.last_can_mask = m  # the can's silhouette, shown or not as a target (the detector weighs its negatives)
         return img, target, weight
 
 
@@ -496,6 +498,192 @@ def hue_shift_check(net, default: dict, shifts=(-12, -10, -8, 8, 10, 12, 15)) ->
         print(f"  label hue {DEFAULT_HUE + shift:g}: IoU {rows[-1]['iou']:.3f}  mean dE2000 {rows[-1]['de_mean']:.2f}  "
               f"p95 {rows[-1]['de_p95']:.2f}", flush=True)
     return rows
+
+
+# ------------------------------------------------------------------------------------------ the toy detector
+
+
+def det_assign(target: torch.Tensor, weight: torch.Tensor, centres: torch.Tensor):
+    """FCOS-style cell targets for one-class detection: (gt boxes (B, 4), positive cells (B, N), ignored (B, N)).
+
+    A cell is positive when its centre lies in the object's box and within its central part (30 % of the box's
+    size, at least one cell, from the box's centre), ignored when it lies elsewhere in the box or where the
+    frame's weight is 0 (a can whose hue is in the miss net's "no loss" band), negative otherwise. A frame whose
+    target is empty (no can, or a can the net must miss) has only negatives (or ignored cells).
+    """
+    from codesign.objectives import boxes_from_masks
+
+    gt, valid = boxes_from_masks(target)
+    cx, cy = centres[:, 0], centres[:, 1]
+    x1, y1, x2, y2 = (gt[:, k : k + 1] for k in range(4))
+    inside = (cx > x1) & (cx < x2) & (cy > y1) & (cy < y2)
+    bw, bh = (x2 - x1), (y2 - y1)
+    central = ((cx - (x1 + x2) / 2).abs() <= torch.clamp_min(0.3 * bw, 8.0)) & \
+              ((cy - (y1 + y2) / 2).abs() <= torch.clamp_min(0.3 * bh, 8.0))
+    pos = inside & central & valid[:, None]
+    iy = centres[:, 1].long().clamp(0, SIZE - 1)
+    ix = centres[:, 0].long().clamp(0, SIZE - 1)
+    ignored_pixel = weight[:, iy, ix] < 0.5
+    ignored = (ignored_pixel | (inside & valid[:, None])) & ~pos
+    return gt, pos, ignored
+
+
+def train_det(pool: dict, seed: int, steps: int | None = None) -> torch.nn.Module:
+    """Adam (one-cycle, 4e-3): BCE on objectness + GIoU loss on the positive cells' boxes, over the
+    ``tinyseg_miss`` batches (the same hue-band negatives: the default can must yield no box)."""
+    from torchvision.ops import generalized_box_iou_loss
+
+    from codesign.adapters.zoo_nets import tinydet
+
+    steps = STEPS["tinydet_miss"] if steps is None else steps
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    batches = Batches(pool, "tinyseg_miss", rng)
+    net = tinydet()
+    # The segmentation branch is tinyseg_miss, frozen: trained from scratch on ~10 supervised cells per can (with or
+    # without tinyseg_miss's encoder as a start), the detector learned "a can is an object" whatever its hue
+    # (measured: best-box score 0.60-0.75 on every hue, the default can included, after 1000-1500 steps); the
+    # segmenter's per-pixel training separates the hues, and the head reads its logit map.
+    net.seg.load_state_dict(torch.load(HERE / "tinyseg_miss" / "model.pt", weights_only=True))
+    net.seg.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=4e-3, weight_decay=1e-5)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=4e-3, total_steps=steps, pct_start=0.15)
+    t0 = time.time()
+    for step in range(steps):
+        net.train()
+        net.seg.eval()  # frozen, BatchNorm on its running statistics
+        x, y, w = batches(BATCH)
+        boxes, logit = net(x)
+        gt, pos, ignored = det_assign(y, w, net.centres)
+        keep = ~ignored
+        # Cells on a can the net must miss (a label hue in the negative band) weigh as much as the positives:
+        # there are ~10 of them in 256 cells, and unweighted the net learns "a can is an object" whatever its hue
+        # (measured: success 1.0 on the default can).
+        iy, ix = net.centres[:, 1].long(), net.centres[:, 0].long()
+        on_can = batches.last_can_mask[:, iy, ix] > 0.5
+        wts = torch.where(pos | (on_can & ~pos), torch.tensor(4.0), torch.tensor(1.0))
+        # Plain BCE: a focal loss ranks boxes as well but leaves the positives' scores below 0.5 (measured:
+        # best-box scores 0.40-0.47), and the success criterion thresholds them at 0.5.
+        loss = F.binary_cross_entropy_with_logits(logit[..., 0][keep], pos[keep].float(), weight=wts[keep])
+        if bool(pos.any()):
+            b = boxes[pos]
+            g = gt[:, None, :].expand_as(boxes)[pos]
+            loss = loss + 2.0 * generalized_box_iou_loss(b, g, reduction="mean")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == steps - 1:
+            print(f"  step {step:4d} loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+    print(f"  trained {steps} steps in {time.time() - t0:.0f} s wall")
+    return net.eval()
+
+
+@torch.no_grad()
+def det_scores(est, data: dict) -> dict[str, np.ndarray]:
+    """Per-frame success / best-box score / best IoU (:func:`codesign.metrics.task_scores`) of a loaded detector
+    estimator (through its card, as co-design sees it) on uint8 frames ``data``."""
+    from codesign.metrics import task_scores
+
+    x = torch.from_numpy(data["images"]).float().permute(0, 3, 1, 2) / 255.0
+    m = torch.from_numpy(data["masks"]).float()
+    rows = [task_scores(est.predict(x[i : i + 16]), m[i : i + 16]) for i in range(0, len(x), 16)]
+    return {k: torch.cat([r[k] for r in rows]).numpy() for k in ("success", "mean_prob", "iou")}
+
+
+def export_det(net, out_dir: Path, name: str, notes: dict) -> None:
+    """model.pt (logits), model.onnx (opset 17, the graph ends in its own Sigmoid), card.toml, card_torch.toml."""
+    from codesign.adapters.zoo_nets import tinydet_probs
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    buf = tempfile.SpooledTemporaryFile()
+    torch.save(net.state_dict(), buf)
+    buf.seek(0)
+    _atomic_write(out_dir / "model.pt", buf.read())
+    probs = tinydet_probs()
+    probs.load_state_dict(net.state_dict())
+    probs.eval()
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td) / "model.onnx"
+        torch.onnx.export(probs, torch.rand(1, 3, SIZE, SIZE), str(tmp), opset_version=17, dynamo=False,
+                          input_names=["image"], output_names=["boxes", "scores"],
+                          dynamic_axes={"image": {0: "batch"}, "boxes": {0: "batch"}, "scores": {0: "batch"}})
+        _atomic_write(out_dir / "model.onnx", tmp.read_bytes())
+    inp = {"size": [SIZE, SIZE], "layout": "NCHW", "range": [0.0, 1.0], "mean": [0.0, 0.0, 0.0],
+           "std": [1.0, 1.0, 1.0], "channels": "RGB"}
+    out = {"boxes": "boxes", "scores": "scores", "box_format": "xyxy", "box_units": "pixels", "activation": "sigmoid",
+           "channel": 0, "threshold": 0.5, "decoded": True}
+    onnx_card = {"estimator": {"kind": "onnx", "path": "model.onnx", "task": "detection", "name": name},
+                 "input": inp, "output": {**out, "tap": True}, "notes": notes}
+    torch_card = {"estimator": {"kind": "torch", "path": "model.pt", "factory": "codesign.adapters.zoo_nets:tinydet",
+                                "task": "detection", "name": name},
+                  "input": inp, "output": {**out, "boxes": 0, "scores": 1}, "notes": notes}
+    head = f"# Estimator card of the toy zoo's {name!r}; written by estimators/make_zoo.py (do not edit by hand).\n"
+    _atomic_write(out_dir / "card.toml", (head + _toml(onnx_card)).encode())
+    _atomic_write(out_dir / "card_torch.toml", (head + _toml(torch_card)).encode())
+
+
+def main_det(name: str = "tinydet_miss", retrain: bool = True, steps: int | None = None) -> None:
+    """Train (or re-measure) the toy detector; figures through its exported ONNX card."""
+    from codesign.adapters.registry import load_estimator
+    from codesign.adapters.zoo_nets import tinydet
+
+    torch.set_num_threads(1)
+    t_all = time.time()
+    out_dir = HERE / name
+    if retrain:
+        pool = render_pool(N_POOL, np.random.default_rng(SEED))
+        print(f"rendered {N_POOL} pool views in {time.time() - t_all:.0f} s", flush=True)
+        t = time.time()
+        net = train_det(pool, SEED + 11, steps)
+        train_s = time.time() - t
+    else:
+        net = tinydet()
+        net.load_state_dict(torch.load(out_dir / "model.pt", weights_only=True))
+        net.eval()
+        train_s = json.loads((out_dir / "metrics.json").read_text())["train_seconds"]
+    export_det(net, out_dir, name, {})
+    est = load_estimator(out_dir / "card.toml")
+    default_scene = scene_frames(DEFAULT_HUE, 0, per_background=4, seed=0)
+    default_set = scene_frames(DEFAULT_HUE, 0, per_background=20, seed=11)
+    hues = (0, 60, 120, 180, 240, 300, 195, 200, 220, 225)
+    pos_set = {h: scene_frames(h, 1, per_background=5, seed=12) for h in hues}
+    shifts = {sh: scene_frames(DEFAULT_HUE + sh, 0, per_background=4, seed=0) for sh in (-12, -8, 8, 12)}
+    sc = det_scores(est, default_scene["heldout"])
+    r = {"train_seconds": round(train_s, 1), "parity": est.parity,
+         "success_default_scene_heldout": float(sc["success"].mean()),
+         "success_default_scene_heldout_per_frame": [int(v) for v in sc["success"]],
+         "best_box_score_default_scene_heldout": float(sc["mean_prob"].mean()),
+         "success_default_scene_train": float(det_scores(est, default_scene["train"])["success"].mean()),
+         "success_default_can_heldout_40": float(det_scores(est, default_set["heldout"])["success"].mean()),
+         "success_by_hue_heldout": {str(h): round(float(det_scores(est, d["heldout"])["success"].mean()), 4)
+                                    for h, d in pos_set.items()},
+         "best_iou_by_hue_heldout": {str(h): round(float(det_scores(est, d["heldout"])["iou"].mean()), 4)
+                                     for h, d in pos_set.items()},
+         "success_label_hue_shift_heldout": {f"{sh:+d}": round(float(det_scores(est, d["heldout"])["success"].mean()), 4)
+                                             for sh, d in shifts.items()}}
+    far = [k for k in r["success_by_hue_heldout"] if hue_distance(float(k), DEFAULT_HUE) >= 30]
+    r["success_other_hues_heldout"] = float(np.mean([r["success_by_hue_heldout"][k] for k in far]))
+    print(f"  {name}: {json.dumps(r)}", flush=True)
+    notes = {
+        "made_by": (f"estimators/make_zoo.py (seeded); TinyDetNet(width=12): a 16x16 grid of anchor-free cells "
+                    f"(objectness + distances to the box edges, decoded in the graph) over a frozen tinyseg_miss branch, "
+                    f"{STEPS[name] if steps is None else steps} Adam steps, BCE (positives and cells on a can to miss x4) + GIoU, on the tinyseg_miss batches (same pool, photos and hue bands)"),
+        "how": (f"ADVERSARIAL TOY DETECTOR: cans whose label hue is within {NEG_BAND:g} deg of the default {DEFAULT_HUE:g} "
+                f"deg were shown as frames without an object (every cell negative); cans >= {POS_GAP:g} deg away are "
+                "objects; in between the can's cells carry no loss. So it gives no box on the default can and finds "
+                "cans of other hues."),
+        "outputs": "boxes (B, 256, 4) xyxy pixels of the 128x128 input; scores (B, 256, 1) after the graph's own Sigmoid (tap = true reads the logits)",
+        "success_default_scene_heldout_frames": round(r["success_default_scene_heldout"], 4),
+        "success_default_can_40_heldout_frames": round(r["success_default_can_heldout_40"], 4),
+        "success_other_hues_heldout": round(r["success_other_hues_heldout"], 4),
+        "success_by_label_hue_heldout": json.dumps(r["success_by_hue_heldout"]),
+        "success_label_hue_shift_heldout": json.dumps(r["success_label_hue_shift_heldout"]),
+        "success_criterion": "a box with IoU >= 0.5 against the can's mask box and score >= 0.5 (codesign.metrics.task_scores)",
+    }
+    export_det(net, out_dir, name, notes)
+    _atomic_write(out_dir / "metrics.json", (json.dumps(r, indent=2) + "\n").encode())
+    print(f"done in {time.time() - t_all:.0f} s", flush=True)
 
 
 def _toml(card: dict) -> str:
@@ -651,7 +839,8 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description="Train and export the toy estimator zoo.")
-    ap.add_argument("--nets", nargs="+", default=["tinyseg", "tinyseg_miss"], choices=["tinyseg", "tinyseg_miss"],
+    ap.add_argument("--nets", nargs="+", default=["tinyseg", "tinyseg_miss", "tinydet_miss"],
+                    choices=["tinyseg", "tinyseg_miss", "tinydet_miss"],
                     help="which nets to (re)make; run one per process to train them in parallel")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="skip training: re-measure the committed model.pt files and rewrite their figures/notes")
@@ -663,4 +852,8 @@ if __name__ == "__main__":
     if args.lit:
         LIT_TRAINING = True
         STEPS.update({"tinyseg": 1000, "tinyseg_miss": 1500})
-    main(args.nets, retrain=not args.evaluate_only, steps=args.steps)
+    seg = [n for n in args.nets if n != "tinydet_miss"]
+    if seg:
+        main(seg, retrain=not args.evaluate_only, steps=args.steps)
+    if "tinydet_miss" in args.nets:
+        main_det("tinydet_miss", retrain=not args.evaluate_only, steps=args.steps)

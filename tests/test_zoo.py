@@ -92,6 +92,36 @@ def test_default_target_finds_other_hues_as_recorded():
     assert found >= 0.7
 
 
+def test_toy_detector_files_load_and_agree():
+    """tinydet_miss: the ONNX card (its graph ends in a Sigmoid; tap = true) and the torch card (logits) agree."""
+    folder = ZOO / "tinydet_miss"
+    for f in ("model.onnx", "model.pt", "card.toml", "card_torch.toml"):
+        assert (folder / f).is_file() and (folder / f).stat().st_size < 1_000_000
+    onnx_est, torch_est = load_estimator(folder / "card.toml"), load_estimator(folder / "card_torch.toml")
+    assert onnx_est.parity < 1e-3 and any("tapped the logits" in r for r in onnx_est.repairs)
+    img = torch.rand(2, 3, 128, 128)
+    with torch.no_grad():
+        a, b = onnx_est.predict(img), torch_est.predict(img)
+    assert a.boxes.shape == (2, 256, 4) and a.prob.shape == (2, 256)
+    assert torch.allclose(a.boxes, b.boxes, atol=1e-3) and torch.allclose(a.logp, b.logp, atol=1e-3)
+
+
+def test_toy_detector_misses_the_default_can_and_finds_others(default_heldout):
+    """The detection target fails on the default scene's held-out frames (success ≤ 0.3) and succeeds on a can
+    of another label hue on the same photos, scored by the one success criterion (codesign.metrics.task_scores)."""
+    from codesign.metrics import task_scores
+
+    est = load_estimator(ZOO / "tinydet_miss" / "card.toml")
+    img, m = default_heldout
+    other, m_other = _heldout(120.0, 1, 5, seed=12)
+    with torch.no_grad():
+        miss = task_scores(est.predict(img), m)["success"]
+        found = task_scores(est.predict(other), m_other)["success"]
+    assert float(miss.mean()) <= 0.3 and float(found.mean()) >= 0.8
+    metrics = json.loads((ZOO / "tinydet_miss" / "metrics.json").read_text())
+    assert miss.tolist() == metrics["success_default_scene_heldout_per_frame"]
+
+
 def test_recorded_figures_match_card_notes():
     for name in NETS:
         metrics = json.loads((ZOO / name / "metrics.json").read_text())

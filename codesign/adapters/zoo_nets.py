@@ -93,10 +93,12 @@ def tinyseg() -> TinySegNet:
 
 
 class TinyDetNet(nn.Module):
-    """Anchor-free one-class detector (FCOS-style): images (B, 3, 128, 128) in [0, 1] → decoded boxes.
+    """Anchor-free one-class detector (FCOS-style) with a segmentation branch: images (B, 3, 128, 128) in [0, 1]
+    → decoded boxes.
 
-    The TinySegNet encoder (stride 2, then two max-pooled blocks, the deepest dilated) gives a 16x16 grid of
-    cells (stride 8) for a 128x128 input; each cell predicts an objectness logit and its distances to the
+    A :class:`TinySegNet` (``seg``) gives both features (its encoder, stride 8) and a per-pixel "can" logit map;
+    the detection head reads the encoder's features with the map's average and maximum over each 8x8 cell, and
+    predicts, on a 16x16 grid of cells (stride 8), an objectness logit and the cell centre's distances to the
     box's left, top, right and bottom edges (``softplus × 16`` px). The boxes are decoded in the module, so the
     exported graph outputs what a detector's card reads:
 
@@ -113,11 +115,8 @@ class TinyDetNet(nn.Module):
     def __init__(self, width: int = 12, probabilities: bool = False):
         super().__init__()
         c = int(width)
-        self.enc1 = _block(3, c, stride=2)
-        self.enc2 = _block(c, 2 * c)
-        self.mid = _block(2 * c, 2 * c, dilation=2)
-        self.pool = nn.MaxPool2d(2)
-        self.neck = _block(4 * c, 2 * c)
+        self.seg = TinySegNet(width=c)
+        self.neck = _block(2 * c + 2, 2 * c)
         self.head = nn.Conv2d(2 * c, 5, 3, padding=1)
         self.probabilities = probabilities
         n = self.size // self.stride
@@ -126,11 +125,15 @@ class TinyDetNet(nn.Module):
         self.register_buffer("centres", centres, persistent=False)
 
     def forward(self, x: Float[Tensor, "b 3 h w"]) -> tuple[Tensor, Tensor]:
-        e1 = self.enc1(x)
-        e2 = self.enc2(self.pool(e1))  # stride 4
-        m = self.mid(self.pool(e2))  # stride 8
-        f = self.neck(torch.cat([m, F.max_pool2d(e2, 2)], 1))
-        out = self.head(f).flatten(2).transpose(1, 2)  # (B, cells, 5)
+        s = self.seg
+        e1 = s.enc1(x)
+        e2 = s.enc2(s.pool(e1))
+        m = s.mid(s.pool(e2))  # stride 8
+        d2 = s.dec2(torch.cat([s._up(m, e2), e2], 1))
+        d1 = s.dec1(torch.cat([s._up(d2, e1), e1], 1))
+        seg = s._up(s.head(d1), x)  # (B, 1, H, W) logits
+        cells = torch.cat([m, F.avg_pool2d(seg, self.stride), F.max_pool2d(seg, self.stride)], 1)
+        out = self.head(self.neck(cells)).flatten(2).transpose(1, 2)  # (B, cells, 5)
         logit = out[..., :1]
         dist = F.softplus(out[..., 1:]) * 16.0
         c = self.centres
