@@ -583,6 +583,7 @@ def run_optimize(
     # Validate everything (scene, mesh, estimator, frames) before touching --out.
     scene = load_scene(scene_path, overrides, cli_paths)
     estimator = load_scene_estimator(scene)
+    _task_loss(scene.cfg.optimize.loss, estimator.task)  # a loss the estimator's task cannot take: say so now
     frames = build_frames(scene)
     if not frames.train or not frames.heldout:
         raise InputError("the scene needs optimisation and held-out frames (frames.train_backgrounds / heldout_backgrounds)")

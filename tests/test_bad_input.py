@@ -145,6 +145,21 @@ CASES = [
     Case("onnx-wrong-input-size", _late(_onnx_card(F.onnx_identity_model([1, 3, 64, 64]))),
          ("card.toml", "rejects the card's input", "[1, 3, 64, 64]")),
     Case("onnx-nan-output", _late(_onnx_card(F.onnx_nan_model(32))), ("card.toml", "NaN")),
+    Case("detection-card-without-outputs", _late(lambda f: _text(f / "card.toml", (
+            '[estimator]\nkind = "torch"\nfactory = "codesign.adapters.zoo_nets:tinydet"\ntask = "detection"\n'
+            '[input]\nsize = [128, 128]\n'))),
+         ("card.toml", "a detection card needs output.boxes")),
+    Case("detection-class-outside-the-model", _late(lambda f: _text(f / "card.toml", (
+            '[estimator]\nkind = "torch"\nfactory = "codesign.adapters.zoo_nets:tinydet"\ntask = "detection"\n'
+            '[input]\nsize = [128, 128]\n[output]\nboxes = 0\nscores = 1\nchannel = 3\n'))),
+         ("card.toml", "output.channel = 3", "one class per box")),
+    Case("loss-the-task-cannot-take", lambda t, e, b: _optimize(_scene(t, estimator={"card": "zoo:tinydet_miss"},
+                                                                     optimize={"steps": 3, "loss": "bce"}), e, "--force"),
+         ("optimize.loss = 'bce'", "detection", "det")),
+    Case("extra-not-installed", _late(lambda f: _text(f / "card.toml", (
+            '[estimator]\nkind = "onnx"\npackage = "codesign_no_such_extra"\ninstall = "pip install \'codesign[realmodels]\'"\n'
+            'path = "models/m.onnx"\ntask = "segmentation"\n[input]\nsize = [32, 32]\n'))),
+         ("card.toml", "'codesign_no_such_extra' is not installed", "pip install 'codesign[realmodels]'")),
     # Frames and checkpoints.
     Case("frames-wrong-mask-size", _frames_mask, ("frames.json", "h0", "mask", "20x20", "32x32")),
     Case("frames-escape-scene-folder", _frames_escape, ("frames folder", "escapes the scene folder")),
