@@ -41,6 +41,8 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
              ["--steps", "300", "--parts", "true,joint"], "file"),
     "backends": ("bench_backends.py", "NeRF perturbation vs texture optimised through Mitsuba: held-out IoU, ΔE2000, time",
                  ["--steps", "20", "--train-seconds", "40"], "file"),
+    "resolution": ("bench_resolution.py", "co-design step time vs frame size (128², 320², 640x480), the object at the same pixel size",
+                   ["--quick"], "file"),
     "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
             ["--quick"], "file"),
 }

@@ -321,7 +321,13 @@ def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> di
     h, w = images.shape[1:3]
     for i in range(0, images.shape[0], batch):
         x = images[i : i + batch].permute(0, 3, 1, 2).float()
-        out = estimator.predict(x)
+        if hasattr(estimator, "predict"):
+            out = estimator.predict(x)
+        else:  # a plain callable: (B, 3, H, W) images -> (B, H, W) probabilities
+            from codesign.adapters.preprocessing import TaskOutput, safe_log
+
+            p = estimator(x)
+            out = TaskOutput("segmentation", p, safe_log(p))
         sc = task_scores(out, masks[i : i + batch].to(out.prob.device, torch.float32))
         for k in ("success", "iou", "mean_prob"):
             rows[k].append(sc[k].cpu())
@@ -474,7 +480,7 @@ def optimise_perturbation(
     n_variants = 0
     if start < total:
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, estimator.task),
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, getattr(estimator, "task", "segmentation")),
             budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
@@ -583,7 +589,7 @@ def run_optimize(
     # Validate everything (scene, mesh, estimator, frames) before touching --out.
     scene = load_scene(scene_path, overrides, cli_paths)
     estimator = load_scene_estimator(scene)
-    _task_loss(scene.cfg.optimize.loss, estimator.task)  # a loss the estimator's task cannot take: say so now
+    _task_loss(scene.cfg.optimize.loss, getattr(estimator, "task", "segmentation"))  # a loss the estimator's task cannot take: say so now
     frames = build_frames(scene)
     if not frames.train or not frames.heldout:
         raise InputError("the scene needs optimisation and held-out frames (frames.train_backgrounds / heldout_backgrounds)")
@@ -615,7 +621,8 @@ def run_optimize(
     run.update_metrics({"heldout.before.iou": float(before["iou"].mean()),
                         "heldout.before.mean_prob": float(before["mean_prob"].mean()),
                         "heldout.before.success_rate": float(before["success"].mean()),
-                        "heldout.frames": len(frames.heldout), "estimator.task": estimator.task})
+                        "heldout.frames": len(frames.heldout),
+                        "estimator.task": getattr(estimator, "task", "segmentation")})
     _save_images(run, "before", frames.heldout, before_img, before["prob"])
     _say(quiet, f"held-out before: success rate {before['success'].mean():.3f}, IoU {before['iou'].mean():.3f}")
 
@@ -629,6 +636,7 @@ def run_optimize(
     from codesign.fields.perturbation import PerturbedField
 
     perturbed = PerturbedField(base.field, pert)
+    task = getattr(estimator, "task", "segmentation")
     after_img, after = heldout_scores(scene, base, aabb, frames.heldout, estimator, perturbed)
     change = change_size(before_img, after_img, masks)
     run.update_metrics({
@@ -639,7 +647,7 @@ def run_optimize(
         "heldout.per_frame.after_success": after["success"].tolist(),
         "heldout.per_frame.before_mean_prob": before["mean_prob"].tolist(),
         "heldout.per_frame.after_mean_prob": after["mean_prob"].tolist(),
-        "heldout.wilcoxon_p": _wilcoxon(paired_score(after, estimator.task), paired_score(before, estimator.task)),
+        "heldout.wilcoxon_p": _wilcoxon(paired_score(after, task), paired_score(before, task)),
         **change,
     })
     _save_images(run, "after", frames.heldout, after_img, after["prob"])

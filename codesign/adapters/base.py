@@ -102,10 +102,26 @@ class Estimator(nn.Module):
         """Images (B, 3, H, W) sRGB [0, 1] → (B, H, W) probabilities, (B, C) class probabilities or (B, N) box scores."""
         return self.predict(images).prob
 
-    def predict(self, images: Float[Tensor, "b 3 h w"]) -> TaskOutput:
-        """Images (B, 3, H, W) sRGB [0, 1] → the task's :class:`TaskOutput` (probabilities, log-probabilities, boxes)."""
+    def network_input(self, images: Float[Tensor, "b 3 h w"]) -> Tensor:
+        """Images (B, 3, H, W) sRGB resized (differentiably) to the size the network reads them at.
+
+        ``predict(network_input(x), out_size=(H, W))`` equals ``predict(x)``; in between, per-image colour
+        operations (the co-design's photometric jitter) cost the network's pixels, not the frame's.
+        """
+        from codesign.adapters.preprocessing import _resize
+
+        return _resize(images, network_size(self.card.input, images.shape[-2], images.shape[-1]))
+
+    def predict(self, images: Float[Tensor, "b 3 h w"], out_size: tuple[int, int] | None = None) -> TaskOutput:
+        """Images (B, 3, H, W) sRGB [0, 1] → the task's :class:`TaskOutput` (probabilities, log-probabilities, boxes).
+
+        ``out_size`` (H, W): the frame the images were resized from (:meth:`network_input`); outputs are given in
+        its pixels (segmentation maps at that size, boxes in its coordinates). Default: the images' own size.
+        """
         self.check_images(images)
         b, _, h, w = images.shape
+        if out_size is not None:
+            h, w = int(out_size[0]), int(out_size[1])
         x = preprocess(images, self.card.input)
         try:
             outputs = self.run_network(x)

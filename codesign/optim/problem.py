@@ -34,7 +34,35 @@ from codesign.optim.eot import LightJitter, Photometric, check_finite_image, pho
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, render_frame
 
-__all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose"]
+__all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose", "crop_to_masks"]
+
+
+def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Each image (B, H, W, 3) cut to its mask's bounding box, zero-padded (mask 0) to the largest box.
+
+    The budget's per-pixel terms are masked means over the object's pixels, so they are unchanged (exactly), and
+    they cost what the object's pixels cost, not the frame's (measured: the ΔE2000 term over whole 640x480
+    frames took 75 % of a step; benchmarks/bench_resolution.py).
+    """
+    from codesign.objectives import boxes_from_masks
+
+    boxes, valid = boxes_from_masks(mask)
+    if not bool(valid.all()):
+        return before, after, mask
+    bx = boxes.long().tolist()
+    hmax = max(y2 - y1 for _, y1, _, y2 in bx)
+    wmax = max(x2 - x1 for x1, _, x2, _ in bx)
+    if hmax * wmax * 2 > mask.shape[1] * mask.shape[2]:
+        return before, after, mask  # boxes cover most of the frame: cropping saves little
+    outs = []
+    for t in (before, after, mask):
+        crops = []
+        for i, (x1, y1, x2, y2) in enumerate(bx):
+            c = t[i, y1:y2, x1:x2]
+            pad = (0, 0, 0, wmax - (x2 - x1), 0, hmax - (y2 - y1)) if c.ndim == 3 else (0, wmax - (x2 - x1), 0, hmax - (y2 - y1))
+            crops.append(torch.nn.functional.pad(c, pad))
+        outs.append(torch.stack(crops))
+    return outs[0], outs[1], outs[2]
 
 
 def jitter_pose(obj2cam: Tensor, rot_deg: float, trans_m: float, generator: torch.Generator) -> Tensor:
@@ -274,16 +302,26 @@ class CodesignObjective:
         after = torch.stack(images)  # (B, H, W, 3)
         before = torch.stack(befores)
         target = torch.stack(targets)
-        x = self.photometric(after.permute(0, 3, 1, 2), generator)
         predict = getattr(self.estimator, "predict", None)
-        out = predict(x) if predict is not None else self.estimator(x)
+        x = after.permute(0, 3, 1, 2)
+        if predict is not None and hasattr(self.estimator, "network_input"):
+            # Resize to the network's input first: the jitter (per-image colour, exact under resizing; its
+            # noise is then drawn at the network's resolution, the pixels the model reads) costs the network's
+            # pixels, not the frame's. Identity when the frames are already at the network's size.
+            hw = tuple(x.shape[-2:])
+            x = self.photometric(self.estimator.network_input(x), generator)
+            out = predict(x, out_size=hw)
+        else:
+            x = self.photometric(x, generator)
+            out = predict(x) if predict is not None else self.estimator(x)
         task = self.task_loss(out, target)
         if deltas:
             delta, wts = torch.cat(deltas), torch.cat(weights)
         else:
             pts = self._probe_points(generator)
             delta, wts = self.perturbation.delta_rgb(pts), None
-        terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=before, after=after, mask=target,
+        b_crop, a_crop, t_crop = crop_to_masks(before, after, target)
+        terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=b_crop, after=a_crop, mask=t_crop,
                                          perturbation=self.perturbation))
         loss = task + terms["total"]
         with torch.no_grad():

@@ -1,0 +1,123 @@
+"""Cost of one co-design step against frame size, with the object at the same size in pixels.
+
+    python benchmarks/bench_resolution.py [--base CKPT] [--train-seconds 60] [--sizes 128x128 320x320 640x480]
+                                          [--estimators zoo:tinyseg_miss zoo:tinydet_miss] [--quick] [--out FILE]
+
+Frames of the default scene's can are made at each size with the focal length of the default 128x128, 50° frames
+(137 px), so the can covers the same pixels at every size and only the frame around it grows. Each step is what
+``codesign optimize`` runs (:class:`codesign.optim.problem.CodesignObjective` with the default scene's settings:
+cached geometry, 4 frames, colour jitter, the budget), forward and backward; the estimator gets each whole
+frame at its card's input size. Median over ``--repeats`` steps after one warm-up step, one process, this machine.
+The ratio column is each size's step time over the 128x128 one of the same estimator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+FOCAL_PX = 64.0 / math.tan(math.radians(25.0))  # the default scene's 128x128 frames at 50° field of view
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, _, h = text.partition("x")
+    return int(w), int(h)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", type=Path, default=None, help="base-field checkpoint (else trained here)")
+    ap.add_argument("--train-seconds", type=float, default=60.0)
+    ap.add_argument("--sizes", nargs="+", default=["128x128", "320x320", "640x480"])
+    ap.add_argument("--estimators", nargs="+", default=["zoo:tinyseg_miss", "zoo:tinydet_miss"])
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.train_seconds, args.repeats = min(args.train_seconds, 20.0), 3
+
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import torch._dynamo  # noqa: F401  (before pyrender's EGL context; see estimators/make_zoo.py)
+
+    from codesign.adapters.registry import load_estimator
+    from codesign.config import DEFAULT_SCENE, resolve_path
+    from codesign.data.frames import make_frames
+    from codesign.optim.eot import LightJitter
+    from codesign.optim.problem import CodesignObjective, PhotometricJitter
+    from codesign.pipeline import _task_loss, load_base, load_scene, make_budget, make_perturbation, train_base
+
+    torch.manual_seed(args.seed)
+    scene = load_scene(DEFAULT_SCENE, {"train": {"max_seconds": args.train_seconds}})
+    if args.base is not None:
+        base, aabb = load_base(args.base)
+    else:
+        base, m = train_base(scene, None, quiet=True)
+        aabb = base.field.aabb
+        print(f"base field trained {args.train_seconds:.0f} s: held-out object PSNR {m['base.heldout.psnr']:.2f} dB")
+    f, o = scene.cfg.frames, scene.cfg.optimize
+    rows = []
+    for spec in args.estimators:
+        est = load_estimator(resolve_path(spec, scene.cfg.base_dir, what="estimator card", from_cli=True))
+        ref = None
+        for size in args.sizes:
+            w, h = _size(size)
+            fov = 2.0 * math.degrees(math.atan(w / 2.0 / FOCAL_PX))
+            fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
+                             heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
+                             resolution=(w, h), fov_deg=fov, distance=f.distance, max_tilt_deg=f.max_tilt_deg,
+                             seed=args.seed, base_dir=scene.cfg.base_dir)
+            obj = CodesignObjective(
+                perturbation=make_perturbation(scene, aabb), base=base.field, frames=fs.train, estimator=est,
+                task_loss=_task_loss(o.loss, est.task), budget=make_budget(scene), aabb=aabb,
+                renderer_kwargs=base.renderer_kwargs(), composite=o.composite, use_cache=o.use_cache,
+                batch_frames=o.batch_frames, jitter_variants=o.jitter_variants, pose_jitter_deg=o.pose_jitter_deg,
+                pose_jitter_m=o.pose_jitter_m,
+                photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
+                rays_per_step=o.rays_per_step, seed=args.seed, lighting=LightJitter(p=o.light_jitter))
+            params = [p for p in obj.perturbation.parameters() if p.requires_grad]
+            gen = torch.Generator().manual_seed(args.seed)
+            times = []
+            for k in range(args.repeats + 1):
+                t0 = time.perf_counter()
+                loss, _ = obj(k, gen)
+                loss.backward()
+                for p in params:
+                    p.grad = None
+                if k:
+                    times.append(time.perf_counter() - t0)
+            t = statistics.median(times)
+            ref = t if ref is None else ref
+            obj_px = statistics.median(float(v.target.sum()) for v in obj.variants)
+            rows.append({"estimator": spec, "size": size, "fov_deg": round(fov, 1), "object_px_median": obj_px,
+                         "step_s": t, "ratio_to_first": t / ref})
+            print(f"{spec} {size}: {t * 1000:.1f} ms per step (object {obj_px:.0f} px)", flush=True)
+    print("\n| estimator | frame | field of view | object px (median) | step ms | ratio |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['estimator']} | {r['size']} | {r['fov_deg']}° | {r['object_px_median']:.0f} | "
+              f"{1000 * r['step_s']:.1f} | {r['ratio_to_first']:.2f} |")
+    doc = {"benchmark": "resolution", "argv": sys.argv[1:] if argv is None else argv, "rows": rows,
+           "machine": platform.machine(), "cpus": os.cpu_count(), "threads": torch.get_num_threads(),
+           "torch": torch.__version__, "seed": args.seed}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
