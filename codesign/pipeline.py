@@ -255,6 +255,10 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels)
     field.finest_res = res
     tc = cfg.train
+    if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
+        from codesign.fields._ext import load_grid_ext
+
+        load_grid_ext(announce=lambda m: _say(quiet, m))
     _say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
     ckpt = run.file("checkpoints/base_train.pt") if run else None
     tr = train_field(

@@ -229,3 +229,40 @@ def test_random_background_pins_the_opacity_of_a_black_object_on_black():
         got[rb] = (float(out["opacity"][m].mean()), float(out["opacity"][~m].mean()))
     assert got[True][0] > 0.9 and got[True][1] < 0.05, got
     assert got[False][0] < 0.5, got  # without it nothing pins the opacity (it stays near its initial value)
+
+
+def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(data, monkeypatch):
+    """A new machine compiles the C++ grid kernel on first use (about a minute): that happens before the
+    training timer starts, so a run with a 1 s budget still trains for about 1 s (stand-in build: 1.5 s)."""
+    import time
+
+    from codesign.fields import _ext
+    from codesign.fields.grid import GridField
+
+    calls = []
+
+    def slow_build(announce=None):
+        if not calls:
+            time.sleep(1.5)
+        calls.append(1)
+        return None  # no kernel: the pure-PyTorch lookup
+
+    monkeypatch.setattr(_ext, "_state", {})
+    monkeypatch.setattr(_ext, "load_grid_ext", slow_build)
+    train, _ = data
+    field = GridField(aabb=train.aabb, n_levels=2, base_res=4, finest_res=16, hidden=16, log2_table_size=None)
+    t0 = time.perf_counter()
+    res = train_field(field, train, max_seconds=1.0, **SMALL)
+    wall = time.perf_counter() - t0
+    assert calls and wall >= 2.5
+    assert res.stopped_by == "time" and 1.0 <= res.elapsed < 1.5
+    assert res.steps >= 3  # it trained during its budget, not only waited for the build
+
+
+def test_grid_kernel_name_follows_its_source():
+    import hashlib
+
+    from codesign.fields import _ext
+
+    src = (_ext._CSRC / "grid.cpp").read_bytes()
+    assert _ext.EXT_NAME == "codesign_fields_grid_" + hashlib.sha1(src).hexdigest()[:12]

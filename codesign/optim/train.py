@@ -118,6 +118,17 @@ def _rng_state(gen: torch.Generator) -> dict[str, Tensor]:
     return {"generator": gen.get_state(), "torch": torch.get_rng_state()}
 
 
+def _prepare_kernels(field: nn.Module) -> None:
+    """Load (building if needed) the C++ kernels ``field`` will call, before any timer starts."""
+    from codesign.fields.grid import GridEncoding
+
+    on_cpu = all(p.device.type == "cpu" for p in field.parameters())
+    if on_cpu and any(isinstance(m, GridEncoding) and m.backend in ("auto", "cpp") for m in field.modules()):
+        from codesign.fields._ext import load_grid_ext
+
+        load_grid_ext()
+
+
 def train_field(
     field: nn.Module,
     dataset: ViewDataset,
@@ -299,6 +310,7 @@ def train_field(
     last: StepSnapshot | None = None
     loss_v, psnr_v = float("nan"), float("nan")
     stopped_by: Literal["steps", "time"] = "steps"
+    _prepare_kernels(field)  # a first-use compile must not eat the training budget
     field.train()
     while True:
         frac_steps = step / steps if steps is not None else 0.0
