@@ -115,6 +115,9 @@ class FramesCfg:
     """Largest tilt of the object's axis away from upright."""
     path: str = ""
     """Optional folder of real frames (frames.json from ``save_frames``) used instead of synthesised ones."""
+    target_mask: str = ""
+    """What the estimator should find: empty for the object's silhouette, or a mask image in the texture's UV
+    space (white = a logo, the label's text; any size, the mesh texture's UV layout) projected into each frame."""
 
 
 @dataclass(frozen=True)

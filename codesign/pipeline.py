@@ -289,16 +289,45 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
 
 
 def build_frames(scene: Scene) -> FrameSet:
-    """Scene frames: synthesised from the mesh on background photos, or loaded from ``frames.path``."""
+    """Scene frames: synthesised from the mesh on background photos, or loaded from ``frames.path``; with
+    ``frames.target_mask`` each frame's ``target`` is that texture region at the frame's pose."""
     from codesign.data.frames import load_frames, make_frames
 
     f = scene.cfg.frames
     if f.path:
-        return load_frames(resolve_path(f.path, scene.cfg.base_dir, what="frames folder"))
-    return make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
-                       heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
-                       resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
-                       max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir)
+        fs = load_frames(resolve_path(f.path, scene.cfg.base_dir, what="frames folder"))
+    else:
+        fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
+                         heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
+                         resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
+                         max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir)
+    region = target_region(scene)
+    if region is not None:
+        fs = replace(fs, train=region.attach(fs.train), heldout=region.attach(fs.heldout))
+    return fs
+
+
+def target_region(scene: Scene):
+    """The scene's :class:`~codesign.data.frames.TextureRegion` (``frames.target_mask``), or None."""
+    spec = scene.cfg.frames.target_mask
+    if not spec:
+        return None
+    from PIL import Image, UnidentifiedImageError
+
+    from codesign.data.frames import TextureRegion
+
+    path = resolve_path(spec, scene.cfg.base_dir, what="frames.target_mask image")
+    if not path.is_file():
+        raise InputError(f"frames.target_mask = {spec!r}: file not found at {path}")
+    try:
+        image = Image.open(path)
+        image.load()
+    except (UnidentifiedImageError, OSError) as e:
+        raise InputError(f"frames.target_mask = {spec!r}: not a readable image ({e})") from None
+    try:
+        return TextureRegion(scene.mesh, image, name=str(path))
+    except ValueError as e:
+        raise InputError(f"frames.target_mask: {e}") from None
 
 
 def load_scene_estimator(scene: Scene):
@@ -425,6 +454,12 @@ def make_budget(scene: Scene, lam: float | None = None):
     return Budget(**terms)
 
 
+def _target_fn(scene: Scene):
+    """``frame -> (H, W)`` the scene's target region at the frame's pose (for jittered poses), or None."""
+    region = target_region(scene)
+    return None if region is None else (lambda f: region(f.K, f.obj2cam))
+
+
 class _CheckpointEvery:
     """Co-design callback: checkpoint every ``every`` steps or ``seconds`` of wall time, whichever comes first."""
 
@@ -490,6 +525,7 @@ def optimise_perturbation(
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
             photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
             rays_per_step=o.rays_per_step, seed=seed, heldout=heldout, lighting=LightJitter(p=o.light_jitter),
+            target_fn=_target_fn(scene),
         )
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0
@@ -546,7 +582,13 @@ class _SetProgress:
 
 
 def _frames_tensors(frames: list[Frame]) -> tuple[Tensor, Tensor]:
+    """(backgrounds (N, H, W, 3), object silhouettes (N, H, W)): where the change is measured."""
     return torch.stack([f.background for f in frames]), torch.stack([f.mask for f in frames])
+
+
+def _targets(frames: list[Frame]) -> Tensor:
+    """(N, H, W) what the estimator should find in each frame (its target region, else the silhouette)."""
+    return torch.stack([f.task_target for f in frames])
 
 
 def heldout_scores(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator,
@@ -555,8 +597,7 @@ def heldout_scores(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Fra
     mode = scene.cfg.optimize.composite
     renders = render_composites(field_fn or base.field, frames, aabb, base.renderer_kwargs(), mode)
     images = torch.stack([r.image for r in renders])
-    _, masks = _frames_tensors(frames)
-    return images, score_frames(estimator, images, masks)
+    return images, score_frames(estimator, images, _targets(frames))
 
 
 def _wilcoxon(after: np.ndarray, before: np.ndarray) -> float | None:
@@ -601,7 +642,8 @@ def run_optimize(
     run.write_config(resolved_tables(scene))
     cfg = scene.cfg
     run.update_metrics({"scene.name": cfg.scene.name, "scene.mesh": scene.mesh_path,
-                        "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset})
+                        "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset,
+                        "scene.target": cfg.frames.target_mask or "silhouette"})
 
     base, aabb = _stage_base(scene, run, base_checkpoint, quiet)
     if cfg.optimize.refine_object_pose:  # pose plug-in (issue 7): align each frame's object pose to its photo first
@@ -927,9 +969,8 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
         imgs.append(rgb * m + (1 - m) * f.background)
         orig.append(f.image if f.image is not None else f.background)
     images = torch.stack(imgs)
-    _, masks = _frames_tensors(frames)
-    scores = score_frames(estimator, images, masks)
-    mesh_before = score_frames(estimator, torch.stack(orig), masks)
+    scores = score_frames(estimator, images, _targets(frames))
+    mesh_before = score_frames(estimator, torch.stack(orig), _targets(frames))
     _save_images(run, "baked", frames, images, scores["prob"])
     metrics = {
         "bake.psnr_vs_nerf": float(np.mean([c["psnr"] for c in checks])),

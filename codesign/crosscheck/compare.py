@@ -227,7 +227,7 @@ def crosscheck(
                 rgb, alpha = render(scene, seed=seed + i)
                 bg = f.background.detach().to(torch.float32)
                 comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
-            probs, sc = _estimate(estimator, comps, [f.mask.detach() for f in frames], iou_fn)
+            probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames], iou_fn)
             metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(sc["iou"]))
             metrics[f"crosscheck.{light}.{version}.success_rate"] = float(np.mean(sc["success"]))
             metrics[f"crosscheck.{light}.{version}.mean_prob"] = float(np.mean(sc["mean_prob"]))

@@ -202,6 +202,40 @@ def make_frames(
     return FrameSet(train=out["train"], heldout=out["heldout"])
 
 
+class TextureRegion:
+    """A region of an object's texture (a mask image in the texture's UV space) seen from any pose.
+
+    ``region(K, obj2cam)`` renders the mesh with the mask as its texture (flat, unlit; pyrender's z-buffer
+    hides the parts of the region the object itself occludes) and returns the (H, W) float mask of the pixels
+    where the region is visible. The mask image may have any size (its UV layout must be the mesh texture's);
+    white (> 0.5) marks the region.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, mask_image: Image.Image, name: str = "") -> None:
+        from codesign.data.procedural import mesh_texture
+
+        mesh_texture(mesh)  # raises a clear error for a mesh without UVs
+        grey = np.asarray(mask_image.convert("L"), dtype=np.float32) / 255.0
+        if not (grey > 0.5).any():
+            raise ValueError(f"target mask {name or '(image)'} has no pixel above 0.5: nothing to find")
+        rgb = Image.fromarray(np.repeat(np.round(grey * 255).astype(np.uint8)[..., None], 3, -1), "RGB")
+        region = mesh.copy()
+        region.visual = trimesh.visual.TextureVisuals(uv=np.asarray(mesh.visual.uv), image=rgb)
+        self.renderer = MeshRenderer(region, "flat")
+        self.name = name
+        self.uv_fraction = float((grey > 0.5).mean())
+
+    def __call__(self, K: Intrinsics, obj2cam: Tensor) -> Tensor:
+        rgb, mask, _ = self.renderer.render(K, obj2cam)
+        return ((rgb.mean(-1) > 0.5) & (mask > 0.5)).to(torch.float32)
+
+    def attach(self, frames: list[Frame]) -> list[Frame]:
+        """The frames with ``target`` set to the region at each frame's pose."""
+        from dataclasses import replace
+
+        return [replace(f, target=self(f.K, f.obj2cam)) for f in frames]
+
+
 # ----------------------------------------------------------------------------------------------- disk format
 
 

@@ -75,6 +75,9 @@ class Frame:
         mask: (H, W) ground-truth object mask at that pose.
         image: optional (H, W, 3) photo *with* the object (the reference for pose refinement / GT composite).
         name: identifier (background name and view index).
+        target: optional (H, W) region the estimator should find when it is not the whole object: a region of
+            the object's texture (a logo, the label's text) projected into the frame
+            (:class:`codesign.data.frames.TextureRegion`); None: the object's silhouette ``mask``.
     """
 
     background: Tensor
@@ -83,6 +86,12 @@ class Frame:
     mask: Tensor
     image: Tensor | None = None
     name: str = ""
+    target: Tensor | None = None
+
+    @property
+    def task_target(self) -> Tensor:
+        """(H, W) what the estimator should find: ``target`` when set, else the object's silhouette."""
+        return self.mask if self.target is None else self.target
 
     @property
     def cam2obj(self) -> Tensor:

@@ -139,6 +139,8 @@ class CodesignObjective:
         weight_eps: cache: keep samples with compositing weight above this (1e-3: max colour error 0.3/255
             against a full re-render on the default scene, 10x faster; see benchmarks/bench_codesign.py).
         heldout: the held-out frames, only to refuse them if they appear among ``frames``.
+        target_fn: ``frame -> (H, W)`` target region at the frame's pose, for jittered variants of frames with a
+            ``target`` (a texture region); without it such frames get no jittered variants.
         lighting: lighting EOT (:class:`~codesign.optim.eot.LightJitter`, off by default): the object's pixels
             are relit with normals from the base field's density gradient (cached path only).
     """
@@ -164,6 +166,7 @@ class CodesignObjective:
         rays_per_step: int = 0,
         weight_eps: float = 1e-3,
         min_box_px: float = 4.0,
+        target_fn: Callable[[Frame], Tensor] | None = None,
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
         heldout: Sequence[Frame] = (),
@@ -186,6 +189,7 @@ class CodesignObjective:
         self.photometric, self.rays_per_step, self.weight_eps = photometric, rays_per_step, weight_eps
         self.lighting = lighting
         self.min_box_px = min_box_px
+        self.target_fn = target_fn
         self.task = getattr(estimator, "task", "segmentation")
         self.skipped_small: list[str] = []
         if field_factory is None:
@@ -230,7 +234,13 @@ class CodesignObjective:
             if fr.empty:
                 return None
             cache, before, opacity, box = None, fr.image, fr.opacity, fr.box
-        if jittered or frame.mask is None:
+        if frame.target is not None and (not jittered or self.target_fn is not None):
+            # A texture region (a logo, the label's text): at a jittered pose it is projected anew.
+            t = self.target_fn(frame) if jittered else frame.target
+            target = (t > 0.5).to(before.dtype)
+        elif frame.target is not None:
+            return None  # a jittered pose whose region cannot be projected: keep only the frame itself
+        elif jittered or frame.mask is None:
             target = torch.zeros(before.shape[:2], dtype=before.dtype)
             target[box.slices] = (opacity > 0.5).to(before.dtype)
         else:

@@ -1,0 +1,107 @@
+"""Targets that are a region of the object's texture (a logo, the label's text), given as a UV-space mask image.
+
+What a user relies on: the region is projected into each frame where it is visible (never outside the
+object's silhouette), a whole-texture mask gives back the silhouette, the run scores the estimator against the
+region, and a missing or empty mask image is refused before any work.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import torch._dynamo  # noqa: E402,F401  (before pyrender's EGL context)
+
+from codesign import cli  # noqa: E402
+from codesign.data.frames import TextureRegion, make_frames  # noqa: E402
+from codesign.data.procedural import make_can  # noqa: E402
+from tests import data_factories as F  # noqa: E402
+
+
+def _mask_image(size: int = 64, left: float | None = 0.5) -> Image.Image:
+    a = np.zeros((size, size), np.uint8)
+    if left is None:
+        a[:] = 255
+    else:
+        a[:, : int(size * left)] = 255
+    return Image.fromarray(a)
+
+
+@pytest.fixture(scope="module")
+def can_frames():
+    can = make_can()
+    fs = make_frames(can, train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:rocket"],
+                     per_background=3, resolution=(64, 64), fov_deg=50.0, distance=(0.3, 0.4), seed=0)
+    return can, fs.train + fs.heldout
+
+
+def test_region_is_projected_inside_the_silhouette(can_frames):
+    can, frames = can_frames
+    region = TextureRegion(can, _mask_image(left=0.5))
+    shares = []
+    for f in frames:
+        t = region(f.K, f.obj2cam)
+        assert t.shape == f.mask.shape
+        assert not bool(((t > 0.5) & (f.mask < 0.5)).any())  # never outside the object
+        shares.append(float(t.sum() / f.mask.sum()))
+    # half of the texture: part of the object on average, never more than all of it
+    assert min(shares) < 0.95 and 0.1 < np.mean(shares) < 0.9
+
+
+def test_a_whole_texture_mask_is_the_silhouette(can_frames):
+    can, frames = can_frames
+    region = TextureRegion(can, _mask_image(left=None))
+    for f in frames:
+        t = region(f.K, f.obj2cam)
+        assert float(((t > 0.5) != (f.mask > 0.5)).float().mean()) < 0.01
+
+
+def test_an_empty_mask_is_refused():
+    with pytest.raises(ValueError, match="no pixel above 0.5"):
+        TextureRegion(make_can(), _mask_image(left=0.0))
+
+
+def test_optimize_scores_against_the_region(tmp_path: Path):
+    scene_dir = tmp_path / "scene"
+    scene_dir.mkdir()
+    _mask_image(left=0.5).save(scene_dir / "label_half.png")
+    tables = F.tiny_tables(frames={"resolution": [48, 48], "per_background": 1, "train_backgrounds": ["skimage:coffee"],
+                                   "heldout_backgrounds": ["skimage:rocket"], "target_mask": "label_half.png"})
+    scene = F.write_scene(scene_dir, text=None, **{})
+    import tomli_w
+
+    scene.write_text(tomli_w.dumps(tables))
+    out = tmp_path / "run"
+    assert cli.main(["optimize", str(scene), "--out", str(out), "-q"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scene"]["target"] == "label_half.png"
+    assert 0.0 <= m["heldout"]["before"]["success_rate"] <= 1.0
+
+
+@pytest.mark.parametrize("make,expect", [
+    (lambda d: None, "not found"),
+    (lambda d: _mask_image(left=0.0).save(d / "label_half.png"), "no pixel above 0.5"),
+    (lambda d: (d / "label_half.png").write_text("not an image"), "not a readable image"),
+])
+def test_bad_target_masks_exit_2_before_any_work(tmp_path: Path, capsys, make, expect):
+    scene_dir = tmp_path / "scene"
+    scene_dir.mkdir()
+    make(scene_dir)
+    import tomli_w
+
+    tables = F.tiny_tables()
+    tables["frames"]["target_mask"] = "label_half.png"
+    scene = scene_dir / "scene.toml"
+    scene.write_text(tomli_w.dumps(tables))
+    out = tmp_path / "run"
+    assert cli.main(["optimize", str(scene), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "frames.target_mask" in err[0] and expect in err[0]
+    assert not out.exists()
