@@ -165,11 +165,26 @@ def _heldout_grid(images: Path) -> str:
     return f"<table class='grid'>{head}{''.join(rows)}</table>"
 
 
-def _mitsuba_grid(images: Path) -> str:
-    files = sorted(images.glob("mitsuba_*.png"))
-    if not files:
+def _mitsuba_grid(images: Path, per_light: int = 4) -> str:
+    """The cross-check's renders (``images/mitsuba/<light>/<frame>_{before,after}[_prob].png``, as
+    :func:`codesign.crosscheck.compare.crosscheck` writes them): per light, the first frames' before / after
+    composites and the estimator's output on each."""
+    root = images / "mitsuba"
+    if not root.is_dir():
         return ""
-    return "<div class='grid'>" + "".join(_img_tag(p, p.stem) for p in files[:36]) + "</div>"
+    out = []
+    for light in sorted(p for p in root.iterdir() if p.is_dir()):
+        stems = sorted({p.name[: -len("_before.png")] for p in light.glob("*_before.png")})[:per_light]
+        tiles = []
+        for stem in stems:
+            for suffix in ("before", "before_prob", "after", "after_prob"):
+                f = light / f"{stem}_{suffix}.png"
+                if f.is_file():
+                    tiles.append(_img_tag(f, f"{light.name}: {stem} {suffix.replace('_', ' ')}"))
+        if tiles:
+            out.append(f"<h3>{html.escape(light.name)}: before, estimator, after, estimator</h3><div class='grid'>"
+                       + "".join(tiles) + "</div>")
+    return "".join(out)
 
 
 def write_report(run_dir: str | Path) -> Path:
@@ -214,7 +229,7 @@ def write_report(run_dir: str | Path) -> Path:
 
     hist = _read_json(run / "history.json")
     if hist:
-        parts.append("<h2>Co-design curves</h2>" + _curves(hist, ["loss", "task_loss", "budget", "train_iou", "train_success", "delta_e_mean"], "co-design"))
+        parts.append("<h2>Co-design curves</h2>" + _curves(hist, ["loss", "task_loss", "budget", "budget.delta_e", "train_iou", "train_success"], "co-design"))
     thist = _read_json(run / "train_history.json")
     if thist:
         parts.append("<h2>Base NeRF training</h2>" + _curves(thist, ["loss", "psnr"], "base field"))
@@ -244,11 +259,6 @@ def write_report(run_dir: str | Path) -> Path:
         parts.append(_mitsuba_grid(run / "images"))
     elif _get(m, "crosscheck_skipped"):
         parts.append(f"<h2>Mitsuba 3 cross-check</h2><p class='note'>skipped: {html.escape(str(_get(m, 'crosscheck_skipped')))}</p>")
-
-    speed = _get(m, "speed", {}) or {}
-    for name, rows in speed.items():
-        if isinstance(rows, list) and rows and isinstance(rows[0], dict):
-            parts.append(f"<h2>Speed against error: {html.escape(name)}</h2>" + _table(rows))
 
     timing = _get(m, "timing", {}) or {}
     if timing:
