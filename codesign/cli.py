@@ -1,6 +1,7 @@
 """The ``codesign`` command line: a thin layer over :mod:`codesign.pipeline`.
 
-Exit codes: 0 success, 2 bad input (one line on stderr, no traceback unless ``--debug``), 1 internal error.
+Exit codes: 0 success, 2 bad input (one line on stderr, no traceback unless ``--debug``), 1 internal error,
+130 interrupted (Ctrl-C; ``--resume`` continues the run).
 """
 
 from __future__ import annotations
@@ -195,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
+    # --debug is accepted anywhere on the line (README lists it among the common options), not only before
+    # the subcommand, where typer's root callback reads it.
+    argv = (["--debug"] if debug else []) + [a for a in argv if a != "--debug"]
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
         app(args=argv, prog_name="codesign", standalone_mode=False)

@@ -507,16 +507,16 @@ def optimise_perturbation(
     torch.manual_seed(seed)
     pert = make_perturbation(scene, aabb)
     total = steps or o.steps
-    start, opt_state, past_s, history = 0, None, 0.0, []
+    start, opt_state, past_s, history, n_variants = 0, None, 0.0, [], 0
     ckpt = run.file(f"checkpoints/{tag}.pt") if run else None
     if run is not None and run.resumed and ckpt.exists():
         st = load_checkpoint(ckpt)
         pert.load_state_dict(st["perturbation"])
         start, opt_state = int(st["step"]), st["optimizer"] or None
+        n_variants = int(st.get("variants", 0))
         past_s, history = float(st.get("elapsed_s", 0.0)), list(st.get("history", []))
         _say(quiet, f"resuming co-design at step {start}/{total}")
     t0 = time.perf_counter()
-    n_variants = 0
     if start < total:
         objective = CodesignObjective(
             perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, getattr(estimator, "task", "segmentation")),
@@ -534,6 +534,7 @@ def optimise_perturbation(
     def save(step: int, elapsed: float) -> None:
         if ckpt is not None:
             save_checkpoint(ckpt, {"perturbation": pert.state_dict(), "step": step, "elapsed_s": past_s + elapsed,
+                                   "variants": n_variants,
                                    "history": holder["history"] + holder.get("live", []),
                                    "optimizer": holder["opt"].state_dict() if "opt" in holder else {}})
 

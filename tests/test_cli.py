@@ -175,3 +175,27 @@ def test_optimize_with_an_empty_base_field_completes(tmp_path, tmp_path_factory,
     m = json.loads((out / "metrics.json").read_text())
     assert m["bake"]["psnr_vs_nerf"] is None and m["heldout"]["after"]["iou"] is not None
     assert (out / "report.html").is_file()
+
+
+def test_a_run_resumed_after_its_last_step_keeps_its_metrics(tmp_path, tmp_path_factory):
+    """Resuming a run whose co-design already finished re-uses its checkpoint; the metrics it reports about the
+    co-design (steps, variants) are those of the run, not of a loop that did not run."""
+    base = F.cached_base_checkpoint(tmp_path_factory)
+    scene = F.write_scene(tmp_path / "scene")
+    out = tmp_path / "run"
+    args = ["optimize", str(scene), "--out", str(out), "--base", str(base), "-q"]
+    assert cli.main(args) == 0
+    first = json.loads((out / "metrics.json").read_text())["optimize"]
+    assert first["variants"] >= 1
+    assert cli.main([*args, "--resume"]) == 0
+    again = json.loads((out / "metrics.json").read_text())["optimize"]
+    assert again["steps"] == first["steps"] and again["variants"] == first["variants"]
+
+
+def test_debug_is_accepted_after_the_subcommand(tmp_path):
+    """--debug anywhere on the line shows the error with its traceback (it propagates here) instead of being an
+    unknown option of the subcommand; without it the same error is one line and exit 2."""
+    argv = ["optimize", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]
+    with pytest.raises((FileNotFoundError, ValueError), match="missing.toml"):
+        cli.main([*argv, "--debug"])
+    assert cli.main(argv) == 2
