@@ -95,6 +95,10 @@ class ViewsCfg:
     coverage (a camera's pixel integral, what Mitsuba's box filter renders; GL's sRGB mip-mapping blurs slanted
     surfaces view-dependently). 1: one MSAA colour sample and a binary pixel-centre mask. Default scene, 1500
     steps: 1 → 28.72, 2 → 29.09 dB held-out object PSNR; Mitsuba fidelity 2 → 25.5 dB."""
+    match_frames: bool = True
+    """Enlarge ``resolution`` when the frames see the object sharper than the views would (pixels per metre
+    at the object: a frame's focal length over the object's depth against the views' focal over ``distance``),
+    so the base field is never blurrier than the frames need (``codesign optimize``; said on the console)."""
 
 
 @dataclass(frozen=True)

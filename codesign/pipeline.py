@@ -17,6 +17,7 @@ its checkpoint. Stages of ``codesign optimize``:
 from __future__ import annotations
 
 import io
+import math
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -305,6 +306,24 @@ def build_frames(scene: Scene) -> FrameSet:
     if region is not None:
         fs = replace(fs, train=region.attach(fs.train), heldout=region.attach(fs.heldout))
     return fs
+
+
+def views_matching_frames(scene: Scene, frames: list[Frame], quiet: bool = False) -> tuple[Scene, float]:
+    """The scene with its training views enlarged, when ``views.match_frames`` and the frames resolve the
+    object more finely than the views would; and the ratio (frames' sharpest pixels per metre at the object
+    over the views'). Views are made square-pixel at ``views.distance``; frames at their object's depth."""
+    v = scene.cfg.views
+    view_fx = v.resolution[0] / (2.0 * math.tan(math.radians(v.fov_deg) / 2.0))
+    view_ppm = view_fx / v.distance
+    depths = [(f.K.fx, float(-f.obj2cam[2, 3])) for f in frames]
+    frame_ppm = max((fx / z for fx, z in depths if z > 0), default=0.0)
+    ratio = frame_ppm / view_ppm
+    if not v.match_frames or ratio <= 1.0:
+        return scene, ratio
+    res = tuple(int(math.ceil(r * ratio / 8.0) * 8) for r in v.resolution)
+    _say(quiet, f"views enlarged to {res[0]}x{res[1]}: the frames see the object {ratio:.2f}x sharper than "
+                f"{v.resolution[0]}x{v.resolution[1]} views would (views.match_frames)")
+    return replace(scene, cfg=replace(scene.cfg, views=replace(v, resolution=res))), ratio
 
 
 def target_region(scene: Scene):
@@ -639,9 +658,12 @@ def run_optimize(
     frames = build_frames(scene)
     if not frames.train or not frames.heldout:
         raise InputError("the scene needs optimisation and held-out frames (frames.train_backgrounds / heldout_backgrounds)")
+    scene, footprint = views_matching_frames(scene, frames.train + frames.heldout, quiet=quiet or base_checkpoint is not None)
     run = RunFolder.open(out, force=force, resume=resume)
     run.write_config(resolved_tables(scene))
     cfg = scene.cfg
+    run.update_metrics({"views.frames_footprint_ratio": footprint,
+                        "views.resolution": list(cfg.views.resolution)})
     run.update_metrics({"scene.name": cfg.scene.name, "scene.mesh": scene.mesh_path,
                         "scene.estimator": str(scene.card_path), "optimize.preset": cfg.optimize.preset,
                         "scene.target": cfg.frames.target_mask or "silhouette"})

@@ -240,3 +240,33 @@ def test_scene_files_match_the_functions_keywords(scene):
         mesh_spec = str(resolve_path(mesh_spec, path.parent, what="mesh"))
     mesh = procedural.load_mesh(mesh_spec, base_dir=path.parent)
     np.testing.assert_allclose(mesh.extents, [0.068, 0.068, 0.102], atol=0.004)
+
+
+def test_training_views_are_enlarged_when_the_frames_see_the_object_sharper(tmp_path):
+    """views.match_frames: 32x32 views at 0.3 m resolve the tiny scene's object less finely than its 48x48 frames
+    at 0.25-0.4 m; the views grow until they do (rounded up to a multiple of 8); the default scene (views finer
+    than its frames) is left alone, and so is a scene that turns the option off."""
+    import math
+
+    from codesign.pipeline import build_frames, load_scene, views_matching_frames
+    from tests import data_factories as F
+
+    scene = load_scene(F.write_scene(tmp_path / "s"))
+    fs = build_frames(scene)
+    frames = fs.train + fs.heldout
+    out, ratio = views_matching_frames(scene, frames, quiet=True)
+    v = scene.cfg.views
+    view_ppm = v.resolution[0] / (2 * math.tan(math.radians(v.fov_deg) / 2)) / v.distance
+    expect = max(f.K.fx / float(-f.obj2cam[2, 3]) for f in frames) / view_ppm
+    assert ratio == pytest.approx(expect) and ratio > 1
+    w = out.cfg.views.resolution[0]
+    assert w % 8 == 0 and v.resolution[0] * ratio <= w < v.resolution[0] * ratio + 8
+    off = load_scene(F.write_scene(tmp_path / "off", views={**F.tiny_tables()["views"], "match_frames": False}))
+    assert views_matching_frames(off, frames, quiet=True)[0].cfg.views.resolution == v.resolution
+
+    from codesign.config import DEFAULT_SCENE
+
+    default = load_scene(DEFAULT_SCENE)
+    d_frames = build_frames(default)
+    same, r = views_matching_frames(default, d_frames.train + d_frames.heldout, quiet=True)
+    assert r < 1 and same.cfg.views.resolution == default.cfg.views.resolution
