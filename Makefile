@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= runs/demo-$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: demo test bench sysdeps venv clean-venv estimators
+.PHONY: demo test bench bench-smoke sysdeps venv clean-venv estimators
 
 sysdeps:
 	@bash scripts/sysdeps.sh
@@ -27,6 +27,10 @@ demo: venv
 
 bench: venv
 	$(VENV)/bin/codesign bench --out benchmarks/results
+
+# Every benchmark in its small mode, to the end (a check that they run, not figures to quote).
+bench-smoke: venv
+	$(VENV)/bin/codesign bench --quick --out runs/bench-smoke
 
 estimators: venv
 	$(PY) estimators/make_zoo.py

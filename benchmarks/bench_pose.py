@@ -233,6 +233,8 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--cd-steps", type=int, default=60, help="codesign part: co-design steps per run")
     p.add_argument("--cd-per-background", type=int, default=2, help="codesign part: frames per background photo")
     p.add_argument("--suffix", default="", help="appended to the result file names (pose_<part><suffix>.json)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="also write every part's results into this one JSON file (what `codesign bench` reads)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     return p.parse_args(argv)
@@ -824,6 +826,7 @@ def main(argv=None) -> int:
           f"{_object_size(mesh):.4f} m; steps {a.steps}, batch {a.batch}, samples {a.samples}", flush=True)
     parts = [p.strip() for p in a.parts.split(",") if p.strip()]
     noises = [float(x) for x in a.noise.split(",") if x.strip()]
+    collected: dict[str, dict] = {}
     for part in parts:
         if part == "true":
             out = part_true(a, mesh, train, test)
@@ -837,9 +840,12 @@ def main(argv=None) -> int:
         else:
             print(f"unknown part {part!r}; use true, joint, noc2f, codesign, ident", file=sys.stderr)
             return 2
-        out["args"] = vars(a)
+        out["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
         atomic_write_text(RESULTS / f"pose_{part}{a.suffix}.json", json.dumps(out, indent=2))
         print(json.dumps(_summary(out), indent=2), flush=True)
+        collected[part] = out
+        if a.out is not None:
+            atomic_write_text(a.out, json.dumps({"benchmark": "pose", "parts": collected}, indent=2))
     return 0
 
 

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.quick:
-        args.train_seconds, args.repeats = min(args.train_seconds, 20.0), 3
+        args.train_seconds, args.repeats = min(args.train_seconds, 8.0), 2
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     import torch._dynamo  # noqa: F401  (before pyrender's EGL context; see estimators/make_zoo.py)
@@ -61,7 +61,10 @@ def main(argv=None) -> int:
     from codesign.pipeline import _task_loss, load_base, load_scene, make_budget, make_perturbation, train_base
 
     torch.manual_seed(args.seed)
-    scene = load_scene(DEFAULT_SCENE, {"train": {"max_seconds": args.train_seconds}})
+    over = {"train": {"max_seconds": args.train_seconds}}
+    if args.quick:  # a smoke run: a rough base field is enough to time the step
+        over["views"] = {"count": 50}
+    scene = load_scene(DEFAULT_SCENE, over)
     if args.base is not None:
         base, aabb = load_base(args.base)
     else:
@@ -69,17 +72,20 @@ def main(argv=None) -> int:
         aabb = base.field.aabb
         print(f"base field trained {args.train_seconds:.0f} s: held-out object PSNR {m['base.heldout.psnr']:.2f} dB")
     f, o = scene.cfg.frames, scene.cfg.optimize
+    frames = {}
+    for size in args.sizes:
+        w, h = _size(size)
+        fov = 2.0 * math.degrees(math.atan(w / 2.0 / FOCAL_PX))
+        fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds), heldout_backgrounds=[],
+                         per_background=f.per_background if not args.quick else 1, resolution=(w, h), fov_deg=fov,
+                         distance=f.distance, max_tilt_deg=f.max_tilt_deg, seed=args.seed, base_dir=scene.cfg.base_dir)
+        frames[size] = (fov, fs)
     rows = []
     for spec in args.estimators:
         est = load_estimator(resolve_path(spec, scene.cfg.base_dir, what="estimator card", from_cli=True))
         ref = None
         for size in args.sizes:
-            w, h = _size(size)
-            fov = 2.0 * math.degrees(math.atan(w / 2.0 / FOCAL_PX))
-            fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
-                             heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
-                             resolution=(w, h), fov_deg=fov, distance=f.distance, max_tilt_deg=f.max_tilt_deg,
-                             seed=args.seed, base_dir=scene.cfg.base_dir)
+            fov, fs = frames[size]
             obj = CodesignObjective(
                 perturbation=make_perturbation(scene, aabb), base=base.field, frames=fs.train, estimator=est,
                 task_loss=_task_loss(o.loss, est.task), budget=make_budget(scene), aabb=aabb,
