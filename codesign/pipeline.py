@@ -364,16 +364,22 @@ def render_composites(field_fn, frames: list[Frame], aabb: Tensor, rkw: dict, mo
 
 
 @torch.no_grad()
-def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8) -> dict[str, np.ndarray]:
+def score_frames(estimator, images: Tensor, masks: Tensor, batch: int = 8,
+                 silhouettes: Tensor | None = None) -> dict[str, np.ndarray]:
     """Per-frame ``success``, ``iou`` and ``mean_prob`` (:func:`codesign.metrics.task_scores`) of the estimator
-    on composites (N, H, W, 3), and ``prob``: an (N, H, W) picture of its outputs."""
+    on composites (N, H, W, 3) against ``masks`` (what it should find), and ``prob``: an (N, H, W) picture of its
+    outputs. ``silhouettes`` (N, H, W; default ``masks``) locate the object for estimators that crop around it."""
     from codesign.metrics import output_image, task_scores
+    from codesign.objectives import boxes_from_masks
 
     rows: dict[str, list] = {"success": [], "iou": [], "mean_prob": [], "prob": []}
     h, w = images.shape[1:3]
     for i in range(0, images.shape[0], batch):
         x = images[i : i + batch].permute(0, 3, 1, 2).float()
-        if hasattr(estimator, "predict"):
+        if getattr(estimator, "crops", False):
+            sil = (masks if silhouettes is None else silhouettes)[i : i + batch]
+            out = estimator.predict(x, boxes=boxes_from_masks(sil.float())[0])
+        elif hasattr(estimator, "predict"):
             out = estimator.predict(x)
         else:  # a plain callable: (B, 3, H, W) images -> (B, H, W) probabilities
             from codesign.adapters.preprocessing import TaskOutput, safe_log
@@ -617,7 +623,7 @@ def heldout_scores(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Fra
     mode = scene.cfg.optimize.composite
     renders = render_composites(field_fn or base.field, frames, aabb, base.renderer_kwargs(), mode)
     images = torch.stack([r.image for r in renders])
-    return images, score_frames(estimator, images, _targets(frames))
+    return images, score_frames(estimator, images, _targets(frames), silhouettes=_frames_tensors(frames)[1])
 
 
 def _wilcoxon(after: np.ndarray, before: np.ndarray) -> float | None:
@@ -992,8 +998,9 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
         imgs.append(rgb * m + (1 - m) * f.background)
         orig.append(f.image if f.image is not None else f.background)
     images = torch.stack(imgs)
-    scores = score_frames(estimator, images, _targets(frames))
-    mesh_before = score_frames(estimator, torch.stack(orig), _targets(frames))
+    sil = _frames_tensors(frames)[1]
+    scores = score_frames(estimator, images, _targets(frames), silhouettes=sil)
+    mesh_before = score_frames(estimator, torch.stack(orig), _targets(frames), silhouettes=sil)
     _save_images(run, "baked", frames, images, scores["prob"])
     metrics = {
         "bake.psnr_vs_nerf": float(np.mean([c["psnr"] for c in checks])),

@@ -110,14 +110,36 @@ class Estimator(nn.Module):
         """
         from codesign.adapters.preprocessing import _resize
 
+        if self.crops:  # the crop is taken from the frame itself
+            return images
         return _resize(images, network_size(self.card.input, images.shape[-2], images.shape[-1]))
 
-    def predict(self, images: Float[Tensor, "b 3 h w"], out_size: tuple[int, int] | None = None) -> TaskOutput:
+    @property
+    def crops(self) -> bool:
+        """Whether the network reads a crop around the object (``[input] crop = "object"``): callers then pass the
+        object's boxes to :meth:`predict`."""
+        return self.card.input.crop == "object"
+
+    def predict(self, images: Float[Tensor, "b 3 h w"], out_size: tuple[int, int] | None = None,
+                boxes: Tensor | None = None) -> TaskOutput:
         """Images (B, 3, H, W) sRGB [0, 1] → the task's :class:`TaskOutput` (probabilities, log-probabilities, boxes).
 
         ``out_size`` (H, W): the frame the images were resized from (:meth:`network_input`); outputs are given in
         its pixels (segmentation maps at that size, boxes in its coordinates). Default: the images' own size.
+        ``boxes`` (B, 4) xyxy pixels: the object in each image, needed when the card crops around it
+        (:attr:`crops`); outputs are then mapped back to the whole image.
         """
+        if self.crops:
+            if boxes is None:
+                raise ValueError(f"estimator {self.card.label}: input.crop = 'object' reads a crop around the object; "
+                                 "pass the object's boxes (predict(images, boxes=...))")
+            from codesign.adapters.crop import predict_on_crops
+
+            self.check_images(images)
+            return predict_on_crops(self, images, boxes)
+        return self._predict(images, out_size)
+
+    def _predict(self, images: Tensor, out_size: tuple[int, int] | None = None) -> TaskOutput:
         self.check_images(images)
         b, _, h, w = images.shape
         if out_size is not None:
@@ -141,7 +163,7 @@ class Estimator(nn.Module):
         spec = self.card.input
         h, w = network_size(spec, 128, 128) if spec.size is None else (spec.size[1], spec.size[0])
         g = torch.Generator().manual_seed(seed)
-        out = self.predict(torch.rand(1, 3, h, w, generator=g))
+        out = self._predict(torch.rand(1, 3, h, w, generator=g))
         if out.boxes is not None and out.boxes.shape[1] > 0:
             bx = out.boxes
             det = self.card.output.detection

@@ -23,6 +23,8 @@ Example card::
     mean = [0.0, 0.0, 0.0]   # subtracted after the range mapping (in range units) ...
     std = [1.0, 1.0, 1.0]    # ... then divided by
     channels = "RGB"         # | "BGR"
+    crop = "none"            # | "object": the network reads a square crop around the object (crop_scale x its box)
+    crop_scale = 1.5         # side of that crop over the longer side of the object's box
 
     [output]
     index = 0                # or name = "logits"
@@ -105,6 +107,12 @@ class InputSpec:
     """Subtracted per channel after the range mapping, in the network's channel order."""
     std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     channels: Channels = "RGB"
+    crop: Literal["none", "object"] = "none"
+    """``object``: the network reads a square crop around the object (as unadversarial examples feed classifiers),
+    resized to ``size`` (or kept at the frame's scale, rounded to ``multiple_of``); outputs are mapped back to the
+    frame. Callers give the object's box (:meth:`Estimator.predict`'s ``boxes``)."""
+    crop_scale: float = 1.5
+    """Side of the crop over the longer side of the object's box (context around it)."""
 
 
 @dataclass(frozen=True)
@@ -174,7 +182,7 @@ class EstimatorCard:
 
 _SECTIONS = {"estimator", "input", "output", "blackbox", "notes"}
 _ESTIMATOR_KEYS = {"kind", "path", "package", "install", "factory", "entry", "task", "gradient", "parity_tol", "name"}
-_INPUT_KEYS = {"size", "multiple_of", "layout", "range", "mean", "std", "channels"}
+_INPUT_KEYS = {"size", "multiple_of", "layout", "range", "mean", "std", "channels", "crop", "crop_scale"}
 _OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout", "tap"}
 _DETECTION_KEYS = {"boxes", "scores", "box_format", "box_units", "activation", "channel", "threshold", "decoded", "tap"}
 _BLACKBOX_KEYS = {"queries", "sigma", "seed", "downsample"}
@@ -330,7 +338,12 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
         mean=inp.numbers("mean", 3, (0.0, 0.0, 0.0)),
         std=inp.numbers("std", 3, (1.0, 1.0, 1.0), positive=True),
         channels=inp.choice("channels", get_args(Channels), "RGB"),
+        crop=inp.choice("crop", ("none", "object"), "none"),
+        crop_scale=inp.number("crop_scale", 1.5),
     )
+    if input_spec.crop_scale < 1.0:
+        raise ValueError(f"estimator card {card}: input.crop_scale must be >= 1 (the crop holds the whole object), "
+                         f"got {input_spec.crop_scale}")
 
     if task == "detection":
         output_spec = _detection_output(card, data.get("output", {}))

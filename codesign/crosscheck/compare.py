@@ -118,7 +118,8 @@ def fidelity(mitsuba_rgb: Tensor, mitsuba_alpha: Tensor, ref_rgb: Tensor, ref_ma
 
 
 def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks: list[Tensor],
-              iou_fn: Callable[[Tensor, Tensor], float]) -> tuple[list[Tensor], dict[str, list[float]]]:
+              iou_fn: Callable[[Tensor, Tensor], float],
+              silhouettes: list[Tensor] | None = None) -> tuple[list[Tensor], dict[str, list[float]]]:
     """Estimator on (H, W, 3) images, one batch per image size → (an (H, W) picture of each output,
     per-frame ``iou`` / ``success`` / ``mean_prob``). Estimators with ``predict`` are scored by their task
     (:func:`codesign.metrics.task_scores`); a plain callable must return (B, H, W) probabilities."""
@@ -133,7 +134,13 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks
             x = torch.stack([images[i].permute(2, 0, 1) for i in idx])
             m = torch.stack([masks[i].float() for i in idx])
             if hasattr(estimator, "predict"):
-                out = estimator.predict(x)
+                if getattr(estimator, "crops", False):
+                    from codesign.objectives import boxes_from_masks
+
+                    sil = torch.stack([silhouettes[i].float() for i in idx]) if silhouettes is not None else m
+                    out = estimator.predict(x, boxes=boxes_from_masks(sil)[0].to(x))
+                else:
+                    out = estimator.predict(x)
                 sc = task_scores(out, m.to(out.prob.device))
                 for j, i in enumerate(idx):
                     pics[i] = output_image(out, j, size[0], size[1]).cpu()
@@ -227,7 +234,8 @@ def crosscheck(
                 rgb, alpha = render(scene, seed=seed + i)
                 bg = f.background.detach().to(torch.float32)
                 comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
-            probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames], iou_fn)
+            probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames], iou_fn,
+                                  [f.mask.detach() for f in frames])
             metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(sc["iou"]))
             metrics[f"crosscheck.{light}.{version}.success_rate"] = float(np.mean(sc["success"]))
             metrics[f"crosscheck.{light}.{version}.mean_prob"] = float(np.mean(sc["mean_prob"]))

@@ -116,6 +116,7 @@ class _Variant:
     cache: FrameCache | None = None
     last_full: FrameRender | None = None
     normals: Tensor | None = None  # (h, w, 3) camera-space normals in the cache's box (lighting EOT only)
+    object_box: Tensor | None = None  # (4,) xyxy box of the object's silhouette (estimators that crop around it)
 
 
 class CodesignObjective:
@@ -255,7 +256,15 @@ class CodesignObjective:
                 self.skipped_small.append(frame.name or "?")
                 return None
         normals = self._normals(cache, frame) if cache is not None and self.lighting.active else None
-        return _Variant(frame, target, before, cache, normals=normals)
+        from codesign.objectives import boxes_from_masks
+
+        if jittered or frame.mask is None:
+            sil = torch.zeros(before.shape[:2], dtype=before.dtype)
+            sil[box.slices] = (opacity > 0.5).to(before.dtype)
+        else:
+            sil = frame.mask
+        object_box = boxes_from_masks(sil[None])[0][0]
+        return _Variant(frame, target, before, cache, normals=normals, object_box=object_box)
 
     def _normals(self, cache: FrameCache, frame: Frame) -> Tensor:
         """(h, w, 3) camera-space unit normals in the cache's box: minus the base density's gradient at the kept
@@ -299,9 +308,10 @@ class CodesignObjective:
         n = len(self.variants)
         k = min(self.batch_frames, n)
         pick = torch.randperm(n, generator=generator)[:k].tolist()
-        images, befores, targets, deltas, weights = [], [], [], [], []
+        images, befores, targets, deltas, weights, obj_boxes = [], [], [], [], [], []
         for i in pick:
             var = self.variants[i]
+            obj_boxes.append(var.object_box)
             img, delta, w = self._render(var, generator)
             images.append(img)
             befores.append(var.before)
@@ -320,7 +330,10 @@ class CodesignObjective:
             # pixels, not the frame's. Identity when the frames are already at the network's size.
             hw = tuple(x.shape[-2:])
             x = self.photometric(self.estimator.network_input(x), generator)
-            out = predict(x, out_size=hw)
+            if getattr(self.estimator, "crops", False):
+                out = predict(x, boxes=torch.stack(obj_boxes))
+            else:
+                out = predict(x, out_size=hw)
         else:
             x = self.photometric(x, generator)
             out = predict(x) if predict is not None else self.estimator(x)

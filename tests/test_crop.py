@@ -1,0 +1,132 @@
+"""Estimators that read a crop around the object ([input] crop = "object"): what they see, and their outputs
+mapped back to the whole frame."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from codesign.adapters.registry import load_estimator
+from codesign.adapters.crop import crop_windows
+
+
+def _card(folder: Path, task: str, net: str, input_extra: str, output: str = "") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "net.py").write_text("import torch\n" + textwrap.dedent(net))
+    (folder / "card.toml").write_text(textwrap.dedent(f"""
+        [estimator]
+        kind = "python"
+        entry = "net:make"
+        task = "{task}"
+        [input]
+        {input_extra}
+        [output]
+        {output}
+    """))
+    return folder / "card.toml"
+
+
+def _scene(h: int = 96, w: int = 128):
+    """A grey frame with a small red square (the object) and its box."""
+    img = torch.full((1, 3, h, w), 0.5)
+    img[:, :, 60:76, 90:106] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]
+    return img, torch.tensor([[90.0, 60.0, 106.0, 76.0]])
+
+
+REDNESS = """
+    def make(card):
+        def net(x):
+            r = (x[:, 0] - x[:, 1]).mean((1, 2))
+            return torch.stack([-8 * r, 8 * r - 1.0], 1)  # class 1: 'red thing' when the input is mostly red
+        return net
+"""
+
+
+def test_a_classifier_fed_a_crop_sees_the_object_not_the_frame(tmp_path: Path):
+    img, box = _scene()
+    whole = load_estimator(_card(tmp_path / "a", "classification", REDNESS, "size = [32, 32]", "channel = 1"))
+    crop = load_estimator(_card(tmp_path / "b", "classification", REDNESS, 'size = [32, 32]\ncrop = "object"\ncrop_scale = 1.2',
+                                "channel = 1"))
+    assert crop.crops and not whole.crops
+    assert float(whole(img)[0, 1]) < 0.5  # the red square is 2 % of the frame
+    p = crop.predict(img, boxes=box).prob
+    assert float(p[0, 1]) > 0.5
+    x = img.clone().requires_grad_(True)
+    crop.predict(x, boxes=box).logp[0, 1].backward()
+    g = x.grad.abs().sum((0, 1))
+    assert float(g[60:76, 90:106].sum()) > 0 and float(g[:40, :60].sum()) == 0.0  # only the crop gets a gradient
+    with pytest.raises(ValueError, match="pass the object's boxes"):
+        crop.predict(img)
+
+
+PERPIXEL = """
+    def make(card):
+        return lambda x: 20 * (x[:, :1] - x[:, 1:2] - 0.3)   # logits: red pixels
+"""
+
+
+def test_a_segmenter_on_crops_maps_its_output_back_into_the_frame(tmp_path: Path):
+    img, box = _scene()
+    full = load_estimator(_card(tmp_path / "a", "segmentation", PERPIXEL, "multiple_of = 8"))
+    crop = load_estimator(_card(tmp_path / "b", "segmentation", PERPIXEL, 'multiple_of = 8\ncrop = "object"'))
+    a = full(img)[0]
+    out = crop.predict(img, boxes=box)
+    b = out.prob[0]
+    assert b.shape == a.shape
+    win = crop_windows(box, 1.5)[0].round().long().tolist()
+    inner = (slice(win[1] + 2, win[3] - 2), slice(win[0] + 2, win[2] - 2))
+    assert float((a[inner] - b[inner]).abs().max()) < 0.15  # the same map inside the window (resampled)
+    assert float(b[:, : win[0] - 1].max()) == 0.0 and float(b[: win[1] - 1].max()) == 0.0  # nothing outside it
+    assert float(((b > 0.5) & (a > 0.5)).sum() / (a > 0.5).sum()) > 0.9
+
+
+BOXER = """
+    def make(card):
+        def net(x):
+            b, _, h, w = x.shape
+            box = torch.tensor([w / 4, h / 4, 3 * w / 4, 3 * h / 4], dtype=x.dtype).expand(b, 1, 4) + 0 * x.mean()
+            return box, torch.full((b, 1), 3.0) + 0 * x.mean()
+        return net
+"""
+
+
+def test_detector_boxes_on_crops_come_back_in_frame_pixels(tmp_path: Path):
+    img, box = _scene()
+    est = load_estimator(_card(tmp_path, "detection", BOXER, 'size = [64, 64]\ncrop = "object"\ncrop_scale = 2.0',
+                               "boxes = 0\nscores = 1"))
+    out = est.predict(img, boxes=box)
+    win = crop_windows(box, 2.0)[0]  # a 32 px window centred on the square
+    side = float(win[2] - win[0])
+    expect = torch.tensor([win[0] + side / 4, win[1] + side / 4, win[0] + 3 * side / 4, win[1] + 3 * side / 4])
+    assert torch.allclose(out.boxes[0, 0], expect, atol=1e-4)
+    assert torch.allclose(out.boxes[0, 0], box[0], atol=1e-4)  # the centre half of a 2x window is the box
+
+
+def test_crop_scale_below_one_is_refused(tmp_path: Path):
+    with pytest.raises(ValueError, match="input.crop_scale must be >= 1"):
+        load_estimator(_card(tmp_path, "classification", REDNESS, 'size = [32, 32]\ncrop = "object"\ncrop_scale = 0.5',
+                             "channel = 1"))
+
+
+def test_co_design_feeds_a_cropping_classifier_the_object_box(tmp_path: Path):
+    from codesign.fields.perturbation import PerturbationField
+    from codesign.objectives import task_loss
+    from codesign.optim.constraints import Budget
+    from codesign.optim.problem import CodesignObjective
+    from tests._fields_standin import AABB, Ball, make_frame
+
+    est = load_estimator(_card(tmp_path, "classification", REDNESS, 'size = [32, 32]\ncrop = "object"', "channel = 1"))
+    frames = [make_frame(64, 48, shift_x=s, seed=i) for i, s in enumerate((-0.2, 0.2))]
+    pert = PerturbationField(AABB)
+    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=est,
+                            task_loss=lambda out, t: task_loss("ce", out, 1), budget=Budget(), aabb=AABB,
+                            renderer_kwargs={"n_samples": 16}, batch_frames=2, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+    boxes = [v.object_box.tolist() for v in obj.variants]
+    assert (boxes[0][0] + boxes[0][2]) / 2 < 32 < (boxes[1][0] + boxes[1][2]) / 2  # each frame's own object box (the ball left, then right of centre)
+    loss, logs = obj(0, torch.Generator().manual_seed(0))
+    loss.backward()
+    grads = [p.grad for p in pert.parameters() if p.grad is not None]
+    assert torch.isfinite(loss) and grads and any(float(g.abs().sum()) > 0 for g in grads)
