@@ -117,6 +117,8 @@ class FramesCfg:
     """Range of object distances from the camera (metres)."""
     max_tilt_deg: float = 30.0
     """Largest tilt of the object's axis away from upright."""
+    yaw_deg: tuple[float, float] = (0.0, 360.0)
+    """Range of the object's turn about its up axis: which side faces the camera (a label's front, say)."""
     path: str = ""
     """Optional folder of real frames (frames.json from ``save_frames``) used instead of synthesised ones."""
     target_mask: str = ""
@@ -196,6 +198,10 @@ class OptimizeCfg:
     the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
     batch_frames: int = 4
     """Frames per step (expectation over transformations)."""
+    crop_scale: float = 0.0
+    """During co-design only, run the estimator on a square crop around the object (this many times its box),
+    at the frame's scale, instead of the whole frame: a step then costs the object's neighbourhood, not the
+    frame (a fully convolutional card, ``multiple_of``). Held-out scoring still reads whole frames. 0: off."""
     rays_per_step: int = 0
     """Random rays inside the mask per frame and step (0: all rays of the object's box)."""
     pose_jitter_deg: float = 2.0

@@ -12,6 +12,13 @@ Segmentation metrics take ``prob`` (B, H, W) in [0, 1] and a ``target`` mask (B,
   IoU ≥ 0.5; the target-class probability;
 * ``iou``: mask IoU at 0.5; the best IoU among boxes at or above the threshold (0 if none); for
   classification the same as ``success``.
+
+Segmentation cards with ``[output] regions = "db"`` (text detectors that mark a shrunk kernel of each line)
+are scored per word: the map's regions are found as DB's post-process finds them (pixels above
+``region_threshold``, regions whose mean probability reaches ``box_threshold``); each part of the target (each
+word, :func:`target_part_masks`) is compared with the union of the regions that touch it, by pixel IoU; ``success``
+is 1 when every word reaches IoU ≥ 0.5 (no word missed, none merged into a neighbour's region), ``iou`` is the
+mean over words and ``mean_prob`` the share of words found (the recall).
 """
 
 from __future__ import annotations
@@ -20,7 +27,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-__all__ = ["iou", "mean_prob_inside", "accuracy", "top1", "task_scores", "SUCCESS_IOU", "output_image"]
+__all__ = ["iou", "mean_prob_inside", "accuracy", "top1", "task_scores", "SUCCESS_IOU", "output_image", "db_regions",
+           "target_part_masks"]
 
 SUCCESS_IOU = 0.5
 """IoU at which a segmentation or a detection counts as a success."""
@@ -70,6 +78,8 @@ def task_scores(out, masks: Float[Tensor, "b h w"]) -> dict[str, Tensor]:
     """Per-image ``success``, ``mean_prob`` and ``iou`` (B,) of an estimator's TaskOutput (module doc)."""
     from codesign.objectives import box_iou, boxes_from_masks
 
+    if out.task == "segmentation" and out.regions is not None:
+        return _region_scores(out, masks)
     if out.task == "segmentation":
         i = iou(out.prob, masks)
         return {"success": (i >= SUCCESS_IOU).to(i.dtype), "mean_prob": mean_prob_inside(out.prob, masks), "iou": i}
@@ -113,3 +123,77 @@ def output_image(out, index: int, height: int, width: int, floor: float = 0.05) 
         if c2 > c1 and r2 > r1:
             canvas[r1:r2, c1:c2] = torch.clamp_min(canvas[r1:r2, c1:c2], p)
     return canvas
+
+
+def db_regions(prob: Tensor, spec) -> Tensor:
+    """(N, 4) xyxy boxes of one (H, W) probability map, as DB's post-process finds text regions.
+
+    Pixels above ``spec.region_threshold`` form 8-connected regions (:func:`scipy.ndimage.label`); a region is
+    kept when its mean probability reaches ``spec.box_threshold``; its bounding box grows on every side by
+    ``area × unclip / perimeter`` of that box (DB's unclip of the shrunk kernel).
+    """
+    import numpy as np
+    from scipy import ndimage
+
+    p = prob.detach().float().cpu().numpy()
+    lab, n = ndimage.label(p > spec.region_threshold, structure=np.ones((3, 3)))
+    boxes = []
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        if sl is None:
+            continue
+        region = lab[sl] == k
+        if float(p[sl][region].mean()) < spec.box_threshold:
+            continue
+        y0, y1, x0, x1 = sl[0].start, sl[0].stop, sl[1].start, sl[1].stop
+        w, h = x1 - x0, y1 - y0
+        d = w * h * spec.unclip / (2.0 * (w + h))
+        boxes.append([x0 - d, y0 - d, x1 + d, y1 + d])
+    return torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4)
+
+
+def _region_scores(out, masks: Tensor) -> dict[str, Tensor]:
+    import numpy as np
+    from scipy import ndimage
+
+    spec = out.regions
+    success, recall, mean_iou = [], [], []
+    for i in range(out.prob.shape[0]):
+        p = out.prob[i].detach().float().cpu().numpy()
+        lab, n = ndimage.label(p > spec.region_threshold, structure=np.ones((3, 3)))
+        means = ndimage.mean(p, lab, index=np.arange(1, n + 1)) if n else np.zeros(0)
+        kept = np.concatenate([[False], np.asarray(means) >= spec.box_threshold])
+        lab = np.where(kept[lab], lab, 0)
+        parts = target_part_masks(masks[i])
+        if not parts:
+            success.append(0.0), recall.append(0.0), mean_iou.append(0.0)
+            continue
+        ious = []
+        for part in parts:
+            ids = np.unique(lab[part])
+            found = np.isin(lab, ids[ids > 0])
+            ious.append(float((part & found).sum()) / max(float((part | found).sum()), 1.0))
+        ious = np.asarray(ious)
+        success.append(float((ious >= SUCCESS_IOU).all()))
+        recall.append(float((ious >= SUCCESS_IOU).mean()))
+        mean_iou.append(float(ious.mean()))
+    t = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+    return {"success": t(success), "mean_prob": t(recall), "iou": t(mean_iou)}
+
+
+def target_part_masks(mask: Tensor, min_share: float = 0.1, join_px: int = 2) -> list:
+    """The parts of a (H, W) target mask (each word of a text target) as boolean numpy masks.
+
+    Pixels closer than ``join_px`` join one part (a word's letters, broken when it was resampled into the
+    frame); parts smaller than ``min_share`` of the largest are dropped (specks of a word's ornaments).
+    """
+    import numpy as np
+    from scipy import ndimage
+
+    m = mask.detach().float().cpu().numpy() > 0.5
+    joined = ndimage.binary_dilation(m, iterations=join_px) if join_px > 0 else m
+    lab, n = ndimage.label(joined, structure=np.ones((3, 3)))
+    lab = np.where(m, lab, 0)
+    sizes = [int((lab == k).sum()) for k in range(1, n + 1)]
+    if not sizes or max(sizes) == 0:
+        return []
+    return [lab == k for k, a in zip(range(1, n + 1), sizes) if a > 0 and a >= min_share * max(sizes)]

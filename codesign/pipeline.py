@@ -301,7 +301,8 @@ def build_frames(scene: Scene) -> FrameSet:
         fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
                          heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
                          resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
-                         max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir)
+                         max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir,
+                         yaw_deg=f.yaw_deg)
     region = target_region(scene)
     if region is not None:
         fs = replace(fs, train=region.attach(fs.train), heldout=region.attach(fs.heldout))
@@ -326,27 +327,55 @@ def views_matching_frames(scene: Scene, frames: list[Frame], quiet: bool = False
     return replace(scene, cfg=replace(scene.cfg, views=replace(v, resolution=res))), ratio
 
 
+_REGIONS: dict = {}
+
+
 def target_region(scene: Scene):
-    """The scene's :class:`~codesign.data.frames.TextureRegion` (``frames.target_mask``), or None."""
+    """The scene's :class:`~codesign.data.frames.TextureRegion` (``frames.target_mask``), or None.
+
+    ``frames.target_mask`` is a UV-space mask image, or ``text:N``: the N largest words the scene's text detector
+    finds on the mesh's texture (:mod:`codesign.data.text_target`; made once per process and scene).
+    """
     spec = scene.cfg.frames.target_mask
     if not spec:
         return None
+    key = (spec, str(scene.mesh_path), str(scene.card_path), str(scene.cfg.base_dir))
+    if key in _REGIONS:
+        return _REGIONS[key]
     from PIL import Image, UnidentifiedImageError
 
     from codesign.data.frames import TextureRegion
 
-    path = resolve_path(spec, scene.cfg.base_dir, what="frames.target_mask image")
-    if not path.is_file():
-        raise InputError(f"frames.target_mask = {spec!r}: file not found at {path}")
+    if spec.startswith("text:"):
+        try:
+            words = int(spec.split(":", 1)[1])
+            assert words >= 1
+        except (ValueError, AssertionError):
+            raise InputError(f"frames.target_mask = {spec!r}: use text:N with N >= 1 (the N largest words)") from None
+        from codesign.data.procedural import mesh_texture
+        from codesign.data.text_target import text_target_mask
+
+        try:
+            image, _ = text_target_mask(mesh_texture(scene.mesh), load_scene_estimator(scene), words=words)
+        except ValueError as e:
+            raise InputError(f"frames.target_mask = {spec!r}: {e}") from None
+        name = spec
+    else:
+        path = resolve_path(spec, scene.cfg.base_dir, what="frames.target_mask image")
+        if not path.is_file():
+            raise InputError(f"frames.target_mask = {spec!r}: file not found at {path}")
+        try:
+            image = Image.open(path)
+            image.load()
+        except (UnidentifiedImageError, OSError) as e:
+            raise InputError(f"frames.target_mask = {spec!r}: not a readable image ({e})") from None
+        name = str(path)
     try:
-        image = Image.open(path)
-        image.load()
-    except (UnidentifiedImageError, OSError) as e:
-        raise InputError(f"frames.target_mask = {spec!r}: not a readable image ({e})") from None
-    try:
-        return TextureRegion(scene.mesh, image, name=str(path))
+        region = TextureRegion(scene.mesh, image, name=name)
     except ValueError as e:
         raise InputError(f"frames.target_mask: {e}") from None
+    _REGIONS[key] = region
+    return region
 
 
 def load_scene_estimator(scene: Scene):
@@ -550,7 +579,7 @@ def optimise_perturbation(
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
             photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
             rays_per_step=o.rays_per_step, seed=seed, heldout=heldout, lighting=LightJitter(p=o.light_jitter),
-            target_fn=_target_fn(scene),
+            target_fn=_target_fn(scene), crop_scale=o.crop_scale,
         )
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0

@@ -32,6 +32,10 @@ Example card::
     tap = false              # true: the graph ends in its own `activation`; read the tensor before it (logits)
     channel = 0              # target channel (segmentation) / target class (classification, detection)
     layout = "NCHW"          # | "NHWC" for (B, h, w, C) segmentation outputs
+    regions = "none"         # | "db": score a text detector's map as boxes (DB's post-process; see RegionSpec)
+    region_threshold = 0.3   # db: binarise the map here ...
+    box_threshold = 0.5      # ... keep a region whose mean probability reaches this ...
+    unclip = 1.6             # ... and grow its box by area x unclip / perimeter (DB's unclip ratio)
 
     [output]                 # detection: two outputs, boxes and scores, each by index or name
     boxes = 0                # (B, N, 4) boxes, or name = "boxes"
@@ -77,6 +81,7 @@ __all__ = [
     "BoxFormat",
     "BoxUnits",
     "DetectionSpec",
+    "RegionSpec",
     "EstimatorCard",
     "load_card",
     "parse_card",
@@ -131,6 +136,22 @@ class DetectionSpec:
 
 
 @dataclass(frozen=True)
+class RegionSpec:
+    """How a segmentation map becomes boxes for scoring (``[output] regions = "db"``): DB's post-process.
+
+    Text detectors of the DB family (PaddleOCR's) mark a shrunk kernel of each text line; their own
+    post-process binarises the map at ``region_threshold``, keeps connected regions whose mean probability is
+    at least ``box_threshold`` and grows each region's box by ``area × unclip / perimeter``. Success is then
+    box-level, as text detection is scored: every connected part of the frame's target (each word) is matched
+    by a region box with IoU ≥ 0.5.
+    """
+
+    region_threshold: float = 0.3
+    box_threshold: float = 0.5
+    unclip: float = 1.6
+
+
+@dataclass(frozen=True)
 class OutputSpec:
     """Which network output is the task's, and how it becomes probabilities."""
 
@@ -144,6 +165,8 @@ class OutputSpec:
     losses keep a gradient where the model is confidently wrong (ONNX cards only)."""
     detection: DetectionSpec | None = None
     """Detection cards: boxes / scores outputs (None for the other tasks)."""
+    regions: RegionSpec | None = None
+    """Segmentation cards scored as boxes of regions (``regions = "db"``); None: scored by mask IoU."""
 
 
 @dataclass(frozen=True)
@@ -183,7 +206,8 @@ class EstimatorCard:
 _SECTIONS = {"estimator", "input", "output", "blackbox", "notes"}
 _ESTIMATOR_KEYS = {"kind", "path", "package", "install", "factory", "entry", "task", "gradient", "parity_tol", "name"}
 _INPUT_KEYS = {"size", "multiple_of", "layout", "range", "mean", "std", "channels", "crop", "crop_scale"}
-_OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout", "tap"}
+_OUTPUT_KEYS = {"index", "name", "activation", "channel", "layout", "tap", "regions", "region_threshold",
+                "box_threshold", "unclip"}
 _DETECTION_KEYS = {"boxes", "scores", "box_format", "box_units", "activation", "channel", "threshold", "decoded", "tap"}
 _BLACKBOX_KEYS = {"queries", "sigma", "seed", "downsample"}
 
@@ -359,6 +383,7 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
             channel=out.integer("channel", 0, 0),
             layout=out.choice("layout", get_args(Layout), "NCHW"),
             tap=out.boolean("tap", False),
+            regions=_regions(card, out, task),
         )
     if output_spec.tap and kind != "onnx":
         raise ValueError(f"estimator card {card}: output.tap = true needs kind = 'onnx' (a torch model should return its logits)")
@@ -408,6 +433,25 @@ def _package_folder(package: str, install: str | None, card: str) -> Path:
         how = install or f"pip install {package}"
         raise InputError(f"estimator card {card}: estimator.package = {package!r} is not installed; {how} brings it")
     return Path(list(spec.submodule_search_locations)[0])
+
+
+def _regions(card: str, out: "_Reader", task: str) -> RegionSpec | None:
+    kind = out.choice("regions", ("none", "db"), "none")
+    extra = [k for k in ("region_threshold", "box_threshold", "unclip") if out.has(k)]
+    if kind == "none":
+        if extra:
+            raise ValueError(f"estimator card {card}: output.{extra[0]} is only read with output.regions = 'db'")
+        return None
+    if task != "segmentation":
+        raise ValueError(f"estimator card {card}: output.regions = 'db' scores a segmentation map; task is {task!r}")
+    spec = RegionSpec(region_threshold=out.number("region_threshold", 0.3), box_threshold=out.number("box_threshold", 0.5),
+                      unclip=out.number("unclip", 1.6, positive=False))
+    if spec.unclip < 0:
+        raise ValueError(f"estimator card {card}: output.unclip must be >= 0 (0: compare the kernels), got {spec.unclip}")
+    for k in ("region_threshold", "box_threshold"):
+        if not 0.0 < getattr(spec, k) < 1.0:
+            raise ValueError(f"estimator card {card}: output.{k} must lie in (0, 1), got {getattr(spec, k)}")
+    return spec
 
 
 def _detection_output(card: str, table: Any) -> OutputSpec:

@@ -45,8 +45,9 @@ def _paste(maps: Tensor, windows: Tensor, height: int, width: int, outside: floa
     return torch.where(inside, out, torch.full_like(out, outside))
 
 
-def predict_on_crops(est, images: Tensor, boxes: Tensor) -> TaskOutput:
-    """The estimator's :class:`TaskOutput` for ``images`` (B, 3, H, W), read on crops around ``boxes`` (B, 4)."""
+def predict_on_crops(est, images: Tensor, boxes: Tensor, scale: float | None = None) -> TaskOutput:
+    """The estimator's :class:`TaskOutput` for ``images`` (B, 3, H, W), read on crops around ``boxes`` (B, 4);
+    ``scale`` overrides the card's ``crop_scale`` (co-design's ``optimize.crop_scale``)."""
     from torchvision.ops import roi_align
 
     spec = est.card.input
@@ -55,7 +56,7 @@ def predict_on_crops(est, images: Tensor, boxes: Tensor) -> TaskOutput:
     if boxes.shape[0] != b or not bool(torch.isfinite(boxes).all()):
         raise ValueError(f"estimator {est.card.label}: input.crop = 'object' needs one finite xyxy box per image, got "
                          f"{tuple(boxes.shape)}")
-    windows = crop_windows(boxes, spec.crop_scale)
+    windows = crop_windows(boxes, spec.crop_scale if scale is None else scale)
     if spec.size is not None:
         ch, cw = spec.size[1], spec.size[0]
     else:
@@ -76,4 +77,4 @@ def predict_on_crops(est, images: Tensor, boxes: Tensor) -> TaskOutput:
     prob = _paste(out.prob, windows, height, width, 0.0)
     logp = _paste(out.logp, windows, height, width, tiny)
     log1mp = _paste(out.log1mp, windows, height, width, 0.0) if out.log1mp is not None else None
-    return TaskOutput("segmentation", prob, logp, log1mp, target=out.target)
+    return TaskOutput("segmentation", prob, logp, log1mp, target=out.target, regions=out.regions)

@@ -55,6 +55,8 @@ class TaskOutput:
     boxes: Tensor | None = None
     threshold: float = 0.5
     target: int = 0
+    regions: Any = None
+    """Segmentation cards scored as region boxes: the card's :class:`~codesign.adapters.card.RegionSpec`."""
 
 
 
@@ -264,10 +266,11 @@ def postprocess_task(raw: Any, card: EstimatorCard, height: int, width: int, bat
         if spec.activation == "softmax":
             x = _resize(raw, (height, width))
             p_all, lp_all = _log_probs(x, "softmax", dim=1)
-            return TaskOutput("segmentation", p_all[:, c], lp_all[:, c], _log1m(x, "softmax", c, 1), target=c)
+            return TaskOutput("segmentation", p_all[:, c], lp_all[:, c], _log1m(x, "softmax", c, 1), target=c,
+                              regions=spec.regions)
         x = _resize(raw[:, c : c + 1], (height, width))
         prob, logp = _log_probs(x[:, 0], spec.activation, dim=1)
-        return TaskOutput("segmentation", prob, logp, _log1m(x, spec.activation, 0, 1), target=c)
+        return TaskOutput("segmentation", prob, logp, _log1m(x, spec.activation, 0, 1), target=c, regions=spec.regions)
     assert_never(task)
 
 

@@ -84,6 +84,7 @@ def sample_object_pose(
     distance: tuple[float, float] = (0.35, 0.6),
     max_tilt_deg: float = 30.0,
     max_tries: int = 200,
+    yaw_deg: tuple[float, float] = (0.0, 360.0),
 ) -> Tensor:
     """A random upright-ish object-to-camera pose (4, 4) float64 that keeps the object box inside the image.
 
@@ -93,6 +94,7 @@ def sample_object_pose(
         rng: numpy generator (the only randomness).
         distance: range of the camera-to-box-centre depth in metres.
         max_tilt_deg: largest downward tilt of the view (0 = side view, 90 = top view).
+        yaw_deg: range of the turn about the object's up axis (which side faces the camera; default any).
 
     Raises:
         ValueError: no pose keeps the object inside the image (the camera is too close for this fov).
@@ -105,7 +107,7 @@ def sample_object_pose(
         raise ValueError(f"frames distance range {distance} must satisfy 0 < near <= far (metres)")
     roll_max = math.radians(min(10.0, max_tilt_deg / 3.0))
     for attempt in range(max_tries):
-        yaw = rng.uniform(0.0, 2.0 * math.pi)
+        yaw = rng.uniform(math.radians(yaw_deg[0]), math.radians(yaw_deg[1]))
         tilt = math.radians(rng.uniform(0.0, max_tilt_deg))
         roll = rng.uniform(-roll_max, roll_max)
         R = _rot("z", roll) @ _rot("x", tilt) @ _UPRIGHT @ _rot("z", yaw)
@@ -152,6 +154,7 @@ def make_frames(
     seed: int = 0,
     lighting: Lighting = "flat",
     base_dir: str | Path | None = None,
+    yaw_deg: tuple[float, float] | list[float] = (0.0, 360.0),
 ) -> FrameSet:
     """Synthetic scene frames: ``per_background`` posed, composited views of the mesh on each background.
 
@@ -162,6 +165,7 @@ def make_frames(
         resolution: (width, height); fov_deg: horizontal field of view.
         distance: (near, far) range of the object's depth in metres.
         max_tilt_deg: largest downward view tilt.
+        yaw_deg: range of the object's turn about its up axis (which side faces the camera).
         seed: scene seed; train and held-out poses come from independent streams of it.
         lighting: how the object is rendered (``"flat"`` = unlit texture colour).
         base_dir: folder that relative background paths are relative to.
@@ -193,7 +197,8 @@ def make_frames(
         for spec in specs:
             bg = load_background(spec, (w, h), base_dir=base_dir)
             for i in range(per_background):
-                T = sample_object_pose(K, bounds, rng, distance=(float(distance[0]), float(distance[1])), max_tilt_deg=max_tilt_deg)
+                T = sample_object_pose(K, bounds, rng, distance=(float(distance[0]), float(distance[1])), max_tilt_deg=max_tilt_deg,
+                                       yaw_deg=(float(yaw_deg[0]), float(yaw_deg[1])))
                 rgb, mask, _ = renderer.render(K, T)
                 frames.append(
                     Frame(background=bg, K=K, obj2cam=T.to(torch.float32), mask=mask, image=_composite(rgb, mask, bg), name=f"{_stem(spec)}_{i:02d}")

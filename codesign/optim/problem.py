@@ -142,6 +142,8 @@ class CodesignObjective:
         heldout: the held-out frames, only to refuse them if they appear among ``frames``.
         target_fn: ``frame -> (H, W)`` target region at the frame's pose, for jittered variants of frames with a
             ``target`` (a texture region); without it such frames get no jittered variants.
+        crop_scale: > 0: the estimator reads a square crop of this many times the object's box (fully
+            convolutional cards; :func:`codesign.adapters.crop.predict_on_crops`) instead of the frame.
         lighting: lighting EOT (:class:`~codesign.optim.eot.LightJitter`, off by default): the object's pixels
             are relit with normals from the base field's density gradient (cached path only).
     """
@@ -168,6 +170,7 @@ class CodesignObjective:
         weight_eps: float = 1e-3,
         min_box_px: float = 4.0,
         target_fn: Callable[[Frame], Tensor] | None = None,
+        crop_scale: float = 0.0,
         seed: int = 0,
         field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
         heldout: Sequence[Frame] = (),
@@ -191,6 +194,11 @@ class CodesignObjective:
         self.lighting = lighting
         self.min_box_px = min_box_px
         self.target_fn = target_fn
+        self.crop_scale = float(crop_scale)
+        if self.crop_scale > 0 and getattr(getattr(estimator, "card", None), "input", None) is not None \
+                and estimator.card.input.multiple_of is None:
+            raise ValueError(f"optimize.crop_scale = {crop_scale:g} needs a fully convolutional estimator card "
+                             f"([input] multiple_of); {estimator.card.label} has a fixed input size")
         self.task = getattr(estimator, "task", "segmentation")
         self.skipped_small: list[str] = []
         if field_factory is None:
@@ -330,7 +338,11 @@ class CodesignObjective:
             # pixels, not the frame's. Identity when the frames are already at the network's size.
             hw = tuple(x.shape[-2:])
             x = self.photometric(self.estimator.network_input(x), generator)
-            if getattr(self.estimator, "crops", False):
+            if self.crop_scale > 0:
+                from codesign.adapters.crop import predict_on_crops
+
+                out = predict_on_crops(self.estimator, x, torch.stack(obj_boxes), scale=self.crop_scale)
+            elif getattr(self.estimator, "crops", False):
                 out = predict(x, boxes=torch.stack(obj_boxes))
             else:
                 out = predict(x, out_size=hw)
