@@ -196,6 +196,8 @@ class OptimizeCfg:
     or BCE with false positives (−log p from the logits keeps a gradient where the estimator is confidently
     wrong, p ≈ 1e-15); ``ce``: −log p of the target class; ``det``: −log P(some box with IoU ≥ 0.5 finds
     the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
+    fp_weight: float = 1.0
+    """BCE loss: weight of its false-positive term (the estimator's probability outside the target)."""
     batch_frames: int = 4
     """Frames per step (expectation over transformations)."""
     crop_scale: float = 0.0
@@ -349,6 +351,11 @@ def _validate(cfg: Config, where: str) -> None:
         (cfg.optimize.lam >= 0.0, "optimize.lam must be >= 0"),
         (cfg.optimize.batch_frames >= 1, "optimize.batch_frames must be at least 1"),
         (cfg.optimize.rays_per_step >= 0, "optimize.rays_per_step must be >= 0"),
+        (cfg.optimize.fp_weight >= 0.0, "optimize.fp_weight must be >= 0"),
+        (cfg.optimize.crop_scale == 0.0 or cfg.optimize.crop_scale >= 1.0,
+         "optimize.crop_scale must be 0 (off) or >= 1 (the crop holds the whole object)"),
+        (0.0 <= cfg.frames.yaw_deg[0] <= cfg.frames.yaw_deg[1] <= cfg.frames.yaw_deg[0] + 360.0,
+         "frames.yaw_deg must be [low, high] with low <= high <= low + 360"),
         (cfg.optimize.refine_object_pose_steps >= 1, "optimize.refine_object_pose_steps must be at least 1"),
         (cfg.crosscheck.spp >= 1, "crosscheck.spp must be at least 1"),
     ]

@@ -470,14 +470,15 @@ def _save_images(run: RunFolder, tag: str, frames: list[Frame], images: Tensor, 
 # ---------------------------------------------------------------------------------------------- co-design
 
 
-def _task_loss(kind: str, task: str) -> Callable[[Tensor, Tensor], Tensor]:
+def _task_loss(kind: str, task: str, fp_weight: float = 1.0) -> Callable[[Tensor, Tensor], Tensor]:
     from codesign.objectives import TASK_LOSSES, default_loss, task_loss
 
     kind = default_loss(task) if kind == "auto" else kind
     if kind not in TASK_LOSSES[task]:
         raise InputError(f"optimize.loss = {kind!r} does not apply to a {task} estimator; use one of "
                          f"{', '.join(TASK_LOSSES[task])} (or 'auto')")
-    return lambda out, target: task_loss(kind, out, target)
+    kw = {"fp_weight": fp_weight} if kind == "bce" else {}
+    return lambda out, target: task_loss(kind, out, target, **kw)
 
 
 def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
@@ -573,7 +574,7 @@ def optimise_perturbation(
     t0 = time.perf_counter()
     if start < total:
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, getattr(estimator, "task", "segmentation")),
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=_task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight),
             budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,

@@ -105,3 +105,47 @@ def test_bad_target_masks_exit_2_before_any_work(tmp_path: Path, capsys, make, e
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "frames.target_mask" in err[0] and expect in err[0]
     assert not out.exists()
+
+
+def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
+    """With a target region smaller than the object (a word on a label), the budget still measures the change
+    over every object pixel: a target-only budget would leave the rest of the object free to change."""
+    from dataclasses import replace
+
+    from codesign.adapters.preprocessing import TaskOutput
+    from codesign.fields.perturbation import PerturbationField
+    from codesign.objectives import task_loss
+    from codesign.optim.constraints import Budget
+    from codesign.optim.problem import CodesignObjective
+    from tests._fields_standin import AABB, Ball, make_frame
+
+    class _Seg:
+        task = "segmentation"
+
+        def predict(self, x, out_size=None):
+            z = x[:, 0] - 0.5
+            return TaskOutput("segmentation", torch.sigmoid(z), torch.nn.functional.logsigmoid(z),
+                              torch.nn.functional.logsigmoid(-z))
+
+        def network_input(self, x):
+            return x
+
+    seen = []
+
+    class _Record:
+        weight = 1.0
+
+        def __call__(self, inp):
+            seen.append(float(inp.mask.sum()))
+            return inp.after.sum() * 0.0
+
+    frame = make_frame(48, 40, seed=0)
+    half = frame.mask.clone()
+    half[:, :24] = 0  # the target: the object's right half
+    frame = replace(frame, target=half)
+    obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=[frame], estimator=_Seg(),
+                            task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(rec=_Record()), aabb=AABB,
+                            renderer_kwargs={"n_samples": 16}, batch_frames=1, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+    assert float(obj.variants[0].target.sum()) == float(half.sum())
+    obj(0, torch.Generator().manual_seed(0))
+    assert seen == [float((frame.mask > 0.5).sum())]

@@ -117,6 +117,7 @@ class _Variant:
     last_full: FrameRender | None = None
     normals: Tensor | None = None  # (h, w, 3) camera-space normals in the cache's box (lighting EOT only)
     object_box: Tensor | None = None  # (4,) xyxy box of the object's silhouette (estimators that crop around it)
+    silhouette: Tensor | None = None  # (H, W) the object's pixels: where the budget measures the change
 
 
 class CodesignObjective:
@@ -271,8 +272,9 @@ class CodesignObjective:
             sil[box.slices] = (opacity > 0.5).to(before.dtype)
         else:
             sil = frame.mask
+        sil = (sil > 0.5).to(before.dtype)
         object_box = boxes_from_masks(sil[None])[0][0]
-        return _Variant(frame, target, before, cache, normals=normals, object_box=object_box)
+        return _Variant(frame, target, before, cache, normals=normals, object_box=object_box, silhouette=sil)
 
     def _normals(self, cache: FrameCache, frame: Frame) -> Tensor:
         """(h, w, 3) camera-space unit normals in the cache's box: minus the base density's gradient at the kept
@@ -316,10 +318,11 @@ class CodesignObjective:
         n = len(self.variants)
         k = min(self.batch_frames, n)
         pick = torch.randperm(n, generator=generator)[:k].tolist()
-        images, befores, targets, deltas, weights, obj_boxes = [], [], [], [], [], []
+        images, befores, targets, deltas, weights, obj_boxes, sils = [], [], [], [], [], [], []
         for i in pick:
             var = self.variants[i]
             obj_boxes.append(var.object_box)
+            sils.append(var.silhouette)
             img, delta, w = self._render(var, generator)
             images.append(img)
             befores.append(var.before)
@@ -355,8 +358,9 @@ class CodesignObjective:
         else:
             pts = self._probe_points(generator)
             delta, wts = self.perturbation.delta_rgb(pts), None
-        b_crop, a_crop, t_crop = crop_to_masks(before, after, target)
-        terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=b_crop, after=a_crop, mask=t_crop,
+        # The change is measured on the whole object, whatever the estimator is asked to find on it.
+        b_crop, a_crop, s_crop = crop_to_masks(before, after, torch.stack(sils))
+        terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=b_crop, after=a_crop, mask=s_crop,
                                          perturbation=self.perturbation))
         loss = task + terms["total"]
         with torch.no_grad():
