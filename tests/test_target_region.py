@@ -149,3 +149,52 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
     assert float(obj.variants[0].target.sum()) == float(half.sum())
     obj(0, torch.Generator().manual_seed(0))
     assert seen == [float((frame.mask > 0.5).sum())]
+
+
+def test_text_detectors_are_scored_per_word():
+    """regions = "db": every word of the target must be found on its own (pixel IoU >= 0.5 with the DB regions
+    touching it); a region that merges two words, or a missing word, is a failure."""
+    from codesign.adapters.card import RegionSpec
+    from codesign.adapters.preprocessing import TaskOutput
+    from codesign.metrics import task_scores
+
+    target = torch.zeros(1, 40, 60)
+    target[0, 10:16, 5:25] = 1  # word 1
+    target[0, 10:16, 35:55] = 1  # word 2
+    target[0, 30:31, 5:6] = 1  # a speck of ornament: not a word
+
+    def score(prob):
+        out = TaskOutput("segmentation", prob, prob.clamp_min(1e-12).log(), (1 - prob).clamp_min(1e-12).log(),
+                         regions=RegionSpec(0.3, 0.5, 0.0))
+        return {k: float(v[0]) for k, v in task_scores(out, target).items()}
+
+    found = torch.zeros(1, 40, 60)
+    found[0, 10:16, 6:25] = 0.9
+    found[0, 11:16, 35:54] = 0.9
+    assert score(found) == {"success": 1.0, "mean_prob": 1.0, "iou": pytest.approx((114 / 120 + 95 / 120) / 2, abs=1e-4)}
+    merged = found.clone()
+    merged[0, 10:16, 25:35] = 0.9  # one region over both words
+    s = score(merged)
+    assert s["success"] == 0.0 and s["mean_prob"] == 0.0
+    missing = found.clone()
+    missing[0, :, 30:] = 0.0
+    s = score(missing)
+    assert s["success"] == 0.0 and s["mean_prob"] == 0.5
+    faint = found * 0.45  # above the region threshold, below the box threshold: not kept
+    assert score(faint)["mean_prob"] == 0.0
+
+
+def test_a_text_target_needs_a_text_detector(tmp_path: Path, capsys):
+    import tomli_w
+
+    tables = F.tiny_tables()
+    tables["frames"]["target_mask"] = "text:3"  # the tiny scene's estimator is the toy segmenter
+    scene = tmp_path / "scene.toml"
+    scene.write_text(tomli_w.dumps(tables))
+    assert cli.main(["optimize", str(scene), "--out", str(tmp_path / "run"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "frames.target_mask = 'text:3'" in err and "text detector card" in err
+    tables["frames"]["target_mask"] = "text:zero"
+    scene.write_text(tomli_w.dumps(tables))
+    assert cli.main(["optimize", str(scene), "--out", str(tmp_path / "run"), "-q"]) == 2
+    assert "use text:N with N >= 1" in capsys.readouterr().err
