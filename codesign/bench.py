@@ -31,7 +31,7 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
     "fields": ("bench_fields.py", "(g) fast-field samples/s fwd+bwd; lookup bytes/s vs gather/scatter-add; MLP GFLOP/s vs matmul",
                ["--n", "65536", "--repeats", "3", "--skip-torch"], "file"),
     "nerf": ("bench_nerf.py", "(a) vanilla vs fast field PSNR vs wall time; (b) samples per ray vs PSNR vs ms/image",
-             ["--quick"], "dir"),
+             ["--quick", "--seconds", "20", "--datasets", "default", "--sr-seconds", "10"], "dir"),
     "codesign": ("bench_codesign.py", "(c) cached geometry vs full re-render; (d) rays per step vs gradient cosine vs time; λ sweep",
                  ["--quick"], "file"),
     "mitsuba": ("bench_mitsuba.py", "(e) Mitsuba spp vs PSNR to a 1024-spp reference vs time; fidelity vs pyrender",
