@@ -221,13 +221,17 @@ def detection_loss(out: TaskOutput, target: Float[Tensor, "b h w"], *, iou_at: f
 
 def task_loss(kind: LossKind, output: Tensor | TaskOutput, target: Tensor | int, *, reduction: Reduction = "mean",
               **kwargs) -> Tensor:
-    """Dispatch to the loss named ``kind`` (``"miss" | "soft_iou" | "dice" | "bce" | "ce" | "det"``).
+    """Dispatch to the loss named ``kind`` (``"miss" | "soft_iou" | "dice" | "bce" | "ce" | "det"``, or ``"auto"``:
+    the output's task's default, :func:`default_loss`).
 
     ``output`` is an estimator's :class:`TaskOutput` (losses then use its log-probabilities) or plain
     probabilities. ``kwargs`` go to the loss (``n_pixels``/``generator`` for miss, ``fp_weight`` for bce).
     """
+    if kind == "auto":  # the config's default: the output's task decides
+        task = output.task if isinstance(output, TaskOutput) else ("classification" if output.ndim == 2 else "segmentation")
+        kind = default_loss(task)  # type: ignore[assignment]
     if kind not in get_args(LossKind):
-        raise ValueError(f"task_loss: unknown kind {kind!r}; use one of {get_args(LossKind)}")
+        raise ValueError(f"task_loss: unknown kind {kind!r}; use one of {get_args(LossKind)} or 'auto'")
     if isinstance(output, TaskOutput):
         if kind not in TASK_LOSSES[output.task]:
             raise ValueError(f"task_loss: loss {kind!r} does not apply to {output.task}; use one of {TASK_LOSSES[output.task]}")

@@ -86,3 +86,12 @@ def test_metrics():
     assert accuracy(probs, 2).tolist() == [0.0, 1.0]
     p = prob.clone().requires_grad_(True)
     assert not iou(p, target).requires_grad  # metrics never build a graph
+
+
+def test_auto_picks_the_tasks_loss():
+    """optimize.loss = "auto" (the default) reaches code that calls task_loss with the config's value as is."""
+    prob = torch.full((1, 4, 4), 0.3)
+    target = torch.ones(1, 4, 4)
+    assert torch.allclose(task_loss("auto", prob, target), bce_loss(prob, target))
+    probs = torch.tensor([[0.7, 0.3]])
+    assert torch.allclose(task_loss("auto", probs, 0), class_ce_loss(probs, 0))
