@@ -44,7 +44,7 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
     "resolution": ("bench_resolution.py", "co-design step time vs frame size (128², 320², 640x480), the object at the same pixel size",
                    ["--quick"], "file"),
     "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
-            ["--quick"], "file"),
+            ["--count", "16", "--res", "128", "--train-seconds", "0"], "file"),
 }
 
 

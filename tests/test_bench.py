@@ -36,3 +36,23 @@ def test_codesign_bench_resolution_quick_runs_to_the_end(tmp_path: Path):
     assert {r["size"] for r in rows} == {"128x128", "320x320", "640x480"}
     assert all(r["step_s"] > 0 for r in rows)
     assert (tmp_path / "resolution.md").is_file()
+
+
+@pytest.mark.parametrize("name", sorted(BENCHMARKS))
+def test_every_benchmark_takes_the_command_line_codesign_bench_builds(name: str, tmp_path: Path):
+    """Each script parses `--out PATH` plus its quick settings (a typo'd or missing option ends `codesign bench`
+    for every benchmark after it: pose had no --out, sfm no --quick)."""
+    import subprocess
+
+    script, _, quick, _kind = BENCHMARKS[name]
+    # Run the script only as far as its argument parsing (argparse exits 2 on an unknown option).
+    code = ("import runpy, sys, argparse\n"
+            "orig = argparse.ArgumentParser.parse_args\n"
+            "def parse(self, args=None, namespace=None):\n"
+            "    ns = orig(self, args, namespace)\n"
+            "    raise SystemExit(0)\n"
+            "argparse.ArgumentParser.parse_args = parse\n"
+            f"sys.argv = [{str(_DIR / script)!r}, '--out', {str(tmp_path / 'x')!r}, *{quick!r}]\n"
+            f"runpy.run_path({str(_DIR / script)!r}, run_name='__main__')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-800:]
