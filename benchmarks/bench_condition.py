@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -57,8 +56,9 @@ def main(argv=None) -> int:
                      "per_frame_success": [int(v) for v in sc["success"]], "seconds": time.perf_counter() - t0})
         print(f"distance {near}-{far} m: success {rows[-1]['success_rate']:.3f} over {len(frames)} frames, "
               f"soft score {rows[-1]['mean_prob']:.3f}, IoU {rows[-1]['iou']:.3f}", flush=True)
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    from codesign.bench import git_commit
+
+    commit = git_commit()
     doc = {"benchmark": "condition", "command": "python benchmarks/bench_condition.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "scene": str(args.scene),
            "estimator": str(base.card_path), "rows": rows}

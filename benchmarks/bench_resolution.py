@@ -116,12 +116,9 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['estimator']} | {r['size']} | {r['fov_deg']}° | {r['object_px_median']:.0f} | "
               f"{1000 * r['step_s']:.1f} | {r['ratio_to_first']:.2f} |")
-    import subprocess
+    from codesign.bench import cpu_model, git_commit
 
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
+    commit, cpu = git_commit(), cpu_model()
     doc = {"benchmark": "resolution", "command": "python benchmarks/bench_resolution.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "cpu": cpu, "rows": rows,
            "machine": platform.machine(), "cpus": os.cpu_count(), "threads": torch.get_num_threads(),

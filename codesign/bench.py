@@ -22,7 +22,7 @@ from codesign.config import REPO_ROOT
 from codesign.errors import InputError
 from codesign.io import atomic_write_json, atomic_write_text
 
-__all__ = ["BENCHMARKS", "describe", "run"]
+__all__ = ["BENCHMARKS", "describe", "run", "git_commit", "cpu_model"]
 
 _DIR = REPO_ROOT / "benchmarks"
 
@@ -46,6 +46,23 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
     "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
             ["--count", "16", "--res", "128", "--train-seconds", "0"], "file"),
 }
+
+
+def git_commit() -> str:
+    """The checkout's short commit hash ('' outside a git checkout): result files record what made them."""
+    res = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return res.stdout.strip()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else what the platform module knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def describe() -> dict[str, str]:

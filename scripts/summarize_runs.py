@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 from pathlib import Path
 
 KEEP = (
@@ -38,16 +37,6 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def summarize(run: Path) -> dict:
     m = _flatten(json.loads((run / "metrics.json").read_text()))
     row = {k: m[k] for k in KEEP if k in m}
@@ -69,11 +58,13 @@ def main() -> None:
     ap.add_argument("--command", required=True, help="the command that made the runs (recorded as is)")
     ap.add_argument("--out", required=True, type=Path)
     args = ap.parse_args()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    from codesign.bench import cpu_model, git_commit
+
+    commit = git_commit()
     doc = {
         "command": args.command,
         "commit": commit,
-        "machine": f"{_cpu()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, no GPU",
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, no GPU",
         "runs": [summarize(r) for r in args.runs],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
