@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         app(args=argv, prog_name="codesign", standalone_mode=False)
         return 0
-    except (InputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, tomllib.TOMLDecodeError, ValueError) as exc:
+    except InputError as exc:  # validated user input only: any other ValueError is a bug (exit 1 below)
         if debug:
             raise
         print(f"codesign: error: {_one_line(exc)}", file=sys.stderr)

@@ -27,6 +27,8 @@ from typing import Any
 
 import torch
 
+from codesign.errors import InputError, MissingInputError
+
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint", "load_checkpoint"]
 
 
@@ -79,17 +81,17 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``: no code is executed)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist; train first or pass resume=False")
+        raise MissingInputError(f"checkpoint {path} does not exist; train first or pass resume=False")
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, AttributeError, ImportError) as exc:
         # weights_only refuses anything but tensors and plain values: a truncated file, a file that is not a
         # torch checkpoint, or one holding arbitrary objects (which could run code when unpickled) ends here.
         kind = type(exc).__name__
-        raise ValueError(
+        raise InputError(
             f"checkpoint {path} is not a codesign checkpoint of tensors and plain values ({kind}); it was refused "
             "unread (files are loaded with weights_only=True) - use a checkpoint written by codesign"
         ) from None
     if not isinstance(state, dict):
-        raise ValueError(f"checkpoint {path} does not hold a dict; was it written by codesign.io.save_checkpoint?")
+        raise InputError(f"checkpoint {path} does not hold a dict; was it written by codesign.io.save_checkpoint?")
     return state

@@ -126,6 +126,8 @@ CASES = [
          ("mesh not found", "missing.obj")),
     Case("mesh-without-uv", _no_uv, ("box.obj", "no UV texture")),
     Case("mesh-escapes-scene-folder", _mesh_escape, ("'../elsewhere/box.obj'", "escapes the scene folder", "command line")),
+    Case("mesh-not-a-mesh-format", lambda t, e, b: _optimize(_scene(t), e, "--force", "--mesh", str(_text(t / "photo.png", "x"))),
+         ("photo.png", ".png is not a mesh format", ".obj", ".glb")),
     Case("mesh-unknown-procedural", lambda t, e, b: _optimize(_scene(t, object={"mesh": "procedural:cube"}), e),
          ("procedural:cube", "procedural:can")),
     # Estimator cards and ONNX files.

@@ -86,6 +86,36 @@ def test_internal_error_is_exit_1_with_one_line(monkeypatch, tmp_path, capsys):
         cli.main(["--debug", "optimize", "x.toml", "--out", str(tmp_path / "o")])
 
 
+@pytest.mark.parametrize("exc", [ValueError("shapes (3,) and (4,) not aligned"), FileNotFoundError("cache/x.bin")])
+def test_a_value_error_inside_a_command_is_internal_exit_1(exc, monkeypatch, tmp_path, capsys):
+    """Only validated user input (InputError) is exit 2: a ValueError from deep inside (a shape bug in torch or
+    numpy) or a FileNotFoundError of ours is a bug, exit 1, one line pointing at --debug."""
+    from codesign import pipeline
+
+    def crash(*a, **k):
+        raise exc
+
+    monkeypatch.setattr(pipeline, "load_scene", crash)  # inside the real run_optimize
+    out = tmp_path / "o"
+    rc, _, err = _run(["optimize", str(F.write_scene(tmp_path / "s")), "--out", str(out)], capsys)
+    assert rc == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"codesign: internal error: {type(exc).__name__}: ")
+    assert lines[0].endswith("(rerun with --debug for the traceback)") and not out.exists()
+    with pytest.raises(type(exc)):
+        cli.main(["optimize", str(tmp_path / "s" / "scene.toml"), "--out", str(out), "--debug"])
+
+
+def test_input_errors_of_every_kind_are_exit_2(monkeypatch, tmp_path, capsys):
+    from codesign import pipeline
+    from codesign.errors import InputError, MissingInputError
+
+    for exc in (InputError("card.toml: input.layout must be one of ..."), MissingInputError("frames.json does not exist")):
+        monkeypatch.setattr(pipeline, "run_optimize", lambda *a, _e=exc, **k: (_ for _ in ()).throw(_e))
+        rc, _, err = _run(["optimize", "s.toml", "--out", str(tmp_path / "o")], capsys)
+        assert rc == 2 and err.strip() == f"codesign: error: {exc}"
+
+
 def test_debug_shows_the_traceback_of_bad_input(tmp_path):
     with pytest.raises(ValueError, match="scene file not found"):
         cli.main(["--debug", "optimize", str(tmp_path / "missing.toml")])

@@ -38,6 +38,7 @@ from torch import Tensor, nn
 
 from codesign.adapters.card import EstimatorCard
 from codesign.adapters.preprocessing import TaskOutput, network_size, postprocess_task, preprocess, select_output
+from codesign.errors import InputError
 
 __all__ = ["Estimator", "freeze"]
 
@@ -158,19 +159,26 @@ class Estimator(nn.Module):
 
     @torch.no_grad()
     def check_contract(self, seed: int = 0) -> None:
-        """Run one seeded probe image through the model; raise a one-line ValueError naming the card where the
+        """Run one seeded probe image through the model; raise a one-line InputError naming the card where the
         outputs contradict it (rank, classes, channels, and for detectors a box format no box follows)."""
         spec = self.card.input
         h, w = network_size(spec, 128, 128) if spec.size is None else (spec.size[1], spec.size[0])
         g = torch.Generator().manual_seed(seed)
-        out = self._predict(torch.rand(1, 3, h, w, generator=g))
+        try:
+            out = self._predict(torch.rand(1, 3, h, w, generator=g))
+        except InputError:
+            raise
+        except ValueError as e:
+            # A plain image of the card's own input size: what fails here (the network refusing it, outputs of
+            # the wrong rank, NaN, classes the card names but the model lacks) is the card's or the model's fault.
+            raise InputError(str(e)) from e
         if out.boxes is not None and out.boxes.shape[1] > 0:
             bx = out.boxes
             det = self.card.output.detection
             fmt = det.box_format if det is not None else "xyxy"
             if bool((bx[..., 2] < bx[..., 0]).all()) or bool((bx[..., 3] < bx[..., 1]).all()):
                 what = "x2 < x1 or y2 < y1" if fmt == "xyxy" else "negative widths or heights"
-                raise ValueError(f"estimator card {self.card.label}: every box of the probe image has {what}: the outputs "
+                raise InputError(f"estimator card {self.card.label}: every box of the probe image has {what}: the outputs "
                                  f"contradict output.box_format = {fmt!r}; set the format the model writes")
 
     def extra_repr(self) -> str:

@@ -29,6 +29,7 @@ from typing_extensions import assert_never
 
 from codesign.adapters.base import Estimator
 from codesign.adapters.card import EstimatorCard
+from codesign.errors import InputError
 
 __all__ = ["BlackBoxEstimator", "estimate_vjp", "load_blackbox_estimator", "Method"]
 
@@ -134,7 +135,7 @@ class BlackBoxEstimator(Estimator):
                  output_names: Sequence[str] = (), fixed_batch: int | None = None):
         super().__init__(card)
         if card.gradient not in ("spsa", "nes"):
-            raise ValueError(f"estimator card {card.label}: BlackBoxEstimator needs estimator.gradient = 'spsa' or 'nes'")
+            raise InputError(f"estimator card {card.label}: BlackBoxEstimator needs estimator.gradient = 'spsa' or 'nes'")
         self.method: Method = card.gradient  # type: ignore[assignment]
         self.spec = card.blackbox
         self.network = network

@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-from codesign.errors import InputError
+from codesign.errors import InputError, MissingInputError
 
 __all__ = [
     "Kind",
@@ -217,16 +217,16 @@ class _Reader:
 
     def __init__(self, card: str, section: str, table: Any, allowed: set[str]):
         if not isinstance(table, dict):
-            raise ValueError(f"estimator card {card}: [{section}] must be a table")
+            raise InputError(f"estimator card {card}: [{section}] must be a table")
         unknown = sorted(set(table) - allowed)
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"estimator card {card}: unknown key {section}.{unknown[0]} (allowed: {', '.join(sorted(allowed))})"
             )
         self.card, self.section, self.table = card, section, table
 
-    def _err(self, key: str, what: str) -> ValueError:
-        return ValueError(f"estimator card {self.card}: {self.section}.{key} {what}, got {self.table.get(key)!r}")
+    def _err(self, key: str, what: str) -> InputError:
+        return InputError(f"estimator card {self.card}: {self.section}.{key} {what}, got {self.table.get(key)!r}")
 
     def has(self, key: str) -> bool:
         return key in self.table
@@ -234,7 +234,7 @@ class _Reader:
     def choice(self, key: str, options: tuple[str, ...], default: str | None = None) -> str:
         if key not in self.table:
             if default is None:
-                raise ValueError(f"estimator card {self.card}: missing key {self.section}.{key} (one of {options})")
+                raise InputError(f"estimator card {self.card}: missing key {self.section}.{key} (one of {options})")
             return default
         v = self.table[key]
         if v not in options:
@@ -251,7 +251,7 @@ class _Reader:
 
     def index_or_name(self, key: str) -> int | str:
         if key not in self.table:
-            raise ValueError(f"estimator card {self.card}: missing key {self.section}.{key} (an output index or name)")
+            raise InputError(f"estimator card {self.card}: missing key {self.section}.{key} (an output index or name)")
         v = self.table[key]
         if isinstance(v, bool) or not isinstance(v, (int, str)) or (isinstance(v, int) and v < 0) or v == "":
             raise self._err(key, "must be an output index >= 0 or an output name")
@@ -303,15 +303,15 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
     card = str(source)
     unknown = sorted(set(data) - _SECTIONS)
     if unknown:
-        raise ValueError(f"estimator card {card}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(_SECTIONS))})")
+        raise InputError(f"estimator card {card}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(_SECTIONS))})")
     if "estimator" not in data:
-        raise ValueError(f"estimator card {card}: missing table [estimator]")
+        raise InputError(f"estimator card {card}: missing table [estimator]")
     est = _Reader(card, "estimator", data["estimator"], _ESTIMATOR_KEYS)
     kind = est.choice("kind", get_args(Kind))
     task = est.choice("task", get_args(Task))
     gradient = est.choice("gradient", get_args(GradientMode), "autograd")
     if gradient != "autograd" and kind != "onnx":
-        raise ValueError(f"estimator card {card}: estimator.gradient = {gradient!r} (black-box) needs kind = 'onnx'")
+        raise InputError(f"estimator card {card}: estimator.gradient = {gradient!r} (black-box) needs kind = 'onnx'")
 
     package = est.string("package")
     install = est.string("install")
@@ -320,11 +320,11 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
     def resolve(key: str) -> Path:
         rel = est.string(key)
         if rel is None:
-            raise ValueError(f"estimator card {card}: missing key estimator.{key} (needed for kind = {kind!r})")
+            raise InputError(f"estimator card {card}: missing key estimator.{key} (needed for kind = {kind!r})")
         p = (root / rel).resolve()
         if not p.is_file():
             where = f" in the installed package {package!r}" if package else ""
-            raise FileNotFoundError(f"estimator card {card}: estimator.{key} = {rel!r}: file not found{where} at {p}")
+            raise MissingInputError(f"estimator card {card}: estimator.{key} = {rel!r}: file not found{where} at {p}")
         return p
 
     path = factory = entry = None
@@ -333,27 +333,27 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
     elif kind == "torch":
         factory = est.string("factory")
         if factory is None or ":" not in factory:
-            raise ValueError(f"estimator card {card}: estimator.factory must be 'module:function' for kind = 'torch'")
+            raise InputError(f"estimator card {card}: estimator.factory must be 'module:function' for kind = 'torch'")
         path = resolve("path") if est.has("path") else None
     elif kind == "python":
         entry = est.string("entry")
         if entry is None or ":" not in entry:
-            raise ValueError(f"estimator card {card}: estimator.entry must be 'module:factory' for kind = 'python'")
+            raise InputError(f"estimator card {card}: estimator.entry must be 'module:factory' for kind = 'python'")
         path = resolve("path") if est.has("path") else None
     for key, allowed_kinds in (("factory", ("torch",)), ("entry", ("python",))):
         if est.has(key) and kind not in allowed_kinds:
-            raise ValueError(f"estimator card {card}: estimator.{key} is not used by kind = {kind!r}")
+            raise InputError(f"estimator card {card}: estimator.{key} is not used by kind = {kind!r}")
 
     inp = _Reader(card, "input", data.get("input", {}), _INPUT_KEYS)
     size = inp.numbers("size", 2, None, positive=True)
     if size is not None and any(s != int(s) for s in size):
-        raise ValueError(f"estimator card {card}: input.size must be two positive integers [W, H], got {list(size)}")
+        raise InputError(f"estimator card {card}: input.size must be two positive integers [W, H], got {list(size)}")
     multiple_of = inp.integer("multiple_of", None, 1)
     if (size is None) == (multiple_of is None):
-        raise ValueError(f"estimator card {card}: [input] needs exactly one of size = [W, H] or multiple_of = N")
+        raise InputError(f"estimator card {card}: [input] needs exactly one of size = [W, H] or multiple_of = N")
     rng = inp.numbers("range", 2, (0.0, 1.0))
     if rng[0] == rng[1]:
-        raise ValueError(f"estimator card {card}: input.range must map 0 and 1 to different values, got {list(rng)}")
+        raise InputError(f"estimator card {card}: input.range must map 0 and 1 to different values, got {list(rng)}")
     input_spec = InputSpec(
         size=None if size is None else (int(size[0]), int(size[1])),
         multiple_of=multiple_of,
@@ -366,7 +366,7 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
         crop_scale=inp.number("crop_scale", 1.5),
     )
     if input_spec.crop_scale < 1.0:
-        raise ValueError(f"estimator card {card}: input.crop_scale must be >= 1 (the crop holds the whole object), "
+        raise InputError(f"estimator card {card}: input.crop_scale must be >= 1 (the crop holds the whole object), "
                          f"got {input_spec.crop_scale}")
 
     if task == "detection":
@@ -374,7 +374,7 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
     else:
         out = _Reader(card, "output", data.get("output", {}), _OUTPUT_KEYS)
         if out.has("index") and out.has("name"):
-            raise ValueError(f"estimator card {card}: [output] takes index or name, not both")
+            raise InputError(f"estimator card {card}: [output] takes index or name, not both")
         name = out.string("name")
         output_spec = OutputSpec(
             index=None if name is not None else out.integer("index", 0, 0),
@@ -386,14 +386,14 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
             regions=_regions(card, out, task),
         )
     if output_spec.tap and kind != "onnx":
-        raise ValueError(f"estimator card {card}: output.tap = true needs kind = 'onnx' (a torch model should return its logits)")
+        raise InputError(f"estimator card {card}: output.tap = true needs kind = 'onnx' (a torch model should return its logits)")
     if output_spec.tap and output_spec.activation == "none":
-        raise ValueError(f"estimator card {card}: output.tap = true needs the activation the graph ends in (sigmoid or softmax)")
+        raise InputError(f"estimator card {card}: output.tap = true needs the activation the graph ends in (sigmoid or softmax)")
 
     bb = _Reader(card, "blackbox", data.get("blackbox", {}), _BLACKBOX_KEYS)
     queries = bb.integer("queries", 200, 2)
     if queries % 2:
-        raise ValueError(f"estimator card {card}: blackbox.queries must be even (antithetic pairs), got {queries}")
+        raise InputError(f"estimator card {card}: blackbox.queries must be even (antithetic pairs), got {queries}")
     blackbox = BlackBoxSpec(
         queries=queries,
         sigma=bb.number("sigma", 1e-2),
@@ -403,7 +403,7 @@ def parse_card(data: dict[str, Any], source: str | Path) -> EstimatorCard:
 
     notes = data.get("notes", {})
     if not isinstance(notes, dict):
-        raise ValueError(f"estimator card {card}: [notes] must be a table")
+        raise InputError(f"estimator card {card}: [notes] must be a table")
     return EstimatorCard(
         source=source,
         kind=kind,
@@ -440,17 +440,17 @@ def _regions(card: str, out: "_Reader", task: str) -> RegionSpec | None:
     extra = [k for k in ("region_threshold", "box_threshold", "unclip") if out.has(k)]
     if kind == "none":
         if extra:
-            raise ValueError(f"estimator card {card}: output.{extra[0]} is only read with output.regions = 'db'")
+            raise InputError(f"estimator card {card}: output.{extra[0]} is only read with output.regions = 'db'")
         return None
     if task != "segmentation":
-        raise ValueError(f"estimator card {card}: output.regions = 'db' scores a segmentation map; task is {task!r}")
+        raise InputError(f"estimator card {card}: output.regions = 'db' scores a segmentation map; task is {task!r}")
     spec = RegionSpec(region_threshold=out.number("region_threshold", 0.3), box_threshold=out.number("box_threshold", 0.5),
                       unclip=out.number("unclip", 1.6, positive=False))
     if spec.unclip < 0:
-        raise ValueError(f"estimator card {card}: output.unclip must be >= 0 (0: compare the kernels), got {spec.unclip}")
+        raise InputError(f"estimator card {card}: output.unclip must be >= 0 (0: compare the kernels), got {spec.unclip}")
     for k in ("region_threshold", "box_threshold"):
         if not 0.0 < getattr(spec, k) < 1.0:
-            raise ValueError(f"estimator card {card}: output.{k} must lie in (0, 1), got {getattr(spec, k)}")
+            raise InputError(f"estimator card {card}: output.{k} must lie in (0, 1), got {getattr(spec, k)}")
     return spec
 
 
@@ -459,17 +459,17 @@ def _detection_output(card: str, table: Any) -> OutputSpec:
     out = _Reader(card, "output", table, _DETECTION_KEYS)
     for key in ("boxes", "scores"):
         if not out.has(key):
-            raise ValueError(f"estimator card {card}: a detection card needs output.{key} (the index or name of its "
+            raise InputError(f"estimator card {card}: a detection card needs output.{key} (the index or name of its "
                              f"{'(B, N, 4) boxes' if key == 'boxes' else '(B, N, C) or (B, N) scores'} output)")
     boxes, scores = out.index_or_name("boxes"), out.index_or_name("scores")
     if boxes == scores:
-        raise ValueError(f"estimator card {card}: output.boxes and output.scores name the same output {boxes!r}")
+        raise InputError(f"estimator card {card}: output.boxes and output.scores name the same output {boxes!r}")
     if not out.boolean("decoded", True):
-        raise ValueError(f"estimator card {card}: output.decoded = false: codesign reads decoded boxes only; export the "
+        raise InputError(f"estimator card {card}: output.decoded = false: codesign reads decoded boxes only; export the "
                          "model with its box decoding (anchors / grid offsets applied) and set decoded = true")
     threshold = out.number("threshold", 0.5)
     if not 0.0 < threshold < 1.0:
-        raise ValueError(f"estimator card {card}: output.threshold must lie in (0, 1), got {threshold}")
+        raise InputError(f"estimator card {card}: output.threshold must lie in (0, 1), got {threshold}")
     return OutputSpec(
         index=None,
         activation=out.choice("activation", get_args(Activation), "sigmoid"),
@@ -489,9 +489,9 @@ def load_card(path: str | Path) -> EstimatorCard:
     """Read and validate a card file; raises FileNotFoundError / ValueError naming the card and the key."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"estimator card not found: {path}")
+        raise MissingInputError(f"estimator card not found: {path}")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"estimator card {path}: not valid TOML ({e})") from None
+        raise InputError(f"estimator card {path}: not valid TOML ({e})") from None
     return parse_card(data, path.resolve())

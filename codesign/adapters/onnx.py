@@ -44,6 +44,7 @@ from torch import Tensor
 from codesign.adapters.base import Estimator, freeze
 from codesign.adapters.card import EstimatorCard
 from codesign.adapters.preprocessing import network_size, preprocess
+from codesign.errors import InputError, MissingInputError
 
 # onnx2torch 1.5.15's Slice converter indexes with a list, which torch deprecates with a UserWarning on every
 # forward pass; the result is correct, and the warning would bury the CLI's own output.
@@ -190,7 +191,7 @@ def _explicit_pads(model, notes: list[str], source: str) -> None:
         if kernel is None and node.op_type == "Conv" and len(node.input) > 1 and node.input[1] in shapes:
             kernel = shapes[node.input[1]][2:]
         if kernel is None:
-            raise ValueError(f"onnx graph {source}: node {node.name or node.op_type!r} has auto_pad but no known kernel_shape")
+            raise InputError(f"onnx graph {source}: node {node.name or node.op_type!r} has auto_pad but no known kernel_shape")
         nd = len(kernel)
         strides = list(_attr(node, "strides", [1] * nd))
         dilations = list(_attr(node, "dilations", [1] * nd))
@@ -206,7 +207,7 @@ def _explicit_pads(model, notes: list[str], source: str) -> None:
                     size = shapes.get(node.input[0], [None] * (nd + 2))
                     size = size[2 + i] if len(size) == nd + 2 else None
                     if not size:
-                        raise ValueError(
+                        raise InputError(
                             f"onnx graph {source}: node {node.name or node.op_type!r} auto_pad={mode} with stride "
                             f"{strides[i]} needs a static input size, which shape inference could not find"
                         )
@@ -219,7 +220,7 @@ def _explicit_pads(model, notes: list[str], source: str) -> None:
                     begin.append(big), end.append(small)
             pads = begin + end
         else:
-            raise ValueError(f"onnx graph {source}: node {node.name or node.op_type!r} has unknown auto_pad {mode!r}")
+            raise InputError(f"onnx graph {source}: node {node.name or node.op_type!r} has unknown auto_pad {mode!r}")
         _del_attr(node, "auto_pad")
         _set_attr(node, "pads", [int(p) for p in pads])
     notes.append(f"{len(todo)} auto_pad attribute(s) -> explicit pads")
@@ -270,7 +271,7 @@ def _lower_opset(model, notes: list[str], source: str):
             converted = onnx.version_converter.convert_version(model, TARGET_OPSET)
         except Exception as e:
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ValueError(
+            raise InputError(
                 f"onnx graph {source}: opset {version} op(s) {sorted(set(blockers))} cannot be brought to opset "
                 f"{TARGET_OPSET} for conversion ({msg}); re-export with opset_version={TARGET_OPSET}, or use "
                 f"kind = 'python' or gradient = 'spsa' (black-box mode) in the card"
@@ -291,7 +292,7 @@ def _lower_opset(model, notes: list[str], source: str):
             _del_attr(node, "noop_with_empty_axes")
         rewritten[node.op_type] = rewritten.get(node.op_type, 0) + 1
     if blockers:
-        raise ValueError(f"onnx graph {source}: op(s) {sorted(set(blockers))} cannot be brought to opset {TARGET_OPSET}")
+        raise InputError(f"onnx graph {source}: op(s) {sorted(set(blockers))} cannot be brought to opset {TARGET_OPSET}")
     for o in model.opset_import:
         if o.domain in ("", "ai.onnx"):
             o.version = TARGET_OPSET
@@ -319,7 +320,7 @@ def tap_logits(model, output: str, source: str = "<model>") -> str:
         node = producer.get(node.input[0])
     if node is None or node.op_type not in ("Sigmoid", "Softmax"):
         found = "a graph input or initializer" if node is None else f"a {node.op_type} node"
-        raise ValueError(f"onnx graph {source}: output.tap = true but output {output!r} comes from {found}, not a Sigmoid "
+        raise InputError(f"onnx graph {source}: output.tap = true but output {output!r} comes from {found}, not a Sigmoid "
                          "or Softmax; set tap = false (the output already holds logits or probabilities)")
     current = node.input[0]
     for step in reversed(chain):
@@ -367,7 +368,7 @@ def convert_onnx(model, source: str = "<model>") -> torch.nn.Module:
     except (NotImplementedError, KeyError, ValueError, TypeError, AttributeError, RuntimeError) as e:
         text = str(e).strip().splitlines()[0] if str(e).strip() else ""
         msg = text if isinstance(e, NotImplementedError) else f"{type(e).__name__} {text}"
-        raise ValueError(
+        raise InputError(
             f"onnx graph {source}: cannot convert to torch for gradients: {msg}; use kind = 'python' "
             f"(a torch re-implementation) or gradient = 'spsa' (black-box mode) in the card"
         ) from None
@@ -429,13 +430,13 @@ def load_onnx_model(card: EstimatorCard):
     assert card.path is not None
     path = Path(card.path)
     if not path.is_file():
-        raise FileNotFoundError(f"estimator card {card.label}: estimator.path: ONNX file not found at {path}")
+        raise MissingInputError(f"estimator card {card.label}: estimator.path: ONNX file not found at {path}")
     try:
         model = onnx.load(str(path))
     except Exception as e:
-        raise ValueError(f"estimator card {card.label}: estimator.path = {path.name}: not a readable ONNX file ({e})") from None
+        raise InputError(f"estimator card {card.label}: estimator.path = {path.name}: not a readable ONNX file ({e})") from None
     if len(_graph_inputs(model)) != 1:
-        raise ValueError(
+        raise InputError(
             f"estimator card {card.label}: ONNX graph has inputs {_graph_inputs(model)}; the adapter feeds exactly one image input"
         )
     return model
@@ -504,7 +505,7 @@ def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEsti
         ref = run_session(session, x.numpy())
     except Exception as e:  # onnxruntime's InvalidArgument etc.: the card's input does not fit the graph
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(
+        raise InputError(
             f"estimator card {card.label}: the ONNX graph rejects the card's input tensor of shape {tuple(x.shape)} "
             f"(graph input {_graph_input_dims(model)}); fix [input] size/layout in the card: {msg}"
         ) from None
@@ -513,16 +514,16 @@ def load_onnx_estimator(card: EstimatorCard, *, force: bool = False) -> OnnxEsti
     outs = [out] if isinstance(out, Tensor) else list(out)
     outs = outs[: len(names)]  # tapped logits are extra outputs; parity is on the graph's own
     if len(outs) != len(ref):
-        raise ValueError(f"estimator card {card.label}: converted model has {len(outs)} outputs, onnxruntime {len(ref)}")
+        raise InputError(f"estimator card {card.label}: converted model has {len(outs)} outputs, onnxruntime {len(ref)}")
     parity = 0.0
     for o, r in zip(outs, ref):
         o = o.detach().cpu().numpy()
         if o.shape != r.shape:
-            raise ValueError(f"estimator card {card.label}: converted output shape {o.shape} != onnxruntime {r.shape}")
+            raise InputError(f"estimator card {card.label}: converted output shape {o.shape} != onnxruntime {r.shape}")
         if o.size:
             parity = max(parity, float(np.max(np.abs(o.astype(np.float64) - r.astype(np.float64)))))
     if not (parity <= card.parity_tol) and not force:
-        raise ValueError(
+        raise InputError(
             f"estimator card {card.label}: converted model differs from onnxruntime by {parity:.3g} > "
             f"estimator.parity_tol = {card.parity_tol:g}; check the graph, raise the tolerance or load with force=True"
         )
@@ -540,9 +541,9 @@ def _tapped_outputs(card: EstimatorCard) -> list[int | str]:
 def _output_position(ref: int | str | None, names: list[str], card: EstimatorCard) -> int:
     if isinstance(ref, str):
         if ref not in names:
-            raise ValueError(f"estimator card {card.label}: output {ref!r} not among the graph's outputs {names}")
+            raise InputError(f"estimator card {card.label}: output {ref!r} not among the graph's outputs {names}")
         return names.index(ref)
     assert ref is not None
     if ref >= len(names):
-        raise ValueError(f"estimator card {card.label}: output index {ref} but the graph has {len(names)} output(s)")
+        raise InputError(f"estimator card {card.label}: output index {ref} but the graph has {len(names)} output(s)")
     return ref

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from codesign.adapters.base import Estimator, freeze
 from codesign.adapters.card import EstimatorCard
+from codesign.errors import InputError
 
 __all__ = ["TorchEstimator", "resolve_entry", "load_torch_estimator"]
 
@@ -49,10 +50,10 @@ def resolve_entry(spec: str, card: EstimatorCard, key: str) -> Callable[..., Any
         else:
             module = importlib.import_module(mod_name)
     except ImportError as e:
-        raise ValueError(f"estimator card {card.label}: estimator.{key} = {spec!r}: cannot import {mod_name!r} ({e})") from None
+        raise InputError(f"estimator card {card.label}: estimator.{key} = {spec!r}: cannot import {mod_name!r} ({e})") from None
     fn = getattr(module, attr, None)
     if fn is None or not callable(fn):
-        raise ValueError(f"estimator card {card.label}: estimator.{key} = {spec!r}: {mod_name} has no callable {attr!r}")
+        raise InputError(f"estimator card {card.label}: estimator.{key} = {spec!r}: {mod_name} has no callable {attr!r}")
     return fn
 
 
@@ -98,20 +99,20 @@ def load_torch_estimator(card: EstimatorCard) -> TorchEstimator:
         assert card.factory is not None
         net = resolve_entry(card.factory, card, "factory")()
         if not isinstance(net, nn.Module):
-            raise ValueError(f"estimator card {card.label}: estimator.factory returned {type(net).__name__}, not an nn.Module")
+            raise InputError(f"estimator card {card.label}: estimator.factory returned {type(net).__name__}, not an nn.Module")
         if card.path is not None:
             try:
                 state = torch.load(card.path, map_location="cpu", weights_only=True)
             except Exception as e:  # unpickling errors come in many types; report them on one line
                 msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                raise ValueError(f"estimator card {card.label}: estimator.path = {card.path.name}: not a weights-only state dict ({msg})") from None
+                raise InputError(f"estimator card {card.label}: estimator.path = {card.path.name}: not a weights-only state dict ({msg})") from None
             if not isinstance(state, dict):
-                raise ValueError(f"estimator card {card.label}: estimator.path = {card.path.name}: expected a state dict")
+                raise InputError(f"estimator card {card.label}: estimator.path = {card.path.name}: expected a state dict")
             try:
                 net.load_state_dict(state)
             except RuntimeError as e:
                 msg = str(e).strip().splitlines()[0]
-                raise ValueError(f"estimator card {card.label}: estimator.path does not match the factory's module: {msg}") from None
+                raise InputError(f"estimator card {card.label}: estimator.path does not match the factory's module: {msg}") from None
         return TorchEstimator(card, net)
     if card.kind == "torchscript":
         assert card.path is not None
@@ -119,12 +120,12 @@ def load_torch_estimator(card: EstimatorCard) -> TorchEstimator:
             net = torch.jit.load(str(card.path), map_location="cpu")
         except RuntimeError as e:
             msg = str(e).strip().splitlines()[0]
-            raise ValueError(f"estimator card {card.label}: estimator.path = {card.path.name}: not a TorchScript file ({msg})") from None
+            raise InputError(f"estimator card {card.label}: estimator.path = {card.path.name}: not a TorchScript file ({msg})") from None
         return TorchEstimator(card, net)
     if card.kind == "python":
         assert card.entry is not None
         net = resolve_entry(card.entry, card, "entry")(card)
         if not callable(net):
-            raise ValueError(f"estimator card {card.label}: estimator.entry returned {type(net).__name__}, not callable")
+            raise InputError(f"estimator card {card.label}: estimator.entry returned {type(net).__name__}, not callable")
         return TorchEstimator(card, net)
-    raise ValueError(f"estimator card {card.label}: kind {card.kind!r} is not a torch kind")
+    raise InputError(f"estimator card {card.label}: kind {card.kind!r} is not a torch kind")

@@ -20,6 +20,8 @@ import torch
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
+from codesign.errors import InputError, MissingInputError
+
 __all__ = ["SKIMAGE_BACKGROUNDS", "load_background"]
 
 SKIMAGE_BACKGROUNDS: tuple[str, ...] = (
@@ -48,7 +50,7 @@ SKIMAGE_BACKGROUNDS: tuple[str, ...] = (
 
 def _skimage_photo(name: str, spec: str) -> np.ndarray:
     if name not in SKIMAGE_BACKGROUNDS:
-        raise ValueError(f"unknown background {spec!r}: scikit-image photos are {', '.join(SKIMAGE_BACKGROUNDS)}")
+        raise InputError(f"unknown background {spec!r}: scikit-image photos are {', '.join(SKIMAGE_BACKGROUNDS)}")
     import skimage.data
 
     photo = getattr(skimage.data, name)()
@@ -62,26 +64,26 @@ def _file_photo(spec: str, base_dir: str | Path | None) -> np.ndarray:
     if not path.is_absolute() and base_dir is not None:
         path = Path(base_dir) / path
     if not path.is_file():
-        raise FileNotFoundError(f"background image {path} not found (spec {spec!r})")
+        raise MissingInputError(f"background image {path} not found (spec {spec!r})")
     try:
         with Image.open(path) as im:
             im.load()
             if im.mode in ("I;16", "I;16B", "I", "F"):
-                raise ValueError(f"background image {path} is {im.mode} (16-bit/float); save it as 8-bit RGB")
+                raise InputError(f"background image {path} is {im.mode} (16-bit/float); save it as 8-bit RGB")
             return np.asarray(im.convert("RGB"))
     except UnidentifiedImageError:
-        raise ValueError(f"background image {path} is not a readable image file") from None
+        raise InputError(f"background image {path} is not a readable image file") from None
 
 
 def _to_rgb_uint8(photo: np.ndarray, spec: str) -> np.ndarray:
     if photo.dtype == bool:
         photo = photo.astype(np.uint8) * 255
     if photo.dtype != np.uint8:
-        raise ValueError(f"background {spec!r} has dtype {photo.dtype}; need 8-bit")
+        raise InputError(f"background {spec!r} has dtype {photo.dtype}; need 8-bit")
     if photo.ndim == 2:
         photo = np.repeat(photo[..., None], 3, axis=-1)
     if photo.ndim != 3 or photo.shape[-1] not in (3, 4):
-        raise ValueError(f"background {spec!r} has shape {photo.shape}; need (H, W), (H, W, 3) or (H, W, 4)")
+        raise InputError(f"background {spec!r} has shape {photo.shape}; need (H, W), (H, W, 3) or (H, W, 4)")
     return np.ascontiguousarray(photo[..., :3])
 
 

@@ -46,6 +46,7 @@ from torch import Tensor
 from codesign.io import atomic_write_bytes
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
+from codesign.errors import InputError, MissingInputError
 
 __all__ = ["load_transforms", "write_transforms"]
 
@@ -71,7 +72,7 @@ def _read_image(path: Path) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
-        raise FileNotFoundError(f"image file {path} does not exist")
+        raise MissingInputError(f"image file {path} does not exist")
     try:
         with Image.open(path) as img:
             if img.mode == "P":
@@ -82,7 +83,7 @@ def _read_image(path: Path) -> np.ndarray:
                 img = img.convert("RGB")
             arr = np.asarray(img)
     except (UnidentifiedImageError, OSError) as e:
-        raise ValueError(f"image file {path} cannot be read as an image ({e})") from None
+        raise InputError(f"image file {path} cannot be read as an image ({e})") from None
     if arr.dtype == np.bool_:
         arr = arr.astype(np.float32)
     elif arr.dtype == np.uint8:
@@ -92,7 +93,7 @@ def _read_image(path: Path) -> np.ndarray:
     elif arr.dtype.kind == "f":
         arr = arr.astype(np.float32)
     else:
-        raise ValueError(f"image file {path} has unsupported pixel type {arr.dtype}")
+        raise InputError(f"image file {path} has unsupported pixel type {arr.dtype}")
     if arr.ndim == 2:
         arr = arr[..., None]
     return arr
@@ -136,10 +137,10 @@ def _resolve_json(path: Path, split: str | None) -> tuple[Path, bool]:
         candidate = path / "transforms.json"
         if not candidate.is_file():
             want = f"transforms_{split}.json or transforms.json" if split else "transforms.json"
-            raise FileNotFoundError(f"no {want} in folder {path}")
+            raise MissingInputError(f"no {want} in folder {path}")
         return candidate, False
     if not path.is_file():
-        raise FileNotFoundError(f"transforms file {path} does not exist")
+        raise MissingInputError(f"transforms file {path} does not exist")
     return path, split is not None and path.name == f"transforms_{split}.json"
 
 
@@ -148,7 +149,7 @@ def _number(meta: dict, key: str, where: str) -> float | None:
         return None
     v = meta[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"{where}: '{key}' must be a finite number, got {v!r}")
+        raise InputError(f"{where}: '{key}' must be a finite number, got {v!r}")
     return float(v)
 
 
@@ -156,34 +157,34 @@ def _intrinsics(cam: dict, img_w: int, img_h: int, where: str) -> Intrinsics:
     """Intrinsics from merged global + frame keys; (img_w, img_h) is the full-resolution image size."""
     model = cam.get("camera_model")
     if model is not None and model not in _PINHOLE_MODELS:
-        raise ValueError(
+        raise InputError(
             f"{where}: camera_model {model!r} is not supported (only OpenCV/pinhole distortion: {sorted(_PINHOLE_MODELS)}); "
             "undistort the images first"
         )
     if cam.get("is_fisheye"):
-        raise ValueError(f"{where}: 'is_fisheye' cameras (instant-ngp) are not supported; undistort the images first")
+        raise InputError(f"{where}: 'is_fisheye' cameras (instant-ngp) are not supported; undistort the images first")
     k4 = _number(cam, "k4", where)
     if k4:
-        raise ValueError(f"{where}: k4 = {k4} (fisheye / 8-parameter model) is not supported; undistort the images first")
+        raise InputError(f"{where}: k4 = {k4} (fisheye / 8-parameter model) is not supported; undistort the images first")
     w, h = _number(cam, "w", where), _number(cam, "h", where)
     w, h = (img_w if w is None else w), (img_h if h is None else h)
     if int(w) != img_w or int(h) != img_h:
-        raise ValueError(f"{where}: image is {img_w}x{img_h} but the transforms give w = {w:g}, h = {h:g}")
+        raise InputError(f"{where}: image is {img_w}x{img_h} but the transforms give w = {w:g}, h = {h:g}")
     fx, fy = _number(cam, "fl_x", where), _number(cam, "fl_y", where)
     ax, ay = _number(cam, "camera_angle_x", where), _number(cam, "camera_angle_y", where)
     for key, a in (("camera_angle_x", ax), ("camera_angle_y", ay)):
         if a is not None and not 0.0 < a < math.pi:
-            raise ValueError(f"{where}: '{key}' must be a field of view in radians in (0, pi), got {a}")
+            raise InputError(f"{where}: '{key}' must be a field of view in radians in (0, pi), got {a}")
     if fx is None and ax is not None:
         fx = 0.5 * img_w / math.tan(0.5 * ax)
     if fy is None and ay is not None:
         fy = 0.5 * img_h / math.tan(0.5 * ay)
     if fx is None and fy is None:
-        raise ValueError(f"{where}: no intrinsics; give fl_x (and fl_y, cx, cy) or camera_angle_x, globally or per frame")
+        raise InputError(f"{where}: no intrinsics; give fl_x (and fl_y, cx, cy) or camera_angle_x, globally or per frame")
     fx = fy if fx is None else fx
     fy = fx if fy is None else fy
     if not (fx > 0 and fy > 0):
-        raise ValueError(f"{where}: focal lengths must be > 0, got fl_x={fx}, fl_y={fy}")
+        raise InputError(f"{where}: focal lengths must be > 0, got fl_x={fx}, fl_y={fy}")
     cx, cy = _number(cam, "cx", where), _number(cam, "cy", where)
     dist = tuple(_number(cam, k, where) or 0.0 for k in ("k1", "k2", "k3", "p1", "p2"))
     return Intrinsics(
@@ -194,21 +195,21 @@ def _intrinsics(cam: dict, img_w: int, img_h: int, where: str) -> Intrinsics:
 
 def _pose(frame: dict, where: str) -> np.ndarray:
     if "transform_matrix" not in frame:
-        raise ValueError(f"{where}: missing 'transform_matrix' (4x4 camera-to-world pose)")
+        raise InputError(f"{where}: missing 'transform_matrix' (4x4 camera-to-world pose)")
     try:
         T = np.asarray(frame["transform_matrix"], dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: 'transform_matrix' is not a numeric 4x4 matrix") from None
+        raise InputError(f"{where}: 'transform_matrix' is not a numeric 4x4 matrix") from None
     if T.shape != (4, 4):
-        raise ValueError(f"{where}: 'transform_matrix' must be 4x4, got shape {T.shape}")
+        raise InputError(f"{where}: 'transform_matrix' must be 4x4, got shape {T.shape}")
     if not np.isfinite(T).all():
-        raise ValueError(f"{where}: 'transform_matrix' contains NaN or inf")
+        raise InputError(f"{where}: 'transform_matrix' contains NaN or inf")
     if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
-        raise ValueError(f"{where}: 'transform_matrix' last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+        raise InputError(f"{where}: 'transform_matrix' last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
     ortho = float(np.abs(R.T @ R - np.eye(3)).max())
     if ortho > _RIGID_TOL or np.linalg.det(R) <= 0:
-        raise ValueError(
+        raise InputError(
             f"{where}: 'transform_matrix' is not a rigid pose (|R^T R - I| = {ortho:.3g}, det R = {np.linalg.det(R):.3g}); "
             "expected a rotation and a translation, without scale, shear or reflection"
         )
@@ -224,17 +225,17 @@ def _find_file(base: Path, rel: str, where: str, what: str) -> Path:
             q = p.with_name(p.name + ext)
             if q.is_file():
                 return q
-    raise FileNotFoundError(f"{where}: {what} {p} does not exist")
+    raise MissingInputError(f"{where}: {what} {p} does not exist")
 
 
 def _read_depth(path: Path, scale: float | None, where: str) -> np.ndarray:
     if not path.is_file():
-        raise FileNotFoundError(f"{where}: depth file {path} does not exist")
+        raise MissingInputError(f"{where}: depth file {path} does not exist")
     if path.suffix.lower() == ".npy":
         try:
             d = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as e:
-            raise ValueError(f"{where}: depth file {path} is not a readable .npy array ({e})") from None
+            raise InputError(f"{where}: depth file {path} is not a readable .npy array ({e})") from None
         d = d.astype(np.float64) * (1.0 if scale is None else scale)
     else:
         from PIL import Image, UnidentifiedImageError
@@ -243,23 +244,23 @@ def _read_depth(path: Path, scale: float | None, where: str) -> np.ndarray:
             with Image.open(path) as img:
                 d = np.asarray(img)
         except (UnidentifiedImageError, OSError) as e:
-            raise ValueError(f"{where}: depth file {path} cannot be read ({e})") from None
+            raise InputError(f"{where}: depth file {path} cannot be read ({e})") from None
         if d.dtype.kind not in "ui":
-            raise ValueError(f"{where}: depth image {path} must hold integers (16-bit millimetres), got {d.dtype}")
+            raise InputError(f"{where}: depth image {path} must hold integers (16-bit millimetres), got {d.dtype}")
         d = d.astype(np.float64) * (1e-3 if scale is None else scale)
     if d.ndim == 3 and d.shape[-1] == 1:
         d = d[..., 0]
     if d.ndim != 2:
-        raise ValueError(f"{where}: depth {path} must be (H, W), got shape {d.shape}")
+        raise InputError(f"{where}: depth {path} must be (H, W), got shape {d.shape}")
     if not np.isfinite(d).all() or (d < 0).any():
-        raise ValueError(f"{where}: depth {path} has negative or non-finite values")
+        raise InputError(f"{where}: depth {path} has negative or non-finite values")
     return d.astype(np.float32)
 
 
 def _split_filter(meta: dict, frames: list, split: str, json_path: Path) -> list:
     key = f"{split}_filenames"
     if key not in meta:
-        raise ValueError(
+        raise InputError(
             f"{json_path}: split {split!r} requested but there is no transforms_{split}.json beside it and no "
             f"'{key}' list in it; pass split=None to load every frame"
         )
@@ -267,7 +268,7 @@ def _split_filter(meta: dict, frames: list, split: str, json_path: Path) -> list
     wanted = {os.path.normpath(base / f) for f in meta[key]}
     picked = [fr for fr in frames if isinstance(fr, dict) and os.path.normpath(base / str(fr.get("file_path", ""))) in wanted]
     if not picked:
-        raise ValueError(f"{json_path}: no frame's file_path matches the '{key}' list")
+        raise InputError(f"{json_path}: no frame's file_path matches the '{key}' list")
     return picked
 
 
@@ -314,16 +315,16 @@ def load_transforms(
     try:
         meta = json.loads(json_path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
-        raise ValueError(f"{json_path}: invalid JSON ({e})") from None
+        raise InputError(f"{json_path}: invalid JSON ({e})") from None
     except UnicodeDecodeError as e:
-        raise ValueError(f"{json_path}: not a UTF-8 text file ({e})") from None
+        raise InputError(f"{json_path}: not a UTF-8 text file ({e})") from None
     if not isinstance(meta, dict):
-        raise ValueError(f"{json_path}: top level must be a JSON object with a 'frames' list")
+        raise InputError(f"{json_path}: top level must be a JSON object with a 'frames' list")
     frames = meta.get("frames")
     if frames is None:
-        raise ValueError(f"{json_path}: missing key 'frames'")
+        raise InputError(f"{json_path}: missing key 'frames'")
     if not isinstance(frames, list) or not frames:
-        raise ValueError(f"{json_path}: 'frames' must be a non-empty list")
+        raise InputError(f"{json_path}: 'frames' must be a non-empty list")
     if split is not None and not is_split_file:
         frames = _split_filter(meta, frames, split, json_path)
     base = json_path.parent
@@ -332,17 +333,17 @@ def load_transforms(
     try:
         bg = tuple(float(c) for c in bg)
     except (TypeError, ValueError):
-        raise ValueError(f"{json_path}: 'background' must be 3 numbers in [0, 1], got {bg!r}") from None
+        raise InputError(f"{json_path}: 'background' must be 3 numbers in [0, 1], got {bg!r}") from None
     if len(bg) != 3 or not all(0.0 <= c <= 1.0 for c in bg):
-        raise ValueError(f"{json_path}: 'background' must be 3 numbers in [0, 1], got {bg!r}")
+        raise InputError(f"{json_path}: 'background' must be 3 numbers in [0, 1], got {bg!r}")
 
     images, Ks, poses, names = [], [], [], []
     for i, frame in enumerate(frames):
         where = f"{json_path} frame {i}"
         if not isinstance(frame, dict):
-            raise ValueError(f"{where}: each frame must be a JSON object")
+            raise InputError(f"{where}: each frame must be a JSON object")
         if "file_path" not in frame:
-            raise ValueError(f"{where}: missing 'file_path'")
+            raise InputError(f"{where}: missing 'file_path'")
         rel = str(frame["file_path"])
         where = f"{json_path} frame {i} ({rel})"
         poses.append(_pose(frame, where))
@@ -355,7 +356,7 @@ def load_transforms(
             full = _intrinsics(cam, full_w, full_h, where)
             want_w, want_h = round(full_w / downscale), round(full_h / downscale)
             if abs(img.shape[1] - want_w) > 1 or abs(img.shape[0] - want_h) > 1:
-                raise ValueError(
+                raise InputError(
                     f"{where}: downscaled image {small} is {img.shape[1]}x{img.shape[0]}, expected about {want_w}x{want_h}"
                 )
             K = _scaled_to(full, img.shape[1], img.shape[0])
@@ -374,14 +375,14 @@ def load_transforms(
             mp = _find_file(base, str(frame["mask_path"]), where, "mask file")
             m = _read_image(mp)[..., 0]
             if m.shape not in sizes:
-                raise ValueError(f"{where}: mask {mp} is {m.shape[1]}x{m.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
+                raise InputError(f"{where}: mask {mp} is {m.shape[1]}x{m.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
             mask = m
         depth = None
         if frame.get("depth_file_path"):
             scale = _number(cam, "depth_unit_scale_factor", where)
             depth = _read_depth(base / str(frame["depth_file_path"]), scale, where)
             if depth.shape not in sizes:
-                raise ValueError(
+                raise InputError(
                     f"{where}: depth {frame['depth_file_path']} is {depth.shape[1]}x{depth.shape[0]} but the image is {full_w}x{full_h}"
                 )
         images.append((rgb, mask, depth, img_path))
@@ -392,16 +393,16 @@ def load_transforms(
     H, W = Ks[0].height, Ks[0].width
     for (_, _, _, p), K in zip(images, Ks):
         if (K.width, K.height) != (W, H):
-            raise ValueError(
+            raise InputError(
                 f"{json_path}: inconsistent image sizes: {p} is {K.width}x{K.height} but the first frame is {W}x{H}"
             )
     out_imgs, out_masks, out_depths = [], [], []
     has_mask = [m is not None for _, m, _, _ in images]
     has_depth = [d is not None for _, _, d, _ in images]
     if any(has_mask) and not all(has_mask):
-        raise ValueError(f"{json_path}: some frames have masks (mask_path or alpha) and others not; give all or none")
+        raise InputError(f"{json_path}: some frames have masks (mask_path or alpha) and others not; give all or none")
     if any(has_depth) and not all(has_depth):
-        raise ValueError(f"{json_path}: some frames have depth_file_path and others not; give all or none")
+        raise InputError(f"{json_path}: some frames have depth_file_path and others not; give all or none")
     for rgb, mask, depth, p in images:
         t = _resize_area(torch.from_numpy(np.ascontiguousarray(rgb[..., :3]))[None], H, W)[0]
         out_imgs.append(t)
@@ -415,9 +416,9 @@ def load_transforms(
         try:
             aabb = torch.tensor(meta["aabb"], dtype=torch.float32)
         except (TypeError, ValueError):
-            raise ValueError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]") from None
+            raise InputError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]") from None
         if aabb.shape != (2, 3) or not torch.isfinite(aabb).all() or (aabb[0] > aabb[1]).any():
-            raise ValueError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min <= max, got {meta['aabb']}")
+            raise InputError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min <= max, got {meta['aabb']}")
 
     return ViewDataset(
         images=torch.stack(out_imgs).float().clamp(0.0, 1.0),
@@ -448,7 +449,7 @@ def _split_alpha(img: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         return img, None
     if c == 4:
         return img[..., :3], img[..., 3:]
-    raise ValueError(f"image with {c} channels is not supported (expected grey, RGB or RGBA)")
+    raise InputError(f"image with {c} channels is not supported (expected grey, RGB or RGBA)")
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -53,6 +53,7 @@ from codesign.data.backgrounds import load_background
 from codesign.data.synth import Lighting, MeshRenderer
 from codesign.data.types import Frame, FrameSet
 from codesign.geometry.camera import Intrinsics, project_points
+from codesign.errors import InputError, MissingInputError
 
 __all__ = ["make_frames", "sample_object_pose", "save_frames", "load_frames"]
 
@@ -222,7 +223,7 @@ class TextureRegion:
         mesh_texture(mesh)  # raises a clear error for a mesh without UVs
         grey = np.asarray(mask_image.convert("L"), dtype=np.float32) / 255.0
         if not (grey > 0.5).any():
-            raise ValueError(f"target mask {name or '(image)'} has no pixel above 0.5: nothing to find")
+            raise InputError(f"target mask {name or '(image)'} has no pixel above 0.5: nothing to find")
         rgb = Image.fromarray(np.repeat(np.round(grey * 255).astype(np.uint8)[..., None], 3, -1), "RGB")
         region = mesh.copy()
         region.visual = trimesh.visual.TextureVisuals(uv=np.asarray(mesh.visual.uv), image=rgb)
@@ -307,34 +308,34 @@ def save_frames(frameset: FrameSet, folder: str | Path) -> Path:
 
 def _read_png(folder: Path, rel: Any, where: str, what: str, channels: int) -> np.ndarray:
     if not isinstance(rel, str) or not rel:
-        raise ValueError(f"{where}: '{what}' must be a file path string, got {rel!r}")
+        raise InputError(f"{where}: '{what}' must be a file path string, got {rel!r}")
     path = folder / rel
     if not path.is_file():
-        raise FileNotFoundError(f"{where}: {what} file {path} does not exist")
+        raise MissingInputError(f"{where}: {what} file {path} does not exist")
     try:
         with Image.open(path) as im:
             im.load()
             arr = np.asarray(im.convert("L" if channels == 1 else "RGB"), dtype=np.float32) / 255.0
     except UnidentifiedImageError:
-        raise ValueError(f"{where}: {what} file {path} is not a readable image") from None
+        raise InputError(f"{where}: {what} file {path} is not a readable image") from None
     return arr
 
 
 def _intrinsics(k: Any, where: str) -> Intrinsics:
     if not isinstance(k, dict):
-        raise ValueError(f"{where}: 'K' must be an object with fx, fy, cx, cy, width, height")
+        raise InputError(f"{where}: 'K' must be an object with fx, fy, cx, cy, width, height")
     try:
         fx, fy, cx, cy = (float(k[n]) for n in ("fx", "fy", "cx", "cy"))
         width, height = int(k["width"]), int(k["height"])
         dist = tuple(float(c) for c in k.get("distortion", (0.0,) * 5))
     except KeyError as e:
-        raise ValueError(f"{where}: 'K' is missing {e.args[0]!r}") from None
+        raise InputError(f"{where}: 'K' is missing {e.args[0]!r}") from None
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: 'K' values must be numbers, got {k}") from None
+        raise InputError(f"{where}: 'K' values must be numbers, got {k}") from None
     if len(dist) != 5:
-        raise ValueError(f"{where}: K.distortion must be [k1, k2, k3, p1, p2], got {list(dist)}")
+        raise InputError(f"{where}: K.distortion must be [k1, k2, k3, p1, p2], got {list(dist)}")
     if not all(math.isfinite(x) for x in (fx, fy, cx, cy, *dist)) or fx <= 0 or fy <= 0 or width < 1 or height < 1:
-        raise ValueError(f"{where}: K needs finite positive fx, fy and a positive width, height; got {k}")
+        raise InputError(f"{where}: K needs finite positive fx, fy and a positive width, height; got {k}")
     return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height, distortion=dist)  # type: ignore[arg-type]
 
 
@@ -342,14 +343,14 @@ def _pose(p: Any, where: str) -> Tensor:
     try:
         T = torch.tensor(p, dtype=torch.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: 'obj2cam' must be a 4x4 list of numbers") from None
+        raise InputError(f"{where}: 'obj2cam' must be a 4x4 list of numbers") from None
     if T.shape != (4, 4):
-        raise ValueError(f"{where}: 'obj2cam' must be 4x4, got shape {tuple(T.shape)}")
+        raise InputError(f"{where}: 'obj2cam' must be 4x4, got shape {tuple(T.shape)}")
     if not torch.isfinite(T).all():
-        raise ValueError(f"{where}: 'obj2cam' contains NaN or inf")
+        raise InputError(f"{where}: 'obj2cam' contains NaN or inf")
     R = T[:3, :3]
     if (R @ R.T - torch.eye(3, dtype=torch.float64)).abs().max() > 1e-4 or torch.det(R) < 0 or (T[3] - torch.tensor([0.0, 0, 0, 1], dtype=torch.float64)).abs().max() > 1e-9:
-        raise ValueError(f"{where}: 'obj2cam' is not a rigid transform (rotation must be orthonormal with det +1, last row 0 0 0 1)")
+        raise InputError(f"{where}: 'obj2cam' is not a rigid transform (rotation must be orthonormal with det +1, last row 0 0 0 1)")
     return T.to(torch.float32)
 
 
@@ -365,29 +366,29 @@ def load_frames(folder: str | Path) -> FrameSet:
     path = folder / "frames.json" if folder.is_dir() or not folder.suffix else folder
     folder = path.parent
     if not path.is_file():
-        raise FileNotFoundError(f"frames file {path} does not exist")
+        raise MissingInputError(f"frames file {path} does not exist")
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: invalid JSON ({e})") from None
+        raise InputError(f"{path}: invalid JSON ({e})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
-        raise ValueError(f"{path}: need a JSON object with a non-empty 'frames' list")
+        raise InputError(f"{path}: need a JSON object with a non-empty 'frames' list")
     out: dict[str, list[Frame]] = {"train": [], "heldout": []}
     for i, e in enumerate(meta["frames"]):
         where = f"{path} frame {i}"
         if not isinstance(e, dict):
-            raise ValueError(f"{where}: each frame must be a JSON object")
+            raise InputError(f"{where}: each frame must be a JSON object")
         name = str(e.get("name", f"frame_{i:03d}"))
         where = f"{path} frame {i} ({name!r})"
         split = e.get("split", "train")
         if split not in out:
-            raise ValueError(f"{where}: split must be 'train' or 'heldout', got {split!r}")
+            raise InputError(f"{where}: split must be 'train' or 'heldout', got {split!r}")
         K = _intrinsics(e.get("K"), where)
         if "obj2cam" not in e:
-            raise ValueError(f"{where}: missing 'obj2cam' (4x4 object-to-camera pose, OpenGL camera axes)")
+            raise InputError(f"{where}: missing 'obj2cam' (4x4 object-to-camera pose, OpenGL camera axes)")
         T = _pose(e["obj2cam"], where)
         if "mask" not in e:
-            raise ValueError(f"{where}: missing 'mask' (8-bit object mask image)")
+            raise InputError(f"{where}: missing 'mask' (8-bit object mask image)")
         mask = _read_png(folder, e["mask"], where, "mask", 1)
         image = _read_png(folder, e["image"], where, "image", 3) if e.get("image") is not None else None
         if e.get("background") is not None:
@@ -395,10 +396,10 @@ def load_frames(folder: str | Path) -> FrameSet:
         elif image is not None:
             background = image
         else:
-            raise ValueError(f"{where}: needs a 'background' or an 'image' photo")
+            raise InputError(f"{where}: needs a 'background' or an 'image' photo")
         for what, arr in (("mask", mask), ("background", background), ("image", image)):
             if arr is not None and arr.shape[:2] != (K.height, K.width):
-                raise ValueError(f"{where}: {what} {e.get(what)!r} is {arr.shape[1]}x{arr.shape[0]} but K is {K.width}x{K.height}")
+                raise InputError(f"{where}: {what} {e.get(what)!r} is {arr.shape[1]}x{arr.shape[0]} but K is {K.width}x{K.height}")
         out[split].append(
             Frame(
                 background=torch.from_numpy(np.ascontiguousarray(background)),

@@ -40,6 +40,7 @@ from torch import Tensor
 from codesign.data.blender import _atomic_write_bytes, _read_image, _resize_area
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
+from codesign.errors import InputError, MissingInputError
 
 __all__ = ["load_llff", "write_poses_bounds", "llff_split", "llff_to_c2w", "c2w_to_llff", "recenter_poses"]
 
@@ -135,24 +136,24 @@ def load_llff(
     folder = Path(folder)
     pb = folder / "poses_bounds.npy"
     if not pb.is_file():
-        raise FileNotFoundError(f"{pb} does not exist (expected an LLFF capture folder)")
+        raise MissingInputError(f"{pb} does not exist (expected an LLFF capture folder)")
     try:
         arr = np.load(pb, allow_pickle=False)
     except (ValueError, OSError) as e:
-        raise ValueError(f"{pb}: not a readable .npy array ({e})") from None
+        raise InputError(f"{pb}: not a readable .npy array ({e})") from None
     if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
-        raise ValueError(f"{pb}: expected an (N, 17) array (3x5 pose + near, far per image), got shape {arr.shape}")
+        raise InputError(f"{pb}: expected an (N, 17) array (3x5 pose + near, far per image), got shape {arr.shape}")
     arr = arr.astype(np.float64)
     if not np.isfinite(arr).all():
-        raise ValueError(f"{pb}: contains NaN or inf")
+        raise InputError(f"{pb}: contains NaN or inf")
     n = arr.shape[0]
     blocks = arr[:, :15].reshape(n, 3, 5)
     hwf = blocks[:, :, 4]
     bounds = arr[:, 15:17].copy()
     if (hwf <= 0).any():
-        raise ValueError(f"{pb}: image height, width and focal (column 5 of the 3x5 pose) must be > 0")
+        raise InputError(f"{pb}: image height, width and focal (column 5 of the 3x5 pose) must be > 0")
     if (bounds <= 0).any() or (bounds[:, 0] > bounds[:, 1]).any():
-        raise ValueError(f"{pb}: near/far bounds must satisfy 0 < near <= far")
+        raise InputError(f"{pb}: near/far bounds must satisfy 0 < near <= far")
     if isinstance(factor, bool) or (factor is not None and (not isinstance(factor, int) or factor < 1)):
         raise ValueError(f"load_llff: factor must be None or an integer >= 1, got {factor!r}")
     c2w = llff_to_c2w(blocks)
@@ -160,7 +161,7 @@ def load_llff(
     ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
     bad = np.flatnonzero((ortho > 1e-4) | (np.linalg.det(R) <= 0))
     if bad.size:
-        raise ValueError(f"{pb}: pose {int(bad[0])} is not a rotation (|R^T R - I| = {ortho[bad[0]]:.3g}); poses must be rigid")
+        raise InputError(f"{pb}: pose {int(bad[0])} is not a rotation (|R^T R - I| = {ortho[bad[0]]:.3g}); poses must be rigid")
 
     # Same scene normalisation as NeRF: scale first (from the file's bounds), then recentre.
     if bd_factor is not None:
@@ -184,7 +185,7 @@ def load_llff(
         case _:
             assert_never(split)
     if not idx:
-        raise ValueError(f"load_llff: split {split!r} of {folder} is empty ({n} images, llffhold={llffhold})")
+        raise InputError(f"load_llff: split {split!r} of {folder} is empty ({n} images, llffhold={llffhold})")
 
     full = folder / "images"
     small = folder / f"images_{factor}" if factor not in (None, 1) else None
@@ -194,10 +195,10 @@ def load_llff(
         img_dir, resize = full, factor not in (None, 1)
     else:
         want = f"{small} or {full}" if small is not None else str(full)
-        raise FileNotFoundError(f"no image folder {want} in the LLFF capture")
+        raise MissingInputError(f"no image folder {want} in the LLFF capture")
     files = _image_files(img_dir)
     if len(files) != n:
-        raise ValueError(f"{img_dir}: {len(files)} images but {pb} has {n} poses; they must match one to one (sorted names)")
+        raise InputError(f"{img_dir}: {len(files)} images but {pb} has {n} poses; they must match one to one (sorted names)")
 
     images, Ks = [], []
     for i in idx:
@@ -211,12 +212,12 @@ def load_llff(
             t = _resize_area(t[None], h, w)[0]
         h, w = t.shape[:2]
         if abs(h - H_full * w / W_full) > 1.5:
-            raise ValueError(
+            raise InputError(
                 f"{files[i]}: image is {w}x{h} but {pb} gives {W_full:g}x{H_full:g}; the aspect ratios differ "
                 "(rotated or cropped images?)"
             )
         if images and t.shape != images[0].shape:
-            raise ValueError(f"{files[i]}: image is {w}x{h} but the first image is {images[0].shape[1]}x{images[0].shape[0]}")
+            raise InputError(f"{files[i]}: image is {w}x{h} but the first image is {images[0].shape[1]}x{images[0].shape[0]}")
         images.append(t)
         Ks.append(Intrinsics(fx=focal * w / W_full, fy=focal * h / H_full, cx=w / 2.0, cy=h / 2.0, width=w, height=h))
 

@@ -31,6 +31,8 @@ import trimesh
 from PIL import Image
 from torch import Tensor
 
+from codesign.errors import InputError, MissingInputError
+
 __all__ = ["make_can", "can_texture", "load_mesh", "mesh_aabb", "material_image", "mesh_texture", "DEFAULT_LABEL_HUE_DEG"]
 
 DEFAULT_LABEL_HUE_DEG = 210.0
@@ -122,7 +124,7 @@ def can_texture(*, label_hue_deg: float = DEFAULT_LABEL_HUE_DEG, seed: int = 0, 
     Deterministic: the same arguments give the same bytes on every machine (numpy's PCG64 stream).
     """
     if texture_size < 48:
-        raise ValueError(f"texture_size={texture_size} is too small for the can's atlas; use >= 48")
+        raise InputError(f"texture_size={texture_size} is too small for the can's atlas; use >= 48")
     s = int(texture_size)
     rng = np.random.default_rng(seed)
     atlas = np.zeros((s, s, 3), dtype=np.float64)
@@ -159,9 +161,9 @@ def make_can(
         segments: facets around the axis.
     """
     if segments < 3:
-        raise ValueError(f"segments={segments} must be >= 3")
+        raise InputError(f"segments={segments} must be >= 3")
     if not (radius > 0 and height > 0):
-        raise ValueError(f"radius={radius} and height={height} must be positive")
+        raise InputError(f"radius={radius} and height={height} must be positive")
     n = int(segments)
     theta = np.linspace(0.0, 2.0 * np.pi, n + 1)  # n + 1 columns: the seam column is duplicated
     cos, sin = np.cos(theta), np.sin(theta)
@@ -205,18 +207,18 @@ def make_can(
 def _parse_procedural(spec: str) -> trimesh.Trimesh:
     name, _, query = spec[len("procedural:") :].partition("?")
     if name != "can":
-        raise ValueError(f"unknown procedural object {name!r} in mesh spec {spec!r}; known: 'procedural:can'")
+        raise InputError(f"unknown procedural object {name!r} in mesh spec {spec!r}; known: 'procedural:can'")
     keys = {"hue": ("label_hue_deg", float), "radius": ("radius", float), "height": ("height", float),
             "seed": ("seed", int), "texture_size": ("texture_size", int), "segments": ("segments", int)}
     kwargs: dict = {}
     for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)):
         if key not in keys:
-            raise ValueError(f"unknown option {key!r} in mesh spec {spec!r}; known: {sorted(keys)}")
+            raise InputError(f"unknown option {key!r} in mesh spec {spec!r}; known: {sorted(keys)}")
         arg, cast = keys[key]
         try:
             kwargs[arg] = cast(value)
         except ValueError:
-            raise ValueError(f"option {key}={value!r} in mesh spec {spec!r} is not a {cast.__name__}") from None
+            raise InputError(f"option {key}={value!r} in mesh spec {spec!r} is not a {cast.__name__}") from None
     return make_can(**kwargs)
 
 
@@ -238,6 +240,10 @@ def mesh_texture(mesh: trimesh.Trimesh) -> Image.Image:
     return image
 
 
+TEXTURED_MESH_FORMATS = ".obj (with its .mtl and texture image), .glb, .gltf or .ply (with a texture)"
+"""The mesh files whose UV texture :func:`load_mesh` reads (named in its error for a file of another type)."""
+
+
 def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
     """A UV-textured triangle mesh from a scene file's ``object.mesh`` entry.
 
@@ -249,8 +255,9 @@ def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
     The file is loaded with ``process=False`` so vertices are not merged across UV seams.
 
     Raises:
-        FileNotFoundError: the mesh file does not exist.
-        ValueError: unknown procedural spec, a file that holds no triangles, or a mesh without UV texture.
+        MissingInputError (a FileNotFoundError): the mesh file does not exist.
+        InputError (a ValueError): unknown procedural spec, a file that is not a mesh format or cannot be
+            parsed, one that holds no triangles, or a mesh without UV texture.
     """
     if spec.startswith("procedural:"):
         return _parse_procedural(spec)
@@ -258,20 +265,29 @@ def load_mesh(spec: str, base_dir: str | Path | None = None) -> trimesh.Trimesh:
     if not path.is_absolute() and base_dir is not None:
         path = Path(base_dir) / path
     if not path.is_file():
-        raise FileNotFoundError(f"mesh file {path} not found (object.mesh = {spec!r})")
-    loaded = trimesh.load(path, process=False)
+        raise MissingInputError(f"mesh file {path} not found (object.mesh = {spec!r})")
+    suffix = path.suffix.lower()
+    if suffix.lstrip(".") not in trimesh.available_formats():
+        raise InputError(f"mesh file {path}: {suffix or 'a file without a suffix'} is not a mesh format; "
+                         f"textured meshes load from {TEXTURED_MESH_FORMATS}")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as exc:  # noqa: BLE001 - whatever trimesh's parser raises on the user's file, it is the file
+        msg = str(exc).strip().splitlines()
+        raise InputError(f"mesh file {path} cannot be read as {suffix[1:].upper()} "
+                         f"({type(exc).__name__}: {msg[0] if msg else 'no message'})") from exc
     if isinstance(loaded, trimesh.Scene):
         # dump() applies each node's scene-graph transform, so the mesh sits where the file places it.
         geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         if len(geoms) != 1:
-            raise ValueError(f"mesh file {path} holds {len(geoms)} meshes; export the object as a single textured mesh")
+            raise InputError(f"mesh file {path} holds {len(geoms)} meshes; export the object as a single textured mesh")
         loaded = geoms[0]
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise ValueError(f"mesh file {path} holds no triangle mesh")
+        raise InputError(f"mesh file {path} holds no triangle mesh")
     visual = loaded.visual
     has_uv = isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(loaded.vertices)
     if not has_uv or material_image(loaded) is None:
-        raise ValueError(f"mesh file {path} has no UV texture (need per-vertex UVs and a texture image, e.g. OBJ + MTL map_Kd)")
+        raise InputError(f"mesh file {path} has no UV texture (need per-vertex UVs and a texture image, e.g. OBJ + MTL map_Kd)")
     return loaded
 
 

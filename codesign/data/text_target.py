@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from PIL import Image
 
+from codesign.errors import InputError
+
 __all__ = ["text_target_mask"]
 
 
@@ -28,7 +30,7 @@ def text_target_mask(texture: Image.Image, estimator, words: int = 3, size: int 
 
     spec = estimator.card.output.regions
     if estimator.task != "segmentation" or spec is None:
-        raise ValueError(f"a text target needs a text detector card (task = 'segmentation', [output] regions = 'db'); "
+        raise InputError(f"a text target needs a text detector card (task = 'segmentation', [output] regions = 'db'); "
                          f"{estimator.card.label} is not one")
     spec = RegionSpec(spec.region_threshold, spec.box_threshold, 0.0)
     tex = texture.convert("RGB").resize((size, size), Image.LANCZOS)
@@ -36,7 +38,7 @@ def text_target_mask(texture: Image.Image, estimator, words: int = 3, size: int 
     p = estimator(x)[0].float()
     boxes = db_regions(p, spec)
     if boxes.shape[0] == 0:
-        raise ValueError(f"the text detector {estimator.card.label} finds no text on the object's texture")
+        raise InputError(f"the text detector {estimator.card.label} finds no text on the object's texture")
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     keep = boxes[area.argsort(descending=True)[:words]]
     on = p.numpy() > spec.region_threshold
