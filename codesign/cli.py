@@ -1,19 +1,24 @@
 """The ``codesign`` command line: a thin layer over :mod:`codesign.pipeline`.
 
-Exit codes: 0 success, 2 bad input (one line on stderr, no traceback unless ``--debug``), 1 internal error,
-130 interrupted (Ctrl-C; ``--resume`` continues the run).
+Exit codes: 0 success; 2 bad input: an :class:`~codesign.errors.InputError` (a scene file, card, mesh, dataset
+or option the user must fix) or a usage error, one line on stderr, no traceback unless ``--debug``; 1 any
+other exception (a bug: one line naming it and ``--debug``); 130 interrupted (Ctrl-C; ``--resume`` continues).
+
+Every scene key can be set with ``--set TABLE.KEY=VALUE`` (:func:`codesign.config.parse_set`) on the commands
+that read a scene; the named options (``--seed``, ``--steps``, ...) are applied after the ``--set`` items, so
+they win for the key they name; both win over the scene file (and a preset fills only the keys none of them set).
 """
 
 from __future__ import annotations
 
 import os
 import sys
-import tomllib
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from codesign.config import PRESETS, TABLES, describe_keys, merge_overrides, parse_set
 from codesign.errors import InputError
 
 __all__ = ["main", "app"]
@@ -31,9 +36,29 @@ Out = Annotated[Path, typer.Option("--out", "-o", help="Run folder to write (nev
 Force = Annotated[bool, typer.Option("--force", help="Replace an existing run folder (swapped in only on success).")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run in --out.")]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
-Seed = Annotated[Optional[int], typer.Option("--seed", help="Override [scene] seed.")]
-Mesh = Annotated[Optional[str], typer.Option("--mesh", help="Override [object] mesh (a path, or procedural:can).")]
-Est = Annotated[Optional[str], typer.Option("--estimator", help="Override [estimator] card (a card.toml path or zoo:NAME).")]
+Seed = Annotated[Optional[int], typer.Option("--seed", help="Override \\[scene] seed.")]
+Mesh = Annotated[Optional[str], typer.Option("--mesh", help="Override \\[object] mesh (a path, or procedural:can).")]
+Est = Annotated[Optional[str], typer.Option("--estimator", help="Override \\[estimator] card (a card.toml path or zoo:NAME).")]
+Sets = Annotated[Optional[list[str]], typer.Option(
+    "--set", metavar="TABLE.KEY=VALUE",
+    help="Set any scene key (repeatable), e.g. --set optimize.lam=0.03; VALUE is TOML (0.3, true, [640, 480], "
+         "'\"text:3\"'), else a bare string. The named options win over --set for their key. Keys: below.")]
+
+
+def _keys_epilog(tables: tuple[str, ...]) -> str:
+    """The --help epilog of a command that reads a scene: every key it reads, with type, default and summary."""
+    try:
+        from rich.markup import escape
+    except ImportError:  # pragma: no cover - typer without rich prints the text as it is
+        escape = str  # noqa: E731
+    head = ("Scene keys (--set TABLE.KEY=VALUE; `codesign keys --full` prints their whole documentation; "
+            "every key is documented in codesign/config.py):")
+    return "\n".join([head, *(escape(line) for line in describe_keys(tables, summary_chars=60))])
+
+
+_SCENE_TABLES = tuple(TABLES)
+_TRAIN_TABLES = ("scene", "object", "views", "train")
+_SYNTH_TABLES = ("scene", "object", "views", "frames")
 
 
 @app.callback()
@@ -41,7 +66,8 @@ def _root(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks."
     _STATE["debug"] = debug
 
 
-def _overrides(seed=None, mesh=None, estimator=None, **sections) -> dict:
+def _overrides(seed=None, mesh=None, estimator=None, sets=None, **sections) -> dict:
+    """``--set`` items, then the named options over them (a named option wins for its key)."""
     ov: dict[str, dict] = {}
     if seed is not None:
         ov.setdefault("scene", {})["seed"] = seed
@@ -54,25 +80,26 @@ def _overrides(seed=None, mesh=None, estimator=None, **sections) -> dict:
         cli_paths["mesh"] = mesh
     if estimator is not None:
         cli_paths["estimator"] = estimator
-    return {"overrides": ov, "cli_paths": cli_paths}
+    return {"overrides": merge_overrides(parse_set(sets), ov), "cli_paths": cli_paths}
 
 
-@app.command()
+@app.command(epilog=_keys_epilog(_SCENE_TABLES))
 def optimize(
     scene: Annotated[Path, typer.Argument(help="Scene file (TOML), e.g. scenes/default.toml.")],
     out: Out = Path("runs/optimize"),
     mesh: Mesh = None,
     estimator: Est = None,
     seed: Seed = None,
-    preset: Annotated[Optional[str], typer.Option("--preset", help="default | seed001 (NeRF-Frenemy's setting).")] = None,
-    steps: Annotated[Optional[int], typer.Option("--steps", help="Override [optimize] steps.")] = None,
-    train_seconds: Annotated[Optional[float], typer.Option("--train-seconds", help="Override [train] max_seconds.")] = None,
+    preset: Annotated[Optional[str], typer.Option("--preset", help=f"Override \\[optimize] preset: {' | '.join(PRESETS)} (seed001: NeRF-Frenemy's setting).")] = None,
+    steps: Annotated[Optional[int], typer.Option("--steps", help="Override \\[optimize] steps.")] = None,
+    train_seconds: Annotated[Optional[float], typer.Option("--train-seconds", help="Override \\[train] max_seconds.")] = None,
     base: Annotated[Optional[Path], typer.Option("--base", help="Reuse a base-field checkpoint (from codesign train).")] = None,
-    sweep: Annotated[bool, typer.Option("--sweep", help="Also run the λ sweep of [optimize] lambdas (Pareto front).")] = False,
+    sweep: Annotated[bool, typer.Option("--sweep", help="Also run the λ sweep of \\[optimize] lambdas (Pareto front).")] = False,
     crosscheck: Annotated[Optional[bool], typer.Option("--crosscheck/--no-crosscheck", help="Mitsuba cross-check.")] = None,
     refine_object_pose: Annotated[Optional[bool], typer.Option(
         "--refine-object-pose/--no-refine-object-pose",
-        help="Override [optimize] refine_object_pose: align each frame's object pose to its photo before co-design.")] = None,
+        help="Override \\[optimize] refine_object_pose: align each frame's object pose to its photo before co-design.")] = None,
+    set_: Sets = None,
     resume: Resume = False,
     force: Force = False,
     quiet: Quiet = False,
@@ -80,23 +107,24 @@ def optimize(
     """Train the base NeRF, optimise the perturbation, evaluate, bake, cross-check and write the report."""
     from codesign import pipeline
 
-    ov = _overrides(seed, mesh, estimator, optimize={"preset": preset, "steps": steps, "refine_object_pose": refine_object_pose},
+    ov = _overrides(seed, mesh, estimator, set_, optimize={"preset": preset, "steps": steps, "refine_object_pose": refine_object_pose},
                     train={"max_seconds": train_seconds}, crosscheck={"enabled": crosscheck})
     report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume,
                                    force=force, quiet=quiet, **ov)
     typer.echo(f"report: {report}")
 
 
-@app.command()
+@app.command(epilog=_keys_epilog(_TRAIN_TABLES))
 def train(
     source: Annotated[Path, typer.Argument(help="Scene file (TOML), a transforms.json, or an LLFF folder.")],
     out: Out = Path("runs/train"),
     max_seconds: Annotated[Optional[float], typer.Option("--max-seconds", help="Training time budget.")] = None,
     steps: Annotated[Optional[int], typer.Option("--steps", help="Training step budget.")] = None,
     field: Annotated[Optional[str], typer.Option("--field", help="fast | vanilla")] = None,
-    views: Annotated[Optional[int], typer.Option("--views", help="Override [views] count (scene files).")] = None,
+    views: Annotated[Optional[int], typer.Option("--views", help="Override \\[views] count (scene files).")] = None,
     mesh: Mesh = None,
     seed: Seed = None,
+    set_: Sets = None,
     resume: Resume = False,
     force: Force = False,
     quiet: Quiet = False,
@@ -104,7 +132,7 @@ def train(
     """Train a base field and write metrics.json (held-out PSNR/SSIM) and a checkpoint."""
     from codesign import pipeline
 
-    ov = _overrides(seed, mesh, None, train={"max_seconds": max_seconds, "steps": steps, "field": field},
+    ov = _overrides(seed, mesh, None, set_, train={"max_seconds": max_seconds, "steps": steps, "field": field},
                     views={"count": views})
     path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, **ov)
     typer.echo(f"metrics: {path}")
@@ -136,18 +164,19 @@ def crosscheck_cmd(
     typer.echo(f"metrics: {path}")
 
 
-@app.command()
+@app.command(epilog=_keys_epilog(_SYNTH_TABLES))
 def synth(
     scene: Annotated[Path, typer.Argument(help="Scene file (TOML) whose [object], [views] and [frames] to render.")],
     out: Out = Path("runs/synth"),
     mesh: Mesh = None,
     seed: Seed = None,
+    set_: Sets = None,
     force: Force = False,
 ) -> None:
     """Mesh → posed views (transforms.json with masks and depth) and scene frames (frames.json)."""
     from codesign import pipeline
 
-    path = pipeline.run_synth(scene, out=out, force=force, **_overrides(seed, mesh, None))
+    path = pipeline.run_synth(scene, out=out, force=force, **_overrides(seed, mesh, None, set_))
     typer.echo(f"dataset: {path}")
 
 
@@ -187,13 +216,26 @@ def photos2dataset(
     typer.echo(f"dataset: {path}")
 
 
+@app.command()
+def keys(
+    tables: Annotated[Optional[list[str]], typer.Argument(help=f"Tables to list (default: all): {', '.join(TABLES)}.")] = None,
+    full: Annotated[bool, typer.Option("--full", help="Each key's whole documentation, not its first sentence.")] = False,
+) -> None:
+    """Every scene-file key, grouped by table: TABLE.KEY (type, default) and what it does (settable with --set)."""
+    unknown = [t for t in tables or () if t not in TABLES]
+    if unknown:
+        raise InputError(f"unknown table {unknown[0]!r} (known: {', '.join(TABLES)})")
+    for line in describe_keys(tables or None, full=full):
+        typer.echo(line)
+
+
 def _one_line(exc: BaseException) -> str:
     msg = str(exc).strip().splitlines()
     return msg[0] if msg else type(exc).__name__
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console entry point; returns the exit code (0 ok, 2 bad input, 1 internal error)."""
+    """Console entry point; returns the exit code (0 ok, 2 bad input (InputError, usage), 1 internal error)."""
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
     # --debug is accepted anywhere on the line (README lists it among the common options), not only before

@@ -498,7 +498,7 @@ def make_budget(scene: Scene, lam: float | None = None):
     lam = o.lam if lam is None else lam
     terms: dict[str, Any] = {}
     if lam > 0:
-        terms["norm"] = PerturbationNorm(weight=lam, reduce="rms" if o.preset == "default" else "norm")
+        terms["norm"] = PerturbationNorm(weight=lam, reduce=o.norm_reduce)
     if o.delta_e_weight > 0:
         terms["delta_e"] = DeltaE2000Budget(weight=o.delta_e_weight, max_mean=o.delta_e_max or None,
                                             max_pixel=o.delta_e_pixel_max or None)
@@ -717,7 +717,7 @@ def run_optimize(
                             **{f"pose.heldout.{k}": v for k, v in pose_heldout.items()}})
     if hasattr(estimator, "parity") and estimator.parity is not None:
         run.update_metrics({"estimator.onnx_parity_max_abs": estimator.parity})
-    train_frames = frames.train if cfg.optimize.preset != "seed001" else frames.train[:1]
+    train_frames = frames.train[: cfg.optimize.max_train_frames or None]
     _say(quiet, f"{len(train_frames)} optimisation frames, {len(frames.heldout)} held-out frames")
 
     # Before: the unperturbed base render in the held-out frames.

@@ -19,7 +19,7 @@ from codesign import cli
 from codesign.config import load_config
 from tests import data_factories as F
 
-COMMANDS = ["optimize", "train", "evaluate", "crosscheck", "synth", "bench", "photos2dataset"]
+COMMANDS = ["optimize", "train", "evaluate", "crosscheck", "synth", "bench", "photos2dataset", "keys"]
 
 
 def _run(argv, capsys) -> tuple[int, str, str]:
