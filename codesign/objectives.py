@@ -122,17 +122,21 @@ def _log1m_prob(p: Tensor) -> Tensor:
 
 
 def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
-             reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None) -> Tensor:
+             reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None,
+             valid: Tensor | None = None) -> Tensor:
     """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
 
     ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
+    ``valid`` (B, H, W) bool: the pixels the model read (an estimator read on a crop); the false-positive term
+    averages over those outside the target, so its weight does not shrink with the frame's area.
     """
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
     lp = safe_log(prob) if logp is None else logp
     l1 = _log1m_prob(prob) if log1mp is None else log1mp
     inside = -(lp * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
-    outside = -(l1 * (1 - t)).sum((1, 2)) / (1 - t).sum((1, 2)).clamp_min(1.0)
+    out_w = 1 - t if valid is None else (1 - t) * valid.to(prob.dtype)
+    outside = -(l1 * out_w).sum((1, 2)) / out_w.sum((1, 2)).clamp_min(1.0)
     return _reduce(inside + fp_weight * outside, reduction)
 
 
@@ -238,7 +242,8 @@ def task_loss(kind: LossKind, output: Tensor | TaskOutput, target: Tensor | int,
         if kind == "det":
             return detection_loss(output, target, reduction=reduction, **kwargs)  # type: ignore[arg-type]
         if kind == "bce":
-            return bce_loss(output.prob, target, reduction=reduction, logp=output.logp, log1mp=output.log1mp, **kwargs)  # type: ignore[arg-type]
+            return bce_loss(output.prob, target, reduction=reduction, logp=output.logp, log1mp=output.log1mp,
+                            valid=output.valid, **kwargs)  # type: ignore[arg-type]
         if kind == "ce":
             return class_ce_loss(output.prob, target, reduction=reduction, logp=output.logp, **kwargs)
         output = output.prob

@@ -130,3 +130,23 @@ def test_co_design_feeds_a_cropping_classifier_the_object_box(tmp_path: Path):
     loss.backward()
     grads = [p.grad for p in pert.parameters() if p.grad is not None]
     assert torch.isfinite(loss) and grads and any(float(g.abs().sum()) > 0 for g in grads)
+
+
+def test_on_crops_the_false_positive_term_does_not_shrink_with_the_frame(tmp_path: Path):
+    """A segmenter read on a crop: BCE's false-positive term averages over the pixels the model read, so the
+    same object in a 4x larger frame gets the same loss (it was diluted by the frame's area)."""
+    from codesign.objectives import task_loss
+
+    est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, 'multiple_of = 8\ncrop = "object"'))
+    losses = []
+    for h, w in [(96, 128), (192, 256)]:
+        img = torch.full((1, 3, h, w), 0.5)
+        img[:, :, 60:76, 90:106] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]
+        img[:, :, 56:60, 90:106] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]  # a false positive next to it
+        target = torch.zeros(1, h, w)
+        target[:, 60:76, 90:106] = 1.0
+        out = est.predict(img, boxes=torch.tensor([[90.0, 56.0, 106.0, 76.0]]))
+        assert out.valid is not None and int(out.valid.sum()) < h * w
+        losses.append(float(task_loss("bce", out, target)))
+    assert losses[0] > 0.5  # the false positive costs
+    assert abs(losses[0] - losses[1]) < 1e-3 * losses[0]

@@ -31,15 +31,19 @@ def crop_windows(boxes: Tensor, scale: float) -> Tensor:
     return torch.cat([c - side / 2, c + side / 2], 1)
 
 
-def _paste(maps: Tensor, windows: Tensor, height: int, width: int, outside: float) -> Tensor:
-    """(B, h, w) maps over the windows → (B, H, W) over the images (bilinear), ``outside`` beyond the windows."""
-    b = maps.shape[0]
-    u = (torch.arange(width, dtype=maps.dtype, device=maps.device) + 0.5)[None, :]
-    v = (torch.arange(height, dtype=maps.dtype, device=maps.device) + 0.5)[None, :]
-    x0, y0, x1, y1 = (windows[:, k : k + 1].to(maps) for k in range(4))
+def _window_grid(windows: Tensor, height: int, width: int, dtype) -> Tensor:
+    """(B, H, W, 2) grid_sample coordinates of each image pixel's centre in its window ([-1, 1] inside)."""
+    u = (torch.arange(width, dtype=dtype, device=windows.device) + 0.5)[None, :]
+    v = (torch.arange(height, dtype=dtype, device=windows.device) + 0.5)[None, :]
+    x0, y0, x1, y1 = (windows[:, k : k + 1].to(dtype) for k in range(4))
     gx = (u - x0) / (x1 - x0) * 2 - 1  # (B, W)
     gy = (v - y0) / (y1 - y0) * 2 - 1  # (B, H)
-    grid = torch.stack(torch.broadcast_tensors(gx[:, None, :], gy[:, :, None]), -1)  # (B, H, W, 2)
+    return torch.stack(torch.broadcast_tensors(gx[:, None, :], gy[:, :, None]), -1)
+
+
+def _paste(maps: Tensor, windows: Tensor, height: int, width: int, outside: float) -> Tensor:
+    """(B, h, w) maps over the windows → (B, H, W) over the images (bilinear), ``outside`` beyond the windows."""
+    grid = _window_grid(windows.to(maps.device), height, width, maps.dtype)  # (B, H, W, 2)
     out = F.grid_sample(maps[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False)[:, 0]
     inside = (grid.abs() <= 1).all(-1)
     return torch.where(inside, out, torch.full_like(out, outside))
@@ -77,4 +81,5 @@ def predict_on_crops(est, images: Tensor, boxes: Tensor, scale: float | None = N
     prob = _paste(out.prob, windows, height, width, 0.0)
     logp = _paste(out.logp, windows, height, width, tiny)
     log1mp = _paste(out.log1mp, windows, height, width, 0.0) if out.log1mp is not None else None
-    return TaskOutput("segmentation", prob, logp, log1mp, target=out.target, regions=out.regions)
+    valid = (_window_grid(windows, height, width, prob.dtype).abs() <= 1).all(-1)
+    return TaskOutput("segmentation", prob, logp, log1mp, target=out.target, regions=out.regions, valid=valid)

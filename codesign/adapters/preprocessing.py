@@ -57,6 +57,9 @@ class TaskOutput:
     target: int = 0
     regions: Any = None
     """Segmentation cards scored as region boxes: the card's :class:`~codesign.adapters.card.RegionSpec`."""
+    valid: Tensor | None = None
+    """Segmentation read on crops (:func:`~codesign.adapters.crop.predict_on_crops`): (B, H, W) bool, the pixels
+    the model actually read; the maps are filled with p = 0 beyond them, and losses average only over them."""
 
 
 
