@@ -14,11 +14,13 @@ Segmentation metrics take ``prob`` (B, H, W) in [0, 1] and a ``target`` mask (B,
   classification the same as ``success``.
 
 Segmentation cards with ``[output] regions = "db"`` (text detectors that mark a shrunk kernel of each line)
-are scored per word: the map's regions are found as DB's post-process finds them (pixels above
-``region_threshold``, regions whose mean probability reaches ``box_threshold``); each part of the target (each
-word, :func:`target_part_masks`) is compared with the union of the regions that touch it, by pixel IoU; ``success``
-is 1 when every word reaches IoU ≥ 0.5 (no word missed, none merged into a neighbour's region), ``iou`` is the
-mean over words and ``mean_prob`` the share of words found (the recall).
+are scored per word, box against box as text detection is scored (ICDAR's IoU ≥ 0.5): the map's regions become
+boxes as DB's post-process makes them (:func:`db_regions`: pixels above ``region_threshold``, regions whose mean
+probability reaches ``box_threshold``, each box grown by DB's unclip); each part of the target (each word's
+kernel, :func:`target_part_masks`) becomes its box grown by the same unclip (:func:`word_boxes`); a word is
+found when some region box overlaps its box by IoU ≥ 0.5. ``success`` is 1 when every word is found (a region
+merged over two words overlaps neither by 0.5), ``iou`` is the mean over words of the best box IoU and
+``mean_prob`` the share of words found (the recall).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-__all__ = ["iou", "mean_prob_inside", "accuracy", "top1", "task_scores", "SUCCESS_IOU", "output_image", "db_regions",
+__all__ = ["iou", "mean_prob_inside", "accuracy", "top1", "task_scores", "SUCCESS_IOU", "output_image", "db_regions", "word_boxes",
            "target_part_masks"]
 
 SUCCESS_IOU = 0.5
@@ -151,31 +153,34 @@ def db_regions(prob: Tensor, spec) -> Tensor:
     return torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4)
 
 
-def _region_scores(out, masks: Tensor) -> dict[str, Tensor]:
+def word_boxes(mask: Tensor, unclip: float) -> Tensor:
+    """(N, 4) xyxy boxes of the words of a (H, W) text target: each part's tight box (:func:`target_part_masks`)
+    grown on every side by ``area × unclip / perimeter``, as :func:`db_regions` grows a detected kernel."""
     import numpy as np
-    from scipy import ndimage
+
+    boxes = []
+    for part in target_part_masks(mask):
+        ys, xs = np.nonzero(part)
+        x0, y0, x1, y1 = float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+        d = (x1 - x0) * (y1 - y0) * unclip / (2.0 * ((x1 - x0) + (y1 - y0)))
+        boxes.append([x0 - d, y0 - d, x1 + d, y1 + d])
+    return torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4)
+
+
+def _region_scores(out, masks: Tensor) -> dict[str, Tensor]:
+    from codesign.objectives import box_iou
 
     spec = out.regions
     success, recall, mean_iou = [], [], []
     for i in range(out.prob.shape[0]):
-        p = out.prob[i].detach().float().cpu().numpy()
-        lab, n = ndimage.label(p > spec.region_threshold, structure=np.ones((3, 3)))
-        means = ndimage.mean(p, lab, index=np.arange(1, n + 1)) if n else np.zeros(0)
-        kept = np.concatenate([[False], np.asarray(means) >= spec.box_threshold])
-        lab = np.where(kept[lab], lab, 0)
-        parts = target_part_masks(masks[i])
-        if not parts:
+        words = word_boxes(masks[i], spec.unclip)
+        if words.shape[0] == 0:
             success.append(0.0), recall.append(0.0), mean_iou.append(0.0)
             continue
-        ious = []
-        for part in parts:
-            ids = np.unique(lab[part])
-            found = np.isin(lab, ids[ids > 0])
-            ious.append(float((part & found).sum()) / max(float((part | found).sum()), 1.0))
-        ious = np.asarray(ious)
-        success.append(float((ious >= SUCCESS_IOU).all()))
-        recall.append(float((ious >= SUCCESS_IOU).mean()))
-        mean_iou.append(float(ious.mean()))
+        found = db_regions(out.prob[i], spec)
+        best = box_iou(found[None].expand(words.shape[0], -1, -1), words).amax(1) if found.shape[0] else torch.zeros(words.shape[0])
+        hit = best >= SUCCESS_IOU
+        success.append(float(hit.all())), recall.append(float(hit.float().mean())), mean_iou.append(float(best.mean()))
     t = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
     return {"success": t(success), "mean_prob": t(recall), "iou": t(mean_iou)}
 

@@ -152,8 +152,9 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
 
 
 def test_text_detectors_are_scored_per_word():
-    """regions = "db": every word of the target must be found on its own (pixel IoU >= 0.5 with the DB regions
-    touching it); a region that merges two words, or a missing word, is a failure."""
+    """regions = "db": every word of the target must be found on its own (a DB region box with IoU >= 0.5
+    against the word's box, as text detection is scored); a region that merges two words, a region far taller
+    than the word, or a missing word, is a failure."""
     from codesign.adapters.card import RegionSpec
     from codesign.adapters.preprocessing import TaskOutput
     from codesign.metrics import task_scores
@@ -182,6 +183,21 @@ def test_text_detectors_are_scored_per_word():
     assert s["success"] == 0.0 and s["mean_prob"] == 0.5
     faint = found * 0.45  # above the region threshold, below the box threshold: not kept
     assert score(faint)["mean_prob"] == 0.0
+    fat = found.clone()
+    fat[0, 4:22, 35:55] = 0.9  # a region three times the word's height
+    assert score(fat)["mean_prob"] == 0.5
+
+
+def test_word_boxes_grow_like_dbs_unclip():
+    """A word's box grows by area x unclip / perimeter on every side, as DB grows the kernels it finds."""
+    from codesign.adapters.card import RegionSpec
+    from codesign.metrics import db_regions, word_boxes
+
+    mask = torch.zeros(40, 60)
+    mask[10:16, 5:25] = 1  # a 20 x 6 kernel: d = 120 * 1.6 / 52
+    d = 120 * 1.6 / 52
+    assert torch.allclose(word_boxes(mask, 1.6), torch.tensor([[5 - d, 10 - d, 25 + d, 16 + d]]))
+    assert torch.allclose(db_regions(mask * 0.9, RegionSpec(0.3, 0.5, 1.6)), word_boxes(mask, 1.6))
 
 
 def test_a_text_target_needs_a_text_detector(tmp_path: Path, capsys):
