@@ -229,6 +229,26 @@ def keys(
         typer.echo(line)
 
 
+@app.command(name="sweep")
+def sweep_cmd(
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML): \\[sweep] scene and seeds, \\[grid] TABLE.KEY = \\[values], \\[\\[trial]] tables.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder: trials/, bases/, summary.json/.csv, report.html.")] = Path("runs/sweep"),
+    address: Annotated[Optional[str], typer.Option("--address", help="Join a running Ray cluster (HOST:PORT from `ray start --head`); default: Ray in this process.")] = None,
+    max_concurrent: Annotated[Optional[int], typer.Option("--max-concurrent", min=1, help="At most N tasks (trials, base fields) at once.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Skip the finished trials in --out, run the rest.")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Run every trial of a sweep file as a Ray task (one optimize run folder each, bases shared); summary and report."""
+    from codesign.sweep import run_sweep
+
+    try:
+        report = run_sweep(sweep_file, out=out, address=address, max_concurrent=max_concurrent, resume=resume,
+                           quiet=quiet)
+    except KeyboardInterrupt:  # typer makes a bare one a return value (130) that main() does not pass on
+        raise typer.Abort() from None
+    typer.echo(f"report: {report}")
+
+
 def _one_line(exc: BaseException) -> str:
     msg = str(exc).strip().splitlines()
     return msg[0] if msg else type(exc).__name__
