@@ -1,4 +1,4 @@
-"""Tests for optim/eot.py: determinism, jitter sizes, held-out refusal, differentiable photometric jitter."""
+"""Tests for optim/eot.py and the EOT's pose jitter: jitter sizes, held-out refusal, photometric jitter, lights."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
-from codesign.data.types import FrameSet
+from codesign.data.types import check_no_heldout
 from codesign.geometry.lie import so3_log
-from codesign.optim.eot import EOTSampler, Photometric, check_finite_image, photometric_jitter
+from codesign.optim.eot import Photometric, check_finite_image, photometric_jitter
 from tests._fields_standin import make_frame
 
 
@@ -17,58 +17,38 @@ def _frames(n=3):
     return [make_frame(16, 12, seed=i) for i in range(n)]
 
 
-def test_deterministic_by_seed_and_reset():
-    fr = _frames()
-    kw = dict(batch=4, pose_jitter_deg=3.0, pose_jitter_m=0.01, brightness=0.1, contrast=0.2, white_balance=0.1,
-              noise_std=0.02)
-    a = EOTSampler(fr, seed=5, **kw).sample()
-    b = EOTSampler(fr, seed=5, **kw).sample()
-    c = EOTSampler(fr, seed=6, **kw).sample()
-    assert [d.frame_index for d in a] == [d.frame_index for d in b]
-    assert all(torch.equal(x.frame.obj2cam, y.frame.obj2cam) and x.photometric == y.photometric for x, y in zip(a, b))
-    assert any(not torch.equal(x.frame.obj2cam, y.frame.obj2cam) for x, y in zip(a, c))
-    s = EOTSampler(fr, seed=5, **kw)
-    first = s.sample()
-    s.reset()
-    assert [d.photometric for d in s.sample()] == [d.photometric for d in first]
-    img = fr[0].background
-    assert torch.equal(EOTSampler.photometric(img, a[0]), EOTSampler.photometric(img, b[0]))
+def test_pose_jitter_statistics_and_pose_untouched():
+    """jitter_pose (the one object-pose jitter model) moves the object about its own origin: the relative
+    motion inv(obj2cam) @ jittered has rotation-vector and translation stds of the requested sizes."""
+    from codesign.optim.problem import jitter_pose
 
-
-def test_pose_jitter_statistics_and_frames_untouched():
-    fr = _frames(1)
-    orig = fr[0].obj2cam.clone()
-    s = EOTSampler(fr, batch=400, pose_jitter_deg=2.0, pose_jitter_m=0.005, seed=0)
-    draws = s.sample()
-    assert torch.equal(fr[0].obj2cam, orig)
-    rel = torch.stack([torch.linalg.inv(orig.double()) @ d.frame.obj2cam.double() for d in draws])
-    # Translation of the object origin in the camera frame = jitter t (rotation is about the object origin).
-    t = torch.stack([d.frame.obj2cam[:3, 3].double() - orig[:3, 3].double() for d in draws])
+    orig = make_frame(16, 12, seed=0).obj2cam.double()
+    keep = orig.clone()
+    gen = torch.Generator().manual_seed(0)
+    draws = torch.stack([jitter_pose(orig, 2.0, 0.005, gen) for _ in range(400)])
+    assert torch.equal(orig, keep)
+    rel = torch.linalg.inv(orig) @ draws
     w = so3_log(rel[:, :3, :3])
     assert abs(float(w.std()) - math.radians(2.0)) < 0.15 * math.radians(2.0)
-    assert abs(float(t.std()) - 0.005) < 0.15 * 0.005
-    for d in draws[:5]:
-        torch.testing.assert_close(d.pose_delta.double() @ orig.double(), d.frame.obj2cam.double())
+    assert abs(float(rel[:, :3, 3].std()) - 0.005) < 0.15 * 0.005
+    again = jitter_pose(orig, 2.0, 0.005, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again, draws[0])
+    torch.testing.assert_close(jitter_pose(orig, 0.0, 0.0, gen), orig)
 
 
-def test_no_jitter_is_identity():
-    fr = _frames(2)
-    d = EOTSampler(fr, seed=0).sample()[0]
-    assert d.frame is fr[d.frame_index]
+def test_photometric_identity_returns_the_image():
     img = torch.rand(12, 16, 3)
-    assert photometric_jitter(img, d.photometric) is img
+    assert photometric_jitter(img, Photometric()) is img
 
 
 def test_heldout_frames_refused():
     fr = _frames(3)
     with pytest.raises(ValueError, match="held-out"):
-        EOTSampler(fr, heldout=[fr[1]])
-    with pytest.raises(ValueError, match="held-out"):
-        EOTSampler(FrameSet(train=fr, heldout=[make_frame(16, 12, seed=2)]))  # same name as fr[2]
-    s = EOTSampler(FrameSet(train=fr[:2], heldout=[fr[2]]), batch=50, seed=0)
-    assert {d.frame_index for d in s.sample()} == {0, 1}
-    with pytest.raises(ValueError, match="at least one"):
-        EOTSampler([])
+        check_no_heldout(fr, [fr[1]])  # the same object
+    with pytest.raises(ValueError, match="standin2"):
+        check_no_heldout(fr, [make_frame(16, 12, seed=2)])  # another object, the same name as fr[2]
+    check_no_heldout(fr[:2], [fr[2]])
+    check_no_heldout(fr, [])
 
 
 def test_photometric_jitter_differentiable_bounded_and_layouts():
@@ -93,22 +73,50 @@ def test_nan_input_guarded():
         photometric_jitter(img, Photometric(brightness=0.1))
     with pytest.raises(ValueError, match="NaN"):
         check_finite_image(img)
-    with pytest.raises(ValueError, match="finite"):
-        EOTSampler(_frames(1), noise_std=float("nan"))
 
 
 # ------------------------------------------------------------------------------------------- lighting EOT
 
 
-def test_blackbody_light_colours_follow_planck():
-    from codesign.colour import blackbody_rgb
+# Chromaticities (CIE 1931 2-degree x, y) of the Planckian locus, published values: CIE illuminant A is a
+# Planckian radiator at 2856 K with x, y = 0.44757, 0.40745 (CIE 15:2004); the other temperatures are the locus
+# to four decimals as tabulated from the CIE 1931 functions (e.g. Wyszecki & Stiles, Color Science, 2nd ed.);
+# Kim et al.'s cubic-spline fit of the locus (2002) agrees with every entry within 3e-4.
+PLANCKIAN_XY = {
+    2000.0: (0.5267, 0.4133),
+    2856.0: (0.44757, 0.40745),
+    3000.0: (0.4369, 0.4041),
+    4000.0: (0.3805, 0.3768),
+    5000.0: (0.3451, 0.3516),
+    6500.0: (0.3135, 0.3236),
+    10000.0: (0.2807, 0.2884),
+}
+# Linear sRGB -> XYZ (IEC 61966-2-1; D65 white).
+SRGB_TO_XYZ = torch.tensor([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]],
+                           dtype=torch.float64)
+
+
+@pytest.mark.parametrize("kelvin", sorted(PLANCKIAN_XY))
+def test_blackbody_light_colours_match_the_published_planckian_locus(kelvin):
+    """blackbody(K), taken back to XYZ with the standard sRGB matrix, has the published chromaticity of a black
+    body at K within 0.003 in x and y.  The tolerance is the colour matching functions' fit (Wyman, Sloan and
+    Shirley's Gaussian lobes, ~1 % of the peak): 0.0026 at 2000 K, < 0.001 from 4000 K up.  A 1 % error in
+    temperature is 0.001-0.002 at 2000-3000 K; a wrong Planck law or matrix is far outside."""
     from codesign.optim.eot import blackbody
 
-    for k in (2000.0, 2750.0, 3200.0, 4500.0, 6300.0, 6500.0, 6700.0, 9000.0, 12000.0):
-        ref = torch.tensor(blackbody_rgb(k))
-        ref = ref / ref.max()
-        assert torch.allclose(torch.tensor(blackbody(k)), ref, atol=0.01), k
-        assert max(blackbody(k)) == 1.0
+    rgb = torch.tensor(blackbody(kelvin), dtype=torch.float64)
+    assert float(rgb.max()) == 1.0 and float(rgb.min()) > 0.0  # in gamut over this range: nothing clipped
+    X, Y, Z = (SRGB_TO_XYZ @ rgb).tolist()
+    x, y = X / (X + Y + Z), Y / (X + Y + Z)
+    want = PLANCKIAN_XY[kelvin]
+    assert abs(x - want[0]) < 0.003 and abs(y - want[1]) < 0.003, (kelvin, (x, y), want)
+
+
+def test_blackbody_range_and_order():
+    from codesign.optim.eot import blackbody
+
+    warm, cold = blackbody(2700.0), blackbody(9500.0)
+    assert warm[0] == 1.0 > warm[1] > warm[2] and cold[2] == 1.0 > cold[1] > cold[0]
     with pytest.raises(ValueError, match="kelvin"):
         blackbody(1500.0)
 

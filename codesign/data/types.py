@@ -7,6 +7,7 @@ Poses follow :mod:`codesign.geometry.camera`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -14,7 +15,7 @@ from torch import Tensor
 
 from codesign.geometry.camera import Intrinsics, invert_pose
 
-__all__ = ["ViewDataset", "Frame", "FrameSet"]
+__all__ = ["ViewDataset", "Frame", "FrameSet", "check_no_heldout"]
 
 
 @dataclass
@@ -105,3 +106,16 @@ class FrameSet:
 
     train: list[Frame]
     heldout: list[Frame]
+
+
+def check_no_heldout(frames: Sequence[Frame], heldout: Sequence[Frame]) -> None:
+    """Raise ``ValueError`` when a held-out frame, by identity or by (non-empty) name, is among ``frames``.
+
+    The one guard that held-out frames never reach the optimisation (the co-design objective, texture
+    optimisation): the error names up to three of the leaked frames.
+    """
+    ids = {id(f) for f in heldout}
+    names = {f.name for f in heldout if f.name}
+    leaked = [f.name or f"#{i}" for i, f in enumerate(frames) if id(f) in ids or (f.name and f.name in names)]
+    if leaked:
+        raise ValueError(f"held-out frames must never be optimised on; found {leaked[:3]} among the optimisation frames")
