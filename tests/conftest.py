@@ -1,4 +1,4 @@
-"""Shared fixtures: dtype/device parameters, tolerance table, paths to optional real assets."""
+"""Shared fixtures: dtype parameters, tolerance table, paths to optional real assets."""
 
 from __future__ import annotations
 
@@ -20,11 +20,6 @@ TOL = {torch.float32: (1e-5, 1e-4), torch.float64: (1e-10, 1e-9)}
 
 @pytest.fixture(params=[torch.float32, torch.float64], ids=["f32", "f64"])
 def dtype(request) -> torch.dtype:
-    return request.param
-
-
-@pytest.fixture(params=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-def device(request) -> str:
     return request.param
 
 

@@ -1,7 +1,8 @@
 """Tests for codesign.crosscheck: Mitsuba cameras, colour, lights, gradients, the cross-check metrics.
 
-Tests that render skip when Mitsuba is not installed; tests that differentiate skip unless the ``llvm_ad_rgb``
-variant is usable (LLVM >= 19).  Renders are tiny (<= 64 px) to keep the file fast.
+Tests that render are marked ``needs_mitsuba`` and skip when Mitsuba cannot be imported; tests that differentiate
+skip unless the ``llvm_ad_rgb`` variant is usable (LLVM >= 19).  The metrics (transfer ratio, mask IoU, fidelity),
+the variant guard and the colours run without Mitsuba.  Renders are tiny (<= 64 px) to keep the file fast.
 """
 
 from __future__ import annotations
@@ -24,11 +25,21 @@ from codesign.crosscheck.mitsuba import LIGHTS, blackbody_rgb, select_variant
 from codesign.data.types import Frame
 from codesign.geometry.camera import Intrinsics, project_points
 
-mitsuba = pytest.importorskip("mitsuba", reason="Mitsuba 3 not installed (pip install 'codesign[mitsuba]')")
+from codesign.crosscheck.mitsuba import has_ad_variant, mitsuba_module, mitsuba_scene, render
 
-from codesign.crosscheck.mitsuba import has_ad_variant, mitsuba_scene, render  # noqa: E402
 
-needs_ad = pytest.mark.skipif(not has_ad_variant(), reason="llvm_ad_rgb unavailable: Dr.Jit needs LLVM >= 19 (apt-get install libllvm19)")
+def _mitsuba_missing() -> str | None:
+    """Why Mitsuba cannot be used here (its ImportError, which names the extra), or None."""
+    try:
+        mitsuba_module()
+    except ImportError as e:
+        return str(e)
+    return None
+
+
+needs_mitsuba = pytest.mark.skipif(_mitsuba_missing() is not None, reason=f"Mitsuba 3 not usable: {_mitsuba_missing()}")
+needs_ad = pytest.mark.skipif(not has_ad_variant(), reason=f"Mitsuba 3 not usable: {_mitsuba_missing()}" if _mitsuba_missing()
+                              else "llvm_ad_rgb unavailable: Dr.Jit needs LLVM >= 19 (apt-get install libllvm19)")
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -83,6 +94,7 @@ _TINY_RENDER = """
 """
 
 
+@needs_mitsuba
 def test_render_never_aborts_with_old_llvm():
     """Variant guard, end to end in a fresh process: with LLVM 15 reported (whose LLVM renders abort the process),
     scalar_rgb is picked with a warning, a render completes (rc 0, not an abort), and differentiation is
@@ -122,6 +134,7 @@ def test_missing_mitsuba_names_the_extra(monkeypatch):
 # ------------------------------------------------------------------------------------------------------- camera
 
 
+@needs_mitsuba
 def test_projection_matches_project_points():
     """Tiny spheres at known points render where project_points puts them (alpha centroid), within 0.5 px.
 
@@ -147,6 +160,7 @@ def test_projection_matches_project_points():
         assert err.max() <= 0.5, f"point {p}: Mitsuba {centroid}, project_points {uv[0].tolist()}"
 
 
+@needs_mitsuba
 def test_texture_orientation_follows_trimesh_uv():
     """v = 1 is the texture image's top row (trimesh/OpenGL): the top half of the image shows up on top."""
     K = Intrinsics(fx=16.0, fy=16.0, cx=16.0, cy=16.0, width=32, height=32)
@@ -161,6 +175,7 @@ def test_texture_orientation_follows_trimesh_uv():
     assert rgb[8:24, 8:14, 1].min() > 0.4 and rgb[8:24, 18:24, 1].max() < 0.1
 
 
+@needs_mitsuba
 def test_scene_rejects_bad_input():
     K = Intrinsics(fx=16.0, fy=16.0, cx=8.0, cy=8.0, width=16, height=16)
     tex = np.full((2, 2, 3), 0.5, np.float32)
@@ -179,6 +194,7 @@ def test_scene_rejects_bad_input():
 # ------------------------------------------------------------------------------------------------------- colour
 
 
+@needs_mitsuba
 def test_uniform_light_reproduces_texture_srgb():
     """Training light: a flat-facing diffuse patch under constant radiance 1 renders its texture's sRGB value.
 
@@ -201,6 +217,7 @@ def test_uniform_light_reproduces_texture_srgb():
     assert torch.allclose(lin_dim, 0.3 * lin, atol=2e-3)
 
 
+@needs_mitsuba
 def test_path_integrator_agrees_with_direct_under_training_light():
     """MIS path tracing converges to the same colours (mean within 0.01 at 64 spp on the patch)."""
     tex = np.full((4, 4, 3), [0.8, 0.4, 0.2], np.float32)
@@ -221,6 +238,7 @@ def test_blackbody_colours():
         blackbody_rgb(0.0)
 
 
+@needs_mitsuba
 def test_every_light_renders_and_keeps_coverage():
     """All lights give finite images with the same alpha; the warm key light is redder than the cool pair."""
     K = Intrinsics(fx=24.0, fy=24.0, cx=12.0, cy=12.0, width=24, height=24)
@@ -343,6 +361,7 @@ def _frames(n: int = 2, size: int = 32) -> list[Frame]:
     return frames
 
 
+@needs_mitsuba
 def test_crosscheck_metrics(tmp_path):
     frames = _frames()
     blue = np.full((4, 4, 3), [0.1, 0.2, 0.8], np.float32)
@@ -361,6 +380,7 @@ def test_crosscheck_metrics(tmp_path):
     assert (tmp_path / "uniform" / "000_bg_0_before_prob.png").exists()
 
 
+@needs_mitsuba
 def test_crosscheck_rejects_bad_frames():
     f = _frames(1)[0]
     bad = Frame(background=f.background[:8], K=f.K, obj2cam=f.obj2cam, mask=f.mask)
@@ -394,7 +414,7 @@ def test_fidelity_metrics():
     alpha = torch.zeros(8, 8)
     alpha[2:6, 2:6] = 1.0
     same = fidelity(rgb, alpha, rgb, alpha)
-    assert same["mask_iou"] == 1.0 and same["psnr"] == math.inf and same["pixels"] == 16
+    assert same["mask_iou"] == 1.0 and same["psnr"] == 100.0 and same["pixels"] == 16  # evaluation.PSNR_MAX
     off = fidelity(rgb, alpha, (rgb + 0.1).clamp(max=10.0), alpha)
     assert off["psnr"] == pytest.approx(20.0, abs=1e-3)  # MSE 0.01
 
@@ -425,6 +445,7 @@ def test_optimize_texture_makes_the_object_redder():
 
 # Last on purpose: once pyrender has loaded Mesa (EGL), importing triton (torch.optim does, lazily) segfaults in
 # this environment, so the one pyrender test runs after the optimiser tests (see the report to the lead).
+@needs_mitsuba
 def test_fidelity_against_pyrender_flat_render():
     """The training light reproduces pyrender's flat render of the default can: mask IoU >= 0.97, object
     PSNR >= 21 dB at 64x64 and 16 spp against the plain render, and >= 26 dB against pyrender's 4x linear-light
@@ -438,10 +459,11 @@ def test_fidelity_against_pyrender_flat_render():
     can = make_can()
     K = Intrinsics.from_fov(math.radians(40.0), 64, 64)
     c2w = synth.look_at(torch.tensor([0.25, 0.1, 0.12], dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
-    try:
-        ref, mask, _ = synth.render_mesh(can, K, invert_pose(c2w))
-    except Exception as e:  # no EGL / GL context on this machine
-        pytest.skip(f"pyrender unavailable: {e}")
+    try:  # the one condition to skip on: no headless GL context here; a failing render is a failure
+        synth._offscreen(8, 8)
+    except Exception as e:  # noqa: BLE001 - any GL/EGL failure means "cannot render here"
+        pytest.skip(f"pyrender cannot create a headless (EGL) OpenGL context: {type(e).__name__}: {e}")
+    ref, mask, _ = synth.render_mesh(can, K, invert_pose(c2w))
     rgb, alpha = render(mitsuba_scene(can, None, K, invert_pose(c2w), light="uniform", spp=16))
     f = fidelity(rgb, alpha, ref, mask)
     assert f["mask_iou"] >= 0.97 and f["psnr"] >= 21.0, f

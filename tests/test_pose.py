@@ -555,3 +555,7 @@ def test_pose_gradient_through_the_renderer_matches_finite_differences():
                 fd[i, k] = (up - down) / 2e-5
     cos = torch.nn.functional.cosine_similarity(ref.delta.grad, fd, dim=1)
     assert bool((cos > 0.99).all()), (ref.delta.grad, fd)
+    # The size too, not only the direction (a gradient off by a constant factor has cosine 1): the relative error
+    # of each camera's 6-vector is under 1 % (measured: 4e-5 and 2.3e-3; a wrong scale is far outside).
+    rel = (ref.delta.grad - fd).norm(dim=1) / fd.norm(dim=1)
+    assert bool((rel < 1e-2).all()), (rel, ref.delta.grad, fd)
