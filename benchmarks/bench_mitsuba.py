@@ -43,6 +43,7 @@ from scipy import ndimage  # noqa: E402
 from codesign.crosscheck.compare import fidelity  # noqa: E402
 from codesign.crosscheck.mitsuba import mitsuba_module, mitsuba_scene, render  # noqa: E402
 from codesign.data.procedural import make_can  # noqa: E402
+from codesign.evaluation import psnr  # noqa: E402
 from codesign.geometry.camera import Intrinsics, invert_pose  # noqa: E402
 from codesign.io import atomic_write_json  # noqa: E402
 
@@ -69,11 +70,6 @@ def _views(n: int, distance: float) -> list[torch.Tensor]:
     return out
 
 
-def _psnr(a: torch.Tensor, b: torch.Tensor, where: torch.Tensor) -> float:
-    mse = float((a.double() - b.double())[where].square().mean())
-    return math.inf if mse == 0 else 10.0 * math.log10(1.0 / mse)
-
-
 def spp_sweep(can, K: Intrinsics, pose: torch.Tensor, lights: list[str], spps: list[int], ref_spp: int, repeats: int) -> list[dict]:
     rows = []
     for light in lights:
@@ -90,7 +86,7 @@ def spp_sweep(can, K: Intrinsics, pose: torch.Tensor, lights: list[str], spps: l
                 {
                     "light": light,
                     "spp": spp,
-                    "psnr_db": _psnr(rgb, ref_rgb, obj),
+                    "psnr_db": psnr(rgb, ref_rgb, obj),
                     "alpha_mae": float((alpha - ref_a).abs().mean()),
                     "time_s_median": statistics.median(times),
                     "time_s_best": min(times),
@@ -130,7 +126,7 @@ def fidelity_check(can, K: Intrinsics, poses: list[torch.Tensor], spp: int) -> d
         f = fidelity(rgb, alpha, ref, mask)
         both = (alpha > 0.5) & (mask > 0.5)
         blurred = torch.from_numpy(ndimage.gaussian_filter(rgb.numpy(), (0.5, 0.5, 0)))
-        f["psnr_blur05_db"] = _psnr(blurred, ref, both)
+        f["psnr_blur05_db"] = psnr(blurred, ref, both)
         f["bias_rgb"] = (rgb - ref)[both].mean(0).tolist()
         # The cause: against pyrender's own render supersampled S x S and averaged in linear light (the pixel's
         # true texture integral), Mitsuba agrees; pyrender's plain render (GL mip-maps built from sRGB texels,
@@ -138,8 +134,8 @@ def fidelity_check(can, K: Intrinsics, poses: list[torch.Tensor], spp: int) -> d
         for S in (4, 8):
             ss, ss_mask, _ = flat.render(K, pose, supersample=S)
             sel = both & (ss_mask > 0.5)
-            f[f"psnr_vs_ss{S}_db"] = _psnr(rgb, ss, sel)
-            f[f"pyrender_vs_ss{S}_db"] = _psnr(ref, ss, sel)
+            f[f"psnr_vs_ss{S}_db"] = psnr(rgb, ss, sel)
+            f[f"pyrender_vs_ss{S}_db"] = psnr(ref, ss, sel)
         per_view.append(f)
     keys = ("mask_iou", "psnr", "psnr_blur05_db", "psnr_vs_ss4_db", "psnr_vs_ss8_db", "pyrender_vs_ss4_db", "pyrender_vs_ss8_db")
     return {

@@ -30,7 +30,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Callable, Literal
 
@@ -334,11 +333,13 @@ def bake_check(
     n = int(sel.sum())
     if n == 0:
         raise ValueError("bake_check: the baked mesh and the NeRF share no object pixel in this view; pick a view that sees the object")
+    from codesign.evaluation import psnr
+
     diff = (rgb_m[sel] - nerf[sel].clamp(0, 1)).float()
     mse = float((diff**2).mean())
     union = int(((mask > 0.5) | nerf_mask).sum())
     return {
-        "psnr": 10.0 * math.log10(1.0 / max(mse, 1e-12)),
+        "psnr": psnr(rgb_m[sel], nerf[sel].clamp(0, 1)),
         "mse": mse,
         "max_abs": float(diff.abs().max()),
         "pixels": float(n),

@@ -41,6 +41,7 @@ from codesign.render.renderer import FieldFn, render_image
 
 __all__ = [
     "psnr",
+    "PSNR_MAX",
     "ssim",
     "lpips_available",
     "evaluate_views",
@@ -51,24 +52,33 @@ __all__ = [
     "super_resolution_study",
 ]
 
-# PSNR of identical images is +inf; the MSE is floored here (100 dB) so means and tables stay finite.
-_MSE_FLOOR = 1e-10
+PSNR_MAX = 100.0
+"""PSNR of identical images (+inf) is reported as this (an MSE floor of 1e-10), so means and tables stay finite."""
 _ALEX_HUB = "alexnet-owt-7be5be79.pth"
 
 
 def psnr(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> float:
-    """PSNR (dB, peak 1) of (H, W, 3) images, optionally over the pixels where ``mask`` (H, W) > 0.5."""
+    """PSNR (dB, peak 1) of images (..., 3) in [0, 1], optionally over the pixels where ``mask`` (...) > 0.5
+    (or is True): the project's one PSNR (base-field evaluation, pose evaluation, bake and Mitsuba checks).
+
+    :func:`kornia.metrics.psnr` on float64 values, not clipped; identical images give :data:`PSNR_MAX` (100 dB);
+    a mask that selects no pixel raises ``ValueError``.
+    """
+    import kornia
+
     if pred.shape != gt.shape:
         raise ValueError(f"psnr: prediction {tuple(pred.shape)} and ground truth {tuple(gt.shape)} differ in shape")
-    err = (pred.float() - gt.float()) ** 2
+    a = pred.detach().to(torch.float64)
+    b = gt.detach().to(device=a.device, dtype=torch.float64)
     if mask is not None:
-        sel = mask > 0.5
+        sel = mask.to(a.device)
+        sel = sel if sel.dtype == torch.bool else sel > 0.5
+        if sel.shape != a.shape[:-1]:
+            raise ValueError(f"psnr: mask {tuple(mask.shape)} must be the images' {tuple(a.shape[:-1])}")
         if not bool(sel.any()):
             raise ValueError("psnr: the mask selects no pixel")
-        mse = float(err[sel].mean())
-    else:
-        mse = float(err.mean())
-    return -10.0 * math.log10(max(mse, _MSE_FLOOR))
+        a, b = a[sel], b[sel]
+    return min(float(kornia.metrics.psnr(a, b, 1.0)), PSNR_MAX)
 
 
 def ssim(pred: Tensor, gt: Tensor, window_size: int = 11) -> float:

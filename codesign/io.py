@@ -1,4 +1,4 @@
-"""Atomic file writes and checkpoints.
+"""Atomic file writes, checkpoints and PNG encoding.
 
 Every file the package writes goes through here: the bytes go to a temporary file in the same folder, are
 flushed to disk, and the temporary file is renamed over the target with :func:`os.replace`, so a reader (or a
@@ -6,6 +6,9 @@ run killed half-way) sees either the old file or the complete new one, never a t
 
 Checkpoints are ``torch.save`` dictionaries of tensors and plain Python values; they are loaded with
 ``torch.load(weights_only=True)``, so a checkpoint cannot run code when it is opened.
+
+Every PNG the package writes is encoded by :func:`encode_png` (float images in [0, 1] are clipped and rounded to
+8 bits; uint8 / uint16 arrays and PIL images are written as they are).
 
 Example:
     >>> import tempfile, pathlib
@@ -29,7 +32,8 @@ import torch
 
 from codesign.errors import InputError, MissingInputError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint", "load_checkpoint"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint", "load_checkpoint",
+           "encode_png"]
 
 
 def _umask() -> int:
@@ -95,3 +99,33 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     if not isinstance(state, dict):
         raise InputError(f"checkpoint {path} does not hold a dict; was it written by codesign.io.save_checkpoint?")
     return state
+
+
+def encode_png(image: Any, what: str = "image") -> bytes:
+    """PNG bytes of an image: (H, W), (H, W, 3) or (H, W, 4).
+
+    ``image`` is a float tensor or array in [0, 1] (clipped to [0, 1] and rounded to the nearest of 256 levels;
+    NaN/inf raise ``ValueError`` naming ``what``), a uint8 or uint16 numpy array (written as it is), or a PIL image.
+    """
+    import numpy as np
+    from PIL import Image
+
+    if isinstance(image, Image.Image):
+        pil = image
+    else:
+        a = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
+        if a.ndim == 3 and a.shape[-1] == 1:
+            a = a[..., 0]
+        if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[-1] not in (3, 4)):
+            raise ValueError(f"{what}: a PNG needs an (H, W), (H, W, 3) or (H, W, 4) image, got shape {a.shape}")
+        if a.dtype not in (np.uint8, np.uint16):
+            a = a.astype(np.float64)
+            if not np.isfinite(a).all():
+                raise ValueError(f"{what} contains NaN or inf")
+            a = np.rint(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
+        elif a.dtype == np.uint16 and a.ndim != 2:
+            raise ValueError(f"{what}: 16-bit PNGs are single-channel here, got shape {a.shape}")
+        pil = Image.fromarray(a)
+    buf = io.BytesIO()
+    pil.save(buf, format="PNG")
+    return buf.getvalue()

@@ -16,7 +16,6 @@ its checkpoint. Stages of ``codesign optimize``:
 
 from __future__ import annotations
 
-import io
 import math
 import sys
 import time
@@ -36,7 +35,7 @@ from codesign.config import (
 )
 from codesign.data.types import Frame, FrameSet, ViewDataset
 from codesign.errors import InputError
-from codesign.io import load_checkpoint, save_checkpoint
+from codesign.io import encode_png, load_checkpoint, save_checkpoint
 from codesign.runfolder import RunFolder, write_json
 
 __all__ = [
@@ -448,23 +447,14 @@ def change_size(before: Tensor, after: Tensor, masks: Tensor) -> dict[str, float
     }
 
 
-def _png(img: Tensor) -> bytes:
-    from PIL import Image
-
-    arr = (img.detach().clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
-    buf = io.BytesIO()
-    Image.fromarray(arr).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def _save_images(run: RunFolder, tag: str, frames: list[Frame], images: Tensor, probs: Tensor) -> None:
     from codesign.io import atomic_write_bytes
 
     for i, f in enumerate(frames):
         name = f"{i:02d}"
-        atomic_write_bytes(run.file(f"images/heldout_{name}_{tag}.png"), _png(images[i]))
+        atomic_write_bytes(run.file(f"images/heldout_{name}_{tag}.png"), encode_png(images[i]))
         p = probs[i][..., None].expand(*probs[i].shape, 3)
-        atomic_write_bytes(run.file(f"images/heldout_{name}_prob_{tag}.png"), _png(p))
+        atomic_write_bytes(run.file(f"images/heldout_{name}_prob_{tag}.png"), encode_png(p))
 
 
 # ---------------------------------------------------------------------------------------------- co-design
@@ -1004,13 +994,9 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
     # The perturbation is smooth: evaluate it on at most a 1024² texel grid and upsample bilinearly.
     size = min(1024, max(tex_before.size))
     tex = bake_texture(pert.delta_rgb, scene.mesh, texture_size=size)
-    buf = io.BytesIO()
-    tex_before.convert("RGB").save(buf, format="PNG")
-    atomic_write_bytes(run.file("texture/texture_before.png"), buf.getvalue())
+    atomic_write_bytes(run.file("texture/texture_before.png"), encode_png(tex_before.convert("RGB")))
     obj = export_textured_mesh(scene.mesh, tex, run.path / "texture", name="baked")
-    buf = io.BytesIO()
-    tex.save(buf, format="PNG")
-    atomic_write_bytes(run.file("texture/texture.png"), buf.getvalue())
+    atomic_write_bytes(run.file("texture/texture.png"), encode_png(tex))
     baked = load_mesh(str(obj))
     checks = []
     for f in frames[:4]:

@@ -420,14 +420,14 @@ def scene_frames(hue: float, label_seed: int, per_background: int, seed: int, li
 
 @torch.no_grad()
 def iou_of(net, data: dict) -> np.ndarray:
-    """Per-frame IoU (threshold 0.5) of ``net`` on uint8 frames ``data`` (images (N, H, W, 3), masks (N, H, W))."""
+    """Per-frame IoU (:func:`codesign.metrics.iou`, threshold 0.5) of ``net`` on uint8 frames ``data`` (images
+    (N, H, W, 3), masks (N, H, W))."""
+    from codesign.metrics import iou
+
     x = torch.from_numpy(data["images"]).float().permute(0, 3, 1, 2) / 255.0
     m = torch.from_numpy(data["masks"]).float()
     p = torch.cat([torch.sigmoid(net(x[i : i + 32]))[:, 0] for i in range(0, len(x), 32)])
-    pred, tgt = p > 0.5, m > 0.5
-    inter = (pred & tgt).sum((1, 2)).float()
-    union = (pred | tgt).sum((1, 2)).float()
-    return (inter / union.clamp_min(1)).numpy()
+    return iou(p, m).numpy()
 
 
 def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.1, 0.05), steps: int = 150) -> list[dict]:
@@ -439,6 +439,7 @@ def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.1, 0.05
     from skimage.color import deltaE_ciede2000, rgb2lab
 
     from codesign.colour import delta_e2000_rgb
+    from codesign.metrics import iou
 
     x = torch.from_numpy(data["images"][:n_frames]).float().permute(0, 3, 1, 2) / 255.0
     m = torch.from_numpy(data["masks"][:n_frames]).float()[:, None]
@@ -470,8 +471,7 @@ def feasibility(net, data: dict, n_frames: int = 8, lambdas=(0.3, 0.2, 0.1, 0.05
             de = deltaE_ciede2000(a, b)
             means.append(float(de.mean()))
             p95s.append(float(np.percentile(de, 95)))
-            pred = p[i].numpy() > 0.5
-            ious.append(float((pred & sel).sum() / max((pred | sel).sum(), 1)))
+            ious.append(float(iou(p[i : i + 1], m[i]).item()))
         rows.append({"lambda": lam, "iou": float(np.mean(ious)), "de_mean": float(np.mean(means)),
                      "de_p95": float(np.mean(p95s))})
         print(f"  feasibility lambda={lam:g}: IoU {rows[-1]['iou']:.3f}  mean dE2000 {rows[-1]['de_mean']:.2f}  "

@@ -35,7 +35,6 @@ Example:
 
 from __future__ import annotations
 
-import io
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -44,24 +43,24 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from PIL import Image
 from torch import Tensor
 
 from codesign.crosscheck.mitsuba import LIGHTS, mitsuba_scene, render, texture_array
 from codesign.data.types import Frame
-from codesign.io import atomic_write_bytes
+from codesign.evaluation import psnr
+from codesign.io import atomic_write_bytes, encode_png
+from codesign.metrics import iou as metrics_iou
 
 __all__ = ["mask_iou", "composite", "crosscheck", "transfer_ratio", "fidelity"]
 
 
 def mask_iou(prob: Tensor, mask: Tensor, threshold: float = 0.5) -> float:
-    """IoU of ``prob > threshold`` with ``mask > 0.5`` (both (H, W)); 1.0 when both are empty."""
+    """IoU of ``prob > threshold`` with ``mask > 0.5`` (both (H, W)); 1.0 when both are empty
+    (:func:`codesign.metrics.iou` of one image)."""
     if prob.shape != mask.shape:
         raise ValueError(f"prob {tuple(prob.shape)} and mask {tuple(mask.shape)} must have the same shape")
-    pred = prob.detach() > threshold
-    gt = mask.detach().to(pred.device) > 0.5
-    union = int((pred | gt).sum())
-    return 1.0 if union == 0 else int((pred & gt).sum()) / union
+    p = prob.detach().to(torch.float64)
+    return float(metrics_iou(p[None], mask.detach().to(p)[None], threshold)[0])
 
 
 def composite(rgb: Tensor, alpha: Tensor, background: Tensor) -> Tensor:
@@ -99,8 +98,9 @@ def fidelity(mitsuba_rgb: Tensor, mitsuba_alpha: Tensor, ref_rgb: Tensor, ref_ma
         ref_rgb, ref_mask: the reference's (H, W, 3) sRGB and (H, W) mask.
 
     Returns:
-        ``mask_iou`` (alpha > 0.5 vs mask > 0.5), ``psnr`` in dB over the pixels inside both masks (peak 1;
-        ``inf`` for identical colours), and ``pixels`` (how many pixels that PSNR averages).
+        ``mask_iou`` (alpha > 0.5 vs mask > 0.5), ``psnr`` in dB over the pixels inside both masks
+        (:func:`codesign.evaluation.psnr`: peak 1, 100 dB for identical colours), and ``pixels`` (how many pixels
+        that PSNR averages).
     """
     if mitsuba_rgb.shape != ref_rgb.shape or mitsuba_alpha.shape != ref_mask.shape or mitsuba_rgb.shape[:-1] != ref_mask.shape:
         raise ValueError(
@@ -112,9 +112,7 @@ def fidelity(mitsuba_rgb: Tensor, mitsuba_alpha: Tensor, ref_rgb: Tensor, ref_ma
     n = int(both.sum())
     if n == 0:
         return {"mask_iou": iou, "psnr": math.nan, "pixels": 0}
-    mse = float((mitsuba_rgb.double() - ref_rgb.double())[both].square().mean())
-    psnr = math.inf if mse == 0.0 else 10.0 * math.log10(1.0 / mse)
-    return {"mask_iou": iou, "psnr": psnr, "pixels": n}
+    return {"mask_iou": iou, "psnr": psnr(mitsuba_rgb, ref_rgb, both), "pixels": n}
 
 
 def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks: list[Tensor],
@@ -160,13 +158,6 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks
                 scores["success"][i] = float(scores["iou"][i] >= SUCCESS_IOU)
                 scores["mean_prob"][i] = float(inside[j])
     return pics, scores  # type: ignore[return-value]
-
-
-def _png_bytes(img: Tensor) -> bytes:
-    arr = (img.detach().cpu().clamp(0.0, 1.0).numpy() * 255.0 + 0.5).astype(np.uint8)
-    buf = io.BytesIO()
-    Image.fromarray(arr).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def _safe_name(name: str, index: int) -> str:
@@ -242,8 +233,8 @@ def crosscheck(
             if out is not None:
                 for i, (f, c, p) in enumerate(zip(frames, comps, probs)):
                     stem = _safe_name(f.name, i)
-                    atomic_write_bytes(out / light / f"{stem}_{version}.png", _png_bytes(c))
-                    atomic_write_bytes(out / light / f"{stem}_{version}_prob.png", _png_bytes(p[..., None].expand(*p.shape, 3)))
+                    atomic_write_bytes(out / light / f"{stem}_{version}.png", encode_png(c))
+                    atomic_write_bytes(out / light / f"{stem}_{version}_prob.png", encode_png(p[..., None].expand(*p.shape, 3)))
         metrics[f"crosscheck.{light}.gain"] = metrics[f"crosscheck.{light}.after.iou"] - metrics[f"crosscheck.{light}.before.iou"]
     for key in ("before.iou", "after.iou", "gain", "before.success_rate", "after.success_rate"):
         metrics[f"crosscheck.mean.{key}"] = float(np.mean([metrics[f"crosscheck.{l}.{key}"] for l in lights]))

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from codesign.io import atomic_write_bytes
+from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.errors import InputError, MissingInputError
@@ -97,15 +97,6 @@ def _read_image(path: Path) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[..., None]
     return arr
-
-
-def _encode_png(arr: np.ndarray) -> bytes:
-    """uint8 (H, W), (H, W, 3) or uint16 (H, W) array -> PNG bytes."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(arr).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def _resize_area(x: Tensor, height: int, width: int) -> Tensor:
@@ -534,13 +525,14 @@ def write_transforms(
             raise ValueError(f"write_transforms: intrinsics {i} are {K.width}x{K.height} but the images are {W}x{H}")
         stem = _stem(dataset.names[i] if i < len(dataset.names) else "", i, used)
         rel = f"images/{stem}{ext}"
-        buf = io.BytesIO()
-        img = Image.fromarray(_to_uint8(dataset.images[i], f"image {i}"))
+        rgb8 = _to_uint8(dataset.images[i], f"image {i}")
         if image_format == "png":
-            img.save(buf, format="PNG")
+            data = encode_png(rgb8)
         else:
-            img.save(buf, format="JPEG", quality=95)
-        _atomic_write_bytes(folder / rel, buf.getvalue())
+            buf = io.BytesIO()
+            Image.fromarray(rgb8).save(buf, format="JPEG", quality=95)
+            data = buf.getvalue()
+        _atomic_write_bytes(folder / rel, data)
         T = dataset.c2w[i].detach().cpu().double()
         if not torch.isfinite(T).all():
             raise ValueError(f"write_transforms: pose {i} contains NaN or inf")
@@ -549,7 +541,7 @@ def write_transforms(
             frame.update(_cam_dict(K))
         if dataset.masks is not None:
             mrel = f"masks/{stem}.png"
-            _atomic_write_bytes(folder / mrel, _encode_png(_to_uint8(dataset.masks[i], f"mask {i}")))
+            _atomic_write_bytes(folder / mrel, encode_png(_to_uint8(dataset.masks[i], f"mask {i}")))
             frame["mask_path"] = mrel
         if dataset.depths is not None:
             drel = f"depths/{stem}.npy"

@@ -35,7 +35,6 @@ Example:
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import re
@@ -48,7 +47,7 @@ import trimesh
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor
 
-from codesign.io import atomic_write_bytes
+from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.backgrounds import load_background
 from codesign.data.synth import Lighting, MeshRenderer
 from codesign.data.types import Frame, FrameSet
@@ -249,15 +248,6 @@ def _atomic_write(path: Path, data: bytes) -> None:
     atomic_write_bytes(path, data)
 
 
-def _png(x: Tensor, what: str) -> bytes:
-    a = x.detach().cpu().float().numpy()
-    if not np.isfinite(a).all():
-        raise ValueError(f"save_frames: {what} contains NaN or inf")
-    buf = io.BytesIO()
-    Image.fromarray(np.round(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def save_frames(frameset: FrameSet, folder: str | Path) -> Path:
     """Write frames as ``folder/frames.json`` + PNGs (see the module docs); returns the json's path.
 
@@ -281,7 +271,7 @@ def save_frames(frameset: FrameSet, folder: str | Path) -> Path:
                     f"save_frames: frame {fr.name!r} has background {tuple(fr.background.shape)} and mask "
                     f"{tuple(fr.mask.shape)}, but K is {W}x{H}"
                 )
-            bg_bytes = _png(fr.background, f"background of frame {fr.name!r}")
+            bg_bytes = encode_png(fr.background, f"save_frames: background of frame {fr.name!r}")
             key = hashlib.sha1(bg_bytes).hexdigest()
             if key not in written_bg:
                 rel = f"backgrounds/{stem}.png"
@@ -296,10 +286,10 @@ def save_frames(frameset: FrameSet, folder: str | Path) -> Path:
                 "background": written_bg[key],
                 "mask": f"masks/{stem}.png",
             }
-            _atomic_write(folder / entry["mask"], _png(fr.mask, f"mask of frame {fr.name!r}"))
+            _atomic_write(folder / entry["mask"], encode_png(fr.mask, f"save_frames: mask of frame {fr.name!r}"))
             if fr.image is not None:
                 entry["image"] = f"images/{stem}.png"
-                _atomic_write(folder / entry["image"], _png(fr.image, f"image of frame {fr.name!r}"))
+                _atomic_write(folder / entry["image"], encode_png(fr.image, f"save_frames: image of frame {fr.name!r}"))
             entries.append(entry)
     out = folder / "frames.json"
     _atomic_write(out, (json.dumps({"version": 1, "frames": entries}, indent=1, allow_nan=False) + "\n").encode())

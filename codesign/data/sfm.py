@@ -67,7 +67,8 @@ import torch
 import trimesh
 
 from codesign.data.procedural import material_image
-from codesign.data.blender import _atomic_write_bytes, _encode_png
+from codesign.data.blender import _atomic_write_bytes
+from codesign.io import encode_png
 from codesign.data.llff import write_poses_bounds
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
@@ -572,7 +573,7 @@ def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_mod
                                  "colmap_image_id": int(by_name[n].image_id)}
         if masks is not None:
             stem = Path(n).stem
-            _atomic_write_bytes(staging / "masks" / f"{stem}.png", _encode_png(masks[n].astype(np.uint8) * 255))
+            _atomic_write_bytes(staging / "masks" / f"{stem}.png", encode_png(masks[n].astype(np.uint8) * 255))
             frame["mask_path"] = f"masks/{stem}.png"
         frames.append(frame)
     normalisation = {"centre": focus.tolist(), "scale": scale,

@@ -21,13 +21,13 @@ Example:
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import torch
 from torch import Tensor
 
 from codesign.data.types import ViewDataset
+from codesign.evaluation import psnr  # the project's one PSNR, re-exported here
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.pose.refine import mask_box, optimize_poses_photometric
 from codesign.render.renderer import FieldFn, render_image
@@ -253,15 +253,6 @@ def test_time_optimize(
 test_time_optimize.__test__ = False  # type: ignore[attr-defined]
 
 
-def psnr(pred: Tensor, target: Tensor) -> float:
-    """PSNR (dB) of images in [0, 1] (kornia's metric on (..., 3) images, max value 1)."""
-    import kornia
-
-    if pred.shape != target.shape:
-        raise ValueError(f"psnr: shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
-    return float(kornia.metrics.psnr(pred.clamp(0, 1).to(torch.float64), target.to(torch.float64), 1.0))
-
-
 @torch.no_grad()
 def heldout_psnr(field_fn: FieldFn, views: ViewDataset, c2w: Tensor, *, render_kw: dict) -> list[float]:
     """PSNR of each view rendered at ``c2w`` (N, 4, 4) against its image, over the whole image.
@@ -276,6 +267,5 @@ def heldout_psnr(field_fn: FieldFn, views: ViewDataset, c2w: Tensor, *, render_k
     out = []
     for i in range(len(views)):
         img = render_image(field_fn, views.intrinsics[i], c2w[i].to(torch.float32), **kw)["rgb"]
-        val = psnr(img, views.images[i].to(img))
-        out.append(val if math.isfinite(val) else 100.0)
+        out.append(psnr(img, views.images[i].to(img)))
     return out
