@@ -71,3 +71,22 @@ def test_cache_empty_frame_and_bad_inputs():
     good = FrameCache.build(base, make_frame(), aabb=AABB, renderer_kwargs=RK)
     with pytest.raises(ValueError, match=r"\(M, 3\)"):
         good.render(lambda x: torch.zeros(1, 3))
+
+
+@pytest.mark.parametrize("mode", ["opacity", "mask"])
+def test_a_cache_cut_to_a_window_renders_the_windows_pixels(mode):
+    """FrameCache.cropped: the window's pixels of every render, with a perturbation, whether the window cuts
+    through the rendered box or holds it, and at the frame's edge."""
+    from codesign.render.composite import PixelBox
+
+    base = Ball()
+    frame = make_frame(64, 48, shift_x=0.1, seed=2)
+    cache = FrameCache.build(base, frame, aabb=AABB, renderer_kwargs=RK, mode=mode)
+    pert = _pert(3)
+    full = cache.render(pert.delta_rgb).image.detach()
+    for win in [PixelBox(30, 10, 54, 34), PixelBox(0, 0, 64, 48), PixelBox(40, 24, 64, 48)]:
+        cut = cache.cropped(win)
+        assert cut.background.shape[:2] == (win.height, win.width)
+        torch.testing.assert_close(cut.render(pert.delta_rgb).image.detach(), full[win.slices], atol=1e-6, rtol=0)
+    inner = cache.cropped(PixelBox(30, 10, 54, 34))
+    assert inner.points.shape[0] < cache.points.shape[0]  # the rays outside the window are gone

@@ -150,3 +150,37 @@ def test_on_crops_the_false_positive_term_does_not_shrink_with_the_frame(tmp_pat
         losses.append(float(task_loss("bce", out, target)))
     assert losses[0] > 0.5  # the false positive costs
     assert abs(losses[0] - losses[1]) < 1e-3 * losses[0]
+
+
+def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(tmp_path: Path):
+    """optimize.crop_scale with the geometry cache: each variant is cut once to a window around its object, so
+    a step composites and reads the same pixels in a 64x48 and a 256x192 frame, and the window is the frame's
+    own composite (the shifted box renders where the frame's did)."""
+    from codesign.fields.perturbation import PerturbationField
+    from codesign.objectives import task_loss
+    from codesign.optim.constraints import Budget
+    from codesign.optim.problem import CodesignObjective
+    from tests._fields_standin import AABB, Ball, make_frame
+
+    est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "multiple_of = 8"))
+    seen, run = [], est.run_network
+    est.run_network = lambda x: (seen.append(tuple(x.shape[-2:])), run(x))[1]
+    sides = []
+    for w, h in [(64, 48), (256, 192)]:
+        frames = [make_frame(w, h, shift_x=0.1, seed=1)]
+        obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=frames, estimator=est,
+                                task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(), aabb=AABB,
+                                renderer_kwargs={"n_samples": 16}, batch_frames=1, pose_jitter_deg=0.0,
+                                pose_jitter_m=0.0, crop_scale=1.5)
+        var = obj.variants[0]
+        assert obj.window and var.window is not None and var.before.shape[:2] == (obj.window, obj.window)
+        full = make_frame(w, h, shift_x=0.1, seed=1)
+        assert torch.equal(var.target, (full.mask > 0.5).float()[var.window.slices])
+        again = var.cache.render(lambda x: torch.zeros_like(x)).image
+        assert torch.allclose(again, var.before)
+        loss, _ = obj(0, torch.Generator().manual_seed(0))
+        loss.backward()
+        assert torch.isfinite(loss)
+        sides.append(obj.window)
+    assert sides[0] == sides[1] == 32  # 1.5 x the ball's ~20 px box, rounded up to a multiple of 8
+    assert seen == [(32, 32), (32, 32)]  # the network read the window, not the frame

@@ -32,7 +32,7 @@ from codesign.geometry.lie import se3_exp
 from codesign.optim.constraints import Budget, BudgetInputs
 from codesign.optim.eot import LightJitter, Photometric, check_finite_image, photometric_jitter, relight_object
 from codesign.render.cache import FrameCache
-from codesign.render.composite import FrameRender, render_frame
+from codesign.render.composite import FrameRender, PixelBox, render_frame
 
 __all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose", "crop_to_masks"]
 
@@ -118,6 +118,7 @@ class _Variant:
     normals: Tensor | None = None  # (h, w, 3) camera-space normals in the cache's box (lighting EOT only)
     object_box: Tensor | None = None  # (4,) xyxy box of the object's silhouette (estimators that crop around it)
     silhouette: Tensor | None = None  # (H, W) the object's pixels: where the budget measures the change
+    window: PixelBox | None = None  # crop_scale: the frame's pixels this variant keeps (its tensors are cut to it)
 
 
 class CodesignObjective:
@@ -144,7 +145,10 @@ class CodesignObjective:
         target_fn: ``frame -> (H, W)`` target region at the frame's pose, for jittered variants of frames with a
             ``target`` (a texture region); without it such frames get no jittered variants.
         crop_scale: > 0: the estimator reads a square crop of this many times the object's box (fully
-            convolutional cards; :func:`codesign.adapters.crop.predict_on_crops`) instead of the frame.
+            convolutional cards) instead of the frame. With the cache, every variant is cut once to a window of
+            one common side around its object (:meth:`_window_side`), so a step composites, jitters and reads
+            the window's pixels only, at the frame's scale; otherwise
+            :func:`codesign.adapters.crop.predict_on_crops` cuts the crops from each composite.
         lighting: lighting EOT (:class:`~codesign.optim.eot.LightJitter`, off by default): the object's pixels
             are relit with normals from the base field's density gradient (cached path only).
     """
@@ -229,6 +233,9 @@ class CodesignObjective:
                 f"zero area, or the detector's target box is under {min_box_px:g} px); check the frames' obj2cam poses "
                 "and masks"
             )
+        self.window = self._window_side() if self.crop_scale > 0 and self.use_cache else 0
+        if self.window:
+            self.variants = [self._to_window(v, self.window) for v in self.variants]
 
     @torch.no_grad()
     def _prepare(self, frame: Frame, jittered: bool) -> _Variant | None:
@@ -275,6 +282,39 @@ class CodesignObjective:
         sil = (sil > 0.5).to(before.dtype)
         object_box = boxes_from_masks(sil[None])[0][0]
         return _Variant(frame, target, before, cache, normals=normals, object_box=object_box, silhouette=sil)
+
+    def _window_side(self) -> int:
+        """The side (px) of the square window every variant is cut to when the estimator reads a crop
+        (``crop_scale``): ``crop_scale`` x the largest object box, rounded up to the card's ``multiple_of``; 0
+        when it does not fit in a frame."""
+        card = getattr(self.estimator, "card", None)
+        m = getattr(getattr(card, "input", None), "multiple_of", None)
+        if m is None or getattr(self.estimator, "crops", False):
+            return 0
+        need = max(max(x2 - x1, y2 - y1) for x1, y1, x2, y2 in (v.object_box.tolist() for v in self.variants))
+        side = int(math.ceil(need * self.crop_scale / m)) * m
+        h, w = self.variants[0].before.shape[:2]
+        return side if side <= min(h, w) and all(v.before.shape[:2] == (h, w) for v in self.variants) else 0
+
+    def _to_window(self, var: _Variant, side: int) -> _Variant:
+        """``var`` cut to a ``side`` x ``side`` window around its object (shifted to stay inside the frame): the
+        step then composites, jitters and reads only those pixels, at the frame's scale, and costs the object's
+        neighbourhood whatever the frame's size."""
+        h, w = var.before.shape[:2]
+        x1, y1, x2, y2 = var.object_box.tolist()
+        u0 = min(max(int(round((x1 + x2) / 2 - side / 2)), 0), w - side)
+        v0 = min(max(int(round((y1 + y2) / 2 - side / 2)), 0), h - side)
+        win = PixelBox(u0, v0, u0 + side, v0 + side)
+        rows, cols = win.slices
+        b, cache = var.cache.box, var.cache.cropped(win)
+        normals = var.normals
+        if normals is not None:  # (h, w, 3) over the rendered box: keep the part inside the window
+            nb = cache.box
+            normals = normals[nb.v0 + v0 - b.v0 : nb.v1 + v0 - b.v0, nb.u0 + u0 - b.u0 : nb.u1 + u0 - b.u0]
+        shift = torch.tensor([u0, v0, u0, v0], dtype=var.object_box.dtype)
+        return replace(var, target=var.target[rows, cols], before=var.before[rows, cols], cache=cache,
+                       normals=normals, silhouette=var.silhouette[rows, cols], object_box=var.object_box - shift,
+                       window=win)
 
     def _normals(self, cache: FrameCache, frame: Frame) -> Tensor:
         """(h, w, 3) camera-space unit normals in the cache's box: minus the base density's gradient at the kept
@@ -341,7 +381,7 @@ class CodesignObjective:
             # pixels, not the frame's. Identity when the frames are already at the network's size.
             hw = tuple(x.shape[-2:])
             x = self.photometric(self.estimator.network_input(x), generator)
-            if self.crop_scale > 0:
+            if self.crop_scale > 0 and not self.window:  # (windowed variants already are the crop)
                 from codesign.adapters.crop import predict_on_crops
 
                 out = predict_on_crops(self.estimator, x, torch.stack(obj_boxes), scale=self.crop_scale)

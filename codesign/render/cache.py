@@ -23,7 +23,7 @@ Example (with ``base`` a field and ``pert`` a :class:`~codesign.fields.perturbat
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
@@ -173,6 +173,23 @@ class FrameCache:
     @property
     def n_kept(self) -> int:
         return int(self.points.shape[0])
+
+    def cropped(self, window: PixelBox) -> "FrameCache":
+        """This cache cut to ``window`` (a box in the frame's pixels), in the window's coordinates: the background
+        (and mask) become the window's pixels, and the rays of the rendered box outside it are dropped (with
+        their samples). Renders of the result equal the window's pixels of this cache's renders."""
+        b = self.box
+        nb = PixelBox(max(b.u0, window.u0), max(b.v0, window.v0), min(b.u1, window.u1), min(b.v1, window.v1))
+        dev = self.ray.device
+        rows, cols = torch.arange(b.v0, b.v1, device=dev), torch.arange(b.u0, b.u1, device=dev)
+        keep = (((rows >= nb.v0) & (rows < nb.v1))[:, None] & ((cols >= nb.u0) & (cols < nb.u1))[None, :]).reshape(-1)
+        index = torch.cumsum(keep.long(), 0) - 1  # old box pixel -> its index in the cut box
+        s = keep[self.ray]
+        rs, cs = window.slices
+        return replace(self, box=PixelBox(nb.u0 - window.u0, nb.v0 - window.v0, nb.u1 - window.u0, nb.v1 - window.v0),
+                       background=self.background[rs, cs], mask=None if self.mask is None else self.mask[rs, cs],
+                       points=self.points[s], weights=self.weights[s], rgb_base=self.rgb_base[s],
+                       ray=index[self.ray[s]], residual=self.residual[keep], opacity=self.opacity[keep])
 
     def render(self, delta_fn: DeltaFn) -> CachedRender:
         """Composite with the colour change ``delta_fn(x (M, 3)) -> Δrgb (M, 3)`` applied at the kept samples."""
