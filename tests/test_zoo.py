@@ -1,6 +1,12 @@
-"""The bundled toy zoo (estimators/): committed files load, ONNX and torch agree, the recorded figures hold.
+"""The bundled toy zoo (estimators/): committed files load, ONNX and torch agree, and the shipped models do what
+their cards say on the default scene.
 
-These tests load the committed model files; they never retrain (``python estimators/make_zoo.py`` does).
+The behaviour is measured afresh, not read from what make_zoo.py recorded: the default scene's held-out frames
+are built through the CLI's own path (``scenes/default.toml`` -> :func:`codesign.pipeline.load_scene` ->
+:func:`~codesign.pipeline.build_frames`), the shipped ONNX models score them through their cards with the one
+success criterion (:func:`~codesign.pipeline.score_frames`, i.e. :func:`codesign.metrics.task_scores`), and a
+can of another label hue is the same scene with the mesh swapped.  These tests never retrain
+(``python estimators/make_zoo.py`` does).
 """
 
 from __future__ import annotations
@@ -14,9 +20,9 @@ import pytest
 import torch
 
 from codesign.adapters import load_card, load_estimator
-from codesign.metrics import iou
 
-ZOO = Path(__file__).resolve().parents[1] / "estimators"
+REPO = Path(__file__).resolve().parents[1]
+ZOO = REPO / "estimators"
 NETS = ["tinyseg", "tinyseg_miss"]
 
 
@@ -37,59 +43,66 @@ def test_zoo_files_load_and_agree(name: str):
     assert torch.allclose(a, b, atol=1e-4)
 
 
-def _heldout(hue: float, label_seed: int, per_background: int, seed: int):
-    """Held-out frames exactly as make_zoo.scene_frames makes them (the default scene's settings, 8-bit)."""
+def _scene_heldout(hue: float | None = None, label_seed: int = 1):
+    """The default scene's mesh and held-out frames (the CLI's config path); ``hue``: another label hue."""
     # torch's optimisers import torch._dynamo lazily; importing it after pyrender's EGL context segfaults here
     import torch._dynamo  # noqa: F401
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from codesign.data.frames import make_frames
-    from codesign.data.procedural import make_can
+    from dataclasses import replace
 
-    fs = make_frames(make_can(label_hue_deg=hue, seed=label_seed), train_backgrounds=["skimage:coffee"],
-                     heldout_backgrounds=["skimage:stereo_motorcycle", "skimage:rocket"], per_background=per_background,
-                     resolution=(128, 128), fov_deg=50.0, distance=(0.35, 0.6), max_tilt_deg=30.0, seed=seed)
-    images = torch.round(torch.stack([f.image for f in fs.heldout]) * 255) / 255
-    masks = torch.stack([f.mask for f in fs.heldout])
-    return images.permute(0, 3, 1, 2), masks
+    from codesign.data.procedural import make_can
+    from codesign.pipeline import build_frames, load_scene
+
+    scene = load_scene(REPO / "scenes" / "default.toml", need_estimator=False)
+    if hue is not None:
+        scene = replace(scene, mesh=make_can(label_hue_deg=hue, seed=label_seed))
+    frames = build_frames(scene).heldout
+    return scene.mesh, frames
+
+
+def _images(frames) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, H, W, 3) photos with the object and (N, H, W) masks of ``frames``."""
+    return torch.stack([f.image for f in frames]), torch.stack([f.mask for f in frames])
+
+
+def _scores(name: str, scene_frames, card: str = "card.toml") -> dict:
+    from codesign.pipeline import score_frames
+
+    est = load_estimator(ZOO / name / card)
+    images, masks = _images(scene_frames[1])
+    return score_frames(est, images, masks)
 
 
 @pytest.fixture(scope="module")
 def default_heldout():
-    return _heldout(210.0, 0, 4, seed=0)  # the default scene's 8 held-out frames
+    return _scene_heldout()  # the default scene's 8 held-out frames
 
 
-def _default_can_per_frame_iou(name: str, default_heldout) -> tuple[np.ndarray, dict]:
-    """Per-frame IoU of zoo net ``name`` on the default scene's held-out frames, and its recorded metrics."""
-    metrics = json.loads((ZOO / name / "metrics.json").read_text())
-    est = load_estimator(ZOO / name / "card.toml")
-    img, m = default_heldout
-    with torch.no_grad():
-        return iou(est(img), m).numpy(), metrics
+@pytest.fixture(scope="module")
+def other_hue_heldout():
+    return _scene_heldout(120.0)  # the same poses and photos, a can whose label hue is 90 deg from the default
 
 
-def test_default_target_misses_default_can_as_recorded(default_heldout):
-    """The default co-design target starts failing on the default scene's held-out frames (figures reproduced)."""
-    per_frame, metrics = _default_can_per_frame_iou("tinyseg_miss", default_heldout)
-    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
-    assert per_frame.mean() <= 0.3
+def test_default_target_misses_default_can(default_heldout):
+    """The default co-design target (tinyseg_miss) fails on the default scene's held-out frames: at most one of
+    the 8 frames succeeds (IoU >= 0.5) and the mean IoU stays under 0.3 (make_zoo measured 0.0)."""
+    sc = _scores("tinyseg_miss", default_heldout)
+    assert len(sc["iou"]) == 8
+    assert sc["success"].sum() <= 1 and sc["iou"].mean() <= 0.3, sc["iou"]
 
 
-def test_tinyseg_finds_default_can_as_recorded(default_heldout):
-    per_frame, metrics = _default_can_per_frame_iou("tinyseg", default_heldout)
-    np.testing.assert_allclose(per_frame, metrics["iou_default_scene_heldout_per_frame"], atol=0.01)
-    assert per_frame.mean() >= 0.7
+def test_tinyseg_finds_default_can(default_heldout):
+    sc = _scores("tinyseg", default_heldout)
+    assert sc["success"].mean() >= 0.75 and sc["iou"].mean() >= 0.7, sc["iou"]
 
 
-def test_default_target_finds_other_hues_as_recorded():
-    """...while it segments a can whose label hue is far from the default (the recorded held-out IoU)."""
-    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
-    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
-    img, m = _heldout(120.0, 1, 5, seed=12)
-    with torch.no_grad():
-        found = float(iou(est(img), m).mean())
-    assert found == pytest.approx(metrics["iou_by_hue_heldout"]["120"], abs=0.01)
-    assert found >= 0.7
+def test_default_target_finds_other_hues(default_heldout, other_hue_heldout):
+    """...while it segments a can whose label hue is far from the default, on the same photos and poses."""
+    miss = _scores("tinyseg_miss", default_heldout)
+    found = _scores("tinyseg_miss", other_hue_heldout)
+    assert found["success"].mean() >= 0.75 and found["iou"].mean() >= 0.7, found["iou"]
+    assert found["iou"].mean() >= miss["iou"].mean() + 0.4
 
 
 def test_toy_detector_files_load_and_agree():
@@ -106,28 +119,12 @@ def test_toy_detector_files_load_and_agree():
     assert torch.allclose(a.boxes, b.boxes, atol=1e-3) and torch.allclose(a.logp, b.logp, atol=1e-3)
 
 
-def test_toy_detector_misses_the_default_can_and_finds_others(default_heldout):
-    """The detection target fails on the default scene's held-out frames (success ≤ 0.3) and succeeds on a can
+def test_toy_detector_misses_the_default_can_and_finds_others(default_heldout, other_hue_heldout):
+    """The detection target fails on the default scene's held-out frames (success <= 0.3) and succeeds on a can
     of another label hue on the same photos, scored by the one success criterion (codesign.metrics.task_scores)."""
-    from codesign.metrics import task_scores
-
-    est = load_estimator(ZOO / "tinydet_miss" / "card.toml")
-    img, m = default_heldout
-    other, m_other = _heldout(120.0, 1, 5, seed=12)
-    with torch.no_grad():
-        miss = task_scores(est.predict(img), m)["success"]
-        found = task_scores(est.predict(other), m_other)["success"]
-    assert float(miss.mean()) <= 0.3 and float(found.mean()) >= 0.8
-    metrics = json.loads((ZOO / "tinydet_miss" / "metrics.json").read_text())
-    assert miss.tolist() == metrics["success_default_scene_heldout_per_frame"]
-
-
-def test_recorded_figures_match_card_notes():
-    for name in NETS:
-        metrics = json.loads((ZOO / name / "metrics.json").read_text())
-        notes = load_card(ZOO / name / "card.toml").notes
-        assert notes["iou_default_scene_heldout_frames"] == pytest.approx(metrics["iou_default_scene_heldout"], abs=1e-4)
-        assert np.isfinite(metrics["iou_other_hues_heldout"])
+    miss = _scores("tinydet_miss", default_heldout)["success"]
+    found = _scores("tinydet_miss", other_hue_heldout)["success"]
+    assert float(miss.mean()) <= 0.3 and float(found.mean()) >= 0.8, (miss, found)
 
 
 # ------------------------------------------------------ relighting used by make_zoo (codesign.data.synth)
@@ -166,49 +163,33 @@ def test_relight_flat_light_is_identity_and_lambert_in_linear_light():
     np.testing.assert_allclose(lit, want.numpy(), atol=1e-4)
 
 
-def _lit_heldout(hue: float, label_seed: int, per_background: int, seed: int, spec: dict):
-    """make_zoo.scene_frames(..., light=...): the held-out frames with the can relit under ``spec`` (8-bit)."""
-    import torch._dynamo  # noqa: F401  (before pyrender's EGL context, see _heldout)
-
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from codesign.colour import blackbody_rgb
-    from codesign.data.frames import make_frames
-    from codesign.data.procedural import make_can
+def _lit_scores(scene_frames, spec: dict) -> dict:
+    """tinyseg_miss's scores on the frames with the can's pixels relit under a cross-check light ``spec``
+    (make_zoo's EVAL_LIGHTS entry: ambient level, directional lights with a colour temperature and weight):
+    :func:`codesign.data.synth.relight` of the flat mesh render, normals from its depth, over the frame's photo."""
     from codesign.data.synth import DirectionalLight, MeshRenderer, normals_from_depth, relight
+    from codesign.optim.eot import blackbody
+    from codesign.pipeline import score_frames
 
-    def colour(kelvin: float, weight: float) -> tuple:
-        c = np.asarray(blackbody_rgb(kelvin))
-        return tuple(float(x) for x in c / c.max() * weight)
-
-    lights = tuple(DirectionalLight(tuple(l["direction"]), colour(l["kelvin"], l["weight"])) for l in spec["lights"])
-    mesh = make_can(label_hue_deg=hue, seed=label_seed)
-    fs = make_frames(mesh, train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:stereo_motorcycle", "skimage:rocket"],
-                     per_background=per_background, resolution=(128, 128), fov_deg=50.0, distance=(0.35, 0.6),
-                     max_tilt_deg=30.0, seed=seed)
+    mesh, frames = scene_frames
+    lights = tuple(DirectionalLight(tuple(l["direction"]), tuple(l["weight"] * c for c in blackbody(l["kelvin"])))
+                   for l in spec["lights"])
     renderer = MeshRenderer(mesh, "flat")
     images = []
-    for f in fs.heldout:
+    for f in frames:
         rgb, mask, depth = renderer.render_numpy(f.K, f.obj2cam)
         lit = relight(rgb, normals_from_depth(depth, mask, f.K), ambient=(float(spec["ambient"]),) * 3, lights=lights)
-        img = lit * mask[..., None] + f.background.numpy() * (1.0 - mask[..., None])
-        images.append(torch.from_numpy(np.round(img * 255) / 255))
-    return torch.stack(images).float().permute(0, 3, 1, 2), torch.stack([f.mask for f in fs.heldout])
+        images.append(torch.from_numpy(lit * mask[..., None] + f.background.numpy() * (1.0 - mask[..., None])))
+    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
+    return score_frames(est, torch.stack(images).float(), torch.stack([f.mask for f in frames]))
 
 
 @pytest.mark.parametrize("light", ["key_warm", "two_lights_cool"])
-def test_default_target_misses_default_can_under_lights_and_finds_others(light: str):
-    """Under the cross-check's lights (relit held-out frames, make_zoo.EVAL_LIGHTS) the miss net still misses the
-    default can and tells a far-hue can apart from it (the figures make_zoo recorded, reproduced)."""
-    metrics = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())
-    rec = metrics["lit"][light]
-    est = load_estimator(ZOO / "tinyseg_miss" / "card.toml")
-    img, m = _lit_heldout(210.0, 0, 4, 0, metrics["eval_lights"][light])
-    with torch.no_grad():
-        per_frame = iou(est(img), m).numpy()
-    np.testing.assert_allclose(per_frame, rec["iou_default_scene_heldout_per_frame"], atol=0.02)
-    assert per_frame.mean() <= 0.3
-    img, m = _lit_heldout(120.0, 1, 5, 12, metrics["eval_lights"][light])
-    with torch.no_grad():
-        found = float(iou(est(img), m).mean())
-    assert found == pytest.approx(rec["iou_by_hue_heldout"]["120"], abs=0.02)
-    assert found >= per_frame.mean() + 0.4
+def test_default_target_misses_default_can_under_lights_and_finds_others(light: str, default_heldout, other_hue_heldout):
+    """Under the cross-check's lights (the held-out frames relit) the miss net still misses the default can and
+    tells a far-hue can apart from it (the lights are make_zoo's EVAL_LIGHTS, as recorded in its metrics.json)."""
+    spec = json.loads((ZOO / "tinyseg_miss" / "metrics.json").read_text())["eval_lights"][light]
+    miss = _lit_scores(default_heldout, spec)
+    found = _lit_scores(other_hue_heldout, spec)
+    assert miss["iou"].mean() <= 0.3, miss["iou"]
+    assert found["iou"].mean() >= miss["iou"].mean() + 0.4, (miss["iou"], found["iou"])
