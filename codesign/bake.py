@@ -43,6 +43,7 @@ from typing_extensions import assert_never
 
 from codesign.data.procedural import mesh_texture as _mesh_texture
 from codesign.io import atomic_write_bytes
+from codesign.progress import bar
 from codesign.fields.perturbation import apply_delta
 
 __all__ = ["texel_surface_points", "bake_texture", "export_textured_mesh", "bake_check", "mesh_texture"]
@@ -148,8 +149,9 @@ def _field_device(fn) -> torch.device:
     return torch.device("cpu")
 
 
-def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int) -> Tensor:
+def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int, progress: bool = False) -> Tensor:
     outs = []
+    shown = bar(desc="bake texture", total=x.shape[0], unit="texel", unit_scale=True, enabled=progress)
     for i in range(0, x.shape[0], chunk):
         xs, ns = x[i : i + chunk], n[i : i + chunk]
         match what:
@@ -162,6 +164,8 @@ def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int) -> Te
         if v.shape != xs.shape:
             raise ValueError(f"the bake field must return (N, 3) colours/deltas, got {tuple(v.shape)} for {tuple(xs.shape)}")
         outs.append(v.detach().to(torch.float32).cpu())
+        shown.update(xs.shape[0])
+    shown.close()
     return torch.cat(outs) if outs else torch.zeros(0, 3)
 
 
@@ -189,6 +193,7 @@ def bake_texture(
     gutter_px: int = 2,
     chunk: int = 2**16,
     device: torch.device | str | None = None,
+    progress: bool = False,
 ) -> Image.Image:
     """Bake the field into the mesh's texture (module doc) and return the new texture (same size, RGB).
 
@@ -200,6 +205,7 @@ def bake_texture(
         inset: query depth below the surface along the normal, metres.
         gutter_px: width of the gutter band around the charts that also gets the change.
         device: where the field is evaluated (default: the field's parameters' device, else CPU).
+        progress: a progress bar on stderr over the texels the field is evaluated at.
     """
     before = mesh_texture(mesh)
     W, H = before.size
@@ -215,7 +221,7 @@ def bake_texture(
     rows, cols, pts, nrm = texel_surface_points(mesh, w, h)
     x = torch.as_tensor(pts - inset * nrm, dtype=torch.float32, device=device)
     n = torch.as_tensor(nrm, dtype=torch.float32, device=device)
-    vals = _query(field_fn_rgb, what, x, n, chunk)
+    vals = _query(field_fn_rgb, what, x, n, chunk, progress)
     r_t, c_t = torch.as_tensor(rows), torch.as_tensor(cols)
     grid = torch.zeros(h, w, 3)
     covered = torch.zeros(h, w, dtype=torch.bool)

@@ -214,13 +214,14 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
     return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0))), aabb
 
 
-def scene_views(scene: Scene) -> ViewDataset:
-    """The scene's synthesised training + held-out views of the object (``[views]`` of the scene file)."""
+def scene_views(scene: Scene, *, progress: bool = False) -> ViewDataset:
+    """The scene's synthesised training + held-out views of the object (``[views]`` of the scene file);
+    ``progress``: a bar on stderr."""
     from codesign.data.synth import render_views
 
     v = scene.cfg.views
     return render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
-                        layout=v.layout, seed=scene.cfg.scene.seed, supersample=v.supersample)
+                        layout=v.layout, seed=scene.cfg.scene.seed, supersample=v.supersample, progress=progress)
 
 
 def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDataset]:
@@ -246,7 +247,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         v = cfg.views
         _say(quiet, f"rendering {v.count} views of the object at {v.resolution[0]}x{v.resolution[1]}"
                     + (f" ({v.supersample}x{v.supersample} supersampled)" if v.supersample > 1 else ""))
-        views = scene_views(scene)
+        views = scene_views(scene, progress=not quiet)
     train_set, test_set = split_views(views, cfg.views.heldout_every)
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
@@ -699,7 +700,7 @@ def run_optimize(
         from codesign.pose import refine_frame_poses
 
         _say(quiet, f"refining the object pose of {len(frames.train) + len(frames.heldout)} frames")
-        pose_kw = dict(aabb=aabb, steps=cfg.optimize.refine_object_pose_steps, seed=cfg.scene.seed)
+        pose_kw = dict(aabb=aabb, steps=cfg.optimize.refine_object_pose_steps, seed=cfg.scene.seed, progress=not quiet)
         refined_train, pose_train = refine_frame_poses(base.field, frames.train, **pose_kw)
         refined_heldout, pose_heldout = refine_frame_poses(base.field, frames.heldout, **pose_kw)
         frames = replace(frames, train=refined_train, heldout=refined_heldout)
@@ -790,18 +791,20 @@ def _stage_crosscheck(scene: Scene, run: RunFolder, baked_mesh, frames: list[Fra
     tex_before = mesh_texture(scene.mesh)
     tex_after = mesh_texture(baked_mesh)
     m = compare.crosscheck(sel, scene.mesh, tex_before, tex_after, estimator, lights=cc.lights, spp=spp or cc.spp,
-                           nerf_gain=nerf_gain, out_dir=run.file("images/mitsuba"), seed=scene.cfg.scene.seed)
+                           nerf_gain=nerf_gain, out_dir=run.file("images/mitsuba"), seed=scene.cfg.scene.seed,
+                           progress=not quiet)
     flat = {f"crosscheck.{k}" if not k.startswith("crosscheck.") else k: v for k, v in m.items()}
     flat["timing.crosscheck_s"] = time.perf_counter() - t0
     flat["crosscheck.variant"] = variant
     if base is not None and aabb is not None:
-        flat.update(_fidelity(scene, base, aabb, sel, spp or cc.spp))
+        flat.update(_fidelity(scene, base, aabb, sel, spp or cc.spp, progress=not quiet))
     run.update_metrics(flat)
     return flat
 
 
 @torch.no_grad()
-def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], spp: int, aa: int = 4) -> dict:
+def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], spp: int, aa: int = 4,
+              progress: bool = False) -> dict:
     """Mitsuba render of the original mesh under the training light vs the base NeRF render of the same frame.
 
     Both are pixel integrals: Mitsuba's box filter averages its ``spp`` samples over each pixel, so the NeRF is
@@ -834,8 +837,10 @@ def _fidelity(scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], 
         a = a.reshape(K.height, s, K.width, s).mean((1, 3))
         return linear_to_srgb((lin / a.clamp_min(1e-6)[..., None]).clamp(0.0, 1.0)) * a[..., None], a
 
+    from codesign.progress import bar
+
     rows = []
-    for f in frames[:4]:
+    for f in bar(frames[:4], desc="Mitsuba fidelity", unit="frame", enabled=progress):
         rgb, alpha = render(mitsuba_scene(scene.mesh, mesh_texture(scene.mesh), f.K, f.obj2cam,
                                           light="uniform", spp=spp), spp=spp)
         mi_prem, mi_a = torch.as_tensor(rgb) * torch.as_tensor(alpha)[..., None], torch.as_tensor(alpha)
@@ -916,7 +921,7 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         mesh = tables["object"]["mesh"]
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
         scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
-        ds = scene_views(scene)
+        ds = scene_views(scene, progress=not quiet)
     _, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, supersample=scene.cfg.train.eval_supersample, **rkw)["mean"]
@@ -966,14 +971,14 @@ def run_crosscheck(run_dir: str | Path, *, spp: int | None = None, quiet: bool =
 
 
 def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, overrides: dict | None = None,
-              cli_paths: dict | None = None) -> Path:
+              cli_paths: dict | None = None, quiet: bool = False) -> Path:
     """``codesign synth``: the scene's views as a transforms.json dataset and its frames as frames.json."""
     from codesign.data.blender import write_transforms
     from codesign.data.frames import save_frames
 
     scene = load_scene(scene_path, overrides, cli_paths, need_estimator=False)
     run = RunFolder.open(out, force=force)
-    ds = scene_views(scene)
+    ds = scene_views(scene, progress=not quiet)
     path = write_transforms(ds, run.path / "views")
     save_frames(build_frames(scene), run.path / "frames")
     run.write_config(resolved_tables(scene))
@@ -993,13 +998,15 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
     tex_before = mesh_texture(scene.mesh)
     # The perturbation is smooth: evaluate it on at most a 1024² texel grid and upsample bilinearly.
     size = min(1024, max(tex_before.size))
-    tex = bake_texture(pert.delta_rgb, scene.mesh, texture_size=size)
+    tex = bake_texture(pert.delta_rgb, scene.mesh, texture_size=size, progress=not quiet)
     atomic_write_bytes(run.file("texture/texture_before.png"), encode_png(tex_before.convert("RGB")))
     obj = export_textured_mesh(scene.mesh, tex, run.path / "texture", name="baked")
     atomic_write_bytes(run.file("texture/texture.png"), encode_png(tex))
     baked = load_mesh(str(obj))
+    from codesign.progress import bar
+
     checks = []
-    for f in frames[:4]:
+    for f in bar(frames[:4], desc="bake: check vs NeRF", unit="frame", enabled=not quiet):
         try:
             checks.append(bake_check(baked, perturbed, f.K, f.obj2cam, aabb=aabb, renderer_kwargs=base.renderer_kwargs(),
                                      supersample=scene.cfg.views.supersample))
@@ -1008,7 +1015,7 @@ def _stage_bake(scene: Scene, run: RunFolder, pert, perturbed, base: BaseModel, 
     if not checks:
         checks = [{"psnr": float("nan"), "mask_iou": 0.0}]
     imgs, orig = [], []
-    for f in frames:
+    for f in bar(frames, desc="bake: render baked mesh", unit="frame", enabled=not quiet):
         rgb, mask, _ = render_mesh(baked, f.K, f.obj2cam)
         m = mask[..., None]
         imgs.append(rgb * m + (1 - m) * f.background)

@@ -381,6 +381,17 @@ def test_crosscheck_metrics(tmp_path):
 
 
 @needs_mitsuba
+def test_crosscheck_shows_progress_unless_asked_not_to(capsys):
+    frames = _frames(2)
+    tex = np.full((2, 2, 3), 0.5, np.float32)
+    for progress in (True, False):
+        capsys.readouterr()
+        crosscheck(frames, _quad(), tex, tex, _redness, lights=("uniform",), spp=1, progress=progress)
+        err = capsys.readouterr().err
+        assert ("Mitsuba cross-check" in err and "/4" in err) if progress else err == "", err
+
+
+@needs_mitsuba
 def test_crosscheck_rejects_bad_frames():
     f = _frames(1)[0]
     bad = Frame(background=f.background[:8], K=f.K, obj2cam=f.obj2cam, mask=f.mask)

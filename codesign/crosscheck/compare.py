@@ -50,6 +50,7 @@ from codesign.data.types import Frame
 from codesign.evaluation import psnr
 from codesign.io import atomic_write_bytes, encode_png
 from codesign.metrics import iou as metrics_iou
+from codesign.progress import bar
 
 __all__ = ["mask_iou", "composite", "crosscheck", "transfer_ratio", "fidelity"]
 
@@ -179,6 +180,7 @@ def crosscheck(
     out_dir: str | Path | None = None,
     seed: int = 0,
     max_texture_size: int | None = 2048,
+    progress: bool = False,
 ) -> dict[str, float]:
     """Render before/after textures for every frame and light, composite, run the estimator, score IoU.
 
@@ -195,6 +197,7 @@ def crosscheck(
             ``..._{before,after}_prob.png`` (estimator output).
         seed: Monte Carlo seed of frame ``i``'s renders is ``seed + i`` (shared by before and after).
         max_texture_size: longest texture edge handed to Mitsuba.
+        progress: a progress bar over the renders (frames x lights x before/after) on stderr.
 
     Returns:
         The metrics of the module docs.
@@ -217,12 +220,14 @@ def crosscheck(
     }
     out = Path(out_dir) if out_dir is not None else None
     metrics: dict[str, float] = {}
+    shown = bar(desc="Mitsuba cross-check", total=len(lights) * len(textures) * len(frames), unit="render", enabled=progress)
     for light in lights:
         for version, tex in textures.items():
             comps = []
             for i, f in enumerate(frames):
                 scene = mitsuba_scene(mesh, tex, f.K, f.obj2cam, light=light, spp=spp, max_texture_size=None)
                 rgb, alpha = render(scene, seed=seed + i)
+                shown.update()
                 bg = f.background.detach().to(torch.float32)
                 comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
             probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames], iou_fn,
@@ -236,6 +241,7 @@ def crosscheck(
                     atomic_write_bytes(out / light / f"{stem}_{version}.png", encode_png(c))
                     atomic_write_bytes(out / light / f"{stem}_{version}_prob.png", encode_png(p[..., None].expand(*p.shape, 3)))
         metrics[f"crosscheck.{light}.gain"] = metrics[f"crosscheck.{light}.after.iou"] - metrics[f"crosscheck.{light}.before.iou"]
+    shown.close()
     for key in ("before.iou", "after.iou", "gain", "before.success_rate", "after.success_rate"):
         metrics[f"crosscheck.mean.{key}"] = float(np.mean([metrics[f"crosscheck.{l}.{key}"] for l in lights]))
     if nerf_gain is not None:

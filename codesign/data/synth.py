@@ -59,6 +59,7 @@ from torch import Tensor
 from codesign.data.procedural import material_image, mesh_aabb, mesh_texture
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics, invert_pose
+from codesign.progress import bar
 
 __all__ = [
     "Lighting",
@@ -458,6 +459,7 @@ def render_views(
     lighting: Lighting = "flat",
     background: tuple[float, float, float] | list[float] = (0.0, 0.0, 0.0),
     supersample: int = 1,
+    progress: bool = False,
 ) -> ViewDataset:
     """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres.
 
@@ -468,6 +470,7 @@ def render_views(
         seed: rotates the Fibonacci lattice about the axis by a seeded random angle.
         background: colour (3,) in [0, 1] shown where the mask is 0.
         supersample: colour pass at this many times the resolution, averaged in linear light (module docs).
+        progress: a progress bar on stderr (:func:`codesign.progress.bar`).
 
     Returns:
         :class:`ViewDataset` with images (N, H, W, 3) on 8-bit levels (k / 255), masks, z-depths, c2w
@@ -495,7 +498,7 @@ def render_views(
     masks = np.empty((count, h, w), dtype=np.float32)
     depths = np.empty((count, h, w), dtype=np.float32)
     c2ws = torch.empty((count, 4, 4), dtype=torch.float32)
-    for i, d in enumerate(dirs):
+    for i, d in enumerate(bar(dirs, desc="render views", total=count, unit="view", enabled=progress)):
         c2w = look_at(centre + distance * d, centre)
         rgb, masks[i], depths[i] = renderer.render_numpy(K, invert_pose(c2w), supersample=supersample)
         images[i] = _quantise(rgb + (1.0 - masks[i][..., None]) * bg)

@@ -54,6 +54,7 @@ from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import invert_pose, pixel_rays
 from codesign.geometry.lie import se3_exp
 from codesign.render.renderer import FieldFn, render_rays
+from codesign.progress import bar
 
 __all__ = [
     "PoseMode",
@@ -477,6 +478,7 @@ def refine_frame_poses(
     *,
     aabb: Tensor | None = None,
     steps: int = 150,
+    progress: bool = False,
     **kwargs,
 ) -> tuple[list[Frame], dict[str, float]]:
     """Refine the object pose of every frame (:func:`refine_object_pose`), e.g. before co-design.
@@ -484,6 +486,7 @@ def refine_frame_poses(
     Args:
         frames: frames with ``image`` (the photo with the object) whose ``obj2cam`` may be noisy.
         aabb, steps, kwargs: passed to :func:`refine_object_pose`.
+        progress: a progress bar over the frames on stderr (each takes about a minute on a 2-core CPU).
 
     Returns:
         New frames (same background, intrinsics, mask, image, name) with the refined ``obj2cam``, and a
@@ -497,7 +500,7 @@ def refine_frame_poses(
             "the object pose to; give frames with images or turn object-pose refinement off"
         )
     out, rot, trans = [], [], []
-    for f in frames:
+    for f in bar(frames, desc="refine object poses", unit="frame", enabled=progress):
         T = refine_object_pose(field_fn, f, aabb=aabb, steps=steps, **kwargs).to(f.obj2cam.dtype)
         r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
         rot.append(float(r))
