@@ -5,8 +5,8 @@ The behaviour is measured afresh, not read from what make_zoo.py recorded: the d
 are built through the CLI's own path (``scenes/default.toml`` -> :func:`codesign.pipeline.load_scene` ->
 :func:`~codesign.pipeline.build_frames`), the shipped ONNX models score them through their cards with the one
 success criterion (:func:`~codesign.pipeline.score_frames`, i.e. :func:`codesign.metrics.task_scores`), and a
-can of another label hue is the same scene with the mesh swapped.  These tests never retrain
-(``python estimators/make_zoo.py`` does).
+can of another label hue is the same scene with ``object.mesh = "procedural:can?hue=120&seed=1"``.  These tests
+never retrain (``python estimators/make_zoo.py`` does).
 """
 
 from __future__ import annotations
@@ -49,14 +49,10 @@ def _scene_heldout(hue: float | None = None, label_seed: int = 1):
     import torch._dynamo  # noqa: F401
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from dataclasses import replace
-
-    from codesign.data.procedural import make_can
     from codesign.pipeline import build_frames, load_scene
 
-    scene = load_scene(REPO / "scenes" / "default.toml", need_estimator=False)
-    if hue is not None:
-        scene = replace(scene, mesh=make_can(label_hue_deg=hue, seed=label_seed))
+    mesh = {} if hue is None else {"object": {"mesh": f"procedural:can?hue={hue:g}&seed={label_seed}"}}
+    scene = load_scene(REPO / "scenes" / "default.toml", mesh, need_estimator=False)
     frames = build_frames(scene).heldout
     return scene.mesh, frames
 
