@@ -37,15 +37,18 @@ photos from scikit-image, and the toy estimator `zoo:tinyseg_miss`, a frozen seg
 4. optimise a zero-initialised perturbation field of the can's colour for a few steps,
 5. score again and measure the size of the change (CIEDE2000 on object pixels).
 
-With `CODESIGN_NB_SMALL=1` (as the tests run it) every size is tiny and the NeRF is barely trained, so the
-numbers only show that the pipeline runs; unset it for realistic sizes (minutes on a CPU).''',
+Every step goes through the same functions and scene settings as `codesign optimize scenes/default.toml`
+(`codesign.pipeline`: `load_scene`, `build_frames`, `views_matching_frames`, `scene_views`, `train_base`, ...),
+so with the same settings the notebook gets the CLI's numbers. With `CODESIGN_NB_SMALL=1` (as the tests run it)
+every size is tiny and the NeRF is barely trained, so the numbers only show that the pipeline runs; unset it for
+the CLI's own settings (a few minutes on a CPU).''',
     SETUP + '''
 import matplotlib.pyplot as plt
 import torch
 
 import codesign
-from codesign.data.synth import render_views
 from codesign.fields.perturbation import PerturbedField
+from codesign.pipeline import scene_views, views_matching_frames
 from codesign.render.renderer import render_image
 
 _ = torch.manual_seed(0)
@@ -57,18 +60,21 @@ if SMALL:
         "optimize": {"steps": 12, "batch_frames": 2, "jitter_variants": 1, "rays_per_step": 512},
     }
 else:
-    overrides = {"train": {"max_seconds": 120.0}, "optimize": {"steps": 150}}
+    overrides = {}  # scenes/default.toml as `codesign optimize` reads it
 scene = codesign.load_scene(codesign.DEFAULT_SCENE, overrides)
+estimator = codesign.load_scene_estimator(scene)
+frames = codesign.build_frames(scene)
+# As the CLI does: enlarge the views when the frames see the object more finely ([views] match_frames).
+scene, footprint = views_matching_frames(scene, frames.train + frames.heldout, quiet=True)
 print(scene.cfg.views, scene.cfg.train, sep="\\n")''',
     '''md:## 1 · The base NeRF
 
-`train_base` renders the object's views (pyrender) unless we hand them in; we render them ourselves so we can
-look at a held-out one afterwards. Every `heldout_every`-th view is held out.''',
-    '''v = scene.cfg.views
-views = render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg,
-                     distance=v.distance, layout=v.layout, seed=scene.cfg.scene.seed)
+`train_base` renders the object's views (pyrender) unless we hand them in; we render them with `scene_views`,
+as `train_base` would (the scene's `[views]`: supersampling, size), to look at a held-out one afterwards.
+Every `heldout_every`-th view is held out.''',
+    '''views = scene_views(scene)
 base, base_metrics = codesign.train_base(scene, None, quiet=True, views=views)
-aabb = base.field.aabb
+aabb = base.field.aabb if hasattr(base.field, "aabb") else scene.aabb
 for key in ("base.train.steps", "base.heldout.psnr", "base.heldout.psnr_full", "timing.train_s"):
     print(f"{key:24s} {base_metrics[key]:.3f}")''',
     '''i = 0  # view 0 is held out (0 % heldout_every == 0)
@@ -86,9 +92,8 @@ plt.show()''',
 
 Frames are background photos with the object's pose; the optimiser sees the train frames only, the scores
 below are on held-out frames (other photos, other poses).''',
-    '''frames = codesign.build_frames(scene)
-estimator = codesign.load_scene_estimator(scene)
-print(f"{len(frames.train)} optimisation frames, {len(frames.heldout)} held-out frames")
+    '''train_frames = frames.train[: scene.cfg.optimize.max_train_frames or None]
+print(f"{len(train_frames)} optimisation frames, {len(frames.heldout)} held-out frames")
 print("estimator:", estimator.card.name, "| ONNX vs converted torch, max |diff|:", getattr(estimator, "parity", None))
 
 before_img, before = codesign.heldout_scores(scene, base, aabb, frames.heldout, estimator)
@@ -97,7 +102,7 @@ print("held-out IoU before:", before["iou"].round(3), "mean", float(before["iou"
 
 A fresh perturbation field (exactly zero at the start) is optimised for the task loss plus the budget on its
 size; only its colour changes, the geometry stays the base NeRF's.''',
-    '''pert, opt_metrics, history = codesign.optimise_perturbation(scene, base, aabb, frames.train, estimator,
+    '''pert, opt_metrics, history = codesign.optimise_perturbation(scene, base, aabb, train_frames, estimator,
                                                            quiet=True, heldout=frames.heldout)
 print({k: opt_metrics[k] for k in ("optimize.steps", "timing.optimize_s")})
 print(f"loss {history[0]['loss']:.4f} at the first step -> {history[-1]['loss']:.4f} at the last")
@@ -284,29 +289,28 @@ NB03 = [
 
 The co-design works on NeRF renders; the cross-check asks whether a texture change still matters when the
 mesh is rendered physically based (Mitsuba 3) under other lights. Here the "change" is simply a hue shift of
-the can's label (in a real run it is the baked perturbation, see `codesign.bake`), and the estimator is the
-bundled `zoo:tinyseg_miss`.''',
+the can's label (in a real run it is the baked perturbation, see `codesign.bake`). The can, its held-out frames
+and the estimator (the bundled `zoo:tinyseg_miss`) are the default scene's, read through the CLI's config path
+(`codesign.pipeline.load_scene`, `build_frames`, `load_scene_estimator`).''',
     SETUP + '''
 import matplotlib.pyplot as plt
 import torch
 
-from codesign.adapters.registry import load_estimator
-from codesign.config import resolve_path
+import codesign
 from codesign.crosscheck import compare
 from codesign.crosscheck.mitsuba import LIGHTS, available_variant, mitsuba_scene, render
-from codesign.data.frames import make_frames
 from codesign.data.procedural import DEFAULT_LABEL_HUE_DEG, make_can
 
-RES = 64 if SMALL else 128
 SPP = 4 if SMALL else 64
-TEX = 256 if SMALL else 1024
+overrides = {"frames": {"resolution": [64, 64], "per_background": 1}} if SMALL else {}
+scene = codesign.load_scene(codesign.DEFAULT_SCENE, overrides)
 print("Mitsuba variant:", available_variant())  # llvm_ad_rgb with LLVM >= 19, else scalar_rgb''',
     '''md:## 1 · The can, a hue-shifted texture and a frame''',
-    '''mesh = make_can(texture_size=TEX)  # label hue 210 degrees: the blue default
+    '''mesh = scene.mesh  # procedural:can, label hue 210 degrees: the blue default
 texture_before = mesh.visual.material.image
-texture_after = make_can(label_hue_deg=DEFAULT_LABEL_HUE_DEG + 40.0, texture_size=TEX).visual.material.image
-frames = make_frames(mesh, train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:rocket", "skimage:stereo_motorcycle"],
-                     per_background=1 if SMALL else 3, resolution=(RES, RES), distance=(0.3, 0.45), seed=0).heldout
+size = texture_before.size[0]
+texture_after = make_can(label_hue_deg=DEFAULT_LABEL_HUE_DEG + 40.0, texture_size=size).visual.material.image
+frames = codesign.build_frames(scene).heldout
 if SMALL:
     frames = frames[:1]
 fig, ax = plt.subplots(1, 3, figsize=(9, 3))
@@ -334,7 +338,7 @@ plt.show()''',
 
 Before and after share their Monte Carlo seeds, so the gain is not blurred by render noise. With `nerf_gain`
 (the gain measured on NeRF composites in a co-design run) it also reports the transfer ratio.''',
-    '''estimator = load_estimator(resolve_path("zoo:tinyseg_miss", Path.cwd(), what="estimator card"))
+    '''estimator = codesign.load_scene_estimator(scene)
 lights = LIGHTS
 metrics = compare.crosscheck(frames, mesh, texture_before, texture_after, estimator, lights=lights, spp=SPP,
                              seed=0)
@@ -343,7 +347,6 @@ for light in (*lights, "mean"):
     m = {k: metrics[f"crosscheck.{light}.{k}"] for k in ("before.iou", "after.iou", "gain")}
     print(f"{light:18s}{m['before.iou']:12.3f}{m['after.iou']:12.3f}{m['gain']:+9.3f}")''',
 ]
-NB03[1] = NB03[1].replace("import matplotlib.pyplot as plt", "from pathlib import Path\n\nimport matplotlib.pyplot as plt")
 
 # ---------------------------------------------------------------------------------------- 04 pose plug-in
 
@@ -357,7 +360,7 @@ pose gradients pointing the right way early on. Errors are measured after a simi
 
 With `CODESIGN_NB_SMALL=1` the run is a few hundred steps on tiny images: it shows the plumbing, not
 convergence — at that size the poses get *worse* (see section 4). `benchmarks/bench_pose.py` has the full
-protocol and `benchmarks/results/pose_*.json` its measured figures.''',
+protocol and the commands behind the README's pose figures.''',
     SETUP + '''
 import math
 
@@ -365,12 +368,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from codesign.data.procedural import make_can
-from codesign.data.synth import render_views
+import codesign
 from codesign.fields.nerf_mlp import NerfMLP
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.geometry.lie import se3_exp
 from codesign.optim.train import train_field
+from codesign.pipeline import scene_views
 from codesign.pose import CoarseToFine, PoseRefiner, c2f_rho, heldout_psnr, pose_metrics
 
 if SMALL:
@@ -381,9 +384,14 @@ DISTANCE = 0.3  # camera distance from the can's centre (metres)
 NOISE_ROT = 0.05  # rad (about 3 degrees) per rotation component
 NOISE_T = 0.004  # metres per translation component (the can is 0.1 m tall, cameras 0.3 m away)
 _ = torch.manual_seed(0)''',
-    '''md:## 1 · A tiny dataset with noisy camera poses''',
-    '''mesh = make_can()
-views = render_views(mesh, count=N_VIEWS, resolution=(RES, RES), distance=DISTANCE, seed=0)
+    '''md:## 1 · A tiny dataset with noisy camera poses
+
+The default scene's views (its `[views]` settings, supersampling included, through `scene_views` as
+`codesign train` renders them), fewer and smaller.''',
+    '''scene = codesign.load_scene(codesign.DEFAULT_SCENE,
+                            {"views": {"count": N_VIEWS, "resolution": [RES, RES], "distance": DISTANCE}})
+mesh = scene.mesh
+views = scene_views(scene)
 true_c2w = views.c2w.clone()
 g = torch.Generator().manual_seed(1)
 xi = torch.cat([torch.randn(N_VIEWS, 3, generator=g) * NOISE_T, torch.randn(N_VIEWS, 3, generator=g) * NOISE_ROT], -1)

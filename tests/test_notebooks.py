@@ -36,6 +36,22 @@ def test_every_notebook_is_listed_and_stored_without_outputs():
         assert all(not c.outputs and c.execution_count is None for c in code), f"{name}: stored outputs; clear them"
 
 
+def test_notebooks_build_the_scene_through_the_cli_config_path():
+    """The notebooks make views and frames as ``codesign optimize`` does (scene file -> codesign.pipeline), not with
+    their own calls and settings: a notebook that rendered its own views without the scene's supersampling got
+    other numbers than the CLI."""
+    own = ("render_views(", "make_frames(", "resolve_path(")
+    for name in NAMES:
+        code = "\n".join(c.source for c in nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4).cells
+                         if c.cell_type == "code")
+        assert not [o for o in own if o in code], f"{name}: builds its own scene ({[o for o in own if o in code]})"
+    quick = "\n".join(c.source for c in nbformat.read(NOTEBOOKS / "01_quickstart.ipynb", as_version=4).cells
+                       if c.cell_type == "code")
+    for step in ("load_scene(codesign.DEFAULT_SCENE", "build_frames(scene)", "views_matching_frames(scene",
+                 "scene_views(scene)", "train_base(scene", "load_scene_estimator(scene)"):
+        assert step in quick, f"01_quickstart does not call {step}...)"
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, tmp_path, monkeypatch):
     from jupyter_client.kernelspec import NoSuchKernel, KernelSpecManager
