@@ -6,7 +6,7 @@ onnxruntime queries (:mod:`codesign.adapters.blackbox`), with full-resolution di
 directions drawn at 1/4 resolution (downsample 4). Prints a table (and writes JSON with ``--out``); timings are
 wall-clock on whatever machine runs it (noisy on a shared CPU).
 
-    python benchmarks/bench_blackbox.py [--size 32] [--out benchmarks/results/blackbox.json]
+    python benchmarks/bench_blackbox.py [--size 32] [--out OUT.json]
 """
 
 from __future__ import annotations

@@ -16,8 +16,9 @@
 Datasets: the real YCB soup can (``../shared``; skipped when absent) and the default procedural can, both
 rendered with pyrender at 128x128 from 100 directions; every 8th view is held out (13), 87 train.
 
-Usage:
-    .venv/bin/python benchmarks/bench_nerf.py --seconds 180 --out benchmarks/results
+Usage (results go to ``--out DIR``, by default the ``results`` folder beside this script, which git ignores;
+copy what a figure cites into ``benchmarks/figures/``):
+    .venv/bin/python benchmarks/bench_nerf.py --seconds 180
     .venv/bin/python benchmarks/bench_nerf.py --seconds 20 --datasets default --quick   # smoke run
     .venv/bin/python benchmarks/bench_nerf.py --parts sr --sr-seconds 60                # (c) only
 

@@ -31,7 +31,9 @@ the reported field is trained afresh on all views at the final poses. ``--field 
 pipeline's base field (with ``--random-background --occupancy`` trained as ``codesign train`` trains it);
 ``--res 128 --distance 0.3 --supersample 2`` are the default scene's views.
 
-Parts (``--parts``, default all, each printed and written to ``benchmarks/results/pose_<part>.json``):
+Parts (``--parts``, default all, each printed and written to ``pose_<part><suffix>.json`` in the ``results``
+folder beside this script, ``RESULTS`` below; git ignores it, so none of the figures below has a committed
+result file):
 
 * ``true``   — the field trained on the true poses (reference for held-out PSNR); then object-pose refinement
   on ``--obj-res`` px scene frames from ``--obj-rot`` deg / ``--obj-trans`` m noise with that field
@@ -76,7 +78,7 @@ The default scene's views at BARF's noise (~25 min on 2 cores for the three part
 and with cross-fitting after the polish (``--parts joint``, ~50 min more; ``--parts noc2f`` for the ablation,
 ~75 min): ``--cross-fit 3 --spin-rounds 2 --suffix _scene128_cf``. Identifiability of the true and of those
 refined poses (~17 min with the default ``--ident-spin-span 20``): the same scene options with ``--parts ident
---ident-rays 2048 --ident-from benchmarks/results/pose_joint_scene128_cf.json --suffix _scene128``. Measured:
+--ident-rays 2048 --ident-from RESULTS/pose_joint_scene128_cf.json --suffix _scene128``. Measured:
 held-out residual variance 2.16e-3 (true fields, true poses) vs 2.21e-3 (refined fields, refined poses) below
 55 deg, 1.69e-3 vs 1.60e-3 above (each field scores the other configuration at ~4.8e-3); spin margin median
 0.60 below 55 deg and 0.08 above at the true poses, Spearman -0.39 between margin and refined error.

@@ -24,7 +24,7 @@ Goals: >= 95 % registered, median rotation error <= 0.5 deg, centre error <= 1 %
 PSNR on recovered poses within 1 dB of true poses.
 
 Usage:
-    .venv/bin/python benchmarks/bench_sfm.py --out benchmarks/results/sfm.json
+    .venv/bin/python benchmarks/bench_sfm.py --out OUT.json
     .venv/bin/python benchmarks/bench_sfm.py --train-steps 250 --train-seconds 500 --train-res 128 --batch-rays 2048 --no-occupancy
     .venv/bin/python benchmarks/bench_sfm.py --train-steps 600 --train-res 128 --batch-rays 2048   # occupancy on
     .venv/bin/python benchmarks/bench_sfm.py --count 20 --res 160 --train-seconds 0   # poses only
