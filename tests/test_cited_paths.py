@@ -34,7 +34,7 @@ def _docstrings(source: str) -> list[str]:
 
 def _texts(tracked: list[str]) -> dict[str, str]:
     """Where paths are cited: Markdown files, notebooks' Markdown cells, notebook sources' Markdown strings,
-    and the docstrings of every tracked Python file."""
+    and the docstrings of every tracked Python file outside tests/."""
     out: dict[str, str] = {}
     for rel in tracked:
         path = REPO / rel
@@ -45,7 +45,7 @@ def _texts(tracked: list[str]) -> dict[str, str]:
         elif rel.endswith(".ipynb"):
             cells = json.loads(path.read_text(encoding="utf-8"))["cells"]
             out[rel] = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
-        elif rel.endswith(".py"):
+        elif rel.endswith(".py") and not rel.startswith("tests/"):  # tests name such paths to check them
             source = path.read_text(encoding="utf-8")
             parts = _docstrings(source)
             if rel.startswith("notebooks/"):  # notebook builders: their Markdown cells are 'md:' strings
