@@ -17,8 +17,9 @@ each sweep trained, Ray's overhead per trial (from its inputs being ready to its
 end to the driver holding its result: ``summary.json``'s ``timing.overhead_s``), and whether each trial's
 metrics.json equals the sequential run's with the same overrides and seed: every numeric key (lists element by
 element) but ``timing.*`` and the throughput figures (``*_per_s``), to float noise (``--rtol``/``--atol``).
-Trials on fewer threads than the sequential runs sum in another order, so their figures may drift a little
-further than float noise; the comparison says which trials ran on how many threads. ``--quick``: tiny settings
+Trials on fewer threads than the sequential runs sum in another order, and their figures drift further than
+float noise (0.4 % in ΔE2000 in a --quick run here): so the first trial is also run once more as ``codesign optimize`` with
+``OMP_NUM_THREADS`` set to the 2-at-once sweep's threads per trial, and compared with that sweep's trial. ``--quick``: tiny settings
 (40 views at 64 px, 40 base steps, 5 co-design steps, one frame per photo), a check that it all runs.
 """
 
@@ -43,8 +44,8 @@ QUICK = {"views": {"count": 40, "resolution": [64, 64], "supersample": 1}, "fram
          "optimize": {"steps": 5}}
 
 
-def _cli(args: list[str], log: Path) -> tuple[float, int]:
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl", PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+def _cli(args: list[str], log: Path, **env_extra: str) -> tuple[float, int]:
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", **env_extra)
     t0 = time.perf_counter()
     with log.open("w") as f:
         rc = subprocess.run([sys.executable, "-m", "codesign.cli", *args], cwd=REPO, env=env, stdout=f,
@@ -99,6 +100,59 @@ def compare(trial: dict, ref: dict, rtol: float, atol: float) -> dict:
             "max_rel_diff": worst}
 
 
+def summarise_sweep(out: Path, conc: int, cpus: int, wall: float, seq_wall: float, seq_metrics: dict,
+                    same_threads: tuple[str, dict] | None, rtol: float, atol: float) -> dict:
+    """One sweep's figures from its folder: bases trained, overhead per trial, metrics against the sequential
+    runs' (and, with ``same_threads`` = (trial id, metrics), that trial against a run on as many threads)."""
+    summary = json.loads((out / "summary.json").read_text())
+    meta = json.loads((out / "sweep.json").read_text())
+    bases = sorted(p.name for p in (out / "bases").iterdir())
+    trained = sum((out / "logs" / f"base-{b}.log").read_text().count(": ok in ") for b in bases)
+    rows = []
+    for e in summary:
+        t = e.get("timing") or {}
+        row = {"id": e["id"], "status": e["status"], "error": e["error"], "wall_s": t.get("wall_s"),
+               "overhead_s": t.get("overhead_s"), "threads": t.get("threads"),
+               "metrics": compare(e["metrics"] or {}, seq_metrics.get(e["id"], {}), rtol, atol)}
+        if same_threads is not None and e["id"] == same_threads[0]:
+            row["metrics_same_threads"] = compare(e["metrics"] or {}, same_threads[1], rtol, atol)
+        rows.append(row)
+    overheads = [r["overhead_s"] for r in rows if r["overhead_s"] is not None]
+    return {
+        "max_concurrent": conc, "cpus_per_trial": cpus, "wall_s": wall, "speedup_vs_sequential": seq_wall / wall,
+        "ray_init_s": meta["ray"]["init_s"], "bases": len(bases), "bases_trained": trained,
+        "overhead_per_trial_s": {"median": statistics.median(overheads) if overheads else None,
+                                 "max": max(overheads) if overheads else None},
+        "all_ok": all(r["status"] == "ok" for r in rows),
+        "metrics_equal_sequential": all(r["metrics"]["equal"] for r in rows),
+        "metrics_equal_same_threads": [r["metrics_same_threads"]["equal"] for r in rows if "metrics_same_threads" in r],
+        "trials": rows,
+    }
+
+
+def print_table(seq_wall: float, n_seq: int, sweeps: dict) -> None:
+    print("| run | wall s | speed-up | bases trained | Ray start s | overhead/trial s (median, max) | metrics = sequential |")
+    print("| --- | ---: | ---: | ---: | ---: | --- | --- |")
+    print(f"| 4 x codesign optimize, one after another | {seq_wall:.1f} | 1.00 | {n_seq} | – | – | – |")
+    for name, s in sweeps.items():
+        o = s["overhead_per_trial_s"]
+        eq = "yes" if s["metrics_equal_sequential"] else "no (max rel. diff " + \
+            f"{max(r['metrics']['max_rel_diff'] for r in s['trials']):.2g})"
+        print(f"| codesign sweep, {s['max_concurrent']} at once ({s['cpus_per_trial']} CPUs each) | {s['wall_s']:.1f} | "
+              f"{s['speedup_vs_sequential']:.2f} | {s['bases_trained']} | {s['ray_init_s']:.1f} | "
+              f"{o['median']:.2f}, {o['max']:.2f} | {eq} |")
+    for name, s in sweeps.items():
+        for r in s["trials"]:
+            m = r["metrics"]
+            if not m["equal"]:
+                print(f"  {name} {r['id']} ({r['threads']} threads): differ {m['differ'][:6]} missing {m['missing'][:6]}")
+            if "metrics_same_threads" in r:
+                same = r["metrics_same_threads"]
+                print(f"  {name} {r['id']} against codesign optimize on {r['threads']} thread(s): "
+                      + ("equal" if same["equal"] else f"differ {same['differ'][:6]} missing {same['missing'][:6]}")
+                      + f" ({same['keys_compared']} keys, max rel. diff {same['max_rel_diff']:.2g})")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path, default=REPO / "scenes" / "default.toml")
@@ -151,6 +205,16 @@ def main(argv=None) -> int:
                     "train_s": seq_metrics[tid]["timing"]["train_s"], "total_s": seq_metrics[tid]["timing"]["total_s"]})
         print(f"sequential {tid}: {wall:.1f} s", flush=True)
     seq_wall = time.perf_counter() - t_seq
+    # The first of them once more on the threads a trial of the 2-at-once sweep gets: what its metrics should equal.
+    lam0, seed0 = combos[0]
+    half = max(1, ncpu // 2)
+    tid0 = trial_id({"optimize.lam": lam0}, seed0)
+    ref_dir = work / f"sequential_threads{half}" / tid0
+    _, rc = _cli(["optimize", str(scene), "--out", str(ref_dir), "--seed", str(seed0), "--set", f"optimize.lam={lam0}",
+                  "--quiet"], work / f"sequential_threads{half}-{tid0}.log", OMP_NUM_THREADS=str(half))
+    if rc != 0:
+        raise SystemExit(f"codesign optimize failed (exit {rc}); see {work / f'sequential_threads{half}-{tid0}.log'}")
+    ref_half = json.loads((ref_dir / "metrics.json").read_text())
 
     # 2. The same four as a sweep, one and two at a time.
     sweeps = {}
@@ -164,25 +228,9 @@ def main(argv=None) -> int:
                         work / f"sweep_c{conc}.log")
         if rc != 0:
             raise SystemExit(f"codesign sweep failed (exit {rc}); see {work / f'sweep_c{conc}.log'}")
-        summary = json.loads((out / "summary.json").read_text())
-        meta = json.loads((out / "sweep.json").read_text())
-        bases = sorted(p.name for p in (out / "bases").iterdir())
-        trained = sum((out / "logs" / f"base-{b}.log").read_text().count(": ok in ") for b in bases)
-        rows = []
-        for e in summary:
-            t = e.get("timing") or {}
-            cmp = compare(e["metrics"] or {}, seq_metrics.get(e["id"], {}), args.rtol, args.atol)
-            rows.append({"id": e["id"], "status": e["status"], "error": e["error"], "wall_s": t.get("wall_s"),
-                         "overhead_s": t.get("overhead_s"), "threads": t.get("threads"), "metrics": cmp})
-        overheads = [r["overhead_s"] for r in rows if r["overhead_s"] is not None]
-        sweeps[f"concurrent_{conc}"] = {
-            "max_concurrent": conc, "cpus_per_trial": cpus, "wall_s": wall, "speedup_vs_sequential": seq_wall / wall,
-            "ray_init_s": meta["ray"]["init_s"], "bases": len(bases), "bases_trained": trained,
-            "overhead_per_trial_s": {"median": statistics.median(overheads) if overheads else None,
-                                     "max": max(overheads) if overheads else None},
-            "all_ok": all(r["status"] == "ok" for r in rows),
-            "metrics_equal_sequential": all(r["metrics"]["equal"] for r in rows), "trials": rows,
-        }
+        same = (tid0, ref_half) if cpus == half and cpus != ncpu else None
+        sweeps[f"concurrent_{conc}"] = summarise_sweep(out, conc, cpus, wall, seq_wall, seq_metrics, same,
+                                                     args.rtol, args.atol)
         print(f"sweep, {conc} at once: {wall:.1f} s", flush=True)
 
     doc = {
@@ -194,21 +242,7 @@ def main(argv=None) -> int:
         "sequential": {"wall_s": seq_wall, "runs": seq}, "sweeps": sweeps,
     }
     print()
-    print("| run | wall s | speed-up | bases trained | Ray start s | overhead/trial s (median, max) | metrics = sequential |")
-    print("| --- | ---: | ---: | ---: | ---: | --- | --- |")
-    print(f"| 4 x codesign optimize, one after another | {seq_wall:.1f} | 1.00 | {len(seq)} | – | – | – |")
-    for name, s in sweeps.items():
-        o = s["overhead_per_trial_s"]
-        eq = "yes" if s["metrics_equal_sequential"] else "no (max rel. diff " + \
-            f"{max(r['metrics']['max_rel_diff'] for r in s['trials']):.2g})"
-        print(f"| codesign sweep, {s['max_concurrent']} at once ({s['cpus_per_trial']} CPUs each) | {s['wall_s']:.1f} | "
-              f"{s['speedup_vs_sequential']:.2f} | {s['bases_trained']} | {s['ray_init_s']:.1f} | "
-              f"{o['median']:.2f}, {o['max']:.2f} | {eq} |")
-    for name, s in sweeps.items():
-        for r in s["trials"]:
-            m = r["metrics"]
-            if not m["equal"]:
-                print(f"  {name} {r['id']} ({r['threads']} threads): differ {m['differ'][:6]} missing {m['missing'][:6]}")
+    print_table(seq_wall, len(seq), sweeps)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2) + "\n")
