@@ -885,12 +885,15 @@ def _figure(rows: list[tuple[int, dict]], title: str) -> str:
         for n, x, y in pts:
             ax.annotate(str(n), (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
         front = _front([(x, y) for _, x, y in pts])
-        ax.step([p[0] for p in front], [p[1] for p in front], where="post", color="C1", lw=1.2, label="front")
+        ax.step([p[0] for p in front], [p[1] for p in front], where="post", color="C1", lw=1.2, marker="o",
+                mfc="none", ms=9, label="front")
         ax.set_xlabel("mean ΔE2000 of the change")
         ax.set_ylabel(label)
+        ax.set_ylim(-0.03, 1.03)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
