@@ -172,11 +172,12 @@ def synth(
     seed: Seed = None,
     set_: Sets = None,
     force: Force = False,
+    quiet: Quiet = False,
 ) -> None:
     """Mesh → posed views (transforms.json with masks and depth) and scene frames (frames.json)."""
     from codesign import pipeline
 
-    path = pipeline.run_synth(scene, out=out, force=force, **_overrides(seed, mesh, None, set_))
+    path = pipeline.run_synth(scene, out=out, force=force, quiet=quiet, **_overrides(seed, mesh, None, set_))
     typer.echo(f"dataset: {path}")
 
 

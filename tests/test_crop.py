@@ -184,3 +184,61 @@ def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(t
         sides.append(obj.window)
     assert sides[0] == sides[1] == 32  # 1.5 x the ball's ~20 px box, rounded up to a multiple of 8
     assert seen == [(32, 32), (32, 32)]  # the network read the window, not the frame
+
+
+def test_frames_larger_than_the_network_input_reach_it_resized_exactly(tmp_path: Path):
+    """A fixed-size estimator on 128x96 frames (input 32x32): a step feeds it resize(before) + the resized
+    change over the rendered box, which equals the card's resize of the whole composite; the segmentation loss
+    is taken at the network's size."""
+    from codesign.fields.perturbation import PerturbationField
+    from codesign.objectives import task_loss
+    from codesign.optim.constraints import Budget
+    from codesign.optim.problem import CodesignObjective
+    from tests._fields_standin import AABB, Ball, make_frame
+
+    est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "size = [32, 32]"))
+    seen, predict = [], est.predict
+    est.predict = lambda x, **kw: (seen.append(x.detach().clone()), predict(x, **kw))[1]
+    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2)
+    with torch.no_grad():
+        for g in pert.grids:
+            g.copy_(torch.randn(g.shape, generator=torch.Generator().manual_seed(5)))
+    shapes = []
+    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=[make_frame(128, 96, shift_x=0.1, seed=1)],
+                            estimator=est, task_loss=lambda out, t: (shapes.append(tuple(t.shape)), task_loss("bce", out, t))[1],
+                            budget=Budget(), aabb=AABB, renderer_kwargs={"n_samples": 16}, batch_frames=1,
+                            pose_jitter_deg=0.0, pose_jitter_m=0.0)
+    assert obj.resize_ops is not None
+    loss, _ = obj(0, torch.Generator().manual_seed(0))
+    loss.backward()
+    composite = obj.variants[0].cache.render(pert.delta_rgb).image.detach()
+    expect = est.network_input(composite.permute(2, 0, 1)[None])
+    torch.testing.assert_close(seen[0], expect, atol=1e-5, rtol=0)
+    assert shapes == [(1, 32, 32)]
+    assert any(float(g.grad.abs().sum()) > 0 for g in pert.grids)
+
+
+def test_the_budget_reads_the_same_pixels_from_the_render_box_as_from_the_frame():
+    """The change is measured on the object's box cut from each render's patch (no frame-sized gradient): the
+    same tensors crop_to_masks cuts from the whole composites."""
+    from codesign.fields.perturbation import PerturbationField
+    from codesign.optim.problem import CodesignObjective, _budget_crops, crop_to_masks
+    from codesign.optim.constraints import Budget
+    from tests._fields_standin import AABB, Ball, make_frame
+
+    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2)
+    with torch.no_grad():
+        for g in pert.grids:
+            g.copy_(torch.randn(g.shape, generator=torch.Generator().manual_seed(2)))
+    frames = [make_frame(96, 64, shift_x=s, seed=i) for i, s in enumerate((-0.3, 0.2))]
+    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=lambda x: x[:, 0],
+                            task_loss=lambda o, t: o.mean(), budget=Budget(), aabb=AABB,
+                            renderer_kwargs={"n_samples": 16}, batch_frames=2, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+    gen = torch.Generator().manual_seed(0)
+    renders = [obj._render(v, gen) for v in obj.variants]
+    got = _budget_crops(obj.variants, [r[1] for r in renders])
+    ref = crop_to_masks(torch.stack([v.before for v in obj.variants]), torch.stack([r[0] for r in renders]),
+                        torch.stack([v.silhouette for v in obj.variants]))
+    assert got is not None
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b)

@@ -27,7 +27,7 @@ from typing import Callable, Literal, Sequence
 import torch
 from torch import Tensor, nn
 
-from codesign.data.types import Frame
+from codesign.data.types import Frame, check_no_heldout
 from codesign.geometry.lie import se3_exp
 from codesign.optim.constraints import Budget, BudgetInputs
 from codesign.optim.eot import LightJitter, Photometric, check_finite_image, photometric_jitter, relight_object
@@ -37,16 +37,20 @@ from codesign.render.composite import FrameRender, PixelBox, render_frame
 __all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose", "crop_to_masks"]
 
 
-def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor, boxes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Each image (B, H, W, 3) cut to its mask's bounding box, zero-padded (mask 0) to the largest box.
 
     The budget's per-pixel terms are masked means over the object's pixels, so they are unchanged (exactly), and
     they cost what the object's pixels cost, not the frame's (measured: the ΔE2000 term over whole 640x480
-    frames took 75 % of a step; benchmarks/bench_resolution.py).
+    frames took 75 % of a step; benchmarks/bench_resolution.py). ``boxes`` (B, 4): the masks' boxes where the
+    caller has them (:func:`~codesign.objectives.boxes_from_masks` of ``mask``), else they are found here.
     """
     from codesign.objectives import boxes_from_masks
 
-    boxes, valid = boxes_from_masks(mask)
+    if boxes is None:
+        boxes, valid = boxes_from_masks(mask)
+    else:
+        valid = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     if not bool(valid.all()):
         return before, after, mask
     bx = boxes.long().tolist()
@@ -63,6 +67,31 @@ def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor) -> tuple[Tensor, 
             crops.append(torch.nn.functional.pad(c, pad))
         outs.append(torch.stack(crops))
     return outs[0], outs[1], outs[2]
+
+
+def _pad_stack(crops: list[Tensor], hmax: int, wmax: int) -> Tensor:
+    out = []
+    for c in crops:
+        pad = (0, 0, 0, wmax - c.shape[1], 0, hmax - c.shape[0]) if c.ndim == 3 else (0, wmax - c.shape[1], 0, hmax - c.shape[0])
+        out.append(torch.nn.functional.pad(c, pad))
+    return torch.stack(out)
+
+
+def _budget_crops(variants: Sequence["_Variant"], patches: Sequence[Tensor | None]) -> tuple[Tensor, Tensor, Tensor] | None:
+    """:func:`crop_to_masks` read from each render's box patch (no frame-sized tensor takes a gradient), or
+    None where a variant has no patch or its object box is not inside the rendered box."""
+    cuts = []
+    for var, patch in zip(variants, patches):
+        if patch is None or var.cache is None:
+            return None
+        x1, y1, x2, y2 = (int(v) for v in var.object_box.tolist())
+        b = var.cache.box
+        if x2 <= x1 or y2 <= y1 or x1 < b.u0 or y1 < b.v0 or x2 > b.u1 or y2 > b.v1:
+            return None
+        cuts.append((var.before[y1:y2, x1:x2], patch[y1 - b.v0 : y2 - b.v0, x1 - b.u0 : x2 - b.u0],
+                     var.silhouette[y1:y2, x1:x2]))
+    hmax, wmax = max(c[0].shape[0] for c in cuts), max(c[0].shape[1] for c in cuts)
+    return tuple(_pad_stack([c[k] for c in cuts], hmax, wmax) for k in range(3))  # type: ignore[return-value]
 
 
 def jitter_pose(obj2cam: Tensor, rot_deg: float, trans_m: float, generator: torch.Generator) -> Tensor:
@@ -119,6 +148,8 @@ class _Variant:
     object_box: Tensor | None = None  # (4,) xyxy box of the object's silhouette (estimators that crop around it)
     silhouette: Tensor | None = None  # (H, W) the object's pixels: where the budget measures the change
     window: PixelBox | None = None  # crop_scale: the frame's pixels this variant keeps (its tensors are cut to it)
+    before_net: Tensor | None = None  # (3, h, w) ``before`` at the network's input size (frames larger than it)
+    target_net: Tensor | None = None  # (h, w) the target at that size (segmentation)
 
 
 class CodesignObjective:
@@ -183,10 +214,7 @@ class CodesignObjective:
     ) -> None:
         if not frames:
             raise ValueError("co-design needs at least one optimisation frame")
-        held = {id(f) for f in heldout} | {f.name for f in heldout if f.name}
-        leaked = [f.name for f in frames if id(f) in held or (f.name and f.name in held)]
-        if leaked:
-            raise ValueError(f"held-out frames must never be optimised on; found {leaked[:3]} among the optimisation frames")
+        check_no_heldout(frames, heldout)
         mode = getattr(perturbation, "mode", "colour")
         if use_cache and mode != "colour":
             use_cache = False  # geometry changes: the cache would be stale
@@ -236,6 +264,7 @@ class CodesignObjective:
         self.window = self._window_side() if self.crop_scale > 0 and self.use_cache else 0
         if self.window:
             self.variants = [self._to_window(v, self.window) for v in self.variants]
+        self.resize_ops = None if self.window else self._network_resize()
 
     @torch.no_grad()
     def _prepare(self, frame: Frame, jittered: bool) -> _Variant | None:
@@ -316,6 +345,50 @@ class CodesignObjective:
                        normals=normals, silhouette=var.silhouette[rows, cols], object_box=var.object_box - shift,
                        window=win)
 
+    def _network_resize(self) -> tuple[Tensor, Tensor] | None:
+        """(Ry (h, H), Rx (w, W)): the card's resize of a whole frame (H, W) to the network's input (h, w) as two
+        matrices, ``resize(img) = Ry @ img @ Rx^T`` per channel (the antialiased bilinear resize is separable;
+        read off by resizing identity matrices), or None where frames are already at the network's size.
+
+        A step changes only the rendered box, so its network input is ``resize(before)`` (made once per
+        variant) plus ``Ry[:, box rows] @ (after − before)[box] @ Rx[:, box cols]^T``: exact, and it costs the
+        box, not the frame. The segmentation loss is then taken at the network's output size, against the
+        target resized once per variant (area, > 0.5), not on maps upsampled to the frame.
+        """
+        est = self.estimator
+        if not (hasattr(est, "network_input") and hasattr(est, "predict")) or getattr(est, "crops", False) \
+                or self.crop_scale > 0 or not self.use_cache or getattr(est, "card", None) is None:
+            return None
+        h, w = self.variants[0].before.shape[:2]
+        if any(v.before.shape[:2] != (h, w) for v in self.variants):
+            return None
+        from codesign.adapters.preprocessing import _resize, network_size
+
+        nh, nw = network_size(est.card.input, h, w)
+        if (nh, nw) == (h, w):
+            return None
+        dt = self.variants[0].before.dtype
+        # (A side of 1 takes another kernel path in torch's antialiased resize: give the other side 2 pixels.)
+        ry = _resize(torch.eye(h, dtype=dt)[None, :, :, None].expand(1, h, h, 2), (nh, 2))[0, :, :, 0].T.contiguous()
+        rx = _resize(torch.eye(w, dtype=dt)[None, :, None, :].expand(1, w, 2, w), (2, nw))[0, :, 0, :].T.contiguous()
+        for v in self.variants:
+            v.before_net = _resize(v.before.permute(2, 0, 1)[None], (nh, nw))[0]
+            if self.task == "segmentation":
+                area = torch.nn.functional.interpolate(v.target[None, None], size=(nh, nw), mode="area")[0, 0]
+                v.target_net = (area > 0.5).to(v.target.dtype)
+        return ry, rx
+
+    def _network_images(self, variants: list[_Variant], patches: list[Tensor]) -> Tensor:
+        """(B, 3, h, w) the network's input of each composite: ``resize(before) + resize(after − before)``, the
+        second over the rendered box only (:meth:`_network_resize`); ``patches``: the composites inside it."""
+        ry, rx = self.resize_ops
+        out = []
+        for var, patch in zip(variants, patches):
+            rows, cols = var.cache.box.slices
+            d = (patch - var.before[rows, cols]).to(ry.dtype)  # (bh, bw, 3)
+            out.append(var.before_net + torch.einsum("iy,yxc,jx->cij", ry[:, rows], d, rx[:, cols]))
+        return torch.stack(out)
+
     def _normals(self, cache: FrameCache, frame: Frame) -> Tensor:
         """(h, w, 3) camera-space unit normals in the cache's box: minus the base density's gradient at the kept
         samples, weighted by their compositing weights (0 where the ray kept nothing)."""
@@ -332,14 +405,17 @@ class CodesignObjective:
         pix = pix / pix.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return pix.reshape(cache.box.height, cache.box.width, 3).detach()
 
-    def _render(self, var: _Variant, gen: torch.Generator) -> tuple[Tensor, Tensor | None, Tensor | None]:
-        """(image (H, W, 3), Δ at samples or None, their weights or None)."""
+    def _render(self, var: _Variant, gen: torch.Generator) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+        """(image (H, W, 3), the composite inside the cache's box (h, w, 3) or None, Δ at samples or None, their
+        weights or None). Steps that only need the box read the patch: the frame-sized image then takes no
+        gradient (a frame-sized zero gradient per image was a third of a 640x480 step)."""
         if var.cache is not None:
             out = var.cache.render(self.perturbation.delta_rgb)
-            image = out.image
+            image, patch = out.image, out.patch
             if var.normals is not None:
                 image = relight_object(image, out.rgb, out.opacity, var.normals, out.box.slices, self.lighting.draw(gen))
-            return image, out.delta, out.weights
+                patch = image[out.box.slices]
+            return image, patch, out.delta, out.weights
         frame = var.frame
         if any(j > 0 for j in self.pose_jitter):
             frame = replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen))
@@ -351,20 +427,21 @@ class CodesignObjective:
         fr = render_frame(self.perturbed, frame, aabb=self.aabb, renderer_kwargs=self.rkw, rays_subset=subset,
                           last_full=var.last_full, mode=self.composite, generator=gen)
         if fr.empty:
-            return var.before, None, None
-        return fr.image, None, None
+            return var.before, None, None, None
+        return fr.image, None, None, None
 
     def __call__(self, step: int, generator: torch.Generator) -> tuple[Tensor, dict[str, float]]:
         n = len(self.variants)
         k = min(self.batch_frames, n)
         pick = torch.randperm(n, generator=generator)[:k].tolist()
-        images, befores, targets, deltas, weights, obj_boxes, sils = [], [], [], [], [], [], []
+        images, patches, befores, targets, deltas, weights, obj_boxes, sils = [], [], [], [], [], [], [], []
         for i in pick:
             var = self.variants[i]
             obj_boxes.append(var.object_box)
             sils.append(var.silhouette)
-            img, delta, w = self._render(var, generator)
+            img, patch, delta, w = self._render(var, generator)
             images.append(img)
+            patches.append(patch)
             befores.append(var.before)
             targets.append(var.target)
             if delta is not None:
@@ -380,15 +457,24 @@ class CodesignObjective:
             # noise is then drawn at the network's resolution, the pixels the model reads) costs the network's
             # pixels, not the frame's. Identity when the frames are already at the network's size.
             hw = tuple(x.shape[-2:])
-            x = self.photometric(self.estimator.network_input(x), generator)
-            if self.crop_scale > 0 and not self.window:  # (windowed variants already are the crop)
-                from codesign.adapters.crop import predict_on_crops
-
-                out = predict_on_crops(self.estimator, x, torch.stack(obj_boxes), scale=self.crop_scale)
-            elif getattr(self.estimator, "crops", False):
-                out = predict(x, boxes=torch.stack(obj_boxes))
+            if self.resize_ops is not None:  # frames larger than the network's input (_network_resize)
+                picked = [self.variants[i] for i in pick]
+                x = self.photometric(self._network_images(picked, patches), generator)
+                if self.task == "segmentation":  # the loss at the network's output size
+                    target = torch.stack([v.target_net for v in picked])
+                    out = predict(x)
+                else:
+                    out = predict(x, out_size=hw)
             else:
-                out = predict(x, out_size=hw)
+                x = self.photometric(self.estimator.network_input(x), generator)
+                if self.crop_scale > 0 and not self.window:  # (windowed variants already are the crop)
+                    from codesign.adapters.crop import predict_on_crops
+
+                    out = predict_on_crops(self.estimator, x, torch.stack(obj_boxes), scale=self.crop_scale)
+                elif getattr(self.estimator, "crops", False):
+                    out = predict(x, boxes=torch.stack(obj_boxes))
+                else:
+                    out = predict(x, out_size=hw)
         else:
             x = self.photometric(x, generator)
             out = predict(x) if predict is not None else self.estimator(x)
@@ -399,7 +485,10 @@ class CodesignObjective:
             pts = self._probe_points(generator)
             delta, wts = self.perturbation.delta_rgb(pts), None
         # The change is measured on the whole object, whatever the estimator is asked to find on it.
-        b_crop, a_crop, s_crop = crop_to_masks(before, after, torch.stack(sils))
+        picked = [self.variants[i] for i in pick]
+        crops = _budget_crops(picked, patches)
+        b_crop, a_crop, s_crop = crops if crops is not None else crop_to_masks(before, after, torch.stack(sils),
+                                                                                torch.stack(obj_boxes))
         terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=b_crop, after=a_crop, mask=s_crop,
                                          perturbation=self.perturbation))
         loss = task + terms["total"]

@@ -36,7 +36,7 @@ from codesign.render.composite import (
     FrameRender,
     PixelBox,
     box_pixels,
-    composite_frame,
+    composite_patch,
     object_box,
     render_frame,
 )
@@ -67,6 +67,7 @@ class CachedRender:
     weights: Tensor  # (M,) their compositing weights
     box: PixelBox
     empty: bool
+    patch: Tensor | None = None  # (h, w, 3) the composite inside ``box`` (``image[box.slices]``, same graph)
 
     def as_frame_render(self) -> FrameRender:
         return FrameRender(self.image, self.box, self.rgb, self.opacity, self.empty)
@@ -204,9 +205,11 @@ class FrameCache:
         rgb = self.residual.index_add(0, self.ray, self.weights[:, None] * c)
         h, w = self.box.height, self.box.width
         rgb, alpha = rgb.reshape(h, w, 3), self.opacity.reshape(h, w)
-        image = composite_frame({"rgb": rgb, "opacity": alpha}, self.background, self.box, mode=self.mode,
+        patch = composite_patch({"rgb": rgb, "opacity": alpha}, self.background, self.box, mode=self.mode,
                                 mask=self.mask)
-        return CachedRender(image, rgb, alpha, delta, self.weights, self.box, False)
+        image = self.background.to(patch.dtype).clone()
+        image[self.box.slices] = patch
+        return CachedRender(image, rgb, alpha, delta, self.weights, self.box, False, patch)
 
 
 def _timed(fn, repeats: int) -> tuple[float, object]:

@@ -38,7 +38,7 @@ from typing_extensions import assert_never
 
 from codesign.geometry.camera import Intrinsics, invert_pose, pixel_rays, project_points
 
-__all__ = ["PixelBox", "FrameRender", "object_box", "composite_frame", "render_frame", "box_pixels"]
+__all__ = ["PixelBox", "FrameRender", "object_box", "composite_frame", "composite_patch", "render_frame", "box_pixels"]
 
 CompositeMode = Literal["opacity", "mask"]
 
@@ -134,6 +134,22 @@ def composite_frame(
             f"render_out rgb/opacity must be {(box.height, box.width, 3)}/{(box.height, box.width)} for the box, "
             f"got {tuple(rgb.shape)}/{tuple(alpha.shape)}"
         )
+    out = background.to(rgb.dtype).clone()
+    # Index assignment keeps autograd: out is a fresh tensor and the patch carries the render's graph.
+    out[box.slices] = composite_patch(render_out, background, box, mode=mode, mask=mask)
+    return out
+
+
+def composite_patch(
+    render_out: dict[str, Tensor],
+    background: Float[Tensor, "H W 3"],
+    box: PixelBox,
+    *,
+    mode: CompositeMode = "opacity",
+    mask: Float[Tensor, "H W"] | None = None,
+) -> Tensor:
+    """The composite's pixels inside ``box`` (h, w, 3): what :func:`composite_frame` writes over the photo."""
+    rgb, alpha = render_out["rgb"], render_out["opacity"]
     rows, cols = box.slices
     bg = background[rows, cols].to(rgb)
     match mode:
@@ -148,10 +164,7 @@ def composite_frame(
             patch = bg + z * (rgb - alpha[..., None] * bg)
         case _:
             assert_never(mode)
-    out = background.to(rgb.dtype).clone()
-    # Index assignment keeps autograd: out is a fresh tensor and the patch carries the render's graph.
-    out[rows, cols] = patch
-    return out
+    return patch
 
 
 @dataclass
