@@ -512,7 +512,7 @@ def _follow_cpus(cpus: float) -> int:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(n)
     torch.set_num_threads(n)
-    return n
+    return torch.get_num_threads()
 
 
 @contextmanager

@@ -155,6 +155,7 @@ def test_a_failing_trial_is_recorded_and_the_others_finish(swept):
         assert m == e["metrics"]
         assert 0.0 <= m["heldout"]["after"]["iou"] <= 1.0 and m["optimize"]["steps"] == 3
         assert (folder / "report.html").is_file() and (folder / "texture" / "texture.png").is_file()
+        assert e["timing"]["threads"] == 1  # torch's threads follow the one CPU the task asked for
 
 
 @needs_ray
@@ -282,6 +283,14 @@ def test_trial_ids_are_stable_and_follow_the_values_the_config_holds(tmp_path):
         ({"optimize.lam": 1.0}, 0), ({"optimize.lam": 1.0}, 1), ({"optimize.lam": 0.5}, 0), ({"optimize.lam": 0.5}, 1)]
     assert plan.duplicates == 3  # 1 and 1.0 are one value; the [[trial]] repeats a grid point
     assert len(plan.bases) == 2  # λ does not touch the base field; the seed does
+
+
+def test_the_example_sweep_file_checks_out():
+    plan = load_sweep(F.REPO / "scenes" / "sweep_default.toml")
+    assert plan.scene_path == F.REPO / "scenes" / "default.toml"
+    assert len(plan.trials) == 8  # 3 λ x 2 seeds, and the detector trial on both seeds
+    assert {t.seed for t in plan.trials} == {0, 1} and len(plan.bases) == 2  # one base field per seed
+    assert {t.overrides.get("estimator.card") for t in plan.trials} == {"zoo:tinyseg_miss", "zoo:tinydet_miss"}
 
 
 def _free_port() -> int:
