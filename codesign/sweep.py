@@ -64,7 +64,7 @@ import time
 import tomllib
 import traceback
 from contextlib import contextmanager, redirect_stderr, redirect_stdout
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -149,7 +149,6 @@ class SweepPlan:
     max_retries: int = 2
     duplicates: int = 0
     """Trials named more than once (the grid and a [[trial]] table alike); each runs once."""
-    notes: list[str] = field(default_factory=list)
 
 
 def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
