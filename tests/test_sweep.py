@@ -283,6 +283,13 @@ def test_trial_ids_are_stable_and_follow_the_values_the_config_holds(tmp_path):
     assert len(plan.bases) == 2  # λ does not touch the base field; the seed does
 
 
+def test_sweep_has_help_and_is_listed(capsys):
+    rc, out, err = _run(["sweep", "--help"], capsys)
+    assert rc == 0 and "Usage:" in out and "--address" in out and "--max-concurrent" in out and "--resume" in out
+    rc, out, _ = _run(["--help"], capsys)
+    assert rc == 0 and "sweep" in out
+
+
 def test_the_example_sweep_file_checks_out():
     plan = load_sweep(F.REPO / "scenes" / "sweep_default.toml")
     assert plan.scene_path == F.REPO / "scenes" / "default.toml"
@@ -364,7 +371,8 @@ def test_the_ray_extra_pins_the_version_the_message_names():
 
     project = tomllib.loads((F.REPO / "pyproject.toml").read_text())["project"]
     assert project["optional-dependencies"]["ray"] == [RAY_PIN]
-    assert "ray" in project["optional-dependencies"]["all"][0]  # `make test` installs .[all,dev]
+    (everything,) = project["optional-dependencies"]["all"]  # `make test` installs .[all,dev]
+    assert "ray" in everything.partition("[")[2].rstrip("]").split(",")
     if HAVE_RAY:
         import ray
 
