@@ -264,7 +264,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = (["--debug"] if debug else []) + [a for a in argv if a != "--debug"]
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
-        app(args=argv, prog_name="codesign", standalone_mode=False)
+        rv = app(args=argv, prog_name="codesign", standalone_mode=False)
+        if rv == 130:  # typer turns a KeyboardInterrupt inside a command into this return value
+            print("codesign: interrupted (rerun with --resume to continue)", file=sys.stderr)
+            return 130
         return 0
     except InputError as exc:  # validated user input only: any other ValueError is a bug (exit 1 below)
         if debug:

@@ -86,6 +86,20 @@ def test_internal_error_is_exit_1_with_one_line(monkeypatch, tmp_path, capsys):
         cli.main(["--debug", "optimize", "x.toml", "--out", str(tmp_path / "o")])
 
 
+def test_ctrl_c_inside_a_command_is_exit_130(monkeypatch, tmp_path, capsys):
+    """Ctrl-C during a run exits 130 with the line saying --resume continues (typer returns 130 instead of
+    raising, and main() passed 0 on)."""
+    from codesign import pipeline
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_optimize", interrupted)
+    rc, out, err = _run(["optimize", "x.toml", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 130
+    assert "interrupted (rerun with --resume to continue)" in err
+
+
 @pytest.mark.parametrize("exc", [ValueError("shapes (3,) and (4,) not aligned"), FileNotFoundError("cache/x.bin")])
 def test_a_value_error_inside_a_command_is_internal_exit_1(exc, monkeypatch, tmp_path, capsys):
     """Only validated user input (InputError) is exit 2: a ValueError from deep inside (a shape bug in torch or
