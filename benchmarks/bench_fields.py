@@ -119,7 +119,7 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
 
     def mlp():
         field.zero_grad(set_to_none=True)
-        with field._mlp_autocast(x):
+        with field.mlp_autocast(x):
             h = field.density_net(feat_in)
             c = field.color_net(torch.cat([h[:, 1:], sh.to(h.dtype)], -1))
         (h[:, 0].float().sum() + c.float().sum()).backward()
@@ -147,7 +147,7 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
 
 @torch.no_grad()
 def _corner_indices(enc, u: torch.Tensor) -> torch.Tensor:
-    from codesign.fields.grid import _PRIMES
+    from codesign.fields.grid import HASH_PRIMES
 
     out = []
     corners = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
@@ -156,7 +156,7 @@ def _corner_indices(enc, u: torch.Tensor) -> torch.Tensor:
         i0 = torch.floor(u * r).clamp(0, r - 1).long()
         i3 = i0[:, None, :] + corners[None]
         if bool(enc.hashed[lv]):
-            idx = ((i3[..., 0] * _PRIMES[0]) ^ (i3[..., 1] * _PRIMES[1]) ^ (i3[..., 2] * _PRIMES[2])) % int(enc.sizes[lv])
+            idx = ((i3[..., 0] * HASH_PRIMES[0]) ^ (i3[..., 1] * HASH_PRIMES[1]) ^ (i3[..., 2] * HASH_PRIMES[2])) % int(enc.sizes[lv])
         else:
             idx = i3[..., 0] + i3[..., 1] * (r + 1) + i3[..., 2] * (r + 1) ** 2
         out.append(idx + int(enc.offsets[lv]))

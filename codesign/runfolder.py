@@ -31,14 +31,16 @@ import tomli_w
 from codesign.errors import InputError
 from codesign.io import atomic_write_json, atomic_write_text
 
-__all__ = ["RunFolder", "write_json"]
+__all__ = ["RunFolder", "jsonable", "write_json"]
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """``obj`` as JSON can hold it: dict keys as strings, tuples as lists, 0-d tensors and numpy scalars as numbers,
+    NaN and infinities as ``None`` (a missing figure)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if hasattr(obj, "item") and callable(obj.item) and getattr(obj, "ndim", 1) == 0:
         obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):  # NaN/inf are not JSON; a missing figure is null
@@ -46,9 +48,14 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+# The old private name, still imported by codesign/pipeline.py (being split by another change); drop it once that
+# imports ``jsonable``.
+_jsonable = jsonable
+
+
 def write_json(path: str | Path, obj: Any) -> Path:
     """Atomic JSON write; NaN becomes null (a missing figure), tensors and numpy scalars become numbers."""
-    return atomic_write_json(path, _jsonable(obj))
+    return atomic_write_json(path, jsonable(obj))
 
 
 class RunFolder:
@@ -125,7 +132,7 @@ class RunFolder:
             *parents, leaf = key.split(".")
             for part in parents:
                 node = node.setdefault(part, {})
-            node[leaf] = _jsonable(value)
+            node[leaf] = jsonable(value)
         write_json(self.path / "metrics.json", m)
         return m
 

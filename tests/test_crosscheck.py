@@ -471,7 +471,7 @@ def test_fidelity_against_pyrender_flat_render():
     K = Intrinsics.from_fov(math.radians(40.0), 64, 64)
     c2w = synth.look_at(torch.tensor([0.25, 0.1, 0.12], dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
     try:  # the one condition to skip on: no headless GL context here; a failing render is a failure
-        synth._offscreen(8, 8)
+        synth.offscreen_renderer(8, 8)
     except Exception as e:  # noqa: BLE001 - any GL/EGL failure means "cannot render here"
         pytest.skip(f"pyrender cannot create a headless (EGL) OpenGL context: {type(e).__name__}: {e}")
     ref, mask, _ = synth.render_mesh(can, K, invert_pose(c2w))

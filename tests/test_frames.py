@@ -23,7 +23,7 @@ def frames_mod():
     from codesign.data import synth
 
     try:
-        synth._offscreen(8, 8)
+        synth.offscreen_renderer(8, 8)
     except Exception as e:  # noqa: BLE001 - any GL/EGL failure means "cannot render here"
         pytest.skip(f"pyrender cannot create a headless (EGL) OpenGL context: {type(e).__name__}: {e}")
     return module

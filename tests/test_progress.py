@@ -15,7 +15,7 @@ def synth():
     from codesign.data import synth as module
 
     try:
-        module._offscreen(8, 8)
+        module.offscreen_renderer(8, 8)
     except Exception as e:  # noqa: BLE001 - any GL/EGL failure means "cannot render here"
         pytest.skip(f"pyrender cannot create a headless (EGL) OpenGL context: {type(e).__name__}: {e}")
     return module

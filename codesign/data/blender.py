@@ -48,7 +48,7 @@ from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.errors import InputError, MissingInputError
 
-__all__ = ["load_transforms", "write_transforms"]
+__all__ = ["load_transforms", "write_transforms", "read_image", "resize_area"]
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG", ".webp", ".tif", ".tiff", ".bmp")
 _PINHOLE_MODELS = {"OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"}
@@ -59,15 +59,10 @@ _DEFAULT_BACKGROUND = (1.0, 1.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Small I/O helpers shared by the loaders of this package (llff.py imports them).
+# Image helpers shared by the loaders of this package (llff.py uses them too).
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Atomic write (see :func:`codesign.io.atomic_write_bytes`)."""
-    atomic_write_bytes(path, data)
-
-
-def _read_image(path: Path) -> np.ndarray:
+def read_image(path: Path) -> np.ndarray:
     """Image file -> float32 (H, W, C) in [0, 1], C in {1, 3, 4}; 8-bit files give exactly ``byte / 255``."""
     from PIL import Image, UnidentifiedImageError
 
@@ -99,7 +94,7 @@ def _read_image(path: Path) -> np.ndarray:
     return arr
 
 
-def _resize_area(x: Tensor, height: int, width: int) -> Tensor:
+def resize_area(x: Tensor, height: int, width: int) -> Tensor:
     """Box-filter resize of (N, H, W, C) images (exact block means when the factor is an integer)."""
     if x.shape[1] == height and x.shape[2] == width:
         return x
@@ -110,8 +105,8 @@ def _resize_area(x: Tensor, height: int, width: int) -> Tensor:
 def _resize_depth(depth: Tensor, height: int, width: int) -> Tensor:
     """Resize (N, H, W) z-depth, averaging only valid (non-zero) depths so object edges do not blend with 0."""
     valid = (depth > 0).to(depth.dtype)
-    num = _resize_area((depth * valid)[..., None], height, width)[..., 0]
-    den = _resize_area(valid[..., None], height, width)[..., 0]
+    num = resize_area((depth * valid)[..., None], height, width)[..., 0]
+    den = resize_area(valid[..., None], height, width)[..., 0]
     # den > 0 exactly where some valid depth fell in the cell; elsewhere the result is 0 (no depth).
     return torch.where(den > 0, num / den.clamp_min(torch.finfo(depth.dtype).tiny), torch.zeros_like(num))
 
@@ -343,7 +338,7 @@ def load_transforms(
         small = _downscaled_path(img_path, downscale)
         if small is not None and _number(cam, "w", where) is not None and _number(cam, "h", where) is not None:
             full_w, full_h = int(_number(cam, "w", where)), int(_number(cam, "h", where))  # type: ignore[arg-type]
-            img = _read_image(small)
+            img = read_image(small)
             full = _intrinsics(cam, full_w, full_h, where)
             want_w, want_h = round(full_w / downscale), round(full_h / downscale)
             if abs(img.shape[1] - want_w) > 1 or abs(img.shape[0] - want_h) > 1:
@@ -352,7 +347,7 @@ def load_transforms(
                 )
             K = _scaled_to(full, img.shape[1], img.shape[0])
         else:
-            img = _read_image(img_path)
+            img = read_image(img_path)
             full_h, full_w = img.shape[:2]
             K = _intrinsics(cam, full_w, full_h, where)
             if downscale > 1:
@@ -364,7 +359,7 @@ def load_transforms(
         mask = alpha[..., 0] if alpha is not None else None
         if frame.get("mask_path"):
             mp = _find_file(base, str(frame["mask_path"]), where, "mask file")
-            m = _read_image(mp)[..., 0]
+            m = read_image(mp)[..., 0]
             if m.shape not in sizes:
                 raise InputError(f"{where}: mask {mp} is {m.shape[1]}x{m.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
             mask = m
@@ -395,10 +390,10 @@ def load_transforms(
     if any(has_depth) and not all(has_depth):
         raise InputError(f"{json_path}: some frames have depth_file_path and others not; give all or none")
     for rgb, mask, depth, p in images:
-        t = _resize_area(torch.from_numpy(np.ascontiguousarray(rgb[..., :3]))[None], H, W)[0]
+        t = resize_area(torch.from_numpy(np.ascontiguousarray(rgb[..., :3]))[None], H, W)[0]
         out_imgs.append(t)
         if mask is not None:
-            out_masks.append(_resize_area(torch.from_numpy(np.ascontiguousarray(mask))[None, ..., None], H, W)[0, ..., 0])
+            out_masks.append(resize_area(torch.from_numpy(np.ascontiguousarray(mask))[None, ..., None], H, W)[0, ..., 0])
         if depth is not None:
             out_depths.append(_resize_depth(torch.from_numpy(depth)[None], H, W)[0])
 
@@ -532,7 +527,7 @@ def write_transforms(
             buf = io.BytesIO()
             Image.fromarray(rgb8).save(buf, format="JPEG", quality=95)
             data = buf.getvalue()
-        _atomic_write_bytes(folder / rel, data)
+        atomic_write_bytes(folder / rel, data)
         T = dataset.c2w[i].detach().cpu().double()
         if not torch.isfinite(T).all():
             raise ValueError(f"write_transforms: pose {i} contains NaN or inf")
@@ -541,7 +536,7 @@ def write_transforms(
             frame.update(_cam_dict(K))
         if dataset.masks is not None:
             mrel = f"masks/{stem}.png"
-            _atomic_write_bytes(folder / mrel, encode_png(_to_uint8(dataset.masks[i], f"mask {i}")))
+            atomic_write_bytes(folder / mrel, encode_png(_to_uint8(dataset.masks[i], f"mask {i}")))
             frame["mask_path"] = mrel
         if dataset.depths is not None:
             drel = f"depths/{stem}.npy"
@@ -550,10 +545,10 @@ def write_transforms(
                 raise ValueError(f"write_transforms: depth {i} contains NaN or inf")
             dbuf = io.BytesIO()
             np.save(dbuf, d, allow_pickle=False)
-            _atomic_write_bytes(folder / drel, dbuf.getvalue())
+            atomic_write_bytes(folder / drel, dbuf.getvalue())
             frame["depth_file_path"] = drel
         frames.append(frame)
     meta["frames"] = frames
     out = folder / "transforms.json"
-    _atomic_write_bytes(out, (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode("utf-8"))
+    atomic_write_bytes(out, (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode("utf-8"))
     return out

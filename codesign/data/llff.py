@@ -37,10 +37,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from codesign.data.blender import _atomic_write_bytes, _read_image, _resize_area
+from codesign.data.blender import read_image, resize_area
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.errors import InputError, MissingInputError
+from codesign.io import atomic_write_bytes
 
 __all__ = ["load_llff", "write_poses_bounds", "llff_split", "llff_to_c2w", "c2w_to_llff", "recenter_poses"]
 
@@ -202,14 +203,14 @@ def load_llff(
 
     images, Ks = [], []
     for i in idx:
-        img = _read_image(files[i])
+        img = read_image(files[i])
         if img.shape[-1] == 1:
             img = np.repeat(img, 3, axis=-1)
         t = torch.from_numpy(np.ascontiguousarray(img[..., :3]))
         H_full, W_full, focal = (float(v) for v in hwf[i])
         if resize:
             h, w = round(t.shape[0] / factor), round(t.shape[1] / factor)  # type: ignore[operator]
-            t = _resize_area(t[None], h, w)[0]
+            t = resize_area(t[None], h, w)[0]
         h, w = t.shape[:2]
         if abs(h - H_full * w / W_full) > 1.5:
             raise InputError(
@@ -269,5 +270,5 @@ def write_poses_bounds(
         path = path / "poses_bounds.npy"
     buf = io.BytesIO()
     np.save(buf, arr, allow_pickle=False)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return path

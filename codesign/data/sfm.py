@@ -67,8 +67,7 @@ import torch
 import trimesh
 
 from codesign.data.procedural import material_image
-from codesign.data.blender import _atomic_write_bytes
-from codesign.io import encode_png
+from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.llff import write_poses_bounds
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
@@ -468,7 +467,7 @@ def build_dataset(
         seconds["writing"] = time.perf_counter() - t0
         summary.update(n_images=len(names), n_verified_pairs=n_pairs, n_models=len(models))
         result = SfmSummary(transforms=out / "transforms.json", folder=out, seconds=seconds, **summary)
-        _atomic_write_bytes(staging / "sfm_summary.json", (json.dumps(result.as_dict(), indent=2) + "\n").encode())
+        atomic_write_bytes(staging / "sfm_summary.json", (json.dumps(result.as_dict(), indent=2) + "\n").encode())
         _move_into_place(staging, out)
     finally:
         pycolmap.logging.minloglevel = old_level
@@ -573,16 +572,16 @@ def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_mod
                                  "colmap_image_id": int(by_name[n].image_id)}
         if masks is not None:
             stem = Path(n).stem
-            _atomic_write_bytes(staging / "masks" / f"{stem}.png", encode_png(masks[n].astype(np.uint8) * 255))
+            atomic_write_bytes(staging / "masks" / f"{stem}.png", encode_png(masks[n].astype(np.uint8) * 255))
             frame["mask_path"] = f"masks/{stem}.png"
         frames.append(frame)
     normalisation = {"centre": focus.tolist(), "scale": scale,
                      "note": "x_dataset = scale * (x_colmap - centre); camera axes OpenGL (COLMAP: OpenCV)"}
     meta: dict[str, Any] = dict(cam_meta)
     meta.update(aabb=aabb.tolist(), sfm_normalisation=normalisation, frames=frames)
-    _atomic_write_bytes(staging / "transforms.json", (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode())
+    atomic_write_bytes(staging / "transforms.json", (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode())
     write_poses_bounds(c2w, [size[1], size[0], cam_meta["fl_x"]], near_far, staging / "poses_bounds.npy")
-    _atomic_write_bytes(staging / "unregistered.txt", "".join(f"{n}\n" for n in unregistered).encode())
+    atomic_write_bytes(staging / "unregistered.txt", "".join(f"{n}\n" for n in unregistered).encode())
     (staging / "sparse").mkdir()
     rec.write_binary(str(staging / "sparse"))
     return dict(
@@ -683,9 +682,9 @@ def render_textured_room(
         ``depths`` of the object, exact c2w (OpenGL), names ``r_000.png`` ..., the mesh's padded aabb.
     """
     from codesign.data.procedural import mesh_aabb
-    from codesign.data.synth import _offscreen, _pyrender, look_at
+    from codesign.data.synth import import_pyrender, look_at, offscreen_renderer
 
-    pyrender = _pyrender()
+    pyrender = import_pyrender()
     if count < 1:
         raise ValueError(f"count={count} must be >= 1")
     w, h = int(resolution[0]), int(resolution[1])
@@ -700,7 +699,7 @@ def render_textured_room(
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
     cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=0.01, zfar=8.0 * room_half_size)
     cam_node = scene.add(cam, pose=np.eye(4))
-    renderer = _offscreen(w, h)  # the package's one GL context (see codesign.data.synth)
+    renderer = offscreen_renderer(w, h)  # the package's one GL context (see codesign.data.synth)
     rng = np.random.default_rng(seed)
     spin = rng.uniform(0.0, 2.0 * math.pi)
     golden = math.pi * (3.0 - math.sqrt(5.0))

@@ -70,6 +70,8 @@ __all__ = [
     "look_at",
     "fibonacci_directions",
     "release_renderer",
+    "offscreen_renderer",
+    "import_pyrender",
     "DirectionalLight",
     "normals_from_depth",
     "relight",
@@ -80,7 +82,7 @@ Lighting = Literal["flat", "lit"]
 _RENDERER: dict = {}  # the one OffscreenRenderer, under key "r"
 
 
-def _pyrender():
+def import_pyrender():
     """Import pyrender headless (EGL unless the user chose another PyOpenGL platform)."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     # torch imports triton lazily (the first torch.optim optimiser imports torch._dynamo); triton's bundled LLVM
@@ -93,9 +95,9 @@ def _pyrender():
     return pyrender
 
 
-def _offscreen(width: int, height: int):
+def offscreen_renderer(width: int, height: int):
     """The shared OffscreenRenderer, resized to (width, height)."""
-    pyrender = _pyrender()
+    pyrender = import_pyrender()
     r = _RENDERER.get("r")
     if r is None:
         r = pyrender.OffscreenRenderer(width, height)
@@ -131,7 +133,7 @@ class MeshRenderer:
     """
 
     def __init__(self, mesh: trimesh.Trimesh, lighting: Lighting = "flat") -> None:
-        pyrender = _pyrender()
+        pyrender = import_pyrender()
         self.lighting = lighting
         tex = pyrender.Texture(source=_texture_image(mesh), source_channels="RGB")
         material = pyrender.MetallicRoughnessMaterial(
@@ -178,7 +180,7 @@ class MeshRenderer:
         ``supersample`` > 1 renders the colour at that many times the resolution and averages in linear
         light, and returns the pixel's coverage as the mask (see the module docs); 1 is the plain MSAA render.
         """
-        pyrender = _pyrender()
+        pyrender = import_pyrender()
         supersample = int(supersample)
         if supersample < 1:
             raise ValueError(f"supersample={supersample} must be an integer >= 1")
@@ -222,13 +224,13 @@ class MeshRenderer:
             self.scene.remove_node(self._camera_node)
             cam_hi = pyrender.IntrinsicsCamera(fx=K.fx * S, fy=K.fy * S, cx=K.cx * S, cy=K.cy * S, znear=znear, zfar=zfar)
             self._camera_node = self.scene.add(cam_hi, pose=pose)
-            r_hi = _offscreen(K.width * S, K.height * S)
+            r_hi = offscreen_renderer(K.width * S, K.height * S)
             color_hi, _ = r_hi.render(self.scene, flags=flags)
             coverage = _hit(*r_hi.render(self.scene, flags=seg_flags, seg_node_map=seg_map))
             coverage = coverage.reshape(K.height, S, K.width, S).mean(axis=(1, 3))
             self.scene.remove_node(self._camera_node)
             self._camera_node = self.scene.add(cam, pose=pose)
-        r = _offscreen(K.width, K.height)
+        r = offscreen_renderer(K.width, K.height)
         if supersample == 1:
             color, _ = r.render(self.scene, flags=flags)
         # Second pass for mask and depth with multisampling off (pyrender's SEG mode): coverage and depth are

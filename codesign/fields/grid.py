@@ -53,11 +53,12 @@ from torch.autograd.function import once_differentiable
 from codesign.fields.activation import DensityActivation, density_activation
 from codesign.fields.encoding import SphericalHarmonics, check_aabb
 
-__all__ = ["GridEncoding", "GridField", "finest_grid_resolution", "grid_lookup_torch"]
+__all__ = ["GridEncoding", "GridField", "HASH_PRIMES", "finest_grid_resolution", "grid_lookup_torch"]
 
 Backend = Literal["auto", "cpp", "torch"]
 
-_PRIMES = (1, 2654435761, 805459861)
+# instant-ngp's spatial hash of a vertex (i, j, k): (i * P0) ^ (j * P1) ^ (k * P2), modulo the level's table size.
+HASH_PRIMES = (1, 2654435761, 805459861)
 
 
 def finest_grid_resolution(
@@ -140,7 +141,7 @@ def grid_lookup_torch(
         i0 = i0.long()
         idx3 = i0[:, None, :] + corners[None]  # (N, 8, 3)
         if bool(hashed[lv]):
-            h = (idx3[..., 0] * _PRIMES[0]) ^ (idx3[..., 1] * _PRIMES[1]) ^ (idx3[..., 2] * _PRIMES[2])
+            h = (idx3[..., 0] * HASH_PRIMES[0]) ^ (idx3[..., 1] * HASH_PRIMES[1]) ^ (idx3[..., 2] * HASH_PRIMES[2])
             idx = h % int(sizes[lv])
         else:
             r1 = r + 1
@@ -343,14 +344,14 @@ class GridField(nn.Module):
         inside = ((u >= 0) & (u <= 1)).all(dim=-1)
         enc = self.encoding(u)
         k = self._density_dim
-        with self._mlp_autocast(x):
+        with self.mlp_autocast(x):
             h = self.density_net(enc if k == enc.shape[-1] else enc[:, :k])
         h = h.to(enc.dtype)
         sigma = density_activation(h[:, 0], self.density_act) * self.density_scale.to(h.dtype) * inside.to(h.dtype)
         feat = h[:, 1:] if k == enc.shape[-1] else torch.cat([h[:, 1:], enc[:, k:]], dim=-1)
         return sigma, feat
 
-    def _mlp_autocast(self, x: Tensor) -> torch.autocast:
+    def mlp_autocast(self, x: Tensor) -> torch.autocast:
         """bfloat16 autocast around the tiny MLPs when ``mlp_precision='bfloat16'`` (off for float64 inputs)."""
         on = self.mlp_precision == "bfloat16" and x.dtype == torch.float32
         return torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=on)
@@ -363,7 +364,7 @@ class GridField(nn.Module):
         """rgb (N, 3) in (0, 1) from :meth:`feature`'s point feature and directions d (N, 3); x unused."""
         self._check(d, "d")
         inp = torch.cat([features, self.sh(d).to(features.dtype)], dim=-1)
-        with self._mlp_autocast(d):
+        with self.mlp_autocast(d):
             out = self.color_net(inp)
         return torch.sigmoid(out.to(features.dtype))
 
