@@ -23,10 +23,10 @@ pose lr ``--pose-lr`` -> 1 % of it; ``noc2f`` keeps the blur but opens every lev
 options: ``--init silhouette`` aims every noisy camera at the box centre through its mask's centroid first
 (:func:`~codesign.pose.init.aim_at_silhouettes`), ``--hold-orbit K`` keeps the cameras' orbit fixed in the
 first K (blurred) stages, ``--polish R`` ends with R Levenberg-Marquardt pose rounds against the frozen field
-with field refits between them (:func:`~codesign.pose.gauss_newton.polish_poses`), ``--cross-fit R`` then
+with field refits between them (:func:`~codesign.pose.recipes.polish_poses`), ``--cross-fit R`` then
 runs R rounds in which every fold (``--folds``) of cameras is refined by LM against a fresh field trained
-without it (:func:`~codesign.pose.gauss_newton.cross_fit_poses`; ``--spin-rounds S``: the first S of them
-search each camera's spin about the can's axis first, :func:`~codesign.pose.gauss_newton.search_spin`), and
+without it (:func:`~codesign.pose.recipes.cross_fit_poses`; ``--spin-rounds S``: the first S of them
+search each camera's spin about the can's axis first, :func:`~codesign.pose.spin.search_spin`), and
 the reported field is trained afresh on all views at the final poses. ``--field scene`` uses the
 pipeline's base field (with ``--random-background --occupancy`` trained as ``codesign train`` trains it);
 ``--res 128 --distance 0.3 --supersample 2`` are the default scene's views.
@@ -54,7 +54,7 @@ result file):
   poses each score their held-out cameras at both pose sets, below / above 55 deg elevation (can the images
   tell the two configurations apart?). ``spin`` (``--ident-spin-span``): each camera's loss profile over
   turns about the can's axis against its fold field, its margin (:meth:`SpinSearchResult.margin
-  <codesign.pose.gauss_newton.SpinSearchResult.margin>`: how much worse the best turn at least 3 deg away
+  <codesign.pose.spin.SpinSearchResult.margin>`: how much worse the best turn at least 3 deg away
   explains the image) and the best turn, with the margin's rank correlation to the refined errors.
   ``floor`` (``--ident-floor``): every camera refined from its *true* pose against its fold field (the spin
   search's best turn, then LM), the errors it ends with in the true frame: what cross-fitted refinement gives
@@ -136,13 +136,9 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import (
-    cross_fit_poses,
-    levenberg_marquardt_poses,
-    polish_poses,
-    pose_information,
-    search_spin,
-)
+from codesign.pose.gauss_newton import levenberg_marquardt_poses, pose_information
+from codesign.pose.recipes import cross_fit_poses, polish_poses
+from codesign.pose.spin import search_spin
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -567,7 +563,7 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
 
     ``score_at``: another (N, 4, 4) pose set in the same frame; the same fields then also give each camera's
     residual variance at those poses (``other``). With ``--ident-spin-span``, ``margin`` and ``best_turn`` are
-    each camera's spin margin and best turn from :func:`~codesign.pose.gauss_newton.search_spin` at ``c2w``.
+    each camera's spin margin and best turn from :func:`~codesign.pose.spin.search_spin` at ``c2w``.
     ``floor``: ``settled`` is every camera refined from ``c2w`` against its fold field (turned to its best spin
     when the profile was taken, then ``--polish-iterations`` of LM on ``--ident-rays`` rays): where pose
     refinement ends when it starts at ``c2w`` with a field that has not seen the camera."""

@@ -137,7 +137,7 @@ def test_levenberg_marquardt_bad_input():
 
 
 def test_search_spin_orbits_cameras_back_by_angles_beyond_lm_reach_and_leaves_good_ones():
-    from codesign.pose.gauss_newton import search_spin, turn_about_axis
+    from codesign.pose.spin import search_spin, turn_about_axis
 
     K = Intrinsics.from_fov(math.radians(40), 24, 24)
     c2w = orbit(3)
@@ -220,7 +220,7 @@ def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
 def test_spin_margin_tells_a_pinned_spin_from_a_symmetric_one():
     """The margin is large where the print pins the spin and ~0 where another turn explains the image as well
     (images with pixel noise, so the best loss is the noise floor, as in real views)."""
-    from codesign.pose.gauss_newton import search_spin
+    from codesign.pose.spin import search_spin
 
     K = Intrinsics.from_fov(math.radians(40), 16, 16)
     c2w = orbit(2)

@@ -128,7 +128,7 @@ def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_
     from codesign.geometry.align import pose_errors
     from codesign.geometry.lie import se3_exp
     from codesign.optim.train import train_field
-    from codesign.pose.gauss_newton import polish_poses
+    from codesign.pose.recipes import polish_poses
 
     ds = _views(3, 20)
     field = _field()
@@ -155,7 +155,7 @@ def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monk
     from codesign.geometry.align import pose_errors
     from codesign.geometry.lie import se3_exp
     from codesign.optim.train import TrainResult
-    from codesign.pose.gauss_newton import cross_fit_poses
+    from codesign.pose.recipes import cross_fit_poses
     from tests.test_pose import KW, blob
 
     ds = _views(6, 20)

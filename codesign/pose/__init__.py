@@ -25,15 +25,17 @@ by ~3 blur sigmas at the object's distance), or the poses run away to make room 
 
 For large noise (BARF's 0.15): :func:`aim_at_silhouettes` (:mod:`codesign.pose.init`) first turns each camera
 onto the object as its mask places it (closed form; removes pan and tilt), and :func:`polish_poses`
-(:mod:`codesign.pose.gauss_newton`) ends with Levenberg-Marquardt pose rounds over every pixel against the
-frozen field, alternated with field refits (``benchmarks/bench_pose.py --init silhouette --polish 2``).
-A field trained on a camera memorises that camera's image at whatever pose it was given, so LM against it
-leaves the error in place; :func:`cross_fit_poses` refines each fold of cameras against fresh fields trained
-without it, and :func:`search_spin` orbits a camera about an object's symmetry axis to the best of a grid of
-angles when the spin error is beyond the print's basin (``--cross-fit 3 --spin-rounds 2``).
-:func:`pose_information` gives each camera's Cramer-Rao covariance of its twist given a field and its least
-pinned axis: it flags directions an image does not constrain at all, but on the default can its values are far
-below the errors reached (model error, not pixel noise, limits the poses there).
+(:mod:`codesign.pose.recipes`) ends with Levenberg-Marquardt pose rounds over every pixel against the frozen
+field (:func:`levenberg_marquardt_poses`, :mod:`codesign.pose.gauss_newton`), alternated with field refits
+(``benchmarks/bench_pose.py joint --init silhouette --polish 2``). A field trained on a camera memorises that
+camera's image at whatever pose it was given, so LM against it leaves the error in place;
+:func:`cross_fit_poses` (:mod:`codesign.pose.recipes`) refines each fold of cameras against fresh fields
+trained without it, and :func:`search_spin` (:mod:`codesign.pose.spin`) orbits a camera about an object's
+symmetry axis to the best of a grid of angles when the spin error is beyond the print's basin
+(``joint --cross-fit 3 --spin-rounds 2``). :func:`pose_information` gives each camera's Cramer-Rao covariance
+of its twist given a field and its least pinned axis: it flags directions an image does not constrain at all,
+but on the default can its values are far below the errors reached (model error, not pixel noise, limits the
+poses there).
 """
 
 from codesign.pose.evaluate import (
@@ -46,21 +48,10 @@ from codesign.pose.evaluate import (
     similarity_inverse_apply,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import (
-    CrossFitResult,
-    LMResult,
-    PolishResult,
-    PoseInformation,
-    SpinSearchResult,
-    cross_fit_poses,
-    levenberg_marquardt_poses,
-    polish_poses,
-    pose_information,
-    search_spin,
-    turn_about_axis,
-)
+from codesign.pose.gauss_newton import LMResult, PoseInformation, levenberg_marquardt_poses, pose_information
 from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
+from codesign.pose.recipes import CrossFitResult, PolishResult, cross_fit_poses, polish_poses
 from codesign.pose.priors import (
     AppearanceTransform,
     DepthPriorLoss,
@@ -77,6 +68,7 @@ from codesign.pose.refine import (
     refine_frame_poses,
     refine_object_pose,
 )
+from codesign.pose.spin import SpinSearchResult, search_spin, turn_about_axis
 from codesign.pose.schedule import (
     CoarseToFine,
     GridCoarseToFine,

@@ -64,6 +64,7 @@ __all__ = [
     "mask_box",
     "refine_object_pose",
     "refine_frame_poses",
+    "frozen_parameters",
 ]
 
 PoseMode = Literal["camera", "object"]
@@ -252,7 +253,7 @@ class PhotometricResult:
 
 
 @contextmanager
-def _frozen(module):
+def frozen_parameters(module):
     """Turn off ``requires_grad`` of a module's parameters for the duration (restored afterwards), so a
     frozen field's weights get no gradient computed while only the poses are optimised."""
     params = [p for p in module.parameters() if p.requires_grad] if isinstance(module, nn.Module) else []
@@ -343,7 +344,7 @@ def optimize_poses_photometric(
     opt = torch.optim.Adam([refiner.delta], lr=lr)
     gamma = 1.0 if lr_end is None or steps == 0 else (lr_end / lr) ** (1.0 / max(steps, 1))
     per_view = max(1, n_rays // n)
-    with _frozen(field_fn):
+    with frozen_parameters(field_fn):
         losses = _photometric_steps(
             field_fn, refiner, opt, intrinsics, c2w, images, pix_sets, backgrounds,
             steps=steps, per_view=per_view, gamma=gamma, gen=gen, render_kw=render_kw,
