@@ -1,100 +1,15 @@
-"""Benchmark of the pose-refinement plug-in (BARF-style joint refinement, c2f ablation, object-pose refinement).
+"""Benchmark of the pose-refinement plug-in (:mod:`codesign.pose`): BARF-style joint refinement of noisy cameras,
+its coarse-to-fine ablation, identifiability and error floors, object-pose refinement and co-design on refined
+poses, on views of the default procedural can.
 
-Scene: the default procedural can (``make_can()``), ``--views`` training views + ``--heldout`` held-out views
-rendered with pyrender around it (``render_views``: cameras ``--distance`` m from the can, 40 deg fov; at the
-default 0.2 m the can spans ~45 % of the image width, ~70 % of its height).
+One subcommand per part (``true``, ``joint``, ``noc2f``, ``ident``, ``codesign``; ``suite`` runs several with
+their defaults, and is what runs without a subcommand). Options before the subcommand set the scene, the field
+and the run; those after it are the part's own (``bench_pose.py joint --help``). Each part prints its summary
+and writes ``pose_<part><suffix>.json`` into ``results/`` beside this script (git-ignored); ``--out`` also
+collects every part into one file (what ``codesign bench pose`` reads).
 
-Noise (BARF's synthetic protocol on Blender scenes): each training camera is perturbed by
-``c2w_noisy = c2w @ exp(xi)``, ``xi ~ N(0, sigma^2)`` per component, ``sigma`` from ``--noise`` (a comma list,
-one joint run each; 0.15 is BARF's value) for the rotation part (radians). BARF's translation noise is 0.15
-scene units with cameras ~4 units from a Blender object; ours is scaled to our geometry:
-``sigma_t = noise * distance / 4`` metres. What makes a noise level hard is the image shift it causes relative
-to the object's image size: a rotation of 0.15 rad shifts the image by ~8.6 deg, a third of the can's angular
-width at 0.2 m.
-
-Recipe (see ``codesign.pose``): the fast grid field (``--field grid``; BARF's window acts on its levels,
-:class:`~codesign.pose.GridCoarseToFine`), poses about the can's centre with translation in units of the camera
-distance, frozen for the first ``--warmup`` of training (:class:`~codesign.pose.PoseWarmup`), pose lr
-``--pose-lr`` -> ``--pose-lr-end`` (exponential), opacity-vs-mask BCE weight ``--mask-weight``.
-``--recipe staged`` instead trains through :func:`codesign.pose.joint.train_joint` with
-:func:`~codesign.pose.joint.default_stages` (targets blurred 4 -> 2 -> 1 -> 0 px while the grid's levels open,
-pose lr ``--pose-lr`` -> 1 % of it; ``noc2f`` keeps the blur but opens every level), in a box grown by
-``--pad`` (the blur's halo must fit in it); ``--sh-degree`` sets the field's view dependence. Large-noise
-options: ``--init silhouette`` aims every noisy camera at the box centre through its mask's centroid first
-(:func:`~codesign.pose.init.aim_at_silhouettes`), ``--hold-orbit K`` keeps the cameras' orbit fixed in the
-first K (blurred) stages, ``--polish R`` ends with R Levenberg-Marquardt pose rounds against the frozen field
-with field refits between them (:func:`~codesign.pose.recipes.polish_poses`), ``--cross-fit R`` then
-runs R rounds in which every fold (``--folds``) of cameras is refined by LM against a fresh field trained
-without it (:func:`~codesign.pose.recipes.cross_fit_poses`; ``--spin-rounds S``: the first S of them
-search each camera's spin about the can's axis first, :func:`~codesign.pose.spin.search_spin`), and
-the reported field is trained afresh on all views at the final poses. ``--field scene`` uses the
-pipeline's base field (with ``--random-background --occupancy`` trained as ``codesign train`` trains it);
-``--res 128 --distance 0.3 --supersample 2`` are the default scene's views.
-
-Parts (``--parts``, default all, each printed and written to ``pose_<part><suffix>.json`` in the ``results``
-folder beside this script, ``RESULTS`` below; git ignores it, so none of the figures below has a committed
-result file):
-
-* ``true``   — the field trained on the true poses (reference for held-out PSNR); then object-pose refinement
-  on ``--obj-res`` px scene frames from ``--obj-rot`` deg / ``--obj-trans`` m noise with that field
-  (``refine_object_pose``), with the error of the can's axis (tilt, spin excluded) beside the full rotation error.
-* ``joint``  — joint field + pose training from the noisy poses with BARF's coarse-to-fine window
-  (rho 0 -> L over 10-50 % of training): mean/median rotation error (deg) and translation error (fraction of
-  the object size = diagonal of the can's bounding box, 0.14 m) after Procrustes alignment, also "modulo spin"
-  (each camera turned about the can's axis of symmetry to its true azimuth first: the can looks the same when
-  spun, so that angle is only pinned by the label's print); held-out PSNR after test-time pose optimisation
-  (held-out poses initialised through the train alignment); error curve every 100 steps.
-* ``noc2f``  — the same without the c2f window (ablation).
-* ``ident`` (not in the default list) — which cameras' poses the views pin at all: per camera the rotation
-  standard deviation along its least-pinned axis from :func:`~codesign.pose.gauss_newton.pose_information`
-  (Cramer-Rao, against a field trained on the other half of the cameras at the true poses: a field that saw a
-  camera has memorised its pose), at the true poses; ``--ident-from`` a ``joint`` / ``noc2f`` result does the
-  same at its refined poses (aligned to the true ones) and splits its errors into cameras at most
-  ``--pinned-deg`` and the rest. ``heldout_residual``: the fold fields trained at the true and at the refined
-  poses each score their held-out cameras at both pose sets, below / above 55 deg elevation (can the images
-  tell the two configurations apart?). ``spin`` (``--ident-spin-span``): each camera's loss profile over
-  turns about the can's axis against its fold field, its margin (:meth:`SpinSearchResult.margin
-  <codesign.pose.spin.SpinSearchResult.margin>`: how much worse the best turn at least 3 deg away
-  explains the image) and the best turn, with the margin's rank correlation to the refined errors.
-  ``floor`` (``--ident-floor``): every camera refined from its *true* pose against its fold field (the spin
-  search's best turn, then LM), the errors it ends with in the true frame: what cross-fitted refinement gives
-  even when it starts at the answer, i.e. the least error the images let it reach.
-* ``codesign`` (not in the default list) — the default scene (``scenes/default.toml``, base trained
-  ``--cd-train-seconds``): co-design on the optimisation frames with true, noisy (``--obj-rot`` / ``--obj-trans``)
-  and refined (``refine_frame_poses``) object poses, each scored by the held-out IoU of the frozen estimator.
-
-Goals (issue 7): rotation <= 0.5 deg, translation <= 1 % of object size, held-out PSNR within 1 dB of ``true``.
-CPU timings on a shared machine are noisy; quote them as such.
-
-Run:  ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pose.py --parts true --threads 1`` then
-``--parts joint`` and ``--parts noc2f`` (each a few minutes at the defaults; ``--help`` for sizes).
-The default scene's views at BARF's noise (~25 min on 2 cores for the three parts)::
-
-    .venv/bin/python benchmarks/bench_pose.py --parts true,joint,noc2f --recipe staged --noise 0.15 \
-        --steps 3000 --pad 0.02 --res 128 --distance 0.3 --supersample 2 --views 100 --heldout 10 \
-        --field scene --samples 64 --batch 2048 --random-background --occupancy --init silhouette \
-        --hold-orbit 2 --polish 2 --pose-lr 3e-3 --threads 2 --suffix _scene128
-
-and with cross-fitting after the polish (``--parts joint``, ~50 min more; ``--parts noc2f`` for the ablation,
-~75 min): ``--cross-fit 3 --spin-rounds 2 --suffix _scene128_cf``. Identifiability of the true and of those
-refined poses (~17 min with the default ``--ident-spin-span 20``): the same scene options with ``--parts ident
---ident-rays 2048 --ident-from RESULTS/pose_joint_scene128_cf.json --suffix _scene128``. Measured:
-held-out residual variance 2.16e-3 (true fields, true poses) vs 2.21e-3 (refined fields, refined poses) below
-55 deg, 1.69e-3 vs 1.60e-3 above (each field scores the other configuration at ~4.8e-3); spin margin median
-0.60 below 55 deg and 0.08 above at the true poses, Spearman -0.39 between margin and refined error.
-The error floor (the same options with ``--parts ident --ident-rays 2048 --ident-floor``, no ``--ident-from``):
-0.74 deg mean (median 0.26), centres 1.30 % (800 s); with ``--views 500``, the default scene's count, 0.69 deg
-(median 0.27), 1.16 %: 0.28 deg / 0.92 % below 55 deg, 2.5 deg above (3140 s); at ``--res 256`` (100 views)
-0.50 deg, 0.90 % (873 s).
-At ``--res 256`` (otherwise the same options, ``--suffix _scene256``): ``ident`` margins 0.91 / 0.33 (512 s);
-``joint`` with ``--polish 2`` and no cross-fitting 1.69 deg (median 0.76), centres 3.6 %, 0.82 deg below 55 deg
-and 5.39 deg above, modulo spin 0.32 deg / 1.09 % (585 s; 2.33 deg at 128 px); with ``--cross-fit 1 --spin-rounds 1
---suffix _scene256_cf`` 1.17 deg (median 0.62), 2.55 %, 0.66 / 3.34 deg below / above 55 deg, modulo spin 0.23 deg /
-0.80 %, held-out PSNR 32.48 dB (1468 s) against 32.68 dB for ``--parts true`` at 256 px.
-
-Besides the errors, ``joint`` reports ``spin_std_deg_start`` / ``_after`` and their correlation: the spread of
-the cameras' spin errors about the can's axis before and after refinement, and ``after_by_elevation`` the
-errors of the cameras below and above 55 deg elevation (those above see mostly the can's lid or base).
+What each part measures, the commands behind the README's figures and which figures have a committed result
+file: ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
@@ -104,7 +19,6 @@ import copy
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -136,6 +50,16 @@ from codesign.pose import (
     refine_object_pose,
     test_time_optimize,
 )
+from codesign.pose.evaluate import (
+    aligned_errors,
+    azimuth_difference_deg,
+    elevation_groups,
+    errors_by_elevation,
+    errors_by_pinned,
+    floor_errors,
+    object_axis_error_deg,
+    spin_errors_deg,
+)
 from codesign.pose.gauss_newton import levenberg_marquardt_poses, pose_information
 from codesign.pose.recipes import cross_fit_poses, polish_poses
 from codesign.pose.spin import search_spin
@@ -145,97 +69,161 @@ from codesign.pose.joint import default_stages, train_joint
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--parts", default="true,joint,noc2f", help="comma list of true, joint, noc2f, codesign")
-    p.add_argument("--views", type=int, default=24)
-    p.add_argument("--heldout", type=int, default=4)
-    p.add_argument("--res", type=int, default=64, help="image width = height (pixels)")
-    p.add_argument("--distance", type=float, default=0.2)
-    p.add_argument("--noise", default="0.02,0.05,0.15",
-                   help="comma list of BARF se(3) noise stds (rotation rad; translation scaled), one joint run each")
-    p.add_argument("--field", choices=("grid", "scene", "mlp"), default="grid",
+PARTS = ("true", "joint", "noc2f", "ident", "codesign")
+SUITE = "true,joint,noc2f"  # what runs without a subcommand (``codesign bench pose``)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="Benchmark of the pose-refinement plug-in (codesign.pose); benchmarks/README.md says what each "
+                    "subcommand measures and lists the commands behind the README's figures.",
+        epilog="Options before the subcommand: the scene, the field and the run; after it: that part's own "
+               "(`bench_pose.py joint --help`). Without a subcommand: `suite`, i.e. the parts true, joint and noc2f "
+               "with their defaults.")
+    g = p.add_argument_group("scene (views of the default procedural can)")
+    g.add_argument("--views", type=int, default=24, help="training views")
+    g.add_argument("--heldout", type=int, default=4, help="held-out views")
+    g.add_argument("--res", type=int, default=64, help="image width = height (pixels)")
+    g.add_argument("--distance", type=float, default=0.2, help="camera distance from the can (m)")
+    g.add_argument("--supersample", type=int, default=1, help="render_views supersample (anti-aliased views)")
+    g = p.add_argument_group("field and its training")
+    g.add_argument("--field", choices=("grid", "scene", "mlp"), default="grid",
                    help="grid: a small GridField (--grid-*); scene: the pipeline's base field for these views "
                         "(codesign.pipeline.make_field: 8 levels up to the views' finest resolution, "
                         "--density-levels for density); mlp: NerfMLP (PE c2f)")
-    p.add_argument("--density-levels", type=int, default=5, help="--field scene: grid levels feeding the density")
-    p.add_argument("--random-background", action="store_true",
+    g.add_argument("--density-levels", type=int, default=5, help="--field scene: grid levels feeding the density")
+    g.add_argument("--grid-levels", type=int, default=6)
+    g.add_argument("--grid-base", type=int, default=8)
+    g.add_argument("--grid-finest", type=int, default=64)
+    g.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
+    g.add_argument("--width", type=int, default=64, help="NerfMLP width")
+    g.add_argument("--layers", type=int, default=4, help="NerfMLP depth")
+    g.add_argument("--steps", type=int, default=800, help="training steps of the field (joint: of joint training)")
+    g.add_argument("--batch", type=int, default=1024, help="rays per step")
+    g.add_argument("--samples", type=int, default=32, help="samples per ray")
+    g.add_argument("--lr", type=float, default=0.0, help="field learning rate, decays 10x (0: 1e-2 grid, 2e-3 MLP)")
+    g.add_argument("--mask-weight", type=float, default=1.0, help="weight of the opacity-vs-mask BCE")
+    g.add_argument("--random-background", action="store_true",
                    help="train over random background colours (the base field's default, [train] random_background)")
-    p.add_argument("--steps", type=int, default=800)
-    p.add_argument("--batch", type=int, default=1024)
-    p.add_argument("--samples", type=int, default=32)
-    p.add_argument("--grid-levels", type=int, default=6)
-    p.add_argument("--grid-base", type=int, default=8)
-    p.add_argument("--grid-finest", type=int, default=64)
-    p.add_argument("--width", type=int, default=64, help="NerfMLP width")
-    p.add_argument("--layers", type=int, default=4, help="NerfMLP depth")
-    p.add_argument("--lr", type=float, default=0.0, help="field learning rate, decays 10x (0: 1e-2 grid, 2e-3 MLP)")
-    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the opacity-vs-mask BCE")
-    p.add_argument("--pose-lr", type=float, default=1e-3,
-                   help="pose learning rate (BARF's 1e-3; translation in units of --distance)")
-    p.add_argument("--pose-lr-end", type=float, default=1e-4, help="pose learning rate at the end (exponential)")
-    p.add_argument("--warmup", type=float, default=0.2, help="fraction of training before the poses move")
+    g.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
+    g.add_argument("--pad", type=float, default=-1.0,
+                   help="grow the field's box by this many metres per side (-1: 0.02 for joint/noc2f --recipe "
+                        "staged, else 0); blurred targets need room for their halo, and so do the back-projected "
+                        "silhouettes of noisy cameras (barf recipe, sigma 0.05: 6.2 deg unpadded vs 3.1 deg with 0.02)")
+    g.add_argument("--c2f-start", type=float, default=0.1, help="coarse-to-fine window: opens at this fraction")
+    g.add_argument("--c2f-end", type=float, default=0.5, help="coarse-to-fine window: fully open at this fraction")
+    g = p.add_argument_group("run")
+    g.add_argument("--suffix", default="", help="appended to the result file names (pose_<part><suffix>.json)")
+    g.add_argument("--out", type=Path, default=None,
+                   help="also write every part's results into this one JSON file (what `codesign bench` reads)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("true", help="the field at the true poses (held-out PSNR reference, gradient check) and "
+                                    "object-pose refinement in scene frames with it")
+    t.add_argument("--obj-frames", type=int, default=4, help="scene frames")
+    t.add_argument("--obj-res", type=int, default=128, help="scene frame size (pixels)")
+    _object_noise(t)
+
+    for name, what in (("joint", "joint field + pose training from noisy poses, BARF's coarse-to-fine window"),
+                       ("noc2f", "the same without the coarse-to-fine window (ablation)")):
+        _joint_options(sub.add_parser(name, help=what))
+
+    i = sub.add_parser("ident", help="which cameras' poses the views pin (Cramer-Rao bound, spin margins, held-out "
+                                     "residuals against fold fields); --floor: the error floor")
+    i.add_argument("--fold-steps", type=int, default=2000, help="training steps of each fold's field")
+    i.add_argument("--rays", type=int, default=4096, help="rays per view")
+    i.add_argument("--lm-iterations", type=int, default=6, help="--floor: LM iterations")
+    i.add_argument("--pinned-deg", type=float, default=1.0,
+                   help="a camera counts as pinned when its rotation std (pose_information) is at most this (deg)")
+    i.add_argument("--spin-span", type=float, default=20.0,
+                   help="each camera's spin profile over +-this (deg, 1 deg steps) against its fold field, and its "
+                        "margin (SpinSearchResult.margin); 0: skip")
+    i.add_argument("--floor", action="store_true",
+                   help="also refine every camera from its true pose against its fold field (spin search, then LM) "
+                        "and report where it ends: the error floor of cross-fitted refinement")
+    i.add_argument("--from", dest="ident_from", default="",
+                   help="a joint/noc2f result JSON whose refined poses are scored too and split by the true field's "
+                        "flags")
+
+    c = sub.add_parser("codesign", help="co-design on the default scene with true, noisy and refined object poses")
+    c.add_argument("--train-seconds", type=float, default=90.0, help="base-field training budget")
+    c.add_argument("--optimize-steps", type=int, default=60, help="co-design steps per run")
+    c.add_argument("--per-background", type=int, default=2, help="frames per background photo")
+    _object_noise(c)
+
+    s = sub.add_parser("suite", help="several parts in a row, each with its defaults")
+    s.add_argument("--parts", default=SUITE, help=f"comma list of {', '.join(PARTS)}")
+    return p
+
+
+def _object_noise(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--obj-rot", type=float, default=5.0, help="object-pose rotation noise (deg, about a random axis)")
+    p.add_argument("--obj-trans", type=float, default=0.01, help="object-pose translation noise (m, random direction)")
+    p.add_argument("--obj-steps", type=int, default=300, help="object-pose refinement steps")
+
+
+def _joint_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--noise", default="0.02,0.05,0.15",
+                   help="comma list of BARF se(3) noise stds (rotation rad; translation scaled), one run each")
     p.add_argument("--recipe", choices=("barf", "staged"), default="barf",
                    help="barf: one run, BARF's window + warm-up; staged: codesign.pose.joint.train_joint with "
                         "default_stages (blurred targets + grid levels opening, --pose-lr as its start rate)")
-    p.add_argument("--pad", type=float, default=-1.0,
-                   help="grow the field's box by this many metres per side (-1: 0.02 for staged, 0 for barf); "
-                        "blurred targets need room for their halo, and so do the back-projected silhouettes of "
-                        "noisy cameras (barf recipe, sigma 0.05: 6.2 deg unpadded vs 3.1 deg with 0.02)")
+    p.add_argument("--pose-lr", type=float, default=1e-3,
+                   help="pose learning rate (BARF's 1e-3; translation in units of --distance)")
+    p.add_argument("--pose-lr-end", type=float, default=1e-4, help="pose learning rate at the end (exponential)")
+    p.add_argument("--warmup", type=float, default=0.2, help="barf recipe: fraction of training before the poses move")
     p.add_argument("--init", choices=("none", "silhouette"), default="none",
                    help="silhouette: aim each noisy camera at the masks' common centre first "
                         "(codesign.pose.init.aim_at_silhouettes), then refine")
     p.add_argument("--hold-orbit", type=int, default=0,
                    help="staged recipe: the first this many stages keep each camera's orbit (w_x, w_y) fixed")
     p.add_argument("--polish", type=int, default=0,
-                   help="after joint training: this many Levenberg-Marquardt pose rounds against the frozen field, "
-                        "with --polish-steps of field training at the new poses between them (polish_poses)")
+                   help="staged recipe, after joint training: this many Levenberg-Marquardt pose rounds against the "
+                        "frozen field, with --polish-steps of field training at the new poses between them "
+                        "(polish_poses)")
     p.add_argument("--polish-steps", type=int, default=400)
-    p.add_argument("--polish-iterations", type=int, default=6, help="LM iterations per polish round")
+    p.add_argument("--polish-iterations", type=int, default=6, help="LM iterations per polish or cross-fit round")
     p.add_argument("--polish-rays", type=int, default=1024, help="rays per view in each LM round")
     p.add_argument("--cross-fit", type=int, default=0,
-                   help="after joint training (and polish): this many cross-fitting rounds, each camera refined by LM "
-                        "against fresh fields trained without its fold (cross_fit_poses; --polish-iterations LM "
-                        "iterations); the reported field is then "
-                        "trained afresh for --steps on all views at the final poses")
+                   help="staged recipe, after joint training (and polish): this many cross-fitting rounds, each "
+                        "camera refined by LM against fresh fields trained without its fold (cross_fit_poses); the "
+                        "reported field is then trained afresh for --steps on all views at the final poses")
     p.add_argument("--folds", type=int, default=2, help="--cross-fit: number of camera folds")
     p.add_argument("--cross-fit-steps", type=int, default=2000, help="--cross-fit: training steps of each fold's field")
     p.add_argument("--cross-fit-rays", type=int, default=2048, help="--cross-fit: rays per view in each LM round")
     p.add_argument("--spin-rounds", type=int, default=0,
                    help="--cross-fit: in its first this many rounds, search each camera's spin about the can's axis "
                         "(+-25 deg, search_spin) before LM")
-    p.add_argument("--pinned-deg", type=float, default=1.0,
-                   help="identifiability: a camera counts as pinned when its rotation std (pose_information) is "
-                        "at most this (deg)")
-    p.add_argument("--ident-rays", type=int, default=4096, help="identifiability: rays per view")
-    p.add_argument("--ident-spin-span", type=float, default=20.0,
-                   help="identifiability: each camera's spin profile over +-this (deg, 1 deg steps) against its fold "
-                        "field, and its margin (SpinSearchResult.margin); 0: skip")
-    p.add_argument("--ident-floor", action="store_true",
-                   help="identifiability: also refine every camera from its true pose against its fold field (spin "
-                        "search, then LM) and report where it ends: the error floor of cross-fitted refinement")
-    p.add_argument("--ident-from", default="",
-                   help="ident part: a joint/noc2f result JSON whose refined poses are split by the true field's flags")
-    p.add_argument("--occupancy", action="store_true", help="train with the occupancy grid (skips empty samples)")
-    p.add_argument("--supersample", type=int, default=1, help="render_views supersample (anti-aliased views)")
-    p.add_argument("--sh-degree", type=int, default=4, help="GridField view-dependence (SH degree)")
-    p.add_argument("--c2f-start", type=float, default=0.1)
-    p.add_argument("--c2f-end", type=float, default=0.5)
     p.add_argument("--tto-steps", type=int, default=100, help="test-time pose optimisation steps per held-out set")
-    p.add_argument("--obj-frames", type=int, default=4)
-    p.add_argument("--obj-res", type=int, default=128, help="scene frame size (pixels)")
-    p.add_argument("--obj-rot", type=float, default=5.0, help="object-pose rotation noise (deg, about a random axis)")
-    p.add_argument("--obj-trans", type=float, default=0.01, help="object-pose translation noise (m, random direction)")
-    p.add_argument("--obj-steps", type=int, default=300)
-    p.add_argument("--cd-train-seconds", type=float, default=90.0, help="codesign part: base-field training budget")
-    p.add_argument("--cd-steps", type=int, default=60, help="codesign part: co-design steps per run")
-    p.add_argument("--cd-per-background", type=int, default=2, help="codesign part: frames per background photo")
-    p.add_argument("--suffix", default="", help="appended to the result file names (pose_<part><suffix>.json)")
-    p.add_argument("--out", type=Path, default=None,
-                   help="also write every part's results into this one JSON file (what `codesign bench` reads)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
-    return p.parse_args(argv)
+
+
+def _args(argv=None) -> argparse.Namespace:
+    """The command line; without a subcommand, ``suite`` with its defaults."""
+    p = _parser()
+    a = p.parse_args(argv)
+    if a.command is None:
+        a.command, a.parts = "suite", SUITE
+    if a.command == "suite":
+        bad = [x for x in _split(a.parts) if x not in PARTS]
+        if bad:
+            p.error(f"suite --parts: unknown part {bad[0]!r}; use {', '.join(PARTS)}")
+    return a
+
+
+def _split(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def _part_args(a: argparse.Namespace, part: str) -> argparse.Namespace:
+    """The options a part runs with: ``a`` itself when it is that part's subcommand; under ``suite``, the common
+    options of ``a`` with that part's defaults."""
+    if a.command == part:
+        return a
+    p = _parser()
+    common = vars(p.parse_args([]))  # the options before the subcommand (and command=None)
+    return argparse.Namespace(**{**vars(p.parse_args([part])), **{k: getattr(a, k) for k in common}, "command": part})
 
 
 def _scene(a):
@@ -273,6 +261,11 @@ def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
     return field, ([CoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
 
 
+def _centre(views) -> torch.Tensor:
+    """The centre of the views' box (the can's centre, on its axis)."""
+    return 0.5 * (views.aabb[0] + views.aabb[1])
+
+
 def _object_size(mesh) -> float:
     """The object's size: diagonal of the mesh's tight bounding box (0.14 m for the can)."""
     return float(np.linalg.norm(np.asarray(mesh.extents, dtype=np.float64)))
@@ -280,7 +273,7 @@ def _object_size(mesh) -> float:
 
 def _padded(ds, a):
     """The views with their box grown by ``--pad`` (the field is built on ``ds.aabb``)."""
-    pad = a.pad if a.pad >= 0 else (0.02 if a.recipe == "staged" else 0.0)
+    pad = a.pad if a.pad >= 0 else (0.02 if getattr(a, "recipe", None) == "staged" else 0.0)
     if pad == 0:
         return ds
     out = ds.subset(list(range(len(ds))))
@@ -382,64 +375,6 @@ def _fixed_render_kw(res) -> dict:
     return {k: v for k, v in _render_kw(res).items() if k in ("near", "far", "aabb", "n_samples")}
 
 
-def _spin_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """(N,) each camera's spin error (deg) about the can's axis (world z through ``centre``) after alignment."""
-    from codesign.geometry.align import align_cameras
-
-    al, _ = align_cameras(c2w.double(), true.double())
-    return _azimuth_diff_deg(al, true, centre)
-
-
-def _azimuth_diff_deg(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """(N,) the azimuth (deg, about world z through ``centre``) of each camera centre of ``c2w`` minus that of
-    ``true``, wrapped to [-180, 180)."""
-    a_, b_ = (c2w[:, :3, 3].double() - centre.double()), (true[:, :3, 3].double() - centre.double())
-    d = torch.atan2(a_[:, 1], a_[:, 0]) - torch.atan2(b_[:, 1], b_[:, 0])
-    return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
-
-
-def _aligned_errors(c2w: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N,) rotation (deg) and centre (m) errors of ``c2w`` after the all-camera alignment to ``true``."""
-    from codesign.geometry.align import align_cameras
-
-    al, _ = align_cameras(c2w.double(), true.double())
-    return pose_errors(al, true.double())
-
-
-def _elevation_deg(c2w: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """(N,) each camera's elevation (deg, absolute) above the can's equator through ``centre``."""
-    c = c2w[:, :3, 3].double() - centre.double()
-    return torch.rad2deg(torch.asin(c[:, 2] / c.norm(dim=-1))).abs()
-
-
-def _elevation_groups(views, limit: float = 55.0) -> dict:
-    """Boolean (N,) selections of the cameras below and above ``limit`` deg elevation (true poses of ``views``)."""
-    el = _elevation_deg(views.c2w, 0.5 * (views.aabb[0] + views.aabb[1]))
-    return {f"below_{limit:g}_deg": el < limit, f"above_{limit:g}_deg": el >= limit}
-
-
-def _split_errors(rot: torch.Tensor, dist: torch.Tensor, size: float, groups: dict) -> dict:
-    """Count, mean / median rotation error and mean centre error (fraction of ``size``) of each non-empty group."""
-    return {name: {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
-                   "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
-            for name, sel in groups.items() if sel.any()}
-
-
-def _by_elevation(c2w: torch.Tensor, true: torch.Tensor, centre: torch.Tensor, size: float, limit: float = 55.0) -> dict:
-    """Mean errors after the all-camera alignment, split by each true camera's elevation above the can's
-    equator: beyond ``limit`` deg a camera sees mostly the can's lid or base, whose rings look the same when it
-    spins about the can's axis, so that angle is barely pinned there."""
-    rot, dist = _aligned_errors(c2w, true)
-    el = _elevation_deg(true, centre)
-    return _split_errors(rot, dist, size, {f"below_{limit:g}_deg": el < limit, f"above_{limit:g}_deg": el >= limit})
-
-
-def _axis_error_deg(T: torch.Tensor, T_true: torch.Tensor) -> float:
-    """Angle (deg) between the object's z axis (the can's axis of symmetry) in two object-to-camera poses."""
-    z, z_true = T[:3, 2].double(), T_true[:3, 2].double()
-    return math.degrees(math.acos(max(-1.0, min(1.0, float(z @ z_true / (z.norm() * z_true.norm()))))))
-
-
 def _gradient_check(field, train, a, views=(0, 5, 10), noise: float = 0.02, eps: float = 1e-4) -> dict:
     """Autograd vs central finite differences of the photometric + mask loss w.r.t. the pose twists, through the
     real rendering of the trained field (float64, fixed stratified bins), on a few views at small noise."""
@@ -512,7 +447,7 @@ def part_true(a, mesh, train, test) -> dict:
         for tag, T in (("before", start), ("after", refined)):
             r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
             row.update({f"rot_deg_{tag}": float(r), f"trans_m_{tag}": float(t),
-                        f"axis_deg_{tag}": _axis_error_deg(T, f.obj2cam)})
+                        f"axis_deg_{tag}": object_axis_error_deg(T, f.obj2cam)})
         rows.append(row)
     mean = lambda k: sum(r[k] for r in rows) / len(rows)  # noqa: E731
     out["object_pose"] = {
@@ -530,18 +465,8 @@ def _information(field, views, c2w: torch.Tensor, res, a):
     rkw = _fixed_render_kw(res)
     centre = 0.5 * (views.aabb[0] + views.aabb[1])
     return pose_information(field, views, c2w, pivot=centre, translation_scale=a.distance, render_kw=rkw,
-                            mask_weight=a.mask_weight, rays_per_view=a.ident_rays)
+                            mask_weight=a.mask_weight, rays_per_view=a.rays)
 
-
-def _split_by_pinned(std: torch.Tensor, c2w: torch.Tensor, true: torch.Tensor, size: float, limit: float) -> dict:
-    """Errors of ``c2w`` (after the all-camera alignment) over the cameras whose rotation std is at most ``limit``
-    deg and over the rest, and the rank correlation of std with the error."""
-    from scipy.stats import spearmanr
-
-    rot, dist = _aligned_errors(c2w, true)
-    pinned = std <= limit
-    return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
-            **_split_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
 
 class _FoldScores(NamedTuple):
     """What :func:`_fold_information` measures per camera (``None`` where not asked for)."""
@@ -558,21 +483,21 @@ class _FoldScores(NamedTuple):
 def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None = None,
                       floor: bool = False) -> _FoldScores:
     """Per camera the rotation std (deg), weakest axis and residual variance from :func:`pose_information` against
-    a field trained (``--cross-fit-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
+    a field trained (``--fold-steps``) on the other of two interleaved folds at ``c2w``: a field trained on
     a camera has memorised it at its pose, so its bound measures that memory, not what the image pins.
 
     ``score_at``: another (N, 4, 4) pose set in the same frame; the same fields then also give each camera's
-    residual variance at those poses (``other``). With ``--ident-spin-span``, ``margin`` and ``best_turn`` are
+    residual variance at those poses (``other``). With ``--spin-span``, ``margin`` and ``best_turn`` are
     each camera's spin margin and best turn from :func:`~codesign.pose.spin.search_spin` at ``c2w``.
     ``floor``: ``settled`` is every camera refined from ``c2w`` against its fold field (turned to its best spin
-    when the profile was taken, then ``--polish-iterations`` of LM on ``--ident-rays`` rays): where pose
+    when the profile was taken, then ``--lm-iterations`` of LM on ``--rays`` rays): where pose
     refinement ends when it starts at ``c2w`` with a field that has not seen the camera."""
     n = len(views)
     f64 = dict(dtype=torch.float64)
     std, axis, noise = torch.empty(n, **f64), torch.empty(n, 3, **f64), torch.empty(n, **f64)
     other = None if score_at is None else torch.empty(n, **f64)
     margin = best_turn = None
-    if a.ident_spin_span > 0:
+    if a.spin_span > 0:
         margin, best_turn = torch.empty(n, **f64), torch.empty(n, **f64)
     settled = c2w.double().clone() if floor else None
     pivot = 0.5 * (views.aabb[0] + views.aabb[1])
@@ -583,7 +508,7 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         ds = _padded(views.subset(seen), a)
         ds.c2w = c2w[seen].to(views.c2w.dtype)
         field, _ = _field(ds, a, False)
-        res = train_field(field, ds, steps=a.cross_fit_steps, lr=lr, mask_loss_weight=a.mask_weight, batch_rays=a.batch,
+        res = train_field(field, ds, steps=a.fold_steps, lr=lr, mask_loss_weight=a.mask_weight, batch_rays=a.batch,
                           n_samples=a.samples, occupancy=a.occupancy, random_background=a.random_background,
                           seed=a.seed + k, progress=False)
         held_views, start, rkw = views.subset(held), c2w[held].to(views.c2w.dtype), _fixed_render_kw(res)
@@ -594,13 +519,13 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         if other is not None:
             other[held] = _information(field, held_views, score_at[held].to(views.c2w.dtype), res, a).noise
         if margin is not None:
-            spin = search_spin(field, held_views, start, pivot=pivot, render_kw=rkw, span_deg=a.ident_spin_span,
-                               step_deg=1.0, min_gain=0.0, rays_per_view=a.ident_rays, mask_weight=a.mask_weight)
+            spin = search_spin(field, held_views, start, pivot=pivot, render_kw=rkw, span_deg=a.spin_span,
+                               step_deg=1.0, min_gain=0.0, rays_per_view=a.rays, mask_weight=a.mask_weight)
             margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
             start = spin.c2w
         if settled is not None:
             lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot, translation_scale=a.distance,
-                                           render_kw=rkw, iterations=a.polish_iterations, rays_per_view=a.ident_rays,
+                                           render_kw=rkw, iterations=a.lm_iterations, rays_per_view=a.rays,
                                            mask_weight=a.mask_weight, seed=a.seed + k)
             settled[held] = lm.c2w.double()
     return _FoldScores(std, axis, noise, other, margin, best_turn, settled)
@@ -610,7 +535,7 @@ def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
     """Per camera the spin margin and the best turn (deg) of its profile, and their summaries below / above 55 deg
     elevation (median margin, mean |best turn|: the turn away from the poses scored that the field prefers)."""
     out = {"margin": [round(float(x), 4) for x in margin], "best_turn_deg": [float(x) for x in turn]}
-    for name, sel in _elevation_groups(views).items():
+    for name, sel in elevation_groups(views.c2w, _centre(views)).items():
         if sel.any():
             out[name] = {"margin_median": float(margin[sel].median()), "margin_q10": float(margin[sel].quantile(0.1)),
                          "best_turn_abs_mean_deg": float(turn[sel].abs().mean())}
@@ -618,21 +543,13 @@ def _spin_profile(margin: torch.Tensor, turn: torch.Tensor, views) -> dict:
 
 
 def _floor(settled: torch.Tensor, views, size: float) -> dict:
-    """Errors of the cameras refined from their true poses against fold fields trained at the true poses
-    (:func:`_fold_information` ``floor``), in the true frame (no alignment: those fields are fixed to it), all
-    and below / above 55 deg elevation, with the spin part about the can's axis. A refinement that scores a
-    camera against a field which has not seen it, started from noisy poses, has no more to go on than this
-    (it can only get lucky on cameras whose spin the image leaves open)."""
-    true = views.c2w.double()
-    rot, dist = pose_errors(settled, true)
-    spin = _azimuth_diff_deg(settled, true, 0.5 * (views.aabb[0] + views.aabb[1]))
-    groups = {"all": torch.ones(len(views), dtype=torch.bool), **_elevation_groups(views)}
-    out = _split_errors(rot, dist, size, groups)
-    for name, sel in groups.items():
-        if sel.any():
-            out[name]["spin_abs_mean_deg"] = float(spin[sel].abs().mean())
+    """:func:`~codesign.pose.evaluate.floor_errors` of the cameras refined from their true poses
+    (:func:`_fold_information` ``floor``), with each camera's rotation and spin error (deg)."""
+    centre = _centre(views)
+    out = floor_errors(settled, views.c2w, centre, size)
+    rot, _ = pose_errors(settled.double(), views.c2w.double())
     out["rot_deg"] = [round(float(x), 4) for x in rot]
-    out["spin_deg"] = [round(float(x), 4) for x in spin]
+    out["spin_deg"] = [round(float(x), 4) for x in azimuth_difference_deg(settled, views.c2w, centre)]
     return out
 
 
@@ -640,7 +557,7 @@ def _residual_table(fields_true: tuple, fields_refined: tuple, views) -> dict:
     """Mean held-out residual variance of the cameras below / above 55 deg elevation (and all), for fold fields
     trained at the true and at the refined poses, each scoring the cameras at both pose sets. ``fields_*``:
     (at true poses, at refined poses) per-camera variances from :func:`_fold_information`."""
-    groups = {**_elevation_groups(views), "all": torch.ones(len(views), dtype=torch.bool)}
+    groups = {**elevation_groups(views.c2w, _centre(views)), "all": torch.ones(len(views), dtype=torch.bool)}
 
     def row(v):
         return {g: float(v[sel].mean()) for g, sel in groups.items() if sel.any()}
@@ -653,7 +570,7 @@ def _residual_table(fields_true: tuple, fields_refined: tuple, views) -> dict:
 def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor, views) -> dict:
     """Summary of :func:`_fold_information`: rotation std per camera (deg), its quantiles below / above 55 deg
     elevation, the weakest axis' z component (1: the can's axis), and the held-out residual variance."""
-    below, above = _elevation_groups(views).values()
+    below, above = elevation_groups(views.c2w, _centre(views)).values()
     q = lambda x: {f"q{int(p * 100)}": float(x.quantile(p)) for p in (0.1, 0.5, 0.9)}  # noqa: E731
     return {"rotation_std_deg": [round(float(x), 4) for x in std], "weakest_axis_z": [round(float(x), 3) for x in axis[:, 2].abs()],
             "std_deg_below_55": q(std[below]), "std_deg_above_55": q(std[above]),
@@ -663,7 +580,7 @@ def _identifiability(std: torch.Tensor, axis: torch.Tensor, noise: torch.Tensor,
 
 def part_ident(a, mesh, train, test) -> dict:
     """Which cameras' poses the default views pin: :func:`pose_information` of each camera against a field
-    trained on the other half of the cameras (true poses), at its true pose. With ``--ident-from`` the same at
+    trained on the other half of the cameras (true poses), at its true pose. With ``--from`` the same at
     that result's refined poses (aligned to the true ones first), the refined errors split by the true-pose
     flags, and ``heldout_residual``: every fold field (trained at the true or at the refined poses) scores its
     held-out cameras at both pose sets, per elevation group. Where the refined fields at the refined poses
@@ -681,7 +598,7 @@ def part_ident(a, mesh, train, test) -> dict:
         est[:, :3] = rows
         est, _ = align_cameras(est, train.c2w.double())  # into the true frame: both pose sets meet one field
     size = _object_size(mesh)
-    t = _fold_information(train, train.c2w, a, score_at=est, floor=a.ident_floor)
+    t = _fold_information(train, train.c2w, a, score_at=est, floor=a.floor)
     out = {"part": "ident", "true_poses": _identifiability(t.std, t.axis, t.noise, train)}
     out["true_poses"]["pinned_count"] = int((t.std <= a.pinned_deg).sum())
     if t.margin is not None:
@@ -692,13 +609,13 @@ def part_ident(a, mesh, train, test) -> dict:
         r = _fold_information(train, est, a, score_at=train.c2w.double())
         out["from"] = a.ident_from
         out["refined_poses"] = _identifiability(r.std, r.axis, r.noise, train)
-        out["refined_split_by_true_field"] = _split_by_pinned(t.std, est, train.c2w, size, a.pinned_deg)
+        out["refined_split_by_true_field"] = errors_by_pinned(t.std, est, train.c2w, size, a.pinned_deg)
         out["heldout_residual"] = _residual_table((t.noise, t.other), (r.noise, r.other), train)
         if r.margin is not None:
             from scipy.stats import spearmanr
 
             out["refined_poses"]["spin"] = _spin_profile(r.margin, r.best_turn, train)
-            rot, _ = _aligned_errors(est, train.c2w)
+            rot, _ = aligned_errors(est, train.c2w)
             out["refined_poses"]["spin"]["spearman_margin_vs_rot_error"] = float(
                 spearmanr(r.margin.numpy(), rot.numpy())[0])
     out["seconds"] = time.perf_counter() - t0
@@ -726,10 +643,10 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     field, res, secs, refined = _train(ds, a, refiner=refiner, c2f=c2f, log=log)
     after = pose_metrics(refined, train.c2w, object_size=size)
     after_spin = pose_metrics_modulo_spin(refined, train.c2w, object_size=size, centre=centre)
-    s0, s1 = _spin_deg(noisy, train.c2w, centre), _spin_deg(refined, train.c2w, centre)
+    s0, s1 = spin_errors_deg(noisy, train.c2w, centre), spin_errors_deg(refined, train.c2w, centre)
     spin = {"spin_std_deg_start": float(s0.std()), "spin_std_deg_after": float(s1.std()),
             "spin_corr_start_after": float(torch.corrcoef(torch.stack([s0, s1]))[0, 1]),
-            "after_by_elevation": _by_elevation(refined, train.c2w, centre, size)}
+            "after_by_elevation": errors_by_elevation(refined, train.c2w, centre, size)}
     kw = _render_kw(res)
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
@@ -768,8 +685,8 @@ def part_codesign(a) -> dict:
     from codesign.fields.perturbation import PerturbedField
     from codesign.pose import refine_frame_poses
 
-    ov = {"train": {"max_seconds": a.cd_train_seconds}, "optimize": {"steps": a.cd_steps},
-          "frames": {"per_background": a.cd_per_background}, "scene": {"seed": a.seed}}
+    ov = {"train": {"max_seconds": a.train_seconds}, "optimize": {"steps": a.optimize_steps},
+          "frames": {"per_background": a.per_background}, "scene": {"seed": a.seed}}
     scene = pipeline.load_scene(DEFAULT_SCENE, ov)
     estimator = pipeline.load_scene_estimator(scene)
     t0 = time.perf_counter()
@@ -814,31 +731,39 @@ def _summary(out: dict) -> dict:
     return res
 
 
+def _run_part(part: str, a: argparse.Namespace, scene) -> dict:
+    if part == "codesign":
+        return part_codesign(a)
+    mesh, train, test = scene()
+    if part == "true":
+        return part_true(a, mesh, train, test)
+    if part == "ident":
+        return part_ident(a, mesh, train, test)
+    runs = [part_joint(a, mesh, train, test, c2f=part == "joint", noise=n) for n in (float(x) for x in _split(a.noise))]
+    return {"part": part, "runs": runs}
+
+
 def main(argv=None) -> int:
     a = _args(argv)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    mesh, train, test = _scene(a)
-    print(f"scene: {len(train)} train + {len(test)} held-out views at {a.res}px, object size "
-          f"{_object_size(mesh):.4f} m; steps {a.steps}, batch {a.batch}, samples {a.samples}", flush=True)
-    parts = [p.strip() for p in a.parts.split(",") if p.strip()]
-    noises = [float(x) for x in a.noise.split(",") if x.strip()]
+    parts = _split(a.parts) if a.command == "suite" else [a.command]
+    views: list = []
+
+    def scene():  # the views, rendered once for every part that needs them
+        if not views:
+            mesh, train, test = _scene(a)
+            print(f"scene: {len(train)} train + {len(test)} held-out views at {a.res}px, object size "
+                  f"{_object_size(mesh):.4f} m; steps {a.steps}, batch {a.batch}, samples {a.samples}", flush=True)
+            views.extend((mesh, train, test))
+        return views
+
     collected: dict[str, dict] = {}
     for part in parts:
-        if part == "true":
-            out = part_true(a, mesh, train, test)
-        elif part == "codesign":
-            out = part_codesign(a)
-        elif part == "ident":
-            out = part_ident(a, mesh, train, test)
-        elif part in ("joint", "noc2f"):
-            runs = [part_joint(a, mesh, train, test, c2f=part == "joint", noise=n) for n in noises]
-            out = {"part": part, "runs": runs}
-        else:
-            print(f"unknown part {part!r}; use true, joint, noc2f, codesign, ident", file=sys.stderr)
-            return 2
-        out["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
+        pa = _part_args(a, part)
+        out = _run_part(part, pa, scene)
+        out["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(pa).items()}
         atomic_write_text(RESULTS / f"pose_{part}{a.suffix}.json", json.dumps(out, indent=2))
         print(json.dumps(_summary(out), indent=2), flush=True)
         collected[part] = out

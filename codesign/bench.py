@@ -38,7 +38,7 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
                 ["--spp", "1", "4", "16", "--ref-spp", "256", "--repeats", "2", "--views", "2"], "file"),
     "blackbox": ("bench_blackbox.py", "(f) SPSA/NES gradient cosine vs number of queries", ["--queries", "20", "100", "400"], "file"),
     "pose": ("bench_pose.py", "pose refinement: BARF noise, with/without coarse-to-fine; object-pose refinement",
-             ["--steps", "300", "--parts", "true,joint"], "file"),
+             ["--steps", "300", "suite", "--parts", "true,joint"], "file"),
     "backends": ("bench_backends.py", "NeRF perturbation vs texture optimised through Mitsuba: held-out IoU, ΔE2000, time",
                  ["--steps", "20", "--train-seconds", "40"], "file"),
     "resolution": ("bench_resolution.py", "co-design step time vs frame size (128², 320², 640x480), the object at the same pixel size",

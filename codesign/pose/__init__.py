@@ -35,7 +35,8 @@ symmetry axis to the best of a grid of angles when the spin error is beyond the 
 (``joint --cross-fit 3 --spin-rounds 2``). :func:`pose_information` gives each camera's Cramer-Rao covariance
 of its twist given a field and its least pinned axis: it flags directions an image does not constrain at all,
 but on the default can its values are far below the errors reached (model error, not pixel noise, limits the
-poses there).
+poses there). :mod:`codesign.pose.evaluate` measures the result: errors after alignment, modulo spin,
+split by the cameras' elevation, against the floor reached from the true poses.
 """
 
 from codesign.pose.evaluate import (

@@ -6,7 +6,12 @@
 2. **Pose errors.** Rotation error: geodesic angle (degrees) between aligned and true orientations;
    translation error: camera-centre distance, reported in units of the object size (the AABB diagonal of the
    object, or any length the caller passes), so "1 %" means 0.01 object sizes.
-3. **Test-time pose optimisation** (UP-NeRF supplement, "Test-time optimization"): held-out views are
+3. **Where the errors are.** On an object with an axis of (near) symmetry (a can standing on world z) the
+   cameras that look along the axis see mostly a ringed lid that looks the same spun, so errors are reported
+   split by the cameras' elevation above the object's equator (:func:`elevation_groups`,
+   :func:`errors_by_elevation`), with each camera's spin error about the axis (:func:`spin_errors_deg`), and
+   against the least error refinement reaches from the true poses (:func:`floor_errors`).
+4. **Test-time pose optimisation** (UP-NeRF supplement, "Test-time optimization"): held-out views are
    initialised by mapping their true poses into the refined reconstruction's frame with the inverse of the
    train-set alignment, then each pose alone is optimised photometrically with the field frozen; PSNR is
    measured on the result. This removes the residual misalignment that would otherwise be charged to the
@@ -21,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -33,6 +39,16 @@ from codesign.pose.refine import mask_box, optimize_poses_photometric
 from codesign.render.renderer import FieldFn, render_image
 
 __all__ = [
+    "aligned_errors",
+    "azimuth_difference_deg",
+    "elevation_deg",
+    "elevation_groups",
+    "errors_by_elevation",
+    "errors_by_pinned",
+    "floor_errors",
+    "group_errors",
+    "object_axis_error_deg",
+    "spin_errors_deg",
     "PoseMetrics",
     "pose_metrics",
     "pose_metrics_modulo_spin",
@@ -269,3 +285,117 @@ def heldout_psnr(field_fn: FieldFn, views: ViewDataset, c2w: Tensor, *, render_k
         img = render_image(field_fn, views.intrinsics[i], c2w[i].to(torch.float32), **kw)["rgb"]
         out.append(psnr(img, views.images[i].to(img)))
     return out
+
+
+# --------------------------------------------------------------------------------- where the errors are
+
+
+def _axis_frame(axis) -> tuple[Tensor, Tensor, Tensor]:
+    """A unit ``axis`` (3,) and two unit vectors ``e1``, ``e2`` normal to it with ``e1 x e2 = axis`` (float64)."""
+    k = torch.as_tensor(axis, dtype=torch.float64).reshape(-1)
+    if k.shape != (3,) or float(k.norm()) == 0.0:
+        raise ValueError(f"axis must be a non-zero (3,) vector, got {tuple(k.shape)}")
+    k = k / k.norm()
+    e1 = torch.linalg.cross(k, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    if float(e1.norm()) < 1e-6:
+        e1 = torch.linalg.cross(k, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    e1 = e1 / e1.norm()
+    return k, e1, torch.linalg.cross(k, e1)
+
+
+def elevation_deg(c2w: Tensor, centre: Tensor, axis=(0.0, 0.0, 1.0)) -> Tensor:
+    """(N,) each camera's elevation (deg, absolute: 0 on the equator, 90 on the axis) above the plane through
+    ``centre`` normal to the object's ``axis`` (a can standing on world z: ``(0, 0, 1)``)."""
+    k, _, _ = _axis_frame(axis)
+    c = c2w[:, :3, 3].double() - torch.as_tensor(centre).double()
+    return torch.rad2deg(torch.asin((c @ k / c.norm(dim=-1)).clamp(-1.0, 1.0))).abs()
+
+
+def elevation_groups(c2w: Tensor, centre: Tensor, limit: float = 55.0, axis=(0.0, 0.0, 1.0)) -> dict[str, Tensor]:
+    """Boolean (N,) selections ``below_<limit>_deg`` and ``above_<limit>_deg`` of the cameras ``c2w`` by their
+    :func:`elevation_deg`: above ``limit`` a camera sees mostly the can's lid or base, whose rings look the same
+    when it spins about the axis, so that angle is barely pinned there."""
+    el = elevation_deg(c2w, centre, axis)
+    return {f"below_{limit:g}_deg": el < limit, f"above_{limit:g}_deg": el >= limit}
+
+
+def azimuth_difference_deg(c2w: Tensor, true: Tensor, centre: Tensor, axis=(0.0, 0.0, 1.0)) -> Tensor:
+    """(N,) the azimuth (deg, right-handed about ``axis`` through ``centre``) of each camera centre of ``c2w``
+    minus that of ``true``, wrapped to [-180, 180): the spin of the cameras about the object's axis, in the
+    frame they are given in (no alignment; :func:`spin_errors_deg` aligns first)."""
+    _, e1, e2 = _axis_frame(axis)
+    p = torch.as_tensor(centre).double()
+    a, b = c2w[:, :3, 3].double() - p, true[:, :3, 3].double() - p
+    d = torch.atan2(a @ e2, a @ e1) - torch.atan2(b @ e2, b @ e1)
+    return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi)
+
+
+def aligned_errors(c2w: Tensor, true: Tensor, *, with_scale: bool = True) -> tuple[Tensor, Tensor]:
+    """(N,) rotation (deg) and centre (in the units of ``true``) errors of ``c2w`` after the similarity alignment
+    of all its cameras to ``true`` (:func:`~codesign.geometry.align.align_cameras`), per camera."""
+    al, _ = align_cameras(c2w.detach().double(), true.detach().double(), with_scale=with_scale)
+    return pose_errors(al, true.detach().double())
+
+
+def spin_errors_deg(c2w: Tensor, true: Tensor, centre: Tensor, axis=(0.0, 0.0, 1.0)) -> Tensor:
+    """(N,) each camera's spin error (deg) about the object's ``axis`` through ``centre`` after the all-camera
+    alignment to ``true``: :func:`azimuth_difference_deg` of the aligned cameras."""
+    al, _ = align_cameras(c2w.detach().double(), true.detach().double())
+    return azimuth_difference_deg(al, true, centre, axis)
+
+
+def group_errors(rot: Tensor, dist: Tensor, size: float, groups: dict[str, Tensor]) -> dict[str, dict[str, float]]:
+    """Per non-empty group (a name and a boolean (N,) selection): its camera count, mean and median rotation
+    error (deg) and mean centre error as a fraction of the object's ``size``, from per-camera errors ``rot``,
+    ``dist`` (e.g. :func:`aligned_errors`)."""
+    if not size > 0:
+        raise ValueError(f"group_errors: size must be > 0, got {size}")
+    return {name: {"count": int(sel.sum()), "rot_mean_deg": float(rot[sel].mean()),
+                   "rot_median_deg": float(rot[sel].median()), "trans_mean": float(dist[sel].mean()) / size}
+            for name, sel in groups.items() if sel.any()}
+
+
+def errors_by_elevation(c2w: Tensor, true: Tensor, centre: Tensor, size: float, limit: float = 55.0,
+                        axis=(0.0, 0.0, 1.0)) -> dict[str, dict[str, float]]:
+    """:func:`group_errors` of the errors after the all-camera alignment, split by each *true* camera's
+    elevation (:func:`elevation_groups`)."""
+    rot, dist = aligned_errors(c2w, true)
+    return group_errors(rot, dist, size, elevation_groups(true, centre, limit, axis))
+
+
+def floor_errors(settled: Tensor, true: Tensor, centre: Tensor, size: float, limit: float = 55.0,
+                 axis=(0.0, 0.0, 1.0)) -> dict[str, dict[str, float]]:
+    """Errors of cameras refined from their *true* poses against fields fixed to the true frame (fields trained
+    at the true poses on other cameras), measured in that frame without alignment: for ``all`` the cameras and
+    below / above ``limit`` deg elevation, :func:`group_errors` plus the mean absolute spin about the axis
+    (``spin_abs_mean_deg``). A refinement that starts from noisy poses and scores each camera against a field
+    that has not seen it has no more to go on than this: it is the least error the images let it reach (it
+    can only get lucky on cameras whose spin the image leaves open)."""
+    rot, dist = pose_errors(settled.detach().double(), true.detach().double())
+    spin = azimuth_difference_deg(settled, true, centre, axis)
+    groups = {"all": torch.ones(true.shape[0], dtype=torch.bool), **elevation_groups(true, centre, limit, axis)}
+    out = group_errors(rot, dist, size, groups)
+    for name, sel in groups.items():
+        if sel.any():
+            out[name]["spin_abs_mean_deg"] = float(spin[sel].abs().mean())
+    return out
+
+
+def errors_by_pinned(std: Tensor, c2w: Tensor, true: Tensor, size: float, limit: float) -> dict:
+    """The errors of ``c2w`` (after the all-camera alignment to ``true``) over the cameras whose rotation standard
+    deviation ``std`` (N,) (deg, e.g. :meth:`~codesign.pose.gauss_newton.PoseInformation.rotation_std_deg`) is at
+    most ``limit`` (``pinned``) and over the rest (``not_pinned``), and the Spearman rank correlation of ``std``
+    with the rotation error: does the bound flag the cameras that end up wrong?"""
+    from scipy.stats import spearmanr
+
+    rot, dist = aligned_errors(c2w, true)
+    pinned = std <= limit
+    return {"pinned_deg": limit, "spearman_std_vs_rot_error": float(spearmanr(std.numpy(), rot.numpy())[0]),
+            **group_errors(rot, dist, size, {"pinned": pinned, "not_pinned": ~pinned})}
+
+
+def object_axis_error_deg(T: Tensor, T_true: Tensor) -> float:
+    """Angle (deg) between the object's z axis (a can's axis of symmetry) in two object-to-camera poses (4, 4):
+    the tilt error of an object pose, blind to its spin about that axis."""
+    z, z_true = T[:3, 2].double(), T_true[:3, 2].double()
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(z @ z_true / (z.norm() * z_true.norm()))))))
