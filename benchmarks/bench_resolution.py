@@ -7,7 +7,8 @@ Frames of the default scene's can are made at each size with the focal length of
 (137 px), so the can covers the same pixels at every size and only the frame around it grows. Each step is what
 ``codesign optimize`` runs (:class:`codesign.optim.problem.CodesignObjective` with the default scene's settings:
 cached geometry, 4 frames, colour jitter, the budget), forward and backward; the estimator gets each whole
-frame at its card's input size. Median over ``--repeats`` steps after one warm-up step, one process, this machine.
+frame at its card's input size (or, with ``--crop-scale`` and a fully convolutional card, a window around the
+object). Median over ``--repeats`` steps after one warm-up step, one process, this machine.
 The ratio column is each size's step time over the 128x128 one of the same estimator.
 """
 
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-seconds", type=float, default=60.0)
     ap.add_argument("--sizes", nargs="+", default=["128x128", "320x320", "640x480"])
     ap.add_argument("--estimators", nargs="+", default=["zoo:tinyseg_miss", "zoo:tinydet_miss"])
+    ap.add_argument("--crop-scale", type=float, default=0.0,
+                    help="optimize.crop_scale for fully convolutional cards (e.g. 2 with zoo:ppocr_det): the step reads a window")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
@@ -93,7 +96,8 @@ def main(argv=None) -> int:
                 batch_frames=o.batch_frames, jitter_variants=o.jitter_variants, pose_jitter_deg=o.pose_jitter_deg,
                 pose_jitter_m=o.pose_jitter_m,
                 photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-                rays_per_step=o.rays_per_step, seed=args.seed, lighting=LightJitter(p=o.light_jitter))
+                rays_per_step=o.rays_per_step, seed=args.seed, lighting=LightJitter(p=o.light_jitter),
+                crop_scale=args.crop_scale if est.card.input.multiple_of is not None else 0.0)
             params = [p for p in obj.perturbation.parameters() if p.requires_grad]
             gen = torch.Generator().manual_seed(args.seed)
             times = []
@@ -109,7 +113,7 @@ def main(argv=None) -> int:
             ref = t if ref is None else ref
             obj_px = statistics.median(float(v.target.sum()) for v in obj.variants)
             rows.append({"estimator": spec, "size": size, "fov_deg": round(fov, 1), "object_px_median": obj_px,
-                         "step_s": t, "ratio_to_first": t / ref})
+                         "crop_scale": obj.crop_scale, "window_px": obj.window, "step_s": t, "ratio_to_first": t / ref})
             print(f"{spec} {size}: {t * 1000:.1f} ms per step (object {obj_px:.0f} px)", flush=True)
     print("\n| estimator | frame | field of view | object px (median) | step ms | ratio |")
     print("|---|---|---|---|---|---|")
