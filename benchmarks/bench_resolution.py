@@ -120,13 +120,13 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['estimator']} | {r['size']} | {r['fov_deg']}° | {r['object_px_median']:.0f} | "
               f"{1000 * r['step_s']:.1f} | {r['ratio_to_first']:.2f} |")
-    from codesign.bench import cpu_model, git_commit
+    from codesign.bench import cpu_model, git_commit, machine_info
 
     commit, cpu = git_commit(), cpu_model()
     doc = {"benchmark": "resolution", "command": "python benchmarks/bench_resolution.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "cpu": cpu, "rows": rows,
            "machine": platform.machine(), "cpus": os.cpu_count(), "threads": torch.get_num_threads(),
-           "torch": torch.__version__, "seed": args.seed}
+           "torch": torch.__version__, "seed": args.seed, "machine_info": machine_info()}
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2) + "\n")

@@ -71,11 +71,41 @@ def describe() -> dict[str, str]:
     return {name: spec[1] for name, spec in BENCHMARKS.items()}
 
 
-def _machine() -> dict:
+_VECTOR_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
+"""The /proc/cpuinfo flags that decide which CPU kernels are fast (bf16 units: avx512_bf16, amx_bf16)."""
+
+
+def cpu_flags() -> list[str]:
+    """Which of :data:`_VECTOR_FLAGS` this CPU reports (Linux /proc/cpuinfo; [] elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                return [f for f in _VECTOR_FLAGS if f in have]
+    except OSError:
+        pass
+    return []
+
+
+def machine_info() -> dict:
+    """What a benchmark figure depends on, so figures from two machines can be told apart: the CPU's model and
+    vector extensions, the BLAS / oneDNN torch uses and the CPU kernels it dispatches to, threads, torch build."""
+    import re
+
     import torch
 
-    return {"machine": platform.machine(), "cpus": os.cpu_count(), "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "python": platform.python_version(), "platform": platform.platform()}
+    config = torch.__config__.show()
+    blas = re.search(r"BLAS_INFO=([^,\s]+)", config)
+    return {"machine": platform.machine(), "cpu": cpu_model(), "cpu_flags": cpu_flags(), "cpus": os.cpu_count(),
+            "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "blas": blas.group(1) if blas else ("mkl" if torch.backends.mkl.is_available() else "unknown"),
+            "mkldnn": bool(torch.backends.mkldnn.is_available()), "python": platform.python_version(),
+            "platform": platform.platform()}
+
+
+def _machine() -> dict:
+    return machine_info()
 
 
 def run(names: list[str], *, out: str | Path, quick: bool = False) -> list[Path]:

@@ -56,3 +56,20 @@ def test_every_benchmark_takes_the_command_line_codesign_bench_builds(name: str,
             f"runpy.run_path({str(_DIR / script)!r}, run_name='__main__')\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-800:]
+
+
+def test_machine_info_tells_two_machines_apart(monkeypatch, tmp_path: Path):
+    """Every `codesign bench` result records the CPU's vector extensions (bf16 units decide the fast MLP path),
+    the BLAS, oneDNN and torch build: read from /proc/cpuinfo, not assumed."""
+    import codesign.bench as bench
+
+    info = bench.machine_info()
+    for key in ("cpu", "cpu_flags", "threads", "torch", "torch_cpu_capability", "blas", "mkldnn"):
+        assert key in info
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("model name\t: Some EPYC\nflags\t\t: fpu sse2 avx avx2 fma\n")
+    real_path = bench.Path
+
+    monkeypatch.setattr(bench, "Path", lambda p, *a: real_path(fake) if str(p) == "/proc/cpuinfo" else real_path(p, *a))
+    assert bench.cpu_flags() == ["avx", "avx2", "fma"]  # AVX2 only: no avx512_bf16 / amx
+    assert bench.cpu_model() == "Some EPYC"
