@@ -229,6 +229,18 @@ class TrainCfg:
     the views blurred by the pixel (its expectation over the jitter): for photos, with ``eval_supersample = 1``."""
     eval_supersample: Int = Field(1, ge=1, le=8)
     """Render held-out views with S x S rays per pixel, averaged (the pixel's area integral)."""
+    appearance_embedding: Bool = False
+    """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
+    a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken
+    under different light or exposure. The field keeps the images' mean appearance; held-out views and the
+    co-design render it without a transform. Toy ball, 16 views whose brightness differs by 0.65-1.1x: the
+    training views fit at 33.1 dB with it, 26.9 dB without."""
+    depth_prior_weight: Float = Field(0.0, ge=0)
+    """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
+    maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;
+    needs views with depth (synthesised views have it). 0: off. Toy ball, 4 views, no mask loss: held-out depth
+    error 0.23 → 0.13 m at 10; with the mask loss the silhouettes already pin the shape (6 views: 0.081 →
+    0.079 m at 0.1, 0.10 m at 10: the loss also rewards flatter rendered depth)."""
 
     @model_validator(mode="after")
     def _check(self):

@@ -266,3 +266,107 @@ def test_grid_kernel_name_follows_its_source():
 
     src = (_ext._CSRC / "grid.cpp").read_bytes()
     assert _ext.EXT_NAME == "codesign_fields_grid_" + hashlib.sha1(src).hexdigest()[:12]
+
+
+# --- the priors: per-image appearance, depth up to scale and shift ----------------------------------------------
+
+
+def _views_psnr(res, field, views, with_appearance: bool) -> float:
+    """Mean PSNR of ``views`` rendered by ``field`` (through each training image's transform if asked)."""
+    kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
+    out = []
+    with torch.no_grad():
+        for i in range(len(views)):
+            r = render_image(field, views.intrinsics[i], views.c2w[i], **kw)
+            rgb, op = r["rgb"].reshape(-1, 3), r["opacity"].reshape(-1)
+            if with_appearance:
+                rgb = res.appearance.composite(torch.full((rgb.shape[0],), i), rgb, op, kw["background"])
+            out.append(-10 * torch.log10(((rgb - views.images[i].reshape(-1, 3)) ** 2).mean()))
+    return float(torch.stack(out).mean())
+
+
+def test_appearance_embedding_fits_views_whose_brightness_differs_per_image():
+    """Photos under different light: each training image's object is 0.65-1.1x as bright. With per-image
+    transforms the field fits every image (its transform takes up the image's brightness, the field keeps
+    their mean); without, one field cannot."""
+    from scipy.stats import spearmanr
+
+    full = sphere_dataset(n_views=20, res=24)
+    train, held = full.subset([i for i in range(20) if i % 5 != 4]), full.subset([4, 9, 14, 19])
+    gain = torch.linspace(0.65, 1.1, 16)[torch.randperm(16, generator=torch.Generator().manual_seed(1))]
+    train.images = torch.where(train.masks[..., None] > 0.5, train.images * gain[:, None, None, None], train.images)
+    held.images = torch.where(held.masks[..., None] > 0.5, held.images * gain.mean(), held.images)
+    runs = {}
+    for on in (False, True):
+        torch.manual_seed(0)
+        field = VoxelField(res=16)
+        res = train_field(field, train, steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
+                          occupancy_warmup=50, appearance_embedding=on)
+        runs[on] = (res, field)
+    off, on = runs[False], runs[True]
+    assert off[0].appearance is None and on[0].appearance.n_images == 16
+    # Measured 33.1 dB against 26.9 dB on the training views, each through its own transform.
+    assert _views_psnr(*on, train, True) > _views_psnr(*off, train, False) + 4.0
+    # Each transform's gain on grey follows the image's brightness, relative to their mean (measured 0.89-1.08x).
+    app = on[0].appearance
+    eff = app(torch.arange(16), torch.full((16, 3), 0.5)).mean(-1).detach() / 0.5
+    assert spearmanr(gain.numpy(), eff.numpy())[0] > 0.85
+    assert float((eff * gain.mean() / gain - 1).abs().max()) < 0.2
+    assert float(app.matrix.detach().mean(0).abs().max()) < 1e-6  # centred: the field keeps the mean appearance
+    # ... so a held-out view at the mean brightness, rendered without a transform, is no worse (25.7 vs 25.1 dB).
+    assert _views_psnr(*on, held, False) > _views_psnr(*off, held, False) - 0.3
+
+
+def test_depth_prior_pins_the_shape_that_four_views_leave_open():
+    """Four views of the ball, colour only (no mask loss): the field fits the images with the wrong depth; the
+    views' depth maps, given only up to scale and shift (2 d + 1), pull the surface to the ball."""
+    full = sphere_dataset(n_views=12, res=24)
+    train, held = full.subset(list(range(4))), full.subset(list(range(4, 12)))
+    prior = train.subset(list(range(4)))
+    prior.depths = torch.where(train.depths > 0, 2.0 * train.depths + 1.0, train.depths)
+
+    def depth_error(weight: float) -> float:
+        torch.manual_seed(0)
+        field = VoxelField(res=32)
+        res = train_field(field, prior, steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
+                          occupancy_warmup=50, mask_loss_weight=0.0, depth_prior_weight=weight)
+        assert ("depth_prior" in res.history[-1]["extras"]) == (weight > 0)
+        kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
+        err = []
+        with torch.no_grad():
+            for i in range(len(held)):
+                z = render_image(field, held.intrinsics[i], held.c2w[i], **kw)["zdepth"]
+                m = held.masks[i] > 0.5
+                err.append((z[m] - held.depths[i][m]).abs().mean())
+        return float(torch.stack(err).mean())
+
+    # Measured: held-out depth error 0.233 m without the prior, 0.129 m with it at weight 10.
+    assert depth_error(10.0) < 0.75 * depth_error(0.0)
+
+
+def test_the_priors_resume_exactly_and_refuse_what_they_cannot_use(data, tmp_path):
+    train, _ = data
+    kw = dict(steps=10, seed=3, appearance_embedding=True, depth_prior_weight=0.5, **SMALL)
+    torch.manual_seed(0)
+    a = VoxelField(res=8)
+    ra = train_field(a, train, **kw)
+    ck = tmp_path / "ck.pt"
+
+    class Crash:
+        def on_step(self, snap):
+            if snap.step == 6:
+                raise RuntimeError("simulated crash")
+
+    torch.manual_seed(0)
+    b = VoxelField(res=8)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_field(b, train, checkpoint_path=ck, checkpoint_every=5, callbacks=(Crash(),), **kw)
+    rb = train_field(b, train, checkpoint_path=ck, resume=True, **kw)
+    assert torch.equal(a.raw, b.raw) and rb.loss == ra.loss
+    assert torch.equal(ra.appearance.matrix, rb.appearance.matrix) and float(ra.appearance.matrix.detach().abs().max()) > 0
+    no_depth = train.subset(list(range(len(train))))
+    no_depth.depths = None
+    with pytest.raises(ValueError, match="depth maps"):
+        train_field(VoxelField(res=8), no_depth, steps=1, depth_prior_weight=0.1, **SMALL)
+    with pytest.raises(ValueError, match=">= 0"):
+        train_field(VoxelField(res=8), train, steps=1, depth_prior_weight=-1.0, **SMALL)

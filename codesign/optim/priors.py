@@ -1,5 +1,7 @@
-"""Optional priors of pose-free / noisy-pose training: a scale- and shift-invariant depth loss, and per-image
-appearance transforms.
+"""Priors of base-field training: a scale- and shift-invariant depth loss, and per-image appearance transforms.
+:func:`codesign.optim.train.train_field` turns them on (``depth_prior_weight``, ``appearance_embedding``; the
+scene file's ``[train]`` keys of the same names); :mod:`codesign.pose` re-exports them for pose-free and
+noisy-pose training.
 
 **Depth prior** (MiDaS's scale-and-shift-invariant loss, as NoPe-NeRF / BARF-WD use it with monocular
 depth): a depth map known only up to an affine map — a monocular network's output, or synthetic depth in
@@ -14,7 +16,9 @@ of ``d`` (for ``"l2"`` the gradient equals the one with ``s, t`` held fixed, by 
 **Appearance** (NeRF-W's per-image appearance, as a colour transform): each image ``i`` gets an affine map
 of the rendered colour ``c' = (I + A_i) c + b_i`` with ``A_i`` (3, 3) and ``b_i`` (3,) zero-initialised, so
 it starts as the identity (bit for bit) and absorbs exposure / white-balance differences between images
-instead of the geometry or the poses doing so.
+instead of the geometry or the poses doing so. Applied to the object's colour under a composite over a
+background (:meth:`AppearanceTransform.composite`), it is exactly the transform of every sample's colour
+(``sum_k w_k ((I + A) c_k + b) = (I + A) sum_k w_k c_k + b * opacity``), and the background stays as it is.
 
 Example:
     >>> d = torch.rand(100) + 1.0
@@ -200,12 +204,8 @@ class AppearanceTransform(nn.Module):
         self.matrix = nn.Parameter(torch.zeros(self.n_images, 3, 3))
         self.offset = nn.Parameter(torch.zeros(self.n_images, 3))
 
-    def forward(self, view_idx: Tensor, rgb: Tensor) -> Tensor:
-        """Transformed colours (R, 3) for ray colours ``rgb`` (R, 3) of images ``view_idx`` (R,).
-
-        Returns exactly ``rgb`` while the parameters are zero; not clamped (a loss against [0, 1] targets
-        keeps it in range; clamp for display).
-        """
+    def _rows(self, view_idx: Tensor, rgb: Tensor) -> tuple[Tensor, Tensor]:
+        """The transforms ``A`` (R, 3, 3) and ``b`` (R, 3) of the rays' images, after checking the arguments."""
         if rgb.ndim != 2 or rgb.shape[-1] != 3:
             raise ValueError(f"AppearanceTransform: rgb must be (R, 3), got {tuple(rgb.shape)}")
         idx = torch.as_tensor(view_idx, device=rgb.device).long().reshape(-1)
@@ -213,9 +213,38 @@ class AppearanceTransform(nn.Module):
             raise ValueError(f"AppearanceTransform: view_idx has {idx.shape[0]} entries for {rgb.shape[0]} colours")
         if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= self.n_images):
             raise ValueError(f"AppearanceTransform: view_idx must lie in [0, {self.n_images})")
-        A = self.matrix.to(rgb.dtype)[idx]
-        b = self.offset.to(rgb.dtype)[idx]
+        return self.matrix.to(rgb.dtype)[idx], self.offset.to(rgb.dtype)[idx]
+
+    def forward(self, view_idx: Tensor, rgb: Tensor) -> Tensor:
+        """Transformed colours (R, 3) for ray colours ``rgb`` (R, 3) of images ``view_idx`` (R,).
+
+        Returns exactly ``rgb`` while the parameters are zero; not clamped (a loss against [0, 1] targets
+        keeps it in range; clamp for display).
+        """
+        A, b = self._rows(view_idx, rgb)
         return rgb + (A @ rgb[..., None])[..., 0] + b
+
+    def composite(self, view_idx: Tensor, rgb: Tensor, opacity: Tensor, background: Tensor) -> Tensor:
+        """Rendered colours ``rgb`` (R, 3), composited over ``background`` ((3,) or (R, 3)) with ``opacity`` (R,),
+        with the object's part transformed by each ray's image transform and the background left as it is:
+        ``c' = rgb + A_i (rgb - (1 - opacity) bg) + b_i opacity``. Exactly ``rgb`` while the parameters are zero."""
+        A, b = self._rows(view_idx, rgb)
+        if opacity.shape != rgb.shape[:1]:
+            raise ValueError(f"AppearanceTransform: opacity must be ({rgb.shape[0]},), got {tuple(opacity.shape)}")
+        obj = rgb - (1.0 - opacity)[:, None] * background.to(rgb)
+        return rgb + (A @ obj[..., None])[..., 0] + b * opacity[:, None]
+
+    @torch.no_grad()
+    def centre_(self) -> "AppearanceTransform":
+        """Subtract the mean transform over the images (in place), so the transforms average to the identity.
+
+        A field trained under the transforms can shift all its colours by some map ``G`` and every transform by
+        its inverse at no cost; with centred transforms (called after each optimiser step) that freedom is
+        gone to first order, and the field's own colours are the images' mean appearance.
+        """
+        self.matrix.sub_(self.matrix.mean(0, keepdim=True))
+        self.offset.sub_(self.offset.mean(0, keepdim=True))
+        return self
 
     def penalty(self) -> Tensor:
         """Mean squared size of the transforms: a small weight on it keeps them near the identity."""

@@ -40,6 +40,7 @@ from codesign.geometry.rays import ndc_rays
 from codesign.geometry.rays import ray_aabb
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import StepSnapshot, call_end
+from codesign.optim.priors import AppearanceTransform, DepthPriorLoss
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_rays
 
@@ -67,6 +68,8 @@ class TrainResult:
             a resume); ``samples_per_s``: the same per training second of this call.
         render_kwargs: keyword arguments for :func:`codesign.render.renderer.render_image` that reproduce
             the training renders (near, far, aabb, samples, occupancy, background, ndc).
+        appearance: the per-image colour transforms (:class:`~codesign.optim.priors.AppearanceTransform`) with
+            ``appearance_embedding``, else ``None``.
     """
 
     field: nn.Module
@@ -80,6 +83,7 @@ class TrainResult:
     render_kwargs: dict[str, Any] = dc_field(default_factory=dict)
     samples: int = 0
     samples_per_s: float = 0.0
+    appearance: nn.Module | None = None
 
 
 def dataset_rays(dataset: ViewDataset) -> dict[str, Tensor]:
@@ -158,6 +162,9 @@ def train_field(
     mask_loss_weight: float = 0.1,
     pixel_jitter: bool = False,
     random_background: bool = False,
+    appearance_embedding: bool = False,
+    appearance_penalty: float = 1e-2,
+    depth_prior_weight: float = 0.0,
     callbacks: Sequence[Any] = (),
     extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = (),
     extra_param_groups: Sequence[dict[str, Any]] = (),
@@ -198,6 +205,20 @@ def train_field(
             pixel over the same colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so
             a wrong opacity always costs colour error (over the dataset's black, a dark rim can be half
             transparent for free).
+        appearance_embedding: give every training image its own affine colour transform
+            (:class:`~codesign.optim.priors.AppearanceTransform`, NeRF-W's per-image appearance: ``(I + A_i) c +
+            b_i`` on the object's colour, the background left alone; zero-initialised, trained at ``lr`` and
+            centred over the images after every step, so the field's own colours are the images' mean
+            appearance), for views whose exposure or light differs image to image; ``appearance_penalty`` weighs
+            its :meth:`~codesign.optim.priors.AppearanceTransform.penalty` (toy ball, 16 views at 0.65-1.1x
+            brightness: 0, 1e-3, 1e-2 fit the training views at 33.2 / 33.2 / 33.1 dB and a held-out view at the
+            mean brightness at 25.4 / 25.4 / 25.7 dB; 26.9 and 25.1 dB without transforms). The result's
+            ``appearance`` holds the transforms; the field renders without them (``render_kwargs`` do not
+            apply them).
+        depth_prior_weight: weight of the scale- and shift-invariant depth loss
+            (:class:`~codesign.optim.priors.DepthPriorLoss`: the rendered z-depth against the dataset's depth maps,
+            one least-squares scale and shift per image and batch, on pixels with depth and, with masks, on the
+            object); needs ``dataset.depths``. 0: off.
         callbacks: objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``).
         extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
             ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
@@ -220,6 +241,11 @@ def train_field(
         raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay}")
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
+    if not (depth_prior_weight >= 0 and appearance_penalty >= 0):
+        raise ValueError(f"depth_prior_weight and appearance_penalty must be >= 0, got {depth_prior_weight}, "
+                         f"{appearance_penalty}")
+    if depth_prior_weight > 0 and dataset.depths is None:
+        raise ValueError("train_field: depth_prior_weight > 0 needs depth maps (the dataset has none)")
     params = list(field.parameters())
     if not params:
         raise ValueError("train_field: the field has no parameters to train")
@@ -262,6 +288,10 @@ def train_field(
     groups = [{"params": params, "lr": lr, "name": "field"}]
     if field_fine is not None:
         groups.append({"params": list(field_fine.parameters()), "lr": lr, "name": "field_fine"})
+    appearance = AppearanceTransform(len(dataset)).to(device) if appearance_embedding else None
+    if appearance is not None:
+        groups.append({"params": list(appearance.parameters()), "lr": lr, "name": "appearance"})
+    depth_prior = DepthPriorLoss(depth_prior_weight) if depth_prior_weight > 0 else None
     for g in extra_param_groups:
         if "params" not in g:
             raise ValueError("each extra_param_groups entry must be a dict with 'params' (and usually 'lr')")
@@ -274,7 +304,8 @@ def train_field(
 
     gen = torch.Generator(device=device).manual_seed(int(seed))
     start, elapsed, history = 0, 0.0, []
-    modules = {"field": field, "field_fine": field_fine, "ray_transform": ray_transform if isinstance(ray_transform, nn.Module) else None}
+    modules = {"field": field, "field_fine": field_fine, "ray_transform": ray_transform if isinstance(ray_transform, nn.Module) else None,
+               "appearance": appearance}
 
     def state(step_done: int) -> dict[str, Any]:
         st = {k: m.state_dict() for k, m in modules.items() if m is not None}
@@ -360,6 +391,10 @@ def train_field(
             raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
             generator=gen,
         )
+        if appearance is not None:  # each image's colour transform, on the object's part of the composite
+            for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
+                if key in out:
+                    out[key] = appearance.composite(batch["view_idx"], out[key], out[alpha], ray_bg)
         cam_z = view_axes[batch["view_idx"]]
         out["zdepth"] = out["depth"] * -(batch["dirs"] / torch.linalg.norm(batch["dirs"], dim=-1, keepdim=True) * cam_z).sum(-1)
         terms: dict[str, Tensor] = {"rgb": F.mse_loss(out["rgb"], batch["rgb"])}
@@ -376,6 +411,10 @@ def train_field(
                 else:
                     assert_never(mask_loss)
                 terms["mask" if key == "opacity" else "mask_coarse"] = mask_loss_weight * m
+        if appearance is not None and appearance_penalty > 0:
+            terms["appearance"] = appearance_penalty * appearance.penalty()
+        if depth_prior is not None:
+            terms["depth_prior"] = depth_prior(batch, out)
         for i, fn in enumerate(extra_losses):
             terms[f"extra_{i}"] = fn(batch, out)
         loss = sum(terms.values())
@@ -383,6 +422,8 @@ def train_field(
         if loss.requires_grad:
             loss.backward()
             opt.step()
+            if appearance is not None:
+                appearance.centre_()
         n_samples_done += int(out["n_evals"])
         mse = float(terms["rgb"].detach())
         loss_v = float(loss.detach())
@@ -424,5 +465,5 @@ def train_field(
     return TrainResult(
         field=field, steps=step, elapsed=elapsed, loss=loss_v, psnr=psnr_v, history=history,
         occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs, samples=n_samples_done,
-        samples_per_s=n_samples_done / max(elapsed - elapsed_start, 1e-9),
+        samples_per_s=n_samples_done / max(elapsed - elapsed_start, 1e-9), appearance=appearance,
     )

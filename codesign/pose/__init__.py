@@ -1,6 +1,7 @@
 """Pose-refinement plug-in (BARF / UP-NeRF style): per-camera or per-object se(3) corrections applied to rays,
 coarse-to-fine, warm-up and learning-rate schedules as callbacks, evaluation after Procrustes alignment with
-test-time pose optimisation, and optional depth / appearance priors.
+test-time pose optimisation, and (from :mod:`codesign.optim.priors`, where base-field training turns them on)
+the depth / appearance priors.
 
 Typical joint refinement of noisy training cameras (the recipe of ``benchmarks/bench_pose.py``)::
 
@@ -53,7 +54,7 @@ from codesign.pose.gauss_newton import LMResult, PoseInformation, levenberg_marq
 from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
 from codesign.pose.recipes import CrossFitResult, PolishResult, cross_fit_poses, polish_poses
-from codesign.pose.priors import (
+from codesign.optim.priors import (
     AppearanceTransform,
     DepthPriorLoss,
     align_scale_shift,
