@@ -1,4 +1,5 @@
-"""Progress bars for long work, all from one library (tqdm), as the co-design loop and field training show them.
+"""Progress bars for long work, all from one library (tqdm), as the co-design loop and field training show them,
+and the commands' one-line status messages (:func:`say`).
 
 Bars go to stderr (stdout stays for results), vanish when done (``leave=False``) and are off unless asked for:
 library functions take ``progress: bool = False`` and the pipeline passes ``progress=not quiet``, so ``--quiet``
@@ -15,7 +16,7 @@ import sys
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["bar"]
+__all__ = ["bar", "say"]
 
 
 def bar(iterable: Iterable | None = None, *, desc: str, total: int | None = None, enabled: bool = True,
@@ -26,3 +27,9 @@ def bar(iterable: Iterable | None = None, *, desc: str, total: int | None = None
 
     return tqdm(iterable, desc=desc, total=total, disable=not enabled, leave=False, file=sys.stderr, unit=unit,
                 dynamic_ncols=True, **kwargs)
+
+
+def say(quiet: bool, msg: str) -> None:
+    """A status line on stderr (``[codesign] msg``), unless ``quiet``."""
+    if not quiet:
+        print(f"[codesign] {msg}", file=sys.stderr, flush=True)

@@ -3,7 +3,8 @@
 Layout::
 
     RUN/config.toml      the resolved config (enough to rerun)
-    RUN/run.json         status ("running" | "complete"), command, timestamps, stage marks
+    RUN/run.json         status ("running" | "complete"), command, timestamps, stage marks (``stages``: the
+                         stages done; ``running``: the stage under way)
     RUN/metrics.json     the figures (schema in README.md)
     RUN/images/          before/after composites, estimator outputs, Mitsuba renders
     RUN/texture/         the baked mesh (OBJ + MTL + PNG)
@@ -104,11 +105,22 @@ class RunFolder:
         write_json(self.path / "run.json", state)
 
     def stage_done(self, name: str) -> bool:
+        """Whether stage ``name`` marked itself done (:meth:`mark_stage`)."""
         return bool(self._read().get("stages", {}).get(name))
 
+    def start_stage(self, name: str) -> None:
+        """Record that stage ``name`` is running (run.json ``running``: what an interrupted run was doing); a
+        stage done before and now redone is not done until it marks itself again."""
+        state = self._read()
+        state.get("stages", {}).pop(name, None)
+        write_json(self.path / "run.json", state | {"running": {"stage": name, "since": time.time()}})
+
     def mark_stage(self, name: str, info: Any = True) -> None:
+        """Mark stage ``name`` done (run.json ``stages.NAME = info``), after its outputs are written."""
         state = self._read()
         state.setdefault("stages", {})[name] = info
+        if (state.get("running") or {}).get("stage") == name:
+            state.pop("running")
         write_json(self.path / "run.json", state)
 
     # -- files ---------------------------------------------------------------------------------------------
@@ -138,7 +150,9 @@ class RunFolder:
 
     def complete(self) -> Path:
         """Mark the run complete; a forced run's staging folder replaces the old run now."""
-        self._mark(status="complete", finished_at=time.time())
+        state = self._read()
+        state.pop("running", None)
+        write_json(self.path / "run.json", state | {"status": "complete", "finished_at": time.time()})
         if self.path != self.final:
             trash = self.final.with_name(self.final.name + ".replaced")
             if trash.exists():
