@@ -265,11 +265,14 @@ def write_card(folder: Path, *, model: str = "model.onnx", size: tuple[int, int]
 
 
 def codesign_subprocess(args: list[str], cwd: Path, timeout: float = 300, **popen: Any):
-    """Run ``python -m codesign.cli ARGS`` (the console entry point) in a fresh interpreter."""
+    """Run ``python -m codesign.cli ARGS`` (the console entry point) in a fresh interpreter; ``background=True``:
+    a ``Popen`` (its stdout and stderr piped unless ``stdout``/``stderr`` say otherwise, e.g. a file)."""
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "codesign.cli", *args]
     if popen.pop("background", False):
-        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen)
+        popen.setdefault("stdout", subprocess.PIPE)
+        popen.setdefault("stderr", subprocess.PIPE)
+        return subprocess.Popen(cmd, cwd=cwd, env=env, **popen)
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, **popen)
 
 

@@ -2,10 +2,14 @@
 
 * Unit level: :mod:`codesign.io` writes are atomic — a failure while writing or renaming leaves the old file
   intact and no temporary file behind.
+* Stage level: the stage protocol (:class:`codesign.stages.Stage`) marks a stage done only after its outputs
+  and metrics, and loads a done stage instead of computing it.
 * Process level: ``codesign train`` and ``codesign optimize`` are started in a subprocess, SIGKILLed mid-run
   (once their first checkpoint exists), resumed with ``--resume``; the resumed run completes, continues from
   the checkpoint rather than from scratch, every JSON/TOML file parses, every checkpoint loads with
-  ``torch.load(weights_only=True)`` and no temporary or staging files are left.
+  ``torch.load(weights_only=True)`` and no temporary or staging files are left. ``codesign optimize --sweep``
+  is killed inside each of its stages in turn: each resume redoes only the stage it was killed in, and the
+  run ends with an unbroken run's metrics.
 """
 
 from __future__ import annotations
@@ -119,6 +123,48 @@ def test_failed_forced_run_loses_nothing(tmp_path):
     assert _temp_files(old) == []
 
 
+def test_a_stage_loads_its_outputs_once_done_and_computes_otherwise(tmp_path):
+    """The stage protocol: run.json names the stage while it runs; its metrics and done mark come after its
+    outputs; a done stage with its outputs in place is loaded, not computed; a missing output, or ``redo``,
+    computes it again."""
+    from dataclasses import dataclass
+
+    from codesign.stages import Stage
+
+    @dataclass
+    class Toy(Stage):
+        name = "toy"
+        outputs = ("toy/out.txt",)
+        value: int
+        seen: list
+
+        def compute(self, run):
+            self.seen.append(("running", json.loads((run.path / "run.json").read_text())["running"]["stage"],
+                              run.metrics().get("toy")))
+            assert not run.stage_done("toy")  # not even when it was done before and is redone now
+            cio.atomic_write_text(run.file(self.outputs[0]), str(self.value))
+            return self.value, {"toy.value": self.value}
+
+        def load(self, run):
+            self.seen.append("load")
+            return int((run.path / self.outputs[0]).read_text())
+
+    seen: list = []
+    run = RunFolder.open(tmp_path / "run")
+    assert not Toy.done(run)
+    assert Toy(1, seen).run(run) == 1 and seen == [("running", "toy", None)]  # the metrics come after
+    state = json.loads((run.path / "run.json").read_text())
+    assert "running" not in state and state["stages"]["toy"]["finished_at"] > 0 and run.metrics()["toy"] == {"value": 1}
+    again = RunFolder.open(tmp_path / "run", resume=True)
+    assert Toy.done(again) and Toy(2, seen).run(again) == 1 and seen[-1] == "load"  # the outputs, not the inputs
+    assert Toy(3, seen).run(again, redo=True) == 3 and again.metrics()["toy"] == {"value": 3}
+    (again.path / "toy" / "out.txt").unlink()
+    assert not Toy.done(again) and Toy(4, seen).run(again) == 4
+    again.start_stage("toy")  # a run killed inside the stage: complete() does not leave it named as running
+    again.complete()
+    assert "running" not in json.loads((again.path / "run.json").read_text())
+
+
 # ----------------------------------------------------------------------------------------- process level
 
 
@@ -204,4 +250,120 @@ def test_optimize_killed_during_codesign_resumes_to_completion(tmp_path, tmp_pat
     assert m["optimize"]["steps"] == STEPS
     assert m["heldout"]["after"]["iou"] is not None and (out / "report.html").is_file()
     assert int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"]) == STEPS
+    _check_files_whole(out)
+
+
+# ------------------------------------------------------------------------- a kill inside every stage
+
+
+def _mitsuba_works() -> bool:
+    try:
+        import drjit
+        import mitsuba  # noqa: F401
+
+        return drjit.detail.llvm_version() >= (19,)
+    except Exception:  # noqa: BLE001 - no mitsuba extra, no LLVM: the cross-check cannot run here
+        return False
+
+
+def _state(out: Path) -> dict:
+    try:
+        return json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):  # not written yet
+        return {}
+
+
+def _comparable(m: dict) -> dict:
+    """metrics.json without what depends on the clock: ``timing.*``, rates (``*_per_s``), a λ's ``optimize_s``."""
+    m = {k: v for k, v in m.items() if k != "timing"}
+    if "sweep" in m:
+        m["sweep"] = [{k: v for k, v in row.items() if k != "optimize_s"} for row in m["sweep"]]
+    for table in m.values():
+        for sub in table.values() if isinstance(table, dict) else ():
+            if isinstance(sub, dict):
+                for k in [k for k in sub if k.endswith("_per_s")]:
+                    sub.pop(k)
+    return m
+
+
+# (stage, when to kill it): a file the stage writes while it runs, once run.json says it is running.
+_KILLS = [
+    ("base", "checkpoints/base_train.pt"),  # training checkpoints every 25 steps (of 100)
+    ("codesign", "checkpoints/perturbation.pt"),  # every 10 co-design steps (of 60)
+    ("bake", None),  # as soon as it starts
+    ("crosscheck", None),
+    ("lambda_sweep", "checkpoints/lambda_sweep.json"),  # the first λ's row is kept (of 3)
+]
+_OUTPUTS = {"base": "checkpoints/base.pt", "codesign": "checkpoints/perturbation.pt", "bake": "texture/baked.obj",
+            "crosscheck": "images/mitsuba/uniform", "lambda_sweep": "sweep.json"}
+
+
+def _mtimes(path: Path) -> dict[str, int]:
+    """Modification times of a file, or of every file under a folder."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    assert files, f"{path} is missing"
+    return {str(p): p.stat().st_mtime_ns for p in files}
+
+
+@pytest.mark.slow
+def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path):
+    """``codesign optimize --sweep`` SIGKILLed inside each stage in turn (base training, co-design, bake, the
+    Mitsuba cross-check where it runs, the λ sweep) and resumed each time: a resumed process loads the stages
+    done before (their done marks and outputs untouched), redoes only the interrupted one, and the run ends
+    with the metrics of an unbroken run (but for timings)."""
+    mitsuba = _mitsuba_works()
+    kills = [k for k in _KILLS if mitsuba or k[0] != "crosscheck"]
+    scene = F.write_scene(tmp_path / "scene", train={"max_seconds": 0.0, "steps": 100}, frames={"per_background": 3},
+                          optimize={"steps": 60, "lambdas": [0.0, 0.1, 0.3]},
+                          crosscheck={"enabled": mitsuba, "spp": 16, "max_frames": 2})
+    args = ["optimize", str(scene), "--sweep"]
+    unbroken = F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path, timeout=300)
+    assert unbroken.returncode == 0, unbroken.stderr[-3000:]
+    reference = json.loads((tmp_path / "unbroken" / "metrics.json").read_text())
+
+    out = tmp_path / "run"
+    marks: dict[str, object] = {}  # stage -> its done mark, as first seen
+    mtimes: dict[str, dict] = {}  # stage -> mtimes of its main output, as first seen
+    for i, (stage, marker) in enumerate(kills):
+        with open(tmp_path / f"log{i}.txt", "wb") as log:
+            proc = F.codesign_subprocess([*args, "--out", str(out), *(["--resume"] if i else [])], cwd=tmp_path,
+                                         background=True, stdout=log, stderr=log)
+            t0 = time.monotonic()
+            while not ((_state(out).get("running") or {}).get("stage") == stage
+                       and (marker is None or (out / marker).exists())):
+                if proc.poll() is not None:
+                    pytest.fail(f"the run ended (rc {proc.returncode}) before it was inside {stage}:\n"
+                                f"{(tmp_path / f'log{i}.txt').read_text()[-3000:]}")
+                assert time.monotonic() - t0 < 240, f"{stage} did not start within 240 s"
+                time.sleep(0.02)
+            _kill(proc)
+        state = _state(out)
+        assert state["status"] == "running" and stage not in state.get("stages", {}), f"killed after {stage} ended"
+        done = [s for s, _ in kills[:i]]
+        assert [s for s in state["stages"] if s in _OUTPUTS] == done
+        for s in done:  # a stage done before is neither redone nor rewritten by the processes after it
+            marks.setdefault(s, state["stages"][s])
+            mtimes.setdefault(s, _mtimes(out / _OUTPUTS[s]))
+            assert state["stages"][s] == marks[s], f"{s} was redone"
+            assert _mtimes(out / _OUTPUTS[s]) == mtimes[s], f"{s}'s outputs were rewritten"
+        if i:
+            said = (tmp_path / f"log{i}.txt").read_text()
+            for s in done[:-1]:
+                assert f"{s}: done earlier in this run folder; loading its outputs" in said
+    if "codesign" in [s for s, _ in kills]:
+        log = (tmp_path / f"log{[s for s, _ in kills].index('codesign') + 1}.txt").read_text()
+        assert "resuming co-design at step " in log
+
+    res = F.codesign_subprocess([*args, "--out", str(out), "--resume"], cwd=tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    state = _state(out)
+    assert state["status"] == "complete" and "running" not in state
+    assert "sweep: λ = 0 done earlier" in res.stderr and "sweep: λ = 0.1\n" in res.stderr  # its first row kept
+    for s, _ in kills[:-1]:
+        assert f"{s}: done earlier in this run folder; loading its outputs" in res.stderr
+        assert state["stages"][s] == marks[s] and _mtimes(out / _OUTPUTS[s]) == mtimes[s]
+    m = json.loads((out / "metrics.json").read_text())
+    assert _comparable(m) == _comparable(json.loads(json.dumps(reference).replace(str(tmp_path / "unbroken"), str(out))))
+    assert len(m["sweep"]) == 3 and (out / "report.html").is_file()
+    assert not list((out / "checkpoints").glob("lambda_sweep_*.pt"))
     _check_files_whole(out)
