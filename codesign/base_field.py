@@ -165,12 +165,16 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
 
         load_grid_ext(announce=lambda m: say(quiet, m))
     say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
+    if tc.depth_prior_weight > 0 and train_set.depths is None:
+        raise InputError("train.depth_prior_weight > 0 needs views with depth maps (synthesised views have them; "
+                         "this dataset has none)")
     ckpt = run.file("checkpoints/base_train.pt") if run else None
     tr = train_field(
         field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
         lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
         pixel_jitter=tc.pixel_jitter, random_background=tc.random_background, checkpoint_path=ckpt, checkpoint_every=25,
         resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
+        appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
     )
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)

@@ -188,6 +188,9 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
               overrides: dict | None = None, cli_paths: dict | None = None) -> Path:
     """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json."""
     scene, ds = source_dataset(Path(source), overrides, cli_paths, quiet)
+    if ds is not None and ds.depths is None and scene.cfg.train.depth_prior_weight > 0:
+        raise InputError(f"train.depth_prior_weight = {scene.cfg.train.depth_prior_weight:g} needs views with depth "
+                         f"maps; {source} has none")
     run = RunFolder.open(out, force=force, resume=resume)
     tables = resolved_tables(scene) if scene.mesh is not None else config_to_dict(scene.cfg)
     run.write_config(tables)

@@ -183,6 +183,9 @@ CASES = [
          ("transforms.json", "invalid JSON")),
     Case("llff-wrong-shape", lambda t, e, b: ["train", str(F.write_llff(t / "llff", columns=15)), "--out", str(e)],
          ("poses_bounds.npy", "(N, 17)", "(3, 15)")),
+    Case("llff-depth-prior-without-depths", lambda t, e, b: ["train", str(F.write_llff(t / "llff")), "--out", str(e),
+                                                            "--set", "train.depth_prior_weight=1"],
+         ("train.depth_prior_weight = 1", "depth maps", "llff")),
     Case("train-source-unknown", lambda t, e, b: ["train", str(t), "--out", str(e)],
          ("not a scene file", "transforms.json", "poses_bounds.npy")),
     # Run folders and options.
