@@ -109,11 +109,11 @@ class Estimator(nn.Module):
         ``predict(network_input(x), out_size=(H, W))`` equals ``predict(x)``; in between, per-image colour
         operations (the co-design's photometric jitter) cost the network's pixels, not the frame's.
         """
-        from codesign.adapters.preprocessing import _resize
+        from codesign.adapters.preprocessing import resize_images
 
         if self.crops:  # the crop is taken from the frame itself
             return images
-        return _resize(images, network_size(self.card.input, images.shape[-2], images.shape[-1]))
+        return resize_images(images, network_size(self.card.input, images.shape[-2], images.shape[-1]))
 
     @property
     def crops(self) -> bool:

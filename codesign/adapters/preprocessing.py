@@ -25,7 +25,7 @@ from typing_extensions import assert_never
 
 from codesign.adapters.card import EstimatorCard, InputSpec, OutputSpec
 
-__all__ = ["network_size", "preprocess", "select_output", "postprocess", "TaskOutput", "safe_log", "boxes_to_xyxy"]
+__all__ = ["network_size", "resize_images", "preprocess", "select_output", "postprocess", "TaskOutput", "safe_log", "boxes_to_xyxy"]
 
 # The smallest normal float32: log() of a probability is clamped only here, where float32 itself stops
 # resolving it; a clamp at 1e-7 (as losses used to) cuts the gradient off for a model that is confidently wrong.
@@ -72,7 +72,7 @@ def network_size(spec: InputSpec, height: int, width: int) -> tuple[int, int]:
     return max(m, round(height / m) * m), max(m, round(width / m) * m)
 
 
-def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
+def resize_images(x: Tensor, hw: tuple[int, int]) -> Tensor:
     """Bilinear resize of (B, C, h, w); antialiased when shrinking."""
     if tuple(x.shape[-2:]) == tuple(hw):
         return x
@@ -82,7 +82,7 @@ def _resize(x: Tensor, hw: tuple[int, int]) -> Tensor:
 
 def preprocess(images: Float[Tensor, "b 3 h w"], spec: InputSpec) -> Tensor:
     """Map sRGB [0, 1] images (B, 3, H, W) to the network's input (B, 3, h, w) or (B, h, w, 3)."""
-    x = _resize(images, network_size(spec, images.shape[-2], images.shape[-1]))
+    x = resize_images(images, network_size(spec, images.shape[-2], images.shape[-1]))
     if spec.channels == "BGR":
         x = x.flip(1)
     elif spec.channels != "RGB":
@@ -267,11 +267,11 @@ def postprocess_task(raw: Any, card: EstimatorCard, height: int, width: int, bat
             raise ValueError(f"estimator {card.label}: output.channel = {spec.channel} but the output has {raw.shape[1]} channel(s)")
         c = spec.channel
         if spec.activation == "softmax":
-            x = _resize(raw, (height, width))
+            x = resize_images(raw, (height, width))
             p_all, lp_all = _log_probs(x, "softmax", dim=1)
             return TaskOutput("segmentation", p_all[:, c], lp_all[:, c], _log1m(x, "softmax", c, 1), target=c,
                               regions=spec.regions)
-        x = _resize(raw[:, c : c + 1], (height, width))
+        x = resize_images(raw[:, c : c + 1], (height, width))
         prob, logp = _log_probs(x[:, 0], spec.activation, dim=1)
         return TaskOutput("segmentation", prob, logp, _log1m(x, spec.activation, 0, 1), target=c, regions=spec.regions)
     assert_never(task)

@@ -362,17 +362,17 @@ class CodesignObjective:
         h, w = self.variants[0].before.shape[:2]
         if any(v.before.shape[:2] != (h, w) for v in self.variants):
             return None
-        from codesign.adapters.preprocessing import _resize, network_size
+        from codesign.adapters.preprocessing import network_size, resize_images
 
         nh, nw = network_size(est.card.input, h, w)
         if (nh, nw) == (h, w):
             return None
         dt = self.variants[0].before.dtype
         # (A side of 1 takes another kernel path in torch's antialiased resize: give the other side 2 pixels.)
-        ry = _resize(torch.eye(h, dtype=dt)[None, :, :, None].expand(1, h, h, 2), (nh, 2))[0, :, :, 0].T.contiguous()
-        rx = _resize(torch.eye(w, dtype=dt)[None, :, None, :].expand(1, w, 2, w), (2, nw))[0, :, 0, :].T.contiguous()
+        ry = resize_images(torch.eye(h, dtype=dt)[None, :, :, None].expand(1, h, h, 2), (nh, 2))[0, :, :, 0].T.contiguous()
+        rx = resize_images(torch.eye(w, dtype=dt)[None, :, None, :].expand(1, w, 2, w), (2, nw))[0, :, 0, :].T.contiguous()
         for v in self.variants:
-            v.before_net = _resize(v.before.permute(2, 0, 1)[None], (nh, nw))[0]
+            v.before_net = resize_images(v.before.permute(2, 0, 1)[None], (nh, nw))[0]
             if self.task == "segmentation":
                 area = torch.nn.functional.interpolate(v.target[None, None], size=(nh, nw), mode="area")[0, 0]
                 v.target_net = (area > 0.5).to(v.target.dtype)
