@@ -37,7 +37,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     import torch._dynamo  # noqa: F401  (before pyrender's EGL context)
 
-    from codesign.pipeline import _frames_tensors, _targets, build_frames, load_scene, load_scene_estimator, score_frames
+    from codesign.pipeline import build_frames, load_scene, load_scene_estimator, score_frames
+    from codesign.scoring import frames_tensors, targets
 
     base = load_scene(args.scene)
     est = load_scene_estimator(base)
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
         scene = load_scene(args.scene, {"frames": {"distance": [near, far]}})
         frames = build_frames(scene).heldout
         images = torch.stack([f.image for f in frames])
-        sc = score_frames(est, images, _targets(frames), silhouettes=_frames_tensors(frames)[1])
+        sc = score_frames(est, images, targets(frames), silhouettes=frames_tensors(frames)[1])
         rows.append({"distance": [near, far], "frames": len(frames), "success_rate": float(sc["success"].mean()),
                      "mean_prob": float(sc["mean_prob"].mean()), "iou": float(sc["iou"].mean()),
                      "per_frame_success": [int(v) for v in sc["success"]], "seconds": time.perf_counter() - t0})

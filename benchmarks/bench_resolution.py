@@ -61,7 +61,8 @@ def main(argv=None) -> int:
     from codesign.data.frames import make_frames
     from codesign.optim.eot import LightJitter
     from codesign.optim.problem import CodesignObjective, PhotometricJitter
-    from codesign.pipeline import _task_loss, load_base, load_scene, make_budget, make_perturbation, train_base
+    from codesign.pipeline import load_base, load_scene, make_budget, make_perturbation, train_base
+    from codesign.stages.codesign import task_loss
 
     torch.manual_seed(args.seed)
     over = {"train": {"max_seconds": args.train_seconds}}
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
             fov, fs = frames[size]
             obj = CodesignObjective(
                 perturbation=make_perturbation(scene, aabb), base=base.field, frames=fs.train, estimator=est,
-                task_loss=_task_loss(o.loss, est.task), budget=make_budget(scene), aabb=aabb,
+                task_loss=task_loss(o.loss, est.task), budget=make_budget(scene), aabb=aabb,
                 renderer_kwargs=base.renderer_kwargs(), composite=o.composite, use_cache=o.use_cache,
                 batch_frames=o.batch_frames, jitter_variants=o.jitter_variants, pose_jitter_deg=o.pose_jitter_deg,
                 pose_jitter_m=o.pose_jitter_m,

@@ -49,11 +49,6 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-# The old private name, still imported by codesign/pipeline.py (being split by another change); drop it once that
-# imports ``jsonable``.
-_jsonable = jsonable
-
-
 def write_json(path: str | Path, obj: Any) -> Path:
     """Atomic JSON write; NaN becomes null (a missing figure), tensors and numpy scalars become numbers."""
     return atomic_write_json(path, jsonable(obj))
