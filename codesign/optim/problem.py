@@ -447,26 +447,24 @@ class CodesignObjective:
             if delta is not None:
                 deltas.append(delta)
                 weights.append(w)
-        after = torch.stack(images)  # (B, H, W, 3)
-        before = torch.stack(befores)
-        target = torch.stack(targets)
         predict = getattr(self.estimator, "predict", None)
-        x = after.permute(0, 3, 1, 2)
+        picked = [self.variants[i] for i in pick]
+        resized = predict is not None and hasattr(self.estimator, "network_input") and self.resize_ops is not None
+        # Frame-sized stacks only where a step reads whole frames (not when it reads the boxes, _network_resize).
+        after = None if resized else torch.stack(images)  # (B, H, W, 3)
+        seg_at_net = resized and self.task == "segmentation"
+        target = torch.stack([v.target_net for v in picked]) if seg_at_net else torch.stack(targets)
         if predict is not None and hasattr(self.estimator, "network_input"):
             # Resize to the network's input first: the jitter (per-image colour, exact under resizing; its
             # noise is then drawn at the network's resolution, the pixels the model reads) costs the network's
             # pixels, not the frame's. Identity when the frames are already at the network's size.
-            hw = tuple(x.shape[-2:])
-            if self.resize_ops is not None:  # frames larger than the network's input (_network_resize)
-                picked = [self.variants[i] for i in pick]
+            hw = tuple(images[0].shape[:2])
+            if resized:  # frames larger than the network's input (_network_resize)
                 x = self.photometric(self._network_images(picked, patches), generator)
-                if self.task == "segmentation":  # the loss at the network's output size
-                    target = torch.stack([v.target_net for v in picked])
-                    out = predict(x)
-                else:
-                    out = predict(x, out_size=hw)
+                # segmentation: the loss at the network's output size
+                out = predict(x) if seg_at_net else predict(x, out_size=hw)
             else:
-                x = self.photometric(self.estimator.network_input(x), generator)
+                x = self.photometric(self.estimator.network_input(after.permute(0, 3, 1, 2)), generator)
                 if self.crop_scale > 0 and not self.window:  # (windowed variants already are the crop)
                     from codesign.adapters.crop import predict_on_crops
 
@@ -476,7 +474,7 @@ class CodesignObjective:
                 else:
                     out = predict(x, out_size=hw)
         else:
-            x = self.photometric(x, generator)
+            x = self.photometric(after.permute(0, 3, 1, 2), generator)
             out = predict(x) if predict is not None else self.estimator(x)
         task = self.task_loss(out, target)
         if deltas:
@@ -485,10 +483,10 @@ class CodesignObjective:
             pts = self._probe_points(generator)
             delta, wts = self.perturbation.delta_rgb(pts), None
         # The change is measured on the whole object, whatever the estimator is asked to find on it.
-        picked = [self.variants[i] for i in pick]
         crops = _budget_crops(picked, patches)
-        b_crop, a_crop, s_crop = crops if crops is not None else crop_to_masks(before, after, torch.stack(sils),
-                                                                                torch.stack(obj_boxes))
+        if crops is None:
+            crops = crop_to_masks(torch.stack(befores), torch.stack(images), torch.stack(sils), torch.stack(obj_boxes))
+        b_crop, a_crop, s_crop = crops
         terms = self.budget(BudgetInputs(delta=delta, weights=wts, before=b_crop, after=a_crop, mask=s_crop,
                                          perturbation=self.perturbation))
         loss = task + terms["total"]
