@@ -3,7 +3,7 @@
 Reads only the run folder: ``metrics.json``, ``history.json`` (co-design curves), ``train_history.json``
 (base-field curve), ``sweep.json`` (λ Pareto front), ``images/heldout_*`` (composites and estimator outputs),
 ``texture/texture_before.png`` + ``texture/texture.png`` (the baked change → ΔE2000 heat map) and
-``images/mitsuba_*`` (cross-check renders). Missing parts are left out with a line saying so.
+``images/mitsuba/<light>/*`` (cross-check renders). Missing parts are left out with a line saying so.
 """
 
 from __future__ import annotations
