@@ -58,14 +58,8 @@ def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor, boxes: Tensor | N
     wmax = max(x2 - x1 for x1, _, x2, _ in bx)
     if hmax * wmax * 2 > mask.shape[1] * mask.shape[2]:
         return before, after, mask  # boxes cover most of the frame: cropping saves little
-    outs = []
-    for t in (before, after, mask):
-        crops = []
-        for i, (x1, y1, x2, y2) in enumerate(bx):
-            c = t[i, y1:y2, x1:x2]
-            pad = (0, 0, 0, wmax - (x2 - x1), 0, hmax - (y2 - y1)) if c.ndim == 3 else (0, wmax - (x2 - x1), 0, hmax - (y2 - y1))
-            crops.append(torch.nn.functional.pad(c, pad))
-        outs.append(torch.stack(crops))
+    outs = [_pad_stack([t[i, y1:y2, x1:x2] for i, (x1, y1, x2, y2) in enumerate(bx)], hmax, wmax)
+            for t in (before, after, mask)]
     return outs[0], outs[1], outs[2]
 
 
