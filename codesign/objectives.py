@@ -223,7 +223,7 @@ def detection_loss(out: TaskOutput, target: Float[Tensor, "b h w"], *, iou_at: f
     return _reduce(torch.where(valid, per, torch.zeros_like(per)), reduction)
 
 
-def task_loss(kind: LossKind, output: Tensor | TaskOutput, target: Tensor | int, *, reduction: Reduction = "mean",
+def task_loss(kind: LossKind | Literal["auto"], output: Tensor | TaskOutput, target: Tensor | int, *, reduction: Reduction = "mean",
               **kwargs) -> Tensor:
     """Dispatch to the loss named ``kind`` (``"miss" | "soft_iou" | "dice" | "bce" | "ce" | "det"``, or ``"auto"``:
     the output's task's default, :func:`default_loss`).

@@ -281,7 +281,7 @@ class _Reader:
             raise self._err(key, "must be a finite number" + (" > 0" if positive else ""))
         return float(v)
 
-    def numbers(self, key: str, n: int, default: tuple, positive: bool = False) -> tuple:
+    def numbers(self, key: str, n: int, default: tuple | None, positive: bool = False) -> tuple | None:
         if key not in self.table:
             return default
         v = self.table[key]

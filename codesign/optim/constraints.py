@@ -31,7 +31,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
 from jaxtyping import Float
@@ -105,6 +105,7 @@ class BudgetInputs:
         return out
 
 
+@runtime_checkable
 class BudgetTerm(Protocol):
     """Anything with a ``weight`` that maps :class:`BudgetInputs` to a scalar weighted term."""
 

@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Callable, Iterable, Literal, Protocol, Sequence
+from typing import Callable, Iterable, Literal, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -32,6 +32,7 @@ from codesign.optim.callbacks import Callback, StepSnapshot, call_end
 __all__ = ["CodesignResult", "StepObjective", "codesign_loop"]
 
 
+@runtime_checkable
 class StepObjective(Protocol):
     def __call__(self, step: int, generator: torch.Generator) -> tuple[Tensor, dict[str, float]]:
         """Scalar loss (with a graph to the parameters) and named float terms for logging."""

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Callable, Literal, Sequence
+from typing import Any, Callable, Literal, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor, nn
@@ -34,7 +34,16 @@ from codesign.optim.eot import LightJitter, Photometric, check_finite_image, pho
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, PixelBox, render_frame
 
-__all__ = ["CodesignObjective", "PhotometricJitter", "jitter_pose", "crop_to_masks"]
+__all__ = ["CodesignObjective", "PhotometricJitter", "Predictor", "jitter_pose", "crop_to_masks"]
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """An estimator as the objective reads it: ``predict(images (B, 3, H, W))`` gives its
+    :class:`~codesign.adapters.preprocessing.TaskOutput` (an :class:`~codesign.adapters.base.Estimator`, or any
+    object with that method)."""
+
+    def predict(self, images: Tensor, out_size: tuple[int, int] | None = None) -> Any: ...
 
 
 def crop_to_masks(before: Tensor, after: Tensor, mask: Tensor, boxes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -184,7 +193,7 @@ class CodesignObjective:
         perturbation: nn.Module,
         base: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
         frames: Sequence[Frame],
-        estimator: Callable[[Tensor], Tensor],
+        estimator: Predictor | Callable[[Tensor], Tensor],
         task_loss: Callable[[Tensor, Tensor], Tensor],
         budget: Budget,
         aabb: Tensor,

@@ -44,7 +44,7 @@ def stratified_bins(
     aabb: Float[Tensor, "2 3"] | None = None,
     perturb: bool = False,
     generator: torch.Generator | None = None,
-) -> tuple[Float[Tensor, "R S+1"], Bool[Tensor, "R"]]:
+) -> tuple[Float[Tensor, "R {n_samples}+1"], Bool[Tensor, "R"]]:
     """Stratified bins on ``[near, far]`` clipped to the AABB; returns bin edges (R, S+1) and hit mask (R,).
 
     ``near``/``far`` are scalars or per-ray tensors. With ``perturb`` each sample is drawn uniformly inside its
@@ -73,20 +73,20 @@ def stratified_bins(
     return t, hit
 
 
-def bin_midpoints(t: Float[Tensor, "R S+1"]) -> Float[Tensor, "R S"]:
+def bin_midpoints(t: Float[Tensor, "R E"]) -> Float[Tensor, "R E-1"]:
     """Centres of the bins."""
     return 0.5 * (t[..., 1:] + t[..., :-1])
 
 
 @torch.no_grad()
 def sample_pdf(
-    bins: Float[Tensor, "R S+1"],
-    weights: Float[Tensor, "R S"],
+    bins: Float[Tensor, "R E"],
+    weights: Float[Tensor, "R E-1"],
     n_samples: int,
     *,
     deterministic: bool = False,
     generator: torch.Generator | None = None,
-) -> Float[Tensor, "R N"]:
+) -> Float[Tensor, "R {n_samples}"]:
     """Draw ``n_samples`` distances per ray from the piecewise-constant pdf given by ``weights`` over ``bins``.
 
     Inverse-CDF sampling. A ray whose weights are all zero (empty space, missed box) samples its bins
@@ -121,7 +121,7 @@ def sample_pdf(
 
 
 @torch.no_grad()
-def merge_bins(bins: Float[Tensor, "R S+1"], extra: Float[Tensor, "R N"]) -> Float[Tensor, "R S+N+1"]:
+def merge_bins(bins: Float[Tensor, "R E"], extra: Float[Tensor, "R N"]) -> Float[Tensor, "R E+N"]:
     """Bins around the union of the coarse sample centres and ``extra`` distances (NeRF's fine pass).
 
     The merged samples are sorted; the new edges are the midpoints between consecutive samples, with the
