@@ -136,11 +136,16 @@ def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDatase
     return views.subset(train), views.subset(test)
 
 
-def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, views: ViewDataset | None = None) -> tuple[BaseModel, dict]:
+def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, views: ViewDataset | None = None,
+               video_frames: int = 0) -> tuple[BaseModel, dict]:
     """Synthesise the object's views, train the base field, evaluate it on held-out views.
 
-    Returns the model and flat metrics (``base.heldout.psnr`` ...). With a run folder, the checkpoint goes
-    to ``checkpoints/base.pt`` (training checkpoints to ``checkpoints/base_train.pt`` for ``--resume``).
+    Returns the model and flat metrics (``base.heldout.psnr`` ...; ``base.heldout.psnr_full`` and
+    ``base.heldout.ssim`` over the whole image; ``base.scene_box.*``: the box and where it came from). With a
+    run folder, the checkpoint goes to ``checkpoints/base.pt`` (training checkpoints to
+    ``checkpoints/base_train.pt`` for ``--resume``), and ``video_frames`` > 0 renders that many frames along a
+    smooth path through the training cameras (:func:`codesign.evaluation.camera_path`) to ``images/path.gif``
+    at the training resolution (``base.video``).
     """
     from codesign.evaluation import evaluate_views
     from codesign.optim.train import train_field
@@ -156,6 +161,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
     aabb = views.aabb if views.aabb is not None else scene.aabb
+    box_source = (views.aabb_source or "from the dataset") if views.aabb is not None else "from the mesh"
     res = finest_resolution(train_set, aabb)
     field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels)
     field.finest_res = res
@@ -187,7 +193,20 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
         "base.train.rays_per_s": tr.steps * tc.batch_rays / max(tr.elapsed, 1e-9),
         "timing.views_s": t_views, "timing.train_s": tr.elapsed,
+        "base.heldout.views": len(test_set), "base.heldout.every": cfg.views.heldout_every,
+        "base.train.views": len(train_set),
+        "base.train.resolution": [int(train_set.images.shape[2]), int(train_set.images.shape[1])],
+        "base.scene_box.min": [float(v) for v in aabb[0]], "base.scene_box.max": [float(v) for v in aabb[1]],
+        "base.scene_box.source": box_source,
     }
+    if run is not None and video_frames > 0:
+        from codesign.evaluation import camera_path, write_orbit_gif
+
+        t_video = time.perf_counter()
+        path = write_orbit_gif(field, train_set.intrinsics[0], camera_path(train_set.c2w, video_frames),
+                               run.file("images/path.gif"), **tr.render_kwargs)
+        metrics.update({"base.video": str(path.relative_to(run.path)), "base.video_frames": video_frames,
+                        "timing.video_s": time.perf_counter() - t_video})
     if run is not None:
         save_base(run.file("checkpoints/base.pt"), base, aabb)
         write_json(run.file("train_history.json"), [h | h.get("extras", {}) for h in tr.history])

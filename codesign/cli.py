@@ -122,6 +122,13 @@ def train(
     steps: Annotated[Optional[int], typer.Option("--steps", help="Training step budget.")] = None,
     field: Annotated[Optional[str], typer.Option("--field", help="fast | vanilla")] = None,
     views: Annotated[Optional[int], typer.Option("--views", help="Override \\[views] count (scene files).")] = None,
+    downscale: Annotated[Optional[int], typer.Option(
+        "--downscale", min=1, max=64,
+        help="Datasets: train and evaluate on images and intrinsics reduced by this integer factor (area filter; "
+             "default 1, LLFF folders 8). Override \\[train] downscale.")] = None,
+    video: Annotated[Optional[bool], typer.Option(
+        "--video/--no-video", help="Render a path video through the training cameras, images/path.gif "
+                                   "(default: on for datasets, off for scene files).")] = None,
     mesh: Mesh = None,
     seed: Seed = None,
     set_: Sets = None,
@@ -129,12 +136,18 @@ def train(
     force: Force = False,
     quiet: Quiet = False,
 ) -> None:
-    """Train a base field and write metrics.json (held-out PSNR/SSIM) and a checkpoint."""
+    """Train a base field and write metrics.json (held-out PSNR/SSIM) and a checkpoint.
+
+    A dataset (transforms.json, LLFF folder) is trained in the scene box its files carry (aabb, scene_box,
+    instant-ngp's aabb_scale, nerfstudio's transform/scale, LLFF bounds) or one estimated from its cameras and
+    SfM points (said in one line), with every 8th view held out (--set views.heldout_every=K to change).
+    """
     from codesign import pipeline
 
-    ov = _overrides(seed, mesh, None, set_, train={"max_seconds": max_seconds, "steps": steps, "field": field},
+    ov = _overrides(seed, mesh, None, set_, train={"max_seconds": max_seconds, "steps": steps, "field": field,
+                                                   "downscale": downscale},
                     views={"count": views})
-    path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, **ov)
+    path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, video=video, **ov)
     typer.echo(f"metrics: {path}")
 
 

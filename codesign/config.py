@@ -138,7 +138,9 @@ class ViewsCfg:
     layout: Literal["sphere", "hemisphere"] = "sphere"
     """Where the view cameras sit around the object."""
     heldout_every: Int = Field(25, ge=2)
-    """Every k-th view is held out for evaluation (LLFF's llffhold)."""
+    """Every k-th view (``i % k == 0``) is held out for evaluation (LLFF's llffhold). A dataset (``codesign train
+    transforms.json`` or an LLFF folder: a capture without this project's split) holds out every 8th unless
+    this is set, the LLFF / mip-NeRF 360 protocol."""
     supersample: Int = Field(2, ge=1, le=8)
     """Render each view at S x S samples per pixel: colour averaged in linear light, the mask the pixel's
     coverage (a camera's pixel integral, what Mitsuba's box filter renders; GL's sRGB mip-mapping blurs slanted
@@ -229,6 +231,11 @@ class TrainCfg:
     the views blurred by the pixel (its expectation over the jitter): for photos, with ``eval_supersample = 1``."""
     eval_supersample: Int = Field(1, ge=1, le=8)
     """Render held-out views with S x S rays per pixel, averaged (the pixel's area integral)."""
+    downscale: Int = Field(0, ge=0, le=64)
+    """``codesign train DATASET --downscale N``: train and evaluate on the dataset's images reduced by the integer
+    factor N (area filter; intrinsics scaled with them; nerfstudio's ``images_N/`` copies when present), as
+    nerfstudio's ``downscale_factor``. 0: the loader's default (1 for a transforms.json, NeRF's 8 for an LLFF
+    folder). Scene files synthesise their views at ``views.resolution`` instead."""
     appearance_embedding: Bool = False
     """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
     a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken

@@ -1,4 +1,5 @@
-"""Evaluation of a trained field on held-out views: PSNR/SSIM/LPIPS, orbit videos, super-resolution study.
+"""Evaluation of a trained field on held-out views: PSNR/SSIM/LPIPS, orbit and camera-path videos
+(:func:`orbit_poses`, :func:`camera_path`, :func:`write_orbit_gif`), super-resolution study.
 
 Metrics (images sRGB in [0, 1], rendered over the dataset's background colour):
 
@@ -46,6 +47,7 @@ __all__ = [
     "lpips_available",
     "evaluate_views",
     "orbit_poses",
+    "camera_path",
     "write_orbit_gif",
     "downsample_views",
     "SuperResResult",
@@ -209,6 +211,49 @@ def orbit_poses(
         T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, cam_up, back, eye
         poses.append(T)
     return torch.stack(poses)
+
+
+def camera_path(c2w: Tensor, n_frames: int = 32, n_keys: int = 8) -> Tensor:
+    """A smooth closed camera path (n_frames, 4, 4) through a capture's cameras (c2w (N, 4, 4), OpenGL), for
+    the path video of a real capture (whose up axis and orbit are unknown, unlike :func:`orbit_poses`).
+
+    The cameras are chained by nearest neighbour from the first; ``n_keys`` of them, evenly spaced along the
+    chain, are the key poses; the centres follow a periodic cubic spline through them (chord-length
+    parameter) and the rotations a rotation spline (:class:`scipy.spatial.transform.RotationSpline`), so the
+    path passes through every key camera with continuous velocity and angular velocity, and closes.
+    """
+    import numpy as np
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline
+
+    if n_frames < 1:
+        raise ValueError(f"camera_path: n_frames must be >= 1, got {n_frames}")
+    T = c2w.detach().cpu().double().numpy()
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0:
+        raise ValueError(f"camera_path: c2w must be (N, 4, 4) with N >= 1, got {tuple(c2w.shape)}")
+    if len(T) == 1:
+        return torch.from_numpy(np.repeat(T, n_frames, axis=0)).float()
+    centres = T[:, :3, 3]
+    order, left = [0], set(range(1, len(T)))
+    while left:  # nearest-neighbour chain, so an unordered photo set still gives a short path
+        last = centres[order[-1]]
+        nxt = min(left, key=lambda i: float(np.sum((centres[i] - last) ** 2)))
+        order.append(nxt)
+        left.remove(nxt)
+    keys = [order[i] for i in np.unique(np.linspace(0, len(order) - 1, min(n_keys, len(order))).round().astype(int))]
+    keys = keys + keys[:1]  # closed loop
+    pts = centres[keys]
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    seg = np.maximum(seg, 1e-6 * max(float(seg.max()), 1e-12))  # coincident key cameras: still increasing
+    t = np.concatenate([[0.0], np.cumsum(seg)])
+    rots = Rotation.from_matrix(T[keys, :3, :3])
+    pos_spline = CubicSpline(t, pts, bc_type="periodic") if len(keys) > 3 else None
+    s = np.linspace(0.0, t[-1], n_frames, endpoint=False)
+    pos = pos_spline(s) if pos_spline is not None else np.stack([np.interp(s, t, pts[:, k]) for k in range(3)], -1)
+    R = RotationSpline(t, rots)(s).as_matrix()
+    out = np.tile(np.eye(4), (n_frames, 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = R, pos
+    return torch.from_numpy(out).float()
 
 
 @torch.no_grad()

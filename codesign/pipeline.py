@@ -185,22 +185,39 @@ def run_optimize(
 
 
 def run_train(source: str | Path, *, out: str | Path, resume: bool = False, force: bool = False, quiet: bool = False,
-              overrides: dict | None = None, cli_paths: dict | None = None) -> Path:
-    """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json."""
+              video: bool | None = None, video_frames: int = 32, overrides: dict | None = None,
+              cli_paths: dict | None = None) -> Path:
+    """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json.
+
+    A dataset (a real capture) follows the real-capture protocol (:func:`codesign.scene.source_dataset`): its
+    scene box said in one line and recorded (``scene_box.*``), every 8th view held out, ``train.downscale``,
+    held-out PSNR (``heldout.psnr_full``) and SSIM on the whole image, and ``video`` (default: on for datasets,
+    off for scene files) a ``video_frames``-frame path video through the training cameras, ``images/path.gif``.
+    """
     scene, ds = source_dataset(Path(source), overrides, cli_paths, quiet)
     if ds is not None and ds.depths is None and scene.cfg.train.depth_prior_weight > 0:
         raise InputError(f"train.depth_prior_weight = {scene.cfg.train.depth_prior_weight:g} needs views with depth "
                          f"maps; {source} has none")
     run = RunFolder.open(out, force=force, resume=resume)
+    if ds is not None:  # which box and why, in one line (codesign.data.bounds), once the input is valid
+        from codesign.data.bounds import SceneBox
+
+        _say(quiet, SceneBox(ds.aabb, ds.aabb_source).describe())
     tables = resolved_tables(scene) if scene.mesh is not None else config_to_dict(scene.cfg)
     run.write_config(tables)
     if ds is not None:  # a dataset, not a scene: rerun with `codesign train DATASET` (run.json keeps the path)
         run.mark_stage("dataset", str(Path(source).resolve()))
-    BaseStage(scene=scene, views=ds, flat=True, quiet=quiet).run(run)  # codesign train: heldout.psnr, train.steps, ...
+    frames = video_frames if (video if video is not None else ds is not None) else 0
+    BaseStage(scene=scene, views=ds, flat=True, quiet=quiet, video_frames=frames).run(run)  # heldout.psnr, ...
     run.update_metrics({"base.checkpoint": str(run.final / "checkpoints" / "base.pt")})
+    if ds is not None:
+        run.update_metrics({"dataset.path": str(Path(source).resolve()), "dataset.views": len(ds),
+                            "dataset.downscale": scene.cfg.train.downscale or (8 if ds.ndc else 1),
+                            "dataset.heldout": f"views i with i % {scene.cfg.views.heldout_every} == 0"})
     final = run.complete()
     ev = json.loads((final / "metrics.json").read_text())["heldout"]
-    _say(quiet, f"held-out PSNR {ev['psnr']:.2f} dB (object), {ev['psnr_full']:.2f} dB (full)")
+    _say(quiet, f"held-out PSNR {ev['psnr']:.2f} dB (object), {ev['psnr_full']:.2f} dB (whole image), "
+                f"SSIM {ev['ssim']:.3f} on {ev.get('views', '?')} views")
     return final / "metrics.json"
 
 
@@ -217,8 +234,8 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
     base, aabb = load_base(ckpt)
     run_state = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     dataset = run_state.get("stages", {}).get("dataset")
-    if dataset:
-        scene, ds = source_dataset(Path(dataset), None, None, quiet)
+    if dataset:  # the run's own config: its hold-out, downscale ... (config.toml holds every table)
+        scene, ds = source_dataset(Path(dataset), {k: v for k, v in tables.items() if isinstance(v, dict)}, None, quiet)
     else:
         mesh = tables["object"]["mesh"]
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us

@@ -197,26 +197,46 @@ def load_scene_estimator(scene: Scene):
     return load_estimator(scene.card_path, force=scene.cfg.estimator.force)
 
 
+REAL_CAPTURE_HELDOUT_EVERY = 8
+"""Hold-out of a dataset without this project's own split: every 8th view, ``i % 8 == 0`` (NeRF's ``llffhold``,
+the LLFF / mip-NeRF 360 protocol), unless ``views.heldout_every`` is set."""
+
+
 def source_dataset(source: Path, scene_overrides: dict | None, cli_paths: dict | None,
                    quiet: bool) -> tuple[Scene, ViewDataset | None]:
     """``codesign train``'s input: a scene file (its views are synthesised later: the dataset is None), a
-    transforms.json (or its folder), or an LLFF folder (a scene without a mesh, the config from the overrides)."""
+    transforms.json (or its folder), or an LLFF folder (a scene without a mesh, the config from the overrides).
+
+    A dataset is loaded at ``train.downscale`` (images and intrinsics reduced by that integer factor, area
+    filter; 0: 1 for a transforms.json, NeRF's 8 for an LLFF folder), held out every 8th view
+    (:data:`REAL_CAPTURE_HELDOUT_EVERY`) unless ``views.heldout_every`` is given, and put in the scene box of
+    :func:`codesign.data.bounds.resolve_scene_box` (``aabb``, ``aabb_source``; cameras that look away from it:
+    an :class:`InputError`).
+    """
     from codesign.config import config_from_dict
+    from codesign.data.bounds import resolve_scene_box
 
     source = Path(source)
     if source.suffix == ".toml":
         scene = load_scene(source, scene_overrides, cli_paths, need_estimator=False)
+        if scene.cfg.train.downscale > 1:
+            raise InputError(f"train.downscale = {scene.cfg.train.downscale} (--downscale) applies to datasets; {source} "
+                             f"is a scene file: set views.resolution instead")
         return scene, None
+    ov = {k: dict(v) for k, v in (scene_overrides or {}).items()}
+    ov.setdefault("views", {}).setdefault("heldout_every", REAL_CAPTURE_HELDOUT_EVERY)
+    cfg = config_from_dict(ov, source="")
+    factor = cfg.train.downscale
     if source.is_dir() and (source / "poses_bounds.npy").exists():
         from codesign.data.llff import load_llff
 
-        ds = load_llff(source, split="all")
+        ds = load_llff(source, factor=factor or 8, split="all")
     elif source.name.endswith(".json") or (source.is_dir() and (source / "transforms.json").exists()):
         from codesign.data.blender import load_transforms
 
-        ds = load_transforms(source if source.suffix == ".json" else source / "transforms.json")
+        ds = load_transforms(source if source.suffix == ".json" else source / "transforms.json", downscale=factor or 1)
     else:
         raise InputError(f"{source}: not a scene file (.toml), a transforms.json dataset or an LLFF folder (poses_bounds.npy)")
-    cfg = config_from_dict({k: v for k, v in (scene_overrides or {}).items()}, source="")
-    aabb = ds.aabb if ds.aabb is not None else torch.tensor([[-1.0, -1, -1], [1.0, 1, 1]])
-    return Scene(cfg=cfg, mesh=None, aabb=aabb, mesh_path="", card_path=Path()), ds
+    box = resolve_scene_box(ds, source)
+    ds = replace(ds, aabb=box.aabb, aabb_source=box.source)  # run_train says it, once the input is valid
+    return Scene(cfg=cfg, mesh=None, aabb=box.aabb, mesh_path="", card_path=Path()), ds

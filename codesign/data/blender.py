@@ -10,7 +10,9 @@ The format (as written by Blender's NeRF exporter, instant-ngp and nerfstudio's 
 * ``frames``: ``file_path`` (relative to the json's folder, with or without extension), ``transform_matrix``
   (4x4 camera-to-world, OpenGL axes: exactly our convention), optional ``mask_path`` (single-channel image,
   0 = background) and ``depth_file_path``;
-* optional ``aabb`` ([[min], [max]]) and ``background`` (RGB in [0, 1]) keys.
+* optional ``aabb`` ([[min], [max]]) and ``background`` (RGB in [0, 1]) keys; the scene's box also comes from
+  ``scene_box`` or instant-ngp's ``aabb_scale`` / ``scale`` / ``offset`` or nerfstudio's ``transform`` /
+  ``scale`` (:func:`codesign.data.bounds.box_from_transforms`; ``ViewDataset.aabb_source`` says which).
 
 Depth units: depth files hold z-depth. ``.npy`` files are read as metres and 16-bit PNGs as **millimetres**
 (nerfstudio's convention), unless the json gives ``depth_unit_scale_factor`` (global or per frame), which
@@ -44,6 +46,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from codesign.io import atomic_write_bytes, encode_png
+from codesign.data.bounds import box_from_transforms
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.errors import InputError, MissingInputError
@@ -288,7 +291,8 @@ def load_transforms(
     Returns:
         :class:`ViewDataset` with images (N, H, W, 3) float32 (8-bit files: exactly ``byte / 255`` at
         ``downscale=1``), c2w (N, 4, 4) float32 OpenGL, masks from ``mask_path`` or alpha (else None), depths in
-        metres (else None), names = the frames' ``file_path`` strings, aabb from the json (else None).
+        metres (else None), names = the frames' ``file_path`` strings, aabb from the json's first bound
+        (:func:`codesign.data.bounds.box_from_transforms`; else None) with ``aabb_source`` naming the key.
 
     Raises:
         FileNotFoundError: the json, an image, mask or depth file is missing.
@@ -397,14 +401,7 @@ def load_transforms(
         if depth is not None:
             out_depths.append(_resize_depth(torch.from_numpy(depth)[None], H, W)[0])
 
-    aabb = None
-    if meta.get("aabb") is not None:
-        try:
-            aabb = torch.tensor(meta["aabb"], dtype=torch.float32)
-        except (TypeError, ValueError):
-            raise InputError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]") from None
-        if aabb.shape != (2, 3) or not torch.isfinite(aabb).all() or (aabb[0] > aabb[1]).any():
-            raise InputError(f"{json_path}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min <= max, got {meta['aabb']}")
+    box = box_from_transforms(meta, str(json_path), json_path.name)  # aabb, scene_box, aabb_scale, ... (bounds.py)
 
     return ViewDataset(
         images=torch.stack(out_imgs).float().clamp(0.0, 1.0),
@@ -413,8 +410,9 @@ def load_transforms(
         masks=torch.stack(out_masks).float().clamp(0.0, 1.0) if out_masks else None,
         depths=torch.stack(out_depths).float() if out_depths else None,
         names=names,
-        aabb=aabb,
+        aabb=None if box is None else box.aabb,
         background=bg,  # type: ignore[arg-type]
+        aabb_source="" if box is None else box.source,
     )
 
 

@@ -32,6 +32,8 @@ class ViewDataset:
         aabb: optional (2, 3) axis-aligned box [min, max] that contains the object.
         background: colour (3,) that the images show where the mask is 0 (synthesised data).
         ndc: forward-facing (LLFF) scene whose rays should be mapped to NDC.
+        near_far: optional (N, 2) per-view near/far depth bounds (LLFF).
+        aabb_source: where ``aabb`` came from, e.g. ``"from transforms.json 'aabb'"`` (:mod:`codesign.data.bounds`).
     """
 
     images: Tensor
@@ -44,6 +46,7 @@ class ViewDataset:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ndc: bool = False
     near_far: Tensor | None = None  # optional (N, 2) per-view bounds (LLFF)
+    aabb_source: str = ""
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -62,6 +65,7 @@ class ViewDataset:
             background=self.background,
             ndc=self.ndc,
             near_far=pick(self.near_far),
+            aabb_source=self.aabb_source,
         )
 
 

@@ -35,9 +35,10 @@ class BaseStage(Stage):
     views: ViewDataset | None = None  # a dataset's views (codesign train DATASET); None: the scene's own
     flat: bool = False  # codesign train's metric names: heldout.psnr, train.steps, ... (no base. prefix)
     quiet: bool = False
+    video_frames: int = 0  # > 0: a path video through the training cameras, images/path.gif (codesign train)
 
     def compute(self, run: RunFolder) -> tuple[tuple[BaseModel, Tensor], dict[str, Any]]:
-        base, metrics = train_base(self.scene, run, quiet=self.quiet, views=self.views)
+        base, metrics = train_base(self.scene, run, quiet=self.quiet, views=self.views, video_frames=self.video_frames)
         if self.flat:
             metrics = {k.removeprefix("base."): v for k, v in metrics.items()}
         else:
