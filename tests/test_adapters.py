@@ -13,6 +13,7 @@ from codesign.adapters import load_card, load_estimator
 from codesign.adapters.card import parse_card
 from codesign.adapters.preprocessing import preprocess
 from codesign.adapters.zoo_nets import TinyUNet
+from tests._unchecked import unchecked
 
 CARD = """
 [estimator]
@@ -251,9 +252,9 @@ def test_wrong_input_size_errors(python_card):
         "def make(card):\n"
         "    lin = torch.nn.Linear(3 * 8 * 8, 2)\n"
         "    return lambda x: lin(x.flatten(1))\n", task="classification"))
-    with pytest.raises(ValueError, match=r"card\.toml: images tensor has shape \(1, 8, 8, 3\), expected \(B, 3, H, W\)"):
+    with unchecked(), pytest.raises(ValueError, match=r"card\.toml: images tensor has shape \(1, 8, 8, 3\), expected \(B, 3, H, W\)"):
         est(torch.rand(1, 8, 8, 3))
     with pytest.raises(ValueError, match=r"images tensor \(1, 3, 8, 8\) has 1 NaN/inf"):
         est(torch.full((1, 3, 8, 8), 0.5).index_put_((torch.tensor(0),) * 4, torch.tensor(float("inf"))))
-    with pytest.raises(ValueError, match="images tensor has dtype torch.uint8"):
+    with unchecked(), pytest.raises(ValueError, match="images tensor has dtype torch.uint8"):
         est(torch.zeros(1, 3, 8, 8, dtype=torch.uint8))

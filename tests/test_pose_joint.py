@@ -14,6 +14,7 @@ from codesign.optim.callbacks import StepSnapshot
 from codesign.pose import GridCoarseToFine, PoseRefiner
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
 
+from tests._unchecked import unchecked
 from tests.test_pose import AABB, orbit, render_set
 
 
@@ -81,7 +82,7 @@ def test_stage_validation_and_default_recipe():
     assert stages[-1].levels == (1.0, 1.0) and stages[-1].pose_lr_end < stages[0].pose_lr
     for bad in (dict(steps=0), dict(steps=5, blur_px=-1.0), dict(steps=5, levels=(0.6, 0.2)),
                 dict(steps=5, pose_lr=0.0), dict(steps=5, pose_warmup=1.0), dict(steps=5, pose_dofs=(1.0,) * 5)):
-        with pytest.raises(ValueError, match="JointStage"):
+        with unchecked(), pytest.raises(ValueError, match="JointStage"):
             JointStage(**bad)
 
 

@@ -10,6 +10,7 @@ clearly each camera's image picks its spin at all. Scored on the residuals of :m
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -59,7 +60,7 @@ class SpinSearchResult:
         return rival / best.clamp_min(torch.finfo(best.dtype).tiny) - 1.0
 
 
-def turn_about_axis(c2w: Tensor, angle: Tensor, axis: Tensor, pivot: Tensor) -> Tensor:
+def turn_about_axis(c2w: Tensor, angle: Tensor, axis: Tensor | Sequence[float], pivot: Tensor) -> Tensor:
     """(..., 4, 4) cameras orbited by ``angle`` (radians, broadcast against ``c2w``'s batch) about the world
     ``axis`` through ``pivot``: orientation and centre turn together, so the object is seen from another side."""
     from codesign.geometry.lie import so3_exp
