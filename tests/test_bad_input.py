@@ -19,6 +19,7 @@ import torch
 
 from codesign import cli
 from tests import data_factories as F
+from tests._unchecked import unchecked
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +258,7 @@ def estimator(tmp_path_factory):
     (torch.rand(0, 3, 32, 32), "too small"),
 ])
 def test_wrong_images_given_to_an_estimator(estimator, images, expect):
-    with pytest.raises(ValueError) as info:
+    with unchecked(), pytest.raises(ValueError) as info:
         estimator(images)
     msg = str(info.value)
     assert "\n" not in msg and "card.toml" in msg and expect in msg

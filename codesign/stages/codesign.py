@@ -243,7 +243,7 @@ class CodesignStage(Stage):
     train_frames: list[Frame]
     heldout: list[Frame]
     estimator: Any
-    before: tuple[Tensor, dict] | None  # (composites, score_frames) of the base render; None when done
+    before: tuple[Tensor, dict] | tuple[None, None]  # (composites, score_frames) of the base render; (None, None) when done
     quiet: bool = False
 
     def compute(self, run: RunFolder) -> tuple[CodesignResult, dict[str, Any]]:
