@@ -144,8 +144,8 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     ``base.heldout.ssim`` over the whole image; ``base.scene_box.*``: the box and where it came from). With a
     run folder, the checkpoint goes to ``checkpoints/base.pt`` (training checkpoints to
     ``checkpoints/base_train.pt`` for ``--resume``), and ``video_frames`` > 0 renders that many frames along a
-    smooth path through the training cameras (:func:`codesign.evaluation.camera_path`) to ``images/path.gif``
-    at the training resolution (``base.video``).
+    smooth path through the training cameras (:func:`codesign.evaluation.camera_path`, aimed at the box's
+    centre unless the views are NDC) to ``images/path.gif`` at the training resolution (``base.video``).
     """
     from codesign.evaluation import evaluate_views
     from codesign.optim.train import train_field
@@ -203,7 +203,8 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         from codesign.evaluation import camera_path, write_orbit_gif
 
         t_video = time.perf_counter()
-        path = write_orbit_gif(field, train_set.intrinsics[0], camera_path(train_set.c2w, video_frames),
+        target = None if views.ndc else aabb.mean(dim=0)  # an object / scene capture: aim at the box's centre
+        path = write_orbit_gif(field, train_set.intrinsics[0], camera_path(train_set.c2w, video_frames, look_at=target),
                                run.file("images/path.gif"), **tr.render_kwargs)
         metrics.update({"base.video": str(path.relative_to(run.path)), "base.video_frames": video_frames,
                         "timing.video_s": time.perf_counter() - t_video})

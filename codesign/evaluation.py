@@ -213,7 +213,7 @@ def orbit_poses(
     return torch.stack(poses)
 
 
-def camera_path(c2w: Tensor, n_frames: int = 32, n_keys: int = 8) -> Tensor:
+def camera_path(c2w: Tensor, n_frames: int = 32, n_keys: int = 8, look_at: Tensor | None = None) -> Tensor:
     """A smooth closed camera path (n_frames, 4, 4) through a capture's cameras (c2w (N, 4, 4), OpenGL), for
     the path video of a real capture (whose up axis and orbit are unknown, unlike :func:`orbit_poses`).
 
@@ -221,6 +221,8 @@ def camera_path(c2w: Tensor, n_frames: int = 32, n_keys: int = 8) -> Tensor:
     chain, are the key poses; the centres follow a periodic cubic spline through them (chord-length
     parameter) and the rotations a rotation spline (:class:`scipy.spatial.transform.RotationSpline`), so the
     path passes through every key camera with continuous velocity and angular velocity, and closes.
+    ``look_at`` (3,): every frame is then turned to look at that point (an object capture's centre), keeping
+    the interpolated camera's up direction as near as it can.
     """
     import numpy as np
     from scipy.interpolate import CubicSpline
@@ -251,6 +253,15 @@ def camera_path(c2w: Tensor, n_frames: int = 32, n_keys: int = 8) -> Tensor:
     s = np.linspace(0.0, t[-1], n_frames, endpoint=False)
     pos = pos_spline(s) if pos_spline is not None else np.stack([np.interp(s, t, pts[:, k]) for k in range(3)], -1)
     R = RotationSpline(t, rots)(s).as_matrix()
+    if look_at is not None:
+        target = np.asarray(torch.as_tensor(look_at).detach().cpu().double().reshape(3))
+        back = pos - target  # OpenGL: the camera looks down -z, so +z points from the target to the camera
+        back /= np.maximum(np.linalg.norm(back, axis=1, keepdims=True), 1e-12)
+        right = np.cross(R[:, :, 1], back)
+        ok = np.linalg.norm(right, axis=1) > 1e-6  # up along the viewing axis: keep the spline's rotation
+        right[ok] /= np.linalg.norm(right[ok], axis=1, keepdims=True)
+        up = np.cross(back, right)
+        R = np.where(ok[:, None, None], np.stack([right, up, back], axis=-1), R)
     out = np.tile(np.eye(4), (n_frames, 1, 1))
     out[:, :3, :3], out[:, :3, 3] = R, pos
     return torch.from_numpy(out).float()

@@ -309,6 +309,14 @@ def test_camera_path_is_smooth_closed_and_through_the_cameras():
     ring_step = 2 * math.pi * 3.0 / 32
     assert float(steps.max()) < 1.6 * ring_step  # no jumps across the ring although the cameras were shuffled
     assert torch.allclose(centres.norm(dim=-1), torch.full((32,), 3.0), atol=0.1)  # stays near the cameras
+    # Aimed at a point: every frame looks straight at it (OpenGL: down -z), upright frames stay upright.
+    target = torch.tensor([0.2, -0.1, 0.3])
+    aimed = camera_path(shuffled, n_frames=32, look_at=target)
+    towards = torch.nn.functional.normalize(target - aimed[:, :3, 3], dim=-1)
+    assert torch.allclose((-aimed[:, :3, 2] * towards).sum(-1), torch.ones(32), atol=1e-5)
+    Ra = aimed[:, :3, :3]
+    assert torch.allclose(Ra.transpose(1, 2) @ Ra, torch.eye(3).expand(32, 3, 3), atol=1e-5)
+    assert bool(((aimed[:, :3, 1] * path[:, :3, 1]).sum(-1) > 0.9).all())
 
 
 def test_train_on_a_capture_writes_box_protocol_metrics_and_video(tmp_path, capsys):
