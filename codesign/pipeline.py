@@ -223,7 +223,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
 
 def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = False) -> Path:
     """``codesign evaluate``: re-score a run's base field on its held-out views (and render an orbit GIF)."""
-    from codesign.evaluation import evaluate_views, orbit_poses, write_orbit_gif
+    from codesign.evaluation import camera_path, evaluate_views, orbit_poses, write_orbit_gif
     from codesign.runfolder import jsonable
 
     run_dir = Path(run_dir)
@@ -241,12 +241,17 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
         scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
         ds = scene_views(scene, progress=not quiet)
-    _, test_set = split_views(ds, scene.cfg.views.heldout_every)
+    train_set, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, supersample=scene.cfg.train.eval_supersample, **rkw)["mean"]
     m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
     m.setdefault("evaluate", {}).update({k: jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})
-    if video:
+    if video and dataset:  # a capture: its up axis is unknown, so a path through its training cameras
+        path = write_orbit_gif(base.field, train_set.intrinsics[0],
+                               camera_path(train_set.c2w, 32, look_at=None if ds.ndc else aabb.mean(dim=0)),
+                               run_dir / "images" / "path.gif", background=torch.tensor(test_set.background), **rkw)
+        m["evaluate"]["video"] = str(path)
+    elif video:
         centre = aabb.mean(dim=0)
         radius = float(torch.linalg.norm(test_set.c2w[0, :3, 3] - centre))
         path = write_orbit_gif(base.field, test_set.intrinsics[0], orbit_poses(centre, radius), run_dir / "images" / "orbit.gif",

@@ -342,3 +342,10 @@ def test_train_on_a_capture_writes_box_protocol_metrics_and_video(tmp_path, caps
     gif = tmp_path / "run" / m["video"]
     with Image.open(gif) as im:
         assert im.n_frames == 32 and im.size == (8, 8)
+    # codesign evaluate re-scores the same held-out views at the same downscale (the run's config).
+    assert cli.main(["evaluate", str(tmp_path / "run"), "--video"]) == 0
+    ev = json.loads((tmp_path / "run" / "metrics.json").read_text())["evaluate"]
+    assert ev["psnr_full"] == pytest.approx(m["heldout"]["psnr_full"], abs=1e-3)
+    assert ev["ssim"] == pytest.approx(m["heldout"]["ssim"], abs=1e-4)
+    with Image.open(ev["video"]) as im:
+        assert im.n_frames == 32 and im.size == (8, 8)
