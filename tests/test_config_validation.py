@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Literal, get_args, get_origin
 
 import pytest
@@ -205,10 +204,14 @@ def test_presets_set_keys_and_explicit_keys_win():
 
 
 def test_the_budget_reads_norm_reduce_not_the_preset_name():
+    import torch
+
     from codesign.pipeline import make_budget
+    from codesign.scene import Scene
 
     def reduce(ov):
-        return make_budget(SimpleNamespace(cfg=config_from_dict({}, overrides=ov))).terms["norm"].reduce
+        scene = Scene(cfg=config_from_dict({}, overrides=ov), mesh=None, aabb=torch.zeros(2, 3), mesh_path="", card_path=None)
+        return make_budget(scene).terms["norm"].reduce
 
     assert reduce({}) == "rms"
     assert reduce({"optimize": {"preset": "seed001"}}) == "norm"

@@ -480,7 +480,11 @@ def test_optimize_pipeline_refines_the_frames_object_poses_before_codesign(tmp_p
         seen["heldout"] = frames
         raise _Stop
 
-    base = pipeline.BaseModel(field=blob, kind="fast", occupancy=None, n_samples=24, n_importance=0)
+    class _Blob(torch.nn.Module):  # a base field is a module (BaseModel.field); this one has no parameters
+        def forward(self, x, d):
+            return blob(x, d)
+
+    base = pipeline.BaseModel(field=_Blob(), kind="fast", occupancy=None, n_samples=24, n_importance=0)
     monkeypatch.setattr(pipeline, "build_frames", lambda scene: FrameSet(train=noisy_frames[:1], heldout=noisy_frames[1:]))
     monkeypatch.setattr(pipeline, "load_scene_estimator", lambda scene: object())
     monkeypatch.setattr(pipeline, "_stage_base", lambda scene, run, ckpt, quiet: (base, AABB))
