@@ -5,16 +5,19 @@
 * :class:`BaseModel` is a trained field with the sampling it was trained with;
 * :func:`save_base` / :func:`load_base` write and read its checkpoint (``checkpoints/base.pt``, the format of
   ``codesign train`` and ``optimize --base``);
+* :func:`resolve_scene_model` decides what it models: the object alone (masks) or the whole, unbounded scene
+  (no masks: a contracted field), or a forward-facing capture in NDC (:class:`SceneModel`);
 * :func:`train_base` trains one on the scene's views (:func:`split_views`: every n-th view held out) and scores
   it on the held-out views. The resumable stage around it is :mod:`codesign.stages.base`.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
@@ -29,6 +32,8 @@ from codesign.scene import Scene, scene_views
 __all__ = [
     "FIELD_KINDS",
     "BaseModel",
+    "SceneModel",
+    "resolve_scene_model",
     "finest_resolution",
     "make_field",
     "save_base",
@@ -55,18 +60,25 @@ def finest_resolution(views: ViewDataset, aabb: Tensor) -> int:
     return finest_grid_resolution(aabb, fx, max(dist, 1e-3), max_res=512)
 
 
-def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: int = 0) -> nn.Module:
+def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: int = 0,
+               contraction: str | None = None) -> nn.Module:
     """A fresh base field: ``fast`` (multi-resolution grid + tiny MLPs) or ``vanilla`` (seed 002's MLP).
 
     ``finest_res`` (fast field): the finest grid level, from :func:`finest_resolution` ("field capacity follows
     the data"); a 2^19-entry table per level keeps the optimiser's per-step cost low on a CPU.
     ``density_levels`` (fast field): coarsest levels feeding the density, 0 = all (see ``GridField``).
+    ``contraction`` (fast field): ``"linf"`` for a whole, unbounded scene, ``aabb`` then being the contraction
+    box (:mod:`codesign.render.contraction`); the vanilla field has none.
     """
     from codesign.fields import GridField, NerfMLP
 
+    if contraction is not None and kind != "fast":
+        raise InputError(f"a whole-scene field (scene contraction) needs train.field = 'fast', got {kind!r}; "
+                         f"give the capture masks and train the object only (--object-only), or use --field fast")
     if kind == "fast":
         field = GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19,
-                          density_levels=int(density_levels) or None)
+                          density_levels=int(density_levels) or None,
+                          **({} if contraction is None else {"contraction": contraction}))
         field.finest_res = int(finest_res)  # what save_base records, so load_base rebuilds the same grid
         return field
     if kind == "vanilla":
@@ -83,10 +95,21 @@ class BaseModel:
     occupancy: Any
     n_samples: int
     n_importance: int
+    contraction: str | None = None  # "linf": a whole-scene field, contracted by its aabb (the contraction box)
 
     def renderer_kwargs(self) -> dict:
-        """Keyword arguments for :func:`codesign.render.renderer.render_rays` (AABB and bounds come separately)."""
-        return {"n_samples": self.n_samples, "n_importance": self.n_importance, "occupancy": self.occupancy}
+        """Keyword arguments for :func:`codesign.render.renderer.render_rays` (AABB and bounds come separately;
+        a whole-scene field adds its ``contraction_box`` and ``far``, which override them as in training)."""
+        kw = {"n_samples": self.n_samples, "n_importance": self.n_importance, "occupancy": self.occupancy}
+        if self.contraction is not None:
+            box = self.field.aabb
+            kw.update(contraction_box=box, far=WHOLE_SCENE_FAR * float((box[1] - box[0]).max()))
+        return kw
+
+
+WHOLE_SCENE_FAR = 100.0
+"""A whole-scene field's rays end at this many sides of its contraction box (:func:`codesign.optim.train.train_field`'s
+default; at |u| = 100 the contracted norm is 1.99 of 2)."""
 
 
 def _base_state(base: BaseModel, aabb: Tensor) -> dict:
@@ -95,6 +118,8 @@ def _base_state(base: BaseModel, aabb: Tensor) -> dict:
           "density_levels": int(getattr(base.field, "density_levels", 0))}
     if base.occupancy is not None:
         st["occupancy"] = base.occupancy.state_dict()
+    if base.contraction is not None:
+        st["contraction"] = base.contraction
     return st
 
 
@@ -115,17 +140,103 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
         if key not in st:
             raise InputError(f"{path} is not a codesign base-field checkpoint (no {key!r})")
     aabb = st["aabb"]
-    field = make_field(st["kind"], aabb, int(st.get("finest_res", 128)), int(st.get("density_levels", 0)))
+    contraction = st.get("contraction")
+    field = make_field(st["kind"], aabb, int(st.get("finest_res", 128)), int(st.get("density_levels", 0)), contraction)
     try:
         field.load_state_dict(st["field"])
     except RuntimeError as exc:
         raise InputError(f"{path}: the field's weights do not fit a {st['kind']} field ({_first_line(exc)})") from None
     field.eval().requires_grad_(False)
     occ = None
-    if "occupancy" in st:
+    if "occupancy" in st and contraction is not None:
+        occ = OccupancyGrid(st["occupancy"]["scene_box"], int(st["occupancy"]["density"].shape[0]), contraction=contraction)
+        occ.load_state_dict(st["occupancy"])
+    elif "occupancy" in st:
         occ = OccupancyGrid(st["occupancy"]["aabb"], int(st["occupancy"]["density"].shape[0]))
         occ.load_state_dict(st["occupancy"])
-    return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0))), aabb
+    return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0)),
+                     contraction), aabb
+
+
+MASKS_NEEDED = ("the object-only field (--object-only, train.scene_model = 'object') needs object masks; make "
+                "them with `codesign photos2dataset PHOTOS --out DIR --auto-masks` (automatic GrabCut masks from the "
+                "SfM points), or give each frame of transforms.json a mask_path (e.g. masks/NAME.png beside images/, "
+                "white = object; photos2dataset --masks FOLDER writes them) or RGBA images whose alpha is the mask")
+
+
+@dataclass(frozen=True)
+class SceneModel:
+    """What a base field models, and why (:func:`resolve_scene_model`).
+
+    ``kind``: ``"object"`` (the object alone: masks supervise its opacity, the rest is the background
+    colour), ``"whole"`` (the whole, unbounded scene: a contracted field, ``box`` the contraction box) or
+    ``"ndc"`` (a forward-facing capture in NDC). ``reason``: why, for the one line :meth:`describe` prints.
+    """
+
+    kind: Literal["object", "whole", "ndc"]
+    reason: str
+    box: Tensor | None = None
+    contraction: str | None = None
+
+    def describe(self) -> str:
+        """One line, in the style of the scene box's: ``scene model: whole scene, ... (no masks)``."""
+        from codesign.data.bounds import format_box
+
+        if self.kind == "whole":
+            return (f"scene model: whole scene, space beyond the box {format_box(self.box)} (scene box and cameras) "
+                    f"contracted ({self.contraction.replace('linf', 'L-inf')}, mip-NeRF 360) {self.reason}")
+        if self.kind == "ndc":
+            return f"scene model: forward-facing, rays in NDC {self.reason}"
+        return f"scene model: the object only, its opacity from the masks, the rest background colour {self.reason}"
+
+    def as_metrics(self) -> dict[str, Any]:
+        """Flat metrics: ``scene.model``, ``scene.reason``, and for the whole scene ``scene.contraction`` and
+        ``scene.contraction_box.min`` / ``.max``."""
+        m: dict[str, Any] = {"scene.model": self.kind, "scene.reason": self.reason}
+        if self.box is not None:
+            m.update({"scene.contraction": self.contraction, "scene.contraction_box.min": [float(v) for v in self.box[0]],
+                      "scene.contraction_box.max": [float(v) for v in self.box[1]]})
+        return m
+
+
+def resolve_scene_model(choice: str, views: ViewDataset | None, scene_box: Tensor | None = None) -> SceneModel:
+    """The scene model for ``train.scene_model = choice`` (``auto`` / ``object`` / ``whole``) and the views.
+
+    ``views=None``: a scene file's synthesised views (the object alone on a background colour, with masks).
+    ``auto``: masks → object; a forward-facing (NDC) capture → NDC; else the whole scene. ``object`` without
+    masks and ``whole`` on a scene file are :class:`InputError`\ s; ``whole`` on a capture with masks ignores
+    them, on an NDC capture trains it unbounded instead. The whole scene's contraction box is
+    :func:`codesign.render.contraction.contraction_box` of ``scene_box`` (default ``views.aabb``) and the cameras.
+    """
+    from codesign.render.contraction import contraction_box
+
+    if choice not in ("auto", "object", "whole"):
+        raise InputError(f"train.scene_model must be auto, object or whole, got {choice!r}")
+    if views is None:
+        if choice == "whole":
+            raise InputError("--whole-scene (train.scene_model = 'whole') is for captures: a scene file's views show "
+                             "the object alone on a background colour; train it object-only")
+        return SceneModel("object", "(a scene file: synthesised views with masks)")
+    has_masks = views.masks is not None
+    if choice == "object" and not has_masks:
+        raise InputError(f"this capture has no masks: {MASKS_NEEDED}")
+    if choice == "object" or (choice == "auto" and has_masks):
+        return SceneModel("object", "(--object-only)" if choice == "object" else "(the capture has masks)")
+    if choice == "auto" and views.ndc:
+        return SceneModel("ndc", "(a forward-facing LLFF capture)")
+    box = scene_box if scene_box is not None else views.aabb
+    if box is None:
+        raise InputError("the whole-scene field needs a scene box (codesign.data.bounds.resolve_scene_box)")
+    why = "(--whole-scene)" if choice == "whole" else "(no masks)"
+    return SceneModel("whole", why, contraction_box(box, views.c2w[:, :3, 3]), "linf")
+
+
+def whole_scene_resolution(views: ViewDataset, scene_box: Tensor, box: Tensor, max_res: int = 1024) -> int:
+    """Finest level of a whole-scene grid: the cells per metre the views resolve on the scene box's contents
+    (:func:`finest_resolution`) over the contracted cube, which spans twice the contraction ``box``."""
+    res_obj = finest_resolution(views, scene_box)
+    per_m = res_obj / float((scene_box[1] - scene_box[0]).max())
+    return int(min(max(math.ceil(2.0 * per_m * float((box[1] - box[0]).max())), 17), max_res))
 
 
 def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDataset]:
@@ -152,18 +263,27 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
 
     cfg = scene.cfg
     t0 = time.perf_counter()
+    synthesised = views is None
     if views is None:
         v = cfg.views
         say(quiet, f"rendering {v.count} views of the object at {v.resolution[0]}x{v.resolution[1]}"
                    + (f" ({v.supersample}x{v.supersample} supersampled)" if v.supersample > 1 else ""))
         views = scene_views(scene, progress=not quiet)
+    model = resolve_scene_model(cfg.train.scene_model, None if synthesised else views)
+    if model.kind == "whole":  # the masks (if --whole-scene kept any) are not the scene's: train on the images
+        views = replace(views, masks=None, ndc=False)
     train_set, test_set = split_views(views, cfg.views.heldout_every)
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
     aabb = views.aabb if views.aabb is not None else scene.aabb
     box_source = (views.aabb_source or "from the dataset") if views.aabb is not None else "from the mesh"
-    res = finest_resolution(train_set, aabb)
-    field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels)
+    scene_box = aabb
+    if model.kind == "whole":
+        aabb = model.box  # the field's box is the contraction box; the scene box stays in the metrics
+        res = whole_scene_resolution(train_set, scene_box, aabb)
+    else:
+        res = finest_resolution(train_set, aabb)
+    field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels, model.contraction)
     field.finest_res = res
     tc = cfg.train
     if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
@@ -183,7 +303,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
     )
     field.eval().requires_grad_(False)
-    base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance)
+    base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance, model.contraction)
     ev = evaluate_views(field, test_set, supersample=tc.eval_supersample, **tr.render_kwargs)["mean"]
     metrics = {
         "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
@@ -196,14 +316,17 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.heldout.views": len(test_set), "base.heldout.every": cfg.views.heldout_every,
         "base.train.views": len(train_set),
         "base.train.resolution": [int(train_set.images.shape[2]), int(train_set.images.shape[1])],
-        "base.scene_box.min": [float(v) for v in aabb[0]], "base.scene_box.max": [float(v) for v in aabb[1]],
+        "base.scene_box.min": [float(v) for v in scene_box[0]], "base.scene_box.max": [float(v) for v in scene_box[1]],
         "base.scene_box.source": box_source,
+        "base.train.finest_res": res,
     }
+    if not synthesised:  # a capture: what the field modelled and why (scene files: always the object)
+        metrics.update({f"base.{k}": v for k, v in model.as_metrics().items()})
     if run is not None and video_frames > 0:
         from codesign.evaluation import camera_path, write_orbit_gif
 
         t_video = time.perf_counter()
-        target = None if views.ndc else aabb.mean(dim=0)  # an object / scene capture: aim at the box's centre
+        target = None if views.ndc else scene_box.mean(dim=0)  # an object / scene capture: aim at the box's centre
         path = write_orbit_gif(field, train_set.intrinsics[0], camera_path(train_set.c2w, video_frames, look_at=target),
                                run.file("images/path.gif"), **tr.render_kwargs)
         metrics.update({"base.video": str(path.relative_to(run.path)), "base.video_frames": video_frames,

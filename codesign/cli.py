@@ -129,6 +129,11 @@ def train(
     video: Annotated[Optional[bool], typer.Option(
         "--video/--no-video", help="Render a path video through the training cameras, images/path.gif "
                                    "(default: on for datasets, off for scene files).")] = None,
+    object_only: Annotated[Optional[bool], typer.Option(
+        "--object-only/--whole-scene",
+        help="Model the object alone (needs masks) or the whole unbounded scene (contracted; masks ignored). "
+             "Default: decided by the data (masks: object only; none: whole scene; LLFF: NDC). "
+             "Override \\[train] scene_model.")] = None,
     mesh: Mesh = None,
     seed: Seed = None,
     set_: Sets = None,
@@ -141,11 +146,14 @@ def train(
     A dataset (transforms.json, LLFF folder) is trained in the scene box its files carry (aabb, scene_box,
     instant-ngp's aabb_scale, nerfstudio's transform/scale, LLFF bounds) or one estimated from its cameras and
     SfM points (said in one line), with every 8th view held out (--set views.heldout_every=K to change).
+    With masks the field models the object alone; without, the whole scene (space beyond a box holding the
+    scene box and the cameras contracted, mip-NeRF 360 style); --object-only / --whole-scene override that.
     """
     from codesign import pipeline
 
+    scene_model = None if object_only is None else ("object" if object_only else "whole")
     ov = _overrides(seed, mesh, None, set_, train={"max_seconds": max_seconds, "steps": steps, "field": field,
-                                                   "downscale": downscale},
+                                                   "downscale": downscale, "scene_model": scene_model},
                     views={"count": views})
     path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, video=video, **ov)
     typer.echo(f"metrics: {path}")

@@ -236,6 +236,15 @@ class TrainCfg:
     factor N (area filter; intrinsics scaled with them; nerfstudio's ``images_N/`` copies when present), as
     nerfstudio's ``downscale_factor``. 0: the loader's default (1 for a transforms.json, NeRF's 8 for an LLFF
     folder). Scene files synthesise their views at ``views.resolution`` instead."""
+    scene_model: Literal["auto", "object", "whole"] = "auto"
+    """What the base field models. ``object``: the object alone, its opacity supervised by the masks, the rest
+    the background colour (needs masks: a scene file's views have them; ``photos2dataset --auto-masks`` or a
+    ``masks/`` folder beside the images give a capture them). ``whole``: the whole, unbounded scene (no masks
+    used): the field contracts space beyond a box that holds the scene box and the cameras (L-inf, as nerfacto;
+    :mod:`codesign.render.contraction`), with the occupancy grid in contracted space and samples out to far
+    distances, linear in disparity beyond the box. ``auto``: chosen by the data: masks → ``object``; a
+    forward-facing LLFF capture → NDC; otherwise ``whole``. ``codesign train --object-only / --whole-scene``
+    set it."""
     appearance_embedding: Bool = False
     """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
     a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken

@@ -189,7 +189,9 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
               cli_paths: dict | None = None) -> Path:
     """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json.
 
-    A dataset (a real capture) follows the real-capture protocol (:func:`codesign.scene.source_dataset`): its
+    What the field models is :func:`codesign.base_field.resolve_scene_model`'s choice (``train.scene_model``:
+    masks → the object only; no masks → the whole scene, contracted; LLFF → NDC), said in one line and recorded
+    (``scene.*``). A dataset (a real capture) follows the real-capture protocol (:func:`codesign.scene.source_dataset`): its
     scene box said in one line and recorded (``scene_box.*``), every 8th view held out, ``train.downscale``,
     held-out PSNR (``heldout.psnr_full``) and SSIM on the whole image, and ``video`` (default: on for datasets,
     off for scene files) a ``video_frames``-frame path video through the training cameras, ``images/path.gif``.
@@ -198,11 +200,18 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     if ds is not None and ds.depths is None and scene.cfg.train.depth_prior_weight > 0:
         raise InputError(f"train.depth_prior_weight = {scene.cfg.train.depth_prior_weight:g} needs views with depth "
                          f"maps; {source} has none")
+    from codesign.base_field import resolve_scene_model
+
+    model = resolve_scene_model(scene.cfg.train.scene_model, ds)  # object / whole / NDC: bad input stops here
+    if model.contraction is not None and scene.cfg.train.field != "fast":
+        raise InputError(f"the whole-scene field (no masks: contracted unbounded space) needs train.field = 'fast', got "
+                         f"{scene.cfg.train.field!r}; use --field fast, or give the capture masks and --object-only")
     run = RunFolder.open(out, force=force, resume=resume)
-    if ds is not None:  # which box and why, in one line (codesign.data.bounds), once the input is valid
+    if ds is not None:  # which box and why, and what the field models, one line each, once the input is valid
         from codesign.data.bounds import SceneBox
 
         _say(quiet, SceneBox(ds.aabb, ds.aabb_source).describe())
+        _say(quiet, model.describe())
     tables = resolved_tables(scene) if scene.mesh is not None else config_to_dict(scene.cfg)
     run.write_config(tables)
     if ds is not None:  # a dataset, not a scene: rerun with `codesign train DATASET` (run.json keeps the path)

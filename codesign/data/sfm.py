@@ -617,6 +617,9 @@ ROOM_TEXTURES: tuple[str, ...] = ("skimage:gravel", "skimage:brick", "skimage:co
                                   "skimage:astronaut", "skimage:rocket")
 """Background photos on the room's floor, four walls and ceiling (scikit-image ships them: nothing downloaded)."""
 
+TABLE_TEXTURES: tuple[str, ...] = ("skimage:text", "skimage:grass")
+"""The table's slab and legs (:func:`render_textured_room` with ``table_height`` > 0)."""
+
 
 def _room_quads(lo: np.ndarray, hi: np.ndarray, textures: tuple[str, ...], texture_size: int) -> list[trimesh.Trimesh]:
     """Six textured quads (floor, 4 walls, ceiling) of the box [lo, hi], each with its own photo."""
@@ -669,13 +672,19 @@ def render_textured_room(
     texture_size: int = 512,
     seed: int = 0,
     elevation_range: tuple[float, float] = (10.0, 70.0),
+    table_height: float = 0.0,
+    table_half_size: float = 0.15,
+    table_textures: tuple[str, ...] = TABLE_TEXTURES,
 ) -> ViewDataset:
     """Views of a textured mesh standing on the floor of a textured room (unlit texture colours, pyrender).
 
     The object's box centre is the look-at point; cameras sit at ``distance`` on a golden-angle spiral over
     ``elevation_range`` degrees above the horizon. The room is a box ``2 room_half_size`` wide around the
     object, floor at the object's lowest point, ceiling ``2 room_half_size`` above the floor, each face
-    showing one of ``textures``.
+    showing one of ``textures``. With ``table_height`` > 0 the object stands on a table instead: a slab
+    ``2 table_half_size`` wide and 2 cm thick whose top is at the object's lowest point, on four 3 cm legs, the
+    room's floor ``table_height`` below the top (ceiling still ``2 room_half_size`` above the floor); the slab's
+    faces show ``table_textures[0]``, the legs ``table_textures[1]``.
 
     Returns:
         :class:`ViewDataset`: images (N, H, W, 3) with the room (8-bit levels), ``masks`` of the object only,
@@ -690,14 +699,31 @@ def render_textured_room(
     w, h = int(resolution[0]), int(resolution[1])
     bounds = np.asarray(mesh.bounds, dtype=np.float64)
     centre = bounds.mean(0)
-    lo = np.array([centre[0] - room_half_size, centre[1] - room_half_size, bounds[0, 2]])
-    hi = np.array([centre[0] + room_half_size, centre[1] + room_half_size, bounds[0, 2] + 2.0 * room_half_size])
+    if table_height < 0 or (table_height > 0 and not 0 < table_half_size < room_half_size):
+        raise ValueError(f"need table_height >= 0 and 0 < table_half_size < room_half_size, got {table_height}, "
+                         f"{table_half_size}, {room_half_size}")
+    floor = bounds[0, 2] - table_height
+    lo = np.array([centre[0] - room_half_size, centre[1] - room_half_size, floor])
+    hi = np.array([centre[0] + room_half_size, centre[1] + room_half_size, floor + 2.0 * room_half_size])
     scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 1.0), ambient_light=(0.0, 0.0, 0.0))
     obj_node = scene.add(_pyrender_primitive(pyrender, mesh))
-    for q in _room_quads(lo, hi, textures, texture_size):
+    quads = _room_quads(lo, hi, textures, texture_size)
+    if table_height > 0:
+        top, th, leg = bounds[0, 2], min(0.02, table_height / 2), 0.03
+        c, a = centre[:2], table_half_size
+        quads += _room_quads(np.array([c[0] - a, c[1] - a, top - th]), np.array([c[0] + a, c[1] + a, top]),
+                             table_textures[:1], texture_size)
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                p = c + np.array([sx, sy]) * (a - leg)
+                quads += _room_quads(np.array([p[0] - leg / 2, p[1] - leg / 2, floor]),
+                                     np.array([p[0] + leg / 2, p[1] + leg / 2, top - th]),
+                                     table_textures[1:2] or table_textures[:1], texture_size // 4)
+    for q in quads:
         scene.add(_pyrender_primitive(pyrender, q))
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
-    cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=0.01, zfar=8.0 * room_half_size)
+    cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=0.01,
+                                    zfar=8.0 * room_half_size + table_height)
     cam_node = scene.add(cam, pose=np.eye(4))
     renderer = offscreen_renderer(w, h)  # the package's one GL context (see codesign.data.synth)
     rng = np.random.default_rng(seed)

@@ -52,6 +52,7 @@ from torch.autograd.function import once_differentiable
 
 from codesign.fields.activation import DensityActivation, density_activation
 from codesign.fields.encoding import SphericalHarmonics, check_aabb
+from codesign.render.contraction import CONTRACTIONS, Contraction, contract
 
 __all__ = ["GridEncoding", "GridField", "HASH_PRIMES", "finest_grid_resolution", "grid_lookup_torch"]
 
@@ -273,6 +274,11 @@ class GridField(nn.Module):
         mlp_precision: ``"float32"`` or ``"bfloat16"`` (autocast of the MLPs only, as instant-ngp runs its MLPs
             in half precision; the grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16
             matmuls on CPUs that have them.
+        contraction: ``None`` (the object's field: the grid tiles ``aabb``, density 0 outside it) or ``"linf"``:
+            a whole, unbounded scene (:mod:`codesign.render.contraction`): points are contracted by ``aabb``
+            first and the grid tiles the contracted cube ``[-2, 2]^3`` (the box is its middle half per axis, so
+            ``finest_res`` counts cells over twice the box); the density is defined everywhere, still per box
+            length (``aabb``'s longest side).
     """
 
     def __init__(
@@ -291,9 +297,13 @@ class GridField(nn.Module):
         backend: Backend = "auto",
         mlp_precision: Literal["float32", "bfloat16"] = "float32",
         density_levels: int | None = None,
+        contraction: Contraction | None = None,
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", check_aabb(aabb, "GridField"))
+        if contraction is not None and contraction not in CONTRACTIONS:
+            raise ValueError(f"GridField: contraction must be None or one of {CONTRACTIONS}, got {contraction!r}")
+        self.contraction: Contraction | None = contraction
         if density_levels is not None and not 1 <= int(density_levels) <= n_levels:
             raise ValueError(f"GridField: density_levels must be in 1..n_levels={n_levels} (or None), got {density_levels}")
         # Densities are per box length, not per metre: σ = act(h) / E with E the box's longest side. With metre
@@ -333,15 +343,19 @@ class GridField(nn.Module):
             raise ValueError(f"GridField: {name} must be (N, 3), got shape {tuple(t.shape)}")
 
     def feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """sigma (N,) >= 0 (0 outside the AABB) and the colour MLP's point feature at x (N, 3) metres.
+        """sigma (N,) >= 0 (0 outside the AABB unless contracted) and the colour MLP's point feature at x (N, 3).
 
         The feature is the density MLP's geometry feature (N, geo_feat_dim), followed by the finer levels'
         grid features when ``density_levels`` < ``n_levels``.
         """
         self._check(x, "x")
-        lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
-        u = (x - lo) / (hi - lo)
-        inside = ((u >= 0) & (u <= 1)).all(dim=-1)
+        if self.contraction is None:
+            lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
+            u = (x - lo) / (hi - lo)
+            inside = ((u >= 0) & (u <= 1)).all(dim=-1)
+        else:  # the whole scene: contracted into [-2, 2]^3, which the grid tiles
+            u = (contract(x, self.aabb) + 2.0) / 4.0
+            inside = torch.ones(u.shape[0], dtype=torch.bool, device=u.device)
         enc = self.encoding(u)
         k = self._density_dim
         with self.mlp_autocast(x):

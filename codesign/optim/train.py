@@ -5,8 +5,15 @@ Modes, chosen by the data:
 * **object-only** (``dataset.masks`` given): the field models the object alone. Predictions are composited
   over the dataset's background colour, ``C = Σ w c + (1 - Σ w) c_bg``, and the opacity ``Σ w`` is supervised
   by the mask (BCE or L2); the background is never modelled.
-* **whole scene in its box** (no masks): the AABB (``dataset.aabb``, else the field's ``aabb``) bounds the
-  samples, like instant-ngp's ``aabb_scale``; the same background colour fills what the box leaves empty.
+* **whole scene in its box** (no masks, a field without contraction): the AABB (``dataset.aabb``, else the
+  field's ``aabb``) bounds the samples, like instant-ngp's ``aabb_scale``; the same background colour fills
+  what the box leaves empty.
+* **whole, unbounded scene** (a field built with a ``contraction``, e.g. ``GridField(contraction="linf")``):
+  the field's ``aabb`` is the contraction box (:mod:`codesign.render.contraction`); rays are sampled from the
+  camera out to ``far`` (default 100 box sides), linear inside the box and linear in disparity beyond, every
+  ray is drawn (none misses), the occupancy grid lives in contracted space, and every ray is composited over a
+  random colour during training (the target is the pixel itself), so whatever the field leaves transparent
+  costs colour error: the background is the scene, never a constant colour.
 * **NDC** (``dataset.ndc``, forward-facing LLFF): rays are mapped to NDC (near plane 1) and sampled on
   t ∈ [0, 1]; no AABB and no occupancy grid.
 
@@ -257,11 +264,21 @@ def train_field(
     view_axes = dataset.c2w[:, :3, 2].to(device=device, dtype=torch.float32)  # camera +z per view (world)
     has_mask = "mask" in rays
     background = torch.tensor(dataset.background, dtype=torch.float32, device=device)
+    contraction = getattr(field, "contraction", None)
+    contraction_box = None
+    if contraction is not None and dataset.ndc:
+        raise ValueError("train_field: a contracted (whole-scene) field cannot train on NDC (forward-facing) views")
     if dataset.ndc:
         aabb = None
         ray_near, ray_far = 0.0, 1.0
         ndc_near = 1.0 if near is None else float(near)
         use_occ = False
+    elif contraction is not None:  # the whole scene, contracted: no box to clip to, no ray misses
+        contraction_box = torch.as_tensor(field.aabb, dtype=torch.float32, device=device)
+        aabb = None
+        ray_near = 0.0 if near is None else float(near)
+        ray_far = 100.0 * float((contraction_box[1] - contraction_box[0]).max()) if far is None else float(far)
+        use_occ = occupancy
     else:
         aabb = dataset.aabb if dataset.aabb is not None else getattr(field, "aabb", None)
         if aabb is None:
@@ -276,7 +293,11 @@ def train_field(
         if bool(hit.any()) and not bool(hit.all()):
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
-    grid = OccupancyGrid(aabb, occupancy_resolution, decay=occupancy_decay).to(device) if use_occ else None
+    if use_occ and contraction is not None:
+        grid = OccupancyGrid(contraction_box, occupancy_resolution, decay=occupancy_decay,
+                             contraction=contraction).to(device)
+    else:
+        grid = OccupancyGrid(aabb, occupancy_resolution, decay=occupancy_decay).to(device) if use_occ else None
     if pixel_jitter:
         # Per view: the camera's forward axis and how an unnormalised ray direction (camera z = -1) moves per
         # pixel along u and v.
@@ -385,11 +406,13 @@ def train_field(
         if random_background and has_mask:
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
             batch["rgb"] = batch["rgb"] + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
+        elif contraction is not None and not has_mask:  # the scene is everything: a see-through field costs
+            ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
         out = render_rays(
             o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
             field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=ray_bg,
             raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
-            generator=gen,
+            generator=gen, **({} if contraction_box is None else {"contraction_box": contraction_box}),
         )
         if appearance is not None:  # each image's colour transform, on the object's part of the composite
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
@@ -462,6 +485,8 @@ def train_field(
         n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fine, occupancy=grid,
         background=background, ndc=dataset.ndc, early_stop_eps=early_stop_eps,
     )
+    if contraction_box is not None:
+        render_kwargs["contraction_box"] = contraction_box
     return TrainResult(
         field=field, steps=step, elapsed=elapsed, loss=loss_v, psnr=psnr_v, history=history,
         occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs, samples=n_samples_done,

@@ -6,6 +6,13 @@ when its value exceeds ``min(mean(grid), σ_thr)``, where ``σ_thr = -log(1 - α
 that makes a sample one cell long reach opacity ``α_thr``. The occupied mask is dilated by one cell so thin
 surfaces between cell centres are kept. Until the first update every cell counts as occupied.
 
+A whole-scene field (``contraction="linf"``, :mod:`codesign.render.contraction`) gets a grid over the
+contracted cube ``[-2, 2]^3`` instead (``aabb`` is then the contraction box, kept as ``scene_box``): points are
+contracted before the lookup and cell centres uncontracted before the density is evaluated, and since a cell far
+out spans a long stretch of world space, its value is the optical depth across it, ``σ · L`` (``L`` the cell's
+world length along the radius), with the threshold ``-log(1 - α_thr)``: a faint, far wall is as occupied as a
+dense, near object.
+
 The grid is a buffer-only ``nn.Module`` (it moves with ``.to(device)`` and goes into ``state_dict``); updates
 and queries are ``@torch.no_grad()``: nothing here is differentiable.
 
@@ -28,6 +35,8 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
+from codesign.render.contraction import CONTRACTIONS, Contraction, contract, uncontract, world_length_scale
+
 __all__ = ["OccupancyGrid"]
 
 
@@ -41,6 +50,7 @@ class OccupancyGrid(nn.Module):
         *,
         alpha_threshold: float = 0.01,
         decay: float = 0.95,
+        contraction: Contraction | None = None,
     ) -> None:
         super().__init__()
         aabb = torch.as_tensor(aabb, dtype=torch.float32)
@@ -50,10 +60,18 @@ class OccupancyGrid(nn.Module):
             raise ValueError(f"occupancy resolution must be >= 2, got {resolution}")
         if not 0.0 < alpha_threshold < 1.0 or not 0.0 <= decay <= 1.0:
             raise ValueError(f"need 0 < alpha_threshold < 1 and 0 <= decay <= 1, got {alpha_threshold}, {decay}")
+        if contraction is not None and contraction not in CONTRACTIONS:
+            raise ValueError(f"OccupancyGrid: contraction must be None or one of {CONTRACTIONS}, got {contraction!r}")
         self.resolution = int(resolution)
         self.decay = float(decay)
-        cell = float((aabb[1] - aabb[0]).min()) / resolution
-        self.density_threshold = -math.log1p(-alpha_threshold) / cell
+        self.contraction: Contraction | None = contraction
+        if contraction is None:
+            cell = float((aabb[1] - aabb[0]).min()) / resolution
+            self.density_threshold = -math.log1p(-alpha_threshold) / cell
+        else:  # values are optical depths across a cell (see the module docstring)
+            self.density_threshold = -math.log1p(-alpha_threshold)
+            self.register_buffer("scene_box", aabb)
+            aabb = torch.tensor([[-2.0] * 3, [2.0] * 3])
         self.register_buffer("aabb", aabb)
         self.register_buffer("density", torch.zeros((resolution,) * 3))
         self.register_buffer("binary", torch.ones((resolution,) * 3, dtype=torch.bool))
@@ -97,7 +115,13 @@ class OccupancyGrid(nn.Module):
                 rand_idx = torch.cat([rand_idx, occ[pick]])
             idx = torch.unique(rand_idx)
         pts = self._cell_points(idx, generator)
-        sig = torch.cat([density_fn(p).reshape(-1).to(self.density) for p in pts.split(chunk)])
+        if self.contraction is None:
+            sig = torch.cat([density_fn(p).reshape(-1).to(self.density) for p in pts.split(chunk)])
+        else:  # σ at the world point times the world length of the cell there: the cell's optical depth
+            box = self.scene_box
+            cell = 4.0 / self.resolution * 0.5 * float((box[1] - box[0]).max())  # inside the box, world units
+            sig = torch.cat([density_fn(uncontract(p, box)).reshape(-1).to(self.density)
+                             * (cell * world_length_scale(p)).to(self.density) for p in pts.split(chunk)])
         flat = self.density.reshape(-1)
         flat[idx] = torch.maximum(flat[idx] * self.decay, sig)
         self.n_updates += 1
@@ -107,7 +131,10 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def query(self, x: Float[Tensor, "N 3"]) -> Bool[Tensor, "N"]:
-        """Whether each point lies in an occupied cell (points outside the box are never occupied)."""
+        """Whether each point lies in an occupied cell (points outside the box are never occupied; with a
+        contraction every point is inside the contracted cube)."""
+        if self.contraction is not None:
+            x = contract(x, self.scene_box)
         lo, hi = self.aabb[0].to(x), self.aabb[1].to(x)
         u = (x - lo) / (hi - lo)
         inside = ((u >= 0) & (u <= 1)).all(dim=-1)

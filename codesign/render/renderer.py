@@ -30,7 +30,7 @@ Example:
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Callable, Sequence, no_type_check
 
 import torch
 from jaxtyping import Bool, Float
@@ -38,6 +38,7 @@ from torch import Tensor
 
 from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
+from codesign.render.contraction import contracted_bins
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
@@ -216,6 +217,7 @@ def render_rays(
     return_samples: bool = False,
     colour_eps: float = 1e-4,
     split_colour: bool | None = None,
+    contraction_box: Float[Tensor, "2 3"] | None = None,
 ) -> dict[str, Tensor]:
     """Render a batch of rays.
 
@@ -241,6 +243,10 @@ def render_rays(
             weight exceeds ``max(colour_eps, early_stop_eps)``. Skipped samples get colour 0: the rendered colour
             is low by at most the sum of the skipped weights (each below the threshold), and their colour's
             share of the density gradient is dropped; the densities' own gradient is exact.
+        contraction_box: an unbounded scene (a contracted field, :mod:`codesign.render.contraction`): the
+            samples run from ``near`` to ``far`` unclipped (``aabb`` is ignored), half linear in distance up to
+            where the ray leaves this box and half linear in disparity beyond it
+            (:func:`~codesign.render.contraction.contracted_bins`); every ray counts as a hit.
 
     Returns:
         dict with ``rgb`` (R, 3), ``depth`` (R,), ``opacity`` (R,), ``n_evals`` (number of field evaluations),
@@ -255,6 +261,7 @@ def render_rays(
         aabb=aabb, n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fn_fine,
         occupancy=occupancy, raw_noise_std=raw_noise_std, perturb=perturb, early_stop_eps=early_stop_eps,
         generator=generator, return_samples=return_samples, colour_eps=colour_eps, split_colour=split_colour,
+        contraction_box=contraction_box,
     )
     if chunk is not None and R > chunk:
         pieces = {k: _split(v, R, chunk) for k, v in
@@ -273,11 +280,16 @@ def render_rays(
         return res
     if view_dirs is None:
         view_dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
-    t, hit = stratified_bins(
-        origins, dirs, near=near, far=far, n_samples=n_samples, aabb=aabb, perturb=perturb, generator=generator
-    )
+    if contraction_box is None:
+        t, hit = stratified_bins(
+            origins, dirs, near=near, far=far, n_samples=n_samples, aabb=aabb, perturb=perturb, generator=generator
+        )
+    else:
+        t, hit = contracted_bins(origins, dirs, near=near, far=far, n_samples=n_samples, box=contraction_box,
+                                 perturb=perturb, generator=generator)
     common = dict(occupancy=occupancy, raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, generator=generator)
 
+    @no_type_check  # a closure made per call: the test suite's type-check hook would wrap it anew each time (~1 ms)
     def evaluate(fn: FieldFn, t: Tensor) -> tuple[Tensor, Tensor, int, int]:
         if split_colour and not splits_colour(fn):
             raise ValueError("render_rays: split_colour=True needs a field with feature(x) and rgb(x, d, feat) methods")
@@ -341,6 +353,7 @@ def render_image(
     colour_eps: float = 1e-4,
     split_colour: bool | None = None,
     supersample: int = 1,
+    contraction_box: Float[Tensor, "2 3"] | None = None,
 ) -> dict[str, Tensor]:
     """Render a whole image, a box ``(u0, v0, u1, v1)`` (half-open pixel indices), or a pixel subset.
 
@@ -352,7 +365,8 @@ def render_image(
     it again blurs (default scene: 27.1 dB at 1 ray, 26.3 at 4 x 4). Colour is averaged as composited (in the
     images' sRGB values, as backgrounds are composited).
     ``background`` is a colour (3,) or a full (H, W, 3) image (indexed at the rendered pixels). With ``ndc``
-    the rays are mapped to NDC (near plane ``near``) and sampled on t ∈ [0, 1] without AABB.
+    the rays are mapped to NDC (near plane ``near``) and sampled on t ∈ [0, 1] without AABB. With
+    ``contraction_box`` (a whole-scene field) the rays are sampled out to ``far`` as :func:`render_rays` says.
 
     Returns maps shaped (H, W, ...) for a full image, (h, w, ...) for a box (plus ``box``), (P, ...) for
     pixels: ``rgb``, ``opacity``, ``depth`` (distance along the ray), ``zdepth`` (camera z-depth) and the
@@ -377,7 +391,7 @@ def render_image(
     kw = dict(near=near, far=far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
               field_fn_fine=field_fn_fine, occupancy=occupancy, background=background,
               raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, ndc=ndc, chunk=chunk,
-              colour_eps=colour_eps, split_colour=split_colour)
+              colour_eps=colour_eps, split_colour=split_colour, contraction_box=contraction_box)
     if supersample == 1:
         if pix is None:
             o, d = pixel_rays(K, c2w)
@@ -412,7 +426,7 @@ def _render_flat(
     field_fn: FieldFn, K: Intrinsics, c2w: Tensor, o: Tensor, d: Tensor, pix: Tensor | None, *, near: float,
     far: float, aabb: Tensor | None, n_samples: int, n_importance: int, field_fn_fine: FieldFn | None,
     occupancy: OccupancyGrid | None, background: Tensor | None, raw_noise_std: float, early_stop_eps: float,
-    ndc: bool, chunk: int, colour_eps: float, split_colour: bool | None,
+    ndc: bool, chunk: int, colour_eps: float, split_colour: bool | None, contraction_box: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Flat (P, ...) maps of the rays ``(o, d)`` through pixels ``pix`` (None: every pixel, row-major)."""
     bg = None
@@ -437,7 +451,7 @@ def _render_flat(
         o, d, field_fn, near=ray_near, far=ray_far, aabb=box_aabb, n_samples=n_samples, n_importance=n_importance,
         field_fn_fine=field_fn_fine, occupancy=occupancy, background=bg, raw_noise_std=raw_noise_std,
         early_stop_eps=early_stop_eps, view_dirs=view_dirs, chunk=chunk, colour_eps=colour_eps,
-        split_colour=split_colour,
+        split_colour=split_colour, contraction_box=contraction_box,
     )
     # z-depth: ray distance times the cosine between the unit ray and the camera's viewing axis (-z).
     if not ndc:

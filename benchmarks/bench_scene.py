@@ -1,0 +1,169 @@
+"""Object-only or whole scene, decided by the data: a capture without masks, the object on a table in a room.
+
+1. ``capture``: ``--count`` (64) photos at ``--res`` (256) px of the YCB soup can (``../shared``; else the
+   procedural can) standing on a table in a textured room (:func:`codesign.data.sfm.render_textured_room` with
+   ``table_height``: photos on floor, walls, ceiling and the table, so every ray sees something), cameras
+   ``--distance`` m from the can at 10-70 deg elevation; then ``photos2dataset`` (pycolmap SfM, OPENCV camera,
+   exhaustive matching, automatic GrabCut masks) on the photos alone, timed. Two datasets are written beside
+   each other from that one SfM run: ``masked/`` as photos2dataset wrote it (``mask_path`` per frame) and
+   ``nomask/``: the same transforms.json, images and poses with the masks taken out (a capture without masks).
+2. ``train``: ``codesign train nomask/transforms.json`` (the data chooses the whole scene: contracted unbounded
+   field, occupancy grid in contracted space, disparity-linear samples beyond the box) and ``codesign train
+   masked/transforms.json`` (object-only, the automatic masks), ``--max-seconds`` (300) each, every 8th view
+   held out; reports the held-out whole-image PSNR / SSIM of the first and the object PSNR of the second.
+3. no subcommand: both.
+
+Goals (issue 21 item 2): whole-scene held-out whole-image PSNR >= 24 dB after 300 s; object-only object PSNR
+>= 26 dB. The machine is shared: the result file records the load average at the start of each run.
+
+Usage:
+    .venv/bin/python benchmarks/bench_scene.py --work /tmp/scene capture
+    .venv/bin/python benchmarks/bench_scene.py --work /tmp/scene train --max-seconds 300 --out benchmarks/figures/scene.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+YCB = REPO.parent / "shared" / "assets" / "ycb" / "005_tomato_soup_can" / "textured.obj"
+
+
+def _mesh(spec: str):
+    from codesign.data.procedural import load_mesh, make_can
+
+    if spec == "auto":
+        return (load_mesh(str(YCB)), "ycb_005_tomato_soup_can") if YCB.is_file() else (make_can(), "procedural_can")
+    if spec == "procedural":
+        return make_can(), "procedural_can"
+    return load_mesh(spec), spec
+
+
+def capture(args: argparse.Namespace) -> dict:
+    """Render the photos, run photos2dataset, write masked/ and nomask/ under ``args.work``."""
+    from codesign.data.sfm import build_dataset, render_textured_room
+
+    mesh, mesh_name = _mesh(args.mesh)
+    work = args.work
+    photos = work / "photos"
+    if photos.exists():
+        shutil.rmtree(photos)
+    photos.mkdir(parents=True)
+    t0 = time.perf_counter()
+    ds = render_textured_room(mesh, count=args.count, resolution=(args.res, args.res), distance=args.distance,
+                              room_half_size=args.room_half_size, table_height=args.table_height,
+                              table_half_size=args.table_half_size, seed=args.seed)
+    for name, img in zip(ds.names, ds.images.numpy()):
+        Image.fromarray((img * 255.0).round().astype(np.uint8)).save(photos / name)
+    t_render = time.perf_counter() - t0
+    print(f"rendered {len(ds)} photos at {args.res} px in {t_render:.1f} s -> {photos}", flush=True)
+    t0 = time.perf_counter()
+    summary = build_dataset(photos, work / "masked", matcher="exhaustive", camera_model="OPENCV", auto_masks=True,
+                            force=True, verbose=False)
+    t_sfm = time.perf_counter() - t0
+    reg = len(summary.registered)
+    print(f"photos2dataset: {reg}/{len(ds)} registered in {t_sfm:.1f} s", flush=True)
+    nomask = work / "nomask"
+    if nomask.exists():
+        shutil.rmtree(nomask)
+    nomask.mkdir()
+    meta = json.loads((work / "masked" / "transforms.json").read_text())
+    for fr in meta["frames"]:
+        fr.pop("mask_path", None)
+    (nomask / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
+    for sub in ("images", "sparse"):
+        shutil.copytree(work / "masked" / sub, nomask / sub)
+    return {"mesh": mesh_name, "count": args.count, "res": args.res, "distance": args.distance,
+            "room_half_size": args.room_half_size, "table_height": args.table_height,
+            "table_half_size": args.table_half_size, "render_s": t_render, "sfm_s": t_sfm, "registered": reg,
+            "sfm": summary.as_dict() if hasattr(summary, "as_dict") else {}}
+
+
+def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "codesign.cli", "train", str(data), "--out", str(out), "--max-seconds", f"{seconds:g}",
+           "--seed", "0", "--force", *extra]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    load = os.getloadavg()[0]
+    print("$ " + " ".join(cmd), flush=True)
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    sys.stderr.write(res.stderr[-3000:])
+    print(res.stdout, flush=True)
+    if res.returncode != 0:
+        raise SystemExit(f"codesign train failed ({res.returncode})")
+    m = json.loads((out / "metrics.json").read_text())
+    h = m["heldout"]
+    return {"command": " ".join(["codesign", *cmd[3:]]), "wall_s": wall, "load_avg_1min_at_start": load,
+            "threads": threads, "scene_model": m.get("scene", {}).get("model", "object (scene file)"), "train_steps": m["train"]["steps"],
+            "train_s": m["timing"]["train_s"], "heldout_views": h.get("views"),
+            "psnr_full": h["psnr_full"], "psnr_object": h["psnr"], "ssim": h["ssim"],
+            "lines": [ln for ln in res.stdout.splitlines() + res.stderr.splitlines()
+                      if ln.startswith(("scene box", "scene model", "held-out"))]}
+
+
+def train(args: argparse.Namespace) -> dict:
+    work = args.work
+    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, [])
+    print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
+          flush=True)
+    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, [])
+    print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
+    return {"whole_scene": whole, "object_only": obj,
+            "goals": {"whole_scene_psnr_full_db": 24.0, "object_only_psnr_object_db": 26.0},
+            "met": {"whole_scene": whole["psnr_full"] >= 24.0, "object_only": obj["psnr_object"] >= 26.0}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=REPO / "benchmarks" / "results" / "scene",
+                    help="folder for the photos, the datasets and the runs")
+    ap.add_argument("--count", type=int, default=64)
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--distance", type=float, default=0.3)
+    ap.add_argument("--room-half-size", type=float, default=0.6)
+    ap.add_argument("--table-height", type=float, default=0.35)
+    ap.add_argument("--table-half-size", type=float, default=0.15)
+    ap.add_argument("--mesh", default="auto", help="'auto' (YCB can if present, else procedural), 'procedural' or a file")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-seconds", type=float, default=300.0, help="training budget of each codesign train run")
+    ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of the training runs")
+    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("part", nargs="?", choices=["capture", "train", "all"], default="all")
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+
+    from codesign.bench import git_commit, machine_info
+
+    result: dict = {"benchmark": "scene", "command": "python " + " ".join([str(Path(sys.argv[0]))] + sys.argv[1:]),
+                    "commit": git_commit(), "machine": machine_info()}
+    if args.part in ("capture", "all"):
+        result["capture"] = capture(args)
+        (args.work / "capture.json").write_text(json.dumps(result["capture"], indent=2) + "\n")
+    elif (args.work / "capture.json").is_file():
+        result["capture"] = json.loads((args.work / "capture.json").read_text())
+    if args.part in ("train", "all"):
+        result.update(train(args))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
