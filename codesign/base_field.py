@@ -67,14 +67,11 @@ def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: i
     ``finest_res`` (fast field): the finest grid level, from :func:`finest_resolution` ("field capacity follows
     the data"); a 2^19-entry table per level keeps the optimiser's per-step cost low on a CPU.
     ``density_levels`` (fast field): coarsest levels feeding the density, 0 = all (see ``GridField``).
-    ``contraction`` (fast field): ``"linf"`` for a whole, unbounded scene, ``aabb`` then being the contraction
-    box (:mod:`codesign.render.contraction`); the vanilla field has none.
+    ``contraction``: ``"linf"`` for a whole, unbounded scene, ``aabb`` then being the contraction box
+    (:mod:`codesign.render.contraction`).
     """
     from codesign.fields import GridField, NerfMLP
 
-    if contraction is not None and kind != "fast":
-        raise InputError(f"a whole-scene field (scene contraction) needs train.field = 'fast', got {kind!r}; "
-                         f"give the capture masks and train the object only (--object-only), or use --field fast")
     if kind == "fast":
         field = GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19,
                           density_levels=int(density_levels) or None,
@@ -82,7 +79,7 @@ def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: i
         field.finest_res = int(finest_res)  # what save_base records, so load_base rebuilds the same grid
         return field
     if kind == "vanilla":
-        return NerfMLP(aabb=aabb)
+        return NerfMLP(aabb=aabb, **({} if contraction is None else {"contraction": contraction}))
     raise InputError(f"train.field must be one of {FIELD_KINDS}, got {kind!r}")
 
 
@@ -183,7 +180,7 @@ class SceneModel:
         from codesign.data.bounds import format_box
 
         if self.kind == "whole":
-            return (f"scene model: whole scene, space beyond the box {format_box(self.box)} (scene box and cameras) "
+            return (f"scene model: whole scene, space beyond {format_box(self.box)} (the cameras and the box above) "
                     f"contracted ({self.contraction.replace('linf', 'L-inf')}, mip-NeRF 360) {self.reason}")
         if self.kind == "ndc":
             return f"scene model: forward-facing, rays in NDC {self.reason}"
@@ -204,7 +201,7 @@ def resolve_scene_model(choice: str, views: ViewDataset | None, scene_box: Tenso
 
     ``views=None``: a scene file's synthesised views (the object alone on a background colour, with masks).
     ``auto``: masks → object; a forward-facing (NDC) capture → NDC; else the whole scene. ``object`` without
-    masks and ``whole`` on a scene file are :class:`InputError`\ s; ``whole`` on a capture with masks ignores
+    masks and ``whole`` on a scene file raise :class:`InputError`; ``whole`` on a capture with masks ignores
     them, on an NDC capture trains it unbounded instead. The whole scene's contraction box is
     :func:`codesign.render.contraction.contraction_box` of ``scene_box`` (default ``views.aabb``) and the cameras.
     """

@@ -45,6 +45,8 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
                    ["--quick"], "file"),
     "sfm": ("bench_sfm.py", "photos → poses with pycolmap vs known cameras; NeRF PSNR on recovered vs true poses",
             ["--count", "16", "--res", "128", "--train-seconds", "0"], "file"),
+    "scene": ("bench_scene.py", "a capture without masks (object on a table in a textured room, SfM poses): whole-scene held-out PSNR; object-only PSNR with automatic masks",
+              ["--count", "24", "--res", "128", "--max-seconds", "20"], "file"),
     "sweep": ("bench_sweep.py", "codesign sweep on Ray (2 λ x 2 seeds) at 1 and 2 trials at once vs 4 codesign optimize runs in a row; bases, overhead, metrics equal",
               ["--quick"], "file"),
 }

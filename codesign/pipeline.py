@@ -203,9 +203,6 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     from codesign.base_field import resolve_scene_model
 
     model = resolve_scene_model(scene.cfg.train.scene_model, ds)  # object / whole / NDC: bad input stops here
-    if model.contraction is not None and scene.cfg.train.field != "fast":
-        raise InputError(f"the whole-scene field (no masks: contracted unbounded space) needs train.field = 'fast', got "
-                         f"{scene.cfg.train.field!r}; use --field fast, or give the capture masks and --object-only")
     run = RunFolder.open(out, force=force, resume=resume)
     if ds is not None:  # which box and why, and what the field models, one line each, once the input is valid
         from codesign.data.bounds import SceneBox

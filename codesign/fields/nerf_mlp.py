@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from codesign.fields.activation import DensityActivation, density_activation
+from codesign.render.contraction import CONTRACTIONS, Contraction, contract
 from codesign.fields.encoding import (
     IntegratedPositionalEncoding,
     PositionalEncoding,
@@ -49,6 +50,9 @@ class NerfMLP(nn.Module):
         encoding: ``"pe"`` or ``"ipe"`` (mip-NeRF; pass ``cov`` to :meth:`forward`, else it reduces to PE).
         density_act: ``"softplus"`` (default) or ``"trunc_exp"``.
         c2f: start with the coarse-to-fine window closed (progress 0); anneal with :meth:`set_progress`.
+        contraction: ``None`` (the object's box; density 0 outside) or ``"linf"``: a whole, unbounded scene
+            (:mod:`codesign.render.contraction`, mip-NeRF 360's MLP on contracted points): points are contracted
+            by ``aabb`` and the encoding sees ``contract(x) / 2`` in ``[-1, 1]^3``; ``cov`` is then not supported.
     """
 
     def __init__(
@@ -65,9 +69,13 @@ class NerfMLP(nn.Module):
         encoding: Literal["pe", "ipe"] = "pe",
         density_act: DensityActivation = "softplus",
         c2f: bool = False,
+        contraction: Contraction | None = None,
     ) -> None:
         super().__init__()
         self.register_buffer("aabb", check_aabb(aabb, "NerfMLP"))
+        if contraction is not None and contraction not in CONTRACTIONS:
+            raise ValueError(f"NerfMLP: contraction must be None or one of {CONTRACTIONS}, got {contraction!r}")
+        self.contraction: Contraction | None = contraction
         # Densities per box length (see GridField): σ = act(h) / E, E the box's longest side.
         self.register_buffer("density_scale", 1.0 / (self.aabb[1] - self.aabb[0]).max())
         if n_layers < 1 or width < 1:
@@ -110,7 +118,13 @@ class NerfMLP(nn.Module):
 
     def _trunk(self, x: Tensor, cov: Tensor | None) -> tuple[Tensor, Tensor]:
         """Trunk output (N, width + skip) and the inside-the-AABB mask (N,) at points x (N, 3)."""
-        xn, inside = aabb_normalize(x, self.aabb)
+        if self.contraction is None:
+            xn, inside = aabb_normalize(x, self.aabb)
+        else:
+            if cov is not None:
+                raise ValueError("NerfMLP: cov (integrated PE) is not supported with a scene contraction")
+            xn = contract(x, self.aabb) / 2.0
+            inside = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
         if cov is not None:
             if self.encoding != "ipe":
                 raise ValueError("NerfMLP: cov was given but encoding='pe'; build with encoding='ipe'")
