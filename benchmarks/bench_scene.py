@@ -10,7 +10,8 @@
 2. ``train``: ``codesign train nomask/transforms.json`` (the data chooses the whole scene: contracted unbounded
    field, occupancy grid in contracted space, disparity-linear samples beyond the box) and ``codesign train
    masked/transforms.json`` (object-only, the automatic masks), ``--max-seconds`` (300) each, every 8th view
-   held out; reports the held-out whole-image PSNR / SSIM of the first and the object PSNR of the second.
+   held out, no video; reports the held-out whole-image PSNR / SSIM of the first and the object PSNR of the
+   second (``--also-downscale 2``: the whole scene once more at half resolution, scored at that resolution).
 3. no subcommand: both.
 
 Goals (issue 21 item 2): whole-scene held-out whole-image PSNR >= 24 dB after 300 s; object-only object PSNR
@@ -118,12 +119,18 @@ def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]
 
 def train(args: argparse.Namespace) -> dict:
     work = args.work
-    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, [])
+    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"])
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
-    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, [])
+    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, ["--no-video"])
     print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
-    return {"whole_scene": whole, "object_only": obj,
+    extra = {}
+    for f in args.also_downscale:
+        r = _train(work / "nomask" / "transforms.json", work / f"run_whole_ds{f}", args.max_seconds, args.threads,
+                   ["--no-video", "--downscale", str(f)])
+        print(f"whole scene at --downscale {f}: held-out whole-image PSNR {r['psnr_full']:.2f} dB", flush=True)
+        extra[f"whole_scene_downscale_{f}"] = r
+    return {"whole_scene": whole, "object_only": obj, **extra,
             "goals": {"whole_scene_psnr_full_db": 24.0, "object_only_psnr_object_db": 26.0},
             "met": {"whole_scene": whole["psnr_full"] >= 24.0, "object_only": obj["psnr_object"] >= 26.0}}
 
@@ -142,6 +149,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-seconds", type=float, default=300.0, help="training budget of each codesign train run")
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of the training runs")
+    ap.add_argument("--also-downscale", type=int, nargs="*", default=[],
+                    help="also train the whole scene at these --downscale factors (evaluated at the same factor)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("part", nargs="?", choices=["capture", "train", "all"], default="all")
     args = ap.parse_args()

@@ -298,6 +298,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         pixel_jitter=tc.pixel_jitter, random_background=tc.random_background, checkpoint_path=ckpt, checkpoint_every=25,
         resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
         appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
+        **({"distortion_weight": tc.distortion_weight} if model.kind == "whole" else {}),
     )
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance, model.contraction)

@@ -245,6 +245,12 @@ class TrainCfg:
     distances, linear in disparity beyond the box. ``auto``: chosen by the data: masks → ``object``; a
     forward-facing LLFF capture → NDC; otherwise ``whole``. ``codesign train --object-only / --whole-scene``
     set it."""
+    distortion_weight: Float = Field(0.0, ge=0)
+    """Whole-scene fields only (``scene_model`` whole): weight of mip-NeRF 360's distortion loss, which keeps
+    each ray's weight in one compact stretch. 0: off, the default: on the table-in-a-room capture of
+    ``benchmarks/bench_scene.py`` (300 steps) mip-NeRF 360's 0.01 gave 15.4 dB held-out against 17.9 dB
+    without: in a short run it pulls every ray's weight onto one far slab, a backdrop that fits the training
+    views and no other."""
     appearance_embedding: Bool = False
     """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
     a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken

@@ -22,7 +22,8 @@ from codesign.data.types import ViewDataset
 from codesign.errors import InputError
 from codesign.fields import GridField, NerfMLP
 from codesign.geometry.camera import Intrinsics, pixel_rays
-from codesign.render.contraction import contract, contracted_bins, contraction_box, uncontract, world_length_scale
+from codesign.render.contraction import (contract, contracted_bins, contraction_box, distortion_loss, sampler_coordinate,
+                                         uncontract, world_length_scale)
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_image, render_rays
 from tests._toy_scene import look_at, sphere_dataset
@@ -78,6 +79,26 @@ def test_contracted_bins_linear_in_the_box_then_linear_in_disparity():
     tp, _ = contracted_bins(o, d, near=0.1, far=500.0, n_samples=16, box=box, perturb=True, generator=g)
     assert bool((tp[:, 1:] >= tp[:, :-1]).all()) and bool((tp >= 0.1 - 1e-6).all() & (tp <= 500.0 + 1e-3).all())
     assert not torch.allclose(tp, t)
+
+
+def test_sampler_coordinate_inverts_the_bins_and_distortion_prefers_compact_weights():
+    o = torch.tensor([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1]])
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, -1.0]]), dim=-1)
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    t, _ = contracted_bins(o, d, near=0.05, far=300.0, n_samples=10, box=box)
+    s = sampler_coordinate(t, o, d, near=0.05, far=300.0, box=box)
+    assert torch.allclose(s, torch.linspace(0, 1, 11).expand(2, -1), atol=1e-5)
+    compact = torch.zeros(2, 10)
+    compact[:, 3] = 1.0
+    spread = torch.full((2, 10), 0.1)
+    assert float(distortion_loss(s, compact)) == pytest.approx(1.0 / 30.0, rel=1e-4)  # 1/3 * w^2 * width
+    assert float(distortion_loss(s, spread)) > 5 * float(distortion_loss(s, compact))
+    # Against the O(S^2) definition.
+    m = 0.5 * (s[:, 1:] + s[:, :-1])
+    w = torch.rand(2, 10)
+    ref = ((w[:, :, None] * w[:, None, :] * (m[:, :, None] - m[:, None, :]).abs()).sum((1, 2))
+           + (w * w * (s[:, 1:] - s[:, :-1])).sum(-1) / 3).mean()
+    assert float(distortion_loss(s, w)) == pytest.approx(float(ref), rel=1e-5)
 
 
 def test_contraction_box_holds_the_scene_box_and_the_cameras():

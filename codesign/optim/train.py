@@ -48,6 +48,7 @@ from codesign.geometry.rays import ray_aabb
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import StepSnapshot, call_end
 from codesign.optim.priors import AppearanceTransform, DepthPriorLoss
+from codesign.render.contraction import distortion_loss, sampler_coordinate
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_rays
 
@@ -172,6 +173,7 @@ def train_field(
     appearance_embedding: bool = False,
     appearance_penalty: float = 1e-2,
     depth_prior_weight: float = 0.0,
+    distortion_weight: float = 0.0,
     callbacks: Sequence[Any] = (),
     extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = (),
     extra_param_groups: Sequence[dict[str, Any]] = (),
@@ -226,6 +228,9 @@ def train_field(
             (:class:`~codesign.optim.priors.DepthPriorLoss`: the rendered z-depth against the dataset's depth maps,
             one least-squares scale and shift per image and batch, on pixels with depth and, with masks, on the
             object); needs ``dataset.depths``. 0: off.
+        distortion_weight: a contracted (whole-scene) field only: weight of mip-NeRF 360's distortion loss
+            (:func:`codesign.render.contraction.distortion_loss`, in the sampler's normalised ray coordinate) on
+            the last pass's weights. 0: off.
         callbacks: objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``).
         extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
             ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
@@ -248,6 +253,8 @@ def train_field(
         raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay}")
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
+    if not distortion_weight >= 0:
+        raise ValueError(f"distortion_weight must be >= 0, got {distortion_weight}")
     if not (depth_prior_weight >= 0 and appearance_penalty >= 0):
         raise ValueError(f"depth_prior_weight and appearance_penalty must be >= 0, got {depth_prior_weight}, "
                          f"{appearance_penalty}")
@@ -293,6 +300,7 @@ def train_field(
         if bool(hit.any()) and not bool(hit.all()):
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
+    use_distortion = contraction_box is not None and distortion_weight > 0
     if use_occ and contraction is not None:
         grid = OccupancyGrid(contraction_box, occupancy_resolution, decay=occupancy_decay,
                              contraction=contraction).to(device)
@@ -413,6 +421,7 @@ def train_field(
             field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=ray_bg,
             raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
             generator=gen, **({} if contraction_box is None else {"contraction_box": contraction_box}),
+            **({"return_samples": True} if use_distortion else {}),
         )
         if appearance is not None:  # each image's colour transform, on the object's part of the composite
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
@@ -434,6 +443,9 @@ def train_field(
                 else:
                     assert_never(mask_loss)
                 terms["mask" if key == "opacity" else "mask_coarse"] = mask_loss_weight * m
+        if use_distortion:
+            s_ray = sampler_coordinate(out["t"], o, d, near=b_near, far=b_far, box=contraction_box)
+            terms["distortion"] = distortion_weight * distortion_loss(s_ray, out["weights"])
         if appearance is not None and appearance_penalty > 0:
             terms["appearance"] = appearance_penalty * appearance.penalty()
         if depth_prior is not None:

@@ -42,7 +42,7 @@ from torch import Tensor
 from codesign.geometry.rays import ray_aabb
 
 __all__ = ["CONTRACTIONS", "Contraction", "contract", "uncontract", "world_length_scale", "contracted_bins",
-           "contraction_box"]
+           "contraction_box", "sampler_coordinate", "distortion_loss"]
 
 Contraction = Literal["linf"]
 CONTRACTIONS: tuple[str, ...] = ("linf",)
@@ -98,6 +98,59 @@ def contraction_box(scene_box: Tensor, camera_centres: Tensor, pad: float = 0.05
 
 
 @torch.no_grad()
+def _segments(origins: Tensor, dirs: Tensor, near: float | Tensor, far: float | Tensor,
+              box: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per ray (R,): the start, where the linear part ends (the ray leaves the box) and the end."""
+    R = origins.shape[0]
+    dt, dev = origins.dtype, origins.device
+    lo = torch.as_tensor(near, dtype=dt, device=dev)
+    lo = (lo.expand(R) if lo.ndim == 0 else lo.reshape(R)).clamp_min(1e-4 * float((box[1] - box[0]).max()))
+    hi = torch.as_tensor(far, dtype=dt, device=dev)
+    hi = hi.expand(R) if hi.ndim == 0 else hi.reshape(R)
+    _, t_out, box_hit = ray_aabb(origins, dirs, box.to(origins))
+    t_mid = torch.where(box_hit & (t_out > lo), t_out, 2.0 * lo)
+    t_mid = torch.minimum(t_mid, 0.5 * (lo + hi))
+    hi = torch.maximum(hi, t_mid * (1.0 + 1e-4))
+    return lo, t_mid, hi
+
+
+@torch.no_grad()
+def sampler_coordinate(
+    t: Float[Tensor, "R E"],
+    origins: Float[Tensor, "R 3"],
+    dirs: Float[Tensor, "R 3"],
+    *,
+    near: float | Float[Tensor, "R"],
+    far: float | Float[Tensor, "R"],
+    box: Float[Tensor, "2 3"],
+    inner_fraction: float = 0.5,
+) -> Float[Tensor, "R E"]:
+    """Distances ``t`` along the rays as :func:`contracted_bins`' own parameter ``s`` in [0, 1] (linear in
+    distance inside the box, in disparity beyond): the normalised ray coordinate of mip-NeRF 360's distortion
+    loss (:func:`distortion_loss`)."""
+    lo, t_mid, hi = (v[:, None] for v in _segments(origins, dirs, near, far, box))
+    f = float(inner_fraction)
+    tc = t.clamp_min(1e-12)
+    inner = f * (t - lo) / (t_mid - lo)
+    outer = f + (1.0 - f) * (1.0 / t_mid - 1.0 / tc) / (1.0 / t_mid - 1.0 / hi)
+    return torch.where(t <= t_mid, inner, outer).clamp(0.0, 1.0)
+
+
+def distortion_loss(s: Float[Tensor, "R E"], w: Float[Tensor, "R E-1"]) -> Float[Tensor, ""]:
+    """mip-NeRF 360's distortion loss, mean over rays: ``Σ_ij w_i w_j |m_i - m_j| + 1/3 Σ_i w_i² (s_{i+1} - s_i)``
+    (``m`` the bins' midpoints in the normalised coordinate ``s``), in its O(S) form. Small when each ray's
+    weight sits in one compact stretch: it keeps a whole-scene field from smearing a ray's colour over many
+    far slabs (a view-dependent backdrop that fits the training views and no other)."""
+    m = 0.5 * (s[:, 1:] + s[:, :-1])
+    delta = s[:, 1:] - s[:, :-1]
+    w_before = torch.cumsum(w, dim=-1) - w
+    wm_before = torch.cumsum(w * m, dim=-1) - w * m
+    bi = 2.0 * (w * (m * w_before - wm_before)).sum(-1)
+    uni = (w * w * delta).sum(-1) / 3.0
+    return (bi + uni).mean()
+
+
+@torch.no_grad()
 def contracted_bins(
     origins: Float[Tensor, "R 3"],
     dirs: Float[Tensor, "R 3"],
@@ -125,14 +178,7 @@ def contracted_bins(
         raise ValueError(f"contracted_bins: inner_fraction must be in (0, 1), got {inner_fraction}")
     R = origins.shape[0]
     dt, dev = origins.dtype, origins.device
-    lo = torch.as_tensor(near, dtype=dt, device=dev)
-    lo = (lo.expand(R) if lo.ndim == 0 else lo.reshape(R)).clamp_min(1e-4 * float((box[1] - box[0]).max()))
-    hi = torch.as_tensor(far, dtype=dt, device=dev)
-    hi = hi.expand(R) if hi.ndim == 0 else hi.reshape(R)
-    _, t_out, box_hit = ray_aabb(origins, dirs, box.to(origins))
-    t_mid = torch.where(box_hit & (t_out > lo), t_out, 2.0 * lo)
-    t_mid = torch.minimum(t_mid, 0.5 * (lo + hi))
-    hi = torch.maximum(hi, t_mid * (1.0 + 1e-4))
+    lo, t_mid, hi = _segments(origins, dirs, near, far, box)
     u = torch.linspace(0.0, 1.0, n_samples + 1, dtype=dt, device=dev).expand(R, -1)
     if perturb:
         jitter = torch.rand((R, n_samples), generator=generator, dtype=dt, device=dev)
