@@ -27,6 +27,7 @@ from codesign.render.contraction import (contract, contracted_bins, contraction_
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_image, render_rays
 from tests._toy_scene import look_at, sphere_dataset
+from tests._unchecked import unchecked
 
 BOX = torch.tensor([[-1.0, -2.0, -0.5], [1.0, 2.0, 1.5]])
 
@@ -142,7 +143,7 @@ def test_contracted_fields_have_density_beyond_the_box(kind):
     assert bool((plain(far, d)[0] == 0).all())
     s, rgb = whole(far, d)
     assert bool((s > 0).all()) and bool(torch.isfinite(rgb).all())
-    with pytest.raises(ValueError, match="contraction"):
+    with unchecked(), pytest.raises(ValueError, match="contraction"):
         GridField(aabb=box, contraction="l2")  # type: ignore[arg-type]
 
 
