@@ -308,12 +308,6 @@ class OptimizeCfg:
     the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
     fp_weight: Float = Field(1.0, ge=0)
     """BCE loss: weight of its false-positive term (the estimator's probability outside the target)."""
-    fp_ring_weight: Float = Field(0.0, ge=0)
-    """BCE loss: weight of a second false-positive term averaged over only a band ``fp_ring_px`` wide around the
-    target (0: off). For text detectors, whose regions bleed past a word into its neighbours or a textured
-    background and so yield one box too tall or merged (``codesign.objectives.bce_loss``)."""
-    fp_ring_px: Int = Field(3, ge=1, le=64)
-    """Width of that band, in pixels of the estimator's output."""
     batch_frames: Int = Field(4, ge=1)
     """Frames per step (expectation over transformations)."""
     max_train_frames: Int = Field(0, ge=0)

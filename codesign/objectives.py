@@ -9,7 +9,7 @@ Segmentation losses take ``prob`` (B, H, W) in [0, 1] (the estimator's target-ch
   ``n_pixels`` drawn uniformly at random per image, as the paper samples N = 12000 rays from the mask).
 * :func:`soft_iou_loss` — ``1 − Σ p t / Σ (p + t − p t)``; :func:`dice_loss` — ``1 − 2 Σ p t / (Σ p + Σ t)``.
 * :func:`bce_loss` — binary cross-entropy inside the target plus ``fp_weight`` × BCE outside it (false
-  positives), each averaged over its own pixels; optionally a third term over a band around the target.
+  positives), each averaged over its own pixels.
 * :func:`class_ce_loss` — ``−log p_target``.
 * :func:`detection_loss` — detection: ``−log P(some box finds the object)``, the noisy-or over boxes of the
   target-class score times a soft IoU weight against the object's true box (from the frame's mask).
@@ -123,15 +123,12 @@ def _log1m_prob(p: Tensor) -> Tensor:
 
 def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
              reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None,
-             valid: Tensor | None = None, ring_weight: float = 0.0, ring_px: int = 3) -> Tensor:
+             valid: Tensor | None = None) -> Tensor:
     """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
 
     ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
     ``valid`` (B, H, W) bool: the pixels the model read (an estimator read on a crop); the false-positive term
     averages over those outside the target, so its weight does not shrink with the frame's area.
-    ``ring_weight`` > 0 adds ``ring_weight`` × BCE outside the target averaged over only the band of pixels
-    within ``ring_px`` (Chebyshev distance) of it: where a text detector's region bleeds past a word and merges
-    it with its neighbours or the background, a false positive the whole-window mean dilutes.
     """
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
@@ -140,12 +137,7 @@ def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp
     inside = -(lp * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
     out_w = 1 - t if valid is None else (1 - t) * valid.to(prob.dtype)
     outside = -(l1 * out_w).sum((1, 2)) / out_w.sum((1, 2)).clamp_min(1.0)
-    loss = inside + fp_weight * outside
-    if ring_weight > 0 and ring_px > 0:
-        k = 2 * int(ring_px) + 1
-        band = F.max_pool2d(t[:, None], k, stride=1, padding=int(ring_px))[:, 0] * out_w
-        loss = loss + ring_weight * (-(l1 * band).sum((1, 2)) / band.sum((1, 2)).clamp_min(1.0))
-    return _reduce(loss, reduction)
+    return _reduce(inside + fp_weight * outside, reduction)
 
 
 def class_ce_loss(probs: Float[Tensor, "b c"], target: int | Tensor, *, reduction: Reduction = "mean",
@@ -237,7 +229,7 @@ def task_loss(kind: LossKind | Literal["auto"], output: Tensor | TaskOutput, tar
     the output's task's default, :func:`default_loss`).
 
     ``output`` is an estimator's :class:`TaskOutput` (losses then use its log-probabilities) or plain
-    probabilities. ``kwargs`` go to the loss (``n_pixels``/``generator`` for miss, ``fp_weight``, ``ring_weight``, ``ring_px`` for bce).
+    probabilities. ``kwargs`` go to the loss (``n_pixels``/``generator`` for miss, ``fp_weight`` for bce).
     """
     if kind == "auto":  # the config's default: the output's task decides
         task = output.task if isinstance(output, TaskOutput) else ("classification" if output.ndim == 2 else "segmentation")

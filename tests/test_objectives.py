@@ -54,28 +54,6 @@ def test_bce_penalises_false_positives_outside():
     assert torch.isfinite(bce_loss(torch.ones(1, 2, 2), torch.zeros(1, 2, 2)))  # saturated: finite
 
 
-def test_bce_ring_term_weighs_the_band_around_the_target():
-    """A text detector's region that bleeds one pixel past a word costs far more with the band term (it is
-    averaged over the band, not diluted by the whole window), and pixels beyond the band feel nothing extra."""
-    target = torch.zeros(1, 32, 32)
-    target[0, 14:18, 8:24] = 1  # a word's kernel
-    prob = torch.full((1, 32, 32), 0.01)
-    prob[0, 13:19, 7:25] = 0.9  # its region bleeds 1 px all round
-    prob.requires_grad_(True)
-    plain = bce_loss(prob, target)
-    ringed = bce_loss(prob, target, ring_weight=1.0, ring_px=2)
-    band = torch.zeros(1, 32, 32, dtype=torch.bool)
-    band[0, 12:20, 6:26] = True
-    band &= target == 0
-    expected = -torch.log1p(-prob.detach())[band].mean()
-    assert torch.allclose(ringed - plain, expected)
-    (g_plain,) = torch.autograd.grad(plain, prob)
-    (g_ring,) = torch.autograd.grad(ringed, prob)
-    assert g_ring[0, 13, 10] > 5 * g_plain[0, 13, 10]  # a bled pixel inside the band
-    assert torch.allclose(g_ring[0, 2, 2], g_plain[0, 2, 2])  # far from the word: unchanged
-    assert torch.equal(bce_loss(prob, target, ring_weight=0.0), plain)  # off by default
-
-
 def test_class_ce_and_dispatch():
     probs = torch.tensor([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]])
     assert torch.allclose(class_ce_loss(probs, 0, reduction="none"), -torch.log(probs[:, 0]))

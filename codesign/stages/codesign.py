@@ -45,8 +45,7 @@ __all__ = [
 ]
 
 
-def task_loss(kind: str, task: str, fp_weight: float = 1.0, ring_weight: float = 0.0,
-              ring_px: int = 3) -> Callable[[Tensor, Tensor], Tensor]:
+def task_loss(kind: str, task: str, fp_weight: float = 1.0) -> Callable[[Tensor, Tensor], Tensor]:
     """The task loss ``(estimator output, target) -> loss`` of ``optimize.loss`` for the estimator's task."""
     from codesign.objectives import TASK_LOSSES, default_loss
     from codesign.objectives import task_loss as _loss
@@ -55,7 +54,7 @@ def task_loss(kind: str, task: str, fp_weight: float = 1.0, ring_weight: float =
     if kind not in TASK_LOSSES[task]:
         raise InputError(f"optimize.loss = {kind!r} does not apply to a {task} estimator; use one of "
                          f"{', '.join(TASK_LOSSES[task])} (or 'auto')")
-    kw = {"fp_weight": fp_weight, "ring_weight": ring_weight, "ring_px": ring_px} if kind == "bce" else {}
+    kw = {"fp_weight": fp_weight} if kind == "bce" else {}
     return lambda out, target: _loss(kind, out, target, **kw)
 
 
@@ -176,8 +175,7 @@ def optimise_perturbation(
     t0 = time.perf_counter()
     if start < total:
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight,
-                                                                                          o.fp_ring_weight, o.fp_ring_px),
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight),
             budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
