@@ -6,7 +6,9 @@
 * :func:`save_base` / :func:`load_base` write and read its checkpoint (``checkpoints/base.pt``, the format of
   ``codesign train`` and ``optimize --base``);
 * :func:`resolve_scene_model` decides what it models: the object alone (masks) or the whole, unbounded scene
-  (no masks: a contracted field), or a forward-facing capture in NDC (:class:`SceneModel`);
+  (no masks: a contracted field), or a forward-facing capture in NDC (:class:`SceneModel`); for the object
+  alone, a capture's photos are composited over the background colour by their masks
+  (:func:`composite_over_background`);
 * :func:`train_base` trains one on the scene's views (:func:`split_views`: every n-th view held out) and scores
   it on the held-out views. The resumable stage around it is :mod:`codesign.stages.base`.
 """
@@ -228,6 +230,23 @@ def resolve_scene_model(choice: str, views: ViewDataset | None, scene_box: Tenso
     return SceneModel("whole", why, contraction_box(box, views.c2w[:, :3, 3]), "linf")
 
 
+def composite_over_background(views: ViewDataset, tol: float = 2.0 / 255.0) -> tuple[ViewDataset, bool]:
+    """Photos with object masks, for the object-only field: each image composited over the dataset's background
+    colour by its mask (``rgb m + bg (1 - m)``), unless it already is (every pixel outside the masks within
+    ``tol`` of the colour: views this project synthesised, RGBA images the loader composited). The field
+    renders the object over that colour, so a photo's room behind the object would otherwise be a target
+    it can only miss (and a random-background target, ``rgb + (1 - m)(bg' - bg)``, would be wrong).
+    Returns the views and whether they were composited."""
+    if views.masks is None:
+        return views, False
+    bg = torch.tensor(views.background, dtype=views.images.dtype)
+    m = views.masks[..., None].to(views.images.dtype)
+    outside = views.masks < 0.5
+    if not bool(outside.any()) or float((views.images[outside] - bg).abs().max()) <= tol:
+        return views, False
+    return replace(views, images=views.images * m + bg * (1.0 - m)), True
+
+
 def whole_scene_resolution(views: ViewDataset, scene_box: Tensor, box: Tensor, max_res: int = 1024) -> int:
     """Finest level of a whole-scene grid: the cells per metre the views resolve on the scene box's contents
     (:func:`finest_resolution`) over the contracted cube, which spans twice the contraction ``box``."""
@@ -269,6 +288,9 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     model = resolve_scene_model(cfg.train.scene_model, None if synthesised else views)
     if model.kind == "whole":  # the masks (if --whole-scene kept any) are not the scene's: train on the images
         views = replace(views, masks=None, ndc=False)
+    composited = False
+    if model.kind == "object" and not synthesised:  # a capture's photos: the object over the background colour
+        views, composited = composite_over_background(views)
     train_set, test_set = split_views(views, cfg.views.heldout_every)
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
@@ -320,6 +342,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     }
     if not synthesised:  # a capture: what the field modelled and why (scene files: always the object)
         metrics.update({f"base.{k}": v for k, v in model.as_metrics().items()})
+        metrics["base.scene.composited_by_masks"] = composited
     if run is not None and video_frames > 0:
         from codesign.evaluation import camera_path, write_orbit_gif
 

@@ -247,14 +247,19 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
         scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
         ds = scene_views(scene, progress=not quiet)
+    if dataset and base.contraction is None:  # an object-only capture: scored as trained, over the background colour
+        from codesign.base_field import composite_over_background
+
+        ds = composite_over_background(ds)[0]
     train_set, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, supersample=scene.cfg.train.eval_supersample, **rkw)["mean"]
     m = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
     m.setdefault("evaluate", {}).update({k: jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})
     if video and dataset:  # a capture: its up axis is unknown, so a path through its training cameras
+        box = aabb if base.contraction is None else ds.aabb  # a whole-scene field's own box is the contraction box
         path = write_orbit_gif(base.field, train_set.intrinsics[0],
-                               camera_path(train_set.c2w, 32, look_at=None if ds.ndc else aabb.mean(dim=0)),
+                               camera_path(train_set.c2w, 32, look_at=None if ds.ndc else box.mean(dim=0)),
                                run_dir / "images" / "path.gif", background=torch.tensor(test_set.background), **rkw)
         m["evaluate"]["video"] = str(path)
     elif video:

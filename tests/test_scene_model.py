@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from codesign import cli
-from codesign.base_field import BaseModel, load_base, resolve_scene_model, save_base
+from codesign.base_field import BaseModel, composite_over_background, load_base, resolve_scene_model, save_base
 from codesign.data.blender import write_transforms
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
@@ -153,7 +153,7 @@ def test_contracted_fields_have_density_beyond_the_box(kind):
 def _capture(n: int = 8, res: int = 8, masks: bool = False, ndc: bool = False) -> ViewDataset:
     views = sphere_dataset(n_views=n, res=res, dist=2.0)
     return ViewDataset(images=views.images, intrinsics=views.intrinsics, c2w=views.c2w, names=views.names,
-                       masks=views.masks if masks else None, aabb=views.aabb, ndc=ndc)
+                       masks=views.masks if masks else None, aabb=views.aabb, ndc=ndc, background=views.background)
 
 
 def test_the_data_decides_object_whole_or_ndc():
@@ -174,6 +174,19 @@ def test_the_data_decides_object_whole_or_ndc():
         resolve_scene_model("object", _capture())
     with pytest.raises(InputError, match="for captures"):
         resolve_scene_model("whole", None)
+
+
+def test_photos_with_masks_are_composited_over_the_background_for_the_object_field():
+    synth = _capture(masks=True)  # rendered over the background colour already: left exactly as it is
+    same, done = composite_over_background(synth)
+    assert not done and same.images is synth.images
+    room = synth.images.clone()
+    outside = synth.masks < 0.5
+    room[outside] = torch.tensor([0.2, 0.6, 0.3])  # a photo: the room behind the object
+    photo = ViewDataset(images=room, intrinsics=synth.intrinsics, c2w=synth.c2w, masks=synth.masks,
+                        names=synth.names, aabb=synth.aabb, background=synth.background)
+    out, done = composite_over_background(photo)
+    assert done and torch.allclose(out.images, synth.images, atol=1e-6)
 
 
 def test_object_only_without_masks_is_exit_2_one_line(tmp_path, capsys):
