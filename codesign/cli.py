@@ -134,6 +134,12 @@ def train(
         help="Model the object alone (needs masks) or the whole unbounded scene (contracted; masks ignored). "
              "Default: decided by the data (masks: object only; none: whole scene; LLFF: NDC). "
              "Override \\[train] scene_model.")] = None,
+    refine_poses: Annotated[Optional[bool], typer.Option(
+        "--refine-poses/--no-refine-poses",
+        help="Datasets (transforms.json): refine the training cameras' poses jointly with a field first (staged, "
+             "coarse-to-fine), train at the refined poses, optimise the held-out poses against the result, and "
+             "write the poses (checkpoints/transforms.json) and each camera's confidence "
+             "(checkpoints/pose_confidence.json). Override \\[train] refine_poses.")] = None,
     mesh: Mesh = None,
     seed: Seed = None,
     set_: Sets = None,
@@ -153,7 +159,8 @@ def train(
 
     scene_model = None if object_only is None else ("object" if object_only else "whole")
     ov = _overrides(seed, mesh, None, set_, train={"max_seconds": max_seconds, "steps": steps, "field": field,
-                                                   "downscale": downscale, "scene_model": scene_model},
+                                                   "downscale": downscale, "scene_model": scene_model,
+                                                   "refine_poses": refine_poses},
                     views={"count": views})
     path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, video=video, **ov)
     typer.echo(f"metrics: {path}")

@@ -257,6 +257,18 @@ class TrainCfg:
     under different light or exposure. The field keeps the images' mean appearance; held-out views and the
     co-design render it without a transform. Toy ball, 16 views whose brightness differs by 0.65-1.1x: the
     training views fit at 33.1 dB with it, 26.9 dB without."""
+    refine_poses: Bool = False
+    """``codesign train DATASET --refine-poses``: refine the training cameras' poses jointly with a field first
+    (:func:`codesign.pose.joint.train_joint` with :func:`~codesign.pose.joint.default_stages`: blurred targets
+    and the grid's levels opening coarse to fine, BARF-style), then train the base field at the refined poses,
+    optimise each held-out view's pose against it (test-time pose optimisation, as BARF / UP-NeRF evaluate),
+    and write the refined poses and each camera's confidence next to the checkpoint
+    (:mod:`codesign.stages.capture_poses`). transforms.json datasets with the fast field only."""
+    refine_poses_steps: Int = Field(1500, ge=4)
+    """Steps of the joint field + pose training of ``refine_poses`` (split over its four stages)."""
+    refine_poses_lr: Float = Field(3e-3, gt=0)
+    """Starting pose learning rate of that training (decays a hundredfold over its stages; Adam moves each
+    camera's twist by about this much per step, radians about the scene's centre)."""
     depth_prior_weight: Float = Field(0.0, ge=0)
     """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
     maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;

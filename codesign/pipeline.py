@@ -195,6 +195,9 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     scene box said in one line and recorded (``scene_box.*``), every 8th view held out, ``train.downscale``,
     held-out PSNR (``heldout.psnr_full``) and SSIM on the whole image, and ``video`` (default: on for datasets,
     off for scene files) a ``video_frames``-frame path video through the training cameras, ``images/path.gif``.
+    With ``train.refine_poses`` (``--refine-poses``, transforms.json datasets) the cameras' poses are refined first
+    and the base field trained at them (:mod:`codesign.stages.capture_poses`: ``pose.*`` metrics, held-out scores
+    after test-time pose optimisation, ``checkpoints/transforms.json`` and ``checkpoints/pose_confidence.json``).
     """
     scene, ds = source_dataset(Path(source), overrides, cli_paths, quiet)
     if ds is not None and ds.depths is None and scene.cfg.train.depth_prior_weight > 0:
@@ -203,6 +206,11 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     from codesign.base_field import resolve_scene_model
 
     model = resolve_scene_model(scene.cfg.train.scene_model, ds)  # object / whole / NDC: bad input stops here
+    refine = scene.cfg.train.refine_poses
+    if refine:
+        from codesign.stages.capture_poses import check_refinable
+
+        check_refinable(ds, Path(source), scene.cfg.train.field)
     run = RunFolder.open(out, force=force, resume=resume)
     if ds is not None:  # which box and why, and what the field models, one line each, once the input is valid
         from codesign.data.bounds import SceneBox
@@ -214,8 +222,19 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     if ds is not None:  # a dataset, not a scene: rerun with `codesign train DATASET` (run.json keeps the path)
         run.mark_stage("dataset", str(Path(source).resolve()))
     frames = video_frames if (video if video is not None else ds is not None) else 0
-    BaseStage(scene=scene, views=ds, flat=True, quiet=quiet, video_frames=frames).run(run)  # heldout.psnr, ...
+    views = ds
+    if refine:  # the staged joint recipe first; the base field is then trained at the refined poses
+        from codesign.stages.capture_poses import CapturePosesStage
+
+        views = CapturePosesStage(scene=scene, views=ds, quiet=quiet).run(run)
+    base, aabb = BaseStage(scene=scene, views=views, flat=True, quiet=quiet, video_frames=frames).run(run)  # heldout.psnr, ...
     run.update_metrics({"base.checkpoint": str(run.final / "checkpoints" / "base.pt")})
+    if refine:
+        from codesign.stages.capture_poses import finish_capture_poses
+
+        run.update_metrics(finish_capture_poses(scene, run, Path(source), ds, views, base, aabb, quiet=quiet))
+    elif ds is not None:
+        run.update_metrics({"pose.refined": False})
     if ds is not None:
         run.update_metrics({"dataset.path": str(Path(source).resolve()), "dataset.views": len(ds),
                             "dataset.downscale": scene.cfg.train.downscale or (8 if ds.ndc else 1),

@@ -11,6 +11,8 @@ stage (mark)    module                           writes (atomically; the metrics
 ``bake``        :mod:`codesign.stages.bake`      ``texture/baked.obj`` (+ MTL, PNG), baked images; ``bake.*``
 ``crosscheck``  :mod:`codesign.stages.crosscheck`  ``images/mitsuba/``; ``crosscheck.*``
 ``lambda_sweep``  :mod:`codesign.stages.lambda_sweep`  ``sweep.json``; ``sweep`` (only with ``--sweep``)
+``capture_poses``  :mod:`codesign.stages.capture_poses`  ``checkpoints/capture_poses.pt`` (``codesign train DATASET
+                                                 --refine-poses``, before ``base``); ``pose.*``
 ==============  ===============================  ===========================================================
 
 A stage is a dataclass whose fields are its inputs. :meth:`Stage.run` either loads what an earlier process
