@@ -98,3 +98,22 @@ def test_refine_poses_run_writes_poses_confidence_and_metrics(tmp_path, capsys):
     assert main(["train", str(src), "--steps", "2", "--set", "train.batch_rays=64", "--no-video", "-q",
                  "--out", str(plain)]) == 0
     assert json.loads((plain / "metrics.json").read_text())["pose"] == {"refined": False}
+
+
+def test_refine_poses_on_a_capture_without_masks_trains_the_whole_scene(tmp_path):
+    """Without masks (a real capture's usual case) the recipe runs on the contracted whole-scene field."""
+    src, _ = _capture(tmp_path / "ds", n=9, res=8)
+    meta = json.loads(src.read_text())
+    for frame in meta["frames"]:
+        frame.pop("mask_path")
+    src.write_text(json.dumps(meta))
+    run = tmp_path / "run"
+    assert main(["train", str(src), "--refine-poses", "--steps", "4", "--set", "train.refine_poses_steps=8",
+                 "--set", "train.batch_rays=256", "--set", "train.n_samples=16", "--no-video", "-q",
+                 "--out", str(run)]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["scene"]["model"] == "whole" and m["pose"]["refined"] is True
+    assert math.isfinite(m["heldout"]["psnr_full_test_time_pose"])
+    written = load_transforms(Path(m["pose"]["transforms"]))
+    trained = load_checkpoint(run / "checkpoints" / "capture_poses.pt")["c2w"]
+    assert written.masks is None and written.c2w[1:8].equal(trained[1:8])
