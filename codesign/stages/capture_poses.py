@@ -16,14 +16,8 @@ Two parts around the base stage (:mod:`codesign.stages.base`):
   ``transform_matrix`` of every frame, file paths made absolute so it loads from there) and the confidence
   (``checkpoints/pose_confidence.json``); one warning line naming the cameras whose pose the images leave open.
 
-Measured on toys only (the textured blob of ``tests/test_pose.py``, 24 views at 32 px with masks, one training
-camera turned 10 deg about its own vertical axis in the file, 600 joint steps at pose lr 1e-3, 1024 rays, 32
-samples, base 200 steps; 2 shared CPU cores, ~100-150 s a run): the exact cameras ended 1.45-5.45 deg from the
-truth after alignment (mean ~2.9 deg), the turned one 4.7 deg; with ``hold_orbit=2`` the exact ones 0.6-3.4 deg
-(mean ~1.6), the turned one 9.1 deg (not corrected). Both times the turned camera was the one named poorly
-explained (residual > 4x the median); no camera was marked open; held-out object PSNR 22.9 / 24.0 dB at the given
-poses, 23.3 / 24.3 dB after test-time pose optimisation. At 24 px / 12 views / 250 steps nothing was flagged. So at
-that scale the recipe moves exact poses by pixels (a 32 px pixel is 1.25 deg here), far from 0.05 deg.
+Not yet accurate: on small toy captures (32 px) the recipe moves exact poses by about a pixel's angle, far
+from the 0.05 deg issue 21 asks, and a camera 10 deg off is named poorly explained rather than corrected.
 
 Metrics: ``pose.refined``, ``pose.mean_correction_deg``, ``pose.mean_correction_m`` (training cameras: the
 rotation angle and centre shift between given and refined pose, in the capture's units), ``pose.max_correction_deg``,
