@@ -224,7 +224,7 @@ def _room_views(n: int, res: int) -> ViewDataset:
 def test_whole_scene_run_models_the_room_and_reloads_the_same(tmp_path, capsys, one_thread):
     views = _room_views(10, 16)
     path = write_transforms(views, tmp_path / "ds")
-    rc = cli.main(["train", str(path), "--out", str(tmp_path / "run"), "--steps", "150", "--no-video", "--seed", "0",
+    rc = cli.main(["train", str(path), "--out", str(tmp_path / "run"), "--steps", "80", "--no-video", "--seed", "0",
                    "--set", "train.batch_rays=512", "--set", "train.n_samples=32"])
     err = capsys.readouterr().err
     assert rc == 0, err
