@@ -29,6 +29,7 @@ from codesign.errors import InputError
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.progress import say
 from codesign.runfolder import RunFolder, write_json
+from codesign.render.contraction import FAR_BOX_SIDES
 from codesign.scene import Scene, scene_views
 
 __all__ = [
@@ -36,6 +37,8 @@ __all__ = [
     "BaseModel",
     "SceneModel",
     "resolve_scene_model",
+    "views_as_modelled",
+    "split_indices",
     "finest_resolution",
     "make_field",
     "save_base",
@@ -102,13 +105,8 @@ class BaseModel:
         kw = {"n_samples": self.n_samples, "n_importance": self.n_importance, "occupancy": self.occupancy}
         if self.contraction is not None:
             box = self.field.aabb
-            kw.update(contraction_box=box, far=WHOLE_SCENE_FAR * float((box[1] - box[0]).max()))
+            kw.update(contraction_box=box, far=FAR_BOX_SIDES * float((box[1] - box[0]).max()))
         return kw
-
-
-WHOLE_SCENE_FAR = 100.0
-"""A whole-scene field's rays end at this many sides of its contraction box (:func:`codesign.optim.train.train_field`'s
-default; at |u| = 100 the contracted norm is 1.99 of 2)."""
 
 
 def _base_state(base: BaseModel, aabb: Tensor) -> dict:
@@ -147,11 +145,9 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
         raise InputError(f"{path}: the field's weights do not fit a {st['kind']} field ({_first_line(exc)})") from None
     field.eval().requires_grad_(False)
     occ = None
-    if "occupancy" in st and contraction is not None:
-        occ = OccupancyGrid(st["occupancy"]["scene_box"], int(st["occupancy"]["density"].shape[0]), contraction=contraction)
-        occ.load_state_dict(st["occupancy"])
-    elif "occupancy" in st:
-        occ = OccupancyGrid(st["occupancy"]["aabb"], int(st["occupancy"]["density"].shape[0]))
+    if "occupancy" in st:  # a contracted grid keeps the contraction box as scene_box (its aabb is the cube)
+        box = st["occupancy"]["aabb" if contraction is None else "scene_box"]
+        occ = OccupancyGrid(box, int(st["occupancy"]["density"].shape[0]), contraction=contraction)
         occ.load_state_dict(st["occupancy"])
     return BaseModel(field, st["kind"], occ, int(st.get("n_samples", 64)), int(st.get("n_importance", 0)),
                      contraction), aabb
@@ -247,6 +243,18 @@ def composite_over_background(views: ViewDataset, tol: float = 2.0 / 255.0) -> t
     return replace(views, images=views.images * m + bg * (1.0 - m)), True
 
 
+def views_as_modelled(views: ViewDataset, model: SceneModel, synthesised: bool = False) -> tuple[ViewDataset, bool]:
+    """The views as a field of ``model`` trains on and is scored on: the whole scene without masks (the masks,
+    if ``--whole-scene`` kept any, are not the scene's) and without NDC; a capture's photos for the object only
+    composited over the background colour by their masks (:func:`composite_over_background`; a scene file's
+    ``synthesised`` views already are). Returns the views and whether they were composited."""
+    if model.kind == "whole":
+        return replace(views, masks=None, ndc=False), False
+    if model.kind == "object" and not synthesised:
+        return composite_over_background(views)
+    return views, False
+
+
 def whole_scene_resolution(views: ViewDataset, scene_box: Tensor, box: Tensor, max_res: int = 1024) -> int:
     """Finest level of a whole-scene grid: the cells per metre the views resolve on the scene box's contents
     (:func:`finest_resolution`) over the contracted cube, which spans twice the contraction ``box``."""
@@ -255,11 +263,14 @@ def whole_scene_resolution(views: ViewDataset, scene_box: Tensor, box: Tensor, m
     return int(min(max(math.ceil(2.0 * per_m * float((box[1] - box[0]).max())), 17), max_res))
 
 
+def split_indices(n: int, every: int) -> tuple[list[int], list[int]]:
+    """Training and held-out view indices of ``n`` views: every ``every``-th held out (LLFF's llffhold)."""
+    return [i for i in range(n) if i % every != 0], [i for i in range(n) if i % every == 0]
+
+
 def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDataset]:
-    """Every ``every``-th view held out (LLFF's llffhold); the rest train."""
-    n = len(views)
-    test = [i for i in range(n) if i % every == 0]
-    train = [i for i in range(n) if i % every != 0]
+    """Every ``every``-th view held out (LLFF's llffhold, :func:`split_indices`); the rest train."""
+    train, test = split_indices(len(views), every)
     return views.subset(train), views.subset(test)
 
 
@@ -286,11 +297,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
                    + (f" ({v.supersample}x{v.supersample} supersampled)" if v.supersample > 1 else ""))
         views = scene_views(scene, progress=not quiet)
     model = resolve_scene_model(cfg.train.scene_model, None if synthesised else views)
-    if model.kind == "whole":  # the masks (if --whole-scene kept any) are not the scene's: train on the images
-        views = replace(views, masks=None, ndc=False)
-    composited = False
-    if model.kind == "object" and not synthesised:  # a capture's photos: the object over the background colour
-        views, composited = composite_over_background(views)
+    views, composited = views_as_modelled(views, model, synthesised)
     train_set, test_set = split_views(views, cfg.views.heldout_every)
     t_views = time.perf_counter() - t0
     torch.manual_seed(cfg.scene.seed)
@@ -344,12 +351,10 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         metrics.update({f"base.{k}": v for k, v in model.as_metrics().items()})
         metrics["base.scene.composited_by_masks"] = composited
     if run is not None and video_frames > 0:
-        from codesign.evaluation import camera_path, write_orbit_gif
+        from codesign.evaluation import write_path_video
 
         t_video = time.perf_counter()
-        target = None if views.ndc else scene_box.mean(dim=0)  # an object / scene capture: aim at the box's centre
-        path = write_orbit_gif(field, train_set.intrinsics[0], camera_path(train_set.c2w, video_frames, look_at=target),
-                               run.file("images/path.gif"), **tr.render_kwargs)
+        path = write_path_video(field, train_set, scene_box, run.file("images/path.gif"), video_frames, **tr.render_kwargs)
         metrics.update({"base.video": str(path.relative_to(run.path)), "base.video_frames": video_frames,
                         "timing.video_s": time.perf_counter() - t_video})
     if run is not None:

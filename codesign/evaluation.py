@@ -49,6 +49,7 @@ __all__ = [
     "orbit_poses",
     "camera_path",
     "write_orbit_gif",
+    "write_path_video",
     "downsample_views",
     "SuperResResult",
     "super_resolution_study",
@@ -289,6 +290,16 @@ def write_orbit_gif(
     buf = io.BytesIO()
     frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def write_path_video(field: FieldFn, views: ViewDataset, scene_box: Tensor, path: str | Path, n_frames: int = 32,
+                     **render_kwargs: Any) -> Path:
+    """A capture's path video: :func:`camera_path` through ``views``' cameras (a real capture's up axis is
+    unknown), every frame aimed at ``scene_box``'s centre unless the views are forward-facing (NDC), rendered
+    at the first view's intrinsics to an animated GIF (:func:`write_orbit_gif`)."""
+    look_at = None if views.ndc else scene_box.mean(dim=0)
+    return write_orbit_gif(field, views.intrinsics[0], camera_path(views.c2w, n_frames, look_at=look_at), path,
+                           **render_kwargs)
 
 
 def downsample_views(dataset: ViewDataset, factor: int) -> ViewDataset:

@@ -248,7 +248,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
 
 def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = False) -> Path:
     """``codesign evaluate``: re-score a run's base field on its held-out views (and render an orbit GIF)."""
-    from codesign.evaluation import camera_path, evaluate_views, orbit_poses, write_orbit_gif
+    from codesign.evaluation import evaluate_views, orbit_poses, write_orbit_gif, write_path_video
     from codesign.runfolder import jsonable
 
     run_dir = Path(run_dir)
@@ -277,9 +277,8 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
     m.setdefault("evaluate", {}).update({k: jsonable(v) for k, v in ev.items() if not isinstance(v, (list, dict))})
     if video and dataset:  # a capture: its up axis is unknown, so a path through its training cameras
         box = aabb if base.contraction is None else ds.aabb  # a whole-scene field's own box is the contraction box
-        path = write_orbit_gif(base.field, train_set.intrinsics[0],
-                               camera_path(train_set.c2w, 32, look_at=None if ds.ndc else box.mean(dim=0)),
-                               run_dir / "images" / "path.gif", background=torch.tensor(test_set.background), **rkw)
+        path = write_path_video(base.field, train_set, box, run_dir / "images" / "path.gif",
+                                background=torch.tensor(test_set.background), **rkw)
         m["evaluate"]["video"] = str(path)
     elif video:
         centre = aabb.mean(dim=0)

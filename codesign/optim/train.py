@@ -48,7 +48,7 @@ from codesign.geometry.rays import ray_aabb
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import StepSnapshot, call_end
 from codesign.optim.priors import AppearanceTransform, DepthPriorLoss
-from codesign.render.contraction import distortion_loss, sampler_coordinate
+from codesign.render.contraction import FAR_BOX_SIDES, distortion_loss, sampler_coordinate
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_rays
 
@@ -284,7 +284,7 @@ def train_field(
         contraction_box = torch.as_tensor(field.aabb, dtype=torch.float32, device=device)
         aabb = None
         ray_near = 0.0 if near is None else float(near)
-        ray_far = 100.0 * float((contraction_box[1] - contraction_box[0]).max()) if far is None else float(far)
+        ray_far = FAR_BOX_SIDES * float((contraction_box[1] - contraction_box[0]).max()) if far is None else float(far)
         use_occ = occupancy
     else:
         aabb = dataset.aabb if dataset.aabb is not None else getattr(field, "aabb", None)

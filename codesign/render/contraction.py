@@ -41,12 +41,17 @@ from torch import Tensor
 
 from codesign.geometry.rays import ray_aabb
 
-__all__ = ["CONTRACTIONS", "Contraction", "contract", "uncontract", "world_length_scale", "contracted_bins",
+__all__ = ["CONTRACTIONS", "Contraction", "FAR_BOX_SIDES", "contract", "uncontract", "world_length_scale", "contracted_bins",
            "contraction_box", "sampler_coordinate", "distortion_loss"]
 
 Contraction = Literal["linf"]
 CONTRACTIONS: tuple[str, ...] = ("linf",)
 """The scene contractions a field can be built with (the L-inf one; see the module docstring for why)."""
+
+FAR_BOX_SIDES = 100.0
+"""A whole-scene field's rays end this many sides of its contraction box away, in training
+(:func:`codesign.optim.train.train_field`'s default ``far``) and rendering alike; at ``|u| = 100`` the
+contracted norm is 1.99 of 2."""
 
 _EPS = 1e-6
 

@@ -77,29 +77,12 @@ def check_refinable(ds: ViewDataset | None, source: Path, field: str) -> None:
                          f"got --field {field}: drop --field or give --field fast")
 
 
-def _as_trained(views: ViewDataset, kind: str) -> ViewDataset:
-    """The views as :func:`codesign.base_field.train_base` trains on them (whole scene: no masks; object only
-    from a capture: composited over the background by the masks)."""
-    from codesign.base_field import composite_over_background
-
-    if kind == "whole":
-        return replace(views, masks=None, ndc=False)
-    if kind == "object":
-        return composite_over_background(views)[0]
-    return views
-
-
 def _pivot_and_scale(views: ViewDataset) -> tuple[Tensor, float]:
     """The scene box's centre (the corrections' pivot) and the cameras' mean distance to it (metres per unit of
     the twists' translation, :class:`~codesign.pose.refine.PoseRefiner`)."""
     centre = (0.5 * (views.aabb[0] + views.aabb[1])).to(torch.float32)
     dist = float((views.c2w[:, :3, 3] - centre).norm(dim=-1).mean())
     return centre, max(dist, 1e-6)
-
-
-def _split_index(n: int, every: int) -> tuple[list[int], list[int]]:
-    """Training and held-out view indices, as :func:`codesign.base_field.split_views` splits them."""
-    return [i for i in range(n) if i % every != 0], [i for i in range(n) if i % every == 0]
 
 
 def _corrections(given: Tensor, refined: Tensor) -> tuple[Tensor, Tensor]:
@@ -122,7 +105,8 @@ class CapturePosesStage(Stage):
     quiet: bool = False
 
     def compute(self, run: RunFolder) -> tuple[ViewDataset, dict[str, Any]]:
-        from codesign.base_field import finest_resolution, make_field, resolve_scene_model, whole_scene_resolution
+        from codesign.base_field import (finest_resolution, make_field, resolve_scene_model, split_indices,
+                                         views_as_modelled, whole_scene_resolution)
         from codesign.pose.evaluate import init_test_poses
         from codesign.pose.joint import default_stages, train_joint
         from codesign.pose.refine import PoseRefiner
@@ -130,8 +114,8 @@ class CapturePosesStage(Stage):
         cfg, tc = self.scene.cfg, self.scene.cfg.train
         t0 = time.perf_counter()
         model = resolve_scene_model(tc.scene_model, self.views)
-        views = _as_trained(self.views, model.kind)
-        tr_idx, te_idx = _split_index(len(views), cfg.views.heldout_every)
+        views = views_as_modelled(self.views, model)[0]
+        tr_idx, te_idx = split_indices(len(views), cfg.views.heldout_every)
         train_set = views.subset(tr_idx)
         pivot, scale = _pivot_and_scale(views)
         if model.kind == "whole":
@@ -149,7 +133,7 @@ class CapturePosesStage(Stage):
         say(self.quiet, f"refining {len(train_set)} camera poses jointly with a field for {steps} steps "
                         "(blurred targets, grid levels opening coarse to fine)")
         # default_stages' blur (4 -> 2 -> 1 px) was measured at 64 px: scaled with the image, it stays the same
-        # fraction of it (at 24 px the unscaled 4 px blur biased exact poses by ~4 deg in 200 steps).
+        # fraction of it (unscaled, it biases exact poses on small images).
         shrink = min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX)
         stages = [replace(st, blur_px=st.blur_px * shrink) for st in default_stages(steps, pose_lr=tc.refine_poses_lr, field_lr=tc.lr or 1e-2)]
         train_joint(field, train_set, refiner, stages, c2f=True,
@@ -219,15 +203,15 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
                          base, aabb: Tensor, *, quiet: bool = False) -> dict[str, Any]:
     """After the base stage: test-time pose optimisation of the held-out views and their scores there, each
     camera's confidence, the refined poses and the confidence written next to the checkpoint; returns metrics."""
-    from codesign.base_field import resolve_scene_model
+    from codesign.base_field import resolve_scene_model, split_indices, views_as_modelled
     from codesign.evaluation import evaluate_views
     from codesign.pose.evaluate import test_time_optimize
 
     cfg = scene.cfg
     t0 = time.perf_counter()
     model = resolve_scene_model(cfg.train.scene_model, given)
-    views = _as_trained(refined, model.kind)
-    tr_idx, te_idx = _split_index(len(views), cfg.views.heldout_every)
+    views = views_as_modelled(refined, model)[0]
+    tr_idx, te_idx = split_indices(len(views), cfg.views.heldout_every)
     pivot, scale = _pivot_and_scale(given)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     c2w = views.c2w.clone()
