@@ -266,10 +266,10 @@ def run_evaluate(run_dir: str | Path, *, video: bool = False, quiet: bool = Fals
         trusted = None if mesh.split(":", 1)[0] in ("procedural", "shared") else {"mesh": mesh}  # written by us
         scene = load_scene(cfg_path, cli_paths=trusted, need_estimator=False)
         ds = scene_views(scene, progress=not quiet)
-    if dataset and base.contraction is None:  # an object-only capture: scored as trained, over the background colour
-        from codesign.base_field import composite_over_background
+    if dataset:  # a capture: scored on the views as trained (whole scene: no masks; object: over the background)
+        from codesign.base_field import resolve_scene_model, views_as_modelled
 
-        ds = composite_over_background(ds)[0]
+        ds = views_as_modelled(ds, resolve_scene_model(scene.cfg.train.scene_model, ds))[0]
     train_set, test_set = split_views(ds, scene.cfg.views.heldout_every)
     rkw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     ev = evaluate_views(base.field, test_set, supersample=scene.cfg.train.eval_supersample, **rkw)["mean"]

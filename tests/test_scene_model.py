@@ -10,6 +10,7 @@ modelled (opaque) and whose checkpoint reloads to the same renders.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import math
 
 import pytest
@@ -273,3 +274,23 @@ def test_object_path_renders_unchanged_without_contraction():
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert f.contraction is None and BaseModel(f, "fast", None, 64, 0).renderer_kwargs().keys() == {
         "n_samples", "n_importance", "occupancy"}
+
+
+def test_whole_scene_run_of_a_capture_with_masks_is_rescored_as_trained(tmp_path, one_thread):
+    """--whole-scene on a capture that has masks trains on the images, masks ignored; codesign evaluate scores
+    the views the same way (not inside the masks), so it reproduces the run's held-out figures."""
+    views = _room_views(10, 16)
+    masks = []
+    for c2w in views.c2w:  # the ball's silhouette
+        o, d = pixel_rays(views.intrinsics[0], c2w)
+        b = (o * d).sum(-1)
+        masks.append((b * b - ((o * o).sum(-1) - 0.3**2) > 0).float())
+    path = write_transforms(replace(views, masks=torch.stack(masks)), tmp_path / "ds")
+    assert cli.main(["train", str(path), "--out", str(tmp_path / "run"), "--steps", "20", "--no-video", "--seed", "0",
+                     "--whole-scene", "--set", "train.batch_rays=256", "--set", "train.n_samples=16", "-q"]) == 0
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["scene"]["model"] == "whole"
+    assert cli.main(["evaluate", str(tmp_path / "run"), "-q"]) == 0
+    ev = json.loads((tmp_path / "run" / "metrics.json").read_text())["evaluate"]
+    assert ev["psnr_object"] == pytest.approx(m["heldout"]["psnr"], abs=1e-3)
+    assert ev["psnr_full"] == pytest.approx(m["heldout"]["psnr_full"], abs=1e-3)
