@@ -320,6 +320,9 @@ class OptimizeCfg:
     the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
     fp_weight: Float = Field(1.0, ge=0)
     """BCE loss: weight of its false-positive term (the estimator's probability outside the target)."""
+    balance_parts: bool = False
+    """BCE loss: average its inside term over each part of the target (each word of a text target) and then
+    over the parts, so a small word weighs as much as a large one; off: over all target pixels at once."""
     batch_frames: Int = Field(4, ge=1)
     """Frames per step (expectation over transformations)."""
     max_train_frames: Int = Field(0, ge=0)

@@ -9,7 +9,7 @@ Segmentation losses take ``prob`` (B, H, W) in [0, 1] (the estimator's target-ch
   ``n_pixels`` drawn uniformly at random per image, as the paper samples N = 12000 rays from the mask).
 * :func:`soft_iou_loss` — ``1 − Σ p t / Σ (p + t − p t)``; :func:`dice_loss` — ``1 − 2 Σ p t / (Σ p + Σ t)``.
 * :func:`bce_loss` — binary cross-entropy inside the target plus ``fp_weight`` × BCE outside it (false
-  positives), each averaged over its own pixels.
+  positives), each averaged over its own pixels (or, inside, over each part's pixels and then the parts).
 * :func:`class_ce_loss` — ``−log p_target``.
 * :func:`detection_loss` — detection: ``−log P(some box finds the object)``, the noisy-or over boxes of the
   target-class score times a soft IoU weight against the object's true box (from the frame's mask).
@@ -29,14 +29,14 @@ from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
-from jaxtyping import Float
+from jaxtyping import Float, Int
 from torch import Tensor
 from typing_extensions import assert_never
 
 from codesign.adapters.preprocessing import TaskOutput, safe_log
 
 __all__ = ["LossKind", "TASK_LOSSES", "default_loss", "miss_loss", "soft_iou_loss", "dice_loss", "bce_loss",
-           "class_ce_loss", "detection_loss", "boxes_from_masks", "box_iou", "task_loss"]
+           "class_ce_loss", "detection_loss", "part_labels", "boxes_from_masks", "box_iou", "task_loss"]
 
 LossKind = Literal["miss", "soft_iou", "dice", "bce", "ce", "det"]
 Reduction = Literal["mean", "none"]
@@ -121,20 +121,46 @@ def _log1m_prob(p: Tensor) -> Tensor:
     return torch.log1p(-p.clamp(max=1.0 - torch.finfo(p.dtype).eps / 2))
 
 
+def part_labels(target: Float[Tensor, "b h w"]) -> Int[Tensor, "b h w"]:
+    """Each target pixel's part (1, 2, ...: the words of a text target, as
+    :func:`codesign.metrics.target_part_masks` splits them; 0 elsewhere and on dropped specks)."""
+    from codesign.metrics import target_part_masks
+
+    out = torch.zeros(target.shape, dtype=torch.long)
+    for b in range(target.shape[0]):
+        for k, m in enumerate(target_part_masks(target[b]), start=1):
+            out[b][torch.from_numpy(m)] = k
+    return out.to(target.device)
+
+
 def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
              reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None,
-             valid: Tensor | None = None) -> Tensor:
+             valid: Tensor | None = None, parts: Int[Tensor, "b h w"] | None = None) -> Tensor:
     """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
 
     ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
     ``valid`` (B, H, W) bool: the pixels the model read (an estimator read on a crop); the false-positive term
     averages over those outside the target, so its weight does not shrink with the frame's area.
+    ``parts`` (B, H, W) labels (:func:`part_labels`): the inside term is then the mean over each image's parts
+    of the mean over each part's pixels, so a small word weighs as much as a large one (a text target
+    succeeds only when every word is found).
     """
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
     lp = safe_log(prob) if logp is None else logp
     l1 = _log1m_prob(prob) if log1mp is None else log1mp
-    inside = -(lp * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
+    if parts is None:
+        inside = -(lp * t).sum((1, 2)) / t.sum((1, 2)).clamp_min(1.0)
+    else:
+        if parts.shape != prob.shape:
+            raise ValueError(f"bce_loss: parts must match prob's shape {tuple(prob.shape)}, got {tuple(parts.shape)}")
+        lab = parts.flatten(1).long()
+        k = int(lab.max()) + 1 if lab.numel() else 1
+        sums = torch.zeros(lab.shape[0], k, dtype=prob.dtype, device=prob.device).scatter_add(1, lab, -lp.flatten(1))
+        counts = torch.zeros_like(sums).scatter_add(1, lab, torch.ones_like(lp.flatten(1)))
+        sums, counts = sums[:, 1:], counts[:, 1:]
+        present = (counts > 0).to(prob.dtype)
+        inside = (sums / counts.clamp_min(1.0) * present).sum(1) / present.sum(1).clamp_min(1.0)
     out_w = 1 - t if valid is None else (1 - t) * valid.to(prob.dtype)
     outside = -(l1 * out_w).sum((1, 2)) / out_w.sum((1, 2)).clamp_min(1.0)
     return _reduce(inside + fp_weight * outside, reduction)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from codesign.metrics import accuracy, iou, mean_prob_inside, top1
-from codesign.objectives import bce_loss, class_ce_loss, dice_loss, miss_loss, soft_iou_loss, task_loss
+from codesign.objectives import bce_loss, class_ce_loss, dice_loss, miss_loss, part_labels, soft_iou_loss, task_loss
 from tests._unchecked import unchecked
 
 
@@ -52,6 +54,32 @@ def test_bce_penalises_false_positives_outside():
     fp = bce_loss(prob, target, fp_weight=2.0, reduction="none")
     assert torch.allclose(fp[0] - base[0], -2 * torch.log(torch.tensor(0.9)))
     assert torch.isfinite(bce_loss(torch.ones(1, 2, 2), torch.zeros(1, 2, 2)))  # saturated: finite
+
+
+def test_bce_balance_parts_weighs_each_word_alike():
+    # two words: a large one found (p 0.9 on 60 px) and a small one missed (p 1e-3 on 12 px)
+    target = torch.zeros(1, 20, 30)
+    target[0, 2:6, 2:17] = 1
+    target[0, 12:15, 20:24] = 1
+    prob = torch.full((1, 20, 30), 0.01)
+    prob[0, 2:6, 2:17] = 0.9
+    prob[0, 12:15, 20:24] = 1e-3
+    parts = part_labels(target)
+    assert sorted(int((parts == k).sum()) for k in (1, 2)) == [12, 60] and int(parts.max()) == 2
+    pooled = bce_loss(prob, target, fp_weight=0.0)
+    balanced = bce_loss(prob, target, fp_weight=0.0, parts=parts)
+    lo, hi = -math.log(0.9), -math.log(1e-3)
+    assert float(pooled) == pytest.approx((60 * lo + 12 * hi) / 72, rel=1e-5)
+    assert float(balanced) == pytest.approx((lo + hi) / 2, rel=1e-5)  # the missed word weighs half, not 1/6
+    # one part: the same as pooling; the task_loss the scene builds passes the parts
+    one = target.clone()
+    one[0, 12:15, 20:24] = 0
+    assert torch.allclose(bce_loss(prob, one, parts=part_labels(one)), bce_loss(prob, one))
+    from codesign.stages.codesign import task_loss as scene_loss
+
+    assert torch.allclose(scene_loss("bce", "segmentation", 0.0, balance_parts=True)(prob, target), balanced)
+    with unchecked(), pytest.raises(ValueError, match="parts must match"):
+        bce_loss(prob, target, parts=parts[:, :10])
 
 
 def test_class_ce_and_dispatch():
