@@ -24,6 +24,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+from codesign.config import TrainCfg
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
 from codesign.io import load_checkpoint, save_checkpoint
@@ -274,6 +275,20 @@ def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDatase
     return views.subset(train), views.subset(test)
 
 
+def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str, Any]:
+    """:func:`~codesign.optim.train.train_field`'s ``schedule``, ``sampling`` and ``losses`` from the ``[train]`` table
+    ``tc`` (:class:`~codesign.config.TrainCfg`): its 0s mean "unset"; the distortion loss only for a whole scene."""
+    from codesign.optim.train import LossSettings, RaySettings, TrainSchedule
+
+    return dict(
+        schedule=TrainSchedule(steps=tc.steps or None, max_seconds=tc.max_seconds or None, lr=tc.lr or None, seed=seed),
+        sampling=RaySettings(batch_rays=tc.batch_rays, n_samples=tc.n_samples, n_importance=tc.n_importance,
+                         pixel_jitter=tc.pixel_jitter, random_background=tc.random_background),
+        losses=LossSettings(appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
+                            distortion_weight=tc.distortion_weight if whole else 0.0),
+    )
+
+
 def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, views: ViewDataset | None = None,
                video_frames: int = 0) -> tuple[BaseModel, dict]:
     """Synthesise the object's views, train the base field, evaluate it on held-out views.
@@ -286,7 +301,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     centre unless the views are NDC) to ``images/path.gif`` at the training resolution (``base.video``).
     """
     from codesign.evaluation import evaluate_views
-    from codesign.optim.train import train_field
+    from codesign.optim.train import TrainOutput, train_field
 
     cfg = scene.cfg
     t0 = time.perf_counter()
@@ -321,14 +336,9 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         raise InputError("train.depth_prior_weight > 0 needs views with depth maps (synthesised views have them; "
                          "this dataset has none)")
     ckpt = run.file("checkpoints/base_train.pt") if run else None
-    tr = train_field(
-        field, train_set, steps=tc.steps or None, max_seconds=tc.max_seconds or None, batch_rays=tc.batch_rays,
-        lr=tc.lr or None, seed=cfg.scene.seed, n_samples=tc.n_samples, n_importance=tc.n_importance,
-        pixel_jitter=tc.pixel_jitter, random_background=tc.random_background, checkpoint_path=ckpt, checkpoint_every=25,
-        resume=bool(run and run.resumed and ckpt.exists()), progress=not quiet,
-        appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
-        **({"distortion_weight": tc.distortion_weight} if model.kind == "whole" else {}),
-    )
+    out = TrainOutput(checkpoint_path=ckpt, checkpoint_every=25, resume=bool(run and run.resumed and ckpt.exists()),
+                      progress=not quiet)
+    tr = train_field(field, train_set, **train_settings_from_config(tc, cfg.scene.seed, model.kind == "whole"), output=out)
     field.eval().requires_grad_(False)
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance, model.contraction)
     ev = evaluate_views(field, test_set, supersample=tc.eval_supersample, **tr.render_kwargs)["mean"]

@@ -372,7 +372,7 @@ import codesign
 from codesign.fields.nerf_mlp import NerfMLP
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.geometry.lie import se3_exp
-from codesign.optim.train import train_field
+from codesign.optim.train import OccupancySettings, RaySettings, TrainHooks, TrainOutput, TrainSchedule, train_field
 from codesign.pipeline import scene_views
 from codesign.pose import CoarseToFine, PoseRefiner, c2f_rho, heldout_psnr, pose_metrics
 
@@ -414,9 +414,11 @@ assert not refiner.delta.detach().any()  # zero-initialised: step 0 renders the 
 field = NerfMLP(aabb=views.aabb, width=WIDTH, n_layers=4, skips=(1,), feature_dim=WIDTH, color_width=WIDTH // 2,
                 c2f=True)
 c2f = CoarseToFine(field)  # rho: 0 -> L between 10 % and 50 % of training
-result = train_field(field, noisy, steps=STEPS, batch_rays=BATCH, n_samples=SAMPLES, lr=1e-3, callbacks=[c2f],
-                     ray_transform=refiner, extra_param_groups=[refiner.param_group(1e-3)],
-                     occupancy=False, progress=False, seed=0)
+result = train_field(field, noisy, TrainSchedule(steps=STEPS, lr=1e-3, seed=0),
+                     sampling=RaySettings(batch_rays=BATCH, n_samples=SAMPLES), occupancy=OccupancySettings(enabled=False),
+                     hooks=TrainHooks(callbacks=[c2f], ray_transform=refiner,
+                                      extra_param_groups=[refiner.param_group(1e-3)]),
+                     output=TrainOutput(progress=False))
 refined_c2w = refiner.corrected_poses().detach()
 after = pose_metrics(refined_c2w, true_c2w, object_size=object_size)
 print(f"{result.steps} steps in {result.elapsed:.1f} s, last batch PSNR {result.psnr:.2f} dB")

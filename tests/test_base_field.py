@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import pytest
 
 from codesign.base_field import train_base
@@ -27,8 +29,8 @@ def test_the_train_table_reaches_train_field(train, monkeypatch):
 
     seen = {}
 
-    def fake(field, dataset, **kw):
-        seen.update(kw, n=len(dataset))
+    def fake(field, dataset, **settings):  # the settings' fields, flat
+        seen.update({f.name: getattr(s, f.name) for s in settings.values() for f in fields(s)}, n=len(dataset))
         raise _Stop
 
     monkeypatch.setattr(train_module, "train_field", fake)

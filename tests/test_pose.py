@@ -16,7 +16,7 @@ from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import Intrinsics, invert_pose, pixel_rays
 from codesign.geometry.lie import se3_exp
 from codesign.optim.callbacks import StepSnapshot
-from codesign.optim.train import train_field
+from codesign.optim.train import train_field, train_settings
 from codesign.pose import evaluate as pose_eval
 from codesign.pose import (
     AppearanceTransform,
@@ -160,7 +160,7 @@ def test_train_field_step_zero_is_unchanged_by_the_refiner():
                           log2_table_size=None, backend="torch")
         ref = PoseRefiner(2, mode="camera", poses=c2w, pivot=torch.zeros(3))
         kw = dict(ray_transform=ref, extra_param_groups=[ref.param_group(1e-3)]) if use else {}
-        train_field(field, ds, steps=1, batch_rays=64, n_samples=8, occupancy=False, progress=False, **kw)
+        train_field(field, ds, **train_settings(steps=1, batch_rays=64, n_samples=8, occupancy=False, progress=False, **kw))
         params.append(torch.cat([p.detach().reshape(-1) for p in field.parameters()]))
         if use:
             assert bool(torch.isfinite(ref.delta).all()) and float(ref.delta.detach().abs().max()) > 0

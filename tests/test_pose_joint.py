@@ -128,12 +128,13 @@ def test_default_stages_hold_the_orbit_in_their_first_stages_only():
 def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_closer():
     from codesign.geometry.align import pose_errors
     from codesign.geometry.lie import se3_exp
-    from codesign.optim.train import train_field
+    from codesign.optim.train import OccupancySettings, RaySettings, TrainOutput, TrainSchedule, train_field
     from codesign.pose.recipes import polish_poses
 
     ds = _views(3, 20)
     field = _field()
-    train_field(field, ds, steps=150, batch_rays=256, n_samples=16, lr=2e-2, occupancy=False, progress=False)
+    train_field(field, ds, TrainSchedule(steps=150, lr=2e-2), sampling=RaySettings(batch_rays=256, n_samples=16),
+                occupancy=OccupancySettings(enabled=False), output=TrainOutput(progress=False))
     g = torch.Generator().manual_seed(2)
     start = ds.c2w @ se3_exp(torch.cat([torch.randn(3, 3, generator=g) * 0.002, torch.randn(3, 3, generator=g) * 0.04], -1))
     kw = dict(near=0.0, far=10.0, aabb=AABB, n_samples=16)
@@ -167,7 +168,7 @@ def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monk
     def record(field, data, **kw):  # stands in for training: which images each fold's field was given
         trained_on.append([int(torch.nonzero((ds.images == im).flatten(1).all(1))[0]) for im in data.images])
         assert torch.equal(data.c2w, poses_now[0][trained_on[-1]])  # at the current poses
-        return TrainResult(field=field, steps=kw["steps"], elapsed=0.0, loss=0.0, psnr=30.0, history=[], occupancy=None,
+        return TrainResult(field=field, steps=kw["schedule"].steps, elapsed=0.0, loss=0.0, psnr=30.0, history=[], occupancy=None,
                            stopped_by="steps",
                            render_kwargs=dict(KW))
 

@@ -11,7 +11,8 @@ from torch import nn
 
 from codesign.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import HistoryCallback, LoggingCallback
-from codesign.optim.train import train_field
+from codesign.optim.train import (OccupancySettings, RaySettings, TrainOutput, TrainSchedule, train_field,
+                                  train_settings)
 from codesign.render import render_image
 from tests._toy_scene import VoxelField, sphere_dataset
 
@@ -40,8 +41,8 @@ def test_training_reaches_heldout_psnr_on_the_toy_ball(data):
     train, held = data
     torch.manual_seed(0)
     field = VoxelField(res=16)
-    res = train_field(field, train, steps=150, batch_rays=1024, n_samples=32, progress=False, lr=0.05,
-                      occupancy_warmup=50)
+    res = train_field(field, train, TrainSchedule(steps=150, lr=0.05), sampling=RaySettings(batch_rays=1024, n_samples=32),
+                      occupancy=OccupancySettings(warmup=50), output=TrainOutput(progress=False))
     assert res.steps == 150 and res.stopped_by == "steps"
     kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
     with torch.no_grad():
@@ -59,10 +60,10 @@ def test_resume_continues_exactly(data, tmp_path):
     ck = tmp_path / "ck.pt"
     torch.manual_seed(0)
     a = VoxelField(res=8)
-    ra = train_field(a, train, steps=12, seed=3, **SMALL)
+    ra = train_field(a, train, **train_settings(steps=12, seed=3, **SMALL))
     torch.manual_seed(0)
     b = VoxelField(res=8)
-    train_field(b, train, steps=12, seed=3, checkpoint_path=ck, checkpoint_every=5, **SMALL)
+    train_field(b, train, **train_settings(steps=12, seed=3, checkpoint_path=ck, checkpoint_every=5, **SMALL))
     # A run of the same length that crashes during step 7, after the step-5 checkpoint was written.
     class Crash:
         def on_step(self, snap):
@@ -73,11 +74,12 @@ def test_resume_continues_exactly(data, tmp_path):
     c = VoxelField(res=8)
     mid = tmp_path / "mid.pt"
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_field(c, train, steps=12, seed=3, checkpoint_path=mid, checkpoint_every=5, callbacks=(Crash(),), **SMALL)
+        train_field(c, train, **train_settings(steps=12, seed=3, checkpoint_path=mid, checkpoint_every=5,
+                                               callbacks=(Crash(),), **SMALL))
     assert load_checkpoint(mid)["step"] == 5
     torch.manual_seed(123)  # a different global RNG state must not matter after resume
     d = VoxelField(res=8)
-    rd = train_field(d, train, steps=12, seed=3, checkpoint_path=mid, resume=True, **SMALL)
+    rd = train_field(d, train, **train_settings(steps=12, seed=3, checkpoint_path=mid, resume=True, **SMALL))
     assert torch.equal(a.raw, b.raw)
     assert torch.equal(a.raw, d.raw)
     assert rd.steps == 12 and rd.loss == ra.loss
@@ -96,7 +98,8 @@ def test_callbacks_get_read_only_snapshots_and_progress(data, tmp_path):
             with pytest.raises(FrozenInstanceError):
                 s.step = 99  # type: ignore[misc]
 
-    res = train_field(VoxelField(res=8), train, steps=7, callbacks=(hist, log, Schedule()), log_every=2, **SMALL)
+    res = train_field(VoxelField(res=8), train,
+                      **train_settings(steps=7, callbacks=(hist, log, Schedule()), log_every=2, **SMALL))
     assert [r["step"] for r in hist.records] == [0, 2, 4, 6]
     assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0) and seen[0] == pytest.approx(1 / 7)
     lines = (tmp_path / "log.jsonl").read_text().splitlines()
@@ -129,8 +132,8 @@ def test_ray_transform_extra_groups_and_extra_losses(data):
         m = batch["mask"] > 0.5
         return 1e-3 * ((out["zdepth"][m] - batch["depth"][m]) ** 2).mean()
 
-    res = train_field(VoxelField(res=8), train, steps=4, ray_transform=shift, extra_losses=(depth_loss,),
-                      extra_param_groups=({"params": shift.parameters(), "lr": 1e-3},), **SMALL)
+    res = train_field(VoxelField(res=8), train, **train_settings(steps=4, ray_transform=shift, extra_losses=(depth_loss,),
+                      extra_param_groups=({"params": shift.parameters(), "lr": 1e-3},), **SMALL))
     assert shift.delta.abs().sum() > 0  # the pose group was optimised
     assert calls and all(a and b for a, b in calls)
     assert "extra_0" in res.history[-1]["extras"]
@@ -138,14 +141,14 @@ def test_ray_transform_extra_groups_and_extra_losses(data):
 
 def test_time_budget_and_bad_arguments(data):
     train, _ = data
-    res = train_field(VoxelField(res=8), train, max_seconds=0.5, **SMALL)
+    res = train_field(VoxelField(res=8), train, **train_settings(max_seconds=0.5, **SMALL))
     assert res.stopped_by == "time" and res.elapsed >= 0.5 and res.steps >= 1
     # Every step evaluates the field somewhere (the toy's rays hit it): the throughput users read is counted.
     assert res.samples >= res.steps and res.samples_per_s == pytest.approx(res.samples / res.elapsed, rel=1e-6)
     with pytest.raises(ValueError, match="steps or max_seconds"):
         train_field(VoxelField(res=8), train)
     with pytest.raises(ValueError, match="resume"):
-        train_field(VoxelField(res=8), train, steps=1, resume=True)
+        train_field(VoxelField(res=8), train, **train_settings(steps=1, resume=True))
 
 
 def test_atomic_writes_and_checkpoints(tmp_path):
@@ -170,8 +173,9 @@ def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(
     train, held = data
     torch.manual_seed(0)
     field = GridField(aabb=train.aabb, n_levels=4, base_res=4, finest_res=32, hidden=32, log2_table_size=None)
-    res = train_field(field, train, steps=150, batch_rays=512, n_samples=32, progress=False, occupancy_warmup=16,
-                      occupancy_every=8, occupancy_decay=0.6, occupancy_resolution=16)
+    res = train_field(field, train, TrainSchedule(steps=150), sampling=RaySettings(batch_rays=512, n_samples=32),
+                      occupancy=OccupancySettings(warmup=16, every=8, decay=0.6, resolution=16),
+                      output=TrainOutput(progress=False))
     # Measured 21.3 / 21.0 dB on the held-out views and 76% of the cells occupied (the ball fills ~30% of its
     # box; the grid is dilated by one cell); with the slow decay 0.95 nothing is carved after 150 steps.
     assert res.occupancy.occupied_fraction < 0.9
@@ -183,7 +187,7 @@ def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(
             mse = float(((out["rgb"] - held.images[i]) ** 2).mean())
             assert -10 * torch.log10(torch.tensor(mse)) > 19.0
     with pytest.raises(ValueError, match="decay"):
-        train_field(field, train, steps=1, occupancy_decay=1.5, **SMALL)
+        train_field(field, train, **train_settings(steps=1, occupancy_decay=1.5, **SMALL))
 
 
 def test_pixel_jitter_casts_each_ray_through_a_random_point_of_its_own_pixel(data):
@@ -202,7 +206,8 @@ def test_pixel_jitter_casts_each_ray_through_a_random_point_of_its_own_pixel(dat
 
     for jitter in (False, True):
         seen.clear()
-        train_field(VoxelField(res=8), train, steps=3, pixel_jitter=jitter, extra_losses=(observe,), **SMALL)
+        train_field(VoxelField(res=8), train,
+                    **train_settings(steps=3, pixel_jitter=jitter, extra_losses=(observe,), **SMALL))
         off = torch.cat(seen)
         if jitter:
             assert bool(((off >= -1e-4) & (off <= 1 + 1e-4)).all())  # inside its own pixel
@@ -220,8 +225,8 @@ def test_random_background_pins_the_opacity_of_a_black_object_on_black():
     for rb in (False, True):
         torch.manual_seed(0)
         field = VoxelField(res=12)
-        res = train_field(field, ds, steps=120, batch_rays=1024, n_samples=32, progress=False, lr=0.05,
-                          occupancy=False, mask_loss_weight=0.0, random_background=rb)
+        res = train_field(field, ds, **train_settings(steps=120, batch_rays=1024, n_samples=32, progress=False, lr=0.05,
+                          occupancy=False, mask_loss_weight=0.0, random_background=rb))
         kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
         with torch.no_grad():
             out = render_image(field, ds.intrinsics[3], ds.c2w[3], **kw)
@@ -252,7 +257,7 @@ def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(
     train, _ = data
     field = GridField(aabb=train.aabb, n_levels=2, base_res=4, finest_res=16, hidden=16, log2_table_size=None)
     t0 = time.perf_counter()
-    res = train_field(field, train, max_seconds=1.0, **SMALL)
+    res = train_field(field, train, **train_settings(max_seconds=1.0, **SMALL))
     wall = time.perf_counter() - t0
     assert calls and wall >= 2.5
     assert res.stopped_by == "time" and 1.0 <= res.elapsed < 1.5
@@ -300,8 +305,8 @@ def test_appearance_embedding_fits_views_whose_brightness_differs_per_image():
     for on in (False, True):
         torch.manual_seed(0)
         field = VoxelField(res=16)
-        res = train_field(field, train, steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
-                          occupancy_warmup=50, appearance_embedding=on)
+        res = train_field(field, train, **train_settings(steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
+                          occupancy_warmup=50, appearance_embedding=on))
         runs[on] = (res, field)
     off, on = runs[False], runs[True]
     assert off[0].appearance is None and on[0].appearance.n_images == 16
@@ -328,8 +333,8 @@ def test_depth_prior_pins_the_shape_that_four_views_leave_open():
     def depth_error(weight: float) -> float:
         torch.manual_seed(0)
         field = VoxelField(res=32)
-        res = train_field(field, prior, steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
-                          occupancy_warmup=50, mask_loss_weight=0.0, depth_prior_weight=weight)
+        res = train_field(field, prior, **train_settings(steps=200, batch_rays=512, n_samples=32, progress=False, lr=0.05,
+                          occupancy_warmup=50, mask_loss_weight=0.0, depth_prior_weight=weight))
         assert ("depth_prior" in res.history[-1]["extras"]) == (weight > 0)
         kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
         err = []
@@ -349,7 +354,7 @@ def test_the_priors_resume_exactly_and_refuse_what_they_cannot_use(data, tmp_pat
     kw = dict(steps=10, seed=3, appearance_embedding=True, depth_prior_weight=0.5, **SMALL)
     torch.manual_seed(0)
     a = VoxelField(res=8)
-    ra = train_field(a, train, **kw)
+    ra = train_field(a, train, **train_settings(**kw))
     ck = tmp_path / "ck.pt"
 
     class Crash:
@@ -360,13 +365,13 @@ def test_the_priors_resume_exactly_and_refuse_what_they_cannot_use(data, tmp_pat
     torch.manual_seed(0)
     b = VoxelField(res=8)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train_field(b, train, checkpoint_path=ck, checkpoint_every=5, callbacks=(Crash(),), **kw)
-    rb = train_field(b, train, checkpoint_path=ck, resume=True, **kw)
+        train_field(b, train, **train_settings(checkpoint_path=ck, checkpoint_every=5, callbacks=(Crash(),), **kw))
+    rb = train_field(b, train, **train_settings(checkpoint_path=ck, resume=True, **kw))
     assert torch.equal(a.raw, b.raw) and rb.loss == ra.loss
     assert torch.equal(ra.appearance.matrix, rb.appearance.matrix) and float(ra.appearance.matrix.detach().abs().max()) > 0
     no_depth = train.subset(list(range(len(train))))
     no_depth.depths = None
     with pytest.raises(ValueError, match="depth maps"):
-        train_field(VoxelField(res=8), no_depth, steps=1, depth_prior_weight=0.1, **SMALL)
+        train_field(VoxelField(res=8), no_depth, **train_settings(steps=1, depth_prior_weight=0.1, **SMALL))
     with pytest.raises(ValueError, match=">= 0"):
-        train_field(VoxelField(res=8), train, steps=1, depth_prior_weight=-1.0, **SMALL)
+        train_field(VoxelField(res=8), train, **train_settings(steps=1, depth_prior_weight=-1.0, **SMALL))

@@ -10,7 +10,7 @@ Modes, chosen by the data:
   what the box leaves empty.
 * **whole, unbounded scene** (a field built with a ``contraction``, e.g. ``GridField(contraction="linf")``):
   the field's ``aabb`` is the contraction box (:mod:`codesign.render.contraction`); rays are sampled from the
-  camera out to ``far`` (default 100 box sides), linear inside the box and linear in disparity beyond, every
+  camera out to 100 box sides, linear inside the box and linear in disparity beyond, every
   ray is drawn (none misses), the occupancy grid lives in contracted space, and every ray is composited over a
   random colour during training (the target is the pixel itself), so whatever the field leaves transparent
   costs colour error: the background is the scene, never a constant colour.
@@ -23,7 +23,7 @@ batches, stratified jitter, density noise and occupancy updates, so a run is rep
 resumed from a checkpoint (field, optimiser, occupancy, generator and step) continues bit for bit.
 
 Example:
-    >>> # result = train_field(GridField(aabb=ds.aabb), ds, max_seconds=180)
+    >>> # result = train_field(GridField(aabb=ds.aabb), ds, TrainSchedule(max_seconds=180))
     >>> # out = render_image(result.field_fn, K, c2w, **result.render_kwargs)
 """
 
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass, field as dc_field, fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Callable, Literal, Sequence
@@ -39,7 +39,6 @@ from typing import Any, Callable, Literal, Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from typing import assert_never
 
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import pixel_rays
@@ -52,12 +51,160 @@ from codesign.render.contraction import FAR_BOX_SIDES, distortion_loss, sampler_
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import render_rays
 
-__all__ = ["TrainResult", "train_field", "dataset_rays"]
+__all__ = ["TrainResult", "train_field", "dataset_rays", "TrainSchedule", "RaySettings", "OccupancySettings",
+           "LossSettings", "TrainHooks", "TrainOutput", "train_settings"]
 
 # Opacity is clamped into [ε, 1-ε] inside the BCE so log(0) never occurs for fully empty / opaque rays.
 _BCE_EPS = 1e-5
 # PSNR of a perfect batch would be +inf; the MSE is floored at this value (PSNR 100 dB) for logging.
 _MSE_FLOOR = 1e-10
+# Early ray termination threshold on transmittance in training and in the result's renders.
+_EARLY_STOP_EPS = 1e-4
+# Share of the occupancy grid's cells re-evaluated per update.
+_OCCUPANCY_FRACTION = 0.25
+# Weight of the appearance transforms' penalty (toy ball, 16 views at 0.65-1.1x brightness: 0, 1e-3, 1e-2 fit the
+# training views at 33.2 / 33.2 / 33.1 dB and a held-out view at the mean brightness at 25.4 / 25.4 / 25.7 dB).
+_APPEARANCE_PENALTY = 1e-2
+
+
+@dataclass(frozen=True)
+class TrainSchedule:
+    """When :func:`train_field` stops, its optimiser and its seed."""
+
+    steps: int | None = None
+    """Optimiser steps (give this or ``max_seconds`` or both); progress is the larger of the two fractions."""
+    max_seconds: float | None = None
+    """Seconds of training (callbacks excluded)."""
+    lr: float | None = None
+    """Field learning rate; ``None``: ``field.default_lr`` if the field has one, else 1e-2 (grid fields; NeRF's
+    MLP wants 5e-4)."""
+    lr_decay: float = 0.1
+    """Factor every learning rate reaches at the end (exponential schedule)."""
+    adam_betas: tuple[float, float] = (0.9, 0.99)
+    """Adam's betas."""
+    adam_eps: float = 1e-15
+    """Adam's epsilon."""
+    seed: int = 0
+    """Seeds every random choice of the run (not the field's initialisation: seed that yourself)."""
+
+
+@dataclass(frozen=True)
+class RaySettings:
+    """How :func:`train_field` draws and samples its rays."""
+
+    batch_rays: int = 4096
+    """Rays per step, drawn uniformly over all pixels of all views."""
+    n_samples: int = 64
+    """Coarse (stratified) samples per ray."""
+    n_importance: int = 0
+    """Fine samples per ray (hierarchical sampling from the coarse weights, same field)."""
+    raw_noise_std: float = 0.0
+    """NeRF's density noise (seed 002 uses 1.0 for its MLP)."""
+    pixel_jitter: bool = False
+    """Cast each ray through a uniformly random point of its pixel instead of the centre. The field then fits
+    every point of a pixel to that pixel's value, i.e. it learns the views blurred by the pixel box (render it
+    with one ray per pixel; supersampling blurs again), at the price of noisier targets (default scene, 1500
+    steps: 27.1 dB with it on 4 x 4 anti-aliased views, 28.1 dB for centre rays on point-sampled views; centre
+    rays on those views were not run). The offset moves the ideal pinhole's ray (exact without lens distortion;
+    with it, second order in the distortion over one pixel)."""
+    random_background: bool = False
+    """Object-only mode (masks): composite every ray over a random colour, and the target pixel over the same
+    colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so a wrong opacity always
+    costs colour error (over the dataset's black, a dark rim can be half transparent for free)."""
+
+
+@dataclass(frozen=True)
+class OccupancySettings:
+    """:func:`train_field`'s occupancy grid (``resolution``³, EMA-updated from ``field.density``)."""
+
+    enabled: bool = True
+    """Use an occupancy grid (never in NDC mode)."""
+    resolution: int = 64
+    """Cells per axis."""
+    warmup: int = 16
+    """Steps before the first update (and before the grid skips samples)."""
+    every: int = 8
+    """Steps between updates."""
+    decay: float = 0.6
+    """Decay per update of a cell's running max: instant-ngp's 0.95 is made for tens of thousands of steps; in a
+    CPU run of a few hundred steps it carves nothing, 0.6 does."""
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """The terms :func:`train_field` adds to the colour loss (0 / ``False``: off)."""
+
+    mask_loss_weight: float = 0.1
+    """Weight of the opacity-vs-mask binary cross-entropy (object-only mode)."""
+    appearance_embedding: bool = False
+    """Give every training image its own affine colour transform (:class:`~codesign.optim.priors.AppearanceTransform`,
+    NeRF-W's per-image appearance: ``(I + A_i) c + b_i`` on the object's colour, the background left alone;
+    zero-initialised, trained at ``lr`` and centred over the images after every step, so the field's own
+    colours are the images' mean appearance), for views whose exposure or light differs image to image; its
+    penalty is weighted 1e-2 (0 / 1e-3 / 1e-2 measured alike; 26.9 and 25.1 dB without transforms). The result's
+    ``appearance`` holds the transforms; the field renders without them (``render_kwargs`` do not apply them)."""
+    depth_prior_weight: float = 0.0
+    """Weight of the scale- and shift-invariant depth loss (:class:`~codesign.optim.priors.DepthPriorLoss`: the
+    rendered z-depth against the dataset's depth maps, one least-squares scale and shift per image and batch, on
+    pixels with depth and, with masks, on the object); needs ``dataset.depths``."""
+    distortion_weight: float = 0.0
+    """A contracted (whole-scene) field only: weight of mip-NeRF 360's distortion loss
+    (:func:`codesign.render.contraction.distortion_loss`, in the sampler's normalised ray coordinate) on the last
+    pass's weights."""
+
+
+@dataclass(frozen=True)
+class TrainHooks:
+    """What :func:`train_field` calls and trains besides the field."""
+
+    callbacks: Sequence[Any] = ()
+    """Objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``)."""
+    extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = ()
+    """Callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``, ``view_idx``,
+    ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth`` when the dataset has them;
+    ``outputs`` is :func:`render_rays`'s dict plus ``zdepth``."""
+    extra_param_groups: Sequence[dict[str, Any]] = ()
+    """Adam parameter groups (dicts with ``params`` and ``lr``, optionally their own ``lr_decay``) trained
+    alongside."""
+    ray_transform: nn.Module | Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
+    """``(view_idx (B,), origins (B, 3), dirs (B, 3)) -> (origins, dirs)``, applied to every batch before
+    rendering (pose refinement); if it is an ``nn.Module`` its state is checkpointed."""
+
+
+@dataclass(frozen=True)
+class TrainOutput:
+    """:func:`train_field`'s checkpoints, progress bar and history."""
+
+    checkpoint_path: str | Path | None = None
+    """Where to write atomic checkpoints (``None``: none)."""
+    checkpoint_every: int = 1000
+    """Steps between checkpoints (one is also written at the end)."""
+    resume: bool = False
+    """Continue from ``checkpoint_path`` if it exists."""
+    progress: bool = True
+    """Show a tqdm bar."""
+    log_every: int = 50
+    """Steps between the history's snapshots."""
+
+
+_GROUPS = {"schedule": TrainSchedule, "sampling": RaySettings, "occupancy": OccupancySettings, "losses": LossSettings,
+           "hooks": TrainHooks, "output": TrainOutput}
+_FLAT = {(("occupancy" if f.name == "enabled" else f"occupancy_{f.name}") if g == "occupancy" else f.name): (g, f.name)
+         for g, cls in _GROUPS.items() for f in fields(cls)}
+
+
+def train_settings(**flat: Any) -> dict[str, Any]:
+    """:func:`train_field`'s settings keywords from flat names: each a settings field (``batch_rays=256``,
+    ``seed=1``, ``callbacks=...``), the occupancy grid's as ``occupancy`` (``enabled``) and ``occupancy_<field>``;
+    for callers that pass training keywords through (:func:`codesign.pose.joint.train_joint`)."""
+    unknown = sorted(set(flat) - set(_FLAT))
+    if unknown:
+        raise TypeError(f"train_settings: unknown training keyword(s) {', '.join(unknown)}")
+    grouped: dict[str, dict[str, Any]] = {}
+    for key, value in flat.items():
+        group, name = _FLAT[key]
+        grouped.setdefault(group, {})[name] = value
+    return {group: _GROUPS[group](**kw) for group, kw in grouped.items()}
 
 
 @dataclass
@@ -144,127 +291,47 @@ def _prepare_kernels(field: nn.Module) -> None:
 def train_field(
     field: nn.Module,
     dataset: ViewDataset,
+    schedule: TrainSchedule = TrainSchedule(),
     *,
-    steps: int | None = None,
-    max_seconds: float | None = None,
-    batch_rays: int = 4096,
-    lr: float | None = None,
-    lr_decay: float = 0.1,
-    adam_betas: tuple[float, float] = (0.9, 0.99),
-    adam_eps: float = 1e-15,
-    seed: int = 0,
-    n_samples: int = 64,
-    n_importance: int = 0,
-    field_fine: nn.Module | None = None,
-    near: float | None = None,
-    far: float | None = None,
-    occupancy: bool = True,
-    occupancy_resolution: int = 64,
-    occupancy_warmup: int = 16,
-    occupancy_every: int = 8,
-    occupancy_fraction: float = 0.25,
-    occupancy_decay: float = 0.6,
-    early_stop_eps: float = 1e-4,
-    raw_noise_std: float = 0.0,
-    mask_loss: Literal["bce", "l2"] = "bce",
-    mask_loss_weight: float = 0.1,
-    pixel_jitter: bool = False,
-    random_background: bool = False,
-    appearance_embedding: bool = False,
-    appearance_penalty: float = 1e-2,
-    depth_prior_weight: float = 0.0,
-    distortion_weight: float = 0.0,
-    callbacks: Sequence[Any] = (),
-    extra_losses: Sequence[Callable[[dict[str, Tensor], dict[str, Tensor]], Tensor]] = (),
-    extra_param_groups: Sequence[dict[str, Any]] = (),
-    ray_transform: nn.Module | Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
-    checkpoint_path: str | Path | None = None,
-    checkpoint_every: int = 1000,
-    resume: bool = False,
-    progress: bool = True,
-    log_every: int = 50,
+    sampling: RaySettings = RaySettings(),
+    occupancy: OccupancySettings = OccupancySettings(),
+    losses: LossSettings = LossSettings(),
+    hooks: TrainHooks = TrainHooks(),
+    output: TrainOutput = TrainOutput(),
 ) -> TrainResult:
-    """Fit ``field`` to ``dataset``; stop after ``steps`` optimiser steps or ``max_seconds`` of training.
+    """Fit ``field`` to ``dataset``; stop after ``schedule.steps`` optimiser steps or ``schedule.max_seconds``.
 
     Args:
         field: ``nn.Module`` with ``forward(x, d) -> (sigma, rgb)``, ``density(x)`` and ``aabb``.
-        dataset: training views (see module doc for the three modes).
-        steps, max_seconds: stopping rule (at least one); progress is the larger of the two fractions.
-        batch_rays: rays per step, drawn uniformly over all pixels of all views.
-        lr: field learning rate; default ``field.default_lr`` if the field has one, else 1e-2 (grid fields;
-            NeRF's MLP wants 5e-4). ``lr_decay``: factor reached at the end (exponential schedule).
-        seed: seeds every random choice of the run (not the field's initialisation: seed that yourself).
-        n_samples, n_importance, field_fine: coarse samples, fine samples (hierarchical), optional fine field.
-        near, far: ray bounds (default: per-view ``dataset.near_far`` or [0, ∞) clipped to the AABB).
-        occupancy: use an occupancy grid (``occupancy_resolution``³, EMA-updated from ``field.density`` every
-            ``occupancy_every`` steps after ``occupancy_warmup``; ``occupancy_fraction`` of cells per update;
-            ``occupancy_decay`` per update of a cell's running max: instant-ngp's 0.95 is made for tens of
-            thousands of steps; in a CPU run of a few hundred steps it carves nothing, 0.6 does).
-        early_stop_eps: early ray termination threshold on transmittance (0 disables).
-        raw_noise_std: NeRF's density noise (seed 002 uses 1.0 for its MLP).
-        mask_loss, mask_loss_weight: opacity-vs-mask loss (object-only mode).
-        pixel_jitter: cast each ray through a uniformly random point of its pixel instead of the centre. The
-            field then fits every point of a pixel to that pixel's value, i.e. it learns the views blurred by
-            the pixel box (render it with one ray per pixel; supersampling blurs again), at the price of noisier
-            targets (default scene, 1500 steps: 27.1 dB with it on 4 x 4 anti-aliased views, 28.1 dB for
-            centre rays on point-sampled views; centre rays on those views were not run). The offset moves
-            the ideal pinhole's ray (exact without lens distortion; with it, second order in the distortion
-            over one pixel).
-        random_background: object-only mode (masks): composite every ray over a random colour, and the target
-            pixel over the same colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so
-            a wrong opacity always costs colour error (over the dataset's black, a dark rim can be half
-            transparent for free).
-        appearance_embedding: give every training image its own affine colour transform
-            (:class:`~codesign.optim.priors.AppearanceTransform`, NeRF-W's per-image appearance: ``(I + A_i) c +
-            b_i`` on the object's colour, the background left alone; zero-initialised, trained at ``lr`` and
-            centred over the images after every step, so the field's own colours are the images' mean
-            appearance), for views whose exposure or light differs image to image; ``appearance_penalty`` weighs
-            its :meth:`~codesign.optim.priors.AppearanceTransform.penalty` (toy ball, 16 views at 0.65-1.1x
-            brightness: 0, 1e-3, 1e-2 fit the training views at 33.2 / 33.2 / 33.1 dB and a held-out view at the
-            mean brightness at 25.4 / 25.4 / 25.7 dB; 26.9 and 25.1 dB without transforms). The result's
-            ``appearance`` holds the transforms; the field renders without them (``render_kwargs`` do not
-            apply them).
-        depth_prior_weight: weight of the scale- and shift-invariant depth loss
-            (:class:`~codesign.optim.priors.DepthPriorLoss`: the rendered z-depth against the dataset's depth maps,
-            one least-squares scale and shift per image and batch, on pixels with depth and, with masks, on the
-            object); needs ``dataset.depths``. 0: off.
-        distortion_weight: a contracted (whole-scene) field only: weight of mip-NeRF 360's distortion loss
-            (:func:`codesign.render.contraction.distortion_loss`, in the sampler's normalised ray coordinate) on
-            the last pass's weights. 0: off.
-        callbacks: objects with ``on_step(StepSnapshot)`` (and optionally ``on_end``).
-        extra_losses: callables ``(batch, outputs) -> scalar`` added to the loss. ``batch`` has ``rgb``,
-            ``view_idx``, ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth``
-            when the dataset has them; ``outputs`` is :func:`render_rays`'s dict plus ``zdepth``.
-        extra_param_groups: Adam parameter groups (dicts with ``params`` and ``lr``, optionally their own
-            ``lr_decay``) trained alongside.
-        ray_transform: ``(view_idx (B,), origins (B, 3), dirs (B, 3)) -> (origins, dirs)``, applied to every
-            batch before rendering (pose refinement); if it is an ``nn.Module`` its state is checkpointed.
-        checkpoint_path, checkpoint_every: atomic checkpoints every so many steps and at the end.
-        resume: continue from ``checkpoint_path`` if it exists.
-        progress: show a tqdm bar; log_every: history interval.
+        dataset: training views (see module doc for the modes); rays are bounded by the per-view
+            ``dataset.near_far`` or [0, ∞) clipped to the AABB.
+        schedule: stopping rule (at least one of steps and seconds), optimiser and seed.
+        sampling, occupancy, losses, hooks, output: see :class:`RaySettings`, :class:`OccupancySettings`,
+            :class:`LossSettings`, :class:`TrainHooks`, :class:`TrainOutput` (:func:`train_settings` builds them
+            from flat keywords).
     """
+    steps, max_seconds = schedule.steps, schedule.max_seconds
     if steps is None and max_seconds is None:
         raise ValueError("train_field needs steps or max_seconds (or both) to know when to stop")
     if steps is not None and steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    if batch_rays < 1:
-        raise ValueError(f"batch_rays must be >= 1, got {batch_rays}")
-    if not 0.0 < lr_decay <= 1.0:
-        raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay}")
-    if resume and checkpoint_path is None:
+    if sampling.batch_rays < 1:
+        raise ValueError(f"batch_rays must be >= 1, got {sampling.batch_rays}")
+    if not 0.0 < schedule.lr_decay <= 1.0:
+        raise ValueError(f"lr_decay must be in (0, 1], got {schedule.lr_decay}")
+    if output.resume and output.checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
-    if not distortion_weight >= 0:
-        raise ValueError(f"distortion_weight must be >= 0, got {distortion_weight}")
-    if not (depth_prior_weight >= 0 and appearance_penalty >= 0):
-        raise ValueError(f"depth_prior_weight and appearance_penalty must be >= 0, got {depth_prior_weight}, "
-                         f"{appearance_penalty}")
-    if depth_prior_weight > 0 and dataset.depths is None:
+    if not losses.distortion_weight >= 0:
+        raise ValueError(f"distortion_weight must be >= 0, got {losses.distortion_weight}")
+    if not losses.depth_prior_weight >= 0:
+        raise ValueError(f"depth_prior_weight must be >= 0, got {losses.depth_prior_weight}")
+    if losses.depth_prior_weight > 0 and dataset.depths is None:
         raise ValueError("train_field: depth_prior_weight > 0 needs depth maps (the dataset has none)")
     params = list(field.parameters())
     if not params:
         raise ValueError("train_field: the field has no parameters to train")
     device = params[0].device
-    lr = float(lr if lr is not None else getattr(field, "default_lr", 1e-2))
+    lr = float(schedule.lr if schedule.lr is not None else getattr(field, "default_lr", 1e-2))
 
     rays = {k: v.to(device) for k, v in dataset_rays(dataset).items()}
     P = rays["origins"].shape[0]
@@ -278,35 +345,32 @@ def train_field(
     if dataset.ndc:
         aabb = None
         ray_near, ray_far = 0.0, 1.0
-        ndc_near = 1.0 if near is None else float(near)
         use_occ = False
     elif contraction is not None:  # the whole scene, contracted: no box to clip to, no ray misses
         contraction_box = torch.as_tensor(field.aabb, dtype=torch.float32, device=device)
         aabb = None
-        ray_near = 0.0 if near is None else float(near)
-        ray_far = FAR_BOX_SIDES * float((contraction_box[1] - contraction_box[0]).max()) if far is None else float(far)
-        use_occ = occupancy
+        ray_near, ray_far = 0.0, FAR_BOX_SIDES * float((contraction_box[1] - contraction_box[0]).max())
+        use_occ = occupancy.enabled
     else:
         aabb = dataset.aabb if dataset.aabb is not None else getattr(field, "aabb", None)
         if aabb is None:
             raise ValueError("train_field: neither dataset.aabb nor field.aabb is set; give the scene's box")
         aabb = torch.as_tensor(aabb, dtype=torch.float32, device=device)
-        ray_near = 0.0 if near is None else float(near)
-        ray_far = 1e6 if far is None else float(far)
-        use_occ = occupancy
+        ray_near, ray_far = 0.0, 1e6
+        use_occ = occupancy.enabled
         # A ray that misses the box shows the background whatever the field is: no learning signal. Such rays
         # are not drawn (on object scenes that is most pixels: 70-85% of the default scene's views).
         _, _, hit = ray_aabb(rays["origins"], rays["dirs"], aabb)
         if bool(hit.any()) and not bool(hit.all()):
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
-    use_distortion = contraction_box is not None and distortion_weight > 0
+    use_distortion = contraction_box is not None and losses.distortion_weight > 0
     if use_occ and contraction is not None:
-        grid = OccupancyGrid(contraction_box, occupancy_resolution, decay=occupancy_decay,
+        grid = OccupancyGrid(contraction_box, occupancy.resolution, decay=occupancy.decay,
                              contraction=contraction).to(device)
     else:
-        grid = OccupancyGrid(aabb, occupancy_resolution, decay=occupancy_decay).to(device) if use_occ else None
-    if pixel_jitter:
+        grid = OccupancyGrid(aabb, occupancy.resolution, decay=occupancy.decay).to(device) if use_occ else None
+    if sampling.pixel_jitter:
         # Per view: the camera's forward axis and how an unnormalised ray direction (camera z = -1) moves per
         # pixel along u and v.
         c2w_f = dataset.c2w.to(device=device, dtype=torch.float32)
@@ -315,25 +379,24 @@ def train_field(
         jit_fwd, jit_du, jit_dv = -c2w_f[:, :3, 2], c2w_f[:, :3, 0] / fx, -c2w_f[:, :3, 1] / fy
 
     groups = [{"params": params, "lr": lr, "name": "field"}]
-    if field_fine is not None:
-        groups.append({"params": list(field_fine.parameters()), "lr": lr, "name": "field_fine"})
-    appearance = AppearanceTransform(len(dataset)).to(device) if appearance_embedding else None
+    appearance = AppearanceTransform(len(dataset)).to(device) if losses.appearance_embedding else None
     if appearance is not None:
         groups.append({"params": list(appearance.parameters()), "lr": lr, "name": "appearance"})
-    depth_prior = DepthPriorLoss(depth_prior_weight) if depth_prior_weight > 0 else None
-    for g in extra_param_groups:
+    depth_prior = DepthPriorLoss(losses.depth_prior_weight) if losses.depth_prior_weight > 0 else None
+    for g in hooks.extra_param_groups:
         if "params" not in g:
             raise ValueError("each extra_param_groups entry must be a dict with 'params' (and usually 'lr')")
         groups.append(dict(g, params=list(g["params"])))
     # The fused kernel is several times faster on large tables (grid fields); it needs floating-point
     # parameters on a device that has it, else the per-tensor implementation is used.
     fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for g in groups for p in g["params"])
-    opt = torch.optim.Adam(groups, lr=lr, betas=adam_betas, eps=adam_eps, fused=fused)
+    opt = torch.optim.Adam(groups, lr=lr, betas=schedule.adam_betas, eps=schedule.adam_eps, fused=fused)
     base_lrs = [g["lr"] for g in opt.param_groups]
 
-    gen = torch.Generator(device=device).manual_seed(int(seed))
+    gen = torch.Generator(device=device).manual_seed(int(schedule.seed))
     start, elapsed, history = 0, 0.0, []
-    modules = {"field": field, "field_fine": field_fine, "ray_transform": ray_transform if isinstance(ray_transform, nn.Module) else None,
+    ray_transform, checkpoint_path = hooks.ray_transform, output.checkpoint_path
+    modules = {"field": field, "ray_transform": ray_transform if isinstance(ray_transform, nn.Module) else None,
                "appearance": appearance}
 
     def state(step_done: int) -> dict[str, Any]:
@@ -343,7 +406,7 @@ def train_field(
             st["occupancy"] = grid.state_dict()
         return st
 
-    if resume and checkpoint_path is not None and Path(checkpoint_path).is_file():
+    if output.resume and checkpoint_path is not None and Path(checkpoint_path).is_file():
         ck = load_checkpoint(checkpoint_path, map_location=device)
         for k, m in modules.items():
             if m is not None:
@@ -360,7 +423,7 @@ def train_field(
     try:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=steps, initial=start, disable=not progress, desc="train field", leave=False)
+        bar = tqdm(total=steps, initial=start, disable=not output.progress, desc="train field", leave=False)
     except ImportError:  # tqdm is a core dependency; this only guards stripped installs.
         bar = None
 
@@ -385,15 +448,15 @@ def train_field(
         t0 = time.perf_counter()
         for g, b in zip(opt.param_groups, base_lrs):
             # A group may bring its own schedule: "lr_decay" (factor reached at the end), e.g. BARF's pose lr.
-            g["lr"] = b * g.get("lr_decay", lr_decay) ** prog
-        occ_active = grid is not None and step >= occupancy_warmup
-        if occ_active and (step - occupancy_warmup) % occupancy_every == 0:
-            grid.update(field.density, fraction=occupancy_fraction, generator=gen)
+            g["lr"] = b * g.get("lr_decay", schedule.lr_decay) ** prog
+        occ_active = grid is not None and step >= occupancy.warmup
+        if occ_active and (step - occupancy.warmup) % occupancy.every == 0:
+            grid.update(field.density, fraction=_OCCUPANCY_FRACTION, generator=gen)
 
-        idx = torch.randint(0, P, (batch_rays,), generator=gen, device=device)
+        idx = torch.randint(0, P, (sampling.batch_rays,), generator=gen, device=device)
         batch = {k: v[idx] for k, v in rays.items()}
         o, d = batch["origins"], batch["dirs"]
-        if pixel_jitter:
+        if sampling.pixel_jitter:
             vi = batch["view_idx"]
             jit = torch.rand(d.shape[0], 2, generator=gen, device=device) - 0.5
             d = d / (d * jit_fwd[vi]).sum(-1, keepdim=True) + jit[:, :1] * jit_du[vi] + jit[:, 1:] * jit_dv[vi]
@@ -403,23 +466,23 @@ def train_field(
             o, d = ray_transform(batch["view_idx"], o, d)
             batch["origins"], batch["dirs"] = o, d
         view_dirs = None
-        if "near_far" in batch and near is None and not dataset.ndc:
+        if "near_far" in batch and not dataset.ndc:
             b_near, b_far = batch["near_far"][:, 0], batch["near_far"][:, 1]
         else:
             b_near, b_far = ray_near, ray_far
         if dataset.ndc:
             view_dirs = d / torch.linalg.norm(d, dim=-1, keepdim=True)
-            o, d = ndc_rays(dataset.intrinsics[0], o, d, near=ndc_near)
+            o, d = ndc_rays(dataset.intrinsics[0], o, d, near=1.0)
         ray_bg = background
-        if random_background and has_mask:
+        if sampling.random_background and has_mask:
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
             batch["rgb"] = batch["rgb"] + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
         elif contraction is not None and not has_mask:  # the scene is everything: a see-through field costs
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
         out = render_rays(
-            o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
-            field_fn_fine=field_fine, occupancy=grid if occ_active else None, background=ray_bg,
-            raw_noise_std=raw_noise_std, perturb=True, early_stop_eps=early_stop_eps, view_dirs=view_dirs,
+            o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=sampling.n_samples, n_importance=sampling.n_importance,
+            occupancy=grid if occ_active else None, background=ray_bg,
+            raw_noise_std=sampling.raw_noise_std, perturb=True, early_stop_eps=_EARLY_STOP_EPS, view_dirs=view_dirs,
             generator=gen, **({} if contraction_box is None else {"contraction_box": contraction_box}),
             **({"return_samples": True} if use_distortion else {}),
         )
@@ -432,25 +495,19 @@ def train_field(
         terms: dict[str, Tensor] = {"rgb": F.mse_loss(out["rgb"], batch["rgb"])}
         if "rgb_coarse" in out:
             terms["rgb_coarse"] = F.mse_loss(out["rgb_coarse"], batch["rgb"])
-        if has_mask and mask_loss_weight > 0:
+        if has_mask and losses.mask_loss_weight > 0:
             for key in ("opacity", "opacity_coarse"):
-                if key not in out:
-                    continue
-                if mask_loss == "bce":
+                if key in out:
                     m = F.binary_cross_entropy(out[key].clamp(_BCE_EPS, 1.0 - _BCE_EPS), batch["mask"])
-                elif mask_loss == "l2":
-                    m = F.mse_loss(out[key], batch["mask"])
-                else:
-                    assert_never(mask_loss)
-                terms["mask" if key == "opacity" else "mask_coarse"] = mask_loss_weight * m
+                    terms["mask" if key == "opacity" else "mask_coarse"] = losses.mask_loss_weight * m
         if use_distortion:
             s_ray = sampler_coordinate(out["t"], o, d, near=b_near, far=b_far, box=contraction_box)
-            terms["distortion"] = distortion_weight * distortion_loss(s_ray, out["weights"])
-        if appearance is not None and appearance_penalty > 0:
-            terms["appearance"] = appearance_penalty * appearance.penalty()
+            terms["distortion"] = losses.distortion_weight * distortion_loss(s_ray, out["weights"])
+        if appearance is not None:
+            terms["appearance"] = _APPEARANCE_PENALTY * appearance.penalty()
         if depth_prior is not None:
             terms["depth_prior"] = depth_prior(batch, out)
-        for i, fn in enumerate(extra_losses):
+        for i, fn in enumerate(hooks.extra_losses):
             terms[f"extra_{i}"] = fn(batch, out)
         loss = sum(terms.values())
         opt.zero_grad(set_to_none=True)
@@ -474,28 +531,28 @@ def train_field(
             loss=loss_v, psnr=psnr_v, elapsed=elapsed, lr=opt.param_groups[0]["lr"],
             extras=MappingProxyType(extras),
         )
-        if (step - 1) % log_every == 0:
+        if (step - 1) % output.log_every == 0:
             history.append(last.as_dict())
-        for cb in callbacks:
+        for cb in hooks.callbacks:
             cb.on_step(last)
         if bar is not None:
             bar.update(1)
-            if (step - 1) % log_every == 0:
+            if (step - 1) % output.log_every == 0:
                 bar.set_postfix(loss=f"{loss_v:.4f}", psnr=f"{psnr_v:.2f}")
-        if checkpoint_path is not None and step % checkpoint_every == 0:
+        if checkpoint_path is not None and step % output.checkpoint_every == 0:
             save_checkpoint(checkpoint_path, state(step))
     if bar is not None:
         bar.close()
     if last is not None and (not history or history[-1]["step"] != last.step):
         history.append(last.as_dict())
-    call_end(callbacks, last)
+    call_end(hooks.callbacks, last)
     if checkpoint_path is not None and step > start:
         save_checkpoint(checkpoint_path, state(step))
     field.eval()
     render_kwargs: dict[str, Any] = dict(
-        near=(ndc_near if dataset.ndc else ray_near), far=(1.0 if dataset.ndc else ray_far), aabb=aabb,
-        n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fine, occupancy=grid,
-        background=background, ndc=dataset.ndc, early_stop_eps=early_stop_eps,
+        near=(1.0 if dataset.ndc else ray_near), far=(1.0 if dataset.ndc else ray_far), aabb=aabb,
+        n_samples=sampling.n_samples, n_importance=sampling.n_importance, field_fn_fine=None, occupancy=grid,
+        background=background, ndc=dataset.ndc, early_stop_eps=_EARLY_STOP_EPS,
     )
     if contraction_box is not None:
         render_kwargs["contraction_box"] = contraction_box

@@ -42,7 +42,7 @@ from torch import nn
 
 from codesign.data.types import ViewDataset
 from codesign.fields.grid import GridEncoding
-from codesign.optim.train import TrainResult, train_field
+from codesign.optim.train import TrainResult, train_field, train_settings
 from codesign.pose.refine import PoseRefiner
 from codesign.pose.schedule import GridCoarseToFine, PoseWarmup
 
@@ -197,7 +197,7 @@ def train_joint(
         c2f: apply each stage's grid-level window; ``False`` opens all levels throughout (the ablation; the
             image blur stays).
         callbacks: passed to every stage; their ``on_step`` sees steps numbered across stages.
-        train_kw: further :func:`train_field` keywords (``batch_rays``, ``n_samples``, ``seed``,
+        train_kw: further :func:`train_settings` keywords (``batch_rays``, ``n_samples``, ``seed``,
             ``occupancy``, ...); not ``steps``, ``lr``, ``lr_decay``, ``mask_loss_weight``, ``callbacks``,
             ``ray_transform`` or ``extra_param_groups``, which the stages set.
 
@@ -233,11 +233,11 @@ def train_joint(
             dofs = torch.tensor([float(v) for v in st.pose_dofs], dtype=refiner.delta.dtype, device=refiner.delta.device)
             handle = refiner.delta.register_hook(lambda g, dofs=dofs: g * dofs)
         try:
-            res = train_field(
-                field, ds, steps=int(st.steps), lr=st.field_lr, lr_decay=st.field_lr_end / st.field_lr,
+            res = train_field(field, ds, **train_settings(
+                steps=int(st.steps), lr=st.field_lr, lr_decay=st.field_lr_end / st.field_lr,
                 mask_loss_weight=st.mask_weight, callbacks=cbs, ray_transform=refiner, extra_param_groups=[group],
                 **train_kw,
-            )
+            ))
         finally:
             if handle is not None:
                 handle.remove()

@@ -55,7 +55,7 @@ def polish_poses(
 ) -> PolishResult:
     """Alternate :func:`levenberg_marquardt_poses` with field training at the poses it found (``rounds`` LM
     rounds, ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr`` between them), after
-    :func:`codesign.pose.joint.train_joint`. ``train_kw`` go to ``train_field`` (``batch_rays``, ``n_samples``,
+    :func:`codesign.pose.joint.train_joint`. ``train_kw`` go to ``train_settings`` (``batch_rays``, ``n_samples``,
     ``occupancy``, ``random_background``, ...); ``field`` is trained in place.
 
     Measured (``benchmarks/bench_pose.py joint``, 100 views at 128 px, BARF noise 0.15, after :func:`train_joint`):
@@ -65,7 +65,7 @@ def polish_poses(
     field trained at those poses: LM takes their spread of 3.49 deg only to 3.33 deg). :func:`cross_fit_poses` does
     better (module docs).
     """
-    from codesign.optim.train import train_field
+    from codesign.optim.train import train_field, train_settings
 
     if rounds < 1 or field_steps < 0:
         raise ValueError(f"polish_poses: need rounds >= 1 and field_steps >= 0, got {rounds}, {field_steps}")
@@ -79,8 +79,8 @@ def polish_poses(
         if k > 0 and field_steps > 0:
             ds = views.subset(list(range(len(views))))
             ds.c2w = poses.to(views.c2w.dtype)
-            refits.append(train_field(field, ds, steps=int(field_steps), lr=field_lr, lr_decay=0.5,
-                                      mask_loss_weight=mask_weight, seed=seed + k, **train_kw))
+            refits.append(train_field(field, ds, **train_settings(steps=int(field_steps), lr=field_lr, lr_decay=0.5,
+                                      mask_loss_weight=mask_weight, seed=seed + k, **train_kw)))
         out = levenberg_marquardt_poses(field, views, poses, pivot=pivot, translation_scale=translation_scale,
                                         render_kw=render_kw, iterations=lm_iterations, rays_per_view=rays_per_view,
                                         mask_weight=mask_weight, seed=seed + k)
@@ -131,7 +131,7 @@ def cross_fit_poses(
     ``folds`` interleaved groups; each round trains, for every fold, a fresh field (``make_field()``,
     ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr``) on the other folds' cameras at
     the current poses, then moves the fold's cameras by LM against it. The fields only ever see other cameras,
-    so each camera is pulled toward the consensus of the rest. ``train_kw`` go to ``train_field``
+    so each camera is pulled toward the consensus of the rest. ``train_kw`` go to ``train_settings``
     (``batch_rays``, ``n_samples``, ``occupancy``, ``random_background``, ...). After the last round train the
     final field on all views at ``result.c2w``.
 
@@ -155,7 +155,7 @@ def cross_fit_poses(
             first ``spin_rounds`` rounds every fold's cameras are first orbited about it by
             :func:`search_spin` (``+-spin_span_deg``) against the fold's field, then refined by LM.
     """
-    from codesign.optim.train import train_field
+    from codesign.optim.train import train_field, train_settings
 
     n = len(views)
     if c2w.shape != (n, 4, 4):
@@ -180,8 +180,8 @@ def cross_fit_poses(
             ds = views.subset(seen)
             ds.c2w = poses[seen].to(views.c2w.dtype)
             field = make_field()
-            res = train_field(field, ds, steps=int(field_steps), lr=field_lr, mask_loss_weight=mask_weight,
-                              seed=seed + 1000 * r + k, **train_kw)
+            res = train_field(field, ds, **train_settings(steps=int(field_steps), lr=field_lr, mask_loss_weight=mask_weight,
+                              seed=seed + 1000 * r + k, **train_kw))
             rkw = {key: res.render_kwargs[key] for key in ("near", "far", "aabb", "n_samples") if key in res.render_kwargs}
             start, held_views = poses[held], views.subset(held)
             if spin_axis is not None and r < int(spin_rounds):
