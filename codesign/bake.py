@@ -323,7 +323,7 @@ def bake_check(
     """
     from codesign.data.synth import render_mesh
     from codesign.geometry.camera import invert_pose
-    from codesign.render.renderer import render_image
+    from codesign.render.renderer import RenderSettings, render_image
 
     rgb_m, mask, _ = render_mesh(baked_mesh, K, obj2cam, supersample=supersample)
     rgb_m = rgb_m / mask.clamp_min(1e-6)[..., None]  # straight colour (coverage-premultiplied when supersampled)
@@ -331,7 +331,7 @@ def bake_check(
     dev = _field_device(field_fn)
     c2w = invert_pose(torch.as_tensor(obj2cam, dtype=torch.float32)).to(dev)
     with torch.no_grad():
-        out = render_image(field_fn, K, c2w, aabb=torch.as_tensor(aabb, dtype=torch.float32).to(dev), **kw)
+        out = render_image(field_fn, K, c2w, RenderSettings(aabb=torch.as_tensor(aabb, dtype=torch.float32).to(dev), **kw))
     alpha = out["opacity"].cpu()
     nerf = out["rgb"].cpu() / alpha.clamp_min(1e-6)[..., None]
     nerf_mask = alpha >= min_opacity

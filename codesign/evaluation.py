@@ -38,7 +38,7 @@ from torch import Tensor
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.io import atomic_write_bytes
-from codesign.render.renderer import FieldFn, render_image
+from codesign.render.renderer import FieldFn, RenderSettings, render_image
 
 __all__ = [
     "psnr",
@@ -152,7 +152,7 @@ def evaluate_views(
     integral, :func:`~codesign.render.renderer.render_image`): for a field trained at a finer footprint than
     these views'. A field trained on views like these already holds their pixel integrals: keep 1.
 
-    ``render_kwargs`` go to :func:`render_image` (``near``, ``far``, ``aabb``, ``n_samples``, ``occupancy``,
+    ``render_kwargs`` are :class:`RenderSettings` keywords (``near``, ``far``, ``aabb``, ``n_samples``, ``occupancy``,
     ``ndc``, ... — :attr:`codesign.optim.train.TrainResult.render_kwargs` has them); ``background`` defaults
     to the dataset's colour.
 
@@ -162,12 +162,11 @@ def evaluate_views(
     """
     if len(dataset) == 0:
         raise ValueError("evaluate_views: the held-out dataset has no views")
-    kw = dict(render_kwargs)
-    kw.setdefault("background", torch.tensor(dataset.background, dtype=torch.float32))
+    settings = RenderSettings(**{"background": torch.tensor(dataset.background, dtype=torch.float32), **render_kwargs})
     can_lpips, msg = lpips_available() if use_lpips else (False, "LPIPS not requested")
     per_view, images = [], []
     for i in range(len(dataset)):
-        out = render_image(field, dataset.intrinsics[i], dataset.c2w[i], chunk=chunk, supersample=supersample, **kw)
+        out = render_image(field, dataset.intrinsics[i], dataset.c2w[i], settings, chunk=chunk, supersample=supersample)
         pred = out["rgb"].float().clamp(0, 1).cpu()
         gt = dataset.images[i].float()
         mask = _dilate(dataset.masks[i], mask_dilate) if dataset.masks is not None else None
@@ -281,9 +280,9 @@ def write_orbit_gif(
     """Render ``poses`` (n, 4, 4) and write an animated GIF atomically; returns the path."""
     from PIL import Image
 
-    frames = []
+    frames, settings = [], RenderSettings(**render_kwargs)
     for c2w in poses:
-        rgb = render_image(field, K, c2w, **render_kwargs)["rgb"].clamp(0, 1)
+        rgb = render_image(field, K, c2w, settings)["rgb"].clamp(0, 1)
         frames.append(Image.fromarray((rgb.cpu().numpy() * 255 + 0.5).astype("uint8")))
     if not frames:
         raise ValueError("write_orbit_gif: no poses given")
@@ -351,8 +350,7 @@ def super_resolution_study(
 ) -> SuperResResult:
     """Seed 003's protocol on held-out high-resolution views (the field was trained on 1/``factor`` views)."""
     lr_views = downsample_views(heldout_hr, factor)
-    kw = dict(render_kwargs)
-    kw.setdefault("background", torch.tensor(heldout_hr.background, dtype=torch.float32))
+    settings = RenderSettings(**{"background": torch.tensor(heldout_hr.background, dtype=torch.float32), **render_kwargs})
     can_lpips, msg = lpips_available() if use_lpips else (False, "LPIPS not requested")
     methods = ("field", "nearest", "bilinear", "bicubic")
     metrics = ("psnr", "ssim", "lpips")
@@ -360,11 +358,11 @@ def super_resolution_study(
     for i in range(len(heldout_hr)):
         gt = heldout_hr.images[i].float()
         size = (gt.shape[0], gt.shape[1])
-        preds = {"field": render_image(field, heldout_hr.intrinsics[i], heldout_hr.c2w[i], **kw)["rgb"].clamp(0, 1).cpu()}
+        preds = {"field": render_image(field, heldout_hr.intrinsics[i], heldout_hr.c2w[i], settings)["rgb"].clamp(0, 1).cpu()}
         if baseline_source == "gt_lowres":
             low = lr_views.images[i]
         elif baseline_source == "render_lowres":
-            low = render_image(field, lr_views.intrinsics[i], lr_views.c2w[i], **kw)["rgb"].clamp(0, 1).cpu()
+            low = render_image(field, lr_views.intrinsics[i], lr_views.c2w[i], settings)["rgb"].clamp(0, 1).cpu()
         else:
             assert_never(baseline_source)
         for mode in ("nearest", "bilinear", "bicubic"):

@@ -49,7 +49,7 @@ import torch
 import codesign
 from codesign.fields.perturbation import PerturbedField
 from codesign.pipeline import scene_views, views_matching_frames
-from codesign.render.renderer import render_image
+from codesign.render.renderer import RenderSettings, render_image
 
 _ = torch.manual_seed(0)
 if SMALL:
@@ -79,9 +79,10 @@ for key in ("base.train.steps", "base.heldout.psnr", "base.heldout.psnr_full", "
     print(f"{key:24s} {base_metrics[key]:.3f}")''',
     '''i = 0  # view 0 is held out (0 % heldout_every == 0)
 with torch.no_grad():
-    pred = render_image(base.field, views.intrinsics[i], views.c2w[i], near=0.0, far=1e6, aabb=aabb,
-                        background=torch.tensor(views.background, dtype=torch.float32),
-                        **base.renderer_kwargs())
+    pred = render_image(base.field, views.intrinsics[i], views.c2w[i],
+                        RenderSettings(near=0.0, far=1e6, aabb=aabb,
+                                       background=torch.tensor(views.background, dtype=torch.float32),
+                                       **base.renderer_kwargs()))
 fig, ax = plt.subplots(1, 2, figsize=(6, 3))
 ax[0].imshow(views.images[i].numpy()); ax[0].set_title("ground truth (held out)")
 ax[1].imshow(pred["rgb"].clamp(0, 1).numpy()); ax[1].set_title("base NeRF")

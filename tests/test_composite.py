@@ -8,7 +8,7 @@ import torch
 from codesign.fields.perturbation import PerturbationField, PerturbedField
 from codesign.geometry.camera import Intrinsics, invert_pose
 from codesign.render.composite import PixelBox, composite_frame, object_box, render_frame
-from codesign.render.renderer import render_image
+from codesign.render.renderer import RenderSettings, render_image
 from tests._fields_standin import AABB, Ball, make_frame
 
 RK = {"n_samples": 32, "near": 0.1, "far": 3.0}
@@ -41,7 +41,7 @@ def test_full_render_matches_render_image_and_background_outside_box():
     f = make_frame()
     out = render_frame(base, f, aabb=AABB, renderer_kwargs=RK)
     assert not out.empty
-    ref = render_image(base, f.K, invert_pose(f.obj2cam), aabb=AABB, background=f.background, **RK)["rgb"]
+    ref = render_image(base, f.K, invert_pose(f.obj2cam), RenderSettings(aabb=AABB, background=f.background, **RK))["rgb"]
     torch.testing.assert_close(out.image, ref, atol=1e-5, rtol=0)
     outside = torch.ones(f.K.height, f.K.width, dtype=torch.bool)
     outside[out.box.slices] = False

@@ -9,7 +9,7 @@ import torch
 
 from codesign.fields.perturbation import PerturbationField, PerturbedField, apply_delta, apply_density_delta
 from codesign.geometry.camera import invert_pose, pixel_rays
-from codesign.render.renderer import render_rays
+from codesign.render.renderer import RenderSettings, render_rays
 from tests._fields_standin import AABB, Ball, make_frame
 from tests._unchecked import unchecked
 
@@ -27,8 +27,8 @@ def test_step0_render_bit_identical_with_gradients(decoder, mode):
     pert = PerturbationField(AABB, mode=mode, decoder=decoder, base_resolution=4, levels=2)
     o, d = _rays()
     kw = dict(near=0.1, far=3.0, aabb=AABB, n_samples=32)
-    ref = render_rays(o, d, base, **kw)
-    out = render_rays(o, d, PerturbedField(base, pert), **kw)
+    ref = render_rays(o, d, base, RenderSettings(**kw))
+    out = render_rays(o, d, PerturbedField(base, pert), RenderSettings(**kw))
     assert torch.equal(out["rgb"], ref["rgb"]) and torch.equal(out["opacity"], ref["opacity"])
     loss = (out["rgb"] * torch.linspace(-1, 1, 3)).sum() + out["opacity"].sum()
     loss.backward()
@@ -133,7 +133,7 @@ def test_huge_delta_render_stays_finite_and_bounded(mode):
         for g in pert.grids:
             g.fill_(1e30)
     o, d = _rays()
-    out = render_rays(o, d, PerturbedField(base, pert), near=0.1, far=3.0, aabb=AABB, n_samples=32)
+    out = render_rays(o, d, PerturbedField(base, pert), RenderSettings(near=0.1, far=3.0, aabb=AABB, n_samples=32))
     assert torch.isfinite(out["rgb"]).all() and torch.isfinite(out["opacity"]).all()
     assert out["rgb"].max() <= 1.0 + 1e-6 and out["opacity"].max() <= 1.0 + 1e-6  # Σw rounds by an ulp
 
@@ -144,8 +144,8 @@ def test_step0_bit_identical_float64(dtype):
     o, d = _rays()
     o, d = o.to(dtype), d.to(dtype)
     kw = dict(near=0.1, far=3.0, aabb=AABB.to(dtype), n_samples=16)
-    ref = render_rays(o, d, base, **kw)["rgb"]
-    out = render_rays(o, d, PerturbedField(base, pert), **kw)["rgb"]
+    ref = render_rays(o, d, base, RenderSettings(**kw))["rgb"]
+    out = render_rays(o, d, PerturbedField(base, pert), RenderSettings(**kw))["rgb"]
     assert out.dtype == dtype and torch.equal(out, ref)
 
 
@@ -157,8 +157,8 @@ def test_step0_bit_identical_on_the_real_grid_field():
     pert = PerturbationField(AABB, base_resolution=4, levels=2)
     o, d = _rays()
     kw = dict(near=0.1, far=3.0, aabb=AABB, n_samples=16)
-    ref = render_rays(o, d, base, **kw)
-    out = render_rays(o, d, PerturbedField(base, pert), **kw)
+    ref = render_rays(o, d, base, RenderSettings(**kw))
+    out = render_rays(o, d, PerturbedField(base, pert), RenderSettings(**kw))
     assert torch.equal(out["rgb"], ref["rgb"]) and torch.equal(out["depth"], ref["depth"])
     out["rgb"].sum().backward()
     assert pert.mlp[-1].weight.grad.abs().sum() > 0

@@ -38,7 +38,7 @@ from codesign.pose import (
     refine_object_pose,
     scale_shift_invariant_depth_loss,
 )
-from codesign.render.renderer import render_image, render_rays
+from codesign.render.renderer import RenderSettings, render_image, render_rays
 
 # An analytic textured ellipsoid: the exact "field" the refinement tests align to.
 _AXES = torch.tensor([0.05, 0.035, 0.025])
@@ -71,7 +71,7 @@ def orbit(n: int, dist: float = 0.16, dtype=torch.float32) -> torch.Tensor:
 
 
 def render_set(c2w: torch.Tensor, K: Intrinsics) -> tuple[torch.Tensor, torch.Tensor]:
-    outs = [render_image(blob, K, c, **KW) for c in c2w]
+    outs = [render_image(blob, K, c, RenderSettings(**KW)) for c in c2w]
     return torch.stack([o["rgb"] for o in outs]), torch.stack([o["opacity"] for o in outs]).clamp(0, 1)
 
 
@@ -203,7 +203,7 @@ def test_refine_object_pose_in_a_frame():
     obj2cam = invert_pose(cam2obj)
     g = torch.Generator().manual_seed(1)
     background = torch.rand(20, 20, 3, generator=g) * 0.3 + 0.6
-    out = render_image(blob, K, cam2obj, background=background, **KW)
+    out = render_image(blob, K, cam2obj, RenderSettings(background=background, **KW))
     frame = Frame(background=background, K=K, obj2cam=obj2cam, mask=(out["opacity"] > 0.5).float(), image=out["rgb"])
     start = obj2cam @ se3_exp(torch.tensor([0.004, -0.003, 0.002, 0.04, -0.03, 0.03]))
     noisy_frame = Frame(background=background, K=K, obj2cam=start, mask=frame.mask, image=frame.image)
@@ -418,7 +418,7 @@ def _frames(n: int, res: int = 20) -> tuple[list[Frame], list[Frame]]:
     true, noisy_frames = [], []
     for i, cam2obj in enumerate(orbit(n)):
         background = torch.rand(res, res, 3, generator=g) * 0.3 + 0.6
-        out = render_image(blob, K, cam2obj, background=background, **KW)
+        out = render_image(blob, K, cam2obj, RenderSettings(background=background, **KW))
         obj2cam = invert_pose(cam2obj)
         mask = (out["opacity"] > 0.5).float()
         xi = torch.cat([(torch.rand(3, generator=g) - 0.5) * 0.008, (torch.rand(3, generator=g) - 0.5) * 0.08])
@@ -544,7 +544,7 @@ def test_pose_gradient_through_the_renderer_matches_finite_differences():
 
     def loss() -> torch.Tensor:
         oo, dd = ref(idx, o, d)
-        return ((render_rays(oo, dd, blob, **kw)["rgb"] - target) ** 2).mean()
+        return ((render_rays(oo, dd, blob, RenderSettings(**kw))["rgb"] - target) ** 2).mean()
 
     loss().backward()
     fd = torch.zeros(2, 6, dtype=torch.float64)

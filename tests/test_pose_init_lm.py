@@ -13,7 +13,7 @@ from codesign.geometry.camera import Intrinsics, invert_pose, project_points
 from codesign.geometry.lie import se3_exp
 from codesign.pose.gauss_newton import levenberg_marquardt_poses
 from codesign.pose.init import aim_at_silhouettes, nearest_point
-from codesign.render.renderer import render_image
+from codesign.render.renderer import RenderSettings, render_image
 from tests.test_pose import AABB, KW, blob, orbit, render_set
 
 
@@ -204,7 +204,7 @@ def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
 
     K = Intrinsics.from_fov(math.radians(40), 16, 16)
     c2w = orbit(2)
-    images = torch.stack([render_image(_ringed, K, c, **KW)["rgb"] for c in c2w])
+    images = torch.stack([render_image(_ringed, K, c, RenderSettings(**KW))["rgb"] for c in c2w])
     views = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
     kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, rays_per_view=None)
     sym = pose_information(_ringed, _with_noise(views, 0.02, 0), c2w, **kw)
@@ -224,7 +224,7 @@ def test_spin_margin_tells_a_pinned_spin_from_a_symmetric_one():
 
     K = Intrinsics.from_fov(math.radians(40), 16, 16)
     c2w = orbit(2)
-    images = torch.stack([render_image(_ringed, K, c, **KW)["rgb"] for c in c2w])
+    images = torch.stack([render_image(_ringed, K, c, RenderSettings(**KW))["rgb"] for c in c2w])
     ringed = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
     textured, _ = _views(2, 16)
     kw = dict(pivot=torch.zeros(3), render_kw=KW, span_deg=12.0, step_deg=2.0, rays_per_view=None)

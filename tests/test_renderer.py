@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from codesign.geometry.camera import Intrinsics
-from codesign.render import OccupancyGrid, render_image, render_rays
+from codesign.render import OccupancyGrid, RenderSettings, render_image, render_rays
 from tests._toy_scene import AABB, RADIUS, VoxelField, ball_field, sphere_dataset
 
 KW = dict(near=0.0, far=10.0, aabb=AABB, n_samples=64)
@@ -41,7 +41,7 @@ def _iou(a, b):
 def test_image_of_the_ball_matches_the_analytic_render(scene):
     K, c2w = scene.intrinsics[0], scene.c2w[0]
     bg = torch.tensor(scene.background)
-    out = render_image(ball_field(), K, c2w, background=bg, n_importance=32, **KW)
+    out = render_image(ball_field(), K, c2w, RenderSettings(background=bg, n_importance=32, **KW))
     assert out["rgb"].shape == (24, 24, 3) and out["opacity"].shape == (24, 24)
     assert _iou(out["opacity"], scene.masks[0]) > 0.95
     hit = (scene.masks[0] > 0.5) & (out["opacity"] > 0.99)
@@ -68,8 +68,8 @@ def test_occupancy_grid_marks_the_ball_and_decays(ball_grid):
 def test_occupancy_and_early_stop_skip_work_without_changing_the_image(scene, ball_grid):
     K, c2w = scene.intrinsics[1], scene.c2w[1]
     bg = torch.tensor(scene.background)
-    full = render_image(ball_field(), K, c2w, background=bg, early_stop_eps=0.0, **KW)
-    fast = render_image(ball_field(), K, c2w, background=bg, occupancy=ball_grid, early_stop_eps=1e-4, **KW)
+    full = render_image(ball_field(), K, c2w, RenderSettings(background=bg, early_stop_eps=0.0, **KW))
+    fast = render_image(ball_field(), K, c2w, RenderSettings(background=bg, occupancy=ball_grid, early_stop_eps=1e-4, **KW))
     assert (full["rgb"] - fast["rgb"]).abs().max() < 1e-3
     assert int(fast["n_evals"]) < 0.5 * int(full["n_evals"])
 
@@ -77,22 +77,22 @@ def test_occupancy_and_early_stop_skip_work_without_changing_the_image(scene, ba
 def test_chunks_boxes_and_pixel_subsets_agree(scene):
     K, c2w = scene.intrinsics[0], scene.c2w[0]
     bg_img = torch.rand(24, 24, 3)
-    full = render_image(ball_field(), K, c2w, background=bg_img, chunk=10_000, **KW)
-    small = render_image(ball_field(), K, c2w, background=bg_img, chunk=37, **KW)
+    full = render_image(ball_field(), K, c2w, RenderSettings(background=bg_img, **KW), chunk=10_000)
+    small = render_image(ball_field(), K, c2w, RenderSettings(background=bg_img, **KW), chunk=37)
     torch.testing.assert_close(full["rgb"], small["rgb"])
-    box = render_image(ball_field(), K, c2w, background=bg_img, box=(3, 5, 20, 11), **KW)
+    box = render_image(ball_field(), K, c2w, RenderSettings(background=bg_img, **KW), box=(3, 5, 20, 11))
     assert box["rgb"].shape == (6, 17, 3)
     torch.testing.assert_close(box["rgb"], full["rgb"][5:11, 3:20])
     pix = torch.tensor([[0, 0], [12, 12], [23, 7]])
-    sub = render_image(ball_field(), K, c2w, background=bg_img, pixels=pix, **KW)
+    sub = render_image(ball_field(), K, c2w, RenderSettings(background=bg_img, **KW), pixels=pix)
     torch.testing.assert_close(sub["rgb"], full["rgb"][pix[:, 1], pix[:, 0]])
     # Where the ray sees no matter the per-pixel background photo shows through unchanged.
     empty = full["opacity"] == 0
     assert empty.any() and torch.equal(full["rgb"][empty], bg_img[empty])
     with pytest.raises(ValueError, match="box"):
-        render_image(ball_field(), K, c2w, box=(30, 30, 40, 40), **KW)
+        render_image(ball_field(), K, c2w, RenderSettings(**KW), box=(30, 30, 40, 40))
     with pytest.raises(ValueError, match="background"):
-        render_image(ball_field(), K, c2w, background=torch.rand(5, 5, 3), **KW)
+        render_image(ball_field(), K, c2w, RenderSettings(background=torch.rand(5, 5, 3), **KW))
 
 
 def test_gradients_reach_the_field_and_the_rays():
@@ -101,8 +101,8 @@ def test_gradients_reach_the_field_and_the_rays():
         field.raw.normal_()
     o = torch.tensor([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0]], requires_grad=True)
     d = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
-    out = render_rays(o, d, field, near=0.0, far=10.0, aabb=AABB, n_samples=32, n_importance=16,
-                      background=torch.ones(3), return_samples=True)
+    out = render_rays(o, d, field, RenderSettings(near=0.0, far=10.0, aabb=AABB, n_samples=32, n_importance=16,
+                                                  background=torch.ones(3)), return_samples=True)
     (out["rgb"].sum() + out["rgb_coarse"].sum() + out["depth"].sum()).backward()
     assert field.raw.grad.abs().sum() > 0 and torch.isfinite(field.raw.grad).all()
     assert o.grad.abs().sum() > 0 and torch.isfinite(o.grad).all()
@@ -112,7 +112,7 @@ def test_gradients_reach_the_field_and_the_rays():
 def test_missed_rays_and_camera_inside_the_box():
     o = torch.tensor([[3.0, 3.0, 3.0], [0.0, 0.0, 0.0]])
     d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    out = render_rays(o, d, ball_field(), background=torch.tensor([0.0, 1.0, 0.0]), **KW)
+    out = render_rays(o, d, ball_field(), RenderSettings(background=torch.tensor([0.0, 1.0, 0.0]), **KW))
     assert not bool(out["hit"][0]) and bool(out["hit"][1])
     assert torch.equal(out["rgb"][0], torch.tensor([0.0, 1.0, 0.0]))
     # From the centre the ray starts inside the (opaque) ball: it is opaque at once, colour of +x direction.
@@ -127,8 +127,8 @@ def test_ndc_forward_facing_plane():
     def plane(x, d):
         return 1e4 * (x[:, 2] > 1.0 / 3.0).to(x), torch.tensor([1.0, 0.0, 0.0]).expand(x.shape[0], 3)
 
-    out = render_image(plane, K, torch.eye(4), near=1.0, far=1.0, n_samples=128, ndc=True,
-                       background=torch.zeros(3), early_stop_eps=0.0)
+    out = render_image(plane, K, torch.eye(4), RenderSettings(near=1.0, far=1.0, n_samples=128, ndc=True,
+                                                              background=torch.zeros(3), early_stop_eps=0.0))
     assert (out["opacity"] > 0.99).all()
     torch.testing.assert_close(out["rgb"], torch.tensor([1.0, 0.0, 0.0]).expand(16, 16, 3), atol=1e-3, rtol=0)
     # NDC t of the plane: (z_ndc + 1) / 2 along the central ray, up to half a bin.
@@ -153,26 +153,26 @@ def test_two_pass_colour_matches_the_single_call_and_its_error_is_bounded():
     o = torch.randn(64, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 3.0])
     d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g) * 0.1 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
     kw = dict(KW, early_stop_eps=0.0)
-    ref = render_rays(o, d, plain, **kw, return_samples=True)
+    ref = render_rays(o, d, plain, RenderSettings(**kw), return_samples=True)
     assert int(ref["n_evals_colour"]) == int(ref["n_evals"])
     # Threshold 0: every sample gets its colour, the result and the gradients equal the single call's.
-    exact = render_rays(o, d, field, **kw, colour_eps=0.0)
+    exact = render_rays(o, d, field, RenderSettings(**kw, colour_eps=0.0))
     torch.testing.assert_close(exact["rgb"], ref["rgb"], atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(exact["opacity"], ref["opacity"], atol=1e-6, rtol=1e-5)
     ga = torch.autograd.grad(exact["rgb"].sum(), field.encoding.table)[0]
-    gb = torch.autograd.grad(render_rays(o, d, plain, **kw)["rgb"].sum(), field.encoding.table)[0]
+    gb = torch.autograd.grad(render_rays(o, d, plain, RenderSettings(**kw))["rgb"].sum(), field.encoding.table)[0]
     torch.testing.assert_close(ga, gb, atol=1e-5, rtol=1e-4)
     # Threshold 0.02: fewer colour evaluations; each channel is off by at most the skipped weights' sum.
     eps = 0.02
-    fast = render_rays(o, d, field, **kw, colour_eps=eps)
+    fast = render_rays(o, d, field, RenderSettings(**kw, colour_eps=eps))
     assert int(fast["n_evals_colour"]) < int(fast["n_evals"])
     w = ref["weights"]
     bound = (w * (w <= eps)).sum(-1)
     assert bool(((fast["rgb"] - ref["rgb"]).abs().max(-1).values <= bound + 1e-6).all())
     torch.testing.assert_close(fast["opacity"], ref["opacity"], atol=1e-6, rtol=1e-5)
     with pytest.raises(ValueError, match="split_colour"):
-        render_rays(o, d, plain, **kw, split_colour=True)
-    forced = render_rays(o, d, field, **kw, split_colour=False)
+        render_rays(o, d, plain, RenderSettings(**kw, split_colour=True))
+    forced = render_rays(o, d, field, RenderSettings(**kw, split_colour=False))
     assert int(forced["n_evals_colour"]) == int(forced["n_evals"])
 
 
@@ -194,8 +194,8 @@ def test_supersampled_render_is_the_pixel_area_integral(scene):
     K, c2w = scene.intrinsics[0], scene.c2w[0]
     bg = torch.tensor(scene.background)
     truth = _ball_coverage(K, c2w, 16)  # the pixel's true coverage, to 1/256
-    one = render_image(ball_field(), K, c2w, background=bg, **KW)
-    four = render_image(ball_field(), K, c2w, background=bg, supersample=4, **KW)
+    one = render_image(ball_field(), K, c2w, RenderSettings(background=bg, **KW))
+    four = render_image(ball_field(), K, c2w, RenderSettings(background=bg, **KW), supersample=4)
     assert four["rgb"].shape == (24, 24, 3) and four["opacity"].shape == (24, 24)
     rim = (truth > 0) & (truth < 1)
     assert rim.sum() > 20
@@ -208,10 +208,10 @@ def test_supersampled_render_is_the_pixel_area_integral(scene):
     inner = truth == 1
     assert float((four["rgb"] - one["rgb"])[inner].abs().max()) < 0.05
     # Boxes and pixel subsets give the same supersampled values.
-    box = render_image(ball_field(), K, c2w, background=bg, box=(3, 5, 20, 11), supersample=4, **KW)
+    box = render_image(ball_field(), K, c2w, RenderSettings(background=bg, **KW), box=(3, 5, 20, 11), supersample=4)
     torch.testing.assert_close(box["opacity"], four["opacity"][5:11, 3:20])
     pix = torch.tensor([[0, 0], [12, 12], [23, 7]])
-    sub = render_image(ball_field(), K, c2w, background=bg, pixels=pix, supersample=4, **KW)
+    sub = render_image(ball_field(), K, c2w, RenderSettings(background=bg, **KW), pixels=pix, supersample=4)
     torch.testing.assert_close(sub["rgb"], four["rgb"][pix[:, 1], pix[:, 0]])
     with pytest.raises(ValueError, match="supersample"):
-        render_image(ball_field(), K, c2w, supersample=0, **KW)
+        render_image(ball_field(), K, c2w, RenderSettings(**KW), supersample=0)

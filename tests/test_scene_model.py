@@ -26,7 +26,7 @@ from codesign.geometry.camera import Intrinsics, pixel_rays
 from codesign.render.contraction import (contract, contracted_bins, contraction_box, distortion_loss, sampler_coordinate,
                                          uncontract, world_length_scale)
 from codesign.render.occupancy import OccupancyGrid
-from codesign.render.renderer import render_image, render_rays
+from codesign.render.renderer import RenderSettings, render_image, render_rays
 from tests._toy_scene import look_at, sphere_dataset
 from tests._unchecked import unchecked
 
@@ -238,7 +238,7 @@ def test_whole_scene_run_models_the_room_and_reloads_the_same(tmp_path, capsys, 
     assert torch.allclose(aabb, torch.tensor([m["scene"]["contraction_box"]["min"], m["scene"]["contraction_box"]["max"]]))
     kw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
     assert kw["far"] == pytest.approx(100.0 * float((aabb[1] - aabb[0]).max()))
-    out = render_image(base.field, views.intrinsics[0], views.c2w[0], **kw)
+    out = render_image(base.field, views.intrinsics[0], views.c2w[0], RenderSettings(**kw))
     # The walls are modelled, not painted: rays that never meet the scene box end opaque on the room.
     o, d = pixel_rays(views.intrinsics[0], views.c2w[0])
     from codesign.geometry.rays import ray_aabb
@@ -257,7 +257,7 @@ def test_whole_scene_run_models_the_room_and_reloads_the_same(tmp_path, capsys, 
     save_base(tmp_path / "again.pt", base, aabb)
     again, _ = load_base(tmp_path / "again.pt")
     assert isinstance(again, BaseModel)
-    out2 = render_image(again.field, views.intrinsics[0], views.c2w[0], **{**kw, **again.renderer_kwargs()})
+    out2 = render_image(again.field, views.intrinsics[0], views.c2w[0], RenderSettings(**{**kw, **again.renderer_kwargs()}))
     assert torch.equal(out["rgb"], out2["rgb"])
 
 
@@ -269,8 +269,8 @@ def test_object_path_renders_unchanged_without_contraction():
     o = torch.tensor([[0.0, 0.0, 2.0]]).expand(4, 3).contiguous()
     d = torch.nn.functional.normalize(torch.tensor([[0.0, 0.0, -1.0], [0.1, 0.0, -1.0], [0.0, 0.2, -1.0],
                                                     [0.9, 0.0, -1.0]]), dim=-1)
-    a = render_rays(o, d, f, near=0.0, far=10.0, aabb=box, n_samples=16)
-    b = render_rays(o, d, f, near=0.0, far=10.0, aabb=box, n_samples=16, contraction_box=None)
+    a = render_rays(o, d, f, RenderSettings(near=0.0, far=10.0, aabb=box, n_samples=16))
+    b = render_rays(o, d, f, RenderSettings(near=0.0, far=10.0, aabb=box, n_samples=16, contraction_box=None))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert f.contraction is None and BaseModel(f, "fast", None, 64, 0).renderer_kwargs().keys() == {
         "n_samples", "n_importance", "occupancy"}

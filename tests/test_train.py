@@ -13,7 +13,7 @@ from codesign.io import atomic_write_json, atomic_write_text, load_checkpoint, s
 from codesign.optim.callbacks import HistoryCallback, LoggingCallback
 from codesign.optim.train import (OccupancySettings, RaySettings, TrainOutput, TrainSchedule, train_field,
                                   train_settings)
-from codesign.render import render_image
+from codesign.render import RenderSettings, render_image
 from tests._toy_scene import VoxelField, sphere_dataset
 
 
@@ -47,7 +47,7 @@ def test_training_reaches_heldout_psnr_on_the_toy_ball(data):
     kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
     with torch.no_grad():
         for i in range(len(held)):
-            out = render_image(field, held.intrinsics[i], held.c2w[i], **kw)
+            out = render_image(field, held.intrinsics[i], held.c2w[i], RenderSettings(**kw))
             mse = float(((out["rgb"] - held.images[i]) ** 2).mean())
             # Measured 26.9 / 27.9 dB on these two held-out views after 150 steps (32.5 dB on training views);
             # 24 dB leaves room for noise but fails if training breaks (an untrained field scores ~9 dB).
@@ -182,7 +182,7 @@ def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(
     kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
     with torch.no_grad():
         for i in range(len(held)):
-            out = render_image(field, held.intrinsics[i], held.c2w[i], **kw)
+            out = render_image(field, held.intrinsics[i], held.c2w[i], RenderSettings(**kw))
             assert int(out["n_evals_colour"]) < int(out["n_evals"])
             mse = float(((out["rgb"] - held.images[i]) ** 2).mean())
             assert -10 * torch.log10(torch.tensor(mse)) > 19.0
@@ -229,7 +229,7 @@ def test_random_background_pins_the_opacity_of_a_black_object_on_black():
                           occupancy=False, mask_loss_weight=0.0, random_background=rb))
         kw = {k: v for k, v in res.render_kwargs.items() if k != "ndc"}
         with torch.no_grad():
-            out = render_image(field, ds.intrinsics[3], ds.c2w[3], **kw)
+            out = render_image(field, ds.intrinsics[3], ds.c2w[3], RenderSettings(**kw))
         m = ds.masks[3] > 0.5
         got[rb] = (float(out["opacity"][m].mean()), float(out["opacity"][~m].mean()))
     assert got[True][0] > 0.9 and got[True][1] < 0.05, got
@@ -282,7 +282,7 @@ def _views_psnr(res, field, views, with_appearance: bool) -> float:
     out = []
     with torch.no_grad():
         for i in range(len(views)):
-            r = render_image(field, views.intrinsics[i], views.c2w[i], **kw)
+            r = render_image(field, views.intrinsics[i], views.c2w[i], RenderSettings(**kw))
             rgb, op = r["rgb"].reshape(-1, 3), r["opacity"].reshape(-1)
             if with_appearance:
                 rgb = res.appearance.composite(torch.full((rgb.shape[0],), i), rgb, op, kw["background"])
@@ -340,7 +340,7 @@ def test_depth_prior_pins_the_shape_that_four_views_leave_open():
         err = []
         with torch.no_grad():
             for i in range(len(held)):
-                z = render_image(field, held.intrinsics[i], held.c2w[i], **kw)["zdepth"]
+                z = render_image(field, held.intrinsics[i], held.c2w[i], RenderSettings(**kw))["zdepth"]
                 m = held.masks[i] > 0.5
                 err.append((z[m] - held.depths[i][m]).abs().mean())
         return float(torch.stack(err).mean())

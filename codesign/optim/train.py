@@ -24,14 +24,14 @@ resumed from a checkpoint (field, optimiser, occupancy, generator and step) cont
 
 Example:
     >>> # result = train_field(GridField(aabb=ds.aabb), ds, TrainSchedule(max_seconds=180))
-    >>> # out = render_image(result.field_fn, K, c2w, **result.render_kwargs)
+    >>> # out = render_image(result.field, K, c2w, RenderSettings(**result.render_kwargs))
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field as dc_field, fields
+from dataclasses import dataclass, field as dc_field, fields, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Callable, Literal, Sequence
@@ -49,7 +49,7 @@ from codesign.optim.callbacks import StepSnapshot, call_end
 from codesign.optim.priors import AppearanceTransform, DepthPriorLoss
 from codesign.render.contraction import FAR_BOX_SIDES, distortion_loss, sampler_coordinate
 from codesign.render.occupancy import OccupancyGrid
-from codesign.render.renderer import render_rays
+from codesign.render.renderer import RenderSettings, render_rays
 
 __all__ = ["TrainResult", "train_field", "dataset_rays", "TrainSchedule", "RaySettings", "OccupancySettings",
            "LossSettings", "TrainHooks", "TrainOutput", "train_settings"]
@@ -221,8 +221,8 @@ class TrainResult:
         stopped_by: ``"steps"`` or ``"time"``.
         samples: field evaluations (ray samples, forward + backward) in the steps of this call (not those before
             a resume); ``samples_per_s``: the same per training second of this call.
-        render_kwargs: keyword arguments for :func:`codesign.render.renderer.render_image` that reproduce
-            the training renders (near, far, aabb, samples, occupancy, background, ndc).
+        render_kwargs: :class:`~codesign.render.renderer.RenderSettings` keywords that reproduce the training
+            renders (near, far, aabb, samples, occupancy, background, ndc).
         appearance: the per-image colour transforms (:class:`~codesign.optim.priors.AppearanceTransform`) with
             ``appearance_embedding``, else ``None``.
     """
@@ -365,6 +365,9 @@ def train_field(
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
     use_distortion = contraction_box is not None and losses.distortion_weight > 0
+    step_render = RenderSettings(near=ray_near, far=ray_far, aabb=aabb, n_samples=sampling.n_samples,
+                                 n_importance=sampling.n_importance, raw_noise_std=sampling.raw_noise_std,
+                                 early_stop_eps=_EARLY_STOP_EPS, contraction_box=contraction_box)
     if use_occ and contraction is not None:
         grid = OccupancyGrid(contraction_box, occupancy.resolution, decay=occupancy.decay,
                              contraction=contraction).to(device)
@@ -479,13 +482,9 @@ def train_field(
             batch["rgb"] = batch["rgb"] + (1.0 - batch["mask"])[:, None] * (ray_bg - background)
         elif contraction is not None and not has_mask:  # the scene is everything: a see-through field costs
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
-        out = render_rays(
-            o, d, field, near=b_near, far=b_far, aabb=aabb, n_samples=sampling.n_samples, n_importance=sampling.n_importance,
-            occupancy=grid if occ_active else None, background=ray_bg,
-            raw_noise_std=sampling.raw_noise_std, perturb=True, early_stop_eps=_EARLY_STOP_EPS, view_dirs=view_dirs,
-            generator=gen, **({} if contraction_box is None else {"contraction_box": contraction_box}),
-            **({"return_samples": True} if use_distortion else {}),
-        )
+        settings = replace(step_render, near=b_near, far=b_far, occupancy=grid if occ_active else None, background=ray_bg)
+        out = render_rays(o, d, field, settings, view_dirs=view_dirs, perturb=True, generator=gen,
+                          return_samples=use_distortion)
         if appearance is not None:  # each image's colour transform, on the object's part of the composite
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
                 if key in out:

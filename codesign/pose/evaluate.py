@@ -36,7 +36,7 @@ from codesign.data.types import ViewDataset
 from codesign.evaluation import psnr  # the project's one PSNR, re-exported here
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.pose.refine import mask_box, optimize_poses_photometric
-from codesign.render.renderer import FieldFn, render_image
+from codesign.render.renderer import FieldFn, RenderSettings, render_image
 
 __all__ = [
     "aligned_errors",
@@ -278,11 +278,10 @@ def heldout_psnr(field_fn: FieldFn, views: ViewDataset, c2w: Tensor, *, render_k
     """
     if c2w.shape != (len(views), 4, 4):
         raise ValueError(f"heldout_psnr: c2w must be ({len(views)}, 4, 4), got {tuple(c2w.shape)}")
-    kw = dict(render_kw)
-    kw.setdefault("background", torch.tensor(views.background, dtype=torch.float32))
+    settings = RenderSettings(**{"background": torch.tensor(views.background, dtype=torch.float32), **render_kw})
     out = []
     for i in range(len(views)):
-        img = render_image(field_fn, views.intrinsics[i], c2w[i].to(torch.float32), **kw)["rgb"]
+        img = render_image(field_fn, views.intrinsics[i], c2w[i].to(torch.float32), settings)["rgb"]
         out.append(psnr(img, views.images[i].to(img)))
     return out
 

@@ -53,7 +53,7 @@ from codesign.data.types import Frame
 from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import invert_pose, pixel_rays
 from codesign.geometry.lie import se3_exp
-from codesign.render.renderer import FieldFn, render_rays
+from codesign.render.renderer import FieldFn, RenderSettings, render_rays
 from codesign.progress import bar
 
 __all__ = [
@@ -376,7 +376,7 @@ def _photometric_steps(
                 bgs_.append(bg.expand(per_view, 3) if bg.shape == (3,) else bg[pick[:, 1], pick[:, 0]])
         o, d = refiner(torch.cat(ids_), torch.cat(os_), torch.cat(ds_))
         bg = torch.cat(bgs_) if bgs_ else None
-        out = render_rays(o, d, field_fn, background=bg, **render_kw)
+        out = render_rays(o, d, field_fn, RenderSettings(background=bg, **render_kw))
         loss = ((out["rgb"] - torch.cat(tgt_)) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

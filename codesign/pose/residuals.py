@@ -17,7 +17,7 @@ from torch import Tensor
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import pixel_rays
 from codesign.pose.refine import PoseRefiner, mask_box
-from codesign.render.renderer import render_rays
+from codesign.render.renderer import RenderSettings, render_rays
 
 __all__ = ["RayBatch", "render_residuals", "view_pixels"]
 
@@ -88,13 +88,13 @@ class RayBatch:
 def render_residuals(field_fn, views: ViewDataset, b: RayBatch, P: Tensor, bg: Tensor, kw: dict, pivot: Tensor,
                      translation_scale: float, grad: bool):
     """Residuals (R, C) of batch ``b`` at poses ``P`` (m, 4, 4), rendered over the colour ``bg`` with the
-    :func:`render_rays` keywords ``kw`` (no early stop); and with ``grad`` the per-ray refiner (about ``pivot``,
+    :class:`RenderSettings` keywords ``kw`` (no early stop); and with ``grad`` the per-ray refiner (about ``pivot``,
     translation in units of ``translation_scale``) whose ``delta`` they depend on, else ``None`` (no graph)."""
     o, d = b.rays(views, P)
     if not grad:
         with torch.no_grad():
-            return b.residual(render_rays(o, d, field_fn, background=bg, early_stop_eps=0.0, **kw)), None
+            return b.residual(render_rays(o, d, field_fn, RenderSettings(background=bg, early_stop_eps=0.0, **kw))), None
     per_ray = PoseRefiner(o.shape[0], mode="camera", poses=P[b.view], pivot=pivot,
                           translation_scale=translation_scale).to(P.dtype)
     o2, d2 = per_ray(torch.arange(o.shape[0]), o, d)
-    return b.residual(render_rays(o2, d2, field_fn, background=bg, early_stop_eps=0.0, **kw)), per_ray
+    return b.residual(render_rays(o2, d2, field_fn, RenderSettings(background=bg, early_stop_eps=0.0, **kw))), per_ray

@@ -5,7 +5,7 @@ The package takes the field as a callable ``field_fn(x, d) -> (sigma, rgb)`` and
 """
 
 from codesign.render.occupancy import OccupancyGrid
-from codesign.render.renderer import FieldFn, render_image, render_rays
+from codesign.render.renderer import FieldFn, RenderSettings, render_image, render_rays
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
 
@@ -16,6 +16,7 @@ __all__ = [
     "bin_midpoints",
     "composite",
     "merge_bins",
+    "RenderSettings",
     "render_image",
     "render_rays",
     "render_weights",

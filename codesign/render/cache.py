@@ -115,18 +115,17 @@ class FrameCache:
             base_fn: the base field callable (its density defines the geometry; it must not change later).
             frame: a :class:`codesign.data.types.Frame`.
             aabb: (2, 3) object box.
-            renderer_kwargs: passed to :func:`codesign.render.renderer.render_rays` (``n_samples``,
+            renderer_kwargs: :class:`~codesign.render.renderer.RenderSettings` keywords (``n_samples``,
                 ``n_importance``, ``near``, ``far``, ``early_stop_eps``, ``occupancy`` ...); no jitter is used.
             weight_eps: keep samples with weight above this.
             max_per_ray: keep at most this many (the heaviest) per ray; None keeps all above ``weight_eps``.
             mode: compositing mode used at render time.
         """
-        from codesign.render.renderer import render_rays
+        from codesign.render.renderer import RenderSettings, render_rays
 
         if weight_eps < 0:
             raise ValueError(f"weight_eps must be >= 0, got {weight_eps}")
-        kw = {"near": 0.0, "far": 1e3, **(renderer_kwargs or {}), "perturb": False, "return_samples": True,
-              "raw_noise_std": 0.0}
+        kw = {"near": 0.0, "far": 1e3, **(renderer_kwargs or {}), "raw_noise_std": 0.0}
         device = frame.background.device
         bg = frame.background.to(dtype)
         box = object_box(frame.K, frame.obj2cam, aabb, dilate_px)
@@ -137,13 +136,14 @@ class FrameCache:
                               z.long(), z.reshape(0, 3), z, 0, 0.0)
         c2w = invert_pose(frame.obj2cam.to(device=device, dtype=dtype))
         aabb_t = torch.as_tensor(aabb, dtype=dtype, device=device)
+        settings = RenderSettings(aabb=aabb_t, **kw)
         o, d = pixel_rays(frame.K, c2w, box_pixels(box, dtype=dtype, device=device).reshape(-1, 2))
         pts, ws, cols, rays, resid, alphas = [], [], [], [], [], []
         n_total = 0
         drop_max = 0.0
         for r0 in range(0, o.shape[0], chunk):
             oc, dc = o[r0 : r0 + chunk], d[r0 : r0 + chunk]
-            out = render_rays(oc, dc, base_fn, aabb=aabb_t, **kw)
+            out = render_rays(oc, dc, base_fn, settings, return_samples=True)
             t, w = out["t"], out["weights"]
             n_total += int(w.numel())
             mids = 0.5 * (t[:, 1:] + t[:, :-1])

@@ -37,6 +37,7 @@ from torch import Tensor
 from typing_extensions import assert_never
 
 from codesign.geometry.camera import Intrinsics, invert_pose, pixel_rays, project_points
+from codesign.render.renderer import RenderSettings
 
 __all__ = ["PixelBox", "FrameRender", "object_box", "composite_frame", "composite_patch", "render_frame", "box_pixels"]
 
@@ -218,7 +219,7 @@ def render_frame(
         field_fn: field callable ``(x, d) -> (σ, rgb)`` in object coordinates.
         frame: background, intrinsics ``K``, ``obj2cam`` pose and GT ``mask``.
         aabb: (2, 3) object box (samples are taken inside it).
-        renderer_kwargs: extra keyword arguments for the ray renderer (``n_samples``, ``near``, ``far``, ...);
+        renderer_kwargs: :class:`~codesign.render.renderer.RenderSettings` keywords (``n_samples``, ``near``, ...);
             ``near``/``far`` default to 0 and 1e3 (the renderer clips them to the AABB).
         rays_subset: if given, render only this many random mask pixels; the rest of the box comes from
             ``last_full`` (rendered here without gradient when None).
@@ -244,7 +245,7 @@ def render_frame(
 
     def _render(p: Tensor) -> dict[str, Tensor]:
         o, d = pixel_rays(frame.K, c2w, p)
-        return render_fn(o, d, field_fn, aabb=aabb_t, **kw)
+        return render_fn(o, d, field_fn, RenderSettings(aabb=aabb_t, **kw))
 
     if rays_subset is None:
         out = _render(pix.reshape(-1, 2))

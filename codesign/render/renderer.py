@@ -7,7 +7,8 @@ Pipeline per ray: stratified bins on ``[near, far]`` clipped to the AABB → sam
 in empty occupancy cells (and, with ``early_stop_eps > 0``, samples behind an already opaque prefix of the ray)
 are dropped → the field is evaluated on the remaining samples only, packed into one (N, 3) batch → densities
 and colours are scattered back into the dense (R, S) layout (zeros where dropped) → log-space compositing
-(:func:`codesign.render.volrend.composite`). A field that exposes ``feature(x) -> (sigma, feat)`` and
+(:func:`codesign.render.volrend.composite`). The knobs shared by :func:`render_rays` and :func:`render_image`
+(bounds, samples, occupancy, background, thresholds) are one frozen :class:`RenderSettings`. A field that exposes ``feature(x) -> (sigma, feat)`` and
 ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes instead: densities of the kept samples, then
 colours only where the compositing weight exceeds ``colour_eps`` (see :func:`render_rays`). With
 ``n_importance > 0`` a fine pass resamples by inverse CDF of the coarse weights (``field_fn_fine`` or the same
@@ -22,7 +23,7 @@ Example:
     >>> K = Intrinsics(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
     >>> c2w = torch.eye(4); c2w[2, 3] = 3.0
     >>> aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
-    >>> out = render_image(ball, K, c2w, near=0.1, far=6.0, aabb=aabb, n_samples=32)
+    >>> out = render_image(ball, K, c2w, RenderSettings(near=0.1, far=6.0, aabb=aabb, n_samples=32))
     >>> tuple(out["rgb"].shape), round(float(out["opacity"][8, 8]), 3)
     ((16, 16, 3), 1.0)
 """
@@ -30,6 +31,7 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence, no_type_check
 
 import torch
@@ -43,9 +45,53 @@ from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
 
-__all__ = ["FieldFn", "render_rays", "render_image", "splits_colour"]
+__all__ = ["FieldFn", "RenderSettings", "render_rays", "render_image", "splits_colour"]
 
 FieldFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How :func:`render_rays` and :func:`render_image` sample, skip and composite (``near``/``far`` required)."""
+
+    near: float | Float[Tensor, "R"]
+    """Ray start: a scalar or, for :func:`render_rays`, (R,) per ray; clipped further to ``aabb`` when given.
+    With ``ndc``, the NDC near plane."""
+    far: float | Float[Tensor, "R"]
+    """Ray end, as ``near``."""
+    aabb: Float[Tensor, "2 3"] | None = None
+    """Box the samples are clipped to (``None``: none)."""
+    n_samples: int = 64
+    """Stratified (coarse) samples per ray."""
+    n_importance: int = 0
+    """Extra fine samples per ray: a second pass resamples by inverse CDF of the coarse weights."""
+    field_fn_fine: FieldFn | None = None
+    """Field of the fine pass (``None``: the same field)."""
+    occupancy: OccupancyGrid | None = None
+    """Samples in this grid's empty cells are not evaluated."""
+    background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | Float[Tensor, "H W 3"] | None = None
+    """Colour (3,) behind the field, per-ray colours (R, 3) for :func:`render_rays` or a full (H, W, 3) image
+    for :func:`render_image` (indexed at the rendered pixels); ``None`` is black."""
+    raw_noise_std: float = 0.0
+    """Density noise (NeRF regulariser, training only), see :mod:`codesign.render.volrend`."""
+    early_stop_eps: float = 1e-4
+    """Stop evaluating a ray once its transmittance is below this (0 disables); the colour error this
+    introduces is at most ``early_stop_eps`` per channel."""
+    colour_eps: float = 1e-4
+    """With a field that has ``feature(x) -> (sigma, feat)`` and ``rgb(x, d, feat)`` (e.g. ``GridField``),
+    densities are evaluated first on all kept samples and colours only where the compositing weight exceeds
+    ``max(colour_eps, early_stop_eps)``. Skipped samples get colour 0: the rendered colour is low by at most the
+    sum of the skipped weights (each below the threshold), and their colour's share of the density gradient is
+    dropped; the densities' own gradient is exact."""
+    split_colour: bool | None = None
+    """Two-pass evaluation (``colour_eps``): ``None`` detects it, ``False`` forces the single call."""
+    contraction_box: Float[Tensor, "2 3"] | None = None
+    """An unbounded scene (a contracted field, :mod:`codesign.render.contraction`): the samples run from
+    ``near`` to ``far`` unclipped (``aabb`` is ignored), half linear in distance up to where the ray leaves this
+    box and half linear in disparity beyond it (:func:`~codesign.render.contraction.contracted_bins`); every
+    ray counts as a hit."""
+    ndc: bool = False
+    """:func:`render_image` only: map the rays to NDC (near plane ``near``) and sample t ∈ [0, 1] without AABB."""
 
 # Samples are evaluated in segments of this many along the ray when early termination is on: after each
 # segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
@@ -199,25 +245,12 @@ def render_rays(
     origins: Float[Tensor, "R 3"],
     dirs: Float[Tensor, "R 3"],
     field_fn: FieldFn,
+    settings: RenderSettings,
     *,
-    near: float | Float[Tensor, "R"],
-    far: float | Float[Tensor, "R"],
-    aabb: Float[Tensor, "2 3"] | None = None,
-    n_samples: int = 64,
-    n_importance: int = 0,
-    field_fn_fine: FieldFn | None = None,
-    occupancy: OccupancyGrid | None = None,
-    background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | None = None,
-    raw_noise_std: float = 0.0,
-    perturb: bool = False,
-    early_stop_eps: float = 1e-4,
     view_dirs: Float[Tensor, "R 3"] | None = None,
+    perturb: bool = False,
     generator: torch.Generator | None = None,
-    chunk: int | None = None,
     return_samples: bool = False,
-    colour_eps: float = 1e-4,
-    split_colour: bool | None = None,
-    contraction_box: Float[Tensor, "2 3"] | None = None,
 ) -> dict[str, Tensor]:
     """Render a batch of rays.
 
@@ -225,28 +258,11 @@ def render_rays(
         origins, dirs: (R, 3) rays; ``dirs`` need not be unit (NDC rays are not), distances are in units of
             ``|dirs|``.
         field_fn: the radiance field callable (coarse field when ``n_importance > 0``).
-        near, far: scalars or (R,) bounds; clipped further to ``aabb`` when given.
-        n_samples: stratified (coarse) samples per ray; ``n_importance``: extra fine samples per ray.
-        occupancy: optional grid; samples in empty cells are not evaluated.
-        background: colour (3,) or per-ray colours (R, 3) behind the field; ``None`` is black.
-        raw_noise_std: density noise (NeRF regulariser, training only), see :mod:`codesign.render.volrend`.
-        perturb: jitter the stratified bins (training).
-        early_stop_eps: stop evaluating a ray once its transmittance is below this (0 disables); the colour
-            error this introduces is at most ``early_stop_eps`` per channel.
+        settings: bounds, samples, occupancy, background, thresholds (not ``ndc``: map the rays first).
         view_dirs: unit directions given to the field (defaults to normalised ``dirs``; NDC passes the
             original world directions).
-        chunk: render at most this many rays at a time (bounded memory under ``torch.no_grad``).
+        perturb: jitter the stratified bins (training); ``generator``: its (and the density noise's) random source.
         return_samples: also return ``t`` (R, S+1) bin edges and ``weights`` (R, S) of the last pass.
-        colour_eps, split_colour: with a field that has ``feature(x) -> (sigma, feat)`` and
-            ``rgb(x, d, feat)`` (e.g. ``GridField``; ``split_colour=None`` detects it, ``False`` forces the single
-            call), densities are evaluated first on all kept samples and colours only where the compositing
-            weight exceeds ``max(colour_eps, early_stop_eps)``. Skipped samples get colour 0: the rendered colour
-            is low by at most the sum of the skipped weights (each below the threshold), and their colour's
-            share of the density gradient is dropped; the densities' own gradient is exact.
-        contraction_box: an unbounded scene (a contracted field, :mod:`codesign.render.contraction`): the
-            samples run from ``near`` to ``far`` unclipped (``aabb`` is ignored), half linear in distance up to
-            where the ray leaves this box and half linear in disparity beyond it
-            (:func:`~codesign.render.contraction.contracted_bins`); every ray counts as a hit.
 
     Returns:
         dict with ``rgb`` (R, 3), ``depth`` (R,), ``opacity`` (R,), ``n_evals`` (number of field evaluations),
@@ -256,38 +272,20 @@ def render_rays(
     """
     if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
         raise ValueError(f"origins and dirs must both be (R, 3), got {tuple(origins.shape)}, {tuple(dirs.shape)}")
-    R = origins.shape[0]
-    kwargs = dict(
-        aabb=aabb, n_samples=n_samples, n_importance=n_importance, field_fn_fine=field_fn_fine,
-        occupancy=occupancy, raw_noise_std=raw_noise_std, perturb=perturb, early_stop_eps=early_stop_eps,
-        generator=generator, return_samples=return_samples, colour_eps=colour_eps, split_colour=split_colour,
-        contraction_box=contraction_box,
-    )
-    if chunk is not None and R > chunk:
-        pieces = {k: _split(v, R, chunk) for k, v in
-                  dict(near=near, far=far, background=background, view_dirs=view_dirs).items()}
-        outs = []
-        for i, (o, d) in enumerate(zip(origins.split(chunk), dirs.split(chunk))):
-            per = {k: (p[i] if p is not None else v) for (k, p), v in
-                   zip(pieces.items(), (near, far, background, view_dirs))}
-            outs.append(render_rays(o, d, field_fn, chunk=None, **per, **kwargs))
-        res = {}
-        for k in outs[0]:
-            if k.startswith("n_evals"):
-                res[k] = sum(o[k] for o in outs)
-            else:
-                res[k] = torch.cat([o[k] for o in outs], dim=0)
-        return res
+    if settings.ndc:
+        raise ValueError("render_rays: ndc=True needs the camera (render_image), or rays mapped by ndc_rays first")
+    near, far, n_samples, colour_eps, split_colour = (settings.near, settings.far, settings.n_samples,
+                                                       settings.colour_eps, settings.split_colour)
     if view_dirs is None:
         view_dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
-    if contraction_box is None:
-        t, hit = stratified_bins(
-            origins, dirs, near=near, far=far, n_samples=n_samples, aabb=aabb, perturb=perturb, generator=generator
-        )
-    else:
-        t, hit = contracted_bins(origins, dirs, near=near, far=far, n_samples=n_samples, box=contraction_box,
+    if settings.contraction_box is None:
+        t, hit = stratified_bins(origins, dirs, near=near, far=far, n_samples=n_samples, aabb=settings.aabb,
                                  perturb=perturb, generator=generator)
-    common = dict(occupancy=occupancy, raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, generator=generator)
+    else:
+        t, hit = contracted_bins(origins, dirs, near=near, far=far, n_samples=n_samples, box=settings.contraction_box,
+                                 perturb=perturb, generator=generator)
+    common = dict(occupancy=settings.occupancy, raw_noise_std=settings.raw_noise_std,
+                  early_stop_eps=settings.early_stop_eps, generator=generator)
 
     @no_type_check  # a closure made per call: the test suite's type-check hook would wrap it anew each time (~1 ms)
     def evaluate(fn: FieldFn, t: Tensor) -> tuple[Tensor, Tensor, int, int]:
@@ -299,17 +297,18 @@ def render_rays(
         return sig, col, n, n
 
     sigma, rgb, n_evals, n_col = evaluate(field_fn, t)
-    out = composite(sigma, rgb, t, background=background)
+    out = composite(sigma, rgb, t, background=settings.background)
     result = {"rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit}
     result["n_evals"] = torch.tensor(n_evals)
     result["n_evals_colour"] = torch.tensor(n_col)
-    if n_importance > 0:
-        t_extra = sample_pdf(t, out["weights"].detach(), n_importance, deterministic=not perturb, generator=generator)
+    if settings.n_importance > 0:
+        t_extra = sample_pdf(t, out["weights"].detach(), settings.n_importance, deterministic=not perturb,
+                             generator=generator)
         t = merge_bins(t, t_extra)
-        fine = field_fn_fine if field_fn_fine is not None else field_fn
+        fine = settings.field_fn_fine if settings.field_fn_fine is not None else field_fn
         sigma, rgb, n_fine, n_col_fine = evaluate(fine, t)
         coarse = out
-        out = composite(sigma, rgb, t, background=background)
+        out = composite(sigma, rgb, t, background=settings.background)
         result = {
             "rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit,
             "rgb_coarse": coarse["rgb"], "depth_coarse": coarse["depth"], "opacity_coarse": coarse["opacity"],
@@ -335,25 +334,12 @@ def render_image(
     field_fn: FieldFn,
     K: Intrinsics,
     c2w: Float[Tensor, "4 4"],
+    settings: RenderSettings,
     *,
-    near: float,
-    far: float,
-    aabb: Float[Tensor, "2 3"] | None = None,
-    n_samples: int = 64,
-    n_importance: int = 0,
-    field_fn_fine: FieldFn | None = None,
-    occupancy: OccupancyGrid | None = None,
-    background: Float[Tensor, "3"] | Float[Tensor, "H W 3"] | None = None,
-    raw_noise_std: float = 0.0,
-    early_stop_eps: float = 1e-4,
     pixels: Tensor | None = None,
     box: Sequence[int] | None = None,
-    ndc: bool = False,
     chunk: int = 2**14,
-    colour_eps: float = 1e-4,
-    split_colour: bool | None = None,
     supersample: int = 1,
-    contraction_box: Float[Tensor, "2 3"] | None = None,
 ) -> dict[str, Tensor]:
     """Render a whole image, a box ``(u0, v0, u1, v1)`` (half-open pixel indices), or a pixel subset.
 
@@ -361,12 +347,11 @@ def render_image(
     ``supersample=S`` > 1 renders S x S rays per pixel on a stratified grid (offsets ``(k + 0.5) / S``) and
     averages every map: the field's box-filtered area integral over the pixel, for a view whose pixels are
     coarser than the field's (the cross-check's frames). A field trained on area-integrated views (anti-aliased
-    renders, or ``train_field(pixel_jitter=True)``) already holds the pixel integral at each centre: filtering
+    renders, or training with ``pixel_jitter``) already holds the pixel integral at each centre: filtering
     it again blurs (default scene: 27.1 dB at 1 ray, 26.3 at 4 x 4). Colour is averaged as composited (in the
     images' sRGB values, as backgrounds are composited).
-    ``background`` is a colour (3,) or a full (H, W, 3) image (indexed at the rendered pixels). With ``ndc``
-    the rays are mapped to NDC (near plane ``near``) and sampled on t ∈ [0, 1] without AABB. With
-    ``contraction_box`` (a whole-scene field) the rays are sampled out to ``far`` as :func:`render_rays` says.
+    ``settings`` as :class:`RenderSettings` says (its ``background`` may be a full (H, W, 3) image, ``ndc`` maps
+    the rays to NDC).
 
     Returns maps shaped (H, W, ...) for a full image, (h, w, ...) for a box (plus ``box``), (P, ...) for
     pixels: ``rgb``, ``opacity``, ``depth`` (distance along the ray), ``zdepth`` (camera z-depth) and the
@@ -388,17 +373,13 @@ def render_image(
     supersample = int(supersample)
     if supersample < 1:
         raise ValueError(f"supersample={supersample} must be an integer >= 1 (rays per pixel along each axis)")
-    kw = dict(near=near, far=far, aabb=aabb, n_samples=n_samples, n_importance=n_importance,
-              field_fn_fine=field_fn_fine, occupancy=occupancy, background=background,
-              raw_noise_std=raw_noise_std, early_stop_eps=early_stop_eps, ndc=ndc, chunk=chunk,
-              colour_eps=colour_eps, split_colour=split_colour, contraction_box=contraction_box)
     if supersample == 1:
         if pix is None:
             o, d = pixel_rays(K, c2w)
             o, d = o.reshape(-1, 3), d.reshape(-1, 3)
         else:
             o, d = pixel_rays(K, c2w, pixels=pix.to(c2w.dtype) + 0.5)
-        res = _render_flat(field_fn, K, c2w, o, d, pix, **kw)
+        res = _render_flat(field_fn, K, c2w, o, d, pix, settings, chunk)
     else:
         if pix is None:
             grid = pixel_grid(K, dtype=c2w.dtype, device=c2w.device).reshape(-1, 2) - 0.5
@@ -409,7 +390,7 @@ def render_image(
             off = torch.tensor([(k % supersample + 0.5) / supersample, (k // supersample + 0.5) / supersample],
                                dtype=c2w.dtype)
             o, d = pixel_rays(K, c2w, pixels=grid + off.to(grid.device))
-            for key, v in _render_flat(field_fn, K, c2w, o, d, pix, **kw).items():
+            for key, v in _render_flat(field_fn, K, c2w, o, d, pix, settings, chunk).items():
                 v = v.float() if v.dtype == torch.bool else v
                 acc[key] = acc[key] + v if key in acc else v
         n = float(supersample * supersample)
@@ -423,13 +404,12 @@ def render_image(
 
 
 def _render_flat(
-    field_fn: FieldFn, K: Intrinsics, c2w: Tensor, o: Tensor, d: Tensor, pix: Tensor | None, *, near: float,
-    far: float, aabb: Tensor | None, n_samples: int, n_importance: int, field_fn_fine: FieldFn | None,
-    occupancy: OccupancyGrid | None, background: Tensor | None, raw_noise_std: float, early_stop_eps: float,
-    ndc: bool, chunk: int, colour_eps: float, split_colour: bool | None, contraction_box: Tensor | None = None,
+    field_fn: FieldFn, K: Intrinsics, c2w: Tensor, o: Tensor, d: Tensor, pix: Tensor | None, settings: RenderSettings,
+    chunk: int,
 ) -> dict[str, Tensor]:
-    """Flat (P, ...) maps of the rays ``(o, d)`` through pixels ``pix`` (None: every pixel, row-major)."""
-    bg = None
+    """Flat (P, ...) maps of the rays ``(o, d)`` through pixels ``pix`` (None: every pixel, row-major), rendered
+    ``chunk`` rays at a time."""
+    bg, background = None, settings.background
     if background is not None:
         background = torch.as_tensor(background)
         if background.shape == (3,):
@@ -441,20 +421,27 @@ def _render_flat(
             raise ValueError(
                 f"background must be (3,) or the image's (H, W, 3) = {(K.height, K.width, 3)}, got {tuple(background.shape)}"
             )
-    view_dirs = None
-    ray_near, ray_far, box_aabb = near, far, aabb
-    if ndc:
+    view_dirs, ray_d = None, d
+    rs = replace(settings, background=bg, ndc=False)
+    if settings.ndc:
         view_dirs = d
-        o, d = ndc_rays(K, o, d, near=near)
-        ray_near, ray_far, box_aabb = 0.0, 1.0, None
-    out = render_rays(
-        o, d, field_fn, near=ray_near, far=ray_far, aabb=box_aabb, n_samples=n_samples, n_importance=n_importance,
-        field_fn_fine=field_fn_fine, occupancy=occupancy, background=bg, raw_noise_std=raw_noise_std,
-        early_stop_eps=early_stop_eps, view_dirs=view_dirs, chunk=chunk, colour_eps=colour_eps,
-        split_colour=split_colour, contraction_box=contraction_box,
-    )
+        o, ray_d = ndc_rays(K, o, d, near=settings.near)
+        rs = replace(rs, near=0.0, far=1.0, aabb=None)
+    R = o.shape[0]
+    if R <= chunk:
+        out = render_rays(o, ray_d, field_fn, rs, view_dirs=view_dirs)
+    else:
+        per_ray = dict(near=rs.near, far=rs.far, background=rs.background, view_dirs=view_dirs)
+        pieces = {k: _split(v, R, chunk) for k, v in per_ray.items()}
+        outs = []
+        for i, (oc, dc) in enumerate(zip(o.split(chunk), ray_d.split(chunk))):
+            per = {k: (p[i] if p is not None else per_ray[k]) for k, p in pieces.items()}
+            vd = per.pop("view_dirs")
+            outs.append(render_rays(oc, dc, field_fn, replace(rs, **per), view_dirs=vd))
+        out = {k: (sum(x[k] for x in outs) if k.startswith("n_evals") else torch.cat([x[k] for x in outs], dim=0))
+               for k in outs[0]}
     # z-depth: ray distance times the cosine between the unit ray and the camera's viewing axis (-z).
-    if not ndc:
+    if not settings.ndc:
         cos = -(d @ c2w[:3, 2].to(d))
         out["zdepth"] = out["depth"] * cos
     return out
