@@ -435,7 +435,7 @@ def test_fidelity_metrics():
 
 @needs_ad
 def test_optimize_texture_makes_the_object_redder():
-    from codesign.crosscheck.texture_opt import optimize_texture
+    from codesign.crosscheck.texture_opt import TexturePenalty, TextureSchedule, optimize_texture
 
     frames = _frames(2, size=24)
     blueish = np.full((16, 16, 3), [0.45, 0.35, 0.5], np.float32)
@@ -444,9 +444,9 @@ def test_optimize_texture_makes_the_object_redder():
         return -(prob * mask).sum() / mask.sum()
 
     seen = []
-    after, hist = optimize_texture(
-        _quad(), blueish, frames, _redness, loss_fn, steps=4, lr=0.1, budget_lambda=0.1, spp=2, delta_scale=4, callback=seen.append
-    )
+    after, hist = optimize_texture(_quad(), blueish, frames, _redness, loss_fn,
+                                   TextureSchedule(steps=4, lr=0.1, spp=2, delta_scale=4, callback=seen.append),
+                                   penalty=TexturePenalty(budget_lambda=0.1))
     assert len(hist) == 4 and seen == hist
     assert hist[0]["delta_rms"] == 0.0  # zero-initialised change: step 0 renders the original texture
     assert hist[-1]["task"] < hist[0]["task"]

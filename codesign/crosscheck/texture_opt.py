@@ -13,10 +13,11 @@ whatever the resolution it is sampled at) and added in sRGB:
 
     loss = loss_fn(prob, masks) + budget_lambda * mean(up(delta)^2) + delta_e_lambda * mean(dE2000(texture, texture_after))
 
-or, with ``budget=`` (the NeRF backend's :class:`~codesign.optim.constraints.Budget`), ``loss_fn + budget(before,
-after composites)``, where ``before`` renders the unchanged texture with the same Monte Carlo seed.  The
-expectation over transformations can match the NeRF backend's too: ``batch_frames`` random (frame, pose
-variant) pairs per step, ``pose_variants`` cached object-pose jitters per frame, ``photometric`` colour jitter.
+or, with ``TexturePenalty(budget=...)`` (the NeRF backend's :class:`~codesign.optim.constraints.Budget`),
+``loss_fn + budget(before, after composites)``, where ``before`` renders the unchanged texture with the same Monte
+Carlo seed.  The expectation over transformations can match the NeRF backend's too (:class:`TextureEOT`):
+``batch_frames`` random (frame, pose variant) pairs per step, ``pose_variants`` cached object-pose jitters per
+frame, ``photometric`` colour jitter.
 
 Gradient modes (:data:`GradMode`):
 
@@ -34,6 +35,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, Literal, assert_never
 
 import numpy as np
@@ -49,7 +51,8 @@ from codesign.crosscheck.mitsuba import has_ad_variant, mesh_texture, mitsuba_mo
 from codesign.data.types import Frame
 from codesign.geometry.camera import Intrinsics
 
-__all__ = ["GradMode", "DifferentiableRender", "composite_srgb", "upsample_delta", "optimize_texture"]
+__all__ = ["GradMode", "DifferentiableRender", "composite_srgb", "upsample_delta", "optimize_texture",
+           "TextureSchedule", "TexturePenalty", "TextureEOT"]
 
 GradMode = Literal["unbiased", "replay"]
 
@@ -171,66 +174,86 @@ def upsample_delta(delta: Tensor, size: tuple[int, int]) -> Tensor:
     return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
 
 
+@dataclass(frozen=True)
+class TextureSchedule:
+    """:func:`optimize_texture`'s optimiser, renders and parametrisation."""
+
+    steps: int = 50
+    """Adam iterations."""
+    lr: float = 0.02
+    """Adam's learning rate (sRGB units per step)."""
+    spp: int = 8
+    """Samples per pixel per render (each step uses fresh seeds)."""
+    delta_scale: int = 8
+    """The change lives at ``1/delta_scale`` of the optimised texture's resolution."""
+    seed: int = 0
+    """Base seed of the Monte Carlo renders (and of the frame, pose and colour draws)."""
+    callback: Callable[[dict], None] | None = None
+    """Called with each step's (read-only) history record."""
+
+
+@dataclass(frozen=True)
+class TexturePenalty:
+    """What :func:`optimize_texture` adds to the task loss for the size of the change."""
+
+    budget_lambda: float = 1.0
+    """Weight of ``mean(up(delta)^2)``."""
+    delta_e_lambda: float = 0.0
+    """Weight of the mean CIEDE2000 between the texture before and after."""
+    budget: Callable[[Any], dict] | None = None
+    """The NeRF backend's budget instead of the two weights (a :class:`codesign.optim.constraints.Budget`, e.g.
+    ``codesign.pipeline.make_budget(scene)``): it gets ``BudgetInputs(delta = the composites' change on object
+    pixels (N, 3), before, after (B, H, W, 3), mask)``, where ``before`` is the unchanged texture rendered with
+    the same seed (common random numbers, so render noise is not counted as change)."""
+
+
+@dataclass(frozen=True)
+class TextureEOT:
+    """:func:`optimize_texture`'s expectation over transformations (the NeRF backend's, by default none)."""
+
+    batch_frames: int = 0
+    """Render this many randomly drawn (frame, pose variant) pairs per step (0: all of them)."""
+    photometric: Callable[[Tensor, torch.Generator], Tensor] | None = None
+    """Colour jitter of the composites, ``photometric(x (B, 3, H, W), generator)`` (e.g.
+    :class:`codesign.optim.problem.PhotometricJitter`), drawn from a generator seeded by ``seed``."""
+    pose_variants: int = 1
+    """Renders per frame: the frame itself and ``pose_variants - 1`` copies with a random object-pose jitter (the
+    target is then the render's alpha > 0.5), the expectation over poses the NeRF backend's cache uses."""
+    pose_jitter_deg: float = 0.0
+    """Rotation jitter of the pose variants (degrees)."""
+    pose_jitter_m: float = 0.0
+    """Translation jitter of the pose variants (metres)."""
+
+
 def optimize_texture(
     mesh: trimesh.Trimesh,
     texture: Image.Image | np.ndarray | Tensor | None,
     frames: Sequence[Frame],
     estimator: Callable[[Tensor], Tensor],
     loss_fn: Callable[[Tensor, Tensor], Tensor],
+    schedule: TextureSchedule = TextureSchedule(),
     *,
-    steps: int = 50,
-    lr: float = 0.02,
-    budget_lambda: float = 1.0,
-    spp: int = 8,
-    light: str = "uniform",
-    delta_scale: int = 8,
-    delta_e_lambda: float = 0.0,
-    max_texture_size: int = 512,
-    integrator: Literal["direct", "path", "prb"] = "direct",
-    seed: int = 0,
-    callback: Callable[[dict], None] | None = None,
-    budget: Callable[[Any], dict] | None = None,
-    batch_frames: int = 0,
-    photometric: Callable[[Tensor, torch.Generator], Tensor] | None = None,
-    pose_variants: int = 1,
-    pose_jitter_deg: float = 0.0,
-    pose_jitter_m: float = 0.0,
+    penalty: TexturePenalty = TexturePenalty(),
+    eot: TextureEOT = TextureEOT(),
 ) -> tuple[Tensor, list[dict]]:
-    """Adam on a smooth texture change, rendered by Mitsuba, so that ``estimator`` succeeds on ``frames``.
+    """Adam on a smooth texture change, rendered by Mitsuba (``direct`` integrator, the training light), so that
+    ``estimator`` succeeds on ``frames``.
 
     Args:
         mesh: UV-mapped mesh; ``texture`` None takes the mesh's own image.
-        texture: sRGB texture (any form :func:`~codesign.crosscheck.mitsuba.texture_array` takes).
+        texture: sRGB texture (any form :func:`~codesign.crosscheck.mitsuba.texture_array` takes), optimised at
+            most at 512 px an edge; the returned texture has the input's full resolution.
         frames: scene frames (background, K, obj2cam, GT mask); every step renders all of them.
         estimator: frozen torch callable, (B, 3, H, W) sRGB in [0, 1] -> (B, H, W) probability.
         loss_fn: ``loss_fn(prob (B, H, W), mask (B, H, W)) -> scalar`` task loss (lower is better).
-        steps, lr: Adam iterations and learning rate (sRGB units per step).
-        budget_lambda: weight of ``mean(up(delta)^2)``; ``delta_e_lambda``: weight of the mean CIEDE2000.
-        spp: samples per pixel per render (each step uses fresh seeds).
-        light: named light to optimise under (default the training light).
-        delta_scale: the change lives at ``1/delta_scale`` of the optimised texture's resolution.
-        max_texture_size: the texture is optimised at most at this edge (renders of small images cannot
-            resolve more); the returned texture has the input's full resolution.
-        integrator: Mitsuba integrator of the differentiable renders.
-        seed: base seed of the Monte Carlo renders.
-        callback: called with each step's (read-only) history record.
-        budget: the NeRF backend's budget instead of ``budget_lambda``/``delta_e_lambda`` (a
-            :class:`codesign.optim.constraints.Budget`, e.g. ``codesign.pipeline.make_budget(scene)``): it gets
-            ``BudgetInputs(delta = the composites' change on object pixels (N, 3), before, after (B, H, W, 3),
-            mask)``, where ``before`` is the unchanged texture rendered with the same seed (common random
-            numbers, so render noise is not counted as change).
-        batch_frames: render this many randomly drawn (frame, pose variant) pairs per step (0: all of them).
-        photometric: colour jitter of the composites, ``photometric(x (B, 3, H, W), generator)`` (e.g.
-            :class:`codesign.optim.problem.PhotometricJitter`), drawn from a generator seeded by ``seed``.
-        pose_variants: renders per frame: the frame itself and ``pose_variants - 1`` copies with a random
-            object-pose jitter (``pose_jitter_deg``, ``pose_jitter_m``; the target is then the render's alpha
-            > 0.5), the expectation over poses the NeRF backend's cache uses.
+        schedule, penalty, eot: see :class:`TextureSchedule`, :class:`TexturePenalty`, :class:`TextureEOT`.
 
     Returns:
         ``(texture_after (H, W, 3) float32 sRGB at the input's resolution, history)``, one history dict per step
         with ``step``, ``loss``, ``task``, ``budget``, ``delta_e``, ``delta_rms``, ``iou`` (prob > 0.5 vs masks).
     """
     _require_ad()
+    steps, delta_scale, seed, pose_variants = schedule.steps, schedule.delta_scale, schedule.seed, eot.pose_variants
     if steps < 0:
         raise ValueError(f"steps={steps} must be >= 0")
     if len(frames) == 0:
@@ -239,11 +262,11 @@ def optimize_texture(
         raise ValueError(f"delta_scale={delta_scale} must be >= 1")
     source = mesh_texture(mesh) if texture is None else texture
     full = torch.from_numpy(texture_array(source))
-    base = torch.from_numpy(texture_array(source, max_size=max_texture_size))
+    base = torch.from_numpy(texture_array(source, max_size=512))  # small renders cannot resolve more
     H, W = base.shape[:2]
     delta = torch.zeros((max(1, -(-H // delta_scale)), max(1, -(-W // delta_scale)), 3), requires_grad=True)
-    if pose_variants < 1 or batch_frames < 0:
-        raise ValueError(f"pose_variants={pose_variants} must be >= 1 and batch_frames={batch_frames} >= 0")
+    if pose_variants < 1 or eot.batch_frames < 0:
+        raise ValueError(f"pose_variants={pose_variants} must be >= 1 and batch_frames={eot.batch_frames} >= 0")
     if any(tuple(f.mask.shape) != (f.K.height, f.K.width) or tuple(f.background.shape) != (f.K.height, f.K.width, 3) for f in frames):
         raise ValueError("every frame's mask (H, W) and background (H, W, 3) must match its K.height x K.width")
     if len({tuple(f.mask.shape) for f in frames}) != 1:
@@ -255,8 +278,9 @@ def optimize_texture(
     renderers, backgrounds, targets = [], [], []
     for f in frames:
         for v in range(pose_variants):
-            pose = f.obj2cam if v == 0 else jitter_pose(f.obj2cam.to(torch.float64), pose_jitter_deg, pose_jitter_m, gen)
-            r = DifferentiableRender(mesh, f.K, pose, texture_shape=(H, W), light=light, spp=spp, integrator=integrator)
+            pose = f.obj2cam if v == 0 else jitter_pose(f.obj2cam.to(torch.float64), eot.pose_jitter_deg,
+                                                        eot.pose_jitter_m, gen)
+            r = DifferentiableRender(mesh, f.K, pose, texture_shape=(H, W), spp=schedule.spp)
             if v == 0:
                 target = (f.mask.to(torch.float32) > 0.5).to(torch.float32)
             else:  # the jittered pose's silhouette: the render's coverage
@@ -266,9 +290,9 @@ def optimize_texture(
             backgrounds.append(f.background.to(torch.float32))
             targets.append(target)
     n_views = len(renderers)
-    k = n_views if batch_frames == 0 else min(batch_frames, n_views)
+    k = n_views if eot.batch_frames == 0 else min(eot.batch_frames, n_views)
     lin_base = srgb_to_linear(base)
-    optim = torch.optim.Adam([delta], lr=lr)
+    optim = torch.optim.Adam([delta], lr=schedule.lr)
     history: list[dict] = []
     for step in range(steps):
         optim.zero_grad(set_to_none=True)
@@ -276,7 +300,7 @@ def optimize_texture(
         seeds = [seed * 1_000_003 + step * n_views + i for i in pick]
         masks = torch.stack([targets[i] for i in pick])
         befores = None
-        if budget is not None:
+        if penalty.budget is not None:
             # Before the differentiable renders: Mitsuba's backward pass reads the scene's texture parameter
             # as it is at backward time, so it must hold the changed (grad-enabled) texture last.
             with torch.no_grad():
@@ -286,23 +310,23 @@ def optimize_texture(
         lin = srgb_to_linear(tex)
         comps = torch.stack([composite_srgb(renderers[i](lin, seed=sd), backgrounds[i]) for i, sd in zip(pick, seeds)])
         x = comps.permute(0, 3, 1, 2)
-        if photometric is not None:
-            x = photometric(x, gen)
+        if eot.photometric is not None:
+            x = eot.photometric(x, gen)
         prob = estimator(x)
         if prob.shape != masks.shape:
             raise ValueError(f"estimator must return (B, H, W) probabilities {tuple(masks.shape)}, got {tuple(prob.shape)}")
         task = loss_fn(prob, masks)
         if befores is not None:
             sel = masks > 0.5
-            terms = budget(BudgetInputs(delta=(comps - befores)[sel], before=befores, after=comps, mask=masks))
+            terms = penalty.budget(BudgetInputs(delta=(comps - befores)[sel], before=befores, after=comps, mask=masks))
             size = terms["total"]
             de = terms.get("delta_e", torch.zeros(()))
             loss = task + size
             budget_value = size
         else:
             budget_value = up.square().mean()
-            de = delta_e2000_rgb(base, tex).mean() if delta_e_lambda > 0 else torch.zeros(())
-            loss = task + budget_lambda * budget_value + delta_e_lambda * de
+            de = delta_e2000_rgb(base, tex).mean() if penalty.delta_e_lambda > 0 else torch.zeros(())
+            loss = task + penalty.budget_lambda * budget_value + penalty.delta_e_lambda * de
         if not torch.isfinite(loss):
             raise FloatingPointError(f"texture optimisation: loss is {float(loss)} at step {step}")
         loss.backward()
@@ -319,8 +343,8 @@ def optimize_texture(
             "iou": float(np.mean(ious)),
         }
         history.append(record)
-        if callback is not None:
-            callback(dict(record))
+        if schedule.callback is not None:
+            schedule.callback(dict(record))
     with torch.no_grad():
         after = (full + upsample_delta(delta.detach(), tuple(full.shape[:2]))).clamp(0.0, 1.0)
     return after.to(torch.float32), history
