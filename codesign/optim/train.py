@@ -58,13 +58,6 @@ __all__ = ["TrainResult", "train_field", "dataset_rays", "TrainSchedule", "RaySe
 _BCE_EPS = 1e-5
 # PSNR of a perfect batch would be +inf; the MSE is floored at this value (PSNR 100 dB) for logging.
 _MSE_FLOOR = 1e-10
-# Early ray termination threshold on transmittance in training and in the result's renders.
-_EARLY_STOP_EPS = 1e-4
-# Share of the occupancy grid's cells re-evaluated per update.
-_OCCUPANCY_FRACTION = 0.25
-# Weight of the appearance transforms' penalty (toy ball, 16 views at 0.65-1.1x brightness: 0, 1e-3, 1e-2 fit the
-# training views at 33.2 / 33.2 / 33.1 dB and a held-out view at the mean brightness at 25.4 / 25.4 / 25.7 dB).
-_APPEARANCE_PENALTY = 1e-2
 
 
 @dataclass(frozen=True)
@@ -76,8 +69,7 @@ class TrainSchedule:
     max_seconds: float | None = None
     """Seconds of training (callbacks excluded)."""
     lr: float | None = None
-    """Field learning rate; ``None``: ``field.default_lr`` if the field has one, else 1e-2 (grid fields; NeRF's
-    MLP wants 5e-4)."""
+    """Field learning rate; ``None``: the field's ``default_lr``, else 1e-2 (grid fields; NeRF's MLP wants 5e-4)."""
     lr_decay: float = 0.1
     """Factor every learning rate reaches at the end (exponential schedule)."""
     adam_betas: tuple[float, float] = (0.9, 0.99)
@@ -115,7 +107,7 @@ class RaySettings:
 
 @dataclass(frozen=True)
 class OccupancySettings:
-    """:func:`train_field`'s occupancy grid (``resolution``³, EMA-updated from ``field.density``)."""
+    """:func:`train_field`'s occupancy grid (EMA-updated from ``field.density``, a quarter of its cells per update)."""
 
     enabled: bool = True
     """Use an occupancy grid (never in NDC mode)."""
@@ -141,16 +133,16 @@ class LossSettings:
     NeRF-W's per-image appearance: ``(I + A_i) c + b_i`` on the object's colour, the background left alone;
     zero-initialised, trained at ``lr`` and centred over the images after every step, so the field's own
     colours are the images' mean appearance), for views whose exposure or light differs image to image; its
-    penalty is weighted 1e-2 (0 / 1e-3 / 1e-2 measured alike; 26.9 and 25.1 dB without transforms). The result's
-    ``appearance`` holds the transforms; the field renders without them (``render_kwargs`` do not apply them)."""
+    penalty is weighted 1e-2 (toy ball, 16 views at 0.65-1.1x brightness: 0, 1e-3, 1e-2 fit the training views at
+    33.2 / 33.2 / 33.1 dB and a held-out view at the mean brightness at 25.4 / 25.4 / 25.7 dB; 26.9 and 25.1 dB
+    without transforms). The result's ``appearance`` holds the transforms; the field renders without them."""
     depth_prior_weight: float = 0.0
     """Weight of the scale- and shift-invariant depth loss (:class:`~codesign.optim.priors.DepthPriorLoss`: the
     rendered z-depth against the dataset's depth maps, one least-squares scale and shift per image and batch, on
     pixels with depth and, with masks, on the object); needs ``dataset.depths``."""
     distortion_weight: float = 0.0
-    """A contracted (whole-scene) field only: weight of mip-NeRF 360's distortion loss
-    (:func:`codesign.render.contraction.distortion_loss`, in the sampler's normalised ray coordinate) on the last
-    pass's weights."""
+    """Weight of mip-NeRF 360's distortion loss (:func:`codesign.render.contraction.distortion_loss`, in the
+    sampler's normalised ray coordinate) on the last pass's weights; a contracted (whole-scene) field only."""
 
 
 @dataclass(frozen=True)
@@ -164,8 +156,7 @@ class TrainHooks:
     ``pixels``, ``origins``, ``dirs`` (after ``ray_transform``) and ``mask``/``depth`` when the dataset has them;
     ``outputs`` is :func:`render_rays`'s dict plus ``zdepth``."""
     extra_param_groups: Sequence[dict[str, Any]] = ()
-    """Adam parameter groups (dicts with ``params`` and ``lr``, optionally their own ``lr_decay``) trained
-    alongside."""
+    """Adam parameter groups trained alongside (dicts with ``params``, ``lr`` and optionally their ``lr_decay``)."""
     ray_transform: nn.Module | Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
     """``(view_idx (B,), origins (B, 3), dirs (B, 3)) -> (origins, dirs)``, applied to every batch before
     rendering (pose refinement); if it is an ``nn.Module`` its state is checkpointed."""
@@ -197,11 +188,10 @@ def train_settings(**flat: Any) -> dict[str, Any]:
     """:func:`train_field`'s settings keywords from flat names: each a settings field (``batch_rays=256``,
     ``seed=1``, ``callbacks=...``), the occupancy grid's as ``occupancy`` (``enabled``) and ``occupancy_<field>``;
     for callers that pass training keywords through (:func:`codesign.pose.joint.train_joint`)."""
-    unknown = sorted(set(flat) - set(_FLAT))
-    if unknown:
-        raise TypeError(f"train_settings: unknown training keyword(s) {', '.join(unknown)}")
     grouped: dict[str, dict[str, Any]] = {}
     for key, value in flat.items():
+        if key not in _FLAT:
+            raise TypeError(f"train_settings: unknown training keyword {key!r}")
         group, name = _FLAT[key]
         grouped.setdefault(group, {})[name] = value
     return {group: _GROUPS[group](**kw) for group, kw in grouped.items()}
@@ -342,22 +332,18 @@ def train_field(
     contraction_box = None
     if contraction is not None and dataset.ndc:
         raise ValueError("train_field: a contracted (whole-scene) field cannot train on NDC (forward-facing) views")
+    ray_near, use_occ = 0.0, occupancy.enabled and not dataset.ndc
     if dataset.ndc:
-        aabb = None
-        ray_near, ray_far = 0.0, 1.0
-        use_occ = False
+        aabb, ray_far = None, 1.0
     elif contraction is not None:  # the whole scene, contracted: no box to clip to, no ray misses
         contraction_box = torch.as_tensor(field.aabb, dtype=torch.float32, device=device)
-        aabb = None
-        ray_near, ray_far = 0.0, FAR_BOX_SIDES * float((contraction_box[1] - contraction_box[0]).max())
-        use_occ = occupancy.enabled
+        aabb, ray_far = None, FAR_BOX_SIDES * float((contraction_box[1] - contraction_box[0]).max())
     else:
         aabb = dataset.aabb if dataset.aabb is not None else getattr(field, "aabb", None)
         if aabb is None:
             raise ValueError("train_field: neither dataset.aabb nor field.aabb is set; give the scene's box")
         aabb = torch.as_tensor(aabb, dtype=torch.float32, device=device)
-        ray_near, ray_far = 0.0, 1e6
-        use_occ = occupancy.enabled
+        ray_far = 1e6
         # A ray that misses the box shows the background whatever the field is: no learning signal. Such rays
         # are not drawn (on object scenes that is most pixels: 70-85% of the default scene's views).
         _, _, hit = ray_aabb(rays["origins"], rays["dirs"], aabb)
@@ -367,7 +353,7 @@ def train_field(
     use_distortion = contraction_box is not None and losses.distortion_weight > 0
     step_render = RenderSettings(near=ray_near, far=ray_far, aabb=aabb, n_samples=sampling.n_samples,
                                  n_importance=sampling.n_importance, raw_noise_std=sampling.raw_noise_std,
-                                 early_stop_eps=_EARLY_STOP_EPS, contraction_box=contraction_box)
+                                 contraction_box=contraction_box)  # early termination at the default 1e-4
     if use_occ and contraction is not None:
         grid = OccupancyGrid(contraction_box, occupancy.resolution, decay=occupancy.decay,
                              contraction=contraction).to(device)
@@ -454,7 +440,7 @@ def train_field(
             g["lr"] = b * g.get("lr_decay", schedule.lr_decay) ** prog
         occ_active = grid is not None and step >= occupancy.warmup
         if occ_active and (step - occupancy.warmup) % occupancy.every == 0:
-            grid.update(field.density, fraction=_OCCUPANCY_FRACTION, generator=gen)
+            grid.update(field.density, fraction=0.25, generator=gen)
 
         idx = torch.randint(0, P, (sampling.batch_rays,), generator=gen, device=device)
         batch = {k: v[idx] for k, v in rays.items()}
@@ -503,7 +489,7 @@ def train_field(
             s_ray = sampler_coordinate(out["t"], o, d, near=b_near, far=b_far, box=contraction_box)
             terms["distortion"] = losses.distortion_weight * distortion_loss(s_ray, out["weights"])
         if appearance is not None:
-            terms["appearance"] = _APPEARANCE_PENALTY * appearance.penalty()
+            terms["appearance"] = 1e-2 * appearance.penalty()  # LossSettings.appearance_embedding's measurements
         if depth_prior is not None:
             terms["depth_prior"] = depth_prior(batch, out)
         for i, fn in enumerate(hooks.extra_losses):
@@ -550,8 +536,8 @@ def train_field(
     field.eval()
     render_kwargs: dict[str, Any] = dict(
         near=(1.0 if dataset.ndc else ray_near), far=(1.0 if dataset.ndc else ray_far), aabb=aabb,
-        n_samples=sampling.n_samples, n_importance=sampling.n_importance, field_fn_fine=None, occupancy=grid,
-        background=background, ndc=dataset.ndc, early_stop_eps=_EARLY_STOP_EPS,
+        n_samples=sampling.n_samples, n_importance=sampling.n_importance, occupancy=grid,
+        background=background, ndc=dataset.ndc, early_stop_eps=step_render.early_stop_eps,
     )
     if contraction_box is not None:
         render_kwargs["contraction_box"] = contraction_box

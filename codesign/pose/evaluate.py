@@ -234,7 +234,7 @@ def test_time_optimize(
     """
     if init_c2w.shape != (len(views), 4, 4):
         raise ValueError(f"test_time_optimize: init_c2w must be ({len(views)}, 4, 4), got {tuple(init_c2w.shape)}")
-    kw = {k: v for k, v in dict(render_kw or {}).items() if k not in ("background", "ndc", "field_fn_fine", "occupancy")}
+    kw = {k: v for k, v in dict(render_kw or {}).items() if k not in ("background", "ndc", "occupancy")}
     bg = torch.tensor(views.background, dtype=init_c2w.dtype)
     boxes = None
     if views.masks is not None and dilate is not None:

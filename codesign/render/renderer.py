@@ -11,8 +11,8 @@ and colours are scattered back into the dense (R, S) layout (zeros where dropped
 (bounds, samples, occupancy, background, thresholds) are one frozen :class:`RenderSettings`. A field that exposes ``feature(x) -> (sigma, feat)`` and
 ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes instead: densities of the kept samples, then
 colours only where the compositing weight exceeds ``colour_eps`` (see :func:`render_rays`). With
-``n_importance > 0`` a fine pass resamples by inverse CDF of the coarse weights (``field_fn_fine`` or the same
-field) and both results are returned.
+``n_importance > 0`` a fine pass of the same field resamples by inverse CDF of the coarse weights and both
+results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
 distances ``t`` and the masks are not differentiated.
@@ -65,8 +65,6 @@ class RenderSettings:
     """Stratified (coarse) samples per ray."""
     n_importance: int = 0
     """Extra fine samples per ray: a second pass resamples by inverse CDF of the coarse weights."""
-    field_fn_fine: FieldFn | None = None
-    """Field of the fine pass (``None``: the same field)."""
     occupancy: OccupancyGrid | None = None
     """Samples in this grid's empty cells are not evaluated."""
     background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | Float[Tensor, "H W 3"] | None = None
@@ -257,7 +255,7 @@ def render_rays(
     Args:
         origins, dirs: (R, 3) rays; ``dirs`` need not be unit (NDC rays are not), distances are in units of
             ``|dirs|``.
-        field_fn: the radiance field callable (coarse field when ``n_importance > 0``).
+        field_fn: the radiance field callable (both passes when ``n_importance > 0``).
         settings: bounds, samples, occupancy, background, thresholds (not ``ndc``: map the rays first).
         view_dirs: unit directions given to the field (defaults to normalised ``dirs``; NDC passes the
             original world directions).
@@ -274,8 +272,7 @@ def render_rays(
         raise ValueError(f"origins and dirs must both be (R, 3), got {tuple(origins.shape)}, {tuple(dirs.shape)}")
     if settings.ndc:
         raise ValueError("render_rays: ndc=True needs the camera (render_image), or rays mapped by ndc_rays first")
-    near, far, n_samples, colour_eps, split_colour = (settings.near, settings.far, settings.n_samples,
-                                                       settings.colour_eps, settings.split_colour)
+    near, far, n_samples, split_colour = settings.near, settings.far, settings.n_samples, settings.split_colour
     if view_dirs is None:
         view_dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
     if settings.contraction_box is None:
@@ -292,7 +289,7 @@ def render_rays(
         if split_colour and not splits_colour(fn):
             raise ValueError("render_rays: split_colour=True needs a field with feature(x) and rgb(x, d, feat) methods")
         if split_colour or (split_colour is None and splits_colour(fn)):
-            return _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=colour_eps, **common)
+            return _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=settings.colour_eps, **common)
         sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
         return sig, col, n, n
 
@@ -305,8 +302,7 @@ def render_rays(
         t_extra = sample_pdf(t, out["weights"].detach(), settings.n_importance, deterministic=not perturb,
                              generator=generator)
         t = merge_bins(t, t_extra)
-        fine = settings.field_fn_fine if settings.field_fn_fine is not None else field_fn
-        sigma, rgb, n_fine, n_col_fine = evaluate(fine, t)
+        sigma, rgb, n_fine, n_col_fine = evaluate(field_fn, t)
         coarse = out
         out = composite(sigma, rgb, t, background=settings.background)
         result = {
