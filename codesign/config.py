@@ -323,6 +323,9 @@ class OptimizeCfg:
     balance_parts: bool = False
     """BCE loss: average its inside term over each part of the target (each word of a text target) and then
     over the parts, so a small word weighs as much as a large one; off: over all target pixels at once."""
+    part_softmax: Float = Field(0.0, ge=0)
+    """With ``balance_parts``: τ > 0 (nats) replaces the mean over parts by the soft maximum
+    τ·log mean exp(L_part / τ), leaning toward the worst-found word; 0: the plain mean."""
     batch_frames: Int = Field(4, ge=1)
     """Frames per step (expectation over transformations)."""
     max_train_frames: Int = Field(0, ge=0)

@@ -135,7 +135,8 @@ def part_labels(target: Float[Tensor, "b h w"]) -> Int[Tensor, "b h w"]:
 
 def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
              reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None,
-             valid: Tensor | None = None, parts: Int[Tensor, "b h w"] | None = None) -> Tensor:
+             valid: Tensor | None = None, parts: Int[Tensor, "b h w"] | None = None,
+             part_softmax: float = 0.0) -> Tensor:
     """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
 
     ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
@@ -143,7 +144,8 @@ def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp
     averages over those outside the target, so its weight does not shrink with the frame's area.
     ``parts`` (B, H, W) labels (:func:`part_labels`): the inside term is then the mean over each image's parts
     of the mean over each part's pixels, so a small word weighs as much as a large one (a text target
-    succeeds only when every word is found).
+    succeeds only when every word is found). ``part_softmax`` τ > 0 then replaces that mean by the soft maximum
+    ``τ·log mean_k exp(L_k / τ)`` (in nats), which leans toward the worst-found part.
     """
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
@@ -159,8 +161,16 @@ def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp
         sums = torch.zeros(lab.shape[0], k, dtype=prob.dtype, device=prob.device).scatter_add(1, lab, -lp.flatten(1))
         counts = torch.zeros_like(sums).scatter_add(1, lab, torch.ones_like(lp.flatten(1)))
         sums, counts = sums[:, 1:], counts[:, 1:]
-        present = (counts > 0).to(prob.dtype)
-        inside = (sums / counts.clamp_min(1.0) * present).sum(1) / present.sum(1).clamp_min(1.0)
+        present = counts > 0
+        per_part = sums / counts.clamp_min(1.0)
+        if part_softmax > 0:  # τ·log mean_k exp(L_k / τ): between the mean (τ → ∞) and the worst part (τ → 0)
+            z = torch.where(present, per_part / part_softmax, torch.full_like(per_part, torch.finfo(prob.dtype).min))
+            n = present.sum(1)
+            inside = part_softmax * (torch.logsumexp(z, 1) - torch.log(n.clamp_min(1).to(prob.dtype)))
+            inside = torch.where(n > 0, inside, torch.zeros_like(inside))
+        else:
+            present = present.to(prob.dtype)
+            inside = (per_part * present).sum(1) / present.sum(1).clamp_min(1.0)
     out_w = 1 - t if valid is None else (1 - t) * valid.to(prob.dtype)
     outside = -(l1 * out_w).sum((1, 2)) / out_w.sum((1, 2)).clamp_min(1.0)
     return _reduce(inside + fp_weight * outside, reduction)

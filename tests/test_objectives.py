@@ -71,6 +71,15 @@ def test_bce_balance_parts_weighs_each_word_alike():
     lo, hi = -math.log(0.9), -math.log(1e-3)
     assert float(pooled) == pytest.approx((60 * lo + 12 * hi) / 72, rel=1e-5)
     assert float(balanced) == pytest.approx((lo + hi) / 2, rel=1e-5)  # the missed word weighs half, not 1/6
+    # the soft maximum over parts: τ·log mean exp(L/τ), between the mean and the worst word
+    soft = bce_loss(prob, target, fp_weight=0.0, parts=parts, part_softmax=1.0)
+    assert float(soft) == pytest.approx(math.log((math.exp(lo) + math.exp(hi)) / 2), rel=1e-5)
+    assert float(bce_loss(prob, target, fp_weight=0.0, parts=parts, part_softmax=0.01)) == pytest.approx(hi, rel=1e-2)
+    # an image with no target: finite, with a finite gradient
+    p0 = prob.clone().requires_grad_(True)
+    empty = torch.zeros_like(target)
+    bce_loss(p0, empty, parts=part_labels(empty), part_softmax=1.0).backward()
+    assert torch.isfinite(p0.grad).all()
     # one part: the same as pooling; the task_loss the scene builds passes the parts
     one = target.clone()
     one[0, 12:15, 20:24] = 0
@@ -78,6 +87,7 @@ def test_bce_balance_parts_weighs_each_word_alike():
     from codesign.stages.codesign import task_loss as scene_loss
 
     assert torch.allclose(scene_loss("bce", "segmentation", 0.0, balance_parts=True)(prob, target), balanced)
+    assert torch.allclose(scene_loss("bce", "segmentation", 0.0, balance_parts=True, part_softmax=1.0)(prob, target), soft)
     with unchecked(), pytest.raises(ValueError, match="parts must match"):
         bce_loss(prob, target, parts=parts[:, :10])
 

@@ -45,9 +45,10 @@ __all__ = [
 ]
 
 
-def task_loss(kind: str, task: str, fp_weight: float = 1.0, balance_parts: bool = False) -> Callable[[Tensor, Tensor], Tensor]:
+def task_loss(kind: str, task: str, fp_weight: float = 1.0, balance_parts: bool = False,
+              part_softmax: float = 0.0) -> Callable[[Tensor, Tensor], Tensor]:
     """The task loss ``(estimator output, target) -> loss`` of ``optimize.loss`` for the estimator's task
-    (``fp_weight``, ``balance_parts``: the bce loss's options, :func:`codesign.objectives.bce_loss`)."""
+    (``fp_weight``, ``balance_parts``, ``part_softmax``: the bce loss's options, :func:`codesign.objectives.bce_loss`)."""
     from codesign.objectives import TASK_LOSSES, default_loss, part_labels
     from codesign.objectives import task_loss as _loss
 
@@ -57,7 +58,7 @@ def task_loss(kind: str, task: str, fp_weight: float = 1.0, balance_parts: bool 
                          f"{', '.join(TASK_LOSSES[task])} (or 'auto')")
     kw = {"fp_weight": fp_weight} if kind == "bce" else {}
     if kind == "bce" and balance_parts:
-        return lambda out, target: _loss(kind, out, target, parts=part_labels(target), **kw)
+        return lambda out, target: _loss(kind, out, target, parts=part_labels(target), part_softmax=part_softmax, **kw)
     return lambda out, target: _loss(kind, out, target, **kw)
 
 
@@ -178,7 +179,7 @@ def optimise_perturbation(
     t0 = time.perf_counter()
     if start < total:
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts),
+            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts, o.part_softmax),
             budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
             use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
             pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
