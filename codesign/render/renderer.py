@@ -8,11 +8,11 @@ in empty occupancy cells (and, with ``early_stop_eps > 0``, samples behind an al
 are dropped → the field is evaluated on the remaining samples only, packed into one (N, 3) batch → densities
 and colours are scattered back into the dense (R, S) layout (zeros where dropped) → log-space compositing
 (:func:`codesign.render.volrend.composite`). The knobs shared by :func:`render_rays` and :func:`render_image`
-(bounds, samples, occupancy, background, thresholds) are one frozen :class:`RenderSettings`. A field that exposes ``feature(x) -> (sigma, feat)`` and
-``rgb(x, d, feat)`` (the grid field) is evaluated in two passes instead: densities of the kept samples, then
-colours only where the compositing weight exceeds ``colour_eps`` (see :func:`render_rays`). With
-``n_importance > 0`` a fine pass of the same field resamples by inverse CDF of the coarse weights and both
-results are returned.
+(bounds, samples, occupancy, background, thresholds) are one frozen :class:`RenderSettings`. A field that
+exposes ``feature(x) -> (sigma, feat)`` and ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes
+instead: densities of the kept samples, then colours only where the compositing weight exceeds ``colour_eps``
+(see :class:`RenderSettings`). With ``n_importance > 0`` a fine pass of the same field resamples by inverse CDF
+of the coarse weights and both results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
 distances ``t`` and the masks are not differentiated.
@@ -233,12 +233,6 @@ def _evaluate_split(
     return sigma, rgb.reshape(R, S, 3), n, n_col
 
 
-def _split(v, R: int, chunk: int):
-    if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] == R:
-        return list(v.split(chunk))
-    return None
-
-
 def render_rays(
     origins: Float[Tensor, "R 3"],
     dirs: Float[Tensor, "R 3"],
@@ -265,8 +259,7 @@ def render_rays(
     Returns:
         dict with ``rgb`` (R, 3), ``depth`` (R,), ``opacity`` (R,), ``n_evals`` (number of field evaluations),
         ``hit`` (R,) whether the ray meets the box, ``n_evals_colour`` (colour evaluations); with
-        ``n_importance > 0`` also ``rgb_coarse``,
-        ``opacity_coarse``, ``depth_coarse``.
+        ``n_importance > 0`` also ``rgb_coarse``, ``opacity_coarse``, ``depth_coarse``.
     """
     if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
         raise ValueError(f"origins and dirs must both be (R, 3), got {tuple(origins.shape)}, {tuple(dirs.shape)}")
@@ -423,19 +416,17 @@ def _render_flat(
         view_dirs = d
         o, ray_d = ndc_rays(K, o, d, near=settings.near)
         rs = replace(rs, near=0.0, far=1.0, aabb=None)
-    R = o.shape[0]
-    if R <= chunk:
-        out = render_rays(o, ray_d, field_fn, rs, view_dirs=view_dirs)
-    else:
-        per_ray = dict(near=rs.near, far=rs.far, background=rs.background, view_dirs=view_dirs)
-        pieces = {k: _split(v, R, chunk) for k, v in per_ray.items()}
-        outs = []
-        for i, (oc, dc) in enumerate(zip(o.split(chunk), ray_d.split(chunk))):
-            per = {k: (p[i] if p is not None else per_ray[k]) for k, p in pieces.items()}
-            vd = per.pop("view_dirs")
-            outs.append(render_rays(oc, dc, field_fn, replace(rs, **per), view_dirs=vd))
-        out = {k: (sum(x[k] for x in outs) if k.startswith("n_evals") else torch.cat([x[k] for x in outs], dim=0))
-               for k in outs[0]}
+    R, outs = o.shape[0], []
+    per_ray = dict(near=rs.near, far=rs.far, background=rs.background, view_dirs=view_dirs)
+    split = {k: v for k, v in per_ray.items() if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] == R}
+    for s0 in range(0, max(R, 1), chunk):
+        per = {k: v[s0 : s0 + chunk] for k, v in split.items()}
+        vd = per.pop("view_dirs", view_dirs)
+        outs.append(render_rays(o[s0 : s0 + chunk], ray_d[s0 : s0 + chunk], field_fn, replace(rs, **per),
+                                view_dirs=vd))
+    out = outs[0] if len(outs) == 1 else {
+        k: (sum(x[k] for x in outs) if k.startswith("n_evals") else torch.cat([x[k] for x in outs], dim=0))
+        for k in outs[0]}
     # z-depth: ray distance times the cosine between the unit ray and the camera's viewing axis (-z).
     if not settings.ndc:
         cos = -(d @ c2w[:3, 2].to(d))
