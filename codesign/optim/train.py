@@ -311,10 +311,8 @@ def train_field(
         raise ValueError(f"lr_decay must be in (0, 1], got {schedule.lr_decay}")
     if output.resume and output.checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
-    if not losses.distortion_weight >= 0:
-        raise ValueError(f"distortion_weight must be >= 0, got {losses.distortion_weight}")
-    if not losses.depth_prior_weight >= 0:
-        raise ValueError(f"depth_prior_weight must be >= 0, got {losses.depth_prior_weight}")
+    if not (losses.distortion_weight >= 0 and losses.depth_prior_weight >= 0):
+        raise ValueError(f"distortion_weight and depth_prior_weight must be >= 0, got {losses}")
     if losses.depth_prior_weight > 0 and dataset.depths is None:
         raise ValueError("train_field: depth_prior_weight > 0 needs depth maps (the dataset has none)")
     params = list(field.parameters())
