@@ -52,7 +52,7 @@ def main(argv=None) -> int:
 
     from codesign.bake import bake_texture, mesh_texture
     from codesign.crosscheck.mitsuba import mitsuba_scene, render
-    from codesign.crosscheck.texture_opt import optimize_texture
+    from codesign.crosscheck.texture_opt import TextureEOT, TexturePenalty, TextureSchedule, optimize_texture
     from codesign.config import DEFAULT_SCENE
     from codesign.objectives import task_loss
     from codesign.pipeline import build_frames, change_size, load_base, load_scene, load_scene_estimator, optimise_perturbation, score_frames
@@ -101,14 +101,16 @@ def main(argv=None) -> int:
     steps = args.steps or o.steps
     lr = args.lr if args.lr is not None else o.lr
     if args.legacy:
-        kw = dict(delta_e_lambda=0.05, budget_lambda=1.0)
+        kw = dict(penalty=TexturePenalty(delta_e_lambda=0.05, budget_lambda=1.0))
     else:
-        kw = dict(budget=make_budget(scene), batch_frames=o.batch_frames, pose_variants=o.jitter_variants,
-                  pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
-                  photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std))
+        kw = dict(penalty=TexturePenalty(budget=make_budget(scene)),
+                  eot=TextureEOT(batch_frames=o.batch_frames, pose_variants=o.jitter_variants,
+                                 pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
+                                 photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std)))
     t0 = time.perf_counter()
-    tex_mi, hist = optimize_texture(scene.mesh, tex0, train, est, loss, steps=steps, lr=lr, spp=args.spp,
-                                    delta_scale=args.delta_scale, seed=0, **kw)
+    tex_mi, hist = optimize_texture(scene.mesh, tex0, train, est, loss,
+                                    TextureSchedule(steps=steps, lr=lr, spp=args.spp, delta_scale=args.delta_scale, seed=0),
+                                    **kw)
     t_mi = time.perf_counter() - t0
     tex_img = (tex_mi.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
     last = hist[-10:]

@@ -46,8 +46,8 @@ sys.path.insert(0, str(REPO))
 from codesign.data.types import ViewDataset  # noqa: E402
 from codesign.evaluation import evaluate_views  # noqa: E402
 from codesign.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: E402
-from codesign.optim.train import train_field  # noqa: E402
-from codesign.render import render_rays  # noqa: E402
+from codesign.optim.train import train_field, train_settings  # noqa: E402
+from codesign.render import RenderSettings, render_rays  # noqa: E402
 
 YCB = REPO.parent / "shared" / "assets" / "ycb" / "005_tomato_soup_can" / "textured.obj"
 
@@ -99,7 +99,9 @@ class Probe:
         was = self.field.training
         self.field.eval()
         with torch.no_grad():
-            out = render_rays(self.rays["o"], self.rays["d"], self.field, chunk=4096, **self.kw)
+            settings = RenderSettings(**self.kw)
+            out = {"rgb": torch.cat([render_rays(o, d, self.field, settings)["rgb"]
+                                     for o, d in zip(self.rays["o"].split(4096), self.rays["d"].split(4096))])}
         self.field.train(was)
         mse = float(((out["rgb"].clamp(0, 1) - self.rays["rgb"]) ** 2).mean())
         self.curve.append({"elapsed": s.elapsed, "step": s.step, "psnr": -10 * math.log10(max(mse, 1e-10))})
@@ -191,7 +193,8 @@ def run_dataset(name: str, args) -> dict | None:
                         n_importance=tk["n_importance"], background=torch.tensor(train.background))
         pr = Probe(field, probe, args.probe_every, probe_kw)
         print(f"  [{name}/{kind}] training {args.seconds:.0f}s ...", flush=True)
-        r = train_field(field, train, max_seconds=args.seconds, seed=0, callbacks=(pr,), progress=False, **tk)
+        r = train_field(field, train, **train_settings(max_seconds=args.seconds, seed=0, callbacks=(pr,), progress=False,
+                                                       **tk))
         t1 = time.time()
         ev = evaluate_views(field, eval_views, **r.render_kwargs)
         ev_s = time.time() - t1
@@ -330,7 +333,7 @@ def run_super_resolution(name: str, args) -> str | None:
         field(train.aabb[0] + torch.rand(64, 3) * (train.aabb[1] - train.aabb[0]),
               torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
     print(f"  [{name}/sr] training on {low.images.shape[2]}px views for {args.sr_seconds:.0f}s ...", flush=True)
-    r = train_field(field, low, max_seconds=args.sr_seconds, seed=0, progress=False, **cfg["train"])
+    r = train_field(field, low, **train_settings(max_seconds=args.sr_seconds, seed=0, progress=False, **cfg["train"]))
     res = super_resolution_study(field, held, factor=4, **r.render_kwargs)
     head = (f"## (c) super-resolution x4 on {name}: fast field trained {r.elapsed:.0f} s ({r.steps} steps) on "
             f"{low.images.shape[2]}x{low.images.shape[1]} views, rendered at {args.res}x{args.res}\n\n")

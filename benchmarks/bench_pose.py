@@ -37,7 +37,7 @@ from codesign.fields.nerf_mlp import NerfMLP
 from codesign.geometry.align import pose_errors
 from codesign.geometry.lie import se3_exp
 from codesign.io import atomic_write_text
-from codesign.optim.train import train_field
+from codesign.optim.train import train_field, train_settings
 from codesign.pose import (
     CoarseToFine,
     GridCoarseToFine,
@@ -328,7 +328,7 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
             ds_final = ds.subset(list(range(len(ds))))
             ds_final.c2w = poses.to(ds.c2w.dtype)
             field, _ = _field(ds, a, False)
-            res = train_field(field, ds_final, steps=a.steps, lr=lr, mask_loss_weight=a.mask_weight, **kw)
+            res = train_field(field, ds_final, **train_settings(steps=a.steps, lr=lr, mask_loss_weight=a.mask_weight, **kw))
         return field, res, time.perf_counter() - t0, poses
     field, cbs = _field(ds, a, c2f)
     kw = {}
@@ -339,9 +339,10 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
     if log is not None:
         cbs = cbs + [log]
     t0 = time.perf_counter()
-    res = train_field(field, ds, steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=lr, callbacks=cbs,
-                      mask_loss_weight=a.mask_weight, occupancy=a.occupancy, progress=False, seed=a.seed,
-                      random_background=a.random_background, **kw)
+    res = train_field(field, ds, **train_settings(steps=a.steps, batch_rays=a.batch, n_samples=a.samples, lr=lr,
+                                                  callbacks=cbs, mask_loss_weight=a.mask_weight, occupancy=a.occupancy,
+                                                  progress=False, seed=a.seed, random_background=a.random_background,
+                                                  **kw))
     poses = refiner.corrected_poses().detach() if refiner is not None else None
     return field, res, time.perf_counter() - t0, poses
 
@@ -379,7 +380,7 @@ def _gradient_check(field, train, a, views=(0, 5, 10), noise: float = 0.02, eps:
     """Autograd vs central finite differences of the photometric + mask loss w.r.t. the pose twists, through the
     real rendering of the trained field (float64, fixed stratified bins), on a few views at small noise."""
     from codesign.geometry.camera import pixel_rays
-    from codesign.render.renderer import render_rays
+    from codesign.render.renderer import RenderSettings, render_rays
 
     views = [v for v in views if v < len(train)]
     f64 = copy.deepcopy(field).double().requires_grad_(False)
@@ -397,7 +398,7 @@ def _gradient_check(field, train, a, views=(0, 5, 10), noise: float = 0.02, eps:
 
     def loss():
         oo, dd = ref(idx, o, d)
-        out = render_rays(oo, dd, f64, **kw)
+        out = render_rays(oo, dd, f64, RenderSettings(**kw))
         return ((out["rgb"] - rgb) ** 2).mean() + a.mask_weight * ((out["opacity"] - mask) ** 2).mean()
 
     loss().backward()
@@ -508,9 +509,10 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         ds = _padded(views.subset(seen), a)
         ds.c2w = c2w[seen].to(views.c2w.dtype)
         field, _ = _field(ds, a, False)
-        res = train_field(field, ds, steps=a.fold_steps, lr=lr, mask_loss_weight=a.mask_weight, batch_rays=a.batch,
-                          n_samples=a.samples, occupancy=a.occupancy, random_background=a.random_background,
-                          seed=a.seed + k, progress=False)
+        res = train_field(field, ds, **train_settings(steps=a.fold_steps, lr=lr, mask_loss_weight=a.mask_weight,
+                                                      batch_rays=a.batch, n_samples=a.samples, occupancy=a.occupancy,
+                                                      random_background=a.random_background, seed=a.seed + k,
+                                                      progress=False))
         held_views, start, rkw = views.subset(held), c2w[held].to(views.c2w.dtype), _fixed_render_kw(res)
         info = _information(field, held_views, start, res, a)
         std[held] = info.rotation_std_deg()

@@ -93,7 +93,7 @@ def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float
                 occupancy: bool) -> dict:
     from codesign.evaluation import evaluate_views
     from codesign.fields import GridField
-    from codesign.optim.train import train_field
+    from codesign.optim.train import train_field, train_settings
 
     torch.manual_seed(0)
     field = GridField(aabb=train.aabb)
@@ -102,8 +102,8 @@ def _train_eval(name: str, train: ViewDataset, held: ViewDataset, seconds: float
         field(x, torch.nn.functional.normalize(torch.randn(64, 3), dim=-1))
     print(f"  [{name}] training GridField ({steps} steps, at most {seconds:.0f}s) on {len(train)} views ...", flush=True)
     t0 = time.perf_counter()
-    r = train_field(field, train, steps=steps, max_seconds=seconds, seed=0, progress=False, batch_rays=batch, lr=1e-2,
-                    occupancy=occupancy)
+    r = train_field(field, train, **train_settings(steps=steps, max_seconds=seconds, seed=0, progress=False,
+                                                   batch_rays=batch, lr=1e-2, occupancy=occupancy))
     train_s = time.perf_counter() - t0
     ev = evaluate_views(field, held, use_lpips=False, **r.render_kwargs)
     out = {"steps": r.steps, "train_seconds": train_s, "stopped_by": r.stopped_by, "train_psnr": r.psnr, **{k: ev["mean"][k] for k in ("psnr_object", "psnr_full", "ssim")}}

@@ -320,7 +320,7 @@ class OptimizeCfg:
     the object), soft in the IoU (:func:`codesign.objectives.detection_loss`)."""
     fp_weight: Float = Field(1.0, ge=0)
     """BCE loss: weight of its false-positive term (the estimator's probability outside the target)."""
-    balance_parts: bool = False
+    balance_parts: Bool = False
     """BCE loss: average its inside term over each part of the target (each word of a text target) and then
     over the parts, so a small word weighs as much as a large one; off: over all target pixels at once."""
     part_softmax: Float = Field(0.0, ge=0)
