@@ -80,7 +80,10 @@ def _parser() -> argparse.ArgumentParser:
         epilog="Options before the subcommand: the scene, the field and the run; after it: that part's own "
                "(`bench_pose.py joint --help`). Without a subcommand: `suite`, i.e. the parts true, joint and noc2f "
                "with their defaults.")
-    g = p.add_argument_group("scene (views of the default procedural can)")
+    g = p.add_argument_group("scene (views of the default procedural can, or of --mesh)")
+    g.add_argument("--mesh", default="procedural:can",
+                   help="the object: a scene file's object.mesh entry (procedural:can, a mesh file, or "
+                        "shared:assets/ycb/005_tomato_soup_can/textured.obj, the real YCB can, as scenes/ycb.toml)")
     g.add_argument("--views", type=int, default=24, help="training views")
     g.add_argument("--heldout", type=int, default=4, help="held-out views")
     g.add_argument("--res", type=int, default=64, help="image width = height (pixels)")
@@ -227,7 +230,7 @@ def _part_args(a: argparse.Namespace, part: str) -> argparse.Namespace:
 
 
 def _scene(a):
-    mesh = make_can()
+    mesh = _load_object(a.mesh)
     ds = render_views(mesh, count=a.views + a.heldout, resolution=(a.res, a.res), distance=a.distance, seed=a.seed,
                       supersample=a.supersample)
     every = max(1, (a.views + a.heldout) // max(a.heldout, 1))
@@ -264,6 +267,17 @@ def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
 def _centre(views) -> torch.Tensor:
     """The centre of the views' box (the can's centre, on its axis)."""
     return 0.5 * (views.aabb[0] + views.aabb[1])
+
+
+def _load_object(spec: str):
+    """The benchmark's object: the procedural can, or a mesh entry as a scene file gives it (``shared:...``)."""
+    if spec == "procedural:can":
+        return make_can()
+    from codesign.config import resolve_path
+    from codesign.data.procedural import load_mesh
+
+    path = resolve_path(spec, Path.cwd(), what="--mesh", from_cli=True) if spec.startswith("shared:") else spec
+    return load_mesh(str(path))
 
 
 def _object_size(mesh) -> float:
