@@ -19,6 +19,7 @@ import copy
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -784,7 +785,11 @@ def main(argv=None) -> int:
         print(json.dumps(_summary(out), indent=2), flush=True)
         collected[part] = out
         if a.out is not None:
-            atomic_write_text(a.out, json.dumps({"benchmark": "pose", "parts": collected}, indent=2))
+            from codesign.bench import git_commit, machine_info
+
+            head = {"benchmark": "pose", "command": "python benchmarks/bench_pose.py " + " ".join(sys.argv[1:]),
+                    "commit": git_commit(), "machine_info": machine_info()}
+            atomic_write_text(a.out, json.dumps({**head, "parts": collected}, indent=2))
     return 0
 
 
