@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     from codesign.config import DEFAULT_SCENE, resolve_path
     from codesign.data.frames import make_frames
     from codesign.optim.eot import LightJitter
-    from codesign.optim.problem import CodesignObjective, PhotometricJitter
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
     from codesign.pipeline import load_base, load_scene, make_budget, make_perturbation, train_base
     from codesign.stages.codesign import task_loss
 
@@ -92,13 +92,12 @@ def main(argv=None) -> int:
             fov, fs = frames[size]
             obj = CodesignObjective(
                 perturbation=make_perturbation(scene, aabb), base=base.field, frames=fs.train, estimator=est,
-                task_loss=task_loss(o.loss, est.task), budget=make_budget(scene), aabb=aabb,
-                renderer_kwargs=base.renderer_kwargs(), composite=o.composite, use_cache=o.use_cache,
-                batch_frames=o.batch_frames, jitter_variants=o.jitter_variants, pose_jitter_deg=o.pose_jitter_deg,
-                pose_jitter_m=o.pose_jitter_m,
-                photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-                rays_per_step=o.rays_per_step, seed=args.seed, lighting=LightJitter(p=o.light_jitter),
-                crop_scale=args.crop_scale if est.card.input.multiple_of is not None else 0.0)
+                task_loss=task_loss(o.loss, est.task), budget=make_budget(scene),
+                render=ObjectiveRender(aabb, base.renderer_kwargs(), o.composite, o.use_cache, o.rays_per_step,
+                                       args.crop_scale if est.card.input.multiple_of is not None else 0.0),
+                eot=EOTSettings(o.batch_frames, o.jitter_variants, o.pose_jitter_deg, o.pose_jitter_m,
+                                PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
+                                LightJitter(p=o.light_jitter), seed=args.seed))
             params = [p for p in obj.perturbation.parameters() if p.requires_grad]
             gen = torch.Generator().manual_seed(args.seed)
             times = []

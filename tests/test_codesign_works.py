@@ -19,8 +19,8 @@ from codesign.fields.perturbation import PerturbationField, PerturbedField
 from codesign.metrics import iou
 from codesign.objectives import task_loss
 from codesign.optim.constraints import Budget, DeltaE2000Budget
-from codesign.optim.loop import codesign_loop
-from codesign.optim.problem import CodesignObjective, PhotometricJitter
+from codesign.optim.loop import LoopSchedule, codesign_loop
+from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
 from codesign.render.composite import render_frame
 from tests._fields_standin import AABB, Ball, make_frame
 
@@ -56,10 +56,11 @@ def test_co_design_makes_a_missing_estimator_find_the_object_on_an_unseen_frame(
     obj = CodesignObjective(
         perturbation=pert, base=base, frames=train, estimator=est,
         task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(delta_e=DeltaE2000Budget(weight=0.01)),
-        aabb=AABB, renderer_kwargs={"n_samples": 32}, batch_frames=2, pose_jitter_deg=1.0, pose_jitter_m=0.002,
-        jitter_variants=2, photometric=PhotometricJitter(brightness=0.05, contrast=0.05), heldout=[held])
+        render=ObjectiveRender(AABB, {"n_samples": 32}), heldout=[held],
+        eot=EOTSettings(batch_frames=2, jitter_variants=2, pose_jitter_deg=1.0, pose_jitter_m=0.002,
+                        photometric=PhotometricJitter(brightness=0.05, contrast=0.05)))
     before = _heldout_iou(base, None, held, est)
-    res = codesign_loop(pert.parameters(), obj, steps=150, lr=0.03, seed=0)
+    res = codesign_loop(pert.parameters(), obj, LoopSchedule(150, lr=0.03))
     after = _heldout_iou(base, pert, held, est)
     first = sum(h["task_loss"] for h in res.history[:5]) / 5
     last = sum(h["task_loss"] for h in res.history[-5:]) / 5
@@ -83,22 +84,22 @@ def _quadratic(bad_steps: set[int] = frozenset()):
 
 def test_a_non_finite_step_is_skipped_and_ten_in_a_row_raise():
     w, obj = _quadratic({3})
-    res = codesign_loop([w], obj, steps=8, lr=0.1)
+    res = codesign_loop([w], obj, LoopSchedule(8, lr=0.1))
     assert res.skipped_steps == 1 and res.steps_done == 8 and bool(torch.isfinite(w).all())
     assert [h["skipped"] for h in res.history].count(True) == 1
     w, obj = _quadratic(set(range(2, 40)))
     with pytest.raises(FloatingPointError, match="not finite for 10 steps in a row"):
-        codesign_loop([w], obj, steps=40, lr=0.1)
+        codesign_loop([w], obj, LoopSchedule(40, lr=0.1))
 
 
 def test_a_resumed_loop_ends_where_an_unbroken_one_ends():
     w1, obj1 = _quadratic()
-    codesign_loop([w1], obj1, steps=20, lr=0.1, seed=5)
+    codesign_loop([w1], obj1, LoopSchedule(20, lr=0.1, seed=5))
     w2, obj2 = _quadratic()
-    half = codesign_loop([w2], obj2, steps=9, lr=0.1, seed=5)
+    half = codesign_loop([w2], obj2, LoopSchedule(9, lr=0.1, seed=5))
     state = {k: v for k, v in half.optimizer_state.items()}
     w3, obj3 = _quadratic()
     with torch.no_grad():
         w3.copy_(w2)
-    codesign_loop([w3], obj3, steps=20, lr=0.1, seed=5, start_step=half.steps_done, optimizer_state=state)
+    codesign_loop([w3], obj3, LoopSchedule(20, lr=0.1, seed=5), start_step=half.steps_done, optimizer_state=state)
     assert torch.equal(w3, w1)

@@ -115,15 +115,15 @@ def test_co_design_feeds_a_cropping_classifier_the_object_box(tmp_path: Path):
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "classification", REDNESS, 'size = [32, 32]\ncrop = "object"', "channel = 1"))
     frames = [make_frame(64, 48, shift_x=s, seed=i) for i, s in enumerate((-0.2, 0.2))]
     pert = PerturbationField(AABB)
     obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=est,
-                            task_loss=lambda out, t: task_loss("ce", out, 1), budget=Budget(), aabb=AABB,
-                            renderer_kwargs={"n_samples": 16}, batch_frames=2, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+                            task_loss=lambda out, t: task_loss("ce", out, 1), budget=Budget(),
+                            render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=2))
     boxes = [v.object_box.tolist() for v in obj.variants]
     assert (boxes[0][0] + boxes[0][2]) / 2 < 32 < (boxes[1][0] + boxes[1][2]) / 2  # each frame's own object box (the ball left, then right of centre)
     loss, logs = obj(0, torch.Generator().manual_seed(0))
@@ -159,7 +159,7 @@ def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(t
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "multiple_of = 8"))
@@ -169,9 +169,9 @@ def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(t
     for w, h in [(64, 48), (256, 192)]:
         frames = [make_frame(w, h, shift_x=0.1, seed=1)]
         obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=frames, estimator=est,
-                                task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(), aabb=AABB,
-                                renderer_kwargs={"n_samples": 16}, batch_frames=1, pose_jitter_deg=0.0,
-                                pose_jitter_m=0.0, crop_scale=1.5)
+                                task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(),
+                                render=ObjectiveRender(AABB, {"n_samples": 16}, crop_scale=1.5),
+                                eot=EOTSettings(batch_frames=1))
         var = obj.variants[0]
         assert obj.window and var.window is not None and var.before.shape[:2] == (obj.window, obj.window)
         full = make_frame(w, h, shift_x=0.1, seed=1)
@@ -193,7 +193,7 @@ def test_frames_larger_than_the_network_input_reach_it_resized_exactly(tmp_path:
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "size = [32, 32]"))
@@ -206,8 +206,8 @@ def test_frames_larger_than_the_network_input_reach_it_resized_exactly(tmp_path:
     shapes = []
     obj = CodesignObjective(perturbation=pert, base=Ball(), frames=[make_frame(128, 96, shift_x=0.1, seed=1)],
                             estimator=est, task_loss=lambda out, t: (shapes.append(tuple(t.shape)), task_loss("bce", out, t))[1],
-                            budget=Budget(), aabb=AABB, renderer_kwargs={"n_samples": 16}, batch_frames=1,
-                            pose_jitter_deg=0.0, pose_jitter_m=0.0)
+                            budget=Budget(), render=ObjectiveRender(AABB, {"n_samples": 16}),
+                            eot=EOTSettings(batch_frames=1))
     assert obj.resize_ops is not None
     loss, _ = obj(0, torch.Generator().manual_seed(0))
     loss.backward()
@@ -222,7 +222,7 @@ def test_the_budget_reads_the_same_pixels_from_the_render_box_as_from_the_frame(
     """The change is measured on the object's box cut from each render's patch (no frame-sized gradient): the
     same tensors crop_to_masks cuts from the whole composites."""
     from codesign.fields.perturbation import PerturbationField
-    from codesign.optim.problem import CodesignObjective, _budget_crops, crop_to_masks
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, _budget_crops, crop_to_masks
     from codesign.optim.constraints import Budget
     from tests._fields_standin import AABB, Ball, make_frame
 
@@ -232,8 +232,8 @@ def test_the_budget_reads_the_same_pixels_from_the_render_box_as_from_the_frame(
             g.copy_(torch.randn(g.shape, generator=torch.Generator().manual_seed(2)))
     frames = [make_frame(96, 64, shift_x=s, seed=i) for i, s in enumerate((-0.3, 0.2))]
     obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=lambda x: x[:, 0],
-                            task_loss=lambda o, t: o.mean(), budget=Budget(), aabb=AABB,
-                            renderer_kwargs={"n_samples": 16}, batch_frames=2, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+                            task_loss=lambda o, t: o.mean(), budget=Budget(),
+                            render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=2))
     gen = torch.Generator().manual_seed(0)
     renders = [obj._render(v, gen) for v in obj.variants]
     got = _budget_crops(obj.variants, [r[1] for r in renders])

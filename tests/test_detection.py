@@ -326,7 +326,7 @@ def test_missing_package_names_the_install_line(tmp_path: Path):
 def test_co_design_skips_frames_whose_box_is_under_4_px_and_refuses_when_all_are():
     from codesign.fields.perturbation import PerturbationField
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective
+    from codesign.optim.problem import CodesignObjective, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     class _Det:
@@ -342,7 +342,7 @@ def test_co_design_skips_frames_whose_box_is_under_4_px_and_refuses_when_all_are
     near = make_frame(48, 40, z=-1.2, seed=0)  # the ball spans ~20 px
     far = make_frame(48, 40, z=-8.0, seed=1)  # ~3 px: too small for a detector's box
     kw = dict(base=Ball(), estimator=_Det(), task_loss=lambda out, t: detection_loss(out, t), budget=Budget(),
-              aabb=AABB, renderer_kwargs={"n_samples": 32}, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+              render=ObjectiveRender(AABB, {"n_samples": 32}))
     with pytest.warns(UserWarning, match=r"1 optimisation frame\(s\) skipped: the object's box is under 4 px \(standin1\)"):
         obj = CodesignObjective(perturbation=PerturbationField(AABB), frames=[near, far], **kw)
     assert [v.frame.name for v in obj.variants] == ["standin0"]

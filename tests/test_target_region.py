@@ -116,7 +116,7 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     class _Seg:
@@ -144,8 +144,8 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
     half[:, :24] = 0  # the target: the object's right half
     frame = replace(frame, target=half)
     obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=[frame], estimator=_Seg(),
-                            task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(rec=_Record()), aabb=AABB,
-                            renderer_kwargs={"n_samples": 16}, batch_frames=1, pose_jitter_deg=0.0, pose_jitter_m=0.0)
+                            task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(rec=_Record()),
+                            render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=1))
     assert float(obj.variants[0].target.sum()) == float(half.sum())
     obj(0, torch.Generator().manual_seed(0))
     assert seen == [float((frame.mask > 0.5).sum())]

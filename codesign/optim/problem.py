@@ -21,6 +21,7 @@ the base render's opacity > 0.5 for jittered ones. Held-out frames never enter h
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Literal, Protocol, Sequence, runtime_checkable
 
@@ -28,13 +29,18 @@ import torch
 from torch import Tensor, nn
 
 from codesign.data.types import Frame, check_no_heldout
+from codesign.fields.perturbation import PerturbedField
 from codesign.geometry.lie import se3_exp
 from codesign.optim.constraints import Budget, BudgetInputs
 from codesign.optim.eot import LightJitter, Photometric, check_finite_image, photometric_jitter, relight_object
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, PixelBox, render_frame
 
-__all__ = ["CodesignObjective", "PhotometricJitter", "Predictor", "jitter_pose", "crop_to_masks"]
+__all__ = ["CodesignObjective", "ObjectiveRender", "EOTSettings", "PhotometricJitter", "Predictor", "jitter_pose",
+           "crop_to_masks"]
+
+_WEIGHT_EPS = 1e-3  # cache: drop samples of lower weight (max colour error 0.3/255, 10x faster; bench_codesign.py)
+_MIN_BOX_PX = 4.0  # detection: frames whose target box is smaller are skipped
 
 
 @runtime_checkable
@@ -140,6 +146,47 @@ class PhotometricJitter:
         return torch.stack([photometric_jitter(img, self.draw(generator), channel_dim=0) for img in x])
 
 
+@dataclass(frozen=True)
+class ObjectiveRender:
+    """How :class:`CodesignObjective` renders a step's composites and which part of them the estimator reads."""
+
+    aabb: Tensor
+    """The object's box (2, 3)."""
+    renderer_kwargs: dict[str, Any]
+    """Keywords of the ray renderer (``n_samples``, ``occupancy``, ...)."""
+    composite: Literal["opacity", "mask"] = "opacity"
+    """How the object is put over the background photo (seed 001's two ways)."""
+    use_cache: bool = True
+    """Cached frozen geometry (colour mode only; module doc)."""
+    rays_per_step: int = 0
+    """Full path only: random rays inside the mask per frame (0: the whole box)."""
+    crop_scale: float = 0.0
+    """> 0: the estimator reads a square crop of this many times the object's box (fully convolutional cards); with
+    the cache each variant is cut once to a window around it, else :func:`~codesign.adapters.crop.predict_on_crops`."""
+
+
+@dataclass(frozen=True)
+class EOTSettings:
+    """The expectation over transformations of :class:`CodesignObjective` (no jitter by default)."""
+
+    batch_frames: int = 4
+    """Variants (frames and their pose-jittered copies) per step."""
+    jitter_variants: int = 3
+    """Cached path: variants per frame (the frame itself included), each other one at a jittered object pose."""
+    pose_jitter_deg: float = 0.0
+    """Object-pose jitter: rotation std per axis (degrees), see :func:`jitter_pose`."""
+    pose_jitter_m: float = 0.0
+    """Translation std per axis (metres)."""
+    photometric: PhotometricJitter = PhotometricJitter()
+    """Colour jitter of the composites."""
+    lighting: LightJitter = LightJitter()
+    """Relights the object's pixels with normals from the base density's gradient (cached path only)."""
+    seed: int = 0
+    """Seeds the cached variants' pose jitter."""
+    target_fn: Callable[[Frame], Tensor] | None = None
+    """``frame -> (H, W)`` target region at a frame's pose (without it, frames with a ``target`` get no jittered copies)."""
+
+
 @dataclass
 class _Variant:
     frame: Frame
@@ -167,24 +214,8 @@ class CodesignObjective:
         task_loss: ``(output, target (B, H, W)) -> scalar``: ``output`` is what the estimator gives (the
             TaskOutput, whose log-probabilities keep a gradient where the model is confidently wrong).
         budget: :class:`~codesign.optim.constraints.Budget` of named terms.
-        aabb: object box; renderer_kwargs: for the ray renderer (``n_samples``, ``occupancy``, ...).
-        composite: ``"opacity"`` or ``"mask"`` (seed 001's two ways).
-        use_cache: cached frozen geometry (colour mode only).
-        batch_frames: frames per step; jitter_variants: cached pose variants per frame (incl. the original).
-        pose_jitter_deg, pose_jitter_m: object-pose jitter; photometric: colour jitter of the composites.
-        rays_per_step: full path only: random rays inside the mask per frame (0: the whole box).
-        weight_eps: cache: keep samples with compositing weight above this (1e-3: max colour error 0.3/255
-            against a full re-render on the default scene, 10x faster; see benchmarks/bench_codesign.py).
+        render, eot: see :class:`ObjectiveRender`, :class:`EOTSettings`.
         heldout: the held-out frames, only to refuse them if they appear among ``frames``.
-        target_fn: ``frame -> (H, W)`` target region at the frame's pose, for jittered variants of frames with a
-            ``target`` (a texture region); without it such frames get no jittered variants.
-        crop_scale: > 0: the estimator reads a square crop of this many times the object's box (fully
-            convolutional cards) instead of the frame. With the cache, every variant is cut once to a window of
-            one common side around its object (:meth:`_window_side`), so a step composites, jitters and reads
-            the window's pixels only, at the frame's scale; otherwise
-            :func:`codesign.adapters.crop.predict_on_crops` cuts the crops from each composite.
-        lighting: lighting EOT (:class:`~codesign.optim.eot.LightJitter`, off by default): the object's pixels
-            are relit with normals from the base field's density gradient (cached path only).
     """
 
     def __init__(
@@ -196,72 +227,43 @@ class CodesignObjective:
         estimator: Predictor | Callable[[Tensor], Tensor],
         task_loss: Callable[[Tensor, Tensor], Tensor],
         budget: Budget,
-        aabb: Tensor,
-        renderer_kwargs: dict,
-        composite: Literal["opacity", "mask"] = "opacity",
-        use_cache: bool = True,
-        batch_frames: int = 4,
-        jitter_variants: int = 3,
-        pose_jitter_deg: float = 0.0,
-        pose_jitter_m: float = 0.0,
-        photometric: PhotometricJitter = PhotometricJitter(),
-        rays_per_step: int = 0,
-        weight_eps: float = 1e-3,
-        min_box_px: float = 4.0,
-        target_fn: Callable[[Frame], Tensor] | None = None,
-        crop_scale: float = 0.0,
-        seed: int = 0,
-        field_factory: Callable[[nn.Module, nn.Module], nn.Module] | None = None,
+        render: ObjectiveRender,
+        eot: EOTSettings = EOTSettings(),
         heldout: Sequence[Frame] = (),
-        lighting: LightJitter = LightJitter(),
     ) -> None:
         if not frames:
             raise ValueError("co-design needs at least one optimisation frame")
         check_no_heldout(frames, heldout)
-        mode = getattr(perturbation, "mode", "colour")
-        if use_cache and mode != "colour":
-            use_cache = False  # geometry changes: the cache would be stale
+        use_cache = render.use_cache and getattr(perturbation, "mode", "colour") == "colour"  # else it goes stale
         self.perturbation, self.base, self.estimator = perturbation, base, estimator
-        self.task_loss, self.budget, self.aabb = task_loss, budget, aabb
-        self.rkw, self.composite, self.use_cache = dict(renderer_kwargs), composite, use_cache
-        self.batch_frames = batch_frames
-        self.pose_jitter = (pose_jitter_deg, pose_jitter_m)
-        self.photometric, self.rays_per_step, self.weight_eps = photometric, rays_per_step, weight_eps
-        self.lighting = lighting
-        self.min_box_px = min_box_px
-        self.target_fn = target_fn
-        self.crop_scale = float(crop_scale)
+        self.task_loss, self.budget, self.render, self.eot, self.use_cache = task_loss, budget, render, eot, use_cache
+        self.aabb, self.rkw, self.composite = render.aabb, dict(render.renderer_kwargs), render.composite
+        self.pose_jitter, self.crop_scale = (eot.pose_jitter_deg, eot.pose_jitter_m), float(render.crop_scale)
         if self.crop_scale > 0 and getattr(getattr(estimator, "card", None), "input", None) is not None \
                 and estimator.card.input.multiple_of is None:
-            raise ValueError(f"optimize.crop_scale = {crop_scale:g} needs a fully convolutional estimator card "
+            raise ValueError(f"optimize.crop_scale = {self.crop_scale:g} needs a fully convolutional estimator card "
                              f"([input] multiple_of); {estimator.card.label} has a fixed input size")
         self.task = getattr(estimator, "task", "segmentation")
         self.skipped_small: list[str] = []
-        if field_factory is None:
-            from codesign.fields.perturbation import PerturbedField
-
-            field_factory = PerturbedField
-        self.perturbed = field_factory(base, perturbation)
-        gen = torch.Generator().manual_seed(seed)
-        n_var = max(1, jitter_variants) if use_cache and (pose_jitter_deg > 0 or pose_jitter_m > 0) else 1
+        self.perturbed = PerturbedField(base, perturbation)
+        gen = torch.Generator().manual_seed(eot.seed)
+        n_var = max(1, eot.jitter_variants) if use_cache and any(j > 0 for j in self.pose_jitter) else 1
         self.variants: list[_Variant] = []
         for frame in frames:
             for v in range(n_var):
-                f = frame if v == 0 else replace(frame, obj2cam=jitter_pose(frame.obj2cam, pose_jitter_deg, pose_jitter_m, gen),
+                f = frame if v == 0 else replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen),
                                                  name=f"{frame.name}~{v}")
                 var = self._prepare(f, jittered=v > 0)
                 if var is not None:
                     self.variants.append(var)
         if self.skipped_small:
-            import warnings
-
             warnings.warn(f"{len(self.skipped_small)} optimisation frame(s) skipped: the object's box is under "
-                          f"{min_box_px:g} px ({', '.join(self.skipped_small[:3])}{' ...' if len(self.skipped_small) > 3 else ''})",
+                          f"{_MIN_BOX_PX:g} px ({', '.join(self.skipped_small[:3])}{' ...' if len(self.skipped_small) > 3 else ''})",
                           stacklevel=2)
         if not self.variants:
             raise ValueError(
                 "every optimisation frame is empty or too small (the object projects outside the image, the mask has "
-                f"zero area, or the detector's target box is under {min_box_px:g} px); check the frames' obj2cam poses "
+                f"zero area, or the detector's target box is under {_MIN_BOX_PX:g} px); check the frames' obj2cam poses "
                 "and masks"
             )
         self.window = self._window_side() if self.crop_scale > 0 and self.use_cache else 0
@@ -273,7 +275,7 @@ class CodesignObjective:
     def _prepare(self, frame: Frame, jittered: bool) -> _Variant | None:
         if self.use_cache:
             cache = FrameCache.build(self.base, frame, aabb=self.aabb, renderer_kwargs=self.rkw,
-                                     weight_eps=self.weight_eps, mode=self.composite)
+                                     weight_eps=_WEIGHT_EPS, mode=self.composite)
             if cache.empty:
                 return None
             base = cache.render(lambda x: torch.zeros_like(x))
@@ -283,9 +285,9 @@ class CodesignObjective:
             if fr.empty:
                 return None
             cache, before, opacity, box = None, fr.image, fr.opacity, fr.box
-        if frame.target is not None and (not jittered or self.target_fn is not None):
+        if frame.target is not None and (not jittered or self.eot.target_fn is not None):
             # A texture region (a logo, the label's text): at a jittered pose it is projected anew.
-            t = self.target_fn(frame) if jittered else frame.target
+            t = self.eot.target_fn(frame) if jittered else frame.target
             target = (t > 0.5).to(before.dtype)
         elif frame.target is not None:
             return None  # a jittered pose whose region cannot be projected: keep only the frame itself
@@ -296,16 +298,14 @@ class CodesignObjective:
             target = (frame.mask > 0.5).to(before.dtype)
         if float(target.sum()) <= 0:
             return None
-        if self.task == "detection":
-            from codesign.objectives import boxes_from_masks
+        from codesign.objectives import boxes_from_masks
 
-            _, ok = boxes_from_masks(target[None], min_size=self.min_box_px)
+        if self.task == "detection":
+            _, ok = boxes_from_masks(target[None], min_size=_MIN_BOX_PX)
             if not bool(ok[0]):
                 self.skipped_small.append(frame.name or "?")
                 return None
-        normals = self._normals(cache, frame) if cache is not None and self.lighting.active else None
-        from codesign.objectives import boxes_from_masks
-
+        normals = self._normals(cache, frame) if cache is not None and self.eot.lighting.active else None
         if jittered or frame.mask is None:
             sil = torch.zeros(before.shape[:2], dtype=before.dtype)
             sil[box.slices] = (opacity > 0.5).to(before.dtype)
@@ -416,13 +416,13 @@ class CodesignObjective:
             out = var.cache.render(self.perturbation.delta_rgb)
             image, patch = out.image, out.patch
             if var.normals is not None:
-                image = relight_object(image, out.rgb, out.opacity, var.normals, out.box.slices, self.lighting.draw(gen))
+                image = relight_object(image, out.rgb, out.opacity, var.normals, out.box.slices, self.eot.lighting.draw(gen))
                 patch = image[out.box.slices]
             return image, patch, out.delta, out.weights
         frame = var.frame
         if any(j > 0 for j in self.pose_jitter):
             frame = replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen))
-        subset = self.rays_per_step or None
+        subset = self.render.rays_per_step or None
         if subset is not None and var.last_full is None:
             with torch.no_grad():
                 var.last_full = render_frame(self.perturbed, frame, aabb=self.aabb, renderer_kwargs=self.rkw,
@@ -435,7 +435,7 @@ class CodesignObjective:
 
     def __call__(self, step: int, generator: torch.Generator) -> tuple[Tensor, dict[str, float]]:
         n = len(self.variants)
-        k = min(self.batch_frames, n)
+        k = min(self.eot.batch_frames, n)
         pick = torch.randperm(n, generator=generator)[:k].tolist()
         images, patches, befores, targets, deltas, weights, obj_boxes, sils = [], [], [], [], [], [], [], []
         for i in pick:
@@ -463,11 +463,11 @@ class CodesignObjective:
             # pixels, not the frame's. Identity when the frames are already at the network's size.
             hw = tuple(images[0].shape[:2])
             if resized:  # frames larger than the network's input (_network_resize)
-                x = self.photometric(self._network_images(picked, patches), generator)
+                x = self.eot.photometric(self._network_images(picked, patches), generator)
                 # segmentation: the loss at the network's output size
                 out = predict(x) if seg_at_net else predict(x, out_size=hw)
             else:
-                x = self.photometric(self.estimator.network_input(after.permute(0, 3, 1, 2)), generator)
+                x = self.eot.photometric(self.estimator.network_input(after.permute(0, 3, 1, 2)), generator)
                 if self.crop_scale > 0 and not self.window:  # (windowed variants already are the crop)
                     from codesign.adapters.crop import predict_on_crops
 
@@ -477,7 +477,7 @@ class CodesignObjective:
                 else:
                     out = predict(x, out_size=hw)
         else:
-            x = self.photometric(after.permute(0, 3, 1, 2), generator)
+            x = self.eot.photometric(after.permute(0, 3, 1, 2), generator)
             out = predict(x) if predict is not None else self.estimator(x)
         task = self.task_loss(out, target)
         if deltas:

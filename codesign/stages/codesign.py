@@ -28,6 +28,9 @@ from codesign.base_field import BaseModel
 from codesign.data.types import Frame
 from codesign.errors import InputError
 from codesign.io import load_checkpoint, save_checkpoint
+from codesign.optim.eot import LightJitter
+from codesign.optim.loop import LoopSchedule, codesign_loop
+from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
 from codesign.progress import say
 from codesign.runfolder import RunFolder, write_json
 from codesign.scene import Scene, target_region
@@ -92,10 +95,14 @@ def make_budget(scene: Scene, lam: float | None = None):
     return Budget(**terms)
 
 
-def _target_fn(scene: Scene):
-    """``frame -> (H, W)`` the scene's target region at the frame's pose (for jittered poses), or None."""
-    region = target_region(scene)
-    return None if region is None else (lambda f: region(f.K, f.obj2cam))
+def _objective_settings(scene: Scene, base: BaseModel, aabb: Tensor) -> tuple[ObjectiveRender, EOTSettings]:
+    """The co-design objective's render and EOT settings from the scene's ``[optimize]`` table and target region."""
+    o, region = scene.cfg.optimize, target_region(scene)
+    render = ObjectiveRender(aabb, base.renderer_kwargs(), o.composite, o.use_cache, o.rays_per_step, o.crop_scale)
+    return render, EOTSettings(o.batch_frames, o.jitter_variants, o.pose_jitter_deg, o.pose_jitter_m,
+                               PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
+                               LightJitter(p=o.light_jitter), scene.cfg.scene.seed,
+                               None if region is None else (lambda f: region(f.K, f.obj2cam)))
 
 
 class _CheckpointEvery:
@@ -149,8 +156,7 @@ class _SetProgress:
 
 def optimise_perturbation(
     scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, run: RunFolder | None = None,
-    lam: float | None = None, tag: str = "perturbation", quiet: bool = False, steps: int | None = None,
-    heldout: list[Frame] = (),
+    lam: float | None = None, tag: str = "perturbation", quiet: bool = False, heldout: list[Frame] = (),
 ) -> tuple[nn.Module, dict, list[dict]]:
     """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history).
 
@@ -158,15 +164,11 @@ def optimise_perturbation(
     checkpointed atomically to ``checkpoints/TAG.pt`` (every 10 steps or 20 s), and a resumed run continues
     where it stopped.
     """
-    from codesign.optim.eot import LightJitter
-    from codesign.optim.loop import codesign_loop
-    from codesign.optim.problem import CodesignObjective, PhotometricJitter
-
     o = scene.cfg.optimize
     seed = scene.cfg.scene.seed
     torch.manual_seed(seed)
     pert = make_perturbation(scene, aabb)
-    total = steps or o.steps
+    total = o.steps
     start, opt_state, past_s, history, n_variants = 0, None, 0.0, [], 0
     ckpt = run.file(f"checkpoints/{tag}.pt") if run else None
     if run is not None and run.resumed and ckpt.exists():
@@ -178,15 +180,10 @@ def optimise_perturbation(
         say(quiet, f"resuming co-design at step {start}/{total}")
     t0 = time.perf_counter()
     if start < total:
+        render, eot = _objective_settings(scene, base, aabb)
         objective = CodesignObjective(
             perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts, o.part_softmax),
-            budget=make_budget(scene, lam), aabb=aabb, renderer_kwargs=base.renderer_kwargs(), composite=o.composite,
-            use_cache=o.use_cache, batch_frames=o.batch_frames, jitter_variants=o.jitter_variants,
-            pose_jitter_deg=o.pose_jitter_deg, pose_jitter_m=o.pose_jitter_m,
-            photometric=PhotometricJitter(o.brightness, o.contrast, o.white_balance, o.noise_std),
-            rays_per_step=o.rays_per_step, seed=seed, heldout=heldout, lighting=LightJitter(p=o.light_jitter),
-            target_fn=_target_fn(scene), crop_scale=o.crop_scale,
-        )
+            budget=make_budget(scene, lam), render=render, eot=eot, heldout=heldout)
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0
     holder: dict = {"history": history}
@@ -205,8 +202,8 @@ def optimise_perturbation(
         callbacks.append(_CheckpointEvery(save, every=10, seconds=20.0))
     skipped, stopped, elapsed = 0, "steps", 0.0
     if start < total:
-        res = codesign_loop(pert.parameters(), objective, steps=total, lr=o.lr, callbacks=callbacks,
-                            max_seconds=o.max_seconds, seed=seed, start_step=start, optimizer_state=opt_state,
+        res = codesign_loop(pert.parameters(), objective, LoopSchedule(total, o.lr, o.max_seconds, seed),
+                            callbacks=callbacks, start_step=start, optimizer_state=opt_state,
                             on_optimizer=lambda opt: holder.__setitem__("opt", opt))
         history = history + res.history
         start, skipped, stopped, elapsed = res.steps_done, res.skipped_steps, res.stopped, res.elapsed_s
