@@ -62,7 +62,7 @@ from codesign.pose.evaluate import (
     spin_errors_deg,
 )
 from codesign.pose.gauss_newton import levenberg_marquardt_poses, pose_information
-from codesign.pose.recipes import cross_fit_poses, polish_poses
+from codesign.pose.recipes import CrossFitSchedule, FoldRefine, cross_fit_poses, polish_poses
 from codesign.pose.spin import search_spin
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
@@ -333,11 +333,11 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
                                             None, P, f"cross-fit {r}"))
 
             out = cross_fit_poses(lambda: _field(ds, a, False)[0], ds, poses, pivot=refiner.pivot,
-                                  translation_scale=a.distance, folds=a.folds, rounds=a.cross_fit,
-                                  field_steps=a.cross_fit_steps, field_lr=lr, lm_iterations=a.polish_iterations,
-                                  rays_per_view=a.cross_fit_rays, callback=_round,
-                                  spin_axis=(0.0, 0.0, 1.0) if a.spin_rounds > 0 else None, spin_rounds=a.spin_rounds,
-                                  **kw)
+                                  translation_scale=a.distance,
+                                  schedule=CrossFitSchedule(a.folds, a.cross_fit, a.cross_fit_steps, lr, a.seed, _round),
+                                  refine=FoldRefine(a.polish_iterations, a.cross_fit_rays,
+                                                    (0.0, 0.0, 1.0) if a.spin_rounds > 0 else None, a.spin_rounds),
+                                  **{k: v for k, v in kw.items() if k != "seed"})
             poses = out.c2w
             # The reported field: trained afresh on every view at the final poses, as the reference is.
             ds_final = ds.subset(list(range(len(ds))))

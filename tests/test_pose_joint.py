@@ -157,7 +157,7 @@ def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monk
     from codesign.geometry.align import pose_errors
     from codesign.geometry.lie import se3_exp
     from codesign.optim.train import TrainResult
-    from codesign.pose.recipes import cross_fit_poses
+    from codesign.pose.recipes import CrossFitSchedule, FoldRefine, cross_fit_poses
     from tests.test_pose import KW, blob
 
     ds = _views(6, 20)
@@ -184,8 +184,9 @@ def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monk
         rounds.append(r)
         poses_now[0] = P.clone()
 
-    out = cross_fit_poses(Exact, ds, start, pivot=torch.zeros(3), translation_scale=0.16, folds=2, rounds=2,
-                          field_steps=5, lm_iterations=10, rays_per_view=None, callback=after_round)
+    out = cross_fit_poses(Exact, ds, start, pivot=torch.zeros(3), translation_scale=0.16,
+                          schedule=CrossFitSchedule(folds=2, rounds=2, field_steps=5, callback=after_round),
+                          refine=FoldRefine(lm_iterations=10, rays_per_view=None))
     assert out.folds == [[0, 2, 4], [1, 3, 5]]  # interleaved, disjoint, covering every camera
     assert trained_on == [[1, 3, 5], [0, 2, 4]] * 2  # each fold's field saw only the other fold
     assert rounds == [0, 1] and len(out.rounds) == 2 and all(len(lms) == 2 for lms in out.rounds)
@@ -194,7 +195,7 @@ def test_cross_fit_poses_refines_each_fold_against_fields_that_never_saw_it(monk
     assert float(after) < 0.2 * float(before)  # from ~3 deg
     kw = dict(pivot=torch.zeros(3), translation_scale=0.16)
     with pytest.raises(ValueError, match="folds must be between 2"):
-        cross_fit_poses(Exact, ds, start, folds=1, **kw)
+        cross_fit_poses(Exact, ds, start, schedule=CrossFitSchedule(folds=1), **kw)
     with pytest.raises(ValueError, match="set by cross_fit_poses"):
         cross_fit_poses(Exact, ds, start, steps=3, **kw)
     with pytest.raises(ValueError, match=r"c2w must be \(6, 4, 4\)"):

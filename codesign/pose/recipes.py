@@ -17,6 +17,7 @@ beyond the print's basin (those that see mostly a can's ringed lid) a global 1-D
 from __future__ import annotations
 
 from dataclasses import dataclass, field as dc_field
+from typing import Callable
 
 from torch import Tensor
 
@@ -24,7 +25,7 @@ from codesign.data.types import ViewDataset
 from codesign.pose.gauss_newton import LMResult, levenberg_marquardt_poses
 from codesign.pose.spin import SpinSearchResult, search_spin
 
-__all__ = ["CrossFitResult", "PolishResult", "cross_fit_poses", "polish_poses"]
+__all__ = ["CrossFitResult", "CrossFitSchedule", "FoldRefine", "PolishResult", "cross_fit_poses", "polish_poses"]
 
 
 @dataclass
@@ -47,14 +48,12 @@ def polish_poses(
     rounds: int = 2,
     lm_iterations: int = 6,
     field_steps: int = 400,
-    field_lr: float = 2e-3,
     rays_per_view: int | None = 1024,
-    mask_weight: float = 1.0,
     seed: int = 0,
     **train_kw,
 ) -> PolishResult:
     """Alternate :func:`levenberg_marquardt_poses` with field training at the poses it found (``rounds`` LM
-    rounds, ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr`` between them), after
+    rounds, ``field_steps`` of :func:`codesign.optim.train.train_field` at lr 2e-3 between them), after
     :func:`codesign.pose.joint.train_joint`. ``train_kw`` go to ``train_settings`` (``batch_rays``, ``n_samples``,
     ``occupancy``, ``random_background``, ...); ``field`` is trained in place.
 
@@ -79,11 +78,11 @@ def polish_poses(
         if k > 0 and field_steps > 0:
             ds = views.subset(list(range(len(views))))
             ds.c2w = poses.to(views.c2w.dtype)
-            refits.append(train_field(field, ds, **train_settings(steps=int(field_steps), lr=field_lr, lr_decay=0.5,
-                                      mask_loss_weight=mask_weight, seed=seed + k, **train_kw)))
+            refits.append(train_field(field, ds, **train_settings(steps=int(field_steps), lr=2e-3, lr_decay=0.5,
+                                      mask_loss_weight=1.0, seed=seed + k, **train_kw)))
         out = levenberg_marquardt_poses(field, views, poses, pivot=pivot, translation_scale=translation_scale,
                                         render_kw=render_kw, iterations=lm_iterations, rays_per_view=rays_per_view,
-                                        mask_weight=mask_weight, seed=seed + k)
+                                        seed=seed + k)
         poses = out.c2w
         lms.append(out)
     return PolishResult(c2w=poses, rounds=lms, refits=refits)
@@ -102,6 +101,38 @@ class CrossFitResult:
     searches: list[SpinSearchResult] = dc_field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class CrossFitSchedule:
+    """:func:`cross_fit_poses`'s folds and rounds, and the field each fold is refined against."""
+
+    folds: int = 2
+    """Interleaved groups of cameras (>= 2); each fold's field is trained on the other ``folds - 1``."""
+    rounds: int = 2
+    """Cross-fitting rounds."""
+    field_steps: int = 2000
+    """Steps of :func:`codesign.optim.train.train_field` per fold field."""
+    field_lr: float = 1e-2
+    """Their learning rate."""
+    seed: int = 0
+    """Seeds round ``r``'s field for fold ``k`` (``seed + 1000 r + k``), its spin search and LM (``seed + r``)."""
+    callback: Callable[[int, Tensor], None] | None = None
+    """Called as ``callback(round, poses)`` after every round."""
+
+
+@dataclass(frozen=True)
+class FoldRefine:
+    """How :func:`cross_fit_poses` moves a fold's cameras against its field (mask weight 1)."""
+
+    lm_iterations: int = 6
+    """Iterations of :func:`levenberg_marquardt_poses`."""
+    rays_per_view: int | None = 2048
+    """LM's rays per camera (``None``: every pixel)."""
+    spin_axis: tuple[float, float, float] | None = None
+    """A symmetry axis (e.g. ``(0, 0, 1)``): the first ``spin_rounds`` rounds start with :func:`search_spin` about it."""
+    spin_rounds: int = 1
+    """Rounds that search the spin first (with ``spin_axis``)."""
+
+
 def cross_fit_poses(
     make_field,
     views: ViewDataset,
@@ -109,29 +140,15 @@ def cross_fit_poses(
     *,
     pivot: Tensor,
     translation_scale: float,
-    folds: int = 2,
-    rounds: int = 2,
-    field_steps: int = 2000,
-    field_lr: float = 1e-2,
-    lm_iterations: int = 6,
-    rays_per_view: int | None = 2048,
-    mask_weight: float = 1.0,
-    seed: int = 0,
-    callback=None,
-    spin_axis=None,
-    spin_span_deg: float = 25.0,
-    spin_rounds: int = 1,
+    schedule: CrossFitSchedule = CrossFitSchedule(),
+    refine: FoldRefine = FoldRefine(),
     **train_kw,
 ) -> CrossFitResult:
     """Refine every camera against a field that never saw it: K-fold cross-fitting of the poses.
 
-    A field trained on a camera memorises that camera's image at whatever pose it is given: the loss of the
-    frozen field over small turns of the camera is lowest at the pose it was trained with, so
-    :func:`levenberg_marquardt_poses` against it leaves the error where it is. The cameras are split into
-    ``folds`` interleaved groups; each round trains, for every fold, a fresh field (``make_field()``,
-    ``field_steps`` of :func:`codesign.optim.train.train_field` at ``field_lr``) on the other folds' cameras at
-    the current poses, then moves the fold's cameras by LM against it. The fields only ever see other cameras,
-    so each camera is pulled toward the consensus of the rest. ``train_kw`` go to ``train_settings``
+    A field pins no camera it was trained on (module doc). Each round trains, for every fold of cameras, a fresh
+    field (``make_field()``) on the other folds' cameras at the current poses, then moves the fold's cameras by LM
+    against it, so each camera is pulled toward the consensus of the rest. ``train_kw`` go to ``train_settings``
     (``batch_rays``, ``n_samples``, ``occupancy``, ``random_background``, ...). After the last round train the
     final field on all views at ``result.c2w``.
 
@@ -148,59 +165,52 @@ def cross_fit_poses(
         views: every camera's image and mask.
         c2w: (N, 4, 4) the current poses (e.g. after :func:`codesign.pose.joint.train_joint`).
         pivot, translation_scale: the twist's parametrisation (:func:`levenberg_marquardt_poses`).
-        folds: number of groups (>= 2); each field is trained on ``(folds - 1) / folds`` of the cameras.
-        rounds: cross-fitting rounds.
-        callback: called as ``callback(round, poses)`` after every round.
-        spin_axis: an object's axis of (near) symmetry, e.g. ``(0, 0, 1)`` for a can standing on z: in the
-            first ``spin_rounds`` rounds every fold's cameras are first orbited about it by
-            :func:`search_spin` (``+-spin_span_deg``) against the fold's field, then refined by LM.
+        schedule, refine: see :class:`CrossFitSchedule`, :class:`FoldRefine`.
     """
     from codesign.optim.train import train_field, train_settings
 
-    n = len(views)
+    n, folds, rounds, seed = len(views), int(schedule.folds), int(schedule.rounds), schedule.seed
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"cross_fit_poses: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
-    if not 2 <= int(folds) <= n:
+    if not 2 <= folds <= n:
         raise ValueError(f"cross_fit_poses: folds must be between 2 and the number of views ({n}), got {folds}")
-    if rounds < 1 or field_steps < 1:
-        raise ValueError(f"cross_fit_poses: need rounds >= 1 and field_steps >= 1, got {rounds}, {field_steps}")
-    taken = {"steps", "lr", "mask_loss_weight", "ray_transform", "extra_param_groups"}
+    if rounds < 1 or schedule.field_steps < 1:
+        raise ValueError(f"cross_fit_poses: need rounds >= 1 and field_steps >= 1, got {rounds}, {schedule.field_steps}")
+    taken = {"steps", "lr", "mask_loss_weight", "seed", "ray_transform", "extra_param_groups"}
     bad = sorted(taken & set(train_kw))
     if bad:
         raise ValueError(f"cross_fit_poses: {', '.join(bad)} are set by cross_fit_poses, not as keywords")
     train_kw.setdefault("progress", False)
-    groups = [list(range(k, n, int(folds))) for k in range(int(folds))]
+    groups = [list(range(k, n, folds)) for k in range(folds)]
     poses = c2w.detach().clone()
     out = CrossFitResult(c2w=poses, folds=groups, rounds=[], fold_psnr=[])
-    for r in range(int(rounds)):
+    for r in range(rounds):
         lms, psnrs = [], []
         new = poses.clone()
         for k, held in enumerate(groups):
-            seen = [i for i in range(n) if i % int(folds) != k]
+            seen = [i for i in range(n) if i % folds != k]
             ds = views.subset(seen)
             ds.c2w = poses[seen].to(views.c2w.dtype)
             field = make_field()
-            res = train_field(field, ds, **train_settings(steps=int(field_steps), lr=field_lr, mask_loss_weight=mask_weight,
-                              seed=seed + 1000 * r + k, **train_kw))
+            res = train_field(field, ds, **train_settings(steps=int(schedule.field_steps), lr=schedule.field_lr,
+                              mask_loss_weight=1.0, seed=seed + 1000 * r + k, **train_kw))
             rkw = {key: res.render_kwargs[key] for key in ("near", "far", "aabb", "n_samples") if key in res.render_kwargs}
             start, held_views = poses[held], views.subset(held)
-            if spin_axis is not None and r < int(spin_rounds):
-                found = search_spin(field, held_views, start, pivot=pivot, axis=spin_axis,
-                                    span_deg=spin_span_deg, mask_weight=mask_weight, seed=seed + r,
+            if refine.spin_axis is not None and r < int(refine.spin_rounds):
+                found = search_spin(field, held_views, start, pivot=pivot, axis=refine.spin_axis, seed=seed + r,
                                     render_kw={**rkw, "occupancy": res.render_kwargs.get("occupancy")})
                 start = found.c2w
                 out.searches.append(found)
-            lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot,
-                                           translation_scale=translation_scale, render_kw=rkw,
-                                           iterations=lm_iterations, rays_per_view=rays_per_view,
-                                           mask_weight=mask_weight, seed=seed + r)
+            lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot, translation_scale=translation_scale,
+                                           render_kw=rkw, iterations=refine.lm_iterations,
+                                           rays_per_view=refine.rays_per_view, seed=seed + r)
             new[held] = lm.c2w
             lms.append(lm)
             psnrs.append(float(res.psnr))
         poses = new
         out.rounds.append(lms)
         out.fold_psnr.append(psnrs)
-        if callback is not None:
-            callback(r, poses)
+        if schedule.callback is not None:
+            schedule.callback(r, poses)
     out.c2w = poses
     return out
