@@ -33,7 +33,6 @@ from torch import Tensor
 from codesign.geometry.camera import invert_pose, pixel_rays
 from codesign.render.composite import (
     CompositeMode,
-    FrameRender,
     PixelBox,
     box_pixels,
     composite_patch,
@@ -68,9 +67,6 @@ class CachedRender:
     box: PixelBox
     empty: bool
     patch: Tensor | None = None  # (h, w, 3) the composite inside ``box`` (``image[box.slices]``, same graph)
-
-    def as_frame_render(self) -> FrameRender:
-        return FrameRender(self.image, self.box, self.rgb, self.opacity, self.empty)
 
 
 @dataclass
