@@ -277,8 +277,9 @@ def _load_object(spec: str):
     from codesign.config import resolve_path
     from codesign.data.procedural import load_mesh
 
-    path = resolve_path(spec, Path.cwd(), what="--mesh", from_cli=True) if spec.startswith("shared:") else spec
-    return load_mesh(str(path))
+    if spec.startswith("procedural:"):
+        return load_mesh(spec)
+    return load_mesh(str(resolve_path(spec, Path.cwd(), what="--mesh", from_cli=True)))
 
 
 def _object_size(mesh) -> float:

@@ -128,8 +128,14 @@ def part_labels(target: Float[Tensor, "b h w"]) -> Int[Tensor, "b h w"]:
 
     out = torch.zeros(target.shape, dtype=torch.long)
     for b in range(target.shape[0]):
-        for k, m in enumerate(target_part_masks(target[b]), start=1):
-            out[b][torch.from_numpy(m)] = k
+        ys, xs = torch.nonzero(target[b] > 0.5, as_tuple=True)
+        if ys.numel() == 0:
+            continue
+        # Split only the target's box (padded past the parts' 2 px joining): a step's labels cost the words' pixels.
+        y0, x0 = max(int(ys.min()) - 4, 0), max(int(xs.min()) - 4, 0)
+        box = (slice(y0, int(ys.max()) + 5), slice(x0, int(xs.max()) + 5))
+        for k, m in enumerate(target_part_masks(target[b][box]), start=1):
+            out[b][box][torch.from_numpy(m)] = k
     return out.to(target.device)
 
 
