@@ -13,7 +13,10 @@ For each field configuration it measures, in the same process (so the references
 * the grid lookup's effective bytes moved per second, forward and backward, next to a plain
   ``index_select`` gather and ``index_add_`` scatter-add of the same number of rows and the same indices (the
   practical memory-bound limit of a lookup on this machine);
-* the MLPs' GFLOP/s (forward + backward = 3x the forward FLOPs) next to a plain ``(n, 64) @ (64, 64)`` matmul.
+* the MLPs' GFLOP/s (forward + backward = 3x the forward FLOPs) next to a plain ``(n, 64) @ (64, 64)`` matmul and
+  the large-GEMM peak (2048^3) in float32 and bfloat16, and the percentage of the float32 peak;
+* the MLP kernels (eager / ``torch.compile``, float32 / bfloat16) as rows, and the one
+  :func:`codesign.fields.kernels.choose_mlp_kernel` picks here (what training uses);
 
 Samples: ``rays`` (default) puts ``n / 64`` random rays through the AABB with 64 ordered samples each, the
 order a renderer produces; ``uniform`` draws i.i.d. points in the box (the worst case for caches).
@@ -28,13 +31,17 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from codesign.fields import GridField, NerfMLP
 from codesign.fields._ext import grid_ext_error, load_grid_ext
+from codesign.bench import git_commit, machine_info
+from codesign.fields.kernels import choose_mlp_kernel, colour_head, mlp_head
 
 AABB = torch.tensor([[-0.05, -0.05, -0.06], [0.05, 0.05, 0.06]])
 
@@ -115,14 +122,12 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
     bytes_scatter = 3 * rows * F * itemsize + rows * 8
     # MLP alone on the lookup's output.
     feat_in = y.detach().requires_grad_(True)
-    sh = field.sh(d)
-
-    def mlp():
+    def mlp():  # the field's two MLP heads by its own kernel and precision, on the lookup's output
         field.zero_grad(set_to_none=True)
-        with field.mlp_autocast(x):
-            h = field.density_net(feat_in)
-            c = field.color_net(torch.cat([h[:, 1:], sh.to(h.dtype)], -1))
-        (h[:, 0].float().sum() + c.float().sum()).backward()
+        kw = dict(kernel=field.mlp_kernel, precision=field.mlp_precision, training=True)
+        h = mlp_head(field.density_net, feat_in, **kw)
+        c = colour_head(field.color_net, [h[:, 1:]], d, field.sh.degree, **kw)
+        (h[:, 0].sum() + c.sum()).backward()
 
     mmed, mbest = _time(mlp, repeats)
     flops = 3 * n * _mlp_flops([field.density_net, field.color_net])
@@ -228,6 +233,13 @@ def matmul_ref(n: int, repeats: int) -> float:
     return 2 * n * 64 * 64 / med / 1e9
 
 
+def gemm_peak(dtype: torch.dtype, repeats: int, size: int = 2048) -> float:
+    """GFLOP/s of a large square GEMM (``size``^3): the machine's practical matmul peak in ``dtype``."""
+    a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
+    med, _ = _time(lambda: a @ b, repeats)
+    return 2 * size**3 / med / 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=2**18, help="samples per batch")
@@ -245,12 +257,19 @@ def main() -> None:
     configs = {
         "GridField() default: dense L8 F2 16..128": dict(),
         "default, MLP bf16": dict(mlp_precision="bfloat16"),
+        "default, MLP compiled": dict(mlp_kernel="compiled"),
+        "default, MLP compiled bf16": dict(mlp_kernel="compiled", mlp_precision="bfloat16"),
         "dense L8 F4 16..128": dict(n_levels=8, n_features=4, finest_res=128),
         "hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
     }
     results = []
     for name, kw in configs.items():
         results.append(bench_grid(name, GridField(aabb=AABB, **kw), x, d, args.repeats))
+    # What training gets: the kernel choose_mlp_kernel measures fastest on this machine (no cache: measured now).
+    auto = GridField(aabb=AABB)
+    choice = choose_mlp_kernel(auto, cache=False)
+    results.append(bench_grid(f"default, auto ({choice.kernel} {choice.precision})", auto, x, d, args.repeats))
+    results[-1]["choice"] = asdict(choice)
     if not args.skip_torch:
         m = min(args.n, 2**16)
         results.append(
@@ -275,13 +294,22 @@ def main() -> None:
         "repeats": args.repeats,
         "extension": "ok" if load_grid_ext() is not None else f"failed: {grid_ext_error()}",
         "matmul_ref_GFLOPs": matmul_ref(args.n, args.repeats),
+        "gemm_peak_fp32_GFLOPs": gemm_peak(torch.float32, args.repeats),
+        "gemm_peak_bf16_GFLOPs": gemm_peak(torch.bfloat16, args.repeats),
+        "machine_info": machine_info(),
+        "command": " ".join(["benchmarks/bench_fields.py", *sys.argv[1:]]),
+        "commit": git_commit(),
         "load_avg": os.getloadavg()[0],
     }
     print(
         f"machine: {info['machine']}, {info['cores']} cores, torch {info['torch']}, threads {info['torch_threads']}, "
         f"seed {info['seed']}, n={args.n} ({args.points}), load avg {info['load_avg']:.1f}, "
-        f"matmul (n,64)@(64,64): {info['matmul_ref_GFLOPs']:.1f} GFLOP/s\n"
+        f"matmul (n,64)@(64,64): {info['matmul_ref_GFLOPs']:.1f} GFLOP/s; large-GEMM peak "
+        f"{info['gemm_peak_fp32_GFLOPs']:.0f} GFLOP/s fp32, {info['gemm_peak_bf16_GFLOPs']:.0f} bf16\n"
     )
+    for r in results:
+        if "mlp_GFLOPs" in r:
+            r["mlp_pct_fp32_peak"] = 100 * r["mlp_GFLOPs"] / info["gemm_peak_fp32_GFLOPs"]
     cols = [
         ("field", "{}"),
         ("backend", "{}"),
@@ -297,6 +325,7 @@ def main() -> None:
         ("lookup_bwd_ms", "{:.0f}"),
         ("mlp_fwd_bwd_ms", "{:.0f}"),
         ("mlp_GFLOPs", "{:.1f}"),
+        ("mlp_pct_fp32_peak", "{:.0f}"),
         ("total_ms", "{:.0f}"),
     ]
     print("| " + " | ".join(c for c, _ in cols) + " |")

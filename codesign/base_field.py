@@ -275,6 +275,40 @@ def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDatase
     return views.subset(train), views.subset(test)
 
 
+SHORT_TRAINING_S = 60.0
+"""Below this time budget (and :data:`SHORT_TRAINING_STEPS`) ``mlp_kernel = "auto"`` does not measure: eager float32."""
+SHORT_TRAINING_STEPS = 1000
+
+
+def choose_training_kernel(field: nn.Module, tc: TrainCfg, announce=None):
+    """Set the fast field's MLP kernel and precision for training from ``[train]`` ``mlp_kernel`` / ``mlp_precision``.
+
+    Fixed values are taken as they are. ``auto`` measures (:func:`codesign.fields.kernels.choose_mlp_kernel`,
+    cached per machine) among the candidates the fixed key leaves, unless the training is short (a first compile
+    would cost more than it saves): then eager float32. Returns the :class:`~codesign.fields.kernels.KernelChoice`.
+    """
+    from codesign.fields.kernels import KERNELS, PRECISIONS, KernelChoice, choose_mlp_kernel, has_bf16_units, warm_up
+
+    kernel, precision = tc.mlp_kernel, tc.mlp_precision
+    long_run = (tc.max_seconds == 0 or tc.max_seconds >= SHORT_TRAINING_S) and (
+        tc.steps == 0 or tc.steps >= SHORT_TRAINING_STEPS)
+    if kernel != "auto" and precision != "auto":
+        choice = KernelChoice(kernel, precision, "set in [train]")
+    elif not long_run:
+        choice = KernelChoice("eager" if kernel == "auto" else kernel, "float32" if precision == "auto" else precision,
+                              f"auto: a training under {SHORT_TRAINING_S:.0f} s is not worth measuring")
+    else:
+        on_cpu = next(field.parameters()).device.type == "cpu"
+        cands = [(k, p) for k in (KERNELS if kernel == "auto" else (kernel,))
+                 for p in (PRECISIONS if precision == "auto" else (precision,))
+                 if p == "float32" or not on_cpu or has_bf16_units() or precision == "bfloat16"]
+        return choose_mlp_kernel(field, candidates=cands, announce=announce)
+    field.mlp_kernel, field.mlp_precision = choice.kernel, choice.precision
+    if choice.kernel == "compiled":
+        warm_up(field)
+    return choice
+
+
 def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str, Any]:
     """:func:`~codesign.optim.train.train_field`'s ``schedule``, ``sampling`` and ``losses`` from the ``[train]`` table
     ``tc`` (:class:`~codesign.config.TrainCfg`): its 0s mean "unset"; the distortion loss only for a whole scene."""
@@ -327,10 +361,12 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels, model.contraction)
     field.finest_res = res
     tc = cfg.train
+    kernel_metrics: dict = {}
     if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
         from codesign.fields._ext import load_grid_ext
 
         load_grid_ext(announce=lambda m: say(quiet, m))
+        kernel_metrics = choose_training_kernel(field, tc, announce=lambda m: say(quiet, m)).as_metrics()
     say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
     if tc.depth_prior_weight > 0 and train_set.depths is None:
         raise InputError("train.depth_prior_weight > 0 needs views with depth maps (synthesised views have them; "
@@ -340,6 +376,8 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
                       progress=not quiet)
     tr = train_field(field, train_set, **train_settings_from_config(tc, cfg.scene.seed, model.kind == "whole"), output=out)
     field.eval().requires_grad_(False)
+    if tc.field == "fast":  # the kernel is a training choice: the trained field evaluates (and reloads) in float32
+        field.mlp_kernel, field.mlp_precision = "eager", "float32"
     base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance, model.contraction)
     ev = evaluate_views(field, test_set, supersample=tc.eval_supersample, **tr.render_kwargs)["mean"]
     metrics = {
@@ -356,6 +394,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.scene_box.min": [float(v) for v in scene_box[0]], "base.scene_box.max": [float(v) for v in scene_box[1]],
         "base.scene_box.source": box_source,
         "base.train.finest_res": res,
+        **kernel_metrics,
     }
     if not synthesised:  # a capture: what the field modelled and why (scene files: always the object)
         metrics.update({f"base.{k}": v for k, v in model.as_metrics().items()})

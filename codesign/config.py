@@ -223,6 +223,14 @@ class TrainCfg:
     """Fast field: how many of its 8 grid levels (coarsest first) feed the density; the rest feed colour only
     (smoother geometry, better held-out silhouettes). 0: all 8. Default scene, 1500 steps, random backgrounds,
     two seeds: 4 → 28.31 dB, 5 → 28.85 dB held-out object PSNR (6: 28.46, one seed)."""
+    mlp_kernel: Literal["auto", "eager", "compiled"] = "auto"
+    """Fast field: how its MLPs run while training: ``eager`` PyTorch, ``compiled`` (``torch.compile``, forward and
+    backward fused around the GEMMs), or ``auto``: whichever measures fastest on this machine and agrees with
+    eager float32 (:func:`codesign.fields.kernels.choose_mlp_kernel`; measured once per machine and cached).
+    Trainings shorter than 60 s (and 1000 steps) use eager float32 without measuring. Evaluation is float32."""
+    mlp_precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Fast field: the MLPs' GEMMs while training in ``float32`` or ``bfloat16`` (fast on CPUs with AVX512-BF16 or
+    AMX units, slow on others), or ``auto``: chosen by measurement with ``mlp_kernel``."""
     random_background: Bool = True
     """Composite each training ray (and its target pixel, through the mask) over a random colour, so a wrong
     opacity always costs colour error (default scene, 1500 steps: held-out object PSNR 28.14 → 28.46 dB)."""

@@ -225,16 +225,29 @@ def test_density_levels_keep_fine_levels_out_of_the_geometry():
     f = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=2, backend="torch")
     with torch.no_grad():
         f.encoding.table.normal_(std=0.5)
+        f.encoding_fine.table.normal_(std=0.5)
     x, d = _inputs(300, torch.float32)
     s0, c0 = f(x, d)
-    fine = int(f.encoding.offsets[2])  # rows of levels 2 and 3
-    with torch.no_grad():
-        f.encoding.table[fine:] += torch.randn_like(f.encoding.table[fine:])
+    assert (f.encoding.n_levels, f.encoding_fine.n_levels, f.encoding_fine.first_level) == (2, 2, 2)
+    with torch.no_grad():  # levels 2 and 3 live in the colour-only table
+        f.encoding_fine.table += torch.randn_like(f.encoding_fine.table)
     s1, c1 = f(x, d)
     torch.testing.assert_close(s0, s1)
     assert (c0 - c1).abs().max() > 1e-3
-    g = torch.autograd.grad(f(x, d)[0].sum(), f.encoding.table)[0]
-    assert g[:fine].abs().sum() > 0 and g[fine:].abs().sum() == 0
+    g, g_fine = torch.autograd.grad(f(x, d)[0].sum(), [f.encoding.table, f.encoding_fine.table], allow_unused=True)
+    assert g.abs().sum() > 0 and g_fine is None
+    # The two tables are the levels of one layout: together they give the single-table encoding's features.
+    one = GridEncoding(n_levels=4, base_res=4, finest_res=16, backend="torch")
+    with torch.no_grad():
+        one.table.copy_(torch.cat([f.encoding.table, f.encoding_fine.table]))
+    u = torch.rand(50, 3)
+    torch.testing.assert_close(one(u), torch.cat([f.encoding(u), f.encoding_fine(u)], -1))
+    # A checkpoint from before the split (all levels in encoding.table) loads into the two tables.
+    old = {k: v for k, v in f.state_dict().items() if k != "encoding_fine.table"}
+    old["encoding.table"] = one.table.detach().clone()
+    g2 = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=2, backend="torch")
+    g2.load_state_dict(old)
+    torch.testing.assert_close(g2(x, d)[1], f(x, d)[1])
     full = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, backend="torch")
     assert full.density_levels == 4
     with pytest.raises(ValueError, match="density_levels"):

@@ -234,31 +234,36 @@ class SphericalHarmonics(nn.Module):
         """d (..., 3) -> (..., degree^2)."""
         if d.shape[-1] != 3:
             raise ValueError(f"SphericalHarmonics: d must be (..., 3), got {tuple(d.shape)}")
-        d = d / torch.linalg.norm(d, dim=-1, keepdim=True).clamp_min(torch.finfo(d.dtype).eps)
-        x, y, z = d.unbind(-1)
-        out = [torch.full_like(x, _C0)]
-        if self.degree > 1:
-            out += [-_C1 * y, _C1 * z, -_C1 * x]
-        if self.degree > 2:
-            xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-            out += [
-                _C2[0] * xy,
-                _C2[1] * yz,
-                _C2[2] * (2 * zz - xx - yy),
-                _C2[3] * xz,
-                _C2[4] * (xx - yy),
-            ]
-        if self.degree > 3:
-            out += [
-                _C3[0] * y * (3 * xx - yy),
-                _C3[1] * xy * z,
-                _C3[2] * y * (4 * zz - xx - yy),
-                _C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                _C3[4] * x * (4 * zz - xx - yy),
-                _C3[5] * z * (xx - yy),
-                _C3[6] * x * (xx - 3 * yy),
-            ]
-        return torch.stack(out, dim=-1)
+        return real_sh(d, self.degree)
+
+
+def real_sh(d: Tensor, degree: int) -> Tensor:
+    """:class:`SphericalHarmonics` as a plain function of ``d`` (..., 3) (no checks: ``torch.compile`` traces it)."""
+    d = d / torch.linalg.norm(d, dim=-1, keepdim=True).clamp_min(torch.finfo(d.dtype).eps)
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, _C0)]
+    if degree > 1:
+        out += [-_C1 * y, _C1 * z, -_C1 * x]
+    if degree > 2:
+        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+        out += [
+            _C2[0] * xy,
+            _C2[1] * yz,
+            _C2[2] * (2 * zz - xx - yy),
+            _C2[3] * xz,
+            _C2[4] * (xx - yy),
+        ]
+    if degree > 3:
+        out += [
+            _C3[0] * y * (3 * xx - yy),
+            _C3[1] * xy * z,
+            _C3[2] * y * (4 * zz - xx - yy),
+            _C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            _C3[4] * x * (4 * zz - xx - yy),
+            _C3[5] * z * (xx - yy),
+            _C3[6] * x * (xx - 3 * yy),
+        ]
+    return torch.stack(out, dim=-1)
 
 
 def aabb_normalize(x: Tensor, aabb: Tensor) -> tuple[Tensor, Tensor]:

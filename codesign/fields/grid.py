@@ -52,6 +52,7 @@ from torch.autograd.function import once_differentiable
 
 from codesign.fields.activation import DensityActivation, density_activation
 from codesign.fields.encoding import SphericalHarmonics, check_aabb
+from codesign.fields.kernels import KERNELS, PRECISIONS, MlpKernel, MlpPrecision, colour_head, mlp_head
 from codesign.render.contraction import CONTRACTIONS, Contraction, contract
 
 __all__ = ["GridEncoding", "GridField", "HASH_PRIMES", "finest_grid_resolution", "grid_lookup_torch"]
@@ -190,6 +191,12 @@ class GridEncoding(nn.Module):
         log2_table_size: levels with more than ``2^log2_table_size`` vertices are hashed; ``None``: all dense.
         init_scale: table initialised uniform in ``[-init_scale, init_scale]``.
         backend: ``"auto"``, ``"cpp"`` or ``"torch"``.
+        levels: ``(first, stop)``: hold only these levels of the ``n_levels`` layout (default: all). A field
+            whose finer levels feed colour alone keeps them in an encoding (and a parameter) of their own, so
+            a lookup of the coarse levels neither touches nor zero-fills the fine levels' gradient.
+
+    Attributes:
+        n_levels: the levels held; ``first_level``, ``total_levels``: where they sit in the whole layout.
     """
 
     def __init__(
@@ -202,6 +209,7 @@ class GridEncoding(nn.Module):
         log2_table_size: int | None = 22,
         init_scale: float = 1e-4,
         backend: Backend = "auto",
+        levels: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         if n_levels < 1 or n_features < 1 or base_res < 1 or finest_res < base_res:
@@ -210,10 +218,15 @@ class GridEncoding(nn.Module):
                 f"{n_levels}, {n_features}, {base_res}, {finest_res}"
             )
         res, sizes, hashed = _level_layout(n_levels, base_res, finest_res, log2_table_size)
+        first, stop = (0, n_levels) if levels is None else (int(levels[0]), int(levels[1]))
+        if not 0 <= first < stop <= n_levels:
+            raise ValueError(f"GridEncoding: levels must be (first, stop) with 0 <= first < stop <= {n_levels}, got {levels}")
+        res, sizes, hashed = res[first:stop], sizes[first:stop], hashed[first:stop]
         offsets = [0]
         for s in sizes[:-1]:
             offsets.append(offsets[-1] + s)
-        self.n_levels, self.n_features = n_levels, n_features
+        self.first_level, self.total_levels = first, n_levels
+        self.n_levels, self.n_features = stop - first, n_features
         self.register_buffer("res", torch.tensor(res, dtype=torch.long), persistent=False)
         self.register_buffer("sizes", torch.tensor(sizes, dtype=torch.long), persistent=False)
         self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.long), persistent=False)
@@ -271,9 +284,12 @@ class GridField(nn.Module):
             on the wrong side of the boundary costs a whole background-vs-object error) and fine density levels
             fit training silhouettes with sub-pixel wiggles that do not generalise: on the default scene (1300
             steps) 4 of 8 levels raised held-out object PSNR from 25.9 to 26.5 dB.
-        mlp_precision: ``"float32"`` or ``"bfloat16"`` (autocast of the MLPs only, as instant-ngp runs its MLPs
+        mlp_precision: ``"float32"`` or ``"bfloat16"`` (the MLPs' GEMMs only, as instant-ngp runs its MLPs
             in half precision; the grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16
             matmuls on CPUs that have them.
+        mlp_kernel: ``"eager"`` or ``"compiled"`` (``torch.compile`` of each MLP head while training; see
+            :mod:`codesign.fields.kernels`, whose :func:`~codesign.fields.kernels.choose_mlp_kernel` picks
+            kernel and precision by measurement on the machine).
         contraction: ``None`` (the object's field: the grid tiles ``aabb``, density 0 outside it) or ``"linf"``:
             a whole, unbounded scene (:mod:`codesign.render.contraction`): points are contracted by ``aabb``
             first and the grid tiles the contracted cube ``[-2, 2]^3`` (the box is its middle half per axis, so
@@ -295,7 +311,8 @@ class GridField(nn.Module):
         sh_degree: int = 4,
         density_act: DensityActivation = "trunc_exp",
         backend: Backend = "auto",
-        mlp_precision: Literal["float32", "bfloat16"] = "float32",
+        mlp_precision: MlpPrecision = "float32",
+        mlp_kernel: MlpKernel = "eager",
         density_levels: int | None = None,
         contraction: Contraction | None = None,
     ) -> None:
@@ -310,23 +327,32 @@ class GridField(nn.Module):
         # units an 8 cm object starts almost transparent (optical depth ~0.1 at σ ~ 1) and geometry gradients
         # are tiny; per box length the initial optical depth is ~1 whatever the object's size.
         self.register_buffer("density_scale", 1.0 / (self.aabb[1] - self.aabb[0]).max())
-        if mlp_precision not in ("float32", "bfloat16"):
-            raise ValueError(f"GridField: mlp_precision must be 'float32' or 'bfloat16', got {mlp_precision!r}")
-        self.mlp_precision = mlp_precision
-        self.encoding = GridEncoding(
-            n_levels=n_levels,
-            n_features=n_features,
-            base_res=base_res,
-            finest_res=finest_res,
-            log2_table_size=log2_table_size,
-            backend=backend,
-        )
+        if mlp_precision not in PRECISIONS:
+            raise ValueError(f"GridField: mlp_precision must be one of {PRECISIONS}, got {mlp_precision!r}")
+        if mlp_kernel not in KERNELS:
+            raise ValueError(f"GridField: mlp_kernel must be one of {KERNELS}, got {mlp_kernel!r}")
+        self.mlp_precision: str = mlp_precision
+        self.mlp_kernel: str = mlp_kernel
+        self.density_levels = n_levels if density_levels is None else int(density_levels)
+        grid = dict(n_levels=n_levels, n_features=n_features, base_res=base_res, finest_res=finest_res,
+                    log2_table_size=log2_table_size, backend=backend)
+        k = self.density_levels
+        rng = torch.get_rng_state()
+        self.encoding = GridEncoding(**grid, levels=(0, k))  # the levels the density (and colour) sees
+        self.encoding_fine = GridEncoding(**grid, levels=(k, n_levels)) if k < n_levels else None  # colour only
+        if self.encoding_fine is not None:  # one draw over all levels: the same start as a single table
+            torch.set_rng_state(rng)
+            with torch.no_grad():
+                rows = self.encoding.table.shape[0]
+                full = torch.empty(rows + self.encoding_fine.table.shape[0], n_features).uniform_(-1e-4, 1e-4)
+                self.encoding.table.copy_(full[:rows])
+                self.encoding_fine.table.copy_(full[rows:])
+            self._register_load_state_dict_pre_hook(self._split_single_table)
         self.sh = SphericalHarmonics(sh_degree)
         self.density_act: DensityActivation = density_act
         self.geo_feat_dim = geo_feat_dim
-        self.density_levels = n_levels if density_levels is None else int(density_levels)
         self._density_dim = self.density_levels * n_features
-        fine_dim = self.encoding.out_dim - self._density_dim  # finer levels' features, passed to colour only
+        fine_dim = 0 if self.encoding_fine is None else self.encoding_fine.out_dim  # passed to colour only
         self.density_net = nn.Sequential(
             nn.Linear(self._density_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1 + geo_feat_dim)
         )
@@ -338,49 +364,73 @@ class GridField(nn.Module):
             nn.Linear(hidden, 3),
         )
 
+    @property
+    def grid_features(self) -> int:
+        """Grid features per point over all levels (density levels first)."""
+        return self.encoding.out_dim + (0 if self.encoding_fine is None else self.encoding_fine.out_dim)
+
+    def _split_single_table(self, state_dict, prefix, *args) -> None:
+        """Checkpoints written before the fine levels had a table of their own hold all levels in one."""
+        key, fine_key = prefix + "encoding.table", prefix + "encoding_fine.table"
+        rows = self.encoding.table.shape[0]
+        if key in state_dict and fine_key not in state_dict and state_dict[key].shape[0] > rows:
+            full = state_dict.pop(key)
+            state_dict[key], state_dict[fine_key] = full[:rows], full[rows:]
+
     def _check(self, t: Tensor, name: str) -> None:
         if t.dim() != 2 or t.shape[-1] != 3:
             raise ValueError(f"GridField: {name} must be (N, 3), got shape {tuple(t.shape)}")
 
-    def feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """sigma (N,) >= 0 (0 outside the AABB unless contracted) and the colour MLP's point feature at x (N, 3).
-
-        The feature is the density MLP's geometry feature (N, geo_feat_dim), followed by the finer levels'
-        grid features when ``density_levels`` < ``n_levels``.
-        """
-        self._check(x, "x")
+    def _unit(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x in the grid's unit cube (N, 3) and whether each point is inside the box (N,)."""
         if self.contraction is None:
             lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
             u = (x - lo) / (hi - lo)
-            inside = ((u >= 0) & (u <= 1)).all(dim=-1)
-        else:  # the whole scene: contracted into [-2, 2]^3, which the grid tiles
-            u = (contract(x, self.aabb) + 2.0) / 4.0
-            inside = torch.ones(u.shape[0], dtype=torch.bool, device=u.device)
-        enc = self.encoding(u)
-        k = self._density_dim
-        with self.mlp_autocast(x):
-            h = self.density_net(enc if k == enc.shape[-1] else enc[:, :k])
-        h = h.to(enc.dtype)
-        sigma = density_activation(h[:, 0], self.density_act) * self.density_scale.to(h.dtype) * inside.to(h.dtype)
-        feat = h[:, 1:] if k == enc.shape[-1] else torch.cat([h[:, 1:], enc[:, k:]], dim=-1)
+            return u, ((u >= 0) & (u <= 1)).all(dim=-1)
+        u = (contract(x, self.aabb) + 2.0) / 4.0  # the whole scene: contracted into [-2, 2]^3, which the grid tiles
+        return u, torch.ones(u.shape[0], dtype=torch.bool, device=u.device)
+
+    def feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """sigma (N,) >= 0 (0 outside the AABB unless contracted) and the density MLP's geometry feature
+        (N, geo_feat_dim) at x (N, 3), which :meth:`rgb` takes.
+
+        Only the ``density_levels`` coarsest grid levels are looked up here: the finer ones feed colour alone,
+        so :meth:`rgb` looks them up for the points it is asked about (a renderer asks for colour only where
+        the compositing weight matters, and occupancy updates never do).
+        """
+        self._check(x, "x")
+        u, inside = self._unit(x)
+        raw, feat = self.density_head(self.encoding(u))
+        sigma = density_activation(raw, self.density_act) * self.density_scale.to(raw.dtype) * inside.to(raw.dtype)
         return sigma, feat
 
-    def mlp_autocast(self, x: Tensor) -> torch.autocast:
-        """bfloat16 autocast around the tiny MLPs when ``mlp_precision='bfloat16'`` (off for float64 inputs)."""
-        on = self.mlp_precision == "bfloat16" and x.dtype == torch.float32
-        return torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=on)
+    def density_head(self, enc: Tensor) -> tuple[Tensor, Tensor]:
+        """The density MLP on the ``density_levels`` coarsest levels' features ``enc`` (N, density_levels * F):
+        raw density (N,) (before the activation) and the geometry feature (N, geo_feat_dim)."""
+        h = mlp_head(self.density_net, enc, kernel=self.mlp_kernel, precision=self.mlp_precision,
+                     training=self.training)
+        return h[:, 0], h[:, 1:]
+
+    def colour_head(self, geo: Tensor, fine: Tensor | None, d: Tensor) -> Tensor:
+        """The colour MLP on the geometry feature, the finer levels' features (``None`` when every level feeds
+        the density) and the directions' SH encoding: rgb (N, 3) in (0, 1)."""
+        parts = [geo] if fine is None else [geo, fine]
+        return colour_head(self.color_net, parts, d, self.sh.degree, kernel=self.mlp_kernel,
+                           precision=self.mlp_precision, training=self.training)
 
     def density(self, x: Tensor) -> Tensor:
         """sigma (N,) >= 0 at x (N, 3); 0 outside the AABB."""
         return self.feature(x)[0]
 
     def rgb(self, x: Tensor, d: Tensor, features: Tensor) -> Tensor:
-        """rgb (N, 3) in (0, 1) from :meth:`feature`'s point feature and directions d (N, 3); x unused."""
+        """rgb (N, 3) in (0, 1) at x (N, 3) seen from directions d (N, 3), from :meth:`feature`'s geometry
+        feature at the same points."""
         self._check(d, "d")
-        inp = torch.cat([features, self.sh(d).to(features.dtype)], dim=-1)
-        with self.mlp_autocast(d):
-            out = self.color_net(inp)
-        return torch.sigmoid(out.to(features.dtype))
+        fine = None
+        if self.encoding_fine is not None:
+            self._check(x, "x")
+            fine = self.encoding_fine(self._unit(x)[0])
+        return self.colour_head(features, fine, d)
 
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         """x (N, 3) object-space metres, d (N, 3) unit -> sigma (N,) >= 0, rgb (N, 3) in (0, 1)."""

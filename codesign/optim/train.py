@@ -39,6 +39,7 @@ from typing import Any, Callable, Literal, Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import pixel_rays
@@ -438,7 +439,8 @@ def train_field(
             g["lr"] = b * g.get("lr_decay", schedule.lr_decay) ** prog
         occ_active = grid is not None and step >= occupancy.warmup
         if occ_active and (step - occupancy.warmup) % occupancy.every == 0:
-            grid.update(field.density, fraction=0.25, generator=gen)
+            with record_function("train.occupancy_update"):
+                grid.update(field.density, fraction=0.25, generator=gen)
 
         idx = torch.randint(0, P, (sampling.batch_rays,), generator=gen, device=device)
         batch = {k: v[idx] for k, v in rays.items()}
@@ -467,8 +469,9 @@ def train_field(
         elif contraction is not None and not has_mask:  # the scene is everything: a see-through field costs
             ray_bg = torch.rand(o.shape[0], 3, generator=gen, device=device)
         settings = replace(step_render, near=b_near, far=b_far, occupancy=grid if occ_active else None, background=ray_bg)
-        out = render_rays(o, d, field, settings, view_dirs=view_dirs, perturb=True, generator=gen,
-                          return_samples=use_distortion)
+        with record_function("train.render"):
+            out = render_rays(o, d, field, settings, view_dirs=view_dirs, perturb=True, generator=gen,
+                              return_samples=use_distortion)
         if appearance is not None:  # each image's colour transform, on the object's part of the composite
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
                 if key in out:
@@ -495,8 +498,10 @@ def train_field(
         loss = sum(terms.values())
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
-            loss.backward()
-            opt.step()
+            with record_function("train.backward"):
+                loss.backward()
+            with record_function("train.optimizer"):
+                opt.step()
             if appearance is not None:
                 appearance.centre_()
         n_samples_done += int(out["n_evals"])
@@ -506,6 +511,7 @@ def train_field(
         elapsed += time.perf_counter() - t0
         step += 1
         extras = {k: float(v.detach()) for k, v in terms.items()}
+        extras["samples"] = float(out["n_evals"])  # field evaluations this step (fewer once the grid has carved)
         if grid is not None:
             extras["occupied"] = grid.occupied_fraction
         last = StepSnapshot(

@@ -153,8 +153,9 @@ class GridCoarseToFine:
 
     def _apply(self, progress: float) -> None:
         self.fraction = self.lo + (self.hi - self.lo) * c2f_rho(progress, 1.0, self.start, self.end)
-        for e in self.encodings:
-            self._weights[id(e)] = grid_level_weights(self.fraction * (e.n_levels - 1), e.n_levels)
+        for e in self.encodings:  # an encoding may hold some of a layout's levels (a field's colour-only ones)
+            w = grid_level_weights(self.fraction * (e.total_levels - 1), e.total_levels)
+            self._weights[id(e)] = w[e.first_level : e.first_level + e.n_levels]
 
     def on_step(self, snapshot) -> None:
         self._apply(float(snapshot.progress))

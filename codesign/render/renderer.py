@@ -37,6 +37,7 @@ from typing import Callable, Sequence, no_type_check
 import torch
 from jaxtyping import Bool, Float
 from torch import Tensor
+from torch.profiler import record_function
 
 from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
@@ -185,7 +186,8 @@ def _evaluate_split(
     of every evaluated sample.
     """
     R, S = t.shape[0], t.shape[1] - 1
-    x, keep = _positions(origins, dirs, t, occupancy)
+    with record_function("render.positions"):
+        x, keep = _positions(origins, dirs, t, occupancy)
     deltas = t[:, 1:] - t[:, :-1]
     x_flat = x.reshape(-1, 3)
     sigma = torch.zeros(R * S, dtype=x.dtype, device=x.device)
@@ -203,7 +205,8 @@ def _evaluate_split(
         if rr.numel() == 0:
             continue
         fl = rr * S + (cc + s0)
-        s_val, f_val = field_fn.feature(x_flat.index_select(0, fl))  # type: ignore[attr-defined]
+        with record_function("render.density_pass"):
+            s_val, f_val = field_fn.feature(x_flat.index_select(0, fl))  # type: ignore[attr-defined]
         s_val = add_density_noise(s_val.reshape(-1).to(x.dtype), raw_noise_std, generator)
         flats.append(fl)
         sigs.append(s_val)
@@ -226,9 +229,10 @@ def _evaluate_split(
     if n_col > 0:
         cflat = flat.index_select(0, pick)
         ray = torch.div(cflat, S, rounding_mode="floor")
-        c_val = field_fn.rgb(  # type: ignore[attr-defined]
-            x_flat.index_select(0, cflat), view_dirs.index_select(0, ray), feat.index_select(0, pick)
-        )
+        with record_function("render.colour_pass"):
+            c_val = field_fn.rgb(  # type: ignore[attr-defined]
+                x_flat.index_select(0, cflat), view_dirs.index_select(0, ray), feat.index_select(0, pick)
+            )
         rgb = rgb.index_put((cflat,), c_val.reshape(-1, 3).to(x.dtype))
     return sigma, rgb.reshape(R, S, 3), n, n_col
 

@@ -1,0 +1,364 @@
+"""How the grid field runs its tiny MLPs, and the choice between the ways by measurement on this machine.
+
+The grid field's MLPs are 64 wide. Their GEMMs run near the CPU's peak, but in eager PyTorch every
+``(N, 64)`` activation also goes through memory several more times, for the bias, the ReLU, the saved
+activations, the ReLU's gradient, the bias gradients and the ``cat`` of the inputs. Two levers act on that,
+and whether each pays depends on the CPU:
+
+* ``precision="bfloat16"``: the GEMMs in bfloat16, with float32 accumulation. On CPUs with bf16 units
+  (AVX512-BF16, AMX) they are 3-5x faster. On an AVX2-only CPU, a bf16 MLP ran ten times *slower* than
+  float32.
+* ``kernel="compiled"``: ``torch.compile`` (inductor's CPU backend) of each MLP head, forward and backward.
+  It fuses the element-wise work, the casts and the colour head's SH encoding and ``cat`` into a few loops
+  around the GEMMs. The first compile on a machine takes ~30-40 s (inductor caches it on disk, later
+  processes load it in seconds).
+
+:func:`choose_mlp_kernel` times each candidate that this machine can run on the field's own MLP heads (forward
+and backward of density and colour, round-robin so load changes hit all alike). It checks each candidate's
+values and gradients against eager float32, keeps the fastest that agrees, and caches the choice per machine
+and field shape. Eager float32 stays the reference and the fallback. Compiled kernels run only while the field
+trains (``field.training``); evaluation and rendering stay eager, so inference never waits for a compile.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field as dc_field
+from pathlib import Path
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from codesign.fields.encoding import real_sh
+
+__all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel",
+           "has_bf16_units", "kernel_cache_path", "warm_up"]
+
+MlpKernel = Literal["eager", "compiled"]
+MlpPrecision = Literal["float32", "bfloat16"]
+KERNELS: tuple[str, ...] = ("eager", "compiled")
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
+
+MIN_GAIN = 1.05
+"""A candidate replaces eager float32 only when it measures at least this much faster (timing noise)."""
+
+
+def _layers(net: nn.Sequential) -> tuple[tuple[Tensor, Tensor], ...]:
+    return tuple((m.weight, m.bias) for m in net if isinstance(m, nn.Linear))
+
+
+def _mlp_math(x: Tensor, layers: tuple[tuple[Tensor, Tensor], ...], bf16: bool) -> Tensor:
+    """Linear/ReLU/.../Linear on ``x``; with ``bf16`` the GEMMs take bfloat16 operands (as autocast runs them)."""
+    dt = torch.bfloat16 if bf16 else x.dtype
+    h = x.to(dt)
+    for i, (w, b) in enumerate(layers):
+        h = F.linear(h, w.to(dt), b.to(dt))
+        if i < len(layers) - 1:
+            h = torch.relu(h)
+    return h.to(x.dtype)
+
+
+def _colour_math(parts: list[Tensor], d: Tensor, layers: tuple[tuple[Tensor, Tensor], ...], bf16: bool,
+                 sh_degree: int) -> Tensor:
+    inp = torch.cat([*parts, real_sh(d, sh_degree).to(parts[0].dtype)], dim=-1)
+    return torch.sigmoid(_mlp_math(inp, layers, bf16))
+
+
+_compiled: dict[str, Callable] = {}
+
+
+def _compiled_fn(name: str) -> Callable:
+    if name not in _compiled:
+        fn = {"mlp": _mlp_math, "colour": _colour_math}[name]
+        _compiled[name] = torch.compile(fn, dynamic=False)
+    return _compiled[name]
+
+
+def _use_compiled(kernel: str, x: Tensor, training: bool) -> bool:
+    # Training steps only: no-grad passes (occupancy updates, previews) would each need a graph of their own.
+    return (kernel == "compiled" and training and torch.is_grad_enabled() and x.dtype == torch.float32
+            and x.shape[0] >= 2)
+
+
+def mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool) -> Tensor:
+    """``net(x)`` (float32 out) by the chosen kernel and precision (float64 inputs: always eager float64)."""
+    bf16 = precision == "bfloat16" and x.dtype == torch.float32
+    if _use_compiled(kernel, x, training):
+        torch._dynamo.mark_dynamic(x, 0)
+        return _compiled_fn("mlp")(x, _layers(net), bf16)
+    with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = net(x)
+    return out.to(x.dtype)
+
+
+def colour_head(net: nn.Sequential, parts: list[Tensor], d: Tensor, sh_degree: int, *, kernel: str, precision: str,
+                training: bool) -> Tensor:
+    """``sigmoid(net(cat(*parts, SH(d))))`` in (0, 1) by the chosen kernel and precision (``parts``: (N, k_i))."""
+    ref = parts[0]
+    bf16 = precision == "bfloat16" and ref.dtype == torch.float32
+    if _use_compiled(kernel, ref, training):
+        for t in (*parts, d):
+            torch._dynamo.mark_dynamic(t, 0)
+        return _compiled_fn("colour")(list(parts), d, _layers(net), bf16, sh_degree)
+    inp = torch.cat([*parts, real_sh(d, sh_degree).to(ref.dtype)], dim=-1)
+    with torch.autocast(device_type=ref.device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = net(inp)
+    return torch.sigmoid(out.to(ref.dtype))
+
+
+def has_bf16_units() -> bool:
+    """Whether this CPU reports bfloat16 arithmetic units (AVX512-BF16 or AMX-BF16 in /proc/cpuinfo)."""
+    from codesign.bench import cpu_flags
+
+    flags = set(cpu_flags())
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def kernel_cache_path() -> Path:
+    """Where choices are cached: ``$CODESIGN_CACHE_DIR``, else ``$XDG_CACHE_HOME/codesign``, else ``~/.cache/codesign``."""
+    root = os.environ.get("CODESIGN_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "codesign")
+    return Path(root) / "mlp_kernels.json"
+
+
+@dataclass(frozen=True)
+class KernelChoice:
+    """The MLP kernel a field trains with, and why."""
+
+    kernel: str
+    precision: str
+    reason: str
+    ms: dict[str, float] = dc_field(default_factory=dict)
+    """Median forward+backward milliseconds per candidate (``"kernel/precision"``), as measured."""
+    rejected: dict[str, str] = dc_field(default_factory=dict)
+    """Candidates not taken for a reason other than speed (cannot run here, or disagreed with float32)."""
+    cached: bool = False
+
+    def as_metrics(self, prefix: str = "base.train.mlp") -> dict:
+        return {f"{prefix}_kernel": self.kernel, f"{prefix}_precision": self.precision,
+                f"{prefix}_choice": self.reason}
+
+
+def _signature(field: nn.Module, n: int) -> dict:
+    from codesign.bench import cpu_flags, cpu_model
+
+    dev = next(field.parameters()).device
+    shapes = [list(p.shape) for name, p in field.named_parameters() if "net" in name]
+    return {"cpu": cpu_model(), "flags": cpu_flags(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "device": str(dev), "mlp_shapes": shapes, "n": n}
+
+
+def _key(sig: dict) -> str:
+    return hashlib.sha1(json.dumps(sig, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _read_cache(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _candidates(field: nn.Module) -> list[tuple[str, str]]:
+    dev = next(field.parameters()).device.type
+    out = [("eager", "float32"), ("compiled", "float32")]
+    if dev != "cpu" or has_bf16_units():  # on CUDA bf16 tensor cores are the norm; on a CPU only with bf16 units
+        out += [("eager", "bfloat16"), ("compiled", "bfloat16")]
+    return out
+
+
+def _fwd_bwd(field: nn.Module, enc: Tensor, d: Tensor) -> tuple[Tensor, Tensor, list[Tensor]]:
+    """The field's two MLP heads, forward and backward, on grid features ``enc`` (N, L*F): (raw density, rgb,
+    gradients of the heads' parameters and of ``enc``)."""
+    nets = [p for m in (field.density_net, field.color_net) for p in m.parameters()]
+    for p in nets:
+        p.grad = None
+    k = field.encoding.out_dim
+    coarse = enc[:, :k].contiguous().requires_grad_(True)  # laid out as the lookups return them
+    fine = enc[:, k:].contiguous().requires_grad_(True) if k < enc.shape[1] else None
+    raw, geo = field.density_head(coarse)
+    rgb = field.colour_head(geo, fine, d)
+    (raw.sum() * 1e-2 + rgb.sum()).backward()
+    grads = [p.grad.detach().clone() for p in nets] + [t.grad.detach().clone() for t in (coarse, fine) if t is not None]
+    return raw.detach(), rgb.detach(), grads
+
+
+def _agrees(ref: tuple, got: tuple, precision: str) -> str | None:
+    """None if ``got`` (sigma, rgb, grads) matches ``ref`` within the precision's tolerance, else why not."""
+    tol = 3e-2 if precision == "bfloat16" else 1e-4
+    r_ref, c_ref, g_ref = ref
+    r_got, c_got, g_got = got
+    if not (torch.isfinite(r_got).all() and torch.isfinite(c_got).all()):
+        return "non-finite outputs"
+    dr = float((r_got - r_ref).abs().max() / (r_ref.abs().max() + 1e-6))
+    dc = float((c_got - c_ref).abs().max())
+    cos = min(float(F.cosine_similarity(a.flatten().double(), b.flatten().double(), dim=0))
+              for a, b in zip(g_ref, g_got) if a.norm() > 0)
+    if dr > tol or dc > tol or cos < 1 - tol:
+        return (f"disagrees with eager float32 (raw density err {dr:.2g} of its range, rgb max err {dc:.2g}, "
+                f"lowest gradient cosine {cos:.5f})")
+    return None
+
+
+def _quiet_compile():
+    """torch logs "No CUDA runtime is found" when inductor builds C++ on a CPU-only machine: noise, silenced."""
+    import contextlib
+    import logging
+
+    @contextlib.contextmanager
+    def ctx():
+        log = logging.getLogger("torch.utils.cpp_extension")
+        old = log.level
+        log.setLevel(logging.ERROR)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                yield
+        finally:
+            log.setLevel(old)
+
+    return ctx()
+
+
+def _inputs(field: nn.Module, n: int, seed: int) -> tuple[Tensor, Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    dev = field.aabb.device
+    enc = (torch.rand(n, field.grid_features, generator=gen) - 0.5).to(dev)  # features of a trained grid's size
+    d = F.normalize(torch.randn(n, 3, generator=gen), dim=-1).to(dev)
+    return enc, d
+
+
+WARM_UP_SIZES = (1024, 65536)
+"""Batch sizes a warm-up runs: inductor specialises its graphs for batches up to 4096 rows and above."""
+
+
+def warm_up(field: nn.Module, seed: int = 0) -> None:
+    """Run the field's MLP heads forward and backward as training would: compiles them now, not in step 1."""
+    saved = [(p, None if p.grad is None else p.grad.clone()) for p in field.parameters()]
+    was_training = field.training
+    field.train()
+    try:
+        with _quiet_compile():
+            for n in WARM_UP_SIZES:
+                _fwd_bwd(field, *_inputs(field, n, seed))
+    finally:
+        for p, g in saved:
+            p.grad = g
+        field.train(was_training)
+
+
+def choose_mlp_kernel(
+    field: nn.Module,
+    *,
+    n: int = 65536,
+    repeats: int = 7,
+    cache: Path | None | Literal[False] = None,
+    candidates: list[tuple[str, str]] | None = None,
+    announce: Callable[[str], None] | None = None,
+    seed: int = 0,
+) -> KernelChoice:
+    """Time the field's MLP heads with each kernel this machine can run; set and return the fastest that agrees.
+
+    Args:
+        field: a :class:`~codesign.fields.grid.GridField` (its ``mlp_kernel`` and ``mlp_precision`` are set
+            to the choice; its parameters and gradients are left as they were).
+        n: samples per timed batch (random grid features and directions: the MLPs' cost does not depend on
+            the values, and leaving the grid lookup out keeps its memory-bound noise out of the comparison).
+        repeats: timed repeats per candidate (median), after one warm-up run that also compiles.
+        cache: the JSON file choices are kept in per machine and field shape (``None``: :func:`kernel_cache_path`;
+            ``False``: measure every time, keep nothing).
+        candidates: ``(kernel, precision)`` pairs to try (default: every kernel; bfloat16 only on CPUs with bf16
+            units). Eager float32 is always measured: it is the reference the others must match.
+        announce: told one line before measuring (a first compile takes a while) and the outcome.
+    """
+    if not hasattr(field, "mlp_kernel") or not hasattr(field, "mlp_precision"):
+        raise TypeError(f"choose_mlp_kernel: {type(field).__name__} has no mlp_kernel / mlp_precision")
+    cache_path = kernel_cache_path() if cache is None else cache
+    sig = _signature(field, n)
+    key = _key(sig)
+    if cache_path:
+        hit = _read_cache(Path(cache_path)).get(key)
+        if hit and hit.get("kernel") in KERNELS and hit.get("precision") in PRECISIONS:
+            choice = KernelChoice(hit["kernel"], hit["precision"], hit.get("reason", ""), hit.get("ms", {}),
+                                  hit.get("rejected", {}), cached=True)
+            field.mlp_kernel, field.mlp_precision = choice.kernel, choice.precision
+            if choice.kernel == "compiled":  # load (or build) the compiled heads now, not in the first step
+                warm_up(field, seed)
+            if announce is not None:
+                announce(f"MLP kernel: {choice.reason} (measured earlier on this machine: {cache_path})")
+            return choice
+    cands = list(candidates) if candidates is not None else _candidates(field)
+    if ("eager", "float32") not in cands:
+        cands.insert(0, ("eager", "float32"))
+    if announce is not None:
+        announce(f"measuring the MLP kernels ({', '.join(k + '/' + p for k, p in cands)}) on this machine; "
+                 "a first compile takes ~30-40 s, the choice is cached")
+    enc, d = _inputs(field, n, seed)
+    was_training = field.training
+    saved = [(p, None if p.grad is None else p.grad.clone()) for p in field.parameters()]
+    field.train()
+    ms: dict[str, float] = {}
+    rejected: dict[str, str] = {}
+    runnable: list[tuple[str, str]] = []
+    try:
+        ref = None
+        for kernel, precision in cands:  # warm-up (compiles) and the agreement check
+            name = f"{kernel}/{precision}"
+            field.mlp_kernel, field.mlp_precision = kernel, precision
+            try:
+                with _quiet_compile():
+                    _fwd_bwd(field, enc[:WARM_UP_SIZES[0]], d[:WARM_UP_SIZES[0]])
+                    got = _fwd_bwd(field, enc, d)
+            except Exception as exc:  # noqa: BLE001 - a kernel that cannot run here is not a choice
+                rejected[name] = f"cannot run here: {type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:160]}"
+                continue
+            why = None if ref is None else _agrees(ref, got, precision)
+            ref = got if ref is None else ref
+            if why is not None:
+                rejected[name] = why
+                continue
+            runnable.append((kernel, precision))
+        times: dict[str, list[float]] = {f"{k}/{p}": [] for k, p in runnable}
+        for _ in range(repeats):  # round-robin, so a change of machine load hits every candidate alike
+            for kernel, precision in runnable:
+                field.mlp_kernel, field.mlp_precision = kernel, precision
+                t0 = time.perf_counter()
+                _fwd_bwd(field, enc, d)
+                times[f"{kernel}/{precision}"].append(time.perf_counter() - t0)
+        ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    finally:
+        for p, g in saved:
+            p.grad = g
+        field.train(was_training)
+    base = ms.get("eager/float32")
+    best = min(ms, key=ms.get) if ms else "eager/float32"
+    if base is None or best == "eager/float32" or ms[best] * MIN_GAIN > base:
+        kernel, precision = "eager", "float32"
+        reason = "eager float32: no other kernel measured >= 5 % faster" if base is not None else "eager float32"
+    else:
+        kernel, precision = best.split("/")
+        reason = f"{best}: {base / ms[best]:.2f}x eager float32 ({ms[best]:.1f} vs {base:.1f} ms per {n} samples)"
+    field.mlp_kernel, field.mlp_precision = kernel, precision
+    choice = KernelChoice(kernel, precision, reason, ms, rejected)
+    if cache_path:
+        from codesign.io import atomic_write_json
+
+        store = _read_cache(Path(cache_path))
+        store[key] = asdict(choice) | {"signature": sig}
+        store[key].pop("cached", None)
+        try:
+            Path(cache_path).parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(cache_path, store)
+        except OSError:
+            pass  # a read-only home: the choice still holds for this run
+    if announce is not None:
+        announce(f"MLP kernel: {reason}")
+    return choice
