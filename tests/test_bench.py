@@ -28,7 +28,11 @@ def test_bench_pose_takes_the_out_path_codesign_bench_passes(tmp_path: Path):
 
 
 @pytest.mark.slow
-def test_codesign_bench_resolution_quick_runs_to_the_end(tmp_path: Path):
+def test_codesign_bench_resolution_quick_runs_to_the_end(tmp_path: Path, monkeypatch):
+    # The quick command line with a 1 s base field in place of its 8 s one (the script's own --train-seconds):
+    # the same script, sizes, estimators and files, run to the end by `codesign bench`.
+    script, what, quick, kind = BENCHMARKS["resolution"]
+    monkeypatch.setitem(BENCHMARKS, "resolution", (script, what, [*quick, "--train-seconds", "1"], kind))
     written = run(["resolution"], out=tmp_path, quick=True)
     assert [p.name for p in written] == ["resolution.json"]
     doc = json.loads((tmp_path / "resolution.json").read_text())
@@ -38,24 +42,67 @@ def test_codesign_bench_resolution_quick_runs_to_the_end(tmp_path: Path):
     assert (tmp_path / "resolution.md").is_file()
 
 
-@pytest.mark.parametrize("name", sorted(BENCHMARKS))
-def test_every_benchmark_takes_the_command_line_codesign_bench_builds(name: str, tmp_path: Path):
-    """Each script parses `--out PATH` plus its quick settings (a typo'd or missing option ends `codesign bench`
-    for every benchmark after it: pose had no --out, sfm no --quick)."""
+# Runs each script only as far as its argument parsing (argparse exits 2 on an unknown option), every script in a
+# process of its own: forked from one interpreter that imported torch once (not eleven fresh interpreters).
+_PARSE_ONLY = """
+import argparse, json, os, runpy, sys, traceback
+import numpy, torch  # noqa: F401  (imported once, before the forks)
+jobs, result_path = json.loads(sys.argv[1]), sys.argv[2]
+orig = argparse.ArgumentParser.parse_args
+def parse(self, args=None, namespace=None):
+    orig(self, args, namespace)
+    raise SystemExit(0)
+argparse.ArgumentParser.parse_args = parse
+results = {}
+for name, script, argv in jobs:
+    err_path = result_path + "." + name + ".err"
+    pid = os.fork()
+    if pid == 0:
+        fd = os.open(err_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        os.dup2(fd, 2)
+        os.dup2(fd, 1)
+        sys.argv = [script, *argv]
+        code = 1
+        try:
+            runpy.run_path(script, run_name="__main__")
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except BaseException:
+            traceback.print_exc()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    with open(err_path) as f:
+        results[name] = {"returncode": os.waitstatus_to_exitcode(status), "stderr": f.read()}
+with open(result_path, "w") as f:
+    json.dump(results, f)
+"""
+
+
+@pytest.fixture(scope="module")
+def parsed_command_lines(tmp_path_factory) -> dict:
+    """Every benchmark script run on `--out PATH` plus its quick settings, up to its argument parsing:
+    name -> returncode and stderr."""
     import subprocess
 
-    script, _, quick, _kind = BENCHMARKS[name]
-    # Run the script only as far as its argument parsing (argparse exits 2 on an unknown option).
-    code = ("import runpy, sys, argparse\n"
-            "orig = argparse.ArgumentParser.parse_args\n"
-            "def parse(self, args=None, namespace=None):\n"
-            "    ns = orig(self, args, namespace)\n"
-            "    raise SystemExit(0)\n"
-            "argparse.ArgumentParser.parse_args = parse\n"
-            f"sys.argv = [{str(_DIR / script)!r}, '--out', {str(tmp_path / 'x')!r}, *{quick!r}]\n"
-            f"runpy.run_path({str(_DIR / script)!r}, run_name='__main__')\n")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr[-800:]
+    tmp = tmp_path_factory.mktemp("bench_args")
+    jobs = [(name, str(_DIR / script), ["--out", str(tmp / "x"), *quick])
+            for name, (script, _, quick, _kind) in sorted(BENCHMARKS.items())]
+    result = tmp / "results.json"
+    res = subprocess.run([sys.executable, "-c", _PARSE_ONLY, json.dumps(jobs), str(result)], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(result.read_text())
+
+
+@pytest.mark.parametrize("name", sorted(BENCHMARKS))
+def test_every_benchmark_takes_the_command_line_codesign_bench_builds(name: str, parsed_command_lines):
+    """Each script parses `--out PATH` plus its quick settings (a typo'd or missing option ends `codesign bench`
+    for every benchmark after it: pose had no --out, sfm no --quick)."""
+    res = parsed_command_lines[name]
+    assert res["returncode"] == 0, res["stderr"][-800:]
 
 
 def test_machine_info_tells_two_machines_apart(monkeypatch, tmp_path: Path):

@@ -327,8 +327,9 @@ def test_train_on_a_capture_writes_box_protocol_metrics_and_video(tmp_path, caps
                       background=views.background)  # a capture: no box, no masks
     far.c2w[:, :3, 3] *= 3.0  # cameras 6 units away: the old [-1, 1]^3 default would miss the object's scale
     path = write_transforms(far, tmp_path / "ds")
+    # Few rays and samples: what is checked is the box, the split, the files and their sizes, not the fit.
     rc = cli.main(["train", str(path), "--out", str(tmp_path / "run"), "--steps", "2", "--downscale", "2",
-                   "--field", "vanilla"])
+                   "--field", "vanilla", "--set", "train.batch_rays=64", "--set", "train.n_samples=8"])
     err = capsys.readouterr().err
     assert rc == 0, err
     box_lines = [ln for ln in err.splitlines() if "scene box" in ln]

@@ -65,10 +65,19 @@ def test_refine_poses_on_a_scene_file_or_llff_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
 
 
-def test_refine_poses_run_writes_poses_confidence_and_metrics(tmp_path, capsys):
+def _few_test_time_steps(monkeypatch) -> None:
+    """The held-out views' test-time pose optimisation in a few steps instead of its 150 (nine tenths of these
+    runs' time): the plumbing is what these tests check, not where the poses end up."""
+    from codesign.stages import capture_poses
+
+    monkeypatch.setattr(capture_poses, "TEST_TIME_STEPS", 5)
+
+
+def test_refine_poses_run_writes_poses_confidence_and_metrics(tmp_path, capsys, monkeypatch):
     """The plumbing on a 9-view, 8 px capture (a few steps: what the recipe reaches is measured elsewhere): the
     poses the base field was trained at are the ones written, bit for bit; every camera has its confidence; the
     warning names exactly the cameras marked open; the metrics sit beside the usual ones."""
+    _few_test_time_steps(monkeypatch)
     src, _ = _capture(tmp_path / "ds", n=9, res=8)
     run = tmp_path / "run"
     rc = main(["train", str(src), "--refine-poses", "--steps", "4", "--set", "train.refine_poses_steps=8",
@@ -76,7 +85,7 @@ def test_refine_poses_run_writes_poses_confidence_and_metrics(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 0
     m = json.loads((run / "metrics.json").read_text())
-    assert m["pose"]["refined"] is True and m["pose"]["steps"] == 8
+    assert m["pose"]["refined"] is True and m["pose"]["steps"] == 8 and m["pose"]["test_time_steps"] == 5
     assert math.isfinite(m["pose"]["mean_correction_deg"]) and math.isfinite(m["pose"]["mean_correction_m"])
     for key in ("psnr", "psnr_test_time_pose", "psnr_full", "psnr_full_test_time_pose", "ssim_test_time_pose"):
         assert math.isfinite(m["heldout"][key])
@@ -100,8 +109,9 @@ def test_refine_poses_run_writes_poses_confidence_and_metrics(tmp_path, capsys):
     assert json.loads((plain / "metrics.json").read_text())["pose"] == {"refined": False}
 
 
-def test_refine_poses_on_a_capture_without_masks_trains_the_whole_scene(tmp_path):
+def test_refine_poses_on_a_capture_without_masks_trains_the_whole_scene(tmp_path, monkeypatch):
     """Without masks (a real capture's usual case) the recipe runs on the contracted whole-scene field."""
+    _few_test_time_steps(monkeypatch)
     src, _ = _capture(tmp_path / "ds", n=9, res=8)
     meta = json.loads(src.read_text())
     for frame in meta["frames"]:

@@ -2,8 +2,9 @@
 
 Exit codes: 0 success; 2 bad input (one line on stderr starting ``codesign: error:``, no traceback); 1 an
 internal error (one line naming the exception, pointing at ``--debug``). The smoke test runs
-``codesign optimize`` in a subprocess on a tiny scene (48x48 frames, 3 co-design steps, no Mitsuba) with a
-base-field checkpoint that needs no training (``--base``), and checks the run folder a user reads.
+``codesign optimize`` (in this process: the console script in a subprocess has its own test) on a tiny scene
+(48x48 frames, 3 co-design steps, no Mitsuba) with a base-field checkpoint that needs no training (``--base``),
+and checks the run folder a user reads; the resume test continues a copy of that run.
 """
 
 from __future__ import annotations
@@ -152,15 +153,28 @@ def test_cli_options_override_the_scene(tmp_path, capsys, monkeypatch):
 # ------------------------------------------------------------------------------------------ smoke test
 
 
-@pytest.mark.slow
-def test_optimize_smoke_run_folder(tmp_path, tmp_path_factory):
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> dict:
+    """``codesign optimize SCENE --out RUN --base BASE --quiet`` on the tiny scene, run once for the module:
+    the scene, the run folder, the exit code and what it printed."""
+    import contextlib
+    import io
+
     base = F.cached_base_checkpoint(tmp_path_factory)
-    scene = F.write_scene(tmp_path / "scene")
-    out = tmp_path / "run"
-    res = F.codesign_subprocess(["optimize", str(scene), "--out", str(out), "--base", str(base), "--quiet"],
-                                cwd=tmp_path, timeout=400)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.strip() == f"report: {out / 'report.html'}"
+    root = tmp_path_factory.mktemp("smoke")
+    scene = F.write_scene(root / "scene")
+    out = root / "run"
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = cli.main(["optimize", str(scene), "--out", str(out), "--base", str(base), "--quiet"])
+    return {"scene": scene, "out": out, "base": base, "rc": rc, "stdout": stdout.getvalue(), "stderr": stderr.getvalue()}
+
+
+@pytest.mark.slow
+def test_optimize_smoke_run_folder(smoke_run):
+    scene, out = smoke_run["scene"], smoke_run["out"]
+    assert smoke_run["rc"] == 0, smoke_run["stderr"][-3000:]
+    assert smoke_run["stdout"].strip() == f"report: {out / 'report.html'}"
 
     # The resolved config reruns as a scene file.
     cfg = load_config(out / "config.toml")
@@ -221,14 +235,15 @@ def test_optimize_with_an_empty_base_field_completes(tmp_path, tmp_path_factory,
     assert (out / "report.html").is_file()
 
 
-def test_a_run_resumed_after_its_last_step_keeps_its_metrics(tmp_path, tmp_path_factory):
+def test_a_run_resumed_after_its_last_step_keeps_its_metrics(tmp_path, smoke_run):
     """Resuming a run whose co-design already finished re-uses its checkpoint; the metrics it reports about the
     co-design (steps, variants) are those of the run, not of a loop that did not run."""
-    base = F.cached_base_checkpoint(tmp_path_factory)
-    scene = F.write_scene(tmp_path / "scene")
+    import shutil
+
+    assert smoke_run["rc"] == 0, smoke_run["stderr"][-3000:]
     out = tmp_path / "run"
-    args = ["optimize", str(scene), "--out", str(out), "--base", str(base), "-q"]
-    assert cli.main(args) == 0
+    shutil.copytree(smoke_run["out"], out)  # the smoke run's folder, finished: resumed here, left alone there
+    args = ["optimize", str(smoke_run["scene"]), "--out", str(out), "--base", str(smoke_run["base"]), "-q"]
     first = json.loads((out / "metrics.json").read_text())["optimize"]
     assert first["variants"] >= 1
     assert cli.main([*args, "--resume"]) == 0

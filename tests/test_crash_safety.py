@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -201,14 +202,13 @@ def _check_files_whole(run: Path) -> None:
     assert _temp_files(run) == []
 
 
-@pytest.mark.slow
-def test_train_killed_mid_run_resumes_to_completion(tmp_path):
+def _train_killed_and_resumed(tmp_path: Path) -> None:
     scene = F.write_scene(tmp_path / "scene")
     out = tmp_path / "run"
-    args = ["train", str(scene), "--out", str(out), "--max-seconds", "6", "--quiet"]
+    args = ["train", str(scene), "--out", str(out), "--max-seconds", "3", "--quiet"]
     proc = F.codesign_subprocess(args, cwd=tmp_path, background=True)
     ckpt = out / "checkpoints" / "base_train.pt"
-    # train_field checkpoints every 1000 steps and at the end of training: the first checkpoint is the last.
+    # The base stage checkpoints every 25 steps and at the end of training; held-out scoring follows it.
     _wait_for(proc, ckpt, timeout=240)
     _kill(proc)
     assert json.loads((out / "run.json").read_text())["status"] == "running"
@@ -224,13 +224,12 @@ def test_train_killed_mid_run_resumes_to_completion(tmp_path):
     _check_files_whole(out)
 
 
-# Enough steps that the kill lands mid-run even when a step takes a few milliseconds.
-STEPS = 300
+# Enough steps that the kill lands mid-run even when a step takes a few milliseconds (it lands within ~0.1 s of
+# the first checkpoint, at step 10).
+STEPS = 150
 
 
-@pytest.mark.slow
-def test_optimize_killed_during_codesign_resumes_to_completion(tmp_path, tmp_path_factory):
-    base = F.cached_base_checkpoint(tmp_path_factory)
+def _optimize_killed_and_resumed(tmp_path: Path, base: Path) -> None:
     scene = F.write_scene(tmp_path / "scene", optimize={"steps": STEPS})
     out = tmp_path / "run"
     args = ["optimize", str(scene), "--out", str(out), "--base", str(base), "--no-crosscheck"]
@@ -251,6 +250,50 @@ def test_optimize_killed_during_codesign_resumes_to_completion(tmp_path, tmp_pat
     assert m["heldout"]["after"]["iou"] is not None and (out / "report.html").is_file()
     assert int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"]) == STEPS
     _check_files_whole(out)
+
+
+class _Beside:
+    """A scenario run in a thread of its own (its work is in the subprocesses it starts and kills, so a second
+    core runs it beside the test in the foreground); :meth:`result` waits for it and raises what it raised."""
+
+    def __init__(self, fn, *args) -> None:
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(fn, *args), daemon=True)
+        self.thread.start()
+
+    def _run(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except BaseException as exc:  # noqa: BLE001 - an assertion or pytest.fail, raised again by result()
+            self.error = exc
+
+    def result(self, timeout: float = 900) -> None:
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), f"the scenario did not end within {timeout:.0f} s"
+        if self.error is not None:
+            raise self.error
+
+
+_SINGLE_KILLS = {"test_train_killed_mid_run_resumes_to_completion": "train",
+                 "test_optimize_killed_during_codesign_resumes_to_completion": "optimize"}
+
+
+@pytest.fixture(scope="module")
+def killed_once(request, tmp_path_factory):
+    """The single-kill scenarios (``codesign train`` and ``codesign optimize`` killed once, then resumed) of the
+    tests at the end of this module, those of them selected, started as soon as the first process-level test
+    runs; each test waits for its own."""
+    wanted = {_SINGLE_KILLS[item.name] for item in request.session.items
+              if item.module is request.module and item.name in _SINGLE_KILLS}
+    runs = {}
+    if "train" in wanted:
+        runs["train"] = _Beside(_train_killed_and_resumed, tmp_path_factory.mktemp("train_killed"))
+    if "optimize" in wanted:
+        base = F.cached_base_checkpoint(tmp_path_factory)  # here, while the train scenario runs
+        runs["optimize"] = _Beside(_optimize_killed_and_resumed, tmp_path_factory.mktemp("optimize_killed"), base)
+    yield runs
+    for run in runs.values():
+        run.thread.join(900)
 
 
 # ------------------------------------------------------------------------- a kill inside every stage
@@ -288,7 +331,7 @@ def _comparable(m: dict) -> dict:
 
 # (stage, when to kill it): a file the stage writes while it runs, once run.json says it is running.
 _KILLS = [
-    ("base", "checkpoints/base_train.pt"),  # training checkpoints every 25 steps (of 100)
+    ("base", "checkpoints/base_train.pt"),  # training checkpoints every 25 steps (of 50)
     ("codesign", "checkpoints/perturbation.pt"),  # every 10 co-design steps (of 60)
     ("bake", None),  # as soon as it starts
     ("crosscheck", None),
@@ -306,21 +349,39 @@ def _mtimes(path: Path) -> dict[str, int]:
 
 
 @pytest.mark.slow
-def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path):
+def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path, killed_once):
     """``codesign optimize --sweep`` SIGKILLed inside each stage in turn (base training, co-design, bake, the
     Mitsuba cross-check where it runs, the λ sweep) and resumed each time: a resumed process loads the stages
     done before (their done marks and outputs untouched), redoes only the interrupted one, and the run ends
-    with the metrics of an unbroken run (but for timings)."""
+    with the metrics of an unbroken run (but for timings). (``killed_once``: the single-kill scenarios run
+    beside this test.)"""
     mitsuba = _mitsuba_works()
     kills = [k for k in _KILLS if mitsuba or k[0] != "crosscheck"]
-    scene = F.write_scene(tmp_path / "scene", train={"max_seconds": 0.0, "steps": 100}, frames={"per_background": 3},
+    scene = F.write_scene(tmp_path / "scene", train={"max_seconds": 0.0, "steps": 50}, frames={"per_background": 3},
                           optimize={"steps": 60, "lambdas": [0.0, 0.1, 0.3]},
                           crosscheck={"enabled": mitsuba, "spp": 16, "max_frames": 2})
     args = ["optimize", str(scene), "--sweep"]
-    unbroken = F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path, timeout=300)
-    assert unbroken.returncode == 0, unbroken.stderr[-3000:]
+    # The unbroken run, whose metrics the resumed run must end with, runs beside the killed ones (its own folder,
+    # its own process; a machine's second core is otherwise idle here).
+    with open(tmp_path / "unbroken.txt", "wb") as unbroken_log:
+        unbroken = F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path,
+                                         background=True, stdout=unbroken_log, stderr=unbroken_log)
+    try:
+        _kill_inside_each_stage_and_resume(tmp_path, args, kills)
+    except BaseException:
+        unbroken.kill()  # the test failed: do not leave the unbroken run behind
+        unbroken.wait()
+        raise
+    unbroken.wait(timeout=300)
+    assert unbroken.returncode == 0, (tmp_path / "unbroken.txt").read_text()[-3000:]
     reference = json.loads((tmp_path / "unbroken" / "metrics.json").read_text())
+    out = tmp_path / "run"
+    m = json.loads((out / "metrics.json").read_text())
+    assert _comparable(m) == _comparable(json.loads(json.dumps(reference).replace(str(tmp_path / "unbroken"), str(out))))
 
+
+def _kill_inside_each_stage_and_resume(tmp_path: Path, args: list[str], kills: list) -> None:
+    """The killed and resumed processes of the test above, in ``tmp_path / "run"``, through the final resume."""
     out = tmp_path / "run"
     marks: dict[str, object] = {}  # stage -> its done mark, as first seen
     mtimes: dict[str, dict] = {}  # stage -> mtimes of its main output, as first seen
@@ -363,7 +424,21 @@ def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path):
         assert f"{s}: done earlier in this run folder; loading its outputs" in res.stderr
         assert state["stages"][s] == marks[s] and _mtimes(out / _OUTPUTS[s]) == mtimes[s]
     m = json.loads((out / "metrics.json").read_text())
-    assert _comparable(m) == _comparable(json.loads(json.dumps(reference).replace(str(tmp_path / "unbroken"), str(out))))
     assert len(m["sweep"]) == 3 and (out / "report.html").is_file()
     assert not list((out / "checkpoints").glob("lambda_sweep_*.pt"))
     _check_files_whole(out)
+
+
+# ------------------------------------------------------------------------------------ a single kill
+
+
+@pytest.mark.slow
+def test_train_killed_mid_run_resumes_to_completion(killed_once):
+    """``codesign train`` killed once its first checkpoint exists; ``--resume`` continues from it and completes."""
+    killed_once["train"].result()
+
+
+@pytest.mark.slow
+def test_optimize_killed_during_codesign_resumes_to_completion(killed_once):
+    """``codesign optimize`` killed during co-design; ``--resume`` continues at the step it was killed at."""
+    killed_once["optimize"].result()

@@ -52,24 +52,49 @@ def test_notebooks_build_the_scene_through_the_cli_config_path():
         assert step in quick, f"01_quickstart does not call {step}...)"
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_notebook_runs(name, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def executed(tmp_path_factory) -> dict:
+    """Every notebook executed top to bottom, each by its own kernel in its own folder, two kernels at a time (the
+    kernels are processes of their own: on two cores the second runs beside the first instead of after it).
+    name -> (the executed notebook, seconds, the exception execution raised or None)."""
+    import asyncio
+
     from jupyter_client.kernelspec import NoSuchKernel, KernelSpecManager
 
     try:
         KernelSpecManager().get_kernel_spec("python3")
     except NoSuchKernel:
         pytest.skip("no 'python3' Jupyter kernel (install ipykernel into this environment)")
-    monkeypatch.setenv("CODESIGN_NB_SMALL", "1")
-    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    t0 = time.perf_counter()
-    client.execute()  # raises CellExecutionError naming the cell and the traceback
-    seconds = time.perf_counter() - t0
+
+    async def run(name: str, slots: asyncio.Semaphore):
+        async with slots:
+            nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
+            client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
+                                             resources={"metadata": {"path": str(tmp_path_factory.mktemp(name))}})
+            t0 = time.perf_counter()
+            try:
+                await client.async_execute()  # raises CellExecutionError naming the cell and the traceback
+            except Exception as exc:  # noqa: BLE001 - re-raised by the notebook's own test
+                return name, (nb, time.perf_counter() - t0, exc)
+            return name, (nb, time.perf_counter() - t0, None)
+
+    async def run_all():
+        slots = asyncio.Semaphore(2)
+        return dict(await asyncio.gather(*(run(name, slots) for name in NAMES)))
+
+    with pytest.MonkeyPatch.context() as mp:  # the kernels inherit this environment
+        mp.setenv("CODESIGN_NB_SMALL", "1")
+        mp.setenv("PYOPENGL_PLATFORM", "egl")
+        mp.setenv("OMP_NUM_THREADS", "1")
+        return asyncio.run(run_all())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_notebook_runs(name, executed):
+    nb, seconds, exc = executed[name]
     print(f"{name}: {seconds:.1f} s ({sys.executable})")
+    if exc is not None:
+        raise exc
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors, f"{name}: {errors[0]['ename']}: {errors[0]['evalue']}"
     ran = [c.execution_count for c in nb.cells if c.cell_type == "code"]

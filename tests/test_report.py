@@ -47,7 +47,9 @@ def test_report_shows_every_stage_with_the_mitsuba_renders(tmp_path: Path):
         available_variant()
     except ImportError as e:
         pytest.skip(f"Mitsuba is not usable here: {e}")
-    scene = F.write_scene(tmp_path / "scene", crosscheck={"enabled": True, "spp": 1, "max_frames": 1})
+    # A 20-step base field (not tiny_tables' 5 s one): the report's sections and images are checked, not the fit.
+    scene = F.write_scene(tmp_path / "scene", train={"max_seconds": 0.0, "steps": 20},
+                          crosscheck={"enabled": True, "spp": 1, "max_frames": 1})
     out = tmp_path / "run"
     assert cli.main(["optimize", str(scene), "--out", str(out), "-q"]) == 0
     parser = _Sections()

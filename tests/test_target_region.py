@@ -73,7 +73,8 @@ def test_optimize_scores_against_the_region(tmp_path: Path):
     scene_dir.mkdir()
     _mask_image(left=0.5).save(scene_dir / "label_half.png")
     tables = F.tiny_tables(frames={"resolution": [48, 48], "per_background": 1, "train_backgrounds": ["skimage:coffee"],
-                                   "heldout_backgrounds": ["skimage:rocket"], "target_mask": "label_half.png"})
+                                   "heldout_backgrounds": ["skimage:rocket"], "target_mask": "label_half.png"},
+                           train={"max_seconds": 0.0, "steps": 20})  # a 20-step base field, not a 5 s one
     scene = F.write_scene(scene_dir, text=None, **{})
     import tomli_w
 
