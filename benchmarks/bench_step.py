@@ -144,6 +144,7 @@ def main() -> None:
     ap.add_argument("--kernel", default="auto", help="MLP kernel/precision, e.g. eager/float32, or auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--ops", type=int, default=0, help="also print the profiled window's top N operators")
     args = ap.parse_args()
     scene = load_scene(args.scene)
     views = scene_views(scene)
@@ -182,6 +183,8 @@ def main() -> None:
     for k, v in phases.items():
         print(f"| {k} | {v['ms_per_step']:.1f} | {v['pct']:.0f} |")
     print("\nother backward, by operator (ms/step): " + ", ".join(f"{k} {v:.1f}" for k, v in other_bwd.items()))
+    if args.ops:
+        print(win.prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.ops))
     if args.out is not None:
         from codesign.io import atomic_write_json
 

@@ -47,6 +47,10 @@ BENCHMARKS: dict[str, tuple[str, str, list[str], str]] = {
             ["--count", "16", "--res", "128", "--train-seconds", "0"], "file"),
     "scene": ("bench_scene.py", "a capture without masks (object on a table in a textured room, SfM poses): whole-scene held-out PSNR; object-only PSNR with automatic masks",
               ["--count", "24", "--res", "128", "--max-seconds", "20"], "file"),
+    "step": ("bench_step.py", "one steady-state training step by phase (occupancy, density/colour passes, backward, optimiser); step vs field samples/s",
+             ["--warm", "40", "--steps", "5", "--kernel", "eager/float32"], "file"),
+    "train": ("bench_train.py", "held-out PSNR against training time on the default scene; time to 28 dB, PSNR at the budget",
+              ["--seconds", "10", "--probe-every", "5", "--kernel", "eager/float32"], "file"),
     "sweep": ("bench_sweep.py", "codesign sweep on Ray (2 λ x 2 seeds) at 1 and 2 trials at once vs 4 codesign optimize runs in a row; bases, overhead, metrics equal",
               ["--quick"], "file"),
 }

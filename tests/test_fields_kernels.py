@@ -84,7 +84,7 @@ def test_choice_is_the_fastest_agreeing_candidate_and_is_cached(tmp_path, monkey
     choice = kernels.choose_mlp_kernel(f, n=64, repeats=3, cache=cache, candidates=cands)
     assert (choice.kernel, choice.precision) == ("eager", "bfloat16")
     assert (f.mlp_kernel, f.mlp_precision) == ("eager", "bfloat16")
-    assert choice.ms == {"eager/float32": 3000.0, "eager/bfloat16": 1000.0} and not choice.cached
+    assert choice.ms["eager/float32"] > 2.5 * choice.ms["eager/bfloat16"] and not choice.cached
 
     # The same machine and field shape: the cached choice, without measuring again.
     def no_measuring(*a, **k):

@@ -28,7 +28,7 @@ import os
 import statistics
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field as dc_field
 from pathlib import Path
 from typing import Literal
@@ -88,15 +88,36 @@ def _use_compiled(kernel: str, x: Tensor, training: bool) -> bool:
             and x.shape[0] >= 2)
 
 
+def padded_rows(n: int, per_octave: int = 8, smallest: int = 128) -> int:
+    """``n`` rounded up to one of ``per_octave`` sizes per power of two (at most 12.5 % more rows for 8).
+
+    bfloat16 GEMMs on a CPU run through oneDNN, which builds (JIT-compiles) a kernel for each new shape and
+    caches it. A renderer's batches change size every call (occupancy culling, colour thresholds), so every
+    call built a kernel: ~0.85 ms per 64-wide GEMM, more than the GEMM itself (0.16 ms at 8192 rows on a 2-core
+    Xeon). Padding the rows to a few sizes lets the cache hold them all.
+    """
+    if n <= smallest:
+        return smallest
+    step = 1 << max((n - 1).bit_length() - 1 - (per_octave.bit_length() - 1), 0)
+    return -(-n // step) * step
+
+
+def _pad_rows(ts: Sequence[Tensor], rows: int) -> list[Tensor]:
+    return [t if t.shape[0] == rows else F.pad(t, (0, 0, 0, rows - t.shape[0])) for t in ts]
+
+
 def mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool) -> Tensor:
     """``net(x)`` (float32 out) by the chosen kernel and precision (float64 inputs: always eager float64)."""
     bf16 = precision == "bfloat16" and x.dtype == torch.float32
+    n = x.shape[0]
+    if bf16 and n > 0:  # padded rows are computed and dropped: no gradient reaches the weights through them
+        (x,) = _pad_rows([x], padded_rows(n))
     if _use_compiled(kernel, x, training):
         torch._dynamo.mark_dynamic(x, 0)
-        return _compiled_fn("mlp")(x, _layers(net), bf16)
+        return _compiled_fn("mlp")(x, _layers(net), bf16)[:n]
     with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=bf16):
         out = net(x)
-    return out.to(x.dtype)
+    return out.to(x.dtype)[:n]
 
 
 def colour_head(net: nn.Sequential, parts: list[Tensor], d: Tensor, sh_degree: int, *, kernel: str, precision: str,
@@ -104,14 +125,17 @@ def colour_head(net: nn.Sequential, parts: list[Tensor], d: Tensor, sh_degree: i
     """``sigmoid(net(cat(*parts, SH(d))))`` in (0, 1) by the chosen kernel and precision (``parts``: (N, k_i))."""
     ref = parts[0]
     bf16 = precision == "bfloat16" and ref.dtype == torch.float32
-    if _use_compiled(kernel, ref, training):
+    n = ref.shape[0]
+    if bf16 and n > 0:
+        *parts, d = _pad_rows([*parts, d], padded_rows(n))  # zero directions: SH of an eps-guarded zero, finite
+    if _use_compiled(kernel, parts[0], training):
         for t in (*parts, d):
             torch._dynamo.mark_dynamic(t, 0)
-        return _compiled_fn("colour")(list(parts), d, _layers(net), bf16, sh_degree)
+        return _compiled_fn("colour")(list(parts), d, _layers(net), bf16, sh_degree)[:n]
     inp = torch.cat([*parts, real_sh(d, sh_degree).to(ref.dtype)], dim=-1)
     with torch.autocast(device_type=ref.device.type, dtype=torch.bfloat16, enabled=bf16):
         out = net(inp)
-    return torch.sigmoid(out.to(ref.dtype))
+    return torch.sigmoid(out.to(ref.dtype))[:n]
 
 
 def has_bf16_units() -> bool:
@@ -137,7 +161,8 @@ class KernelChoice:
     precision: str
     reason: str
     ms: dict[str, float] = dc_field(default_factory=dict)
-    """Median forward+backward milliseconds per candidate (``"kernel/precision"``), as measured."""
+    """Median forward+backward milliseconds per candidate (``"kernel/precision"``) per ``n`` samples, measured
+    on batches of n/2 to n rows."""
     rejected: dict[str, str] = dc_field(default_factory=dict)
     """Candidates not taken for a reason other than speed (cannot run here, or disagreed with float32)."""
     cached: bool = False
@@ -258,8 +283,8 @@ def warm_up(field: nn.Module, seed: int = 0) -> None:
 def choose_mlp_kernel(
     field: nn.Module,
     *,
-    n: int = 65536,
-    repeats: int = 7,
+    n: int = 16384,
+    repeats: int = 9,
     cache: Path | None | Literal[False] = None,
     candidates: list[tuple[str, str]] | None = None,
     announce: Callable[[str], None] | None = None,
@@ -270,8 +295,9 @@ def choose_mlp_kernel(
     Args:
         field: a :class:`~codesign.fields.grid.GridField` (its ``mlp_kernel`` and ``mlp_precision`` are set
             to the choice; its parameters and gradients are left as they were).
-        n: samples per timed batch (random grid features and directions: the MLPs' cost does not depend on
-            the values, and leaving the grid lookup out keeps its memory-bound noise out of the comparison).
+        n: samples per timed batch, at most (batches run from n/2 to n rows, the size of a renderer's density
+            segments and colour passes in training; random grid features and directions: the MLPs' cost does
+            not depend on the values, and leaving the grid lookup out keeps its noise out of the comparison).
         repeats: timed repeats per candidate (median), after one warm-up run that also compiles.
         cache: the JSON file choices are kept in per machine and field shape (``None``: :func:`kernel_cache_path`;
             ``False``: measure every time, keep nothing).
@@ -327,12 +353,19 @@ def choose_mlp_kernel(
                 continue
             runnable.append((kernel, precision))
         times: dict[str, list[float]] = {f"{k}/{p}": [] for k, p in runnable}
-        for _ in range(repeats):  # round-robin, so a change of machine load hits every candidate alike
+        # Batches of changing size, as a renderer's are (a kernel that rebuilds itself per shape shows it here);
+        # round-robin, so a change of machine load hits every candidate alike.
+        sizes = [max(2, int(n * (0.5 + 0.5 * ((7 * i) % repeats) / max(repeats - 1, 1)))) for i in range(repeats)]
+        for kernel, precision in runnable:  # untimed: kernels built per shape are built once, as over a training
+            field.mlp_kernel, field.mlp_precision = kernel, precision
+            for m in sizes:
+                _fwd_bwd(field, enc[:m], d[:m])
+        for m in sizes:
             for kernel, precision in runnable:
                 field.mlp_kernel, field.mlp_precision = kernel, precision
                 t0 = time.perf_counter()
-                _fwd_bwd(field, enc, d)
-                times[f"{kernel}/{precision}"].append(time.perf_counter() - t0)
+                _fwd_bwd(field, enc[:m], d[:m])
+                times[f"{kernel}/{precision}"].append((time.perf_counter() - t0) * n / m)
         ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
     finally:
         for p, g in saved:
