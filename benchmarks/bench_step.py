@@ -154,7 +154,7 @@ def main() -> None:
     field = make_field("fast", scene.aabb, finest_resolution(train_set, scene.aabb), scene.cfg.train.density_levels)
     tc = scene.cfg.train
     if args.kernel == "auto":
-        tc = dataclasses.replace(tc, max_seconds=0.0, steps=0)  # a long training: measure
+        tc = dataclasses.replace(tc, max_seconds=180.0, steps=0)  # a training long enough to measure for
     else:
         k, p = args.kernel.split("/")
         tc = dataclasses.replace(tc, mlp_kernel=k, mlp_precision=p)
