@@ -276,7 +276,7 @@ def split_views(views: ViewDataset, every: int) -> tuple[ViewDataset, ViewDatase
 
 
 SHORT_TRAINING_S = 60.0
-"""Below this time budget (and :data:`SHORT_TRAINING_STEPS`) ``mlp_kernel = "auto"`` does not measure: eager float32."""
+"""Below this time budget, or below :data:`SHORT_TRAINING_STEPS`, ``mlp_kernel = "auto"`` does not measure: eager float32."""
 SHORT_TRAINING_STEPS = 1000
 
 
