@@ -86,6 +86,21 @@ def test_resume_continues_exactly(data, tmp_path):
     assert torch.equal(ra.occupancy.binary, rd.occupancy.binary)
 
 
+def test_resuming_a_checkpoint_whose_optimiser_does_not_fit_says_so(data, tmp_path):
+    """A training checkpoint from another version of the field (its optimiser holds other parameters, as one from
+    before the colour-only grid levels got their own table does) is refused in one line, not a torch traceback."""
+    from codesign.errors import InputError
+
+    train, _ = data
+    ck = tmp_path / "ck.pt"
+    train_field(VoxelField(res=8), train, **train_settings(steps=2, seed=3, checkpoint_path=ck, **SMALL))
+    st = load_checkpoint(ck)
+    st["optimizer"]["param_groups"][0]["params"].append(99)  # one parameter more than this field has
+    save_checkpoint(ck, st)
+    with pytest.raises(InputError, match="start the training again without resuming"):
+        train_field(VoxelField(res=8), train, **train_settings(steps=4, seed=3, checkpoint_path=ck, resume=True, **SMALL))
+
+
 def test_callbacks_get_read_only_snapshots_and_progress(data, tmp_path):
     train, _ = data
     hist = HistoryCallback(every=2)
