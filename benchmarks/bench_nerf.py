@@ -46,6 +46,7 @@ sys.path.insert(0, str(REPO))
 from codesign.data.types import ViewDataset  # noqa: E402
 from codesign.evaluation import evaluate_views  # noqa: E402
 from codesign.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: E402
+from codesign.optim.callbacks import ProbeCallback  # noqa: E402
 from codesign.optim.train import train_field, train_settings  # noqa: E402
 from codesign.render import RenderSettings, render_rays  # noqa: E402
 
@@ -88,33 +89,22 @@ def probe_rays(held: ViewDataset, n: int, seed: int = 0) -> dict[str, torch.Tens
     return {"o": torch.cat(os_), "d": torch.cat(ds_), "rgb": held.images[pick[:, 0], pick[:, 1], pick[:, 2]]}
 
 
-class Probe:
-    """Callback: held-out object PSNR on fixed rays every ``every`` training seconds."""
+def probe_psnr(field, rays, render_kw: dict):
+    """A :class:`ProbeCallback` measure: held-out object PSNR of ``field`` on the fixed rays ``rays``."""
 
-    def __init__(self, field, rays, every: float, render_kw: dict) -> None:
-        self.field, self.rays, self.every, self.kw = field, rays, every, render_kw
-        self.next_t, self.curve = 0.0, []
-
-    def _measure(self, s) -> None:
-        was = self.field.training
-        self.field.eval()
+    def measure(s) -> dict:
+        was = field.training
+        field.eval()
         with torch.no_grad():
-            settings = RenderSettings(**self.kw)
-            out = {"rgb": torch.cat([render_rays(o, d, self.field, settings)["rgb"]
-                                     for o, d in zip(self.rays["o"].split(4096), self.rays["d"].split(4096))])}
-        self.field.train(was)
-        mse = float(((out["rgb"].clamp(0, 1) - self.rays["rgb"]) ** 2).mean())
-        self.curve.append({"elapsed": s.elapsed, "step": s.step, "psnr": -10 * math.log10(max(mse, 1e-10))})
-        print(f"    t={s.elapsed:6.1f}s step={s.step:6d} held-out object PSNR {self.curve[-1]['psnr']:.2f} dB", flush=True)
+            settings = RenderSettings(**render_kw)
+            rgb = torch.cat([render_rays(o, d, field, settings)["rgb"]
+                             for o, d in zip(rays["o"].split(4096), rays["d"].split(4096))])
+        field.train(was)
+        psnr = -10 * math.log10(max(float(((rgb.clamp(0, 1) - rays["rgb"]) ** 2).mean()), 1e-10))
+        print(f"    t={s.elapsed:6.1f}s step={s.step:6d} held-out object PSNR {psnr:.2f} dB", flush=True)
+        return {"psnr": psnr}
 
-    def on_step(self, s) -> None:
-        if s.elapsed >= self.next_t:
-            self._measure(s)
-            self.next_t = s.elapsed + self.every
-
-    def on_end(self, s) -> None:
-        if not self.curve or self.curve[-1]["step"] != s.step:
-            self._measure(s)
+    return measure
 
 
 class DensityScaled(torch.nn.Module):
@@ -191,7 +181,7 @@ def run_dataset(name: str, args) -> dict | None:
         tk = dict(cfg["train"])
         probe_kw = dict(near=0.0, far=1e6, aabb=train.aabb, n_samples=tk["n_samples"],
                         n_importance=tk["n_importance"], background=torch.tensor(train.background))
-        pr = Probe(field, probe, args.probe_every, probe_kw)
+        pr = ProbeCallback(probe_psnr(field, probe, probe_kw), args.probe_every)
         print(f"  [{name}/{kind}] training {args.seconds:.0f}s ...", flush=True)
         r = train_field(field, train, **train_settings(max_seconds=args.seconds, seed=0, callbacks=(pr,), progress=False,
                                                        **tk))

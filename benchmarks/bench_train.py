@@ -12,8 +12,10 @@ but without the occupancy grid, which the callback cannot see (so a probe reads 
 final figure). ``time_to_target_s`` interpolates linearly between the two probes around ``--target`` dB. At the
 end the trained field is scored exactly as ``codesign train`` scores it (``base.heldout.psnr``).
 
-To compare with an older checkout, run this file with that checkout first on ``PYTHONPATH``: a checkout
-without MLP kernel choice trains in eager float32.
+To compare with another checkout, run this file with that checkout first on ``PYTHONPATH``: one without the MLP
+kernel choice trains in eager float32; one without ``codesign.optim.callbacks.ProbeCallback`` (added after 68773b1)
+needs this file as it was at e965515, which carried its own probe (the before figures in
+``benchmarks/figures/throughput.json`` ran it so).
 """
 
 from __future__ import annotations
@@ -31,34 +33,24 @@ from codesign import base_field as bf
 from codesign.bench import git_commit, machine_info
 from codesign.config import REPO_ROOT
 from codesign.evaluation import evaluate_views
+from codesign.optim.callbacks import ProbeCallback
 from codesign.optim.train import TrainHooks, TrainOutput, train_field
 from codesign.scene import load_scene, scene_views
 
 
-class Probe:
-    """Callback: held-out object PSNR of every held-out view every ``every`` training seconds."""
+def heldout_psnr(field, views, kw: dict):
+    """A :class:`ProbeCallback` measure: object PSNR of every held-out view (``kw``: the render settings)."""
 
-    def __init__(self, field, views, every: float, kw: dict) -> None:
-        self.field, self.views, self.every, self.kw = field, views, every, kw
-        self.next_t, self.curve = 0.0, []
-
-    def _measure(self, s) -> None:
-        was = self.field.training
-        self.field.eval()
+    def measure(s) -> dict:
+        was = field.training
+        field.eval()
         with torch.no_grad():
-            psnr = evaluate_views(self.field, self.views, use_lpips=False, **self.kw)["mean"]["psnr_object"]
-        self.field.train(was)
-        self.curve.append({"elapsed": s.elapsed, "step": s.step, "psnr": psnr})
+            psnr = evaluate_views(field, views, use_lpips=False, **kw)["mean"]["psnr_object"]
+        field.train(was)
         print(f"  t={s.elapsed:6.1f}s step={s.step:6d} held-out object PSNR {psnr:.2f} dB", file=sys.stderr, flush=True)
+        return {"psnr": psnr}
 
-    def on_step(self, s) -> None:
-        if s.elapsed >= self.next_t:
-            self._measure(s)
-            self.next_t = s.elapsed + self.every
-
-    def on_end(self, s) -> None:
-        if not self.curve or self.curve[-1]["step"] != s.step:
-            self._measure(s)
+    return measure
 
 
 def time_to(curve: list[dict], target: float) -> float | None:
@@ -97,7 +89,7 @@ def main() -> None:
     kw = bf.train_settings_from_config(tc, args.seed, False)
     probe_kw = dict(near=0.0, far=1e6, aabb=scene.aabb, n_samples=tc.n_samples,
                     background=torch.as_tensor(train_set.background))
-    probe = Probe(field, test_set, args.probe_every, probe_kw)
+    probe = ProbeCallback(heldout_psnr(field, test_set, probe_kw), args.probe_every)
     t0 = time.perf_counter()
     tr = train_field(field, train_set, **kw, hooks=TrainHooks(callbacks=[probe]), output=TrainOutput(progress=False))
     wall = time.perf_counter() - t0

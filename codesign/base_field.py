@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from codesign.config import TrainCfg
 from codesign.data.types import ViewDataset
-from codesign.errors import InputError
+from codesign.errors import InputError, first_line
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.progress import say
 from codesign.runfolder import RunFolder, write_json
@@ -49,10 +49,6 @@ __all__ = [
 ]
 
 FIELD_KINDS = ("fast", "vanilla")
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 def finest_resolution(views: ViewDataset, aabb: Tensor) -> int:
@@ -143,7 +139,7 @@ def load_base(path: str | Path) -> tuple[BaseModel, Tensor]:
     try:
         field.load_state_dict(st["field"])
     except RuntimeError as exc:
-        raise InputError(f"{path}: the field's weights do not fit a {st['kind']} field ({_first_line(exc)})") from None
+        raise InputError(f"{path}: the field's weights do not fit a {st['kind']} field ({first_line(exc)})") from None
     field.eval().requires_grad_(False)
     occ = None
     if "occupancy" in st:  # a contracted grid keeps the contraction box as scene_box (its aabb is the cube)
@@ -287,7 +283,7 @@ def choose_training_kernel(field: nn.Module, tc: TrainCfg, announce=None):
     cached per machine) among the candidates the fixed key leaves, unless the training is short (a first compile
     would cost more than it saves): then eager float32. Returns the :class:`~codesign.fields.kernels.KernelChoice`.
     """
-    from codesign.fields.kernels import KERNELS, PRECISIONS, KernelChoice, choose_mlp_kernel, has_bf16_units, warm_up
+    from codesign.fields.kernels import KernelChoice, choose_mlp_kernel, kernel_candidates, warm_up
 
     kernel, precision = tc.mlp_kernel, tc.mlp_precision
     long_run = (tc.max_seconds == 0 or tc.max_seconds >= SHORT_TRAINING_S) and (
@@ -298,11 +294,7 @@ def choose_training_kernel(field: nn.Module, tc: TrainCfg, announce=None):
         choice = KernelChoice("eager" if kernel == "auto" else kernel, "float32" if precision == "auto" else precision,
                               f"auto: a training under {SHORT_TRAINING_S:.0f} s is not worth measuring")
     else:
-        on_cpu = next(field.parameters()).device.type == "cpu"
-        cands = [(k, p) for k in (KERNELS if kernel == "auto" else (kernel,))
-                 for p in (PRECISIONS if precision == "auto" else (precision,))
-                 if p == "float32" or not on_cpu or has_bf16_units() or precision == "bfloat16"]
-        return choose_mlp_kernel(field, candidates=cands, announce=announce)
+        return choose_mlp_kernel(field, candidates=kernel_candidates(field, kernel, precision), announce=announce)
     field.mlp_kernel, field.mlp_precision = choice.kernel, choice.precision
     if choice.kernel == "compiled":
         warm_up(field)

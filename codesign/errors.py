@@ -8,7 +8,7 @@ exceptions they replace, so callers that catch ``ValueError`` / ``FileNotFoundEr
 
 from __future__ import annotations
 
-__all__ = ["InputError", "MissingInputError"]
+__all__ = ["InputError", "MissingInputError", "first_line"]
 
 
 class InputError(ValueError):
@@ -20,3 +20,8 @@ class MissingInputError(InputError, FileNotFoundError):
 
     def __str__(self) -> str:  # one message, not OSError's "[Errno ...]" form
         return str(self.args[0]) if self.args else ""
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception's message cut to its first line (its type's name when it has none), for one-line errors."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

@@ -101,6 +101,25 @@ def test_resuming_a_checkpoint_whose_optimiser_does_not_fit_says_so(data, tmp_pa
         train_field(VoxelField(res=8), train, **train_settings(steps=4, seed=3, checkpoint_path=ck, resume=True, **SMALL))
 
 
+def test_probe_callback_measures_on_a_training_clock_and_at_the_end():
+    """A probe runs at the first step, then once per `every` seconds of training time, and after the last step
+    unless that one was just measured; each record carries the step, the training time and what it measured."""
+    from codesign.optim.callbacks import ProbeCallback, StepSnapshot, call_end
+
+    seen = []
+    probe = ProbeCallback(lambda s: seen.append(s.step) or {"psnr": float(s.step)}, every=1.0)
+    snaps = [StepSnapshot(step=i, progress=i / 7, loss=0.0, psnr=0.0, elapsed=0.4 * i, lr=1e-2) for i in range(8)]
+    for snap in snaps:
+        probe.on_step(snap)
+    call_end([probe], snaps[-1])
+    assert seen == [0, 3, 6, 7]  # t = 0, 1.2, 2.4, then the end (t = 2.8)
+    assert probe.curve[1] == {"elapsed": snaps[3].elapsed, "step": 3, "psnr": 3.0}
+    call_end([probe], snaps[-1])  # the last step already measured: no second record
+    assert len(probe.curve) == 4
+    with pytest.raises(ValueError, match="every"):
+        ProbeCallback(lambda s: {}, every=0)
+
+
 def test_callbacks_get_read_only_snapshots_and_progress(data, tmp_path):
     train, _ = data
     hist = HistoryCallback(every=2)

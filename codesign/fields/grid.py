@@ -62,6 +62,9 @@ Backend = Literal["auto", "cpp", "torch"]
 # instant-ngp's spatial hash of a vertex (i, j, k): (i * P0) ^ (j * P1) ^ (k * P2), modulo the level's table size.
 HASH_PRIMES = (1, 2654435761, 805459861)
 
+INIT_SCALE = 1e-4
+"""Grid tables start uniform in ``[-INIT_SCALE, INIT_SCALE]``."""
+
 
 def finest_grid_resolution(
     aabb: Tensor | list | tuple,
@@ -207,7 +210,7 @@ class GridEncoding(nn.Module):
         base_res: int = 16,
         finest_res: int = 128,
         log2_table_size: int | None = 22,
-        init_scale: float = 1e-4,
+        init_scale: float = INIT_SCALE,
         backend: Backend = "auto",
         levels: tuple[int, int] | None = None,
     ) -> None:
@@ -344,17 +347,16 @@ class GridField(nn.Module):
             torch.set_rng_state(rng)
             with torch.no_grad():
                 rows = self.encoding.table.shape[0]
-                full = torch.empty(rows + self.encoding_fine.table.shape[0], n_features).uniform_(-1e-4, 1e-4)
+                full = torch.empty(rows + self.encoding_fine.table.shape[0], n_features).uniform_(-INIT_SCALE, INIT_SCALE)
                 self.encoding.table.copy_(full[:rows])
                 self.encoding_fine.table.copy_(full[rows:])
             self._register_load_state_dict_pre_hook(self._split_single_table)
         self.sh = SphericalHarmonics(sh_degree)
         self.density_act: DensityActivation = density_act
         self.geo_feat_dim = geo_feat_dim
-        self._density_dim = self.density_levels * n_features
         fine_dim = 0 if self.encoding_fine is None else self.encoding_fine.out_dim  # passed to colour only
         self.density_net = nn.Sequential(
-            nn.Linear(self._density_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1 + geo_feat_dim)
+            nn.Linear(self.encoding.out_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1 + geo_feat_dim)
         )
         self.color_net = nn.Sequential(
             nn.Linear(geo_feat_dim + fine_dim + self.sh.out_dim, hidden),

@@ -37,10 +37,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from codesign.errors import first_line
 from codesign.fields.encoding import real_sh
 
 __all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel",
-           "has_bf16_units", "kernel_cache_path", "warm_up"]
+           "has_bf16_units", "kernel_cache_path", "warm_up", "kernel_candidates"]
 
 MlpKernel = Literal["eager", "compiled"]
 MlpPrecision = Literal["float32", "bfloat16"]
@@ -192,12 +193,15 @@ def _read_cache(path: Path) -> dict:
         return {}
 
 
-def _candidates(field: nn.Module) -> list[tuple[str, str]]:
-    dev = next(field.parameters()).device.type
-    out = [("eager", "float32"), ("compiled", "float32")]
-    if dev != "cpu" or has_bf16_units():  # on CUDA bf16 tensor cores are the norm; on a CPU only with bf16 units
-        out += [("eager", "bfloat16"), ("compiled", "bfloat16")]
-    return out
+def kernel_candidates(field: nn.Module, kernel: str = "auto", precision: str = "auto") -> list[tuple[str, str]]:
+    """The ``(kernel, precision)`` pairs worth timing for ``field``; ``"auto"`` leaves that part open.
+
+    bfloat16 is left out on a CPU without bf16 units (there it ran ten times slower than float32) unless asked
+    for by name; on CUDA it is always in.
+    """
+    bf16_ok = precision == "bfloat16" or next(field.parameters()).device.type != "cpu" or has_bf16_units()
+    return [(k, p) for k in (KERNELS if kernel == "auto" else (kernel,))
+            for p in (PRECISIONS if precision == "auto" else (precision,)) if p == "float32" or bf16_ok]
 
 
 def _fwd_bwd(field: nn.Module, enc: Tensor, d: Tensor) -> tuple[Tensor, Tensor, list[Tensor]]:
@@ -321,7 +325,7 @@ def choose_mlp_kernel(
             if announce is not None:
                 announce(f"MLP kernel: {choice.reason} (measured earlier on this machine: {cache_path})")
             return choice
-    cands = list(candidates) if candidates is not None else _candidates(field)
+    cands = list(candidates) if candidates is not None else kernel_candidates(field)
     if ("eager", "float32") not in cands:
         cands.insert(0, ("eager", "float32"))
     if announce is not None:
@@ -344,7 +348,7 @@ def choose_mlp_kernel(
                     _fwd_bwd(field, enc[:WARM_UP_SIZES[0]], d[:WARM_UP_SIZES[0]])
                     got = _fwd_bwd(field, enc, d)
             except Exception as exc:  # noqa: BLE001 - a kernel that cannot run here is not a choice
-                rejected[name] = f"cannot run here: {type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:160]}"
+                rejected[name] = f"cannot run here: {type(exc).__name__}: {first_line(exc)[:160]}"
                 continue
             why = None if ref is None else _agrees(ref, got, precision)
             ref = got if ref is None else ref
@@ -355,7 +359,7 @@ def choose_mlp_kernel(
         times: dict[str, list[float]] = {f"{k}/{p}": [] for k, p in runnable}
         # Batches of changing size, as a renderer's are (a kernel that rebuilds itself per shape shows it here);
         # round-robin, so a change of machine load hits every candidate alike.
-        sizes = [max(2, int(n * (0.5 + 0.5 * ((7 * i) % repeats) / max(repeats - 1, 1)))) for i in range(repeats)]
+        sizes = [max(2, int(m)) for m in torch.linspace(n / 2, n, repeats).tolist()]
         for kernel, precision in runnable:  # untimed: kernels built per shape are built once, as over a training
             field.mlp_kernel, field.mlp_precision = kernel, precision
             for m in sizes:

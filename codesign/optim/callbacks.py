@@ -21,7 +21,8 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 from codesign.io import atomic_write_text
 
-__all__ = ["StepSnapshot", "Callback", "HistoryCallback", "LoggingCallback", "FunctionCallback", "call_end"]
+__all__ = ["StepSnapshot", "Callback", "HistoryCallback", "LoggingCallback", "FunctionCallback", "ProbeCallback",
+           "call_end"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +124,30 @@ class FunctionCallback:
     def on_step(self, s: StepSnapshot) -> None:
         if s.step % self.every == 0:
             self.fn(s)
+
+
+class ProbeCallback:
+    """Calls ``measure(snapshot) -> dict`` every ``every`` seconds of training time and after the last step.
+
+    ``curve`` keeps ``{"elapsed", "step", **measure(snapshot)}`` per call: a held-out PSNR against training time,
+    say (the trainer leaves callback time out of ``elapsed``, so a probe costs no training budget).
+    """
+
+    def __init__(self, measure: Callable[[StepSnapshot], Mapping[str, Any]], every: float) -> None:
+        if every <= 0:
+            raise ValueError(f"ProbeCallback: every must be > 0 seconds, got {every}")
+        self.measure, self.every = measure, float(every)
+        self.next_t = 0.0
+        self.curve: list[dict[str, Any]] = []
+
+    def _record(self, s: StepSnapshot) -> None:
+        self.curve.append({"elapsed": s.elapsed, "step": s.step, **self.measure(s)})
+
+    def on_step(self, s: StepSnapshot) -> None:
+        if s.elapsed >= self.next_t:
+            self._record(s)
+            self.next_t = s.elapsed + self.every
+
+    def on_end(self, s: StepSnapshot) -> None:
+        if not self.curve or self.curve[-1]["step"] != s.step:
+            self._record(s)

@@ -42,7 +42,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from codesign.data.types import ViewDataset
-from codesign.errors import InputError
+from codesign.errors import InputError, first_line
 from codesign.geometry.camera import pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.geometry.rays import ray_aabb
@@ -269,10 +269,6 @@ def _rng_state(gen: torch.Generator) -> dict[str, Tensor]:
     return {"generator": gen.get_state(), "torch": torch.get_rng_state()}
 
 
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).splitlines() or [type(exc).__name__])[0]
-
-
 def _prepare_kernels(field: nn.Module) -> None:
     """Load (building if needed) the C++ kernels ``field`` will call, before any timer starts."""
     from codesign.fields.grid import GridEncoding
@@ -410,7 +406,7 @@ def train_field(
             opt.load_state_dict(ck["optimizer"])
         except ValueError as exc:  # e.g. a checkpoint from before the fine grid levels got a table of their own
             raise InputError(f"{checkpoint_path}: its optimiser state does not fit this field's parameters "
-                             f"({_first_line(exc)}); it was written by another version of the field: start the "
+                             f"({first_line(exc)}); it was written by another version of the field: start the "
                              "training again without resuming") from None
         if grid is not None and "occupancy" in ck:
             grid.load_state_dict(ck["occupancy"])
