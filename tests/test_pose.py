@@ -23,6 +23,7 @@ from codesign.pose import (
     CoarseToFine,
     DepthPriorLoss,
     GridCoarseToFine,
+    PhotometricSchedule,
     PoseLRSchedule,
     PoseWarmup,
     PoseRefiner,
@@ -176,8 +177,9 @@ def test_zero_noise_no_drift():
     K = Intrinsics.from_fov(math.radians(40), 12, 12)
     c2w = orbit(2)
     images, _ = render_set(c2w, K)
-    res = optimize_poses_photometric(blob, [K] * 2, c2w, list(images), steps=8, lr=3e-3, n_rays=128,
-                                     render_kw=KW, backgrounds=torch.zeros(3), pivot=torch.zeros(3))
+    refiner = PoseRefiner(2, mode="camera", poses=c2w, pivot=torch.zeros(3))
+    res = optimize_poses_photometric(blob, refiner, [K] * 2, list(images), render_kw=KW, backgrounds=torch.zeros(3),
+                                     schedule=PhotometricSchedule(steps=8, lr=3e-3, n_rays=128))
     rot, trans = pose_errors(res.poses, c2w)
     assert float(rot.max()) < 0.05 and float(trans.max()) < 1e-4
     assert max(res.losses) < 1e-10

@@ -63,6 +63,7 @@ from codesign.optim.priors import (
 )
 from codesign.pose.refine import (
     PhotometricResult,
+    PhotometricSchedule,
     PoseMode,
     PoseRefiner,
     mask_box,
@@ -86,6 +87,7 @@ __all__ = [
     "PoseRefiner",
     "PoseMode",
     "PhotometricResult",
+    "PhotometricSchedule",
     "optimize_poses_photometric",
     "mask_box",
     "refine_object_pose",

@@ -35,7 +35,7 @@ from torch import Tensor
 from codesign.data.types import ViewDataset
 from codesign.evaluation import psnr  # the project's one PSNR, re-exported here
 from codesign.geometry.align import align_cameras, pose_errors
-from codesign.pose.refine import mask_box, optimize_poses_photometric
+from codesign.pose.refine import PhotometricSchedule, PoseRefiner, mask_box, optimize_poses_photometric
 from codesign.render.renderer import FieldFn, RenderSettings, render_image
 
 __all__ = [
@@ -215,9 +215,11 @@ def test_time_optimize(
     translation_scale: float = 1.0,
     render_kw: dict | None = None,
     seed: int = 0,
-    dilate: int | None = 8,
 ) -> Tensor:
     """Optimise each held-out pose photometrically against its image with the field frozen.
+
+    With ``views.masks``, rays are drawn only in each mask's box grown by 8 pixels (on object-centric views
+    most pixels are background whatever the pose).
 
     Args:
         views: held-out views (images, intrinsics, background colour, masks if any).
@@ -226,8 +228,6 @@ def test_time_optimize(
             :class:`~codesign.pose.refine.PoseRefiner`): e.g. the object centre and the camera distance.
         render_kw: :func:`~codesign.render.renderer.render_rays` keywords (``near``, ``far``, ``aabb``,
             ``n_samples``, ...); ``background`` defaults to the views' background colour.
-        dilate: with ``views.masks``, rays are drawn only in each mask's box grown by this many pixels
-            (``None``: over the whole image).
 
     Returns:
         (M, 4, 4) refined c2w.
@@ -237,30 +237,24 @@ def test_time_optimize(
     kw = {k: v for k, v in dict(render_kw or {}).items() if k not in ("background", "ndc", "occupancy")}
     bg = torch.tensor(views.background, dtype=init_c2w.dtype)
     boxes = None
-    if views.masks is not None and dilate is not None:
+    if views.masks is not None:
         # Rays only around the object: on object-centric views most pixels are background whatever the pose.
         boxes = []
         for m in views.masks:
-            u0, v0, u1, v1 = mask_box(m, dilate)
+            u0, v0, u1, v1 = mask_box(m, 8)
             b = torch.zeros(m.shape, dtype=init_c2w.dtype)
             b[v0:v1, u0:u1] = 1.0
             boxes.append(b)
+    refiner = PoseRefiner(len(views), mode="camera", poses=init_c2w, pivot=pivot, translation_scale=translation_scale)
     res = optimize_poses_photometric(
         field_fn,
+        refiner,
         list(views.intrinsics),
-        init_c2w,
         list(views.images),
-        mode="camera",
         masks=boxes,
         backgrounds=bg,
-        steps=steps,
-        lr=lr,
-        lr_end=lr_end,
-        n_rays=n_rays,
-        pivot=pivot,
-        translation_scale=translation_scale,
+        schedule=PhotometricSchedule(steps=steps, lr=lr, lr_end=lr_end, n_rays=n_rays, seed=seed),
         render_kw=kw,
-        seed=seed,
     )
     return res.poses
 

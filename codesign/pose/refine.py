@@ -60,6 +60,7 @@ __all__ = [
     "PoseMode",
     "PoseRefiner",
     "PhotometricResult",
+    "PhotometricSchedule",
     "optimize_poses_photometric",
     "mask_box",
     "refine_object_pose",
@@ -285,99 +286,121 @@ def _pixel_sets(masks: list[Tensor] | None, shapes: list[tuple[int, int]], devic
     return out
 
 
+@dataclass(frozen=True)
+class PhotometricSchedule:
+    """How :func:`optimize_poses_photometric` steps the poses: Adam on the refiner's ``delta``."""
+
+    steps: int = 200
+    """Adam steps."""
+    lr: float = 1e-3
+    """Learning rate at the first step."""
+    lr_end: float | None = None
+    """Learning rate reached at the last step by exponential decay (``None``: constant)."""
+    n_rays: int = 1024
+    """Rays per step, spread evenly over all poses."""
+    seed: int = 0
+    """Seeds the ray sampler."""
+
+
 def optimize_poses_photometric(
     field_fn: FieldFn,
+    refiner: PoseRefiner,
     intrinsics: list,
-    poses: Tensor,
     images: Tensor | list[Tensor],
     *,
-    mode: PoseMode = "camera",
     masks: list[Tensor] | None = None,
     backgrounds: list[Tensor] | Tensor | None = None,
-    steps: int = 200,
-    lr: float = 1e-3,
-    lr_end: float | None = None,
-    n_rays: int = 1024,
-    pivot: Tensor | None = None,
-    translation_scale: float = 1.0,
+    schedule: PhotometricSchedule = PhotometricSchedule(),
     render_kw: dict | None = None,
-    seed: int = 0,
 ) -> PhotometricResult:
     """Refine poses against images of a **frozen** field by photometric least squares (Adam on ``delta``).
 
-    This is the test-time pose optimisation of BARF / UP-NeRF evaluation (mode ``"camera"``: ``poses`` are
-    c2w initialised through the train-set alignment) and object-pose refinement in frames (mode ``"object"``:
-    ``poses`` are obj2cam, rays are made in the object frame from their inverse).
+    This is the test-time pose optimisation of BARF / UP-NeRF evaluation (``refiner.mode == "camera"``: its
+    poses are c2w initialised through the train-set alignment) and object-pose refinement in frames
+    (``"object"``: its poses are obj2cam, rays are made in the object frame from their inverse).
 
     Args:
         field_fn: the frozen field callable; its parameters get no gradient here (only ``delta`` is stepped).
+        refiner: a :class:`PoseRefiner` holding the (n, 4, 4) initial poses, its mode, pivot (e.g. the object's
+            AABB centre) and translation scale (e.g. the camera-to-object distance); it is moved to the poses'
+            device and its ``delta`` is what is optimised (from its current value).
         intrinsics: one :class:`~codesign.geometry.camera.Intrinsics` per pose.
-        poses: (n, 4, 4) initial poses.
         images: (n, H, W, 3) or a list of (H_i, W_i, 3) target images, sRGB in [0, 1].
         masks: optional per-view (H, W) pixel selections (rays are drawn only where > 0.5).
         backgrounds: colour (3,) behind the field, or per-view (H, W, 3) background images.
-        steps, lr, n_rays: Adam steps, learning rate, rays per step (spread over all poses).
-        lr_end: decay the learning rate exponentially to this by the last step (default: constant).
-        pivot: rotation pivot (see :class:`PoseRefiner`), e.g. the object's AABB centre.
-        translation_scale: see :class:`PoseRefiner` (e.g. the camera-to-object distance).
+        schedule: steps, learning rates, rays per step and seed (:class:`PhotometricSchedule`).
         render_kw: keyword arguments of :func:`codesign.render.renderer.render_rays` (``near``, ``far``,
             ``aabb``, ``n_samples``, ...).
-        seed: seeds the ray sampler.
     """
+    poses = refiner.poses
+    if poses is None:
+        raise ValueError("optimize_poses_photometric: the refiner must hold the (n, 4, 4) poses (PoseRefiner(poses=...))")
     n = poses.shape[0]
-    _check_poses(poses, n, "optimize_poses_photometric")
     if len(intrinsics) != n or len(images) != n:
         raise ValueError(
             f"optimize_poses_photometric: got {n} poses, {len(intrinsics)} intrinsics and {len(images)} images"
         )
-    if steps < 0 or n_rays < 1:
-        raise ValueError(f"optimize_poses_photometric: steps must be >= 0 and n_rays >= 1, got {steps}, {n_rays}")
+    steps, lr, lr_end = schedule.steps, schedule.lr, schedule.lr_end
+    if steps < 0 or schedule.n_rays < 1:
+        raise ValueError(
+            f"optimize_poses_photometric: steps must be >= 0 and n_rays >= 1, got {steps}, {schedule.n_rays}"
+        )
     render_kw = dict(render_kw or {})
     render_kw.setdefault("near", 0.0)
     render_kw.setdefault("far", 1e3)
     device = poses.device
-    c2w = poses if mode == "camera" else invert_pose(poses)
-    refiner = PoseRefiner(n, mode=mode, poses=poses, pivot=pivot, translation_scale=translation_scale).to(device)
+    refiner.to(device)
+    c2w = poses if refiner.mode == "camera" else invert_pose(poses)
     shapes = [(int(img.shape[0]), int(img.shape[1])) for img in images]
-    pix_sets = _pixel_sets(masks, shapes, device)
-    gen = torch.Generator(device="cpu").manual_seed(int(seed))
+    sampler = _PixelSampler(intrinsics, c2w, images, _pixel_sets(masks, shapes, device), backgrounds,
+                            per_view=max(1, schedule.n_rays // n), seed=schedule.seed)
     opt = torch.optim.Adam([refiner.delta], lr=lr)
     gamma = 1.0 if lr_end is None or steps == 0 else (lr_end / lr) ** (1.0 / max(steps, 1))
-    per_view = max(1, n_rays // n)
     with frozen_parameters(field_fn):
-        losses = _photometric_steps(
-            field_fn, refiner, opt, intrinsics, c2w, images, pix_sets, backgrounds,
-            steps=steps, per_view=per_view, gamma=gamma, gen=gen, render_kw=render_kw,
-        )
+        losses = _photometric_steps(field_fn, refiner, opt, sampler, steps=steps, gamma=gamma, render_kw=render_kw)
     with torch.no_grad():
         refined = refiner.corrected_poses(poses)
     return PhotometricResult(poses=refined.detach(), losses=losses, refiner=refiner)
 
 
-def _photometric_steps(
-    field_fn, refiner, opt, intrinsics, c2w, images, pix_sets, backgrounds, *, steps, per_view, gamma, gen, render_kw
-) -> list[float]:
-    n = c2w.shape[0]
-    device, dtype = c2w.device, c2w.dtype
-    losses: list[float] = []
-    for _ in range(steps):
+class _PixelSampler:
+    """Draws ``per_view`` pixels of every view per step (seeded once): their rays at the initial poses ``c2w``,
+    each ray's view, its target colour and, with ``backgrounds``, the colour behind it."""
+
+    def __init__(self, intrinsics: list, c2w: Tensor, images, pix_sets: list[Tensor], backgrounds, *, per_view: int,
+                 seed: int) -> None:
+        self.intrinsics, self.c2w, self.images, self.pix_sets = intrinsics, c2w, images, pix_sets
+        self.backgrounds, self.per_view = backgrounds, per_view
+        self.gen = torch.Generator(device="cpu").manual_seed(int(seed))
+
+    def draw(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """View index (R,), origins and directions (R, 3), targets (R, 3) and backgrounds (R, 3) or ``None``."""
+        c2w, backgrounds, per_view = self.c2w, self.backgrounds, self.per_view
+        device, dtype = c2w.device, c2w.dtype
         os_, ds_, ids_, tgt_, bgs_ = [], [], [], [], []
-        for i in range(n):
-            pix = pix_sets[i]
-            pick = pix[torch.randint(0, pix.shape[0], (per_view,), generator=gen).to(device)]
-            o, d = pixel_rays(intrinsics[i], c2w[i], pixels=pick.to(dtype) + 0.5)
+        for i in range(c2w.shape[0]):
+            pix = self.pix_sets[i]
+            pick = pix[torch.randint(0, pix.shape[0], (per_view,), generator=self.gen).to(device)]
+            o, d = pixel_rays(self.intrinsics[i], c2w[i], pixels=pick.to(dtype) + 0.5)
             os_.append(o)
             ds_.append(d)
             ids_.append(torch.full((per_view,), i, dtype=torch.long, device=device))
-            tgt_.append(images[i].to(device=device, dtype=dtype)[pick[:, 1], pick[:, 0]])
+            tgt_.append(self.images[i].to(device=device, dtype=dtype)[pick[:, 1], pick[:, 0]])
             if backgrounds is not None:
                 bg = backgrounds[i] if isinstance(backgrounds, (list, tuple)) or backgrounds.ndim == 4 else backgrounds
                 bg = torch.as_tensor(bg, dtype=dtype, device=device)
                 bgs_.append(bg.expand(per_view, 3) if bg.shape == (3,) else bg[pick[:, 1], pick[:, 0]])
-        o, d = refiner(torch.cat(ids_), torch.cat(os_), torch.cat(ds_))
-        bg = torch.cat(bgs_) if bgs_ else None
+        return torch.cat(ids_), torch.cat(os_), torch.cat(ds_), torch.cat(tgt_), torch.cat(bgs_) if bgs_ else None
+
+
+def _photometric_steps(field_fn, refiner: PoseRefiner, opt, sampler: _PixelSampler, *, steps: int, gamma: float,
+                       render_kw: dict) -> list[float]:
+    losses: list[float] = []
+    for _ in range(steps):
+        ids, o, d, tgt, bg = sampler.draw()
+        o, d = refiner(ids, o, d)
         out = render_rays(o, d, field_fn, RenderSettings(background=bg, **render_kw))
-        loss = ((out["rgb"] - torch.cat(tgt_)) ** 2).mean()
+        loss = ((out["rgb"] - tgt) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -403,6 +426,10 @@ def mask_box(mask: Tensor, dilate: int = 4) -> tuple[int, int, int, int]:
     )
 
 
+_OBJECT_BOX_DILATE = 6
+"""Pixels :func:`refine_object_pose` grows a frame's mask box by: where the object can be, given a small pose error."""
+
+
 def refine_object_pose(
     field_fn: FieldFn,
     frame: Frame,
@@ -411,7 +438,6 @@ def refine_object_pose(
     lr: float = 5e-3,
     lr_end: float | None = 5e-4,
     aabb: Tensor | None = None,
-    dilate: int = 6,
     n_rays: int = 1024,
     n_samples: int = 48,
     seed: int = 0,
@@ -419,7 +445,7 @@ def refine_object_pose(
     """Refine a frame's object-to-camera pose by photometric alignment of the base field's render to its image.
 
     The field is rendered over the frame's background photo, only for rays inside the box of the frame's
-    mask grown by ``dilate`` pixels (where the object can be, given a small pose error); the loss is the
+    mask grown by 6 pixels (where the object can be, given a small pose error); the loss is the
     squared error to ``frame.image`` there. The object rotates about the centre of ``aabb``, and translation
     steps are scaled by the camera's distance to it (see :class:`PoseRefiner`).
 
@@ -443,7 +469,7 @@ def refine_object_pose(
         raise ValueError(
             f"refine_object_pose: frame {frame.name!r} image/background/mask must be {(H, W, 3)}/{(H, W, 3)}/{(H, W)}"
         )
-    u0, v0, u1, v1 = mask_box(frame.mask, dilate)
+    u0, v0, u1, v1 = mask_box(frame.mask, _OBJECT_BOX_DILATE)
     box = torch.zeros(H, W, dtype=frame.obj2cam.dtype)
     box[v0:v1, u0:u1] = 1.0
     # Bounds from the camera's distance to the box: samples then only fall inside it (render_rays clips).
@@ -451,22 +477,16 @@ def refine_object_pose(
     radius = 0.5 * float(torch.linalg.norm(aabb[1] - aabb[0]))
     dist = float(torch.linalg.norm(frame.cam2obj[:3, 3] - centre))
     near, far = max(dist - radius, 1e-4), dist + radius
+    refiner = PoseRefiner(1, mode="object", poses=frame.obj2cam[None], pivot=centre, translation_scale=dist)
     res = optimize_poses_photometric(
         field_fn,
+        refiner,
         [frame.K],
-        frame.obj2cam[None],
         [frame.image],
-        mode="object",
         masks=[box],
         backgrounds=[frame.background],
-        steps=steps,
-        lr=lr,
-        lr_end=lr_end,
-        n_rays=n_rays,
-        pivot=centre,
-        translation_scale=dist,
+        schedule=PhotometricSchedule(steps=steps, lr=lr, lr_end=lr_end, n_rays=n_rays, seed=seed),
         render_kw=dict(near=near, far=far, aabb=aabb, n_samples=n_samples),
-        seed=seed,
     )
     if not math.isfinite(res.losses[-1] if res.losses else 0.0):
         raise ValueError(f"refine_object_pose: the photometric loss became non-finite on frame {frame.name!r}")
