@@ -8,7 +8,7 @@ wherever it is. A camera's pose given the field is instead a 6-parameter least-s
 pixels, cheap to solve exactly:
 
 * residuals ``r = [rgb - image, sqrt(mask_weight) (opacity - mask)]`` per ray, for the rays of every pixel
-  of the view's mask box (grown by ``dilate``), or a seeded subset of ``rays_per_view``
+  of the view's mask box (grown by 4 pixels), or a seeded subset of ``rays_per_view``
   (:mod:`codesign.pose.residuals`);
 * the Jacobian ``J = dr / d xi`` (4 x 6 per ray, ``xi`` the view's twist about ``pivot``, translation in units
   of ``translation_scale`` as in :class:`~codesign.pose.refine.PoseRefiner`) by autograd, one backward pass
@@ -39,9 +39,13 @@ from torch import Tensor
 
 from codesign.data.types import ViewDataset
 from codesign.pose.refine import PoseRefiner, frozen_parameters
-from codesign.pose.residuals import RayBatch, render_residuals, view_pixels
+from codesign.pose.residuals import MASK_BOX_DILATE, VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
 __all__ = ["LMResult", "PoseInformation", "levenberg_marquardt_poses", "pose_information"]
+
+_MAX_STEP = 0.05
+"""LM steps whose largest twist component exceeds this are scaled down to it (radians; units of
+``translation_scale``)."""
 
 
 @dataclass
@@ -67,15 +71,14 @@ def _lm_render_kw(render_kw: dict) -> dict:
     return {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
 
 
-def _fixed_batches(views: ViewDataset, dtype, *, dilate, rays_per_view, views_per_batch: int, mask_weight: float,
-                   seed: int) -> list[RayBatch]:
-    """Every view's rays (:func:`view_pixels`, seeded once) in groups of ``views_per_batch`` views."""
+def _fixed_batches(views: ViewDataset, dtype, *, rays_per_view, mask_weight: float, seed: int) -> list[RayBatch]:
+    """Every view's rays (:func:`view_pixels`, seeded once) in groups of :data:`VIEWS_PER_BATCH` views."""
     n = len(views)
     gen = torch.Generator().manual_seed(int(seed))
-    pix = [view_pixels(views, i, dilate, rays_per_view, gen) for i in range(n)]
+    pix = [view_pixels(views, i, MASK_BOX_DILATE, rays_per_view, gen) for i in range(n)]
     w = mask_weight if views.masks is not None else 0.0
     return [RayBatch(views, g, [pix[i] for i in g], w, dtype)
-            for g in (list(range(s, min(s + int(views_per_batch), n))) for s in range(0, n, int(views_per_batch)))]
+            for g in (list(range(s, min(s + VIEWS_PER_BATCH, n))) for s in range(0, n, VIEWS_PER_BATCH))]
 
 
 def _normal_equations(b: RayBatch, r: Tensor, per_ray: PoseRefiner) -> tuple[Tensor, Tensor, Tensor]:
@@ -103,11 +106,8 @@ def levenberg_marquardt_poses(
     render_kw: dict,
     iterations: int = 5,
     mask_weight: float = 1.0,
-    dilate: int | None = 4,
     rays_per_view: int | None = 2048,
-    views_per_batch: int = 8,
     damping: float = 1e-3,
-    max_step: float = 0.05,
     seed: int = 0,
 ) -> LMResult:
     """Refine every camera's pose against the frozen ``field_fn`` (module docs).
@@ -123,33 +123,31 @@ def levenberg_marquardt_poses(
             deterministic (no jitter, no early stop) so that a step is judged on the loss it was computed for.
         iterations: LM iterations (each: one Jacobian pass, one trial render).
         mask_weight: weight of the opacity residual (0: colour only; ignored without masks).
-        dilate, rays_per_view: the rays of each view (see :func:`~codesign.pose.residuals.view_pixels`); fixed for
-            the whole run.
-        views_per_batch: views rendered together (memory: ``views_per_batch * rays_per_view`` rays with graph).
+        rays_per_view: the rays of each view (see :func:`~codesign.pose.residuals.view_pixels`; its mask box
+            grown by 4 pixels); fixed for the whole run. Views are rendered 8 at a time (memory: ``8 *
+            rays_per_view`` rays with graph).
         damping: initial ``lambda``.
-        max_step: steps whose largest twist component exceeds this are scaled down to it (radians; units of
-            ``translation_scale``).
         seed: seeds the ray subsets.
+
+    Steps whose largest twist component exceeds 0.05 (radians; units of ``translation_scale``) are scaled down
+    to it.
     """
     n = len(views)
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"levenberg_marquardt_poses: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
-    if iterations < 0 or views_per_batch < 1 or not damping > 0 or not max_step > 0:
-        raise ValueError(
-            "levenberg_marquardt_poses: need iterations >= 0, views_per_batch >= 1, damping > 0 and max_step > 0"
-        )
+    if iterations < 0 or not damping > 0:
+        raise ValueError("levenberg_marquardt_poses: need iterations >= 0 and damping > 0")
     kw = _lm_render_kw(render_kw)
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
-    batches = _fixed_batches(views, dtype, dilate=dilate, rays_per_view=rays_per_view, views_per_batch=views_per_batch,
-                             mask_weight=mask_weight, seed=seed)
+    batches = _fixed_batches(views, dtype, rays_per_view=rays_per_view, mask_weight=mask_weight, seed=seed)
     pivot = torch.as_tensor(pivot, dtype=dtype)
     poses = c2w.detach().clone()
     lam = torch.full((n,), float(damping), dtype=torch.float64)
     res = LMResult(c2w=poses)
 
     def render(b: RayBatch, P: Tensor, grad: bool):
-        return render_residuals(field_fn, views, b, P, bg, kw, pivot, translation_scale, grad)
+        return render_residuals(field_fn, b, P, bg, kw, pivot, translation_scale, grad)
 
     with frozen_parameters(field_fn):
         loss_now = torch.zeros(n, dtype=torch.float64)
@@ -169,7 +167,7 @@ def levenberg_marquardt_poses(
                 A = H + (lam[b.idx][:, None] * diag)[..., None] * torch.eye(6, dtype=torch.float64)
                 step = torch.linalg.solve(A, -gvec[..., None])[..., 0]
                 big = step.abs().amax(-1, keepdim=True)
-                step = step * (max_step / big.clamp_min(max_step))
+                step = step * (_MAX_STEP / big.clamp_min(_MAX_STEP))
                 trial = PoseRefiner(m, mode="camera", poses=P, pivot=pivot, translation_scale=translation_scale).to(dtype)
                 with torch.no_grad():
                     trial.delta.copy_(step.to(dtype))
@@ -233,9 +231,7 @@ def pose_information(
     translation_scale: float,
     render_kw: dict,
     mask_weight: float = 1.0,
-    dilate: int | None = 4,
     rays_per_view: int | None = 4096,
-    views_per_batch: int = 8,
     seed: int = 0,
 ) -> PoseInformation:
     """Each camera's pose uncertainty given the frozen field: the Gauss-Newton (Cramer-Rao) covariance
@@ -259,8 +255,6 @@ def pose_information(
     n = len(views)
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"pose_information: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
-    if views_per_batch < 1:
-        raise ValueError(f"pose_information: views_per_batch must be >= 1, got {views_per_batch}")
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
     pivot = torch.as_tensor(pivot, dtype=dtype)
@@ -269,9 +263,8 @@ def pose_information(
     rays = torch.zeros(n, dtype=torch.long)
     channels = 3
     with frozen_parameters(field_fn):
-        for b in _fixed_batches(views, dtype, dilate=dilate, rays_per_view=rays_per_view,
-                                views_per_batch=views_per_batch, mask_weight=mask_weight, seed=seed):
-            r, per_ray = render_residuals(field_fn, views, b, c2w.detach()[b.idx], bg, _lm_render_kw(render_kw), pivot,
+        for b in _fixed_batches(views, dtype, rays_per_view=rays_per_view, mask_weight=mask_weight, seed=seed):
+            r, per_ray = render_residuals(field_fn, b, c2w.detach()[b.idx], bg, _lm_render_kw(render_kw), pivot,
                                           translation_scale, True)
             H[b.idx], _, sq[b.idx] = _normal_equations(b, r, per_ray)
             rays[b.idx] = torch.tensor([p.shape[0] for p in b.pixels])

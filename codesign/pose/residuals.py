@@ -2,11 +2,11 @@
 (:mod:`codesign.pose.gauss_newton`) and the spin search (:mod:`codesign.pose.spin`).
 
 For a camera the residuals are ``r = [rgb - image, sqrt(mask_weight) (opacity - mask)]`` per ray, for the rays
-of every pixel of the view's mask box (grown by ``dilate``) or a seeded subset of ``rays_per_view`` of them
-(:func:`view_pixels`); :class:`RayBatch` holds a group of views' rays and targets, and :func:`render_residuals`
-renders them at given poses, optionally through a per-ray :class:`~codesign.pose.refine.PoseRefiner` whose
-twists the residuals are then differentiable in (every ray has its own copy of its view's twist, so the summed
-gradient is the per-ray Jacobian).
+of every pixel of the view's mask box (grown by :data:`MASK_BOX_DILATE` pixels) or a seeded subset of
+``rays_per_view`` of them (:func:`view_pixels`); :class:`RayBatch` holds a group of views' rays and targets, and
+:func:`render_residuals` renders them at given poses, optionally through a per-ray
+:class:`~codesign.pose.refine.PoseRefiner` whose twists the residuals are then differentiable in (every ray has its
+own copy of its view's twist, so the summed gradient is the per-ray Jacobian).
 """
 
 from __future__ import annotations
@@ -19,7 +19,12 @@ from codesign.geometry.camera import pixel_rays
 from codesign.pose.refine import PoseRefiner, mask_box
 from codesign.render.renderer import RenderSettings, render_rays
 
-__all__ = ["RayBatch", "render_residuals", "view_pixels"]
+__all__ = ["MASK_BOX_DILATE", "VIEWS_PER_BATCH", "RayBatch", "render_residuals", "view_pixels"]
+
+MASK_BOX_DILATE = 4
+"""Pixels each view's mask box is grown by for the rays of its residuals (:func:`view_pixels`)."""
+VIEWS_PER_BATCH = 8
+"""Views (or candidate poses of one view) rendered together; memory: that many views' rays (with graph in LM)."""
 
 
 def view_pixels(views: ViewDataset, i: int, dilate: int | None, rays_per_view: int | None, gen) -> Tensor:
@@ -38,7 +43,7 @@ class RayBatch:
     """The fixed rays of a group of views: pixels, targets, and their camera index.
 
     Args:
-        views: the images (and masks) the targets are read from.
+        views: the images (and masks) the targets are read from, and the intrinsics of the rays.
         idx: the views of the group (a view may appear more than once, e.g. once per candidate pose).
         pixels: per entry of ``idx`` its (P_j, 2) integer (u, v) pixels (:func:`view_pixels`).
         mask_weight: weight of the opacity-vs-mask residual (0, or no masks: colour only).
@@ -49,7 +54,7 @@ class RayBatch:
     """
 
     def __init__(self, views: ViewDataset, idx: list[int], pixels: list[Tensor], mask_weight: float, dtype) -> None:
-        self.idx, self.pixels = idx, pixels
+        self.views, self.idx, self.pixels = views, idx, pixels
         self.view = torch.cat([torch.full((p.shape[0],), j, dtype=torch.long) for j, p in enumerate(pixels)])
         tgt = []
         for i, p in zip(idx, pixels):
@@ -62,11 +67,11 @@ class RayBatch:
         self.with_mask = self.target.shape[1] == 4
         self.sqrt_w = mask_weight**0.5
 
-    def rays(self, views: ViewDataset, c2w: Tensor) -> tuple[Tensor, Tensor]:
+    def rays(self, c2w: Tensor) -> tuple[Tensor, Tensor]:
         """Origins and directions (R, 3) of the batch's rays through pixel centres, ``c2w`` (m, 4, 4) one per entry."""
         os_, ds_ = [], []
         for j, (i, p) in enumerate(zip(self.idx, self.pixels)):
-            o, d = pixel_rays(views.intrinsics[i], c2w[j], pixels=p.to(c2w.dtype) + 0.5)
+            o, d = pixel_rays(self.views.intrinsics[i], c2w[j], pixels=p.to(c2w.dtype) + 0.5)
             os_.append(o)
             ds_.append(d)
         return torch.cat(os_), torch.cat(ds_)
@@ -85,12 +90,12 @@ class RayBatch:
         return torch.zeros(n, dtype=sq.dtype).index_add_(0, self.view, sq) / torch.bincount(self.view, minlength=n).to(sq.dtype)
 
 
-def render_residuals(field_fn, views: ViewDataset, b: RayBatch, P: Tensor, bg: Tensor, kw: dict, pivot: Tensor,
-                     translation_scale: float, grad: bool):
+def render_residuals(field_fn, b: RayBatch, P: Tensor, bg: Tensor, kw: dict, pivot: Tensor, translation_scale: float,
+                     grad: bool):
     """Residuals (R, C) of batch ``b`` at poses ``P`` (m, 4, 4), rendered over the colour ``bg`` with the
     :class:`RenderSettings` keywords ``kw`` (no early stop); and with ``grad`` the per-ray refiner (about ``pivot``,
     translation in units of ``translation_scale``) whose ``delta`` they depend on, else ``None`` (no graph)."""
-    o, d = b.rays(views, P)
+    o, d = b.rays(P)
     if not grad:
         with torch.no_grad():
             return b.residual(render_rays(o, d, field_fn, RenderSettings(background=bg, early_stop_eps=0.0, **kw))), None

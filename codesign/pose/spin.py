@@ -17,7 +17,7 @@ from torch import Tensor
 
 from codesign.data.types import ViewDataset
 from codesign.pose.refine import frozen_parameters
-from codesign.pose.residuals import RayBatch, render_residuals, view_pixels
+from codesign.pose.residuals import MASK_BOX_DILATE, VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
 __all__ = ["SpinSearchResult", "search_spin", "turn_about_axis"]
 
@@ -86,8 +86,6 @@ def search_spin(
     min_gain: float = 0.03,
     rays_per_view: int | None = 1024,
     mask_weight: float = 1.0,
-    dilate: int | None = 4,
-    offsets_per_batch: int = 8,
     seed: int = 0,
 ) -> SpinSearchResult:
     """Orbit each camera about the object's ``axis`` through ``pivot`` to the angle where the frozen field best
@@ -106,8 +104,8 @@ def search_spin(
     n = len(views)
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"search_spin: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
-    if not (span_deg > 0 and step_deg > 0 and min_gain >= 0 and offsets_per_batch >= 1):
-        raise ValueError("search_spin: need span_deg > 0, step_deg > 0, min_gain >= 0 and offsets_per_batch >= 1")
+    if not (span_deg > 0 and step_deg > 0 and min_gain >= 0):
+        raise ValueError("search_spin: need span_deg > 0, step_deg > 0 and min_gain >= 0")
     kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "ndc")}
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
@@ -119,13 +117,13 @@ def search_spin(
     losses = torch.zeros(n, offsets.numel(), dtype=torch.float64)
     with frozen_parameters(field_fn), torch.no_grad():
         for i in range(n):
-            pix = view_pixels(views, i, dilate, rays_per_view, gen)
-            for s0 in range(0, offsets.numel(), int(offsets_per_batch)):
-                off = offsets[s0:s0 + int(offsets_per_batch)]
+            pix = view_pixels(views, i, MASK_BOX_DILATE, rays_per_view, gen)
+            for s0 in range(0, offsets.numel(), VIEWS_PER_BATCH):
+                off = offsets[s0:s0 + VIEWS_PER_BATCH]
                 P = turn_about_axis(c2w[i].expand(off.numel(), 4, 4), torch.deg2rad(off), axis, pivot)
                 b = RayBatch(views, [i] * off.numel(), [pix] * off.numel(),
                            mask_weight if views.masks is not None else 0.0, dtype)
-                r, _ = render_residuals(field_fn, views, b, P, bg, kw, pivot, 1.0, False)
+                r, _ = render_residuals(field_fn, b, P, bg, kw, pivot, 1.0, False)
                 losses[i, s0:s0 + off.numel()] = b.per_view_loss(r).to(torch.float64)
     here = losses[:, k]
     best, arg = losses.min(-1)
