@@ -49,7 +49,7 @@ from torch import Tensor
 
 from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.backgrounds import load_background
-from codesign.data.synth import Lighting, MeshRenderer
+from codesign.data.synth import MeshRenderer
 from codesign.data.types import Frame, FrameSet
 from codesign.geometry.camera import Intrinsics, project_points
 from codesign.errors import InputError, MissingInputError
@@ -152,11 +152,11 @@ def make_frames(
     distance: tuple[float, float] | list[float] = (0.35, 0.6),
     max_tilt_deg: float = 30.0,
     seed: int = 0,
-    lighting: Lighting = "flat",
     base_dir: str | Path | None = None,
     yaw_deg: tuple[float, float] | list[float] = (0.0, 360.0),
 ) -> FrameSet:
-    """Synthetic scene frames: ``per_background`` posed, composited views of the mesh on each background.
+    """Synthetic scene frames: ``per_background`` posed, composited views of the mesh on each background (the
+    object rendered flat: its unlit texture colour).
 
     Args:
         mesh: UV-textured mesh (object frame = mesh frame).
@@ -167,7 +167,6 @@ def make_frames(
         max_tilt_deg: largest downward view tilt.
         yaw_deg: range of the object's turn about its up axis (which side faces the camera).
         seed: scene seed; train and held-out poses come from independent streams of it.
-        lighting: how the object is rendered (``"flat"`` = unlit texture colour).
         base_dir: folder that relative background paths are relative to.
 
     Returns:
@@ -188,7 +187,7 @@ def make_frames(
     if not 0.0 < fov_deg < 180.0:
         raise ValueError(f"fov_deg={fov_deg} must be in (0, 180)")
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
-    renderer = MeshRenderer(mesh, lighting)
+    renderer = MeshRenderer(mesh)
     bounds = np.asarray(mesh.bounds, dtype=np.float64)
     out: dict[str, list[Frame]] = {}
     for split, specs in (("train", train_backgrounds), ("heldout", heldout_backgrounds)):

@@ -458,12 +458,12 @@ def render_views(
     distance: float = 0.3,
     layout: Literal["sphere", "hemisphere"] = "sphere",
     seed: int = 0,
-    lighting: Lighting = "flat",
     background: tuple[float, float, float] | list[float] = (0.0, 0.0, 0.0),
     supersample: int = 1,
     progress: bool = False,
 ) -> ViewDataset:
-    """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres.
+    """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres,
+    rendered flat (the unlit texture colour, module docs).
 
     Args:
         resolution: (width, height) in pixels.
@@ -485,7 +485,7 @@ def render_views(
         raise ValueError(f"fov_deg={fov_deg} must be in (0, 180)")
     if len(background) != 3:
         raise ValueError(f"background={background} must be an RGB triple in [0, 1]")
-    renderer = MeshRenderer(mesh, lighting)
+    renderer = MeshRenderer(mesh)
     if distance <= renderer.radius:
         raise ValueError(f"distance={distance} m puts the camera inside the object's bounding sphere (radius {renderer.radius:.3f} m)")
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
