@@ -44,6 +44,9 @@ __all__ = ["FrameCache", "CachedRender", "cache_vs_full"]
 
 DeltaFn = Callable[[Tensor], Tensor]
 
+_BUILD_CHUNK = 2**14
+"""Rays :meth:`FrameCache.build` renders at once."""
+
 
 def _apply_delta_fn() -> Callable[[Tensor, Tensor], Tensor]:
     """The colour update the cache applies (the one :class:`~codesign.fields.perturbation.PerturbedField` uses).
@@ -101,11 +104,10 @@ class FrameCache:
         weight_eps: float = 1e-4,
         max_per_ray: int | None = None,
         mode: CompositeMode = "opacity",
-        dilate_px: int = 4,
-        dtype: torch.dtype = torch.float32,
-        chunk: int = 2**14,
     ) -> "FrameCache":
-        """Render ``frame`` with the frozen base field once and keep the samples that matter.
+        """Render ``frame`` with the frozen base field once and keep the samples that matter: float32, the
+        pixels of :func:`~codesign.render.composite.object_box` (as :func:`render_frame`), rays in chunks of
+        :data:`_BUILD_CHUNK`.
 
         Args:
             base_fn: the base field callable (its density defines the geometry; it must not change later).
@@ -122,9 +124,10 @@ class FrameCache:
         if weight_eps < 0:
             raise ValueError(f"weight_eps must be >= 0, got {weight_eps}")
         kw = {"near": 0.0, "far": 1e3, **(renderer_kwargs or {}), "raw_noise_std": 0.0}
+        dtype, chunk = torch.float32, _BUILD_CHUNK
         device = frame.background.device
         bg = frame.background.to(dtype)
-        box = object_box(frame.K, frame.obj2cam, aabb, dilate_px)
+        box = object_box(frame.K, frame.obj2cam, aabb)
         empty_mask = mode == "mask" and (frame.mask is None or float(frame.mask.sum()) <= 0)
         if box.empty or empty_mask:
             z = torch.zeros(0, dtype=dtype, device=device)
@@ -225,16 +228,14 @@ def cache_vs_full(
     aabb: Float[Tensor, "2 3"],
     renderer_kwargs: dict | None = None,
     weight_eps: tuple[float, ...] = (1e-2, 1e-3, 1e-4, 1e-5),
-    max_per_ray: int | None = None,
     repeats: int = 3,
-    backward: bool = True,
-    mode: CompositeMode = "opacity",
 ) -> list[dict[str, float]]:
     """Measure the cache against a full re-render of ``base + perturbation`` for each ``weight_eps``.
 
     ``perturbation`` is a colour-mode :class:`~codesign.fields.perturbation.PerturbationField` (the full render
-    uses :class:`~codesign.fields.perturbation.PerturbedField`). Times are the best of ``repeats`` runs of one
-    step (forward, plus ``image.sum().backward()`` when ``backward``); the cache build is timed separately.
+    uses :class:`~codesign.fields.perturbation.PerturbedField`); both composite in ``"opacity"`` mode, the cache
+    keeps every sample above ``weight_eps``. Times are the best of ``repeats`` runs of one step (forward and
+    ``image.sum().backward()``); the cache build is timed separately.
 
     Returns one row per ``weight_eps``: ``weight_eps, kept_samples, total_samples, max_abs_err, mean_abs_err``
     (over the image, in [0, 1] units; the goal is max ≤ 1/255), ``bound`` (the cache's own error bound),
@@ -251,19 +252,18 @@ def cache_vs_full(
         for p in params:
             p.grad = None
         img = fn()
-        if backward and img.requires_grad:
+        if img.requires_grad:
             img.sum().backward()
         return img.detach()
 
     def full():
-        return render_frame(field, frame, aabb=aabb, renderer_kwargs=renderer_kwargs, mode=mode).image
+        return render_frame(field, frame, aabb=aabb, renderer_kwargs=renderer_kwargs).image
 
     t_full, ref = _timed(lambda: _step(full), repeats)
     rows = []
     for eps in weight_eps:
         t_build, cache = _timed(
-            lambda: FrameCache.build(base_fn, frame, aabb=aabb, renderer_kwargs=renderer_kwargs, weight_eps=eps,
-                                     max_per_ray=max_per_ray, mode=mode), 1)
+            lambda: FrameCache.build(base_fn, frame, aabb=aabb, renderer_kwargs=renderer_kwargs, weight_eps=eps), 1)
         t_cache, img = _timed(lambda: _step(lambda: cache.render(perturbation.delta_rgb).image), repeats)
         err = (img - ref).abs()
         rows.append({

@@ -208,12 +208,10 @@ def render_frame(
     rays_subset: int | None = None,
     last_full: FrameRender | None = None,
     mode: CompositeMode = "opacity",
-    dilate_px: int = 4,
     generator: torch.Generator | None = None,
-    render_fn: Callable[..., dict[str, Tensor]] | None = None,
-    dtype: torch.dtype = torch.float32,
 ) -> FrameRender:
-    """Render the object into ``frame`` (a :class:`codesign.data.types.Frame`) and composite it.
+    """Render the object into ``frame`` (a :class:`codesign.data.types.Frame`) and composite it, in float32, over
+    the pixels of :func:`object_box` (dilated by its default 4 px), with :func:`codesign.render.renderer.render_rays`.
 
     Args:
         field_fn: field callable ``(x, d) -> (σ, rgb)`` in object coordinates.
@@ -226,15 +224,15 @@ def render_frame(
         last_full: a previous full :class:`FrameRender` of this frame (e.g. ``result.detached()``).
         mode: compositing mode (module doc).
         generator: random source for the subset (deterministic by seed).
-        render_fn: ray renderer with the signature of :func:`codesign.render.renderer.render_rays`.
 
     Returns:
         :class:`FrameRender`; ``empty`` frames carry the background photo and empty tensors.
     """
-    render_fn = render_fn or _default_render_fn()
+    render_fn = _default_render_fn()
+    dtype = torch.float32
     kw = {"near": 0.0, "far": 1e3, **(renderer_kwargs or {})}
     device = frame.background.device
-    box = object_box(frame.K, frame.obj2cam, aabb, dilate_px)
+    box = object_box(frame.K, frame.obj2cam, aabb)
     mask_area = float(frame.mask.sum()) if frame.mask is not None else 0.0
     if box.empty or (mode == "mask" and mask_area <= 0.0):
         z3, z1 = torch.zeros(0, 0, 3, dtype=dtype, device=device), torch.zeros(0, 0, dtype=dtype, device=device)
@@ -266,8 +264,7 @@ def render_frame(
         )
     if last_full is None or last_full.box != box or last_full.empty:
         with torch.no_grad():
-            last_full = render_frame(field_fn, frame, aabb=aabb, renderer_kwargs=renderer_kwargs, mode=mode,
-                                     dilate_px=dilate_px, render_fn=render_fn, dtype=dtype)
+            last_full = render_frame(field_fn, frame, aabb=aabb, renderer_kwargs=renderer_kwargs, mode=mode)
     idx = inside.nonzero()
     if rays_subset < idx.shape[0]:
         pick = torch.randperm(idx.shape[0], generator=generator)[:rays_subset].to(idx.device)
