@@ -3,17 +3,13 @@
 For each texel of the texture (trimesh/OpenGL UV convention: ``v = 0`` is the image's bottom row, texel
 ``(row, col)`` has its centre at ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``) the triangles are
 rasterised in UV space: texel centres inside a triangle get barycentric coordinates ``b``, the surface point
-``x = Σ b_k V_k`` and the interpolated unit normal ``n``. The field is queried at ``x - inset · n`` (``inset``
-metres inside the surface; 0 by default, since the colour Δ is a smooth, view-independent 3D field that is the
-same just inside and on the surface; a NeRF's *colour* is better read slightly inside, where its density peaks).
+``x = Σ b_k V_k``. The field's colour change Δ is queried at ``x`` itself (Δ is a smooth, view-independent 3D
+field that is the same just inside and on the surface).
 
-What is written (``what=``):
-
-* ``"delta"`` (default): ``texture_after = apply_delta(texture_before, Δ(x))`` — only the *change* is baked. The
-  perturbation is smooth (a coarse grid), while the original texture carries print detail finer than any NeRF
-  resolves; adding Δ to the original texels keeps that detail and changes exactly what the optimiser changed,
-  and at Δ = 0 the texture is returned unchanged bit for bit.
-* ``"colour"``: the field's colour itself ``rgb(x, d = -n)`` (the NeRF's appearance, blurrier than the original).
+Only the *change* is baked: ``texture_after = apply_delta(texture_before, Δ(x))``. The perturbation is smooth (a
+coarse grid), while the original texture carries print detail finer than any NeRF resolves; adding Δ to the
+original texels keeps that detail and changes exactly what the optimiser changed, and at Δ = 0 the texture is
+returned unchanged bit for bit.
 
 Texels not covered by any triangle keep the original colour, except a ``gutter_px`` wide band around the
 charts, which takes the Δ of the nearest covered texel so that bilinear texture filtering at chart seams does
@@ -31,7 +27,7 @@ Example:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
 import torch
@@ -39,7 +35,6 @@ import torch.nn.functional as F
 import trimesh
 from PIL import Image
 from torch import Tensor
-from typing_extensions import assert_never
 
 from codesign.data.procedural import mesh_texture as _mesh_texture
 from codesign.io import atomic_write_bytes
@@ -48,7 +43,6 @@ from codesign.fields.perturbation import apply_delta
 
 __all__ = ["texel_surface_points", "bake_texture", "export_textured_mesh", "bake_check", "mesh_texture"]
 
-BakeWhat = Literal["delta", "colour"]
 # Texel centres this far outside a triangle (in barycentric units) still count as inside: the edge a texel
 # centre lies exactly on belongs to both neighbours, and rounding must not drop it from both.
 _BARY_TOL = 1e-9
@@ -149,18 +143,12 @@ def _field_device(fn) -> torch.device:
     return torch.device("cpu")
 
 
-def _query(fn: Callable, what: BakeWhat, x: Tensor, n: Tensor, chunk: int, progress: bool = False) -> Tensor:
+def _query(fn: Callable, x: Tensor, chunk: int, progress: bool = False) -> Tensor:
     outs = []
     shown = bar(desc="bake texture", total=x.shape[0], unit="texel", unit_scale=True, enabled=progress)
     for i in range(0, x.shape[0], chunk):
-        xs, ns = x[i : i + chunk], n[i : i + chunk]
-        match what:
-            case "delta":
-                v = fn(xs)
-            case "colour":
-                v = fn(xs, -ns)[1]
-            case _:
-                assert_never(what)
+        xs = x[i : i + chunk]
+        v = fn(xs)
         if v.shape != xs.shape:
             raise ValueError(f"the bake field must return (N, 3) colours/deltas, got {tuple(v.shape)} for {tuple(xs.shape)}")
         outs.append(v.detach().to(torch.float32).cpu())
@@ -188,23 +176,19 @@ def bake_texture(
     mesh: trimesh.Trimesh,
     *,
     texture_size: int | tuple[int, int] | None = None,
-    what: BakeWhat = "delta",
-    inset: float = 0.0,
     gutter_px: int = 2,
     chunk: int = 2**16,
-    device: torch.device | str | None = None,
     progress: bool = False,
 ) -> Image.Image:
     """Bake the field into the mesh's texture (module doc) and return the new texture (same size, RGB).
 
     Args:
-        field_fn_rgb: ``what="delta"``: ``Δ(x (N, 3)) -> (N, 3)`` (e.g. ``PerturbationField.delta_rgb``);
-            ``what="colour"``: a field ``(x, d) -> (σ, rgb)`` (e.g. the ``PerturbedField``).
+        field_fn_rgb: ``Δ(x (N, 3)) -> (N, 3)`` (e.g. ``PerturbationField.delta_rgb``), evaluated on the device
+            of its module's parameters (CPU for a plain function).
         mesh: UV-textured mesh in the object frame (the frame the field lives in).
         texture_size: resolution ``S`` or ``(W, H)`` at which the field is evaluated (None: the texture's own).
-        inset: query depth below the surface along the normal, metres.
         gutter_px: width of the gutter band around the charts that also gets the change.
-        device: where the field is evaluated (default: the field's parameters' device, else CPU).
+        chunk: texels per field evaluation.
         progress: a progress bar on stderr over the texels the field is evaluated at.
     """
     before = mesh_texture(mesh)
@@ -217,11 +201,9 @@ def bake_texture(
         w, h = (int(s) for s in texture_size)
     if w < 1 or h < 1:
         raise ValueError(f"texture_size must be positive, got {texture_size}")
-    device = _field_device(field_fn_rgb) if device is None else device
-    rows, cols, pts, nrm = texel_surface_points(mesh, w, h)
-    x = torch.as_tensor(pts - inset * nrm, dtype=torch.float32, device=device)
-    n = torch.as_tensor(nrm, dtype=torch.float32, device=device)
-    vals = _query(field_fn_rgb, what, x, n, chunk, progress)
+    rows, cols, pts, _ = texel_surface_points(mesh, w, h)
+    x = torch.as_tensor(pts, dtype=torch.float32, device=_field_device(field_fn_rgb))
+    vals = _query(field_fn_rgb, x, chunk, progress)
     r_t, c_t = torch.as_tensor(rows), torch.as_tensor(cols)
     grid = torch.zeros(h, w, 3)
     covered = torch.zeros(h, w, dtype=torch.bool)
@@ -233,14 +215,7 @@ def bake_texture(
     # Bands of output rows keep memory at O(band x W) for 4096² textures.
     for y0, y1, g_band, c_band in _upsampled_bands(grid, covered, W, H):
         tex = torch.from_numpy(src[y0:y1].astype(np.float32) / 255.0)
-        match what:
-            case "delta":
-                new = apply_delta(tex, g_band)
-            case "colour":
-                new = g_band.clamp(0.0, 1.0)
-            case _:
-                assert_never(what)
-        out = torch.where(c_band[..., None], new, tex)
+        out = torch.where(c_band[..., None], apply_delta(tex, g_band), tex)
         arr[y0:y1] = np.round(out.numpy() * 255.0).clip(0, 255).astype(np.uint8)
     return Image.fromarray(arr, mode="RGB")
 
