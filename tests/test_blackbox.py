@@ -11,6 +11,7 @@ from torch import nn
 
 from codesign.adapters import load_estimator
 from codesign.adapters.blackbox import estimate_vjp
+from codesign.adapters.card import BlackBoxSpec
 from codesign.objectives import miss_loss
 
 SIZE = 6
@@ -91,8 +92,8 @@ def test_estimate_vjp_on_linear_map_is_exact_in_expectation():
     fn = lambda x: [x.flatten(1) @ A.T]  # noqa: E731
     x = torch.rand(1, 3, 2, 2)
     g = torch.randn(1, 5)
-    est = estimate_vjp(fn, x, [g], queries=20000, sigma=0.1, method="spsa")
+    est = estimate_vjp(fn, x, [g], spec=BlackBoxSpec(queries=20000, sigma=0.1, downsample=1), method="spsa")
     true = (g @ A).view(1, 3, 2, 2)
     assert torch.nn.functional.cosine_similarity(est.flatten(), true.flatten(), dim=0) > 0.99
     with pytest.raises(ValueError, match="queries must be an even number"):
-        estimate_vjp(fn, x, [g], queries=3, sigma=0.1)
+        estimate_vjp(fn, x, [g], spec=BlackBoxSpec(queries=3, sigma=0.1, downsample=1))

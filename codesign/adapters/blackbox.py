@@ -28,7 +28,7 @@ from torch import Tensor
 from typing_extensions import assert_never
 
 from codesign.adapters.base import Estimator
-from codesign.adapters.card import EstimatorCard
+from codesign.adapters.card import BlackBoxSpec, EstimatorCard
 from codesign.errors import InputError
 
 __all__ = ["BlackBoxEstimator", "estimate_vjp", "load_blackbox_estimator", "Method"]
@@ -55,25 +55,27 @@ def _directions(shape: tuple[int, ...], method: Method, downsample: int, generat
 
 
 def estimate_vjp(fn: Callable[[Tensor], Sequence[Tensor]], x: Tensor, grads: Sequence[Tensor | None], *,
-                 queries: int, sigma: float, method: Method = "spsa", downsample: int = 1,
-                 generator: torch.Generator | None = None, channels_last: bool = False) -> Tensor:
-    """Estimate ``Σ_j J_jᵀ g_j`` for a batched black box ``fn: x -> outputs`` from ``queries`` evaluations.
+                 spec: BlackBoxSpec, method: Method = "spsa", generator: torch.Generator | None = None,
+                 channels_last: bool = False) -> Tensor:
+    """Estimate ``Σ_j J_jᵀ g_j`` for a batched black box ``fn: x -> outputs`` from ``spec.queries`` evaluations.
 
     Args:
         fn: (B, ...) → list of output tensors, each with batch first; no gradients needed.
         x: the point (B, C, H, W) or, with ``channels_last``, (B, H, W, C).
         grads: incoming gradient per output (None = no gradient for that output).
-        queries: even number of evaluations (antithetic pairs = queries / 2).
-        sigma: finite-difference step in ``x`` units.
-        downsample: draw directions at 1/downsample spatial resolution (1 = full resolution).
+        spec: the card's ``[blackbox]`` settings: ``queries`` (even: antithetic pairs = queries / 2), ``sigma``
+            (finite-difference step in ``x`` units), ``downsample`` (directions drawn at 1/downsample spatial
+            resolution; 1 = full resolution).
+        generator: the direction stream (``None``: a fresh one seeded with ``spec.seed``).
 
     Returns:
         gradient estimate shaped like ``x``.
     """
+    queries, sigma, downsample = spec.queries, spec.sigma, spec.downsample
     if queries < 2 or queries % 2:
         raise ValueError(f"black-box gradient: queries must be an even number >= 2, got {queries}")
     pairs = queries // 2
-    g = torch.Generator().manual_seed(0) if generator is None else generator
+    g = torch.Generator().manual_seed(spec.seed) if generator is None else generator
     b = x.shape[0]
     xc = x.permute(0, 3, 1, 2) if channels_last else x
     spatial = (xc.shape[-2], xc.shape[-1])
@@ -117,9 +119,7 @@ class _BlackBoxFn(torch.autograd.Function):
     def backward(ctx, *grads: Tensor):
         (x,) = ctx.saved_tensors
         est: BlackBoxEstimator = ctx.est
-        spec = est.spec
-        grad = estimate_vjp(est.query, x.detach(), grads, queries=spec.queries, sigma=spec.sigma,
-                            method=est.method, downsample=spec.downsample, generator=est.generator,
+        grad = estimate_vjp(est.query, x.detach(), grads, spec=est.spec, method=est.method, generator=est.generator,
                             channels_last=est.card.input.layout == "NHWC")
         return grad, None
 
