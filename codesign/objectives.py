@@ -139,20 +139,24 @@ def part_labels(target: Float[Tensor, "b h w"]) -> Int[Tensor, "b h w"]:
     return out.to(target.device)
 
 
-def bce_loss(prob: Float[Tensor, "b h w"], target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
-             reduction: Reduction = "mean", logp: Tensor | None = None, log1mp: Tensor | None = None,
-             valid: Tensor | None = None, parts: Int[Tensor, "b h w"] | None = None,
+def bce_loss(output: Float[Tensor, "b h w"] | TaskOutput, target: Float[Tensor, "b h w"], *, fp_weight: float = 1.0,
+             reduction: Reduction = "mean", parts: Int[Tensor, "b h w"] | None = None,
              part_softmax: float = 0.0) -> Tensor:
     """BCE inside the target (mean over its pixels) + ``fp_weight`` × BCE outside it (false positives).
 
-    ``logp`` / ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are used where given (module doc).
-    ``valid`` (B, H, W) bool: the pixels the model read (an estimator read on a crop); the false-positive term
-    averages over those outside the target, so its weight does not shrink with the frame's area.
+    ``output``: the probabilities (B, H, W), or a segmentation estimator's :class:`TaskOutput`, whose ``logp`` /
+    ``log1mp`` (``log p``, ``log(1 − p)`` from the logits) are then used where given (module doc), and whose
+    ``valid`` (B, H, W) bool, where given, marks the pixels the model read (an estimator read on a crop): the
+    false-positive term averages over those outside the target, so its weight does not shrink with the frame's area.
     ``parts`` (B, H, W) labels (:func:`part_labels`): the inside term is then the mean over each image's parts
     of the mean over each part's pixels, so a small word weighs as much as a large one (a text target
     succeeds only when every word is found). ``part_softmax`` τ > 0 then replaces that mean by the soft maximum
     ``τ·log mean_k exp(L_k / τ)`` (in nats), which leans toward the worst-found part.
     """
+    if isinstance(output, TaskOutput):
+        prob, logp, log1mp, valid = output.prob, output.logp, output.log1mp, output.valid
+    else:
+        prob, logp, log1mp, valid = output, None, None, None
     _check_seg(prob, target, "bce_loss")
     t = (target > 0.5).to(prob.dtype)
     lp = safe_log(prob) if logp is None else logp
@@ -284,8 +288,7 @@ def task_loss(kind: LossKind | Literal["auto"], output: Tensor | TaskOutput, tar
         if kind == "det":
             return detection_loss(output, target, reduction=reduction, **kwargs)  # type: ignore[arg-type]
         if kind == "bce":
-            return bce_loss(output.prob, target, reduction=reduction, logp=output.logp, log1mp=output.log1mp,
-                            valid=output.valid, **kwargs)  # type: ignore[arg-type]
+            return bce_loss(output, target, reduction=reduction, **kwargs)  # type: ignore[arg-type]
         if kind == "ce":
             return class_ce_loss(output.prob, target, reduction=reduction, logp=output.logp, **kwargs)
         output = output.prob
