@@ -117,11 +117,11 @@ def fidelity(mitsuba_rgb: Tensor, mitsuba_alpha: Tensor, ref_rgb: Tensor, ref_ma
 
 
 def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks: list[Tensor],
-              iou_fn: Callable[[Tensor, Tensor], float],
               silhouettes: list[Tensor] | None = None) -> tuple[list[Tensor], dict[str, list[float]]]:
     """Estimator on (H, W, 3) images, one batch per image size → (an (H, W) picture of each output,
     per-frame ``iou`` / ``success`` / ``mean_prob``). Estimators with ``predict`` are scored by their task
-    (:func:`codesign.metrics.task_scores`); a plain callable must return (B, H, W) probabilities."""
+    (:func:`codesign.metrics.task_scores`); a plain callable must return (B, H, W) probabilities (scored by
+    :func:`mask_iou`)."""
     from codesign.metrics import SUCCESS_IOU, mean_prob_inside, output_image, task_scores
 
     pics: list[Tensor | None] = [None] * len(images)
@@ -143,9 +143,6 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks
                 sc = task_scores(out, m.to(out.prob.device))
                 for j, i in enumerate(idx):
                     pics[i] = output_image(out, j, size[0], size[1]).cpu()
-                    if out.task == "segmentation" and iou_fn is not mask_iou:
-                        sc["iou"][j] = float(iou_fn(out.prob[j].float(), m[j].to(out.prob.device)))
-                        sc["success"][j] = float(sc["iou"][j] >= SUCCESS_IOU)
                     for k in scores:
                         scores[k][i] = float(sc[k][j])
                 continue
@@ -155,7 +152,7 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks
             inside = mean_prob_inside(prob.float(), m.to(prob.device))
             for j, i in enumerate(idx):
                 pics[i] = prob[j].detach().float()
-                scores["iou"][i] = float(iou_fn(pics[i], masks[i].detach().to(prob.device)))
+                scores["iou"][i] = float(mask_iou(pics[i], masks[i].detach().to(prob.device)))
                 scores["success"][i] = float(scores["iou"][i] >= SUCCESS_IOU)
                 scores["mean_prob"][i] = float(inside[j])
     return pics, scores  # type: ignore[return-value]
@@ -164,6 +161,10 @@ def _estimate(estimator: Callable[[Tensor], Tensor], images: list[Tensor], masks
 def _safe_name(name: str, index: int) -> str:
     stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") if name else ""
     return f"{index:03d}" + (f"_{stem}" if stem else "")
+
+
+_MAX_TEXTURE_SIZE = 2048
+"""Longest texture edge :func:`crosscheck` hands to Mitsuba (larger textures are area-downsampled)."""
 
 
 def crosscheck(
@@ -175,14 +176,13 @@ def crosscheck(
     *,
     lights: Sequence[str] = ("uniform", "key_warm", "two_lights_cool"),
     spp: int = 16,
-    iou_fn: Callable[[Tensor, Tensor], float] | None = None,
     nerf_gain: Mapping[str, float] | float | None = None,
     out_dir: str | Path | None = None,
     seed: int = 0,
-    max_texture_size: int | None = 2048,
     progress: bool = False,
 ) -> dict[str, float]:
-    """Render before/after textures for every frame and light, composite, run the estimator, score IoU.
+    """Render before/after textures for every frame and light, composite, run the estimator, score IoU
+    (:func:`mask_iou`, threshold 0.5). Textures reach Mitsuba at most 2048 texels on their longest edge.
 
     Args:
         frames: scene frames (background, K, obj2cam, GT mask).
@@ -191,12 +191,10 @@ def crosscheck(
         estimator: frozen callable (B, 3, H, W) sRGB [0, 1] -> (B, H, W) probability (run under no_grad).
         lights: named lights of :mod:`codesign.crosscheck.mitsuba`.
         spp: Mitsuba samples per pixel.
-        iou_fn: ``iou_fn(prob (H, W), mask (H, W)) -> float``; default :func:`mask_iou` (threshold 0.5).
         nerf_gain: the IoU gain measured through the NeRF composites; adds the transfer ratios.
         out_dir: when given, writes ``<out_dir>/<light>/<frame>_{before,after}.png`` (composites) and
             ``..._{before,after}_prob.png`` (estimator output).
         seed: Monte Carlo seed of frame ``i``'s renders is ``seed + i`` (shared by before and after).
-        max_texture_size: longest texture edge handed to Mitsuba.
         progress: a progress bar over the renders (frames x lights x before/after) on stderr.
 
     Returns:
@@ -213,10 +211,9 @@ def crosscheck(
             raise ValueError(
                 f"frame {i} ({f.name!r}): background {tuple(f.background.shape)} and mask {tuple(f.mask.shape)} must be {hw} (+3) like its K"
             )
-    iou_fn = mask_iou if iou_fn is None else iou_fn
     textures = {
-        "before": texture_array(texture_before, max_size=max_texture_size),
-        "after": texture_array(texture_after, max_size=max_texture_size),
+        "before": texture_array(texture_before, max_size=_MAX_TEXTURE_SIZE),
+        "after": texture_array(texture_after, max_size=_MAX_TEXTURE_SIZE),
     }
     out = Path(out_dir) if out_dir is not None else None
     metrics: dict[str, float] = {}
@@ -230,7 +227,7 @@ def crosscheck(
                 shown.update()
                 bg = f.background.detach().to(torch.float32)
                 comps.append(composite(rgb.to(bg.device), alpha.to(bg.device), bg))
-            probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames], iou_fn,
+            probs, sc = _estimate(estimator, comps, [f.task_target.detach() for f in frames],
                                   [f.mask.detach() for f in frames])
             metrics[f"crosscheck.{light}.{version}.iou"] = float(np.mean(sc["iou"]))
             metrics[f"crosscheck.{light}.{version}.success_rate"] = float(np.mean(sc["success"]))

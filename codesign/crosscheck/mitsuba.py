@@ -285,6 +285,10 @@ def _lights(light: str, centre: np.ndarray, y_scale: float) -> dict[str, dict]:
             raise ValueError(f"unknown light {light!r}; choose one of {LIGHTS}")
 
 
+_MAX_DEPTH = 4
+"""Path length of the ``path`` and ``prb`` integrators (2 would be direct light only)."""
+
+
 def _integrator(light: str, integrator: Literal["direct", "path", "prb"], max_depth: int, n_emitters: int) -> dict:
     env_only = light in ("uniform", "dim")
     match integrator:
@@ -315,9 +319,6 @@ def mitsuba_scene(
     light: str = "uniform",
     spp: int = 16,
     integrator: Literal["direct", "path", "prb"] = "direct",
-    max_depth: int = 4,
-    rfilter: Literal["box", "gaussian"] = "box",
-    sampler: Literal["independent", "multijitter"] = "independent",
     max_texture_size: int | None = 2048,
 ) -> dict:
     """Mitsuba dict scene of ``mesh`` with ``texture`` seen by camera ``K`` at object-to-camera pose ``obj2cam``.
@@ -329,11 +330,12 @@ def mitsuba_scene(
         obj2cam: (4, 4) object-to-camera pose, OpenGL camera axes.
         light: one of :data:`LIGHTS`.
         spp: samples per pixel (the sampler's count; :func:`render` may override it).
-        integrator: ``"direct"`` (default), ``"path"`` (inter-reflections), ``"prb"`` (differentiable).
-        max_depth: path length for ``path``/``prb`` (2 = direct light only).
-        rfilter: film reconstruction filter; ``"box"`` makes alpha the pixel's coverage.
-        sampler: Mitsuba sampler; ``"multijitter"`` (stratified, less noise) rounds ``spp`` up to its grid.
+        integrator: ``"direct"`` (default), ``"path"`` (inter-reflections, paths of up to
+            :data:`_MAX_DEPTH` segments), ``"prb"`` (differentiable, as long).
         max_texture_size: longest texture edge handed to Mitsuba (larger ones are area-downsampled).
+
+    The film's reconstruction filter is a box (alpha is the pixel's coverage), the sampler Mitsuba's
+    ``independent`` one with ``spp`` samples.
 
     Returns:
         A dict for ``mi.load_dict`` (its ``"object"`` entry is a ready ``mi.Mesh``).
@@ -376,7 +378,7 @@ def mitsuba_scene(
     near = max(min(1e-2, 0.5 * (-centre[2] - radius)), 1e-4)
     far = max(1e4, 10.0 * (-centre[2] + radius))
 
-    pixel_filter = {"type": rfilter}
+    pixel_filter = {"type": "box"}
     sensor = {
         "type": "perspective",
         "fov_axis": "x",
@@ -387,10 +389,10 @@ def mitsuba_scene(
         "far_clip": far,
         "to_world": mi.ScalarTransform4f([[-1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, 1.0]]),
         "film": {"type": "hdrfilm", "width": int(K.width), "height": int(K.height), "pixel_format": "rgba", "rfilter": pixel_filter},
-        "sampler": {"type": sampler, "sample_count": int(spp)},
+        "sampler": {"type": "independent", "sample_count": int(spp)},
     }
     emitters = _lights(light, centre, y_scale)
-    scene = {"type": "scene", "integrator": _integrator(light, integrator, max_depth, len(emitters)), "sensor": sensor, "object": obj}
+    scene = {"type": "scene", "integrator": _integrator(light, integrator, _MAX_DEPTH, len(emitters)), "sensor": sensor, "object": obj}
     scene.update(emitters)
     return scene
 

@@ -19,12 +19,12 @@ Carlo seed.  The expectation over transformations can match the NeRF backend's t
 ``batch_frames`` random (frame, pose variant) pairs per step, ``pose_variants`` cached object-pose jitters per
 frame, ``photometric`` colour jitter.
 
-Gradient modes (:data:`GradMode`):
+Gradient modes (:data:`GradMode`) of the renders (Mitsuba's ``direct`` integrator):
 
 * ``"unbiased"`` -- ``mi.render(..., seed, seed_grad)``: the derivative pass uses its own random numbers, as
-  Mitsuba recommends for optimisation (works with ``direct``, ``path`` and ``prb``).
+  Mitsuba recommends for optimisation.
 * ``"replay"`` -- naive AD through the integrator's primal render with the *same* seed: the exact derivative of
-  that one Monte Carlo image (``direct``/``path`` only), which is what a finite-difference check compares to.
+  that one Monte Carlo image, which is what a finite-difference check compares to.
 
 Example:
     >>> from codesign.data.procedural import make_can
@@ -75,9 +75,7 @@ class DifferentiableRender:
         K, obj2cam: the frame's intrinsics and object-to-camera pose (OpenGL axes).
         texture_shape: (H, W) of the linear textures that will be passed in.
         light: a named light of :mod:`codesign.crosscheck.mitsuba`.
-        spp: samples per pixel of each call.
-        integrator: ``"direct"`` (default), ``"path"`` or ``"prb"`` (``"replay"`` needs direct/path).
-        max_depth: path length for path/prb (2 = direct light).
+        spp: samples per pixel of each call (Mitsuba's ``direct`` integrator).
         mode: see :data:`GradMode`.
 
     ``__call__(texture_linear (H, W, 3), seed) -> (h, w, 4)`` premultiplied linear RGB and alpha of the
@@ -93,20 +91,14 @@ class DifferentiableRender:
         texture_shape: tuple[int, int],
         light: str = "uniform",
         spp: int = 8,
-        integrator: Literal["direct", "path", "prb"] = "direct",
-        max_depth: int = 2,
         mode: GradMode = "unbiased",
     ) -> None:
         mi, dr = _require_ad()
-        if mode == "replay" and integrator == "prb":
-            raise ValueError("mode='replay' differentiates the primal render naively: use integrator 'direct' or 'path', not 'prb'")
         h, w = int(texture_shape[0]), int(texture_shape[1])
         if h < 1 or w < 1:
             raise ValueError(f"texture_shape={texture_shape} must be positive (H, W)")
         placeholder = np.full((h, w, 3), 0.5, np.float32)
-        scene_dict = mitsuba_scene(
-            mesh, placeholder, K, obj2cam, light=light, spp=spp, integrator=integrator, max_depth=max_depth, max_texture_size=None
-        )
+        scene_dict = mitsuba_scene(mesh, placeholder, K, obj2cam, light=light, spp=spp, max_texture_size=None)
         self._mi, self._dr = mi, dr
         self.scene = mi.load_dict(scene_dict)
         self.params = mi.traverse(self.scene)
