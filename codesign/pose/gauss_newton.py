@@ -39,7 +39,7 @@ from torch import Tensor
 
 from codesign.data.types import ViewDataset
 from codesign.pose.refine import PoseRefiner, frozen_parameters
-from codesign.pose.residuals import MASK_BOX_DILATE, VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
+from codesign.pose.residuals import VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
 __all__ = ["LMResult", "PoseInformation", "levenberg_marquardt_poses", "pose_information"]
 
@@ -75,7 +75,7 @@ def _fixed_batches(views: ViewDataset, dtype, *, rays_per_view, mask_weight: flo
     """Every view's rays (:func:`view_pixels`, seeded once) in groups of :data:`VIEWS_PER_BATCH` views."""
     n = len(views)
     gen = torch.Generator().manual_seed(int(seed))
-    pix = [view_pixels(views, i, MASK_BOX_DILATE, rays_per_view, gen) for i in range(n)]
+    pix = [view_pixels(views, i, rays_per_view, gen) for i in range(n)]
     w = mask_weight if views.masks is not None else 0.0
     return [RayBatch(views, g, [pix[i] for i in g], w, dtype)
             for g in (list(range(s, min(s + VIEWS_PER_BATCH, n))) for s in range(0, n, VIEWS_PER_BATCH))]

@@ -27,11 +27,11 @@ VIEWS_PER_BATCH = 8
 """Views (or candidate poses of one view) rendered together; memory: that many views' rays (with graph in LM)."""
 
 
-def view_pixels(views: ViewDataset, i: int, dilate: int | None, rays_per_view: int | None, gen) -> Tensor:
-    """(P, 2) integer (u, v) pixels of view ``i``: its mask box grown by ``dilate`` (or the whole image without
-    masks or with ``dilate=None``), at most ``rays_per_view`` of them drawn with the generator ``gen``."""
+def view_pixels(views: ViewDataset, i: int, rays_per_view: int | None, gen) -> Tensor:
+    """(P, 2) integer (u, v) pixels of view ``i``: its mask box grown by :data:`MASK_BOX_DILATE` (or the whole
+    image without masks), at most ``rays_per_view`` of them drawn with the generator ``gen``."""
     h, w = views.images.shape[1:3]
-    u0, v0, u1, v1 = (0, 0, w, h) if views.masks is None or dilate is None else mask_box(views.masks[i], dilate)
+    u0, v0, u1, v1 = (0, 0, w, h) if views.masks is None else mask_box(views.masks[i], MASK_BOX_DILATE)
     vv, uu = torch.meshgrid(torch.arange(v0, v1), torch.arange(u0, u1), indexing="ij")
     pix = torch.stack([uu.reshape(-1), vv.reshape(-1)], -1)
     if rays_per_view is not None and pix.shape[0] > rays_per_view:

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from codesign.data.types import ViewDataset
 from codesign.pose.refine import frozen_parameters
-from codesign.pose.residuals import MASK_BOX_DILATE, VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
+from codesign.pose.residuals import VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
 __all__ = ["SpinSearchResult", "search_spin", "turn_about_axis"]
 
@@ -117,7 +117,7 @@ def search_spin(
     losses = torch.zeros(n, offsets.numel(), dtype=torch.float64)
     with frozen_parameters(field_fn), torch.no_grad():
         for i in range(n):
-            pix = view_pixels(views, i, MASK_BOX_DILATE, rays_per_view, gen)
+            pix = view_pixels(views, i, rays_per_view, gen)
             for s0 in range(0, offsets.numel(), VIEWS_PER_BATCH):
                 off = offsets[s0:s0 + VIEWS_PER_BATCH]
                 P = turn_about_axis(c2w[i].expand(off.numel(), 4, 4), torch.deg2rad(off), axis, pivot)
