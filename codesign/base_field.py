@@ -311,7 +311,8 @@ def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str
         sampling=RaySettings(batch_rays=tc.batch_rays, n_samples=tc.n_samples, n_importance=tc.n_importance,
                          pixel_jitter=tc.pixel_jitter, random_background=tc.random_background),
         losses=LossSettings(appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
-                            distortion_weight=tc.distortion_weight if whole else 0.0),
+                            distortion_weight=tc.distortion_weight if whole else 0.0,
+                            sfm_depth_weight=tc.sfm_depth_weight if whole else 0.0),
     )
 
 
@@ -353,16 +354,20 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     field = make_field(cfg.train.field, aabb, res, cfg.train.density_levels, model.contraction)
     field.finest_res = res
     tc = cfg.train
-    kernel_metrics: dict = {}
+    train_metrics: dict = {}
     if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
         from codesign.fields._ext import load_grid_ext
 
         load_grid_ext(announce=lambda m: say(quiet, m))
-        kernel_metrics = choose_training_kernel(field, tc, announce=lambda m: say(quiet, m)).as_metrics()
+        train_metrics = choose_training_kernel(field, tc, announce=lambda m: say(quiet, m)).as_metrics()
     say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
     if tc.depth_prior_weight > 0 and train_set.depths is None:
         raise InputError("train.depth_prior_weight > 0 needs views with depth maps (synthesised views have them; "
                          "this dataset has none)")
+    if model.kind == "whole" and tc.sfm_depth_weight > 0 and train_set.sfm_depth is not None:
+        train_metrics["train.sfm_depth_keypoints"] = int(train_set.sfm_depth.shape[0])
+        say(quiet, f"depth at {train_set.sfm_depth.shape[0]} structure-from-motion keypoints of the training views "
+                   f"(the capture's COLMAP model; DS-NeRF, train.sfm_depth_weight = {tc.sfm_depth_weight:g})")
     ckpt = run.file("checkpoints/base_train.pt") if run else None
     out = TrainOutput(checkpoint_path=ckpt, checkpoint_every=25, resume=bool(run and run.resumed and ckpt.exists()),
                       progress=not quiet)
@@ -386,7 +391,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.scene_box.min": [float(v) for v in scene_box[0]], "base.scene_box.max": [float(v) for v in scene_box[1]],
         "base.scene_box.source": box_source,
         "base.train.finest_res": res,
-        **kernel_metrics,
+        **train_metrics,
     }
     if not synthesised:  # a capture: what the field modelled and why (scene files: always the object)
         metrics.update({f"base.{k}": v for k, v in model.as_metrics().items()})

@@ -259,6 +259,12 @@ class TrainCfg:
     ``benchmarks/bench_scene.py`` (300 steps) mip-NeRF 360's 0.01 gave 15.4 dB held-out against 17.9 dB
     without: in a short run it pulls every ray's weight onto one far slab, a backdrop that fits the training
     views and no other."""
+    sfm_depth_weight: Float = Field(0.1, ge=0)
+    """Whole-scene fields only: weight of DS-NeRF's depth loss at the structure-from-motion keypoints of a capture
+    with a COLMAP model beside it (``sparse/`` as ``photos2dataset`` writes it, or ``sparse/0``): where a photo saw
+    a triangulated point, its pixel's ray should end there (:func:`codesign.optim.priors.keypoint_depth_loss`).
+    0: off. Table-in-a-room capture of ``benchmarks/bench_scene.py``, 120 s: held-out whole-image PSNR 18.3 dB
+    without, 22.6 dB at 0.01 and 22.7 dB at 0.1 (``benchmarks/README.md``)."""
     appearance_embedding: Bool = False
     """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
     a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken

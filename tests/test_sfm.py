@@ -201,6 +201,40 @@ def test_dataset_loads_with_masks_and_as_llff(capture):
     assert float(nf[:, 0].max()) < 1.0 < float(nf[:, 1].min())
 
 
+def test_keypoint_depths_put_the_models_points_on_their_pixels_rays(capture):
+    """The keypoints photos2dataset's model gives each view (read by hand, as pycolmap reads them): at its
+    depth along its pixel's ray lies the model's point (pycolmap's, mapped to the dataset's frame), within
+    about a pixel."""
+    import pycolmap
+
+    from codesign.data.colmap_model import read_observations
+    from codesign.geometry.camera import pixel_rays
+
+    _, _, _, out, _ = capture
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    obs = read_observations(out / "sparse" / "images.bin")
+    meta = json.loads((out / "transforms.json").read_text())
+    c, scale = np.asarray(meta["sfm_normalisation"]["centre"]), meta["sfm_normalisation"]["scale"]
+    ds = load_transforms(out / "transforms.json")
+    kp = ds.sfm_depth.numpy()
+    n = 0
+    for im in rec.images.values():
+        xy = np.array([p.xy for p in im.points2D if p.has_point3D()])
+        assert np.allclose(obs[im.name][0], xy)
+        view = [Path(nm).name for nm in ds.names].index(im.name)
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in im.points2D if p.has_point3D()])
+        err = np.array([rec.points3D[p.point3D_id].error for p in im.points2D if p.has_point3D()])
+        X = scale * (X[err <= 2.0] - c)
+        rows = kp[kp[:, 0] == view]
+        assert len(rows) == len(X) > 0
+        o, d = pixel_rays(ds.intrinsics[view], ds.c2w[view], torch.from_numpy(rows[:, 1:3] + 0.5).float())
+        at = (o + torch.from_numpy(rows[:, 3:4]) * d).double().numpy()
+        off_px = np.linalg.norm(at - X, axis=1) / rows[:, 3] * ds.intrinsics[view].fx
+        assert np.median(off_px) < 1.0 and np.percentile(off_px, 95) < 2.5
+        n += len(rows)
+    assert n == len(kp)
+
+
 def test_grabcut_mask_recovers_a_disc():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 60, (96, 96, 3), dtype=np.uint8)

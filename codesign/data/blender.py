@@ -47,6 +47,7 @@ from torch import Tensor
 
 from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.bounds import box_from_transforms
+from codesign.data.colmap_model import keypoint_depths
 from codesign.data.types import ViewDataset
 from codesign.geometry.camera import Intrinsics
 from codesign.errors import InputError, MissingInputError
@@ -402,17 +403,22 @@ def load_transforms(
             out_depths.append(_resize_depth(torch.from_numpy(depth)[None], H, W)[0])
 
     box = box_from_transforms(meta, str(json_path), json_path.name)  # aabb, scene_box, aabb_scale, ... (bounds.py)
+    c2w = np.stack(poses)
+    # Keypoints were measured on the photos the model was made from: the json's w/h (else the files' own size).
+    measured = (int(_number(global_cam, "w", str(json_path)) or full_w), int(_number(global_cam, "h", str(json_path)) or full_h))
+    kp = keypoint_depths(base, meta, names, c2w, (measured[0], W), (measured[1], H), where=str(json_path))
 
     return ViewDataset(
         images=torch.stack(out_imgs).float().clamp(0.0, 1.0),
         intrinsics=Ks,
-        c2w=torch.from_numpy(np.stack(poses)).float(),
+        c2w=torch.from_numpy(c2w).float(),
         masks=torch.stack(out_masks).float().clamp(0.0, 1.0) if out_masks else None,
         depths=torch.stack(out_depths).float() if out_depths else None,
         names=names,
         aabb=None if box is None else box.aabb,
         background=bg,  # type: ignore[arg-type]
         aabb_source="" if box is None else box.source,
+        sfm_depth=None if kp is None else torch.from_numpy(kp[0]),
     )
 
 

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -52,6 +51,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from codesign.errors import InputError
+from codesign.data.colmap_model import find_model, model_files, read_points3d
 from codesign.geometry.camera import Intrinsics
 
 __all__ = [
@@ -66,6 +66,7 @@ __all__ = [
     "box_from_cameras",
     "box_from_points",
     "read_sfm_points",
+    "colmap_to_dataset",
     "estimate_box",
     "cameras_seeing_box",
     "check_cameras_see_box",
@@ -341,37 +342,7 @@ def box_from_points(points: np.ndarray, c2w: Tensor | np.ndarray, intrinsics: Se
     return torch.from_numpy(np.stack([lo - pad, hi + pad])).float(), int(len(pts))
 
 
-def _read_points3d_bin(path: Path) -> np.ndarray:
-    """COLMAP ``points3D.bin``: uint64 count, then per point id (u64), xyz (3 f64), rgb (3 u8), error (f64),
-    track length (u64) and that many (image id, point2D index) int32 pairs; returns xyz (M, 3)."""
-    data = path.read_bytes()
-    try:
-        (n,) = struct.unpack_from("<Q", data, 0)
-        off, out = 8, np.empty((n, 3))
-        for k in range(n):
-            out[k] = struct.unpack_from("<3d", data, off + 8)
-            (track,) = struct.unpack_from("<Q", data, off + 43)
-            off += 51 + 8 * track
-    except struct.error:
-        raise InputError(f"{path}: not a COLMAP points3D.bin file (truncated)") from None
-    return out
-
-
-def _read_points3d_txt(path: Path) -> np.ndarray:
-    """COLMAP ``points3D.txt``: ``POINT3D_ID X Y Z R G B ERROR TRACK[]`` per line, ``#`` comments."""
-    rows = []
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        try:
-            rows.append([float(v) for v in parts[1:4]])
-        except ValueError:
-            raise InputError(f"{path}: line {line[:40]!r} is not 'POINT3D_ID X Y Z ...'") from None
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
-
-
-def _colmap_to_dataset(meta: dict, where: str) -> tuple[np.ndarray, np.ndarray] | None:
+def colmap_to_dataset(meta: dict, where: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(A, b) with ``x_dataset = A x_colmap + b`` from ``sfm_normalisation`` (photos2dataset: ``scale (x -
     centre)``) or nerfstudio's ``applied_transform`` (3x4), or None when the json records neither."""
     norm = meta.get("sfm_normalisation")
@@ -413,16 +384,15 @@ def read_sfm_points(folder: Path, meta: dict | None = None, where: str = "") -> 
                 raise InputError(f"{ply}: not a readable point cloud ({type(exc).__name__})") from None
             verts = np.asarray(getattr(cloud, "vertices", np.zeros((0, 3))), dtype=np.float64)
             return verts.reshape(-1, 3), str(ply.relative_to(folder))
-    for sub in ("sparse", "sparse/0"):
-        for name, reader in (("points3D.bin", _read_points3d_bin), ("points3D.txt", _read_points3d_txt)):
-            f = folder / sub / name
-            if f.is_file():
-                pts = reader(f)
-                tf = _colmap_to_dataset(meta, where)
-                if tf is not None:
-                    pts = pts @ tf[0].T + tf[1]
-                return pts, f"{sub}/{name}"
-    return None
+    model = find_model(folder)
+    if model is None:
+        return None
+    f = model_files(model, "points3D")
+    pts = read_points3d(f).xyz
+    tf = colmap_to_dataset(meta, where)
+    if tf is not None:
+        pts = pts @ tf[0].T + tf[1]
+    return pts, str(f.relative_to(folder))
 
 
 def estimate_box(c2w: Tensor | np.ndarray, intrinsics: Sequence[Intrinsics],

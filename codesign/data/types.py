@@ -34,6 +34,9 @@ class ViewDataset:
         ndc: forward-facing (LLFF) scene whose rays should be mapped to NDC.
         near_far: optional (N, 2) per-view near/far depth bounds (LLFF).
         aabb_source: where ``aabb`` came from, e.g. ``"from transforms.json 'aabb'"`` (:mod:`codesign.data.bounds`).
+        sfm_depth: optional (K, 4) float32 rows ``[view, u, v, t]``: pixel ``(u, v)`` of view ``view`` saw a
+            structure-from-motion point at distance ``t`` along its ray (a capture's COLMAP model,
+            :func:`codesign.data.colmap_model.keypoint_depths`).
     """
 
     images: Tensor
@@ -47,6 +50,7 @@ class ViewDataset:
     ndc: bool = False
     near_far: Tensor | None = None  # optional (N, 2) per-view bounds (LLFF)
     aabb_source: str = ""
+    sfm_depth: Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -66,7 +70,20 @@ class ViewDataset:
             ndc=self.ndc,
             near_far=pick(self.near_far),
             aabb_source=self.aabb_source,
+            sfm_depth=self._sfm_depth_of(idx),
         )
+
+    def _sfm_depth_of(self, idx: Tensor) -> Tensor | None:
+        """The rows of :attr:`sfm_depth` of the views ``idx``, renumbered to their place in ``idx`` (a view
+        picked twice keeps its rows once, at its last place)."""
+        if self.sfm_depth is None:
+            return None
+        new = torch.full((len(self),), -1, dtype=torch.long)
+        new[idx] = torch.arange(len(idx))
+        rows = self.sfm_depth[new[self.sfm_depth[:, 0].long()] >= 0]
+        rows = rows.clone()
+        rows[:, 0] = new[rows[:, 0].long()].to(rows.dtype)
+        return rows
 
 
 @dataclass

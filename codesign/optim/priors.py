@@ -1,7 +1,15 @@
-"""Priors of base-field training: a scale- and shift-invariant depth loss, and per-image appearance transforms.
-:func:`codesign.optim.train.train_field` turns them on (``depth_prior_weight``, ``appearance_embedding``; the
-scene file's ``[train]`` keys of the same names); :mod:`codesign.pose` re-exports them for pose-free and
-noisy-pose training.
+"""Priors of base-field training: a scale- and shift-invariant depth loss, per-image appearance transforms, and
+depth at a capture's structure-from-motion keypoints. :func:`codesign.optim.train.train_field` turns them on
+(``depth_prior_weight``, ``appearance_embedding``, ``sfm_depth_weight``; the scene file's ``[train]`` keys of
+the same names); :mod:`codesign.pose` re-exports the first two for pose-free and noisy-pose training.
+
+**Keypoint depth** (DS-NeRF, Deng et al. 2022): where a photo saw a structure-from-motion point, its pixel's
+ray should end there. The target is a narrow normal distribution of the ray's termination distance around
+the point's distance ``D`` (standard deviation ``sigma_rel * D``: triangulated depth is uncertain in
+proportion to it), integrated over each of the ray's bins, and the loss is its cross-entropy with the
+rendered weights, ``-sum_i p_i log(w_i + eps)`` (:func:`keypoint_depth_loss`): it is least when the weights
+*are* that distribution, so it pulls weight onto the surface and out of the free space in front of it,
+which a loss on the expected depth alone does not (a bimodal ray can have the right mean).
 
 **Depth prior** (MiDaS's scale-and-shift-invariant loss, as NoPe-NeRF / BARF-WD use it with monocular
 depth): a depth map known only up to an affine map — a monocular network's output, or synthetic depth in
@@ -39,6 +47,7 @@ __all__ = [
     "grouped_scale_shift_invariant_depth_loss",
     "DepthPriorLoss",
     "AppearanceTransform",
+    "keypoint_depth_loss",
 ]
 
 DepthLossKind = Literal["l2", "l1"]
@@ -249,3 +258,22 @@ class AppearanceTransform(nn.Module):
     def penalty(self) -> Tensor:
         """Mean squared size of the transforms: a small weight on it keeps them near the identity."""
         return (self.matrix**2).mean() + (self.offset**2).mean()
+
+
+def keypoint_depth_loss(
+    t: Tensor, weights: Tensor, target: Tensor, sigma_rel: float = 0.02, eps: float = 1e-5
+) -> Tensor:
+    """DS-NeRF's keypoint depth loss (see the module doc), mean over rays.
+
+    ``t`` (R, S+1) bin edges along each ray, ``weights`` (R, S) the rendered weights of those bins,
+    ``target`` (R,) each ray's keypoint distance (same units as ``t``). Rays whose target lies outside their
+    bins carry no loss.
+    """
+    sigma = (sigma_rel * target).clamp_min(1e-6)[:, None]
+    cdf = torch.special.ndtr((t.detach() - target[:, None]) / sigma)
+    p = cdf[:, 1:] - cdf[:, :-1]
+    total = p.sum(-1, keepdim=True)
+    valid = total[:, 0] > 1e-3
+    p = p / total.clamp_min(1e-12)
+    ce = -(p * torch.log(weights + eps)).sum(-1)
+    return (ce * valid).sum() / valid.sum().clamp_min(1)

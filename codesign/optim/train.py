@@ -48,7 +48,7 @@ from codesign.geometry.rays import ndc_rays
 from codesign.geometry.rays import ray_aabb
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import StepSnapshot, call_end
-from codesign.optim.priors import AppearanceTransform, DepthPriorLoss
+from codesign.optim.priors import AppearanceTransform, DepthPriorLoss, keypoint_depth_loss
 from codesign.render.contraction import FAR_BOX_SIDES, distortion_loss, sampler_coordinate
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.renderer import RenderSettings, render_rays
@@ -145,6 +145,11 @@ class LossSettings:
     distortion_weight: float = 0.0
     """Weight of mip-NeRF 360's distortion loss (:func:`codesign.render.contraction.distortion_loss`, in the
     sampler's normalised ray coordinate) on the last pass's weights; a contracted (whole-scene) field only."""
+    sfm_depth_weight: float = 0.0
+    """Weight of DS-NeRF's keypoint depth loss (:func:`~codesign.optim.priors.keypoint_depth_loss`) on the pixels
+    where a training view saw a structure-from-motion point (``dataset.sfm_depth``, a capture's COLMAP model):
+    each step adds ``batch_rays // 4`` such rays to the batch. A contracted (whole-scene) field only; ignored
+    without ``sfm_depth``."""
 
 
 @dataclass(frozen=True)
@@ -313,7 +318,7 @@ def train_field(
         raise ValueError(f"lr_decay must be in (0, 1], got {schedule.lr_decay}")
     if output.resume and output.checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
-    if not (losses.distortion_weight >= 0 and losses.depth_prior_weight >= 0):
+    if not (losses.distortion_weight >= 0 and losses.depth_prior_weight >= 0 and losses.sfm_depth_weight >= 0):
         raise ValueError(f"distortion_weight and depth_prior_weight must be >= 0, got {losses}")
     if losses.depth_prior_weight > 0 and dataset.depths is None:
         raise ValueError("train_field: depth_prior_weight > 0 needs depth maps (the dataset has none)")
@@ -351,6 +356,14 @@ def train_field(
             rays = {k: v[hit] for k, v in rays.items()}
             P = rays["origins"].shape[0]
     use_distortion = contraction_box is not None and losses.distortion_weight > 0
+    kp_index = kp_depth = None  # DS-NeRF: rays through the SfM keypoints and their depths (whole scene only)
+    if contraction_box is not None and losses.sfm_depth_weight > 0 and dataset.sfm_depth is not None and len(dataset.sfm_depth):
+        kp = dataset.sfm_depth.to(device)
+        H, W = dataset.images.shape[1:3]
+        kp_index = kp[:, 0].long() * (H * W) + kp[:, 2].long() * W + kp[:, 1].long()
+        kp_depth = kp[:, 3].float()
+    n_kp = sampling.batch_rays // 4 if kp_index is not None else 0
+    want_samples = use_distortion or n_kp > 0
     step_render = RenderSettings(near=ray_near, far=ray_far, aabb=aabb, n_samples=sampling.n_samples,
                                  n_importance=sampling.n_importance, raw_noise_std=sampling.raw_noise_std,
                                  contraction_box=contraction_box)  # early termination at the default 1e-4
@@ -449,6 +462,9 @@ def train_field(
                 grid.update(field.density, fraction=0.25, generator=gen)
 
         idx = torch.randint(0, P, (sampling.batch_rays,), generator=gen, device=device)
+        if n_kp:
+            kpi = torch.randint(0, kp_index.shape[0], (n_kp,), generator=gen, device=device)
+            idx = torch.cat([idx, kp_index[kpi]])
         batch = {k: v[idx] for k, v in rays.items()}
         o, d = batch["origins"], batch["dirs"]
         if sampling.pixel_jitter:
@@ -477,7 +493,7 @@ def train_field(
         settings = replace(step_render, near=b_near, far=b_far, occupancy=grid if occ_active else None, background=ray_bg)
         with record_function("train.render"):
             out = render_rays(o, d, field, settings, view_dirs=view_dirs, perturb=True, generator=gen,
-                              return_samples=use_distortion)
+                              return_samples=want_samples)
         if appearance is not None:  # each image's colour transform, on the object's part of the composite
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
                 if key in out:
@@ -495,6 +511,9 @@ def train_field(
         if use_distortion:
             s_ray = sampler_coordinate(out["t"], o, d, near=b_near, far=b_far, box=contraction_box)
             terms["distortion"] = losses.distortion_weight * distortion_loss(s_ray, out["weights"])
+        if n_kp:
+            terms["sfm_depth"] = losses.sfm_depth_weight * keypoint_depth_loss(
+                out["t"][-n_kp:], out["weights"][-n_kp:], kp_depth[kpi])
         if appearance is not None:
             terms["appearance"] = 1e-2 * appearance.penalty()  # LossSettings.appearance_embedding's measurements
         if depth_prior is not None:
