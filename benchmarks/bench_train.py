@@ -87,7 +87,7 @@ def main() -> None:
         c = bf.choose_training_kernel(field, tc, announce=lambda m: print(m, file=sys.stderr))
         kernel = {"kernel": c.kernel, "precision": c.precision, "reason": c.reason}
     kw = bf.train_settings_from_config(tc, args.seed, False)
-    probe_kw = dict(near=0.0, far=1e6, aabb=scene.aabb, n_samples=tc.n_samples,
+    probe_kw = dict(near=0.0, far=1e6, aabb=scene.aabb, n_samples=tc.rays(False)[1],
                     background=torch.as_tensor(train_set.background))
     probe = ProbeCallback(heldout_psnr(field, test_set, probe_kw), args.probe_every)
     t0 = time.perf_counter()

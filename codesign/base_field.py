@@ -308,7 +308,7 @@ def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str
 
     return dict(
         schedule=TrainSchedule(steps=tc.steps or None, max_seconds=tc.max_seconds or None, lr=tc.lr or None, seed=seed),
-        sampling=RaySettings(batch_rays=tc.batch_rays, n_samples=tc.n_samples, n_importance=tc.n_importance,
+        sampling=RaySettings(batch_rays=tc.rays(whole)[0], n_samples=tc.rays(whole)[1], n_importance=tc.n_importance,
                          pixel_jitter=tc.pixel_jitter, random_background=tc.random_background),
         losses=LossSettings(appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
                             distortion_weight=tc.distortion_weight if whole else 0.0,
@@ -375,7 +375,8 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     field.eval().requires_grad_(False)
     if tc.field == "fast":  # the kernel is a training choice: the trained field evaluates (and reloads) in float32
         field.mlp_kernel, field.mlp_precision = "eager", "float32"
-    base = BaseModel(field, tc.field, tr.occupancy, tc.n_samples, tc.n_importance, model.contraction)
+    batch_rays, n_samples = tc.rays(model.kind == "whole")
+    base = BaseModel(field, tc.field, tr.occupancy, n_samples, tc.n_importance, model.contraction)
     ev = evaluate_views(field, test_set, supersample=tc.eval_supersample, **tr.render_kwargs)["mean"]
     metrics = {
         "base.heldout.psnr": ev["psnr_object"], "base.heldout.psnr_full": ev["psnr_full"],
@@ -383,7 +384,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.heldout.rays_per_pixel": tc.eval_supersample ** 2,
         "base.train.steps": tr.steps, "base.train.field": tc.field,
         "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
-        "base.train.rays_per_s": tr.steps * tc.batch_rays / max(tr.elapsed, 1e-9),
+        "base.train.rays_per_s": tr.steps * batch_rays / max(tr.elapsed, 1e-9),
         "timing.views_s": t_views, "timing.train_s": tr.elapsed,
         "base.heldout.views": len(test_set), "base.heldout.every": cfg.views.heldout_every,
         "base.train.views": len(train_set),

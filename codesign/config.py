@@ -203,6 +203,12 @@ class EstimatorCfg:
     """Accept an ONNX model whose converted module disagrees with onnxruntime beyond the tolerance."""
 
 
+OBJECT_RAYS = (2048, 64)
+"""``[train]`` ``batch_rays`` and ``n_samples`` left at 0 for an object-only field."""
+WHOLE_SCENE_RAYS = (512, 128)
+"""The same for a whole-scene (contracted) field."""
+
+
 @dataclass(frozen=True, config=_TABLE)
 class TrainCfg:
     field: Literal["fast", "vanilla"] = "fast"
@@ -211,12 +217,16 @@ class TrainCfg:
     """Wall-clock budget for training the base NeRF (0: only the step budget counts)."""
     steps: Int = Field(0, ge=0)
     """Step budget (0: only the time budget counts)."""
-    batch_rays: Int = Field(2048, ge=1)
-    """Rays per training step (default scene, 180 s: 1024 → 29.1 dB, 2048 → 29.5, 4096 → 28.9, 8192 → 27.3)."""
+    batch_rays: Int = Field(0, ge=0)
+    """Rays per training step; 0: the scene model's default (:meth:`rays`): 2048 for the object (default scene,
+    180 s: 1024 → 29.1 dB, 2048 → 29.5, 4096 → 28.9, 8192 → 27.3), 512 for a whole scene (table-in-a-room
+    capture, 128 samples, 120 s: 256 → 23.3 dB, 512 → 24.1, 1024 → 23.8; ``benchmarks/figures/scene_ablation.json``)."""
     lr: Float = Field(0.0, ge=0)
     """Learning rate (0: the field type's default)."""
-    n_samples: Int = Field(64, ge=2)
-    """Stratified samples per ray."""
+    n_samples: Int = Field(0, ge=0)
+    """Stratified samples per ray; 0: the scene model's default (:meth:`rays`): 64 for the object, 128 for a whole
+    scene, half of them inside the contraction box (same capture, 2048 rays, 120 s: 64 → 22.7 dB, 128 → 23.2,
+    256 → 21.6)."""
     n_importance: Int = Field(0, ge=0)
     """Extra hierarchical samples per ray."""
     density_levels: Int = Field(5, ge=0, le=8)
@@ -263,8 +273,8 @@ class TrainCfg:
     """Whole-scene fields only: weight of DS-NeRF's depth loss at the structure-from-motion keypoints of a capture
     with a COLMAP model beside it (``sparse/`` as ``photos2dataset`` writes it, or ``sparse/0``): where a photo saw
     a triangulated point, its pixel's ray should end there (:func:`codesign.optim.priors.keypoint_depth_loss`).
-    0: off. Table-in-a-room capture of ``benchmarks/bench_scene.py``, 120 s: held-out whole-image PSNR 18.3 dB
-    without, 22.6 dB at 0.01 and 22.7 dB at 0.1 (``benchmarks/README.md``)."""
+    0: off. Table-in-a-room capture of ``benchmarks/bench_scene.py``, 2048 rays of 64 samples, 120 s: held-out
+    whole-image PSNR 18.3 dB without, 22.6 dB at 0.01 and 22.7 dB at 0.1 (``benchmarks/figures/scene_ablation.json``)."""
     appearance_embedding: Bool = False
     """Give every training image its own affine colour transform of the object (NeRF-W's per-image appearance:
     a 3x3 matrix and an offset, centred over the images), trained with the field: photos of the object taken
@@ -294,7 +304,15 @@ class TrainCfg:
     def _check(self):
         if self.max_seconds <= 0 and self.steps <= 0:
             raise ValueError("give max_seconds or steps (both are 0: training would never stop)")
+        if self.n_samples == 1:
+            raise ValueError("n_samples must be 0 (the scene model's default) or at least 2")
         return self
+
+    def rays(self, whole_scene: bool) -> tuple[int, int]:
+        """``(batch_rays, n_samples)`` with their 0s resolved: (2048, 64) for the object, (512, 128) for a whole
+        scene, whose rays cross far more space (the room beyond the box as well as the object in it)."""
+        dflt = WHOLE_SCENE_RAYS if whole_scene else OBJECT_RAYS
+        return self.batch_rays or dflt[0], self.n_samples or dflt[1]
 
 
 @dataclass(frozen=True, config=_TABLE)
