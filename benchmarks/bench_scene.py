@@ -114,7 +114,7 @@ def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]
             "train_s": m["timing"]["train_s"], "heldout_views": h.get("views"),
             "psnr_full": h["psnr_full"], "psnr_object": h["psnr"], "ssim": h["ssim"],
             "lines": [ln for ln in res.stdout.splitlines() + res.stderr.splitlines()
-                      if ln.removeprefix("[codesign] ").startswith(("scene box", "scene model", "held-out"))]}
+                      if ln.removeprefix("[codesign] ").startswith(("scene box", "scene model", "depth at", "held-out"))]}
 
 
 def train(args: argparse.Namespace) -> dict:
