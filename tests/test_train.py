@@ -55,6 +55,37 @@ def test_training_reaches_heldout_psnr_on_the_toy_ball(data):
             assert float((out["opacity"] - held.masks[i]).abs().mean()) < 0.03
 
 
+def test_slow_checkpoints_are_spaced_by_their_own_cost(data, tmp_path, monkeypatch):
+    """A checkpoint is not written again until ten times its last write's duration has passed: a large field's
+    writes cannot take over the run; quick ones still land every ``checkpoint_every`` steps."""
+    import time
+
+    import codesign.optim.train as train_module
+
+    writes = []
+
+    def slow_save(path, state):
+        writes.append((int(state["step"]), time.perf_counter()))
+        time.sleep(0.03)
+
+    class Pace:  # at least 10 ms a step, whatever the machine: 40 steps outlast several spacings
+        def on_step(self, snap):
+            time.sleep(0.01)
+
+    monkeypatch.setattr(train_module, "save_checkpoint", slow_save)
+    train, _ = data
+    train_field(VoxelField(res=8), train, **train_settings(steps=40, seed=0, checkpoint_path=tmp_path / "ck.pt",
+                                                           checkpoint_every=1, callbacks=(Pace(),), **SMALL))
+    during = writes[:-1]  # the last one is the end-of-run checkpoint, always written
+    assert writes[-1][0] == 40 and 2 <= len(during) < 20
+    assert all(b[1] - a[1] >= 10 * 0.03 for a, b in zip(during, during[1:]))
+    writes.clear()
+    monkeypatch.setattr(train_module, "save_checkpoint", lambda path, state: writes.append(int(state["step"])))
+    train_field(VoxelField(res=8), train, **train_settings(steps=12, seed=0, checkpoint_path=tmp_path / "ck2.pt",
+                                                           checkpoint_every=5, **SMALL))
+    assert writes == [5, 10, 12]
+
+
 def test_resume_continues_exactly(data, tmp_path):
     train, _ = data
     ck = tmp_path / "ck.pt"

@@ -176,7 +176,9 @@ class TrainOutput:
     checkpoint_path: str | Path | None = None
     """Where to write atomic checkpoints (``None``: none)."""
     checkpoint_every: int = 1000
-    """Steps between checkpoints (one is also written at the end)."""
+    """Steps between checkpoints (one is also written at the end), and at least :data:`CHECKPOINT_SPACING` times
+    the last write's duration: a whole-scene field's 69 MB checkpoint every 25 steps (of ~12 a second) would
+    otherwise take more wall time than the training between writes."""
     resume: bool = False
     """Continue from ``checkpoint_path`` if it exists."""
     progress: bool = True
@@ -184,6 +186,10 @@ class TrainOutput:
     log_every: int = 50
     """Steps between the history's snapshots."""
 
+
+CHECKPOINT_SPACING = 10.0
+"""A checkpoint is written no sooner after the last than this many times that write's duration (its wall time
+stays under ~10 % of the run's)."""
 
 _GROUPS = {"schedule": TrainSchedule, "sampling": RaySettings, "occupancy": OccupancySettings, "losses": LossSettings,
            "hooks": TrainHooks, "output": TrainOutput}
@@ -440,6 +446,7 @@ def train_field(
     last: StepSnapshot | None = None
     loss_v, psnr_v = float("nan"), float("nan")
     stopped_by: Literal["steps", "time"] = "steps"
+    saved_at, save_cost = 0.0, 0.0  # when the last checkpoint was written and how long it took
     _prepare_kernels(field)  # a first-use compile must not eat the training budget
     field.train()
     while True:
@@ -553,8 +560,12 @@ def train_field(
             bar.update(1)
             if (step - 1) % output.log_every == 0:
                 bar.set_postfix(loss=f"{loss_v:.4f}", psnr=f"{psnr_v:.2f}")
-        if checkpoint_path is not None and step % output.checkpoint_every == 0:
+        if (checkpoint_path is not None and step % output.checkpoint_every == 0
+                and time.perf_counter() - saved_at >= CHECKPOINT_SPACING * save_cost):
+            t_save = time.perf_counter()
             save_checkpoint(checkpoint_path, state(step))
+            saved_at = time.perf_counter()
+            save_cost = saved_at - t_save
     if bar is not None:
         bar.close()
     if last is not None and (not history or history[-1]["step"] != last.step):
