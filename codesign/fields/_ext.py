@@ -3,7 +3,8 @@
 ``torch.utils.cpp_extension.load`` builds the sources with ninja into torch's extension cache
 (``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``) and reuses the build while the sources are
 unchanged; the first build takes about a minute on a 2-core CPU. The module's name carries a hash of the
-source, so every checkout with the same ``grid.cpp`` shares one build. ``make`` (the venv step of ``make demo``
+source, so every checkout with the same ``grid.cpp`` shares one build (built from a copy of the source in the
+build directory, so that no checkout's path makes ninja rebuild it). ``make`` (the venv step of ``make demo``
 / ``make test``) builds it at install time (``python -m codesign.fields._ext``); otherwise training builds it
 before its timer starts, saying so (:func:`load_grid_ext` with ``announce``). If the compiler or ninja is
 missing or the build fails, :func:`load_grid_ext` warns once and returns ``None``, and the grid falls back to
@@ -28,6 +29,26 @@ _lock = threading.Lock()
 _state: dict[str, object] = {}
 EXT_NAME = "codesign_fields_grid_" + hashlib.sha1((_CSRC / "grid.cpp").read_bytes()).hexdigest()[:12]
 """The extension's name: its source's hash, so identical sources in two checkouts share one cached build."""
+
+
+def _stable_source() -> Path:
+    """``grid.cpp`` copied into its build directory, whose path depends only on the source's hash: torch writes
+    the source's path into the build's ninja file, so building from each checkout's own copy rebuilt the kernel
+    (~30 s) whenever another checkout (a clone, a worktree) had loaded it last. The package's own file when the
+    build directory cannot be had."""
+    own = _CSRC / "grid.cpp"
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        from codesign.io import atomic_write_bytes
+
+        target = Path(_get_build_directory(EXT_NAME, verbose=False)) / "grid.cpp"
+        data = own.read_bytes()
+        if not target.is_file() or target.read_bytes() != data:
+            atomic_write_bytes(target, data)
+        return target
+    except Exception:  # noqa: BLE001 - a private torch helper, a read-only cache: build from the package
+        return own
 
 
 def grid_ext_built() -> bool:
@@ -65,7 +86,7 @@ def load_grid_ext(announce: Callable[[str], None] | None = None) -> ModuleType |
 
             module = load(
                 name=EXT_NAME,
-                sources=[str(_CSRC / "grid.cpp")],
+                sources=[str(_stable_source())],
                 extra_cflags=["-O3", "-fopenmp"],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
