@@ -338,6 +338,20 @@ def test_grid_kernel_name_follows_its_source():
     assert _ext.EXT_NAME == "codesign_fields_grid_" + hashlib.sha1(src).hexdigest()[:12]
 
 
+def test_grid_kernel_builds_from_a_source_path_no_checkout_owns(tmp_path, monkeypatch):
+    """The build compiles a copy of grid.cpp in its own (hash-named) build directory, so two checkouts with the
+    same source share one build instead of each rebuilding it when the other loaded it last; the copy is
+    written once."""
+    from codesign.fields import _ext
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    src = _ext._stable_source()
+    assert src.is_relative_to(tmp_path) and _ext.EXT_NAME in src.parts
+    assert src.read_bytes() == (_ext._CSRC / "grid.cpp").read_bytes()
+    stamp = src.stat().st_mtime_ns
+    assert _ext._stable_source() == src and src.stat().st_mtime_ns == stamp
+
+
 # --- the priors: per-image appearance, depth up to scale and shift ----------------------------------------------
 
 
