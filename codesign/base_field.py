@@ -384,7 +384,9 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.heldout.rays_per_pixel": tc.eval_supersample ** 2,
         "base.train.steps": tr.steps, "base.train.field": tc.field,
         "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
-        "base.train.rays_per_s": tr.steps * batch_rays / max(tr.elapsed, 1e-9),
+        "base.train.rays_per_s": tr.steps * (batch_rays + (batch_rays // 4 if "train.sfm_depth_keypoints" in train_metrics
+                                                          else 0)) / max(tr.elapsed, 1e-9),
+        "base.train.batch_rays": batch_rays, "base.train.n_samples": n_samples,  # as resolved for the scene model
         "timing.views_s": t_views, "timing.train_s": tr.elapsed,
         "base.heldout.views": len(test_set), "base.heldout.every": cfg.views.heldout_every,
         "base.train.views": len(train_set),

@@ -321,3 +321,15 @@ def test_keys_command_prints_every_key_with_its_docstring(capsys):
     assert "soft in the IoU" in " ".join(out.split())  # the end of optimize.loss's docstring: all of it is printed
     line = _one_error_line(*_run(["keys", "optimise"], capsys)[::2])
     assert "unknown table 'optimise'" in line
+
+
+def test_rays_left_at_zero_follow_the_scene_model():
+    from codesign.config import OBJECT_RAYS, WHOLE_SCENE_RAYS, config_from_dict
+
+    tc = config_from_dict({}, source="").train
+    assert (tc.batch_rays, tc.n_samples) == (0, 0)
+    assert tc.rays(False) == OBJECT_RAYS == (2048, 64) and tc.rays(True) == WHOLE_SCENE_RAYS == (512, 128)
+    set_ = config_from_dict({"train": {"batch_rays": 300, "n_samples": 24}}, source="").train
+    assert set_.rays(False) == set_.rays(True) == (300, 24)
+    with pytest.raises(InputError, match="n_samples must be 0 .* or at least 2"):
+        config_from_dict({"train": {"n_samples": 1}}, source="scene.toml")

@@ -233,7 +233,9 @@ def test_whole_scene_run_models_the_room_and_reloads_the_same(tmp_path, capsys, 
     assert len(lines) == 1 and "whole scene" in lines[0] and "(no masks)" in lines[0]
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["scene"]["model"] == "whole" and m["scene"]["contraction"] == "linf"
+    assert (m["train"]["batch_rays"], m["train"]["n_samples"]) == (512, 32)  # as set, not the whole-scene defaults
     base, aabb = load_base(tmp_path / "run" / "checkpoints" / "base.pt")
+    assert base.n_samples == 32
     assert base.contraction == "linf" and base.occupancy is not None and base.occupancy.contraction == "linf"
     assert torch.allclose(aabb, torch.tensor([m["scene"]["contraction_box"]["min"], m["scene"]["contraction_box"]["max"]]))
     kw = {"aabb": aabb, "near": 0.0, "far": 1e6, **base.renderer_kwargs()}
