@@ -306,9 +306,10 @@ def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str
     ``tc`` (:class:`~codesign.config.TrainCfg`): its 0s mean "unset"; the distortion loss only for a whole scene."""
     from codesign.optim.train import LossSettings, RaySettings, TrainSchedule
 
+    batch_rays, n_samples = tc.rays(whole)
     return dict(
         schedule=TrainSchedule(steps=tc.steps or None, max_seconds=tc.max_seconds or None, lr=tc.lr or None, seed=seed),
-        sampling=RaySettings(batch_rays=tc.rays(whole)[0], n_samples=tc.rays(whole)[1], n_importance=tc.n_importance,
+        sampling=RaySettings(batch_rays=batch_rays, n_samples=n_samples, n_importance=tc.n_importance,
                          pixel_jitter=tc.pixel_jitter, random_background=tc.random_background),
         losses=LossSettings(appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
                             distortion_weight=tc.distortion_weight if whole else 0.0,
@@ -384,8 +385,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
         "base.heldout.rays_per_pixel": tc.eval_supersample ** 2,
         "base.train.steps": tr.steps, "base.train.field": tc.field,
         "base.train.samples_per_s": tr.samples_per_s if tr.samples else None,
-        "base.train.rays_per_s": tr.steps * (batch_rays + (batch_rays // 4 if "train.sfm_depth_keypoints" in train_metrics
-                                                          else 0)) / max(tr.elapsed, 1e-9),
+        "base.train.rays_per_s": tr.rays_per_s if tr.samples else None,
         "base.train.batch_rays": batch_rays, "base.train.n_samples": n_samples,  # as resolved for the scene model
         "timing.views_s": t_views, "timing.train_s": tr.elapsed,
         "base.heldout.views": len(test_set), "base.heldout.every": cfg.views.heldout_every,

@@ -80,8 +80,7 @@ class ViewDataset:
             return None
         new = torch.full((len(self),), -1, dtype=torch.long)
         new[idx] = torch.arange(len(idx))
-        rows = self.sfm_depth[new[self.sfm_depth[:, 0].long()] >= 0]
-        rows = rows.clone()
+        rows = self.sfm_depth[new[self.sfm_depth[:, 0].long()] >= 0]  # a copy (boolean indexing)
         rows[:, 0] = new[rows[:, 0].long()].to(rows.dtype)
         return rows
 

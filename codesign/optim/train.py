@@ -177,8 +177,8 @@ class TrainOutput:
     """Where to write atomic checkpoints (``None``: none)."""
     checkpoint_every: int = 1000
     """Steps between checkpoints (one is also written at the end), and at least :data:`CHECKPOINT_SPACING` times
-    the last write's duration: a whole-scene field's 69 MB checkpoint every 25 steps (of ~12 a second) would
-    otherwise take more wall time than the training between writes."""
+    the last write's duration, so that large checkpoints on a slow disk cannot take over the run (a whole-scene
+    field's is 69 MB, due every 25 steps at ~12 steps a second; this machine's page cache absorbed that)."""
     resume: bool = False
     """Continue from ``checkpoint_path`` if it exists."""
     progress: bool = True
@@ -223,7 +223,8 @@ class TrainResult:
         occupancy: the occupancy grid (``None`` when disabled).
         stopped_by: ``"steps"`` or ``"time"``.
         samples: field evaluations (ray samples, forward + backward) in the steps of this call (not those before
-            a resume); ``samples_per_s``: the same per training second of this call.
+            a resume); ``samples_per_s``: the same per training second of this call; ``rays_per_s``: rays drawn
+            (keypoint rays included) per training second of this call.
         render_kwargs: :class:`~codesign.render.renderer.RenderSettings` keywords that reproduce the training
             renders (near, far, aabb, samples, occupancy, background, ndc).
         appearance: the per-image colour transforms (:class:`~codesign.optim.priors.AppearanceTransform`) with
@@ -241,6 +242,7 @@ class TrainResult:
     render_kwargs: dict[str, Any] = dc_field(default_factory=dict)
     samples: int = 0
     samples_per_s: float = 0.0
+    rays_per_s: float = 0.0
     appearance: nn.Module | None = None
 
 
@@ -325,7 +327,7 @@ def train_field(
     if output.resume and output.checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
     if not (losses.distortion_weight >= 0 and losses.depth_prior_weight >= 0 and losses.sfm_depth_weight >= 0):
-        raise ValueError(f"distortion_weight and depth_prior_weight must be >= 0, got {losses}")
+        raise ValueError(f"distortion_weight, depth_prior_weight and sfm_depth_weight must be >= 0, got {losses}")
     if losses.depth_prior_weight > 0 and dataset.depths is None:
         raise ValueError("train_field: depth_prior_weight > 0 needs depth maps (the dataset has none)")
     params = list(field.parameters())
@@ -441,7 +443,7 @@ def train_field(
         bar = None
 
     step = start
-    n_samples_done = 0
+    n_samples_done = n_rays_done = 0
     elapsed_start = elapsed
     last: StepSnapshot | None = None
     loss_v, psnr_v = float("nan"), float("nan")
@@ -537,6 +539,7 @@ def train_field(
             if appearance is not None:
                 appearance.centre_()
         n_samples_done += int(out["n_evals"])
+        n_rays_done += int(idx.shape[0])
         mse = float(terms["rgb"].detach())
         loss_v = float(loss.detach())
         psnr_v = -10.0 * math.log10(max(mse, _MSE_FLOOR))
@@ -584,5 +587,6 @@ def train_field(
     return TrainResult(
         field=field, steps=step, elapsed=elapsed, loss=loss_v, psnr=psnr_v, history=history,
         occupancy=grid, stopped_by=stopped_by, render_kwargs=render_kwargs, samples=n_samples_done,
-        samples_per_s=n_samples_done / max(elapsed - elapsed_start, 1e-9), appearance=appearance,
+        samples_per_s=n_samples_done / max(elapsed - elapsed_start, 1e-9),
+        rays_per_s=n_rays_done / max(elapsed - elapsed_start, 1e-9), appearance=appearance,
     )
