@@ -15,7 +15,7 @@ For each field configuration it measures, in the same process (so the references
   practical memory-bound limit of a lookup on this machine);
 * the MLPs' GFLOP/s (forward + backward = 3x the forward FLOPs) next to a plain ``(n, 64) @ (64, 64)`` matmul and
   the large-GEMM peak (2048^3) in float32 and bfloat16, and the percentage of the float32 peak;
-* the MLP kernels (eager / ``torch.compile``, float32 / bfloat16) as rows, and the one
+* the MLP kernels (eager / ``torch.compile`` / the C++ fused kernel, float32 / bfloat16) as rows, and the one
   :func:`codesign.fields.kernels.choose_mlp_kernel` picks here (what training uses);
 
 Samples: ``rays`` (default) puts ``n / 64`` random rays through the AABB with 64 ordered samples each, the
@@ -39,7 +39,7 @@ from pathlib import Path
 import torch
 
 from codesign.fields import GridField, NerfMLP
-from codesign.fields._ext import grid_ext_error, load_grid_ext
+from codesign.fields._ext import grid_ext_error, load_grid_ext, load_mlp_ext, mlp_ext_error
 from codesign.bench import git_commit, machine_info
 from codesign.fields.kernels import choose_mlp_kernel, colour_head, mlp_head
 
@@ -259,6 +259,7 @@ def main() -> None:
         "default, MLP bf16": dict(mlp_precision="bfloat16"),
         "default, MLP compiled": dict(mlp_kernel="compiled"),
         "default, MLP compiled bf16": dict(mlp_kernel="compiled", mlp_precision="bfloat16"),
+        "default, MLP fused (C++)": dict(mlp_kernel="fused"),
         "dense L8 F4 16..128": dict(n_levels=8, n_features=4, finest_res=128),
         "hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
     }
@@ -293,6 +294,7 @@ def main() -> None:
         "points": args.points,
         "repeats": args.repeats,
         "extension": "ok" if load_grid_ext() is not None else f"failed: {grid_ext_error()}",
+        "mlp_extension": "ok" if load_mlp_ext() is not None else f"failed: {mlp_ext_error()}",
         "matmul_ref_GFLOPs": matmul_ref(args.n, args.repeats),
         "gemm_peak_fp32_GFLOPs": gemm_peak(torch.float32, args.repeats),
         "gemm_peak_bf16_GFLOPs": gemm_peak(torch.bfloat16, args.repeats),

@@ -233,9 +233,11 @@ class TrainCfg:
     """Fast field: how many of its 8 grid levels (coarsest first) feed the density; the rest feed colour only
     (smoother geometry, better held-out silhouettes). 0: all 8. Default scene, 1500 steps, random backgrounds,
     two seeds: 4 → 28.31 dB, 5 → 28.85 dB held-out object PSNR (6: 28.46, one seed)."""
-    mlp_kernel: Literal["auto", "eager", "compiled"] = "auto"
+    mlp_kernel: Literal["auto", "eager", "compiled", "fused"] = "auto"
     """Fast field: how its MLPs run while training: ``eager`` PyTorch, ``compiled`` (``torch.compile``, forward and
-    backward fused around the GEMMs), or ``auto``: whichever measures fastest on this machine and agrees with
+    backward fused around the GEMMs), ``fused`` (a C++ kernel built for this CPU that runs each MLP's layers,
+    forward and backward, over cache-sized chunks of samples; float32 only), or ``auto``: whichever measures
+    fastest on this machine and agrees with
     eager float32 (:func:`codesign.fields.kernels.choose_mlp_kernel`; measured once per machine and cached).
     A budget under 60 s or under 1000 steps uses eager float32 without measuring. Evaluation is float32."""
     mlp_precision: Literal["auto", "float32", "bfloat16"] = "auto"
@@ -306,6 +308,8 @@ class TrainCfg:
             raise ValueError("give max_seconds or steps (both are 0: training would never stop)")
         if self.n_samples == 1:
             raise ValueError("n_samples must be 0 (the scene model's default) or at least 2")
+        if self.mlp_kernel == "fused" and self.mlp_precision == "bfloat16":
+            raise ValueError("mlp_kernel = 'fused' runs float32 only: set mlp_precision to 'float32' or 'auto'")
         return self
 
     def rays(self, whole_scene: bool) -> tuple[int, int]:

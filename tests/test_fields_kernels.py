@@ -137,4 +137,4 @@ def test_training_kernel_from_config(monkeypatch):
     monkeypatch.setattr(kernels, "has_bf16_units", lambda: False)
     monkeypatch.setattr(kernels, "choose_mlp_kernel", lambda field, candidates, announce: seen.setdefault("c", candidates))
     choose_training_kernel(f, TrainCfg(max_seconds=180.0))
-    assert seen["c"] == [("eager", "float32"), ("compiled", "float32")]
+    assert seen["c"] == [("eager", "float32"), ("compiled", "float32"), ("fused", "float32")]

@@ -42,6 +42,8 @@ __all__ = [
     "pixel_radius",
     "aabb_normalize",
     "check_aabb",
+    "real_sh",
+    "real_sh_constants",
 ]
 
 
@@ -235,6 +237,12 @@ class SphericalHarmonics(nn.Module):
         if d.shape[-1] != 3:
             raise ValueError(f"SphericalHarmonics: d must be (..., 3), got {tuple(d.shape)}")
         return real_sh(d, self.degree)
+
+
+def real_sh_constants() -> tuple[float, ...]:
+    """The 14 constants :func:`real_sh` scales its polynomials by (degree 0, 1, the 5 of 2, the 7 of 3), for
+    kernels that compute the same encoding (``csrc/mlp.cpp``)."""
+    return (_C0, _C1, *_C2, *_C3)
 
 
 def real_sh(d: Tensor, degree: int) -> Tensor:

@@ -290,7 +290,8 @@ class GridField(nn.Module):
         mlp_precision: ``"float32"`` or ``"bfloat16"`` (the MLPs' GEMMs only, as instant-ngp runs its MLPs
             in half precision; the grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16
             matmuls on CPUs that have them.
-        mlp_kernel: ``"eager"`` or ``"compiled"`` (``torch.compile`` of each MLP head while training; see
+        mlp_kernel: ``"eager"``, ``"compiled"`` (``torch.compile`` of each MLP head while training) or
+            ``"fused"`` (the C++ kernel of ``csrc/mlp.cpp``, float32 on CPU; elsewhere eager); see
             :mod:`codesign.fields.kernels`, whose :func:`~codesign.fields.kernels.choose_mlp_kernel` picks
             kernel and precision by measurement on the machine).
         contraction: ``None`` (the object's field: the grid tiles ``aabb``, density 0 outside it) or ``"linf"``:
@@ -334,6 +335,8 @@ class GridField(nn.Module):
             raise ValueError(f"GridField: mlp_precision must be one of {PRECISIONS}, got {mlp_precision!r}")
         if mlp_kernel not in KERNELS:
             raise ValueError(f"GridField: mlp_kernel must be one of {KERNELS}, got {mlp_kernel!r}")
+        if mlp_kernel == "fused" and mlp_precision != "float32":
+            raise ValueError("GridField: the fused MLP kernel runs float32 only: set mlp_precision='float32'")
         self.mlp_precision: str = mlp_precision
         self.mlp_kernel: str = mlp_kernel
         self.density_levels = n_levels if density_levels is None else int(density_levels)

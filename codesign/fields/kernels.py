@@ -12,6 +12,12 @@ and whether each pays depends on the CPU:
   It fuses the element-wise work, the casts and the colour head's SH encoding and ``cat`` into a few loops
   around the GEMMs. The first compile on a machine takes ~30-40 s (inductor caches it on disk, later
   processes load it in seconds).
+* ``kernel="fused"`` (float32, CPU): the C++ kernel of ``csrc/mlp.cpp``, built for this CPU
+  (``-march=native``). It runs each head's layers, forward and backward, over chunks of 128 rows whose
+  activations stay in cache, with bias and ReLU applied as each output tile is stored and the weight
+  gradients summed per thread; the backward pass runs each chunk's forward again rather than keeping
+  activations. One GEMM per layer over the whole batch, as eager PyTorch runs it, sends every ``(N, 64)``
+  activation through memory several times instead. Where the kernel cannot be built it is not a candidate.
 
 :func:`choose_mlp_kernel` times each candidate that this machine can run on the field's own MLP heads (forward
 and backward of density and colour, round-robin so load changes hit all alike). It checks each candidate's
@@ -36,16 +42,17 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from codesign.errors import first_line
 from codesign.fields.encoding import real_sh
 
-__all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel",
+__all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel", "fused_available",
            "has_bf16_units", "kernel_cache_path", "warm_up", "kernel_candidates"]
 
-MlpKernel = Literal["eager", "compiled"]
+MlpKernel = Literal["eager", "compiled", "fused"]
 MlpPrecision = Literal["float32", "bfloat16"]
-KERNELS: tuple[str, ...] = ("eager", "compiled")
+KERNELS: tuple[str, ...] = ("eager", "compiled", "fused")
 PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
 
 MIN_GAIN = 1.05
@@ -71,6 +78,71 @@ def _colour_math(parts: list[Tensor], d: Tensor, layers: tuple[tuple[Tensor, Ten
                  sh_degree: int) -> Tensor:
     inp = torch.cat([*parts, real_sh(d, sh_degree).to(parts[0].dtype)], dim=-1)
     return torch.sigmoid(_mlp_math(inp, layers, bf16))
+
+
+class _FusedMlp(torch.autograd.Function):
+    """The C++ fused MLP (``csrc/mlp.cpp``): ``(spec, *parts, d, w_1, b_1, ..., w_L, b_L) -> MLP(cat(*parts,
+    SH(d)))``, through a sigmoid when ``spec`` says so. It keeps no activations: the backward pass runs the
+    forward pass again, chunk by chunk, in cache."""
+
+    @staticmethod
+    def forward(ctx, spec, *tensors):  # noqa: D401
+        from codesign.fields._ext import load_mlp_ext
+
+        n_parts, sh_degree, sigmoid = spec
+        ctx.spec = spec
+        ctx.save_for_backward(*tensors)
+        parts, d, params = tensors[:n_parts], tensors[n_parts], tensors[n_parts + 1:]
+        return load_mlp_ext().mlp_forward(list(parts), d, _sh_constants(), sh_degree, list(params[0::2]),
+                                          list(params[1::2]), sigmoid)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_y):
+        from codesign.fields._ext import load_mlp_ext
+
+        n_parts, sh_degree, sigmoid = ctx.spec
+        tensors = ctx.saved_tensors
+        parts, d, params = tensors[:n_parts], tensors[n_parts], tensors[n_parts + 1:]
+        need = ctx.needs_input_grad[1:]
+        grads = load_mlp_ext().mlp_backward(grad_y, list(parts), d, _sh_constants(), sh_degree, list(params[0::2]),
+                                            list(params[1::2]), sigmoid, [bool(x) for x in need[:n_parts]])
+        g_parts, g_params = grads[:n_parts], grads[n_parts:]
+        return (None, *(g if nd else None for g, nd in zip(g_parts, need[:n_parts])), None,
+                *(g if nd else None for g, nd in zip(g_params, need[n_parts + 1:])))
+
+
+_SH: list[Tensor] = []
+
+
+def _sh_constants() -> Tensor:
+    """The real-SH constants of :func:`codesign.fields.encoding.real_sh`, for the C++ kernel (one source)."""
+    if not _SH:
+        from codesign.fields.encoding import real_sh_constants
+
+        _SH.append(torch.tensor(real_sh_constants(), dtype=torch.float32))
+    return _SH[0]
+
+
+def fused_available() -> bool:
+    """Whether the C++ fused MLP kernel is built (or can be built) on this machine."""
+    from codesign.fields._ext import load_mlp_ext
+
+    return load_mlp_ext() is not None
+
+
+def _use_fused(kernel: str, x: Tensor) -> bool:
+    return kernel == "fused" and x.dtype == torch.float32 and x.device.type == "cpu" and fused_available()
+
+
+def _fused(net: nn.Sequential, parts: Sequence[Tensor], d: Tensor | None = None, sh_degree: int = 0,
+           sigmoid: bool = False) -> Tensor:
+    """``net(cat(*parts, SH(d)))`` (sigmoid applied when asked) by the C++ kernel; ``parts`` may be column views."""
+    parts = [p if p.shape[1] <= 1 or p.stride(1) == 1 else p.contiguous() for p in parts]
+    if d is None:
+        d, sh_degree = parts[0].new_empty(0), 0
+    params = [p for wb in _layers(net) for p in wb]
+    return _FusedMlp.apply((len(parts), sh_degree, sigmoid), *parts, d.contiguous(), *params)
 
 
 _compiled: dict[str, Callable] = {}
@@ -109,6 +181,8 @@ def _pad_rows(ts: Sequence[Tensor], rows: int) -> list[Tensor]:
 
 def mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool) -> Tensor:
     """``net(x)`` (float32 out) by the chosen kernel and precision (float64 inputs: always eager float64)."""
+    if _use_fused(kernel, x):
+        return _fused(net, [x])
     bf16 = precision == "bfloat16" and x.dtype == torch.float32
     n = x.shape[0]
     if bf16 and n > 0:  # padded rows are computed and dropped: no gradient reaches the weights through them
@@ -125,6 +199,8 @@ def colour_head(net: nn.Sequential, parts: list[Tensor], d: Tensor, sh_degree: i
                 training: bool) -> Tensor:
     """``sigmoid(net(cat(*parts, SH(d))))`` in (0, 1) by the chosen kernel and precision (``parts``: (N, k_i))."""
     ref = parts[0]
+    if _use_fused(kernel, ref) and 1 <= sh_degree <= 4 and d.dtype == ref.dtype and not d.requires_grad:
+        return _fused(net, parts, d, sh_degree, sigmoid=True)
     bf16 = precision == "bfloat16" and ref.dtype == torch.float32
     n = ref.shape[0]
     if bf16 and n > 0:
@@ -197,11 +273,15 @@ def kernel_candidates(field: nn.Module, kernel: str = "auto", precision: str = "
     """The ``(kernel, precision)`` pairs worth timing for ``field``; ``"auto"`` leaves that part open.
 
     bfloat16 is left out on a CPU without bf16 units (there it ran ten times slower than float32) unless asked
-    for by name; on CUDA it is always in.
+    for by name; on CUDA it is always in. The fused kernel is float32 on CPU only, and in only where its C++
+    build works (or when asked for by name: it then falls back to eager, as every kernel does off its ground).
     """
-    bf16_ok = precision == "bfloat16" or next(field.parameters()).device.type != "cpu" or has_bf16_units()
+    cpu = next(field.parameters()).device.type == "cpu"
+    bf16_ok = precision == "bfloat16" or not cpu or has_bf16_units()
+    fused_ok = kernel == "fused" or (cpu and fused_available())
     return [(k, p) for k in (KERNELS if kernel == "auto" else (kernel,))
-            for p in (PRECISIONS if precision == "auto" else (precision,)) if p == "float32" or bf16_ok]
+            for p in (PRECISIONS if precision == "auto" else (precision,))
+            if (p == "float32" or bf16_ok) and (k != "fused" or (p == "float32" and fused_ok))]
 
 
 def _fwd_bwd(field: nn.Module, enc: Tensor, d: Tensor) -> tuple[Tensor, Tensor, list[Tensor]]:

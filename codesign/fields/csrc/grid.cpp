@@ -8,7 +8,8 @@
 // Output (N, L*F), level-major.
 //
 // Forward and point gradient: parallel over points. Table gradient: parallel over levels (disjoint rows, no
-// atomics) when threads <= levels, else over (level, point chunk) with atomic adds.
+// atomics; levels dealt to threads by size) when threads <= levels, else over (level, point chunk) with atomic
+// adds.
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -99,8 +100,9 @@ void forward_kernel(const scalar_t* up, const scalar_t* tp, scalar_t* op, const 
   at::parallel_for(0, N, kGrain, [&](int64_t b, int64_t e) {
     int64_t idx[8];
     scalar_t w[8], frac[3];
-    for (int64_t n = b; n < e; ++n) {
-      for (int64_t l = 0; l < L; ++l) {
+    // Level by level over the chunk's points: one level's table rows at a time in cache.
+    for (int64_t l = 0; l < L; ++l) {
+      for (int64_t n = b; n < e; ++n) {
         corners_of<scalar_t>(up + 3 * n, lv[l], idx, w, frac);
         scalar_t acc[FC > 0 ? FC : 1];
         scalar_t* o = op + n * L * F + l * F;
@@ -153,8 +155,22 @@ void backward_table_kernel(const scalar_t* up, const scalar_t* gp, scalar_t* gtp
   if (nt <= 1 || N <= kGrain) {
     for (int64_t l = 0; l < L; ++l) run(l, 0, N, false);
   } else if (nt <= L) {
-    at::parallel_for(0, L, 1, [&](int64_t lb, int64_t le) {
-      for (int64_t l = lb; l < le; ++l) run(l, 0, N, false);
+    // Whole levels per thread, dealt in snake order of size (largest first): the finest levels miss the caches
+    // and cost the most, so consecutive blocks of levels (all the fine ones on one thread) would leave the
+    // other threads waiting.
+    std::vector<int64_t> order(L), owner(L);
+    for (int64_t l = 0; l < L; ++l) order[l] = l;
+    std::stable_sort(order.begin(), order.end(), [&](int64_t a, int64_t b) { return lv[a].size > lv[b].size; });
+    for (int64_t i = 0; i < L; ++i) {
+      const int64_t round = i / nt, pos = i % nt;
+      owner[order[i]] = round % 2 == 0 ? pos : nt - 1 - pos;
+    }
+    at::parallel_for(0, nt, 1, [&](int64_t tb, int64_t te) {
+      for (int64_t t = tb; t < te; ++t) {
+        for (int64_t l = 0; l < L; ++l) {
+          if (owner[l] == t) run(l, 0, N, false);
+        }
+      }
     });
   } else {
     const int64_t chunks = (nt + L - 1) / L;
@@ -176,9 +192,10 @@ void backward_u_kernel(const scalar_t* up, const scalar_t* tp, const scalar_t* g
   at::parallel_for(0, N, kGrain, [&](int64_t b, int64_t e) {
     int64_t idx[8];
     scalar_t w[8], frac[3];
-    for (int64_t n = b; n < e; ++n) {
-      scalar_t gu[3] = {0, 0, 0};
-      for (int64_t l = 0; l < L; ++l) {
+    for (int64_t k = 3 * b; k < 3 * e; ++k) gup[k] = 0;
+    for (int64_t l = 0; l < L; ++l) {  // level by level over the chunk's points, as the forward pass
+      for (int64_t n = b; n < e; ++n) {
+        scalar_t gu[3] = {0, 0, 0};
         corners_of<scalar_t>(up + 3 * n, lv[l], idx, w, frac);
         const scalar_t* go = gp + n * L * F + l * F;
         const scalar_t r = static_cast<scalar_t>(lv[l].res);
@@ -194,8 +211,8 @@ void backward_u_kernel(const scalar_t* up, const scalar_t* tp, const scalar_t* g
           gu[1] += (cy ? 1 : -1) * wx * wz * dot * r;
           gu[2] += (cz ? 1 : -1) * wx * wy * dot * r;
         }
+        for (int d = 0; d < 3; ++d) gup[3 * n + d] += gu[d];
       }
-      for (int d = 0; d < 3; ++d) gup[3 * n + d] = gu[d];
     }
   });
 }

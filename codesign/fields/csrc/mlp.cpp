@@ -1,0 +1,409 @@
+// Fused CPU forward and backward of the grid field's tiny MLPs (Linear, ReLU, ..., Linear; float32), for
+// codesign/fields/kernels.py. Must match the eager nn.Sequential in values and gradients.
+//
+// Why: the layers are 64 wide. Eager PyTorch runs one GEMM per layer over the whole batch and sends every
+// (N, 64) activation through memory several more times (bias, ReLU, its mask, the bias gradient). Here the
+// batch goes through in chunks of kChunk rows: a chunk's activations stay in L1/L2 from one layer to the next,
+// bias and ReLU are applied as each output block is stored, and the weight gradients are summed per chunk
+// (float32) and over chunks and threads (double).
+//
+// Layout: every activation is a row-major (rows, width padded to 16) buffer whose padding columns are zero;
+// weights are kept as W (out, in_padded) for the backward pass and W^T (in, out_padded) for the forward pass.
+// The backward pass runs each chunk's forward pass again (in cache) instead of keeping activations.
+//
+// One register-blocked micro-kernel does all three products: C[i, :] = (bias +) sum_k A(i, k) B[k, :] over
+// 4 rows i at a time and up to 64 columns (AVX-512: 16 accumulators of 16 floats; without AVX-512, 16 columns
+// at a time so the accumulators still fit the 16 AVX registers). Built with -march=native, once per CPU.
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <immintrin.h>
+
+#include <algorithm>
+#include <cfloat>
+#include <cmath>
+#include <cstring>
+#include <mutex>
+#include <vector>
+
+namespace {
+
+typedef float v16 __attribute__((vector_size(64)));  // 16 floats: one AVX-512 register, two AVX ones
+
+#if defined(__AVX512F__)
+constexpr int kMaxBlocks = 4;  // 16-float column blocks per register tile
+#else
+constexpr int kMaxBlocks = 1;
+#endif
+constexpr int64_t kChunk = 128;  // rows per chunk: a chunk's activations stay in cache across the layers
+
+inline v16 load(const float* p) {
+  v16 v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline void store(float* p, v16 v) { std::memcpy(p, &v, sizeof v); }
+// *p in every lane. With AVX-512, a broadcast straight from memory (a load-port uop): GCC's own lowering of a
+// scalar splat loads it and shuffles it on port 5, which the second FMA unit shares (-15 % on the GEMMs).
+inline v16 splat(const float* p) {
+#if defined(__AVX512F__)
+  return reinterpret_cast<v16>(_mm512_set1_ps(*p));
+#else
+  return v16{} + *p;
+#endif
+}
+inline int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
+inline int64_t pad4(int64_t n) { return (n + 3) / 4 * 4; }
+
+template <int NB, int R, bool BIAS, bool RELU>
+inline void tile(const float* A, int64_t ai, int64_t ak, int64_t K, const float* B, int64_t ldb, float* C,
+                 int64_t ldc, const float* bias) {
+  v16 acc[R][NB];
+  for (int r = 0; r < R; ++r) {
+    for (int j = 0; j < NB; ++j) acc[r][j] = BIAS ? load(bias + 16 * j) : v16{};
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    v16 b[NB];
+    for (int j = 0; j < NB; ++j) b[j] = load(B + k * ldb + 16 * j);
+    for (int r = 0; r < R; ++r) {
+      const v16 a = splat(A + r * ai + k * ak);
+      for (int j = 0; j < NB; ++j) acc[r][j] += a * b[j];
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    for (int j = 0; j < NB; ++j) store(C + r * ldc + 16 * j, RELU ? (acc[r][j] > v16{} ? acc[r][j] : v16{}) : acc[r][j]);
+  }
+}
+
+template <int NB, bool BIAS, bool RELU>
+void rows_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, float* C,
+           int64_t ldc, const float* bias) {
+  // Tiles of 6 rows where 6 x NB accumulators fit the registers (fewer loads per FMA), then 4 and 2; one column
+  // block alone: 8 rows, or its few accumulators could not hide the FMA latency.
+  constexpr int kBig = NB == 1 ? 8 : (6 * NB + NB + 1 <= 32 && kMaxBlocks > 1 ? 6 : 4);
+  int64_t i = 0;
+  for (; i + kBig <= I; i += kBig) tile<NB, kBig, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
+  for (; i + 4 <= I; i += 4) tile<NB, 4, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
+  for (; i < I; i += 2) tile<NB, 2, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
+}
+
+template <bool BIAS, bool RELU>
+void gemm_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
+           float* C, int64_t ldc, const float* bias) {
+  for (int64_t c = 0; c < N; c += 16 * kMaxBlocks) {
+    const int nb = static_cast<int>(std::min<int64_t>(kMaxBlocks, (N - c) / 16));
+    const float* bi = BIAS ? bias + c : nullptr;
+    switch (nb) {
+      case 4: rows_<4, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
+      case 3: rows_<3, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
+      case 2: rows_<2, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
+      default: rows_<1, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
+    }
+  }
+}
+
+// C[0:I, 0:N] = (bias +) A(0:I, 0:K) B[0:K, 0:N] (then ReLU), A(i, k) = A[i * ai + k * ak]; I % 2 == 0,
+// N % 16 == 0.
+void gemm(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
+          float* C, int64_t ldc, const float* bias = nullptr, bool relu = false) {
+  if (bias == nullptr) {
+    gemm_<false, false>(A, ai, ak, I, K, B, ldb, N, C, ldc, nullptr);
+  } else if (relu) {
+    gemm_<true, true>(A, ai, ak, I, K, B, ldb, N, C, ldc, bias);
+  } else {
+    gemm_<true, false>(A, ai, ak, I, K, B, ldb, N, C, ldc, bias);
+  }
+}
+
+struct Net {
+  std::vector<int64_t> dim, pdim;    // widths d_0..d_L and padded to 16
+  std::vector<std::vector<float>> w;   // layer l (1..L) at l-1: W (d_l, pd_{l-1})
+  std::vector<std::vector<float>> wt;  // W^T (d_{l-1}, pd_l)
+  std::vector<std::vector<float>> b;   // bias (pd_l)
+  int64_t layers() const { return static_cast<int64_t>(w.size()); }
+};
+
+Net pack(const std::vector<torch::Tensor>& weights, const std::vector<torch::Tensor>& biases) {
+  TORCH_CHECK(!weights.empty() && weights.size() == biases.size(), "mlp: one bias per weight");
+  Net net;
+  net.dim.push_back(weights[0].size(1));
+  for (const auto& w : weights) {
+    TORCH_CHECK(w.dim() == 2 && w.size(1) == net.dim.back() && w.scalar_type() == torch::kFloat,
+                "mlp: weights must be float32 (out, in) with matching widths");
+    net.dim.push_back(w.size(0));
+  }
+  for (auto d : net.dim) net.pdim.push_back(pad16(d));
+  for (size_t l = 0; l < weights.size(); ++l) {
+    const int64_t o = net.dim[l + 1], i = net.dim[l], po = net.pdim[l + 1], pi = net.pdim[l];
+    auto w = weights[l].contiguous();
+    auto bb = biases[l].contiguous();
+    TORCH_CHECK(bb.numel() == o && bb.scalar_type() == torch::kFloat, "mlp: bias ", l, " must be float32 (", o, ")");
+    const float* wp = w.data_ptr<float>();
+    std::vector<float> W(o * pi, 0.f), WT(i * po, 0.f), B(po, 0.f);
+    for (int64_t r = 0; r < o; ++r) {
+      for (int64_t c = 0; c < i; ++c) {
+        W[r * pi + c] = wp[r * i + c];
+        WT[c * po + r] = wp[r * i + c];
+      }
+    }
+    std::memcpy(B.data(), bb.data_ptr<float>(), o * sizeof(float));
+    net.w.push_back(std::move(W));
+    net.wt.push_back(std::move(WT));
+    net.b.push_back(std::move(B));
+  }
+  return net;
+}
+
+// The MLP's input: column blocks taken from `parts` (each (N, k_i), rows `ld_i` floats apart), then, when
+// `dirs` is given, the real spherical harmonics of degree `sh_degree` of the directions (N, 3) (as
+// codesign.fields.encoding.real_sh: unit-normalised, constants from the caller).
+struct Input {
+  std::vector<const float*> ptr;
+  std::vector<int64_t> width, ld;
+  const float* dirs = nullptr;
+  int64_t sh_degree = 0;
+  float c[14] = {0};  // C0, C1, C2[5], C3[7]
+  int64_t cols() const {
+    int64_t k = sh_degree * sh_degree;
+    for (auto w : width) k += w;
+    return k;
+  }
+};
+
+Input input_of(const std::vector<torch::Tensor>& parts, const torch::Tensor& dirs, const torch::Tensor& sh_consts,
+               int64_t sh_degree, int64_t N) {
+  Input in;
+  for (const auto& t : parts) {
+    TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == torch::kFloat && t.dim() == 2 && t.size(0) == N &&
+                    (t.size(1) <= 1 || t.stride(1) == 1),
+                "mlp: inputs must be CPU float32 (N, k) with unit column stride");
+    in.ptr.push_back(t.data_ptr<float>());
+    in.width.push_back(t.size(1));
+    in.ld.push_back(t.stride(0));
+  }
+  if (sh_degree > 0) {
+    TORCH_CHECK(sh_degree <= 4, "mlp: spherical harmonics up to degree 4");
+    TORCH_CHECK(dirs.is_contiguous() && dirs.scalar_type() == torch::kFloat && dirs.dim() == 2 && dirs.size(0) == N &&
+                    dirs.size(1) == 3, "mlp: dirs must be contiguous float32 (N, 3)");
+    TORCH_CHECK(sh_consts.numel() == 14 && sh_consts.scalar_type() == torch::kFloat, "mlp: 14 SH constants");
+    in.dirs = dirs.data_ptr<float>();
+    in.sh_degree = sh_degree;
+    std::memcpy(in.c, sh_consts.contiguous().data_ptr<float>(), sizeof in.c);
+  }
+  return in;
+}
+
+inline void real_sh(const float* d, int64_t degree, const float* c, float* out) {
+  const float nrm = std::max(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), FLT_EPSILON);
+  const float x = d[0] / nrm, y = d[1] / nrm, z = d[2] / nrm;
+  out[0] = c[0];
+  if (degree > 1) {
+    out[1] = -c[1] * y;
+    out[2] = c[1] * z;
+    out[3] = -c[1] * x;
+  }
+  if (degree > 2) {
+    const float xx = x * x, yy = y * y, zz = z * z;
+    out[4] = c[2] * (x * y);
+    out[5] = c[3] * (y * z);
+    out[6] = c[4] * (2 * zz - xx - yy);
+    out[7] = c[5] * (x * z);
+    out[8] = c[6] * (xx - yy);
+    if (degree > 3) {
+      out[9] = c[7] * y * (3 * xx - yy);
+      out[10] = c[8] * (x * y) * z;
+      out[11] = c[9] * y * (4 * zz - xx - yy);
+      out[12] = c[10] * z * (2 * zz - 3 * xx - 3 * yy);
+      out[13] = c[11] * x * (4 * zz - xx - yy);
+      out[14] = c[12] * z * (xx - yy);
+      out[15] = c[13] * x * (xx - 3 * yy);
+    }
+  }
+}
+
+// Rows [r0, r0 + n) of the input into buf (pad4(n), pd), zero-padded.
+void gather_in(const Input& in, int64_t r0, int64_t n, float* buf, int64_t pd) {
+  std::memset(buf, 0, sizeof(float) * pad4(n) * pd);
+  for (int64_t r = 0; r < n; ++r) {
+    float* row = buf + r * pd;
+    for (size_t p = 0; p < in.ptr.size(); ++p) {
+      std::memcpy(row, in.ptr[p] + (r0 + r) * in.ld[p], sizeof(float) * in.width[p]);
+      row += in.width[p];
+    }
+    if (in.sh_degree > 0) real_sh(in.dirs + 3 * (r0 + r), in.sh_degree, in.c, row);
+  }
+}
+
+// Rows [r0, r0 + n) of x (N, d) into buf (pad4(n), pd), zero-padded.
+void copy_in(const float* x, int64_t d, int64_t r0, int64_t n, float* buf, int64_t pd) {
+  std::memset(buf, 0, sizeof(float) * pad4(n) * pd);
+  for (int64_t r = 0; r < n; ++r) std::memcpy(buf + r * pd, x + (r0 + r) * d, sizeof(float) * d);
+}
+
+// Per-thread buffers: one (kChunk, pd_l) activation per layer.
+std::vector<std::vector<float>> buffers(const Net& net) {
+  std::vector<std::vector<float>> b(net.layers() + 1);
+  for (size_t l = 0; l < b.size(); ++l) b[l].resize(kChunk * net.pdim[l]);
+  return b;
+}
+
+// The forward pass over rows [r0, r0 + n) up to layer `last`: act[0] = the input rows (padded), act[l] = layer
+// l's output (before the output's sigmoid).
+void forward_chunk(const Net& net, const Input& in, int64_t r0, int64_t n, std::vector<std::vector<float>>& act,
+                   int64_t last) {
+  const int64_t L = net.layers(), rows = pad4(n);
+  gather_in(in, r0, n, act[0].data(), net.pdim[0]);
+  for (int64_t l = 1; l <= last; ++l) {
+    gemm(act[l - 1].data(), net.pdim[l - 1], 1, rows, net.dim[l - 1], net.wt[l - 1].data(), net.pdim[l], net.pdim[l],
+         act[l].data(), net.pdim[l], net.b[l - 1].data(), l < L);
+  }
+}
+
+inline float sigmoid(float v) { return 1.f / (1.f + std::exp(-v)); }
+
+}  // namespace
+
+// MLP(cat(*parts, SH(dirs))) (N, d_L), through a sigmoid when asked. parts: float32 (N, k_i) with unit column
+// stride (views such as h[:, 1:] need no copy); dirs: (N, 3) or an empty tensor with sh_degree 0.
+torch::Tensor mlp_forward(std::vector<torch::Tensor> parts, torch::Tensor dirs, torch::Tensor sh_consts,
+                          int64_t sh_degree, std::vector<torch::Tensor> weights, std::vector<torch::Tensor> biases,
+                          bool out_sigmoid) {
+  const Net net = pack(weights, biases);
+  TORCH_CHECK(!parts.empty(), "mlp: no input");
+  const int64_t N = parts[0].size(0), L = net.layers(), dout = net.dim[L], pout = net.pdim[L];
+  const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
+  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
+  auto y = torch::empty({N, dout}, parts[0].options());
+  float* yp = y.data_ptr<float>();
+  at::parallel_for(0, (N + kChunk - 1) / kChunk, 1, [&](int64_t c0, int64_t c1) {
+    auto act = buffers(net);
+    for (int64_t c = c0; c < c1; ++c) {
+      const int64_t r0 = c * kChunk, n = std::min(kChunk, N - r0);
+      forward_chunk(net, in, r0, n, act, L);
+      for (int64_t r = 0; r < n; ++r) {
+        const float* o = act[L].data() + r * pout;
+        float* yr = yp + (r0 + r) * dout;
+        for (int64_t k = 0; k < dout; ++k) yr[k] = out_sigmoid ? sigmoid(o[k]) : o[k];
+      }
+    }
+  });
+  return y;
+}
+
+// Gradients of mlp_forward given dL/dy (N, d_L): (d parts[i] (N, k_i), or an empty tensor where not
+// need_parts[i], then dW_1, db_1, ..., dW_L, db_L). Each chunk's forward pass is run again here, in cache,
+// rather than kept from mlp_forward: keeping the hidden layers' outputs means writing and reading (N, 64)
+// floats per layer through memory, which cost more.
+std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch::Tensor> parts, torch::Tensor dirs,
+                                        torch::Tensor sh_consts, int64_t sh_degree, std::vector<torch::Tensor> weights,
+                                        std::vector<torch::Tensor> biases, bool out_sigmoid,
+                                        std::vector<bool> need_parts) {
+  const Net net = pack(weights, biases);
+  TORCH_CHECK(!parts.empty() && need_parts.size() == parts.size(), "mlp: one need flag per input");
+  const int64_t L = net.layers(), N = parts[0].size(0);
+  const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
+  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
+  grad_y = grad_y.contiguous();
+  TORCH_CHECK(grad_y.dim() == 2 && grad_y.size(0) == N && grad_y.size(1) == net.dim[L], "mlp: grad_y must be (N, ",
+              net.dim[L], ")");
+  bool need_x = false;
+  std::vector<torch::Tensor> gparts;
+  for (size_t p = 0; p < parts.size(); ++p) {
+    need_x = need_x || need_parts[p];
+    gparts.push_back(need_parts[p] ? torch::empty({N, in.width[p]}, grad_y.options()) : torch::empty({0}, grad_y.options()));
+  }
+  std::vector<std::vector<double>> gw(L), gb(L);  // summed over threads
+  for (int64_t l = 0; l < L; ++l) {
+    gw[l].assign(net.dim[l + 1] * net.dim[l], 0.0);
+    gb[l].assign(net.dim[l + 1], 0.0);
+  }
+  std::mutex sum_lock;
+  const float* gyp = grad_y.data_ptr<float>();
+  at::parallel_for(0, (N + kChunk - 1) / kChunk, 1, [&](int64_t c0, int64_t c1) {
+    auto act = buffers(net);
+    auto g = buffers(net);
+    std::vector<std::vector<float>> cw(L), cb(L);  // one chunk's weight and bias gradients
+    std::vector<std::vector<double>> tw(L), tb(L);  // this thread's sums of them
+    for (int64_t l = 0; l < L; ++l) {
+      cw[l].resize(pad4(net.dim[l + 1]) * net.pdim[l]);
+      cb[l].resize(net.pdim[l + 1]);
+      tw[l].assign(net.dim[l + 1] * net.dim[l], 0.0);
+      tb[l].assign(net.dim[l + 1], 0.0);
+    }
+    for (int64_t c = c0; c < c1; ++c) {
+      const int64_t r0 = c * kChunk, n = std::min(kChunk, N - r0), rows = pad4(n);
+      // the layers' inputs (and, behind a sigmoid, the output its gradient needs)
+      forward_chunk(net, in, r0, n, act, out_sigmoid ? L : L - 1);
+      copy_in(gyp, net.dim[L], r0, n, g[L].data(), net.pdim[L]);
+      if (out_sigmoid) {
+        for (int64_t r = 0; r < n; ++r) {
+          for (int64_t k = 0; k < net.dim[L]; ++k) {
+            const float s = sigmoid(act[L][r * net.pdim[L] + k]);
+            g[L][r * net.pdim[L] + k] *= s * (1.f - s);
+          }
+        }
+      }
+      for (int64_t l = L; l >= 1; --l) {
+        const int64_t pin = net.pdim[l - 1], pout = net.pdim[l];
+        const float* a = act[l - 1].data();  // the layer's input
+        float* gl = g[l].data();
+        // dW_l += g_l^T a_{l-1}; db_l += sum_rows g_l: per chunk in float32, summed over chunks in double (a
+        // float32 running sum over 10^5 rows would drift by ~1e-5 of the gradient)
+        float* cwl = cw[l - 1].data();
+        float* cbl = cb[l - 1].data();
+        gemm(gl, 1, pout, pad4(net.dim[l]), rows, a, pin, pin, cwl, pin);
+        std::memcpy(cbl, gl, sizeof(float) * pout);
+        for (int64_t r = 1; r < rows; ++r) {
+          for (int64_t j = 0; j < pout; j += 16) store(cbl + j, load(cbl + j) + load(gl + r * pout + j));
+        }
+        double* twl = tw[l - 1].data();
+        for (int64_t o = 0; o < net.dim[l]; ++o) {
+          for (int64_t k = 0; k < net.dim[l - 1]; ++k) twl[o * net.dim[l - 1] + k] += cwl[o * pin + k];
+          tb[l - 1][o] += cbl[o];
+        }
+        if (l == 1 && !need_x) break;
+        // g_{l-1} = g_l W_l, times the ReLU's mask below the first layer
+        float* gp = g[l - 1].data();
+        gemm(gl, pout, 1, rows, net.dim[l], net.w[l - 1].data(), pin, pin, gp, pin);
+        if (l > 1) {
+          for (int64_t k = 0; k < rows * pin; k += 16) {
+            const v16 m = load(a + k);
+            store(gp + k, m > v16{} ? load(gp + k) : v16{});
+          }
+        } else {
+          int64_t col = 0;
+          for (size_t p = 0; p < parts.size(); ++p) {
+            if (need_parts[p]) {
+              float* dst = gparts[p].data_ptr<float>();
+              for (int64_t r = 0; r < n; ++r) {
+                std::memcpy(dst + (r0 + r) * in.width[p], gp + r * pin + col, sizeof(float) * in.width[p]);
+              }
+            }
+            col += in.width[p];
+          }
+        }
+      }
+    }
+    std::lock_guard<std::mutex> hold(sum_lock);
+    for (int64_t l = 0; l < L; ++l) {
+      for (size_t k = 0; k < gw[l].size(); ++k) gw[l][k] += tw[l][k];
+      for (size_t k = 0; k < gb[l].size(); ++k) gb[l][k] += tb[l][k];
+    }
+  });
+  std::vector<torch::Tensor> out = gparts;
+  for (int64_t l = 0; l < L; ++l) {
+    auto w = torch::empty({net.dim[l + 1], net.dim[l]}, grad_y.options());
+    auto b = torch::empty({net.dim[l + 1]}, grad_y.options());
+    std::copy(gw[l].begin(), gw[l].end(), w.data_ptr<float>());
+    std::copy(gb[l].begin(), gb[l].end(), b.data_ptr<float>());
+    out.push_back(w);
+    out.push_back(b);
+  }
+  return out;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("mlp_forward", &mlp_forward, "fused tiny-MLP forward (CPU, float32): MLP(cat(*parts, SH(dirs)))");
+  m.def("mlp_backward", &mlp_backward, "fused tiny-MLP backward (CPU, float32)");
+}
