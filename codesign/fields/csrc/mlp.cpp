@@ -29,28 +29,41 @@
 
 namespace {
 
-typedef float v16 __attribute__((vector_size(64)));  // 16 floats: one AVX-512 register, two AVX ones
-
+// One machine vector of floats: 16 with AVX-512, 8 with AVX/AVX2 (a wider GCC vector type than the registers
+// ran ten times slower there: it spills). Activations are padded to 16 columns either way.
+// kMaxBlocks: column blocks (of kW floats) per register tile, so that the accumulators of a tile of 6 rows, a
+// row of B and a broadcast fit the kRegs vector registers.
 #if defined(__AVX512F__)
-constexpr int kMaxBlocks = 4;  // 16-float column blocks per register tile
+constexpr int kW = 16, kRegs = 32, kMaxBlocks = 4;
+#elif defined(__AVX__)
+constexpr int kW = 8, kRegs = 16, kMaxBlocks = 2;
 #else
-constexpr int kMaxBlocks = 1;
+constexpr int kW = 4, kRegs = 16, kMaxBlocks = 2;
 #endif
+typedef float vec __attribute__((vector_size(4 * kW)));
 constexpr int64_t kChunk = 128;  // rows per chunk: a chunk's activations stay in cache across the layers
 
-inline v16 load(const float* p) {
-  v16 v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-inline void store(float* p, v16 v) { std::memcpy(p, &v, sizeof v); }
-// *p in every lane. With AVX-512, a broadcast straight from memory (a load-port uop): GCC's own lowering of a
-// scalar splat loads it and shuffles it on port 5, which the second FMA unit shares (-15 % on the GEMMs).
-inline v16 splat(const float* p) {
+typedef float vec_u __attribute__((vector_size(4 * kW), aligned(4), may_alias));  // unaligned access
+inline vec load(const float* p) { return *reinterpret_cast<const vec_u*>(p); }
+inline void store(float* p, vec v) { *reinterpret_cast<vec_u*>(p) = v; }
+// *p in every lane, as a broadcast straight from memory (a load-port uop): GCC's own lowering of a scalar
+// splat loads it and shuffles it on port 5, which the second FMA unit shares (-15 % on the GEMMs).
+inline vec relu(vec v) {
 #if defined(__AVX512F__)
-  return reinterpret_cast<v16>(_mm512_set1_ps(*p));
+  return reinterpret_cast<vec>(_mm512_max_ps(reinterpret_cast<__m512>(v), _mm512_setzero_ps()));
+#elif defined(__AVX__)
+  return reinterpret_cast<vec>(_mm256_max_ps(reinterpret_cast<__m256>(v), _mm256_setzero_ps()));
 #else
-  return v16{} + *p;
+  return reinterpret_cast<vec>(_mm_max_ps(reinterpret_cast<__m128>(v), _mm_setzero_ps()));
+#endif
+}
+inline vec splat(const float* p) {
+#if defined(__AVX512F__)
+  return reinterpret_cast<vec>(_mm512_set1_ps(*p));
+#elif defined(__AVX__)
+  return reinterpret_cast<vec>(_mm256_broadcast_ss(p));
+#else
+  return vec{} + *p;
 #endif
 }
 inline int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
@@ -59,20 +72,29 @@ inline int64_t pad4(int64_t n) { return (n + 3) / 4 * 4; }
 template <int NB, int R, bool BIAS, bool RELU>
 inline void tile(const float* A, int64_t ai, int64_t ak, int64_t K, const float* B, int64_t ldb, float* C,
                  int64_t ldc, const float* bias) {
-  v16 acc[R][NB];
+  // The fixed loops are unrolled first (#pragma GCC unroll), so that the accumulators become registers: left
+  // as an array, GCC kept a copy of each in memory, stored on every k without AVX-512 (a store-bound loop).
+  vec acc[R][NB];
+#pragma GCC unroll 8
   for (int r = 0; r < R; ++r) {
-    for (int j = 0; j < NB; ++j) acc[r][j] = BIAS ? load(bias + 16 * j) : v16{};
+#pragma GCC unroll 4
+    for (int j = 0; j < NB; ++j) acc[r][j] = BIAS ? load(bias + kW * j) : vec{};
   }
   for (int64_t k = 0; k < K; ++k) {
-    v16 b[NB];
-    for (int j = 0; j < NB; ++j) b[j] = load(B + k * ldb + 16 * j);
+    vec b[NB];
+#pragma GCC unroll 4
+    for (int j = 0; j < NB; ++j) b[j] = load(B + k * ldb + kW * j);
+#pragma GCC unroll 8
     for (int r = 0; r < R; ++r) {
-      const v16 a = splat(A + r * ai + k * ak);
+      const vec a = splat(A + r * ai + k * ak);
+#pragma GCC unroll 4
       for (int j = 0; j < NB; ++j) acc[r][j] += a * b[j];
     }
   }
+#pragma GCC unroll 8
   for (int r = 0; r < R; ++r) {
-    for (int j = 0; j < NB; ++j) store(C + r * ldc + 16 * j, RELU ? (acc[r][j] > v16{} ? acc[r][j] : v16{}) : acc[r][j]);
+#pragma GCC unroll 4
+    for (int j = 0; j < NB; ++j) store(C + r * ldc + kW * j, RELU ? relu(acc[r][j]) : acc[r][j]);
   }
 }
 
@@ -81,7 +103,7 @@ void rows_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const f
            int64_t ldc, const float* bias) {
   // Tiles of 6 rows where 6 x NB accumulators fit the registers (fewer loads per FMA), then 4 and 2; one column
   // block alone: 8 rows, or its few accumulators could not hide the FMA latency.
-  constexpr int kBig = NB == 1 ? 8 : (6 * NB + NB + 1 <= 32 && kMaxBlocks > 1 ? 6 : 4);
+  constexpr int kBig = NB == 1 ? 8 : (6 * NB + NB + 1 <= kRegs ? 6 : 4);
   int64_t i = 0;
   for (; i + kBig <= I; i += kBig) tile<NB, kBig, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
   for (; i + 4 <= I; i += 4) tile<NB, 4, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
@@ -91,8 +113,8 @@ void rows_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const f
 template <bool BIAS, bool RELU>
 void gemm_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
            float* C, int64_t ldc, const float* bias) {
-  for (int64_t c = 0; c < N; c += 16 * kMaxBlocks) {
-    const int nb = static_cast<int>(std::min<int64_t>(kMaxBlocks, (N - c) / 16));
+  for (int64_t c = 0; c < N; c += kW * kMaxBlocks) {
+    const int nb = static_cast<int>(std::min<int64_t>(kMaxBlocks, (N - c) / kW));
     const float* bi = BIAS ? bias + c : nullptr;
     switch (nb) {
       case 4: rows_<4, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
@@ -355,7 +377,7 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
         gemm(gl, 1, pout, pad4(net.dim[l]), rows, a, pin, pin, cwl, pin);
         std::memcpy(cbl, gl, sizeof(float) * pout);
         for (int64_t r = 1; r < rows; ++r) {
-          for (int64_t j = 0; j < pout; j += 16) store(cbl + j, load(cbl + j) + load(gl + r * pout + j));
+          for (int64_t j = 0; j < pout; j += kW) store(cbl + j, load(cbl + j) + load(gl + r * pout + j));
         }
         double* twl = tw[l - 1].data();
         for (int64_t o = 0; o < net.dim[l]; ++o) {
@@ -367,9 +389,9 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
         float* gp = g[l - 1].data();
         gemm(gl, pout, 1, rows, net.dim[l], net.w[l - 1].data(), pin, pin, gp, pin);
         if (l > 1) {
-          for (int64_t k = 0; k < rows * pin; k += 16) {
-            const v16 m = load(a + k);
-            store(gp + k, m > v16{} ? load(gp + k) : v16{});
+          for (int64_t k = 0; k < rows * pin; k += kW) {
+            const vec m = load(a + k);
+            store(gp + k, m > vec{} ? load(gp + k) : vec{});
           }
         } else {
           int64_t col = 0;
