@@ -41,7 +41,7 @@ import torch
 from codesign.fields import GridField, NerfMLP
 from codesign.fields._ext import grid_ext_error, load_grid_ext, load_mlp_ext, mlp_ext_error
 from codesign.bench import git_commit, machine_info
-from codesign.fields.kernels import choose_mlp_kernel, colour_head, mlp_head
+from codesign.fields.kernels import choose_mlp_kernel
 
 AABB = torch.tensor([[-0.05, -0.05, -0.06], [0.05, 0.05, 0.06]])
 
@@ -124,10 +124,9 @@ def bench_grid(name: str, field: GridField, x, d, repeats: int) -> dict:
     feat_in = y.detach().requires_grad_(True)
     def mlp():  # the field's two MLP heads by its own kernel and precision, on the lookup's output
         field.zero_grad(set_to_none=True)
-        kw = dict(kernel=field.mlp_kernel, precision=field.mlp_precision, training=True)
-        h = mlp_head(field.density_net, feat_in, **kw)
-        c = colour_head(field.color_net, [h[:, 1:]], d, field.sh.degree, **kw)
-        (h[:, 0].sum() + c.sum()).backward()
+        raw, geo = field.density_head(feat_in)
+        c = field.colour_head(geo, None, d)
+        (raw.sum() + c.sum()).backward()
 
     mmed, mbest = _time(mlp, repeats)
     flops = 3 * n * _mlp_flops([field.density_net, field.color_net])

@@ -412,9 +412,9 @@ class GridField(nn.Module):
     def density_head(self, enc: Tensor) -> tuple[Tensor, Tensor]:
         """The density MLP on the ``density_levels`` coarsest levels' features ``enc`` (N, density_levels * F):
         raw density (N,) (before the activation) and the geometry feature (N, geo_feat_dim)."""
-        h = mlp_head(self.density_net, enc, kernel=self.mlp_kernel, precision=self.mlp_precision,
-                     training=self.training)
-        return h[:, 0], h[:, 1:]
+        raw, geo = mlp_head(self.density_net, enc, kernel=self.mlp_kernel, precision=self.mlp_precision,
+                            training=self.training, blocks=(1, self.geo_feat_dim))
+        return raw.squeeze(1), geo
 
     def colour_head(self, geo: Tensor, fine: Tensor | None, d: Tensor) -> Tensor:
         """The colour MLP on the geometry feature, the finer levels' features (``None`` when every level feeds

@@ -82,34 +82,40 @@ def _colour_math(parts: list[Tensor], d: Tensor, layers: tuple[tuple[Tensor, Ten
 
 class _FusedMlp(torch.autograd.Function):
     """The C++ fused MLP (``csrc/mlp.cpp``): ``(spec, *parts, d, w_1, b_1, ..., w_L, b_L) -> MLP(cat(*parts,
-    SH(d)))``, through a sigmoid when ``spec`` says so. It keeps no activations: the backward pass runs the
-    forward pass again, chunk by chunk, in cache."""
+    SH(d)))`` as the column blocks ``spec`` names (through a sigmoid when it says so). It keeps no activations:
+    the backward pass runs the forward pass again, chunk by chunk, in cache."""
 
     @staticmethod
     def forward(ctx, spec, *tensors):  # noqa: D401
         from codesign.fields._ext import load_mlp_ext
 
-        n_parts, sh_degree, sigmoid = spec
+        n_parts, sh_degree, sigmoid, blocks = spec
         ctx.spec = spec
         ctx.save_for_backward(*tensors)
         parts, d, params = tensors[:n_parts], tensors[n_parts], tensors[n_parts + 1:]
-        return load_mlp_ext().mlp_forward(list(parts), d, _sh_constants(), sh_degree, list(params[0::2]),
-                                          list(params[1::2]), sigmoid)
+        return tuple(load_mlp_ext().mlp_forward(list(parts), d, _sh_constants(), sh_degree, list(params[0::2]),
+                                                list(params[1::2]), sigmoid, list(blocks)))
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_y):
+    def backward(ctx, *grad_blocks):
         from codesign.fields._ext import load_mlp_ext
 
-        n_parts, sh_degree, sigmoid = ctx.spec
+        n_parts, sh_degree, sigmoid, _ = ctx.spec
         tensors = ctx.saved_tensors
         parts, d, params = tensors[:n_parts], tensors[n_parts], tensors[n_parts + 1:]
         need = ctx.needs_input_grad[1:]
-        grads = load_mlp_ext().mlp_backward(grad_y, list(parts), d, _sh_constants(), sh_degree, list(params[0::2]),
-                                            list(params[1::2]), sigmoid, [bool(x) for x in need[:n_parts]])
+        grads = load_mlp_ext().mlp_backward([_unit_columns(g) for g in grad_blocks], list(parts), d, _sh_constants(),
+                                            sh_degree, list(params[0::2]), list(params[1::2]), sigmoid,
+                                            [bool(x) for x in need[:n_parts]])
         g_parts, g_params = grads[:n_parts], grads[n_parts:]
         return (None, *(g if nd else None for g, nd in zip(g_parts, need[:n_parts])), None,
                 *(g if nd else None for g, nd in zip(g_params, need[n_parts + 1:])))
+
+
+def _unit_columns(t: Tensor) -> Tensor:
+    """``t`` (N, k) as the kernel reads it: any row stride, unit column stride (``h[:, 1:]`` passes as it is)."""
+    return t if t.dtype == torch.float32 and (t.shape[1] <= 1 or t.stride(1) == 1) else t.float().contiguous()
 
 
 _SH: list[Tensor] = []
@@ -136,13 +142,14 @@ def _use_fused(kernel: str, x: Tensor) -> bool:
 
 
 def _fused(net: nn.Sequential, parts: Sequence[Tensor], d: Tensor | None = None, sh_degree: int = 0,
-           sigmoid: bool = False) -> Tensor:
-    """``net(cat(*parts, SH(d)))`` (sigmoid applied when asked) by the C++ kernel; ``parts`` may be column views."""
-    parts = [p if p.shape[1] <= 1 or p.stride(1) == 1 else p.contiguous() for p in parts]
+           sigmoid: bool = False, blocks: Sequence[int] = ()) -> tuple[Tensor, ...]:
+    """``net(cat(*parts, SH(d)))`` (sigmoid applied when asked) by the C++ kernel, as the column blocks of widths
+    ``blocks`` (default: one); ``parts`` may be column views."""
+    parts = [_unit_columns(p) for p in parts]
     if d is None:
         d, sh_degree = parts[0].new_empty(0), 0
     params = [p for wb in _layers(net) for p in wb]
-    return _FusedMlp.apply((len(parts), sh_degree, sigmoid), *parts, d.contiguous(), *params)
+    return _FusedMlp.apply((len(parts), sh_degree, sigmoid, tuple(blocks)), *parts, d.contiguous(), *params)
 
 
 _compiled: dict[str, Callable] = {}
@@ -179,10 +186,21 @@ def _pad_rows(ts: Sequence[Tensor], rows: int) -> list[Tensor]:
     return [t if t.shape[0] == rows else F.pad(t, (0, 0, 0, rows - t.shape[0])) for t in ts]
 
 
-def mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool) -> Tensor:
-    """``net(x)`` (float32 out) by the chosen kernel and precision (float64 inputs: always eager float64)."""
+def mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool,
+             blocks: Sequence[int] | None = None) -> Tensor | list[Tensor]:
+    """``net(x)`` (float32 out) by the chosen kernel and precision (float64 inputs: always eager float64).
+
+    ``blocks``: return the output as a list of column blocks of these widths (the fused kernel writes them as
+    separate tensors, so their gradients need no slicing back into one).
+    """
     if _use_fused(kernel, x):
-        return _fused(net, [x])
+        out = _fused(net, [x], blocks=blocks or ())
+        return list(out) if blocks else out[0]
+    out = _mlp_head(net, x, kernel=kernel, precision=precision, training=training)
+    return list(out.split(list(blocks), dim=1)) if blocks else out
+
+
+def _mlp_head(net: nn.Sequential, x: Tensor, *, kernel: str, precision: str, training: bool) -> Tensor:
     bf16 = precision == "bfloat16" and x.dtype == torch.float32
     n = x.shape[0]
     if bf16 and n > 0:  # padded rows are computed and dropped: no gradient reaches the weights through them
@@ -200,7 +218,7 @@ def colour_head(net: nn.Sequential, parts: list[Tensor], d: Tensor, sh_degree: i
     """``sigmoid(net(cat(*parts, SH(d))))`` in (0, 1) by the chosen kernel and precision (``parts``: (N, k_i))."""
     ref = parts[0]
     if _use_fused(kernel, ref) and 1 <= sh_degree <= 4 and d.dtype == ref.dtype and not d.requires_grad:
-        return _fused(net, parts, d, sh_degree, sigmoid=True)
+        return _fused(net, parts, d, sh_degree, sigmoid=True)[0]
     bf16 = precision == "bfloat16" and ref.dtype == torch.float32
     n = ref.shape[0]
     if bf16 and n > 0:

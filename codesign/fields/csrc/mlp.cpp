@@ -257,12 +257,6 @@ void gather_in(const Input& in, int64_t r0, int64_t n, float* buf, int64_t pd) {
   }
 }
 
-// Rows [r0, r0 + n) of x (N, d) into buf (pad4(n), pd), zero-padded.
-void copy_in(const float* x, int64_t d, int64_t r0, int64_t n, float* buf, int64_t pd) {
-  std::memset(buf, 0, sizeof(float) * pad4(n) * pd);
-  for (int64_t r = 0; r < n; ++r) std::memcpy(buf + r * pd, x + (r0 + r) * d, sizeof(float) * d);
-}
-
 // Per-thread buffers: one (kChunk, pd_l) activation per layer.
 std::vector<std::vector<float>> buffers(const Net& net) {
   std::vector<std::vector<float>> b(net.layers() + 1);
@@ -286,18 +280,28 @@ inline float sigmoid(float v) { return 1.f / (1.f + std::exp(-v)); }
 
 }  // namespace
 
-// MLP(cat(*parts, SH(dirs))) (N, d_L), through a sigmoid when asked. parts: float32 (N, k_i) with unit column
-// stride (views such as h[:, 1:] need no copy); dirs: (N, 3) or an empty tensor with sh_degree 0.
-torch::Tensor mlp_forward(std::vector<torch::Tensor> parts, torch::Tensor dirs, torch::Tensor sh_consts,
-                          int64_t sh_degree, std::vector<torch::Tensor> weights, std::vector<torch::Tensor> biases,
-                          bool out_sigmoid) {
+// MLP(cat(*parts, SH(dirs))) (N, d_L), through a sigmoid when asked, returned as column blocks of out_widths
+// (empty: one block). parts: float32 (N, k_i) with unit column stride (views such as h[:, 1:] need no copy);
+// dirs: (N, 3) or an empty tensor with sh_degree 0.
+std::vector<torch::Tensor> mlp_forward(std::vector<torch::Tensor> parts, torch::Tensor dirs, torch::Tensor sh_consts,
+                                       int64_t sh_degree, std::vector<torch::Tensor> weights,
+                                       std::vector<torch::Tensor> biases, bool out_sigmoid,
+                                       std::vector<int64_t> out_widths) {
   const Net net = pack(weights, biases);
   TORCH_CHECK(!parts.empty(), "mlp: no input");
   const int64_t N = parts[0].size(0), L = net.layers(), dout = net.dim[L], pout = net.pdim[L];
   const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
   TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
-  auto y = torch::empty({N, dout}, parts[0].options());
-  float* yp = y.data_ptr<float>();
+  if (out_widths.empty()) out_widths.push_back(dout);
+  int64_t total = 0;
+  for (auto w : out_widths) total += w;
+  TORCH_CHECK(total == dout, "mlp: the output blocks' widths must add up to ", dout);
+  std::vector<torch::Tensor> ys;
+  std::vector<float*> yp;
+  for (auto w : out_widths) {
+    ys.push_back(torch::empty({N, w}, parts[0].options()));
+    yp.push_back(ys.back().data_ptr<float>());
+  }
   at::parallel_for(0, (N + kChunk - 1) / kChunk, 1, [&](int64_t c0, int64_t c1) {
     auto act = buffers(net);
     for (int64_t c = c0; c < c1; ++c) {
@@ -305,19 +309,22 @@ torch::Tensor mlp_forward(std::vector<torch::Tensor> parts, torch::Tensor dirs, 
       forward_chunk(net, in, r0, n, act, L);
       for (int64_t r = 0; r < n; ++r) {
         const float* o = act[L].data() + r * pout;
-        float* yr = yp + (r0 + r) * dout;
-        for (int64_t k = 0; k < dout; ++k) yr[k] = out_sigmoid ? sigmoid(o[k]) : o[k];
+        for (size_t b = 0; b < out_widths.size(); ++b) {
+          float* yr = yp[b] + (r0 + r) * out_widths[b];
+          for (int64_t k = 0; k < out_widths[b]; ++k) yr[k] = out_sigmoid ? sigmoid(o[k]) : o[k];
+          o += out_widths[b];
+        }
       }
     }
   });
-  return y;
+  return ys;
 }
 
-// Gradients of mlp_forward given dL/dy (N, d_L): (d parts[i] (N, k_i), or an empty tensor where not
+// Gradients of mlp_forward given dL/dy as its output blocks: (d parts[i] (N, k_i), or an empty tensor where not
 // need_parts[i], then dW_1, db_1, ..., dW_L, db_L). Each chunk's forward pass is run again here, in cache,
 // rather than kept from mlp_forward: keeping the hidden layers' outputs means writing and reading (N, 64)
 // floats per layer through memory, which cost more.
-std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch::Tensor> parts, torch::Tensor dirs,
+std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::vector<torch::Tensor> parts, torch::Tensor dirs,
                                         torch::Tensor sh_consts, int64_t sh_degree, std::vector<torch::Tensor> weights,
                                         std::vector<torch::Tensor> biases, bool out_sigmoid,
                                         std::vector<bool> need_parts) {
@@ -326,14 +333,13 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
   const int64_t L = net.layers(), N = parts[0].size(0);
   const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
   TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
-  grad_y = grad_y.contiguous();
-  TORCH_CHECK(grad_y.dim() == 2 && grad_y.size(0) == N && grad_y.size(1) == net.dim[L], "mlp: grad_y must be (N, ",
-              net.dim[L], ")");
+  const Input gin = input_of(grad_y, torch::Tensor(), torch::Tensor(), 0, N);  // the output blocks' gradients
+  TORCH_CHECK(gin.cols() == net.dim[L], "mlp: the output gradients have ", gin.cols(), " columns, not ", net.dim[L]);
   bool need_x = false;
   std::vector<torch::Tensor> gparts;
   for (size_t p = 0; p < parts.size(); ++p) {
     need_x = need_x || need_parts[p];
-    gparts.push_back(need_parts[p] ? torch::empty({N, in.width[p]}, grad_y.options()) : torch::empty({0}, grad_y.options()));
+    gparts.push_back(torch::empty({need_parts[p] ? N : 0, in.width[p]}, parts[0].options()));
   }
   std::vector<std::vector<double>> gw(L), gb(L);  // summed over threads
   for (int64_t l = 0; l < L; ++l) {
@@ -341,7 +347,6 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
     gb[l].assign(net.dim[l + 1], 0.0);
   }
   std::mutex sum_lock;
-  const float* gyp = grad_y.data_ptr<float>();
   at::parallel_for(0, (N + kChunk - 1) / kChunk, 1, [&](int64_t c0, int64_t c1) {
     auto act = buffers(net);
     auto g = buffers(net);
@@ -357,7 +362,7 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
       const int64_t r0 = c * kChunk, n = std::min(kChunk, N - r0), rows = pad4(n);
       // the layers' inputs (and, behind a sigmoid, the output its gradient needs)
       forward_chunk(net, in, r0, n, act, out_sigmoid ? L : L - 1);
-      copy_in(gyp, net.dim[L], r0, n, g[L].data(), net.pdim[L]);
+      gather_in(gin, r0, n, g[L].data(), net.pdim[L]);
       if (out_sigmoid) {
         for (int64_t r = 0; r < n; ++r) {
           for (int64_t k = 0; k < net.dim[L]; ++k) {
@@ -415,8 +420,8 @@ std::vector<torch::Tensor> mlp_backward(torch::Tensor grad_y, std::vector<torch:
   });
   std::vector<torch::Tensor> out = gparts;
   for (int64_t l = 0; l < L; ++l) {
-    auto w = torch::empty({net.dim[l + 1], net.dim[l]}, grad_y.options());
-    auto b = torch::empty({net.dim[l + 1]}, grad_y.options());
+    auto w = torch::empty({net.dim[l + 1], net.dim[l]}, parts[0].options());
+    auto b = torch::empty({net.dim[l + 1]}, parts[0].options());
     std::copy(gw[l].begin(), gw[l].end(), w.data_ptr<float>());
     std::copy(gb[l].begin(), gb[l].end(), b.data_ptr<float>());
     out.push_back(w);
