@@ -154,3 +154,17 @@ def test_config_refuses_a_bfloat16_fused_kernel(tmp_path):
     with pytest.raises(ValueError, match="float32 only"):
         TrainCfg(mlp_kernel="fused", mlp_precision="bfloat16")
     assert TrainCfg(mlp_kernel="fused").mlp_kernel == "fused"
+
+
+def test_a_cached_choice_is_measured_again_when_the_candidates_change(tmp_path):
+    """A choice cached before the fused kernel existed (other candidates) must not hide it from later runs."""
+    from codesign.fields.grid import GridField
+
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8)
+    cache = tmp_path / "kernels.json"
+    first = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache, candidates=[("eager", "float32")])
+    again = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache, candidates=[("eager", "float32")])
+    assert not first.cached and again.cached
+    wider = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache,
+                                      candidates=[("eager", "float32"), ("fused", "float32")])
+    assert not wider.cached and "fused/float32" in wider.ms

@@ -267,13 +267,17 @@ class KernelChoice:
                 f"{prefix}_choice": self.reason}
 
 
-def _signature(field: nn.Module, n: int) -> dict:
+def _signature(field: nn.Module, n: int, candidates: list[tuple[str, str]]) -> dict:
+    """What a cached choice holds for: the machine, the field's MLP shapes, the candidates and the build of the
+    C++ kernel (a choice made before a candidate existed, or with another build of it, is measured again)."""
     from codesign.bench import cpu_flags, cpu_model
+    from codesign.fields._ext import MLP_EXT_NAME
 
     dev = next(field.parameters()).device
     shapes = [list(p.shape) for name, p in field.named_parameters() if "net" in name]
     return {"cpu": cpu_model(), "flags": cpu_flags(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-            "device": str(dev), "mlp_shapes": shapes, "n": n}
+            "device": str(dev), "mlp_shapes": shapes, "n": n, "candidates": [f"{k}/{p}" for k, p in candidates],
+            "fused_build": MLP_EXT_NAME if any(k == "fused" for k, _ in candidates) else None}
 
 
 def _key(sig: dict) -> str:
@@ -410,7 +414,10 @@ def choose_mlp_kernel(
     if not hasattr(field, "mlp_kernel") or not hasattr(field, "mlp_precision"):
         raise TypeError(f"choose_mlp_kernel: {type(field).__name__} has no mlp_kernel / mlp_precision")
     cache_path = kernel_cache_path() if cache is None else cache
-    sig = _signature(field, n)
+    cands = list(candidates) if candidates is not None else kernel_candidates(field)
+    if ("eager", "float32") not in cands:
+        cands.insert(0, ("eager", "float32"))
+    sig = _signature(field, n, cands)
     key = _key(sig)
     if cache_path:
         hit = _read_cache(Path(cache_path)).get(key)
@@ -423,9 +430,6 @@ def choose_mlp_kernel(
             if announce is not None:
                 announce(f"MLP kernel: {choice.reason} (measured earlier on this machine: {cache_path})")
             return choice
-    cands = list(candidates) if candidates is not None else kernel_candidates(field)
-    if ("eager", "float32") not in cands:
-        cands.insert(0, ("eager", "float32"))
     if announce is not None:
         announce(f"measuring the MLP kernels ({', '.join(k + '/' + p for k, p in cands)}) on this machine; "
                  "a first compile takes ~30-40 s, the choice is cached")
