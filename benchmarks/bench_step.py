@@ -47,8 +47,8 @@ REGIONS = {"train.occupancy_update": "occupancy update", "render.positions": "po
            "render.density_pass": "density pass", "render.colour_pass": "colour pass",
            "train.backward": "backward", "train.optimizer": "optimizer"}
 GRID_BWD = ("_GridLookupCppBackward", "GridLookupBackward")
-MLP_BWD = ("CompiledFunctionBackward", "AddmmBackward0", "MmBackward0", "ReluBackward0", "ThresholdBackward0",
-           "aten::mm", "aten::addmm", "aten::threshold_backward", "ToCopyBackward0")
+MLP_BWD = ("_FusedMlpBackward", "CompiledFunctionBackward", "AddmmBackward0", "MmBackward0", "ReluBackward0",
+           "ThresholdBackward0", "aten::mm", "aten::addmm", "aten::threshold_backward", "ToCopyBackward0")
 
 
 class _Window:
