@@ -30,6 +30,31 @@ from codesign.runfolder import RunFolder
 from tests import data_factories as F
 
 
+def _torch_card(scene_folder: Path) -> str:
+    """The zoo's tinyseg in its torch form (``card_torch.toml``: the same weights as the ONNX ``zoo:tinyseg``),
+    copied into the scene folder; returns the scene-relative card path. Every process here loads the estimator,
+    and the torch card loads in ~0.05 s where the ONNX one imports onnx2torch and converts (~2 s a process)."""
+    import shutil
+
+    zoo = F.REPO / "estimators" / "tinyseg"
+    d = scene_folder / "tinyseg"
+    d.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(zoo / "card_torch.toml", d / "card.toml")
+    shutil.copyfile(zoo / "model.pt", d / "model.pt")
+    return "tinyseg/card.toml"
+
+
+def _beside(proc):
+    """Lower a process that runs beside the test's own kill-and-resume chain to nice 10: the chain (one process
+    after another, each waited for) keeps a core of its own, and the processes beside it take what is left
+    instead of slowing every step of the chain (the whole module is CPU-bound on a two-core machine)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, proc.pid, 10)
+    except OSError:  # already ended, or not allowed here: it just runs at the normal priority
+        pass
+    return proc
+
+
 def _temp_files(folder: Path) -> list[str]:
     """Leftovers of interrupted atomic writes (``.NAME.*.tmp``) and staging folders."""
     found = [p for p in folder.rglob("*") if p.name.endswith(".tmp") or p.name.endswith(".partial")]
@@ -230,10 +255,11 @@ STEPS = 150
 
 
 def _optimize_killed_and_resumed(tmp_path: Path, base: Path) -> None:
-    scene = F.write_scene(tmp_path / "scene", optimize={"steps": STEPS})
+    scene = F.write_scene(tmp_path / "scene", optimize={"steps": STEPS},
+                          estimator={"card": _torch_card(tmp_path / "scene")})
     out = tmp_path / "run"
     args = ["optimize", str(scene), "--out", str(out), "--base", str(base), "--no-crosscheck"]
-    proc = F.codesign_subprocess([*args, "--quiet"], cwd=tmp_path, background=True)
+    proc = _beside(F.codesign_subprocess([*args, "--quiet"], cwd=tmp_path, background=True))
     ckpt = out / "checkpoints" / "perturbation.pt"  # written every 10 co-design steps (or 20 s)
     _wait_for(proc, ckpt, timeout=240)
     _kill(proc)
@@ -241,9 +267,15 @@ def _optimize_killed_and_resumed(tmp_path: Path, base: Path) -> None:
     step_at_kill = int(torch.load(ckpt, map_location="cpu", weights_only=True)["step"])
     assert 1 <= step_at_kill < STEPS
 
-    res = F.codesign_subprocess([*args, "--resume"], cwd=tmp_path, timeout=300)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert f"resuming co-design at step {step_at_kill}/{STEPS}" in res.stderr
+    res = _beside(F.codesign_subprocess([*args, "--resume"], cwd=tmp_path, background=True, text=True))
+    try:
+        _, err = res.communicate(timeout=300)
+    finally:
+        if res.poll() is None:
+            res.kill()
+            res.communicate()
+    assert res.returncode == 0, err[-3000:]
+    assert f"resuming co-design at step {step_at_kill}/{STEPS}" in err
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
     m = json.loads((out / "metrics.json").read_text())
     assert m["optimize"]["steps"] == STEPS
@@ -359,13 +391,14 @@ def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path, kill
     kills = [k for k in _KILLS if mitsuba or k[0] != "crosscheck"]
     scene = F.write_scene(tmp_path / "scene", train={"max_seconds": 0.0, "steps": 50}, frames={"per_background": 3},
                           optimize={"steps": 60, "lambdas": [0.0, 0.1, 0.3]},
-                          crosscheck={"enabled": mitsuba, "spp": 16, "max_frames": 2})
+                          crosscheck={"enabled": mitsuba, "spp": 16, "max_frames": 2},
+                          estimator={"card": _torch_card(tmp_path / "scene")})
     args = ["optimize", str(scene), "--sweep"]
     # The unbroken run, whose metrics the resumed run must end with, runs beside the killed ones (its own folder,
-    # its own process; a machine's second core is otherwise idle here).
+    # its own process, at nice 10; a machine's second core is otherwise idle here).
     with open(tmp_path / "unbroken.txt", "wb") as unbroken_log:
-        unbroken = F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path,
-                                         background=True, stdout=unbroken_log, stderr=unbroken_log)
+        unbroken = _beside(F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path,
+                                                 background=True, stdout=unbroken_log, stderr=unbroken_log))
     try:
         _kill_inside_each_stage_and_resume(tmp_path, args, kills)
     except BaseException:
