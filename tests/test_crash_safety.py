@@ -45,9 +45,9 @@ def _torch_card(scene_folder: Path) -> str:
 
 
 def _beside(proc):
-    """Lower a process that runs beside the test's own kill-and-resume chain to nice 10: the chain (one process
-    after another, each waited for) keeps a core of its own, and the processes beside it take what is left
-    instead of slowing every step of the chain (the whole module is CPU-bound on a two-core machine)."""
+    """Lower the single-kill optimize scenario's processes (run beside the kill-inside-each-stage test, waited for
+    only by a later test) to nice 10: the chain of kills and resumes and its unbroken reference run, which the
+    test in the foreground waits for, keep the cores first (the module is CPU-bound on a two-core machine)."""
     try:
         os.setpriority(os.PRIO_PROCESS, proc.pid, 10)
     except OSError:  # already ended, or not allowed here: it just runs at the normal priority
@@ -395,10 +395,10 @@ def test_optimize_killed_inside_each_stage_redoes_only_that_stage(tmp_path, kill
                           estimator={"card": _torch_card(tmp_path / "scene")})
     args = ["optimize", str(scene), "--sweep"]
     # The unbroken run, whose metrics the resumed run must end with, runs beside the killed ones (its own folder,
-    # its own process, at nice 10; a machine's second core is otherwise idle here).
+    # its own process; a machine's second core is otherwise idle here).
     with open(tmp_path / "unbroken.txt", "wb") as unbroken_log:
-        unbroken = _beside(F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path,
-                                                 background=True, stdout=unbroken_log, stderr=unbroken_log))
+        unbroken = F.codesign_subprocess([*args, "--out", str(tmp_path / "unbroken"), "--quiet"], cwd=tmp_path,
+                                         background=True, stdout=unbroken_log, stderr=unbroken_log)
     try:
         _kill_inside_each_stage_and_resume(tmp_path, args, kills)
     except BaseException:
