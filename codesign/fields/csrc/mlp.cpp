@@ -69,16 +69,34 @@ inline vec splat(const float* p) {
 inline int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
 inline int64_t pad4(int64_t n) { return (n + 3) / 4 * 4; }
 
-template <int NB, int R, bool BIAS, bool RELU>
+// What a tile does as it stores C: nothing more; add a bias row; add a bias row and apply ReLU; keep C only where
+// a mask matrix (the ReLU's output, laid out as C) is positive: the ReLU's backward.
+enum Epilogue { kPlain, kBias, kBiasRelu, kMask };
+
+inline vec keep_positive(vec v, vec m) {
+#if defined(__AVX512F__)
+  const __m512 z = _mm512_setzero_ps();
+  return reinterpret_cast<vec>(_mm512_maskz_mov_ps(_mm512_cmp_ps_mask(reinterpret_cast<__m512>(m), z, _CMP_GT_OQ),
+                                                   reinterpret_cast<__m512>(v)));
+#elif defined(__AVX__)
+  const __m256 keep = _mm256_cmp_ps(reinterpret_cast<__m256>(m), _mm256_setzero_ps(), _CMP_GT_OQ);
+  return reinterpret_cast<vec>(_mm256_and_ps(reinterpret_cast<__m256>(v), keep));
+#else
+  return reinterpret_cast<vec>(_mm_and_ps(reinterpret_cast<__m128>(v), _mm_cmpgt_ps(reinterpret_cast<__m128>(m),
+                                                                                    _mm_setzero_ps())));
+#endif
+}
+
+template <int NB, int R, int E>
 inline void tile(const float* A, int64_t ai, int64_t ak, int64_t K, const float* B, int64_t ldb, float* C,
-                 int64_t ldc, const float* bias) {
+                 int64_t ldc, const float* aux) {
   // The fixed loops are unrolled first (#pragma GCC unroll), so that the accumulators become registers: left
   // as an array, GCC kept a copy of each in memory, stored on every k without AVX-512 (a store-bound loop).
   vec acc[R][NB];
 #pragma GCC unroll 8
   for (int r = 0; r < R; ++r) {
 #pragma GCC unroll 4
-    for (int j = 0; j < NB; ++j) acc[r][j] = BIAS ? load(bias + kW * j) : vec{};
+    for (int j = 0; j < NB; ++j) acc[r][j] = E == kBias || E == kBiasRelu ? load(aux + kW * j) : vec{};
   }
   for (int64_t k = 0; k < K; ++k) {
     vec b[NB];
@@ -94,47 +112,52 @@ inline void tile(const float* A, int64_t ai, int64_t ak, int64_t K, const float*
 #pragma GCC unroll 8
   for (int r = 0; r < R; ++r) {
 #pragma GCC unroll 4
-    for (int j = 0; j < NB; ++j) store(C + r * ldc + kW * j, RELU ? relu(acc[r][j]) : acc[r][j]);
-  }
-}
-
-template <int NB, bool BIAS, bool RELU>
-void rows_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, float* C,
-           int64_t ldc, const float* bias) {
-  // Tiles of 6 rows where 6 x NB accumulators fit the registers (fewer loads per FMA), then 4 and 2; one column
-  // block alone: 8 rows, or its few accumulators could not hide the FMA latency.
-  constexpr int kBig = NB == 1 ? 8 : (6 * NB + NB + 1 <= kRegs ? 6 : 4);
-  int64_t i = 0;
-  for (; i + kBig <= I; i += kBig) tile<NB, kBig, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
-  for (; i + 4 <= I; i += 4) tile<NB, 4, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
-  for (; i < I; i += 2) tile<NB, 2, BIAS, RELU>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, bias);
-}
-
-template <bool BIAS, bool RELU>
-void gemm_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
-           float* C, int64_t ldc, const float* bias) {
-  for (int64_t c = 0; c < N; c += kW * kMaxBlocks) {
-    const int nb = static_cast<int>(std::min<int64_t>(kMaxBlocks, (N - c) / kW));
-    const float* bi = BIAS ? bias + c : nullptr;
-    switch (nb) {
-      case 4: rows_<4, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
-      case 3: rows_<3, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
-      case 2: rows_<2, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
-      default: rows_<1, BIAS, RELU>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, bi); break;
+    for (int j = 0; j < NB; ++j) {
+      vec v = acc[r][j];
+      if (E == kBiasRelu) v = relu(v);
+      if (E == kMask) v = keep_positive(v, load(aux + r * ldc + kW * j));
+      store(C + r * ldc + kW * j, v);
     }
   }
 }
 
-// C[0:I, 0:N] = (bias +) A(0:I, 0:K) B[0:K, 0:N] (then ReLU), A(i, k) = A[i * ai + k * ak]; I % 2 == 0,
-// N % 16 == 0.
+template <int NB, int E>
+void rows_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, float* C,
+           int64_t ldc, const float* aux) {
+  // Tiles of 6 rows where 6 x NB accumulators fit the registers (fewer loads per FMA), then 4 and 2; one column
+  // block alone: 8 rows, or its few accumulators could not hide the FMA latency.
+  constexpr int kBig = NB == 1 ? 8 : (6 * NB + NB + 1 <= kRegs ? 6 : 4);
+  auto at = [&](int64_t i) { return E == kMask ? aux + i * ldc : aux; };  // a mask has rows, a bias does not
+  int64_t i = 0;
+  for (; i + kBig <= I; i += kBig) tile<NB, kBig, E>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, at(i));
+  for (; i + 4 <= I; i += 4) tile<NB, 4, E>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, at(i));
+  for (; i < I; i += 2) tile<NB, 2, E>(A + i * ai, ai, ak, K, B, ldb, C + i * ldc, ldc, at(i));
+}
+
+template <int E>
+void gemm_(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
+           float* C, int64_t ldc, const float* aux) {
+  for (int64_t c = 0; c < N; c += kW * kMaxBlocks) {
+    const int nb = static_cast<int>(std::min<int64_t>(kMaxBlocks, (N - c) / kW));
+    const float* ac = E == kPlain ? nullptr : aux + c;
+    switch (nb) {
+      case 4: rows_<4, E>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, ac); break;
+      case 3: rows_<3, E>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, ac); break;
+      case 2: rows_<2, E>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, ac); break;
+      default: rows_<1, E>(A, ai, ak, I, K, B + c, ldb, C + c, ldc, ac); break;
+    }
+  }
+}
+
+// C[0:I, 0:N] = A(0:I, 0:K) B[0:K, 0:N] with the epilogue (aux: the bias row, or the mask laid out as C),
+// A(i, k) = A[i * ai + k * ak]; I % 2 == 0, N % 16 == 0.
 void gemm(const float* A, int64_t ai, int64_t ak, int64_t I, int64_t K, const float* B, int64_t ldb, int64_t N,
-          float* C, int64_t ldc, const float* bias = nullptr, bool relu = false) {
-  if (bias == nullptr) {
-    gemm_<false, false>(A, ai, ak, I, K, B, ldb, N, C, ldc, nullptr);
-  } else if (relu) {
-    gemm_<true, true>(A, ai, ak, I, K, B, ldb, N, C, ldc, bias);
-  } else {
-    gemm_<true, false>(A, ai, ak, I, K, B, ldb, N, C, ldc, bias);
+          float* C, int64_t ldc, Epilogue e = kPlain, const float* aux = nullptr) {
+  switch (e) {
+    case kBias: gemm_<kBias>(A, ai, ak, I, K, B, ldb, N, C, ldc, aux); break;
+    case kBiasRelu: gemm_<kBiasRelu>(A, ai, ak, I, K, B, ldb, N, C, ldc, aux); break;
+    case kMask: gemm_<kMask>(A, ai, ak, I, K, B, ldb, N, C, ldc, aux); break;
+    default: gemm_<kPlain>(A, ai, ak, I, K, B, ldb, N, C, ldc, nullptr); break;
   }
 }
 
@@ -272,11 +295,16 @@ void forward_chunk(const Net& net, const Input& in, int64_t r0, int64_t n, std::
   gather_in(in, r0, n, act[0].data(), net.pdim[0]);
   for (int64_t l = 1; l <= last; ++l) {
     gemm(act[l - 1].data(), net.pdim[l - 1], 1, rows, net.dim[l - 1], net.wt[l - 1].data(), net.pdim[l], net.pdim[l],
-         act[l].data(), net.pdim[l], net.b[l - 1].data(), l < L);
+         act[l].data(), net.pdim[l], l < L ? kBiasRelu : kBias, net.b[l - 1].data());
   }
 }
 
 inline float sigmoid(float v) { return 1.f / (1.f + std::exp(-v)); }
+
+// sum[k] += part[k] (float into double), k < n: one contiguous, vectorisable loop.
+inline void accumulate(double* __restrict sum, const float* __restrict part, int64_t n) {
+  for (int64_t k = 0; k < n; ++k) sum[k] += part[k];
+}
 
 }  // namespace
 
@@ -352,11 +380,11 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
     auto g = buffers(net);
     std::vector<std::vector<float>> cw(L), cb(L);  // one chunk's weight and bias gradients
     std::vector<std::vector<double>> tw(L), tb(L);  // this thread's sums of them
-    for (int64_t l = 0; l < L; ++l) {
+    for (int64_t l = 0; l < L; ++l) {  // laid out as the chunk's: (pad4(d_l), pd_{l-1}) and (pd_l)
       cw[l].resize(pad4(net.dim[l + 1]) * net.pdim[l]);
       cb[l].resize(net.pdim[l + 1]);
-      tw[l].assign(net.dim[l + 1] * net.dim[l], 0.0);
-      tb[l].assign(net.dim[l + 1], 0.0);
+      tw[l].assign(cw[l].size(), 0.0);
+      tb[l].assign(cb[l].size(), 0.0);
     }
     for (int64_t c = c0; c < c1; ++c) {
       const int64_t r0 = c * kChunk, n = std::min(kChunk, N - r0), rows = pad4(n);
@@ -380,25 +408,23 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
         float* cwl = cw[l - 1].data();
         float* cbl = cb[l - 1].data();
         gemm(gl, 1, pout, pad4(net.dim[l]), rows, a, pin, pin, cwl, pin);
-        std::memcpy(cbl, gl, sizeof(float) * pout);
-        for (int64_t r = 1; r < rows; ++r) {
-          for (int64_t j = 0; j < pout; j += kW) store(cbl + j, load(cbl + j) + load(gl + r * pout + j));
+        for (int64_t j = 0; j < pout; j += kW) {  // in registers: a sum through memory waits on each store
+          vec s0{}, s1{}, s2{}, s3{};
+          for (int64_t r = 0; r < rows; r += 4) {  // rows % 4 == 0
+            s0 += load(gl + r * pout + j);
+            s1 += load(gl + (r + 1) * pout + j);
+            s2 += load(gl + (r + 2) * pout + j);
+            s3 += load(gl + (r + 3) * pout + j);
+          }
+          store(cbl + j, (s0 + s1) + (s2 + s3));
         }
-        double* twl = tw[l - 1].data();
-        for (int64_t o = 0; o < net.dim[l]; ++o) {
-          for (int64_t k = 0; k < net.dim[l - 1]; ++k) twl[o * net.dim[l - 1] + k] += cwl[o * pin + k];
-          tb[l - 1][o] += cbl[o];
-        }
+        accumulate(tw[l - 1].data(), cwl, static_cast<int64_t>(cw[l - 1].size()));
+        accumulate(tb[l - 1].data(), cbl, pout);
         if (l == 1 && !need_x) break;
         // g_{l-1} = g_l W_l, times the ReLU's mask below the first layer
         float* gp = g[l - 1].data();
-        gemm(gl, pout, 1, rows, net.dim[l], net.w[l - 1].data(), pin, pin, gp, pin);
-        if (l > 1) {
-          for (int64_t k = 0; k < rows * pin; k += kW) {
-            const vec m = load(a + k);
-            store(gp + k, m > vec{} ? load(gp + k) : vec{});
-          }
-        } else {
+        gemm(gl, pout, 1, rows, net.dim[l], net.w[l - 1].data(), pin, pin, gp, pin, l > 1 ? kMask : kPlain, a);
+        if (l == 1) {
           int64_t col = 0;
           for (size_t p = 0; p < parts.size(); ++p) {
             if (need_parts[p]) {
@@ -414,8 +440,11 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
     }
     std::lock_guard<std::mutex> hold(sum_lock);
     for (int64_t l = 0; l < L; ++l) {
-      for (size_t k = 0; k < gw[l].size(); ++k) gw[l][k] += tw[l][k];
-      for (size_t k = 0; k < gb[l].size(); ++k) gb[l][k] += tb[l][k];
+      const int64_t din = net.dim[l], pin = net.pdim[l];
+      for (int64_t o = 0; o < net.dim[l + 1]; ++o) {
+        for (int64_t k = 0; k < din; ++k) gw[l][o * din + k] += tw[l][o * pin + k];
+        gb[l][o] += tb[l][o];
+      }
     }
   });
   std::vector<torch::Tensor> out = gparts;
