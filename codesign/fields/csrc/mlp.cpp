@@ -4,16 +4,18 @@
 // Why: the layers are 64 wide. Eager PyTorch runs one GEMM per layer over the whole batch and sends every
 // (N, 64) activation through memory several more times (bias, ReLU, its mask, the bias gradient). Here the
 // batch goes through in chunks of kChunk rows: a chunk's activations stay in L1/L2 from one layer to the next,
-// bias and ReLU are applied as each output block is stored, and the weight gradients are summed per chunk
-// (float32) and over chunks and threads (double).
+// bias, ReLU (and its backward mask) are applied as each output tile is stored, and the weight gradients are
+// summed per chunk (float32) and over chunks and threads (double). The colour head's input (its parts and the
+// directions' spherical harmonics) is assembled per chunk, and its sigmoid applied there.
 //
 // Layout: every activation is a row-major (rows, width padded to 16) buffer whose padding columns are zero;
 // weights are kept as W (out, in_padded) for the backward pass and W^T (in, out_padded) for the forward pass.
 // The backward pass runs each chunk's forward pass again (in cache) instead of keeping activations.
 //
-// One register-blocked micro-kernel does all three products: C[i, :] = (bias +) sum_k A(i, k) B[k, :] over
-// 4 rows i at a time and up to 64 columns (AVX-512: 16 accumulators of 16 floats; without AVX-512, 16 columns
-// at a time so the accumulators still fit the 16 AVX registers). Built with -march=native, once per CPU.
+// One register-blocked micro-kernel does all three products: C[i, :] = sum_k A(i, k) B[k, :] over 6 rows i at
+// a time and up to 64 columns (AVX-512: 24 accumulators of 16 floats; without AVX-512, 16 columns at a time so
+// the accumulators still fit the 16 AVX registers), with an epilogue as it stores C: bias, bias and ReLU, or
+// the ReLU's backward mask. Built with -march=native, once per CPU (the build is keyed by the CPU).
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -30,7 +32,7 @@
 namespace {
 
 // One machine vector of floats: 16 with AVX-512, 8 with AVX/AVX2 (a wider GCC vector type than the registers
-// ran ten times slower there: it spills). Activations are padded to 16 columns either way.
+// spilled its accumulators there). Activations are padded to 16 columns either way.
 // kMaxBlocks: column blocks (of kW floats) per register tile, so that the accumulators of a tile of 6 rows, a
 // row of B and a broadcast fit the kRegs vector registers.
 #if defined(__AVX512F__)
@@ -46,8 +48,7 @@ constexpr int64_t kChunk = 128;  // rows per chunk: a chunk's activations stay i
 typedef float vec_u __attribute__((vector_size(4 * kW), aligned(4), may_alias));  // unaligned access
 inline vec load(const float* p) { return *reinterpret_cast<const vec_u*>(p); }
 inline void store(float* p, vec v) { *reinterpret_cast<vec_u*>(p) = v; }
-// *p in every lane, as a broadcast straight from memory (a load-port uop): GCC's own lowering of a scalar
-// splat loads it and shuffles it on port 5, which the second FMA unit shares (-15 % on the GEMMs).
+// max(v, 0), by an instruction (a vector ternary made GCC spill without AVX-512).
 inline vec relu(vec v) {
 #if defined(__AVX512F__)
   return reinterpret_cast<vec>(_mm512_max_ps(reinterpret_cast<__m512>(v), _mm512_setzero_ps()));
@@ -57,6 +58,8 @@ inline vec relu(vec v) {
   return reinterpret_cast<vec>(_mm_max_ps(reinterpret_cast<__m128>(v), _mm_setzero_ps()));
 #endif
 }
+// *p in every lane, as a broadcast straight from memory (a load-port uop): GCC's own lowering of a scalar
+// splat loads it and shuffles it on port 5, which the second FMA unit shares.
 inline vec splat(const float* p) {
 #if defined(__AVX512F__)
   return reinterpret_cast<vec>(_mm512_set1_ps(*p));
