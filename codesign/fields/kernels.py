@@ -14,10 +14,12 @@ and whether each pays depends on the CPU:
   processes load it in seconds).
 * ``kernel="fused"`` (float32, CPU): the C++ kernel of ``csrc/mlp.cpp``, built for this CPU
   (``-march=native``). It runs each head's layers, forward and backward, over chunks of 128 rows whose
-  activations stay in cache, with bias and ReLU applied as each output tile is stored and the weight
-  gradients summed per thread; the backward pass runs each chunk's forward again rather than keeping
-  activations. One GEMM per layer over the whole batch, as eager PyTorch runs it, sends every ``(N, 64)``
-  activation through memory several times instead. Where the kernel cannot be built it is not a candidate.
+  activations stay in cache, with bias, ReLU (and its backward mask) and the colour head's sigmoid applied as
+  each output tile is stored, the colour head's input (its parts, the SH of the directions) assembled per
+  chunk, and the weight gradients summed per thread; the backward pass runs each chunk's forward again
+  rather than keeping activations. One GEMM per layer over the whole batch, as eager PyTorch runs it, sends
+  every ``(N, 64)`` activation through memory several times instead. Where the kernel cannot be built it is
+  not a candidate.
 
 :func:`choose_mlp_kernel` times each candidate that this machine can run on the field's own MLP heads (forward
 and backward of density and colour, round-robin so load changes hit all alike). It checks each candidate's
@@ -47,8 +49,8 @@ from torch.autograd.function import once_differentiable
 from codesign.errors import first_line
 from codesign.fields.encoding import real_sh
 
-__all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel", "fused_available",
-           "has_bf16_units", "kernel_cache_path", "warm_up", "kernel_candidates"]
+__all__ = ["MlpKernel", "MlpPrecision", "KernelChoice", "mlp_head", "colour_head", "choose_mlp_kernel",
+           "fused_available", "has_bf16_units", "kernel_cache_path", "warm_up", "kernel_candidates"]
 
 MlpKernel = Literal["eager", "compiled", "fused"]
 MlpPrecision = Literal["float32", "bfloat16"]

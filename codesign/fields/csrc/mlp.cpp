@@ -322,7 +322,8 @@ std::vector<torch::Tensor> mlp_forward(std::vector<torch::Tensor> parts, torch::
   TORCH_CHECK(!parts.empty(), "mlp: no input");
   const int64_t N = parts[0].size(0), L = net.layers(), dout = net.dim[L], pout = net.pdim[L];
   const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
-  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
+  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ",
+              net.dim[0]);
   if (out_widths.empty()) out_widths.push_back(dout);
   int64_t total = 0;
   for (auto w : out_widths) total += w;
@@ -355,7 +356,8 @@ std::vector<torch::Tensor> mlp_forward(std::vector<torch::Tensor> parts, torch::
 // need_parts[i], then dW_1, db_1, ..., dW_L, db_L). Each chunk's forward pass is run again here, in cache,
 // rather than kept from mlp_forward: keeping the hidden layers' outputs means writing and reading (N, 64)
 // floats per layer through memory, which cost more.
-std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::vector<torch::Tensor> parts, torch::Tensor dirs,
+std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::vector<torch::Tensor> parts,
+                                        torch::Tensor dirs,
                                         torch::Tensor sh_consts, int64_t sh_degree, std::vector<torch::Tensor> weights,
                                         std::vector<torch::Tensor> biases, bool out_sigmoid,
                                         std::vector<bool> need_parts) {
@@ -363,7 +365,8 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
   TORCH_CHECK(!parts.empty() && need_parts.size() == parts.size(), "mlp: one need flag per input");
   const int64_t L = net.layers(), N = parts[0].size(0);
   const Input in = input_of(parts, dirs, sh_consts, sh_degree, N);
-  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ", net.dim[0]);
+  TORCH_CHECK(in.cols() == net.dim[0], "mlp: the input has ", in.cols(), " columns, the first layer takes ",
+              net.dim[0]);
   const Input gin = input_of(grad_y, torch::Tensor(), torch::Tensor(), 0, N);  // the output blocks' gradients
   TORCH_CHECK(gin.cols() == net.dim[L], "mlp: the output gradients have ", gin.cols(), " columns, not ", net.dim[L]);
   bool need_x = false;
