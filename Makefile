@@ -18,9 +18,12 @@ $(STAMP): pyproject.toml
 
 venv: sysdeps $(STAMP)
 
-# The suite is many small tensors: one OpenMP thread avoids spin-wait overhead (2-4x faster here).
+# The suite is many small tensors: one OpenMP thread avoids spin-wait overhead (2-4x faster here). With one
+# thread per test, test files run in parallel instead, one worker per core up to 4 (pytest-xdist, a file per
+# worker so module fixtures stay shared); TEST_WORKERS=0 runs them in this process, one after another.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
 test: venv
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -p no:cacheprovider tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile tests
 
 demo: venv
 	$(VENV)/bin/codesign optimize scenes/default.toml --out $(DEMO_OUT)
