@@ -168,3 +168,18 @@ def test_a_cached_choice_is_measured_again_when_the_candidates_change(tmp_path):
     wider = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache,
                                       candidates=[("eager", "float32"), ("fused", "float32")])
     assert not wider.cached and "fused/float32" in wider.ms
+
+
+def test_fused_passes_non_finite_inputs_through_as_eager_does():
+    """A NaN or inf feature must not be hidden by the kernel's ReLU (a silently zeroed NaN would let a broken
+    training look healthy): the rows that hold one come out as eager gives them, the others are untouched."""
+    net = _net((8, 32, 32, 4), 0)
+    x = torch.randn(50, 8)
+    x[3, 2] = float("nan")
+    x[7, 0] = float("inf")
+    with torch.no_grad():
+        eager = kernels.mlp_head(net, x, kernel="eager", precision="float32", training=False)
+        fused = kernels.mlp_head(net, x, kernel="fused", precision="float32", training=False)
+    assert torch.equal(torch.isnan(fused), torch.isnan(eager)) and torch.isnan(fused[3]).all()
+    ok = torch.isfinite(eager).all(dim=1)
+    torch.testing.assert_close(fused[ok], eager[ok], rtol=1e-4, atol=1e-5)

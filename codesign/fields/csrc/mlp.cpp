@@ -48,14 +48,15 @@ constexpr int64_t kChunk = 128;  // rows per chunk: a chunk's activations stay i
 typedef float vec_u __attribute__((vector_size(4 * kW), aligned(4), may_alias));  // unaligned access
 inline vec load(const float* p) { return *reinterpret_cast<const vec_u*>(p); }
 inline void store(float* p, vec v) { *reinterpret_cast<vec_u*>(p) = v; }
-// max(v, 0), by an instruction (a vector ternary made GCC spill without AVX-512).
+// max(0, v), by an instruction (a vector ternary made GCC spill without AVX-512). maxps returns its second
+// operand when either is NaN, so a NaN passes through as it does through torch.relu.
 inline vec relu(vec v) {
 #if defined(__AVX512F__)
-  return reinterpret_cast<vec>(_mm512_max_ps(reinterpret_cast<__m512>(v), _mm512_setzero_ps()));
+  return reinterpret_cast<vec>(_mm512_max_ps(_mm512_setzero_ps(), reinterpret_cast<__m512>(v)));
 #elif defined(__AVX__)
-  return reinterpret_cast<vec>(_mm256_max_ps(reinterpret_cast<__m256>(v), _mm256_setzero_ps()));
+  return reinterpret_cast<vec>(_mm256_max_ps(_mm256_setzero_ps(), reinterpret_cast<__m256>(v)));
 #else
-  return reinterpret_cast<vec>(_mm_max_ps(reinterpret_cast<__m128>(v), _mm_setzero_ps()));
+  return reinterpret_cast<vec>(_mm_max_ps(_mm_setzero_ps(), reinterpret_cast<__m128>(v)));
 #endif
 }
 // *p in every lane, as a broadcast straight from memory (a load-port uop): GCC's own lowering of a scalar
