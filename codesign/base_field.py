@@ -276,6 +276,16 @@ SHORT_TRAINING_S = 60.0
 SHORT_TRAINING_STEPS = 1000
 
 
+def _load_mlp_kernel(field: nn.Module, kernel: str, precision: str, announce) -> None:
+    """Build (or find) the fused MLP kernel now, saying so, where training may use it (float32 on CPU): a machine
+    that has not run ``make`` compiles it here (~30 s), before the training budget starts, not silently in it."""
+    on_cpu = next(field.parameters()).device.type == "cpu"
+    if on_cpu and kernel in ("auto", "fused") and precision != "bfloat16":
+        from codesign.fields._ext import load_mlp_ext
+
+        load_mlp_ext(announce=announce)
+
+
 def choose_training_kernel(field: nn.Module, tc: TrainCfg, announce=None):
     """Set the fast field's MLP kernel and precision for training from ``[train]`` ``mlp_kernel`` / ``mlp_precision``.
 
@@ -294,7 +304,10 @@ def choose_training_kernel(field: nn.Module, tc: TrainCfg, announce=None):
         choice = KernelChoice("eager" if kernel == "auto" else kernel, "float32" if precision == "auto" else precision,
                               f"auto: a training under {SHORT_TRAINING_S:.0f} s is not worth measuring")
     else:
+        _load_mlp_kernel(field, kernel, precision, announce)
         return choose_mlp_kernel(field, candidates=kernel_candidates(field, kernel, precision), announce=announce)
+    if choice.kernel == "fused":
+        _load_mlp_kernel(field, "fused", choice.precision, announce)
     field.mlp_kernel, field.mlp_precision = choice.kernel, choice.precision
     if choice.kernel == "compiled":
         warm_up(field)

@@ -237,8 +237,8 @@ class TrainCfg:
     """Fast field: how its MLPs run while training: ``eager`` PyTorch, ``compiled`` (``torch.compile``, forward and
     backward fused around the GEMMs), ``fused`` (a C++ kernel built for this CPU that runs each MLP's layers,
     forward and backward, over cache-sized chunks of samples; float32 only), or ``auto``: whichever measures
-    fastest on this machine and agrees with
-    eager float32 (:func:`codesign.fields.kernels.choose_mlp_kernel`; measured once per machine and cached).
+    fastest on this machine and agrees with eager float32 (:func:`codesign.fields.kernels.choose_mlp_kernel`;
+    measured once per machine and cached).
     A budget under 60 s or under 1000 steps uses eager float32 without measuring. Evaluation is float32."""
     mlp_precision: Literal["auto", "float32", "bfloat16"] = "auto"
     """Fast field: the MLPs' GEMMs while training in ``float32`` or ``bfloat16`` (fast on CPUs with AVX512-BF16 or

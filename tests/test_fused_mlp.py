@@ -183,3 +183,37 @@ def test_fused_passes_non_finite_inputs_through_as_eager_does():
     assert torch.equal(torch.isnan(fused), torch.isnan(eager)) and torch.isnan(fused[3]).all()
     ok = torch.isfinite(eager).all(dim=1)
     torch.testing.assert_close(fused[ok], eager[ok], rtol=1e-4, atol=1e-5)
+
+
+def test_fused_gradients_are_the_same_run_after_run(monkeypatch):
+    """Training at a fixed seed and thread count is reproducible: the threads' weight-gradient sums are added in
+    a fixed order, not in the order the threads finish."""
+    net = _net((16, 64, 16), 3)
+    gen = torch.Generator().manual_seed(0)
+    x, gy = torch.randn(40_000, 16, generator=gen), torch.randn(40_000, 16, generator=gen)
+    old = torch.get_num_threads()
+    torch.set_num_threads(4)  # more tasks than two: two double sums add up alike in either order
+    try:
+        runs = [_grads(net, x, gy, "fused") for _ in range(4)]
+    finally:
+        torch.set_num_threads(old)
+    for other in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
+
+
+def test_training_says_when_it_builds_the_fused_kernel(monkeypatch):
+    """A machine that has not run ``make`` builds the kernel before the budget, with a line saying so."""
+    from codesign import base_field
+    from codesign.config import TrainCfg
+    from codesign.fields import _ext
+    from codesign.fields.grid import GridField
+
+    seen = []
+    monkeypatch.setattr(_ext, "load_mlp_ext", lambda announce=None: seen.append(announce is not None))
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8)
+    base_field.choose_training_kernel(field, TrainCfg(max_seconds=5.0, mlp_kernel="fused", mlp_precision="float32"),
+                                      announce=print)
+    assert seen == [True]
+    seen.clear()
+    base_field.choose_training_kernel(field, TrainCfg(max_seconds=5.0), announce=print)  # short: eager, no build
+    assert seen == []

@@ -136,8 +136,9 @@ class CapturePosesStage(Stage):
         # fraction of it (unscaled, it biases exact poses on small images).
         shrink = min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX)
         stages = [replace(st, blur_px=st.blur_px * shrink) for st in default_stages(steps, pose_lr=tc.refine_poses_lr, field_lr=tc.lr or 1e-2)]
+        batch_rays, n_samples = tc.rays(model.kind == "whole")
         train_joint(field, train_set, refiner, stages, c2f=True,
-                    **dict(zip(("batch_rays", "n_samples"), tc.rays(model.kind == "whole"))), seed=cfg.scene.seed,
+                    batch_rays=batch_rays, n_samples=n_samples, seed=cfg.scene.seed,
                     random_background=tc.random_background, progress=not self.quiet)
         refined = refiner.corrected_poses().detach().to(torch.float32)
         refined[:, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0])

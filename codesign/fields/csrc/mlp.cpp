@@ -5,7 +5,7 @@
 // (N, 64) activation through memory several more times (bias, ReLU, its mask, the bias gradient). Here the
 // batch goes through in chunks of kChunk rows: a chunk's activations stay in L1/L2 from one layer to the next,
 // bias, ReLU (and its backward mask) are applied as each output tile is stored, and the weight gradients are
-// summed per chunk (float32) and over chunks and threads (double). The colour head's input (its parts and the
+// summed per chunk (float32) and over chunks and threads (double, in a fixed order). The colour head's input (its parts and the
 // directions' spherical harmonics) is assembled per chunk, and its sigmoid applied there.
 //
 // Layout: every activation is a row-major (rows, width padded to 16) buffer whose padding columns are zero;
@@ -358,8 +358,8 @@ std::vector<torch::Tensor> mlp_forward(std::vector<torch::Tensor> parts, torch::
 // rather than kept from mlp_forward: keeping the hidden layers' outputs means writing and reading (N, 64)
 // floats per layer through memory, which cost more.
 std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::vector<torch::Tensor> parts,
-                                        torch::Tensor dirs,
-                                        torch::Tensor sh_consts, int64_t sh_degree, std::vector<torch::Tensor> weights,
+                                        torch::Tensor dirs, torch::Tensor sh_consts, int64_t sh_degree,
+                                        std::vector<torch::Tensor> weights,
                                         std::vector<torch::Tensor> biases, bool out_sigmoid,
                                         std::vector<bool> need_parts) {
   const Net net = pack(weights, biases);
@@ -376,11 +376,14 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
     need_x = need_x || need_parts[p];
     gparts.push_back(torch::empty({need_parts[p] ? N : 0, in.width[p]}, parts[0].options()));
   }
-  std::vector<std::vector<double>> gw(L), gb(L);  // summed over threads
+  std::vector<std::vector<double>> gw(L), gb(L);  // summed over the tasks
   for (int64_t l = 0; l < L; ++l) {
     gw[l].assign(net.dim[l + 1] * net.dim[l], 0.0);
     gb[l].assign(net.dim[l + 1], 0.0);
   }
+  // Each task's sums, keyed by its first chunk and added in that order afterwards: the same gradients run after
+  // run whichever thread finishes first.
+  std::vector<std::pair<int64_t, std::vector<std::vector<double>>>> task_w, task_b;
   std::mutex sum_lock;
   at::parallel_for(0, (N + kChunk - 1) / kChunk, 1, [&](int64_t c0, int64_t c1) {
     auto act = buffers(net);
@@ -411,7 +414,7 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
         const float* a = act[l - 1].data();  // the layer's input
         float* gl = g[l].data();
         // dW_l += g_l^T a_{l-1}; db_l += sum_rows g_l: per chunk in float32, summed over chunks in double (a
-        // float32 running sum over 10^5 rows would drift by ~1e-5 of the gradient)
+        // float32 running sum over 70k rows had drifted 20 times further from float64 than eager's GEMM)
         float* cwl = cw[l - 1].data();
         float* cbl = cb[l - 1].data();
         gemm(gl, 1, pout, pad4(net.dim[l]), rows, a, pin, pin, cwl, pin);
@@ -446,6 +449,14 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
       }
     }
     std::lock_guard<std::mutex> hold(sum_lock);
+    task_w.emplace_back(c0, std::move(tw));
+    task_b.emplace_back(c0, std::move(tb));
+  });
+  std::sort(task_w.begin(), task_w.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+  std::sort(task_b.begin(), task_b.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+  for (size_t t = 0; t < task_w.size(); ++t) {
+    const auto& tw = task_w[t].second;
+    const auto& tb = task_b[t].second;
     for (int64_t l = 0; l < L; ++l) {
       const int64_t din = net.dim[l], pin = net.pdim[l];
       for (int64_t o = 0; o < net.dim[l + 1]; ++o) {
@@ -453,7 +464,7 @@ std::vector<torch::Tensor> mlp_backward(std::vector<torch::Tensor> grad_y, std::
         gb[l][o] += tb[l][o];
       }
     }
-  });
+  }
   std::vector<torch::Tensor> out = gparts;
   for (int64_t l = 0; l < L; ++l) {
     auto w = torch::empty({net.dim[l + 1], net.dim[l]}, parts[0].options());
