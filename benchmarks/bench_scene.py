@@ -56,7 +56,7 @@ def _mesh(spec: str):
 
 def capture(args: argparse.Namespace) -> dict:
     """Render the photos, run photos2dataset, write masked/ and nomask/ under ``args.work``."""
-    from codesign.data.sfm import build_dataset, render_textured_room
+    from codesign.data.sfm import Room, build_dataset, render_textured_room
 
     mesh, mesh_name = _mesh(args.mesh)
     work = args.work
@@ -65,9 +65,9 @@ def capture(args: argparse.Namespace) -> dict:
         shutil.rmtree(photos)
     photos.mkdir(parents=True)
     t0 = time.perf_counter()
+    room = Room(half_size=args.room_half_size, table_height=args.table_height, table_half_size=args.table_half_size)
     ds = render_textured_room(mesh, count=args.count, resolution=(args.res, args.res), distance=args.distance,
-                              room_half_size=args.room_half_size, table_height=args.table_height,
-                              table_half_size=args.table_half_size, seed=args.seed)
+                              seed=args.seed, room=room)
     for name, img in zip(ds.names, ds.images.numpy()):
         Image.fromarray((img * 255.0).round().astype(np.uint8)).save(photos / name)
     t_render = time.perf_counter() - t0

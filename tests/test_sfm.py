@@ -47,10 +47,10 @@ def capture(tmp_path_factory):
         synth.offscreen_renderer(8, 8)
     except Exception as e:  # noqa: BLE001 - any GL/EGL failure means "cannot render here"
         pytest.skip(f"pyrender cannot create a headless (EGL) OpenGL context: {type(e).__name__}: {e}")
-    from codesign.data.sfm import render_textured_room
+    from codesign.data.sfm import Room, render_textured_room
 
     gt = render_textured_room(make_can(), count=N_VIEWS, resolution=(RES, RES), distance=DISTANCE,
-                              elevation_range=(20.0, 60.0), texture_size=384)
+                              elevation_range=(20.0, 60.0), room=Room(texture_size=384))
     root = tmp_path_factory.mktemp("sfm")
     photos, masks = root / "photos", root / "masks"
     photos.mkdir()

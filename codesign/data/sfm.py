@@ -5,7 +5,7 @@
 1. SIFT features on the CPU (``pycolmap.extract_features``), one camera shared by every image
    (``PINHOLE``: fx, fy, cx, cy; ``OPENCV``: plus k1, k2, p1, p2);
 2. matching: ``exhaustive`` (every pair; small sets) or ``sequential`` (each image against its next
-   ``overlap`` neighbours in name order; video frames), with geometric verification;
+   ``_OVERLAP`` (10) neighbours in name order; video frames), with geometric verification;
 3. incremental mapping (``pycolmap.incremental_mapping``); the reconstruction with the most registered
    images is kept.
 
@@ -31,8 +31,8 @@ from COLMAP's OpenCV world-to-camera ``[R | t]`` to OpenGL camera-to-world: ``c2
 -1, 1)``. COLMAP and we both put pixel centres at +0.5, so fx, fy, cx, cy carry over unchanged.
 
 Object points (for the aabb): with masks (given or automatic), the sparse points that project inside the
-mask in at least half the images that see them; without masks, the points within ``object_radius`` x (median
-camera distance) of the focus point. The aabb spans their 1st..99th percentiles per axis, padded by 10 % of
+mask in at least half the images that see them; without masks, the points within ``_OBJECT_RADIUS`` (0.25) x
+(median camera distance) of the focus point. The aabb spans their 1st..99th percentiles per axis, padded by 10 % of
 its largest side.
 
 Automatic masks (``auto_masks=True``): the points near the focus point (as above) projected into each view,
@@ -77,6 +77,7 @@ __all__ = [
     "Matcher",
     "CameraModel",
     "SfmSummary",
+    "Room",
     "build_dataset",
     "photos_to_dataset",
     "grabcut_mask",
@@ -99,6 +100,14 @@ _AABB_PAD = 0.1
 _AABB_PCT = (1.0, 99.0)
 # Dilation of the projected hull (fraction of the image diagonal-ish size max(h, w)) marked "probably object".
 _HULL_DILATE = 0.06
+# Sequential matching pairs each photo with this many next ones in name order.
+_OVERLAP = 10
+# Without masks, sparse points within this times the median camera distance of the focus point are the object's.
+_OBJECT_RADIUS = 0.25
+# SIFT works on photos downscaled to this longest side.
+_MAX_IMAGE_SIZE = 3200
+# COLMAP's random seed (RANSAC, mapper).
+_SEED = 0
 
 
 def _log(msg: str, verbose: bool) -> None:
@@ -344,16 +353,16 @@ def _check_modes(matcher: str, camera_model: str) -> None:
         raise InputError(f"camera model must be 'PINHOLE' or 'OPENCV', got {camera_model!r}")
 
 
-def _match(pycolmap, db: Path, matcher: Matcher, overlap: int, seed: int) -> None:
+def _match(pycolmap, db: Path, matcher: Matcher) -> None:
     device = pycolmap.Device.cpu
     verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = int(seed)
+    verification.ransac.random_seed = _SEED
     match matcher:
         case "exhaustive":
             pycolmap.match_exhaustive(db, verification_options=verification, device=device)
         case "sequential":
             pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = overlap
+            pairing.overlap = _OVERLAP
             pairing.loop_detection = False  # needs a vocabulary tree file, which is never downloaded
             pycolmap.match_sequential(db, pairing_options=pairing, verification_options=verification, device=device)
         case _:
@@ -369,10 +378,6 @@ def build_dataset(
     mask_dir: str | os.PathLike | None = None,
     auto_masks: bool = False,
     force: bool = False,
-    overlap: int = 10,
-    object_radius: float = 0.25,
-    max_image_size: int = 3200,
-    seed: int = 0,
     verbose: bool = True,
 ) -> SfmSummary:
     """Structure from motion on a folder of photos -> posed dataset folder; see the module doc for what is written.
@@ -380,14 +385,10 @@ def build_dataset(
     Args:
         images: folder of photos (``.png``/``.jpg``/``.jpeg``, one size; other files are ignored).
         out: dataset folder to create (must be absent or empty unless ``force``).
-        matcher: ``"exhaustive"`` or ``"sequential"`` (``overlap`` next images in name order).
+        matcher: ``"exhaustive"`` or ``"sequential"`` (the next ``_OVERLAP`` images in name order).
         camera_model: ``"PINHOLE"`` or ``"OPENCV"``, one camera shared by all photos.
         mask_dir: folder of object masks with the photos' file stems (white = object).
         auto_masks: estimate masks with :func:`grabcut_mask` (ignored when ``mask_dir`` is given).
-        object_radius: without masks, sparse points within this times the median camera distance of the focus
-            point are the object's.
-        max_image_size: SIFT works on photos downscaled to this longest side.
-        seed: COLMAP's random seed (RANSAC, mapper), so a run is repeatable.
         verbose: print stage lines to stderr (and progress bars).
 
     Raises:
@@ -420,13 +421,13 @@ def build_dataset(
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = camera_model
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size = int(max_image_size)
+        extraction.max_image_size = _MAX_IMAGE_SIZE
         pycolmap.extract_features(db, src, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
         seconds["features"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         _log(f"matching ({matcher}) ...", verbose)
-        _match(pycolmap, db, matcher, overlap, seed)
+        _match(pycolmap, db, matcher)
         seconds["matching"] = time.perf_counter() - t0
         with pycolmap.Database.open(db) as database:
             n_kp = [database.num_keypoints_for_image(im.image_id) for im in database.read_all_images()]
@@ -444,7 +445,7 @@ def build_dataset(
         t0 = time.perf_counter()
         _log("incremental mapping ...", verbose)
         options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = int(seed)
+        options.random_seed = _SEED
         options.min_model_size = _MIN_IMAGES
         sparse_all = tmp / "sparse_all"
         sparse_all.mkdir()
@@ -462,8 +463,7 @@ def build_dataset(
                 f"{len(names)} photos in {src}, {n_pairs} verified pairs, only {n_reg} registered; need >= {_MIN_IMAGES}"
             )
         t0 = time.perf_counter()
-        summary = _write(pycolmap, rec, src, names, staging, camera_model, masks_given, auto_masks, object_radius,
-                         size, verbose)
+        summary = _write(rec, src, names, staging, camera_model, masks_given, auto_masks, verbose)
         seconds["writing"] = time.perf_counter() - t0
         summary.update(n_images=len(names), n_verified_pairs=n_pairs, n_models=len(models))
         result = SfmSummary(transforms=out / "transforms.json", folder=out, seconds=seconds, **summary)
@@ -479,9 +479,8 @@ def build_dataset(
     return result
 
 
-def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_model: CameraModel,
-           masks_given: dict[str, Path] | None, auto_masks: bool, object_radius: float, size: tuple[int, int],
-           verbose: bool) -> dict[str, Any]:
+def _write(rec, src: Path, names: list[str], staging: Path, camera_model: CameraModel,
+           masks_given: dict[str, Path] | None, auto_masks: bool, verbose: bool) -> dict[str, Any]:
     """Convert the kept reconstruction and write the dataset into ``staging``; returns SfmSummary fields."""
     from tqdm import tqdm
 
@@ -489,6 +488,7 @@ def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_mod
         raise RuntimeError(f"COLMAP made {rec.num_cameras()} cameras although one shared camera was requested")
     cam = next(iter(rec.cameras.values()))
     cam_meta = _camera_dict(cam, camera_model)
+    size = (cam_meta["w"], cam_meta["h"])  # the shared camera's: the photos' (one size, checked)
     Kcv = np.array([[cam_meta["fl_x"], 0, cam_meta["cx"]], [0, cam_meta["fl_y"], cam_meta["cy"]], [0, 0, 1.0]])
     dist = (cam_meta["k1"], cam_meta["k2"], cam_meta["p1"], cam_meta["p2"])
     by_name = {img.name: img for img in rec.images.values() if img.has_pose}
@@ -513,7 +513,7 @@ def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_mod
 
     # Object points: inside the masks (given, or GrabCut from the points near the focus point) in >= half the
     # images that see them.
-    radius_pts = np.linalg.norm(xyz - focus, axis=1) <= object_radius * float(np.median(dists))
+    radius_pts = np.linalg.norm(xyz - focus, axis=1) <= _OBJECT_RADIUS * float(np.median(dists))
     masks: dict[str, np.ndarray] | None = None
     if masks_given is not None:
         masks = {n: _read_mask(masks_given[n], size) for n in registered}
@@ -542,8 +542,8 @@ def _write(pycolmap, rec, src: Path, names: list[str], staging: Path, camera_mod
     obj_pts = xyz[obj]
     if len(obj_pts) >= 4:
         lo, hi = np.percentile(obj_pts, _AABB_PCT[0], axis=0), np.percentile(obj_pts, _AABB_PCT[1], axis=0)
-    else:  # too few object points: a box around the focus point of the object_radius size
-        r = object_radius * float(np.median(dists))
+    else:  # too few object points: a box around the focus point of the _OBJECT_RADIUS size
+        r = _OBJECT_RADIUS * float(np.median(dists))
         lo, hi = focus - r, focus + r
     pad = _AABB_PAD * float(np.max(hi - lo))
     aabb = (np.stack([lo - pad, hi + pad]) - focus) * scale
@@ -618,7 +618,23 @@ ROOM_TEXTURES: tuple[str, ...] = ("skimage:gravel", "skimage:brick", "skimage:co
 """Background photos on the room's floor, four walls and ceiling (scikit-image ships them: nothing downloaded)."""
 
 TABLE_TEXTURES: tuple[str, ...] = ("skimage:text", "skimage:grass")
-"""The table's slab and legs (:func:`render_textured_room` with ``table_height`` > 0)."""
+"""The table's slab and legs (:func:`render_textured_room` with ``Room.table_height`` > 0)."""
+
+_FOV_DEG = 40.0  # the check scene's camera field of view
+
+
+@dataclass(frozen=True)
+class Room:
+    """The textured room (and optional table) around the object in :func:`render_textured_room`."""
+
+    half_size: float = 0.6
+    """The room is ``2 half_size`` wide around the object and ``2 half_size`` high."""
+    texture_size: int = 512
+    """Side in pixels of the photos on the room's faces (the table's slab: the same; its legs: a quarter)."""
+    table_height: float = 0.0
+    """With > 0 the object stands on a table whose top is this far above the room's floor."""
+    table_half_size: float = 0.15
+    """The table's slab is ``2 table_half_size`` wide."""
 
 
 def _room_quads(lo: np.ndarray, hi: np.ndarray, textures: tuple[str, ...], texture_size: int) -> list[trimesh.Trimesh]:
@@ -665,26 +681,21 @@ def render_textured_room(
     *,
     count: int = 40,
     resolution: tuple[int, int] = (256, 256),
-    fov_deg: float = 40.0,
     distance: float = 0.3,
-    room_half_size: float = 0.6,
-    textures: tuple[str, ...] = ROOM_TEXTURES,
-    texture_size: int = 512,
     seed: int = 0,
     elevation_range: tuple[float, float] = (10.0, 70.0),
-    table_height: float = 0.0,
-    table_half_size: float = 0.15,
-    table_textures: tuple[str, ...] = TABLE_TEXTURES,
+    room: Room = Room(),
 ) -> ViewDataset:
     """Views of a textured mesh standing on the floor of a textured room (unlit texture colours, pyrender).
 
-    The object's box centre is the look-at point; cameras sit at ``distance`` on a golden-angle spiral over
-    ``elevation_range`` degrees above the horizon. The room is a box ``2 room_half_size`` wide around the
-    object, floor at the object's lowest point, ceiling ``2 room_half_size`` above the floor, each face
-    showing one of ``textures``. With ``table_height`` > 0 the object stands on a table instead: a slab
-    ``2 table_half_size`` wide and 2 cm thick whose top is at the object's lowest point, on four 3 cm legs, the
-    room's floor ``table_height`` below the top (ceiling still ``2 room_half_size`` above the floor); the slab's
-    faces show ``table_textures[0]``, the legs ``table_textures[1]``.
+    The object's box centre is the look-at point; cameras (40 degree field of view) sit at ``distance`` on a
+    golden-angle spiral over ``elevation_range`` degrees above the horizon. The room is a box
+    ``2 room.half_size`` wide around the object, floor at the object's lowest point, ceiling ``2 room.half_size``
+    above the floor, each face showing one of :data:`ROOM_TEXTURES`. With ``room.table_height`` > 0 the object
+    stands on a table instead: a slab ``2 room.table_half_size`` wide and 2 cm thick whose top is at the object's
+    lowest point, on four 3 cm legs, the room's floor ``room.table_height`` below the top (ceiling still
+    ``2 room.half_size`` above the floor); the slab's faces show ``TABLE_TEXTURES[0]``, the legs
+    ``TABLE_TEXTURES[1]``.
 
     Returns:
         :class:`ViewDataset`: images (N, H, W, 3) with the room (8-bit levels), ``masks`` of the object only,
@@ -699,6 +710,8 @@ def render_textured_room(
     w, h = int(resolution[0]), int(resolution[1])
     bounds = np.asarray(mesh.bounds, dtype=np.float64)
     centre = bounds.mean(0)
+    room_half_size, texture_size, table_height, table_half_size = (room.half_size, room.texture_size,
+                                                                   room.table_height, room.table_half_size)
     if table_height < 0 or (table_height > 0 and not 0 < table_half_size < room_half_size):
         raise ValueError(f"need table_height >= 0 and 0 < table_half_size < room_half_size, got {table_height}, "
                          f"{table_half_size}, {room_half_size}")
@@ -707,21 +720,21 @@ def render_textured_room(
     hi = np.array([centre[0] + room_half_size, centre[1] + room_half_size, floor + 2.0 * room_half_size])
     scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 1.0), ambient_light=(0.0, 0.0, 0.0))
     obj_node = scene.add(_pyrender_primitive(pyrender, mesh))
-    quads = _room_quads(lo, hi, textures, texture_size)
+    quads = _room_quads(lo, hi, ROOM_TEXTURES, texture_size)
     if table_height > 0:
         top, th, leg = bounds[0, 2], min(0.02, table_height / 2), 0.03
         c, a = centre[:2], table_half_size
         quads += _room_quads(np.array([c[0] - a, c[1] - a, top - th]), np.array([c[0] + a, c[1] + a, top]),
-                             table_textures[:1], texture_size)
+                             TABLE_TEXTURES[:1], texture_size)
         for sx in (-1, 1):
             for sy in (-1, 1):
                 p = c + np.array([sx, sy]) * (a - leg)
                 quads += _room_quads(np.array([p[0] - leg / 2, p[1] - leg / 2, floor]),
                                      np.array([p[0] + leg / 2, p[1] + leg / 2, top - th]),
-                                     table_textures[1:2] or table_textures[:1], texture_size // 4)
+                                     TABLE_TEXTURES[1:2], texture_size // 4)
     for q in quads:
         scene.add(_pyrender_primitive(pyrender, q))
-    K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
+    K = Intrinsics.from_fov(math.radians(_FOV_DEG), w, h)
     cam = pyrender.IntrinsicsCamera(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, znear=0.01,
                                     zfar=8.0 * room_half_size + table_height)
     cam_node = scene.add(cam, pose=np.eye(4))
