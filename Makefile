@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=24"
 	$(PY) -m pip install -q -e ".[all,dev]"
-	$(PY) -m codesign.fields._ext
+	$(PY) -m codesign.extensions
 	@touch $(STAMP)
 
 venv: sysdeps $(STAMP)

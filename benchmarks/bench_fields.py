@@ -39,7 +39,7 @@ from pathlib import Path
 import torch
 
 from codesign.fields import GridField, NerfMLP
-from codesign.fields._ext import grid_ext_error, load_grid_ext, load_mlp_ext, mlp_ext_error
+from codesign.extensions import grid_ext_error, load_grid_ext, load_mlp_ext, mlp_ext_error
 from codesign.bench import git_commit, machine_info
 from codesign.fields.kernels import choose_mlp_kernel
 

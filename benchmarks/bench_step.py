@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_step.py [--scene scenes/default.toml] [--warm 400] [--steps 30]
-        [--kernel auto|eager/float32|compiled/bfloat16|...] [--out F.json]
+        [--kernel auto|eager/float32|compiled/bfloat16|...] [--render fused|torch] [--out F.json]
 
 It trains the scene's fast field as ``codesign train`` does (same views, box, settings). After ``--warm`` steps,
 when the occupancy grid has carved the empty space, it times ``--steps`` steps without the profiler and then
@@ -41,6 +41,7 @@ from codesign.base_field import (choose_training_kernel, finest_resolution, make
 from codesign.bench import git_commit, machine_info
 from codesign.config import REPO_ROOT
 from codesign.optim.train import TrainHooks, TrainOutput, train_field
+from codesign.render.fused import fused_rendering
 from codesign.scene import load_scene, scene_views
 
 REGIONS = {"train.occupancy_update": "occupancy update", "render.positions": "positions",
@@ -142,6 +143,8 @@ def main() -> None:
     ap.add_argument("--warm", type=int, default=400, help="steps before the measured window")
     ap.add_argument("--steps", type=int, default=30, help="steps timed, then as many profiled")
     ap.add_argument("--kernel", default="auto", help="MLP kernel/precision, e.g. eager/float32, or auto")
+    ap.add_argument("--render", choices=("fused", "torch"), default="fused",
+                    help="the renderer's C++ path where it applies (fused, the default) or the pure-PyTorch one")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--ops", type=int, default=0, help="also print the profiled window's top N operators")
@@ -162,7 +165,8 @@ def main() -> None:
     kw = train_settings_from_config(scene.cfg.train, args.seed, False)
     kw["schedule"] = dataclasses.replace(kw["schedule"], steps=args.warm + 2 * args.steps, max_seconds=None)
     win = _Window(args.warm, args.steps)
-    train_field(field, train_set, **kw, hooks=TrainHooks(callbacks=[win]), output=TrainOutput(progress=False))
+    with fused_rendering(args.render == "fused"):
+        train_field(field, train_set, **kw, hooks=TrainHooks(callbacks=[win]), output=TrainOutput(progress=False))
     step_s = statistics.median(win.times)
     per_step = statistics.mean(win.samples)  # field evaluations per step in the timed window
     field_sps = _field_throughput(field, int(per_step))
@@ -171,6 +175,7 @@ def main() -> None:
         "command": " ".join(["benchmarks/bench_step.py", *sys.argv[1:]]), "commit": git_commit(),
         "machine_info": machine_info(), "scene": str(args.scene), "warm_steps": args.warm, "steps": args.steps,
         "mlp_kernel": choice.kernel, "mlp_precision": choice.precision, "kernel_choice": choice.reason,
+        "render": args.render,
         "step_ms": 1e3 * step_s, "profiled_step_ms": 1e3 * win.profiled_s / args.steps,
         "samples_per_step": per_step, "step_samples_per_s": per_step / step_s,
         "field_samples_per_s": field_sps, "step_vs_field": per_step / step_s / field_sps,

@@ -281,7 +281,7 @@ def _load_mlp_kernel(field: nn.Module, kernel: str, precision: str, announce) ->
     that has not run ``make`` compiles it here (~30 s), before the training budget starts, not silently in it."""
     on_cpu = next(field.parameters()).device.type == "cpu"
     if on_cpu and kernel in ("auto", "fused") and precision != "bfloat16":
-        from codesign.fields._ext import load_mlp_ext
+        from codesign.extensions import load_mlp_ext
 
         load_mlp_ext(announce=announce)
 
@@ -370,7 +370,7 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     tc = cfg.train
     train_metrics: dict = {}
     if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
-        from codesign.fields._ext import load_grid_ext
+        from codesign.extensions import load_grid_ext
 
         load_grid_ext(announce=lambda m: say(quiet, m))
         train_metrics = choose_training_kernel(field, tc, announce=lambda m: say(quiet, m)).as_metrics()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from codesign.fields import GridEncoding, GridField, NerfMLP, finest_grid_resolution, trunc_exp
-from codesign.fields._ext import grid_ext_error, load_grid_ext
+from codesign.extensions import grid_ext_error, load_grid_ext
 from codesign.fields.grid import grid_lookup_torch
 
 AABB = torch.tensor([[-0.05, -0.04, -0.06], [0.05, 0.04, 0.06]])

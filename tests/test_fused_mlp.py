@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from codesign.fields import kernels
-from codesign.fields._ext import load_mlp_ext, mlp_ext_error
+from codesign.extensions import load_mlp_ext, mlp_ext_error
 
 pytestmark = pytest.mark.skipif(load_mlp_ext() is None, reason=f"C++ MLP kernel unavailable: {mlp_ext_error()}")
 
@@ -140,7 +140,7 @@ def test_fused_falls_back_to_eager_where_it_cannot_run(monkeypatch):
 
 def test_fused_kernel_build_is_keyed_by_the_cpu(monkeypatch):
     """It is built with -march=native: another CPU (a shared home directory) gets a build of its own."""
-    from codesign.fields import _ext
+    from codesign import extensions as _ext
 
     a = _ext._MLP.name
     monkeypatch.setattr(_ext, "_cpu_signature", lambda: b"model name: another CPU\nflags: sse2")
@@ -205,7 +205,7 @@ def test_training_says_when_it_builds_the_fused_kernel(monkeypatch):
     """A machine that has not run ``make`` builds the kernel before the budget, with a line saying so."""
     from codesign import base_field
     from codesign.config import TrainCfg
-    from codesign.fields import _ext
+    from codesign import extensions as _ext
     from codesign.fields.grid import GridField
 
     seen = []

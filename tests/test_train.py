@@ -306,7 +306,7 @@ def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(
     training timer starts, so a run with a 1 s budget still trains for about 1 s (stand-in build: 1.5 s)."""
     import time
 
-    from codesign.fields import _ext
+    from codesign import extensions as _ext
     from codesign.fields.grid import GridField
 
     calls = []
@@ -332,7 +332,7 @@ def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(
 def test_grid_kernel_name_follows_its_source():
     import hashlib
 
-    from codesign.fields import _ext
+    from codesign import extensions as _ext
 
     src = (_ext._CSRC / "grid.cpp").read_bytes()
     assert _ext.EXT_NAME == "codesign_fields_grid_" + hashlib.sha1(src).hexdigest()[:12]
@@ -342,7 +342,7 @@ def test_grid_kernel_builds_from_a_source_path_no_checkout_owns(tmp_path, monkey
     """The build compiles a copy of grid.cpp in its own (hash-named) build directory, so two checkouts with the
     same source share one build instead of each rebuilding it when the other loaded it last; the copy is
     written once."""
-    from codesign.fields import _ext
+    from codesign import extensions as _ext
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     src = _ext._stable_source()

@@ -15,7 +15,7 @@ Two implementations of the lookup, which must agree in values and gradients (tes
 * ``"torch"``: gathers and weighted sums in plain PyTorch (autograd gives gradients w.r.t. the table and
   the points);
 * ``"cpp"``: a fused C++ kernel (``codesign/fields/csrc/grid.cpp``, compiled on first use by
-  :mod:`codesign.fields._ext`) that loops over points in parallel and accumulates the table's gradient with
+  :mod:`codesign.extensions`) that loops over points in parallel and accumulates the table's gradient with
   atomic adds; it also gives the points' gradient (pose refinement needs it). CPU tensors only.
 * ``"auto"`` (default): ``"cpp"`` on CPU when the extension compiled, else ``"torch"`` (with one warning).
 
@@ -162,7 +162,7 @@ def grid_lookup_torch(
 class _GridLookupCpp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, table, offsets, res, hashed, sizes):  # noqa: D401
-        from codesign.fields._ext import load_grid_ext
+        from codesign.extensions import load_grid_ext
 
         ext = load_grid_ext()
         out = ext.forward(u.contiguous(), table.contiguous(), offsets, res, hashed, sizes)
@@ -172,7 +172,7 @@ class _GridLookupCpp(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        from codesign.fields._ext import load_grid_ext
+        from codesign.extensions import load_grid_ext
 
         u, table, offsets, res, hashed, sizes = ctx.saved_tensors
         ext = load_grid_ext()
@@ -250,7 +250,7 @@ class GridEncoding(nn.Module):
                 if self.backend == "cpp":
                     raise ValueError(f"GridEncoding: backend='cpp' needs CPU tensors, got device {u.device}")
                 return "torch"
-            from codesign.fields._ext import load_grid_ext
+            from codesign.extensions import load_grid_ext
 
             if load_grid_ext() is None:
                 if self.backend == "cpp":

@@ -89,7 +89,7 @@ class _FusedMlp(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, spec, *tensors):  # noqa: D401
-        from codesign.fields._ext import load_mlp_ext
+        from codesign.extensions import load_mlp_ext
 
         n_parts, sh_degree, sigmoid, blocks = spec
         ctx.spec = spec
@@ -101,7 +101,7 @@ class _FusedMlp(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, *grad_blocks):
-        from codesign.fields._ext import load_mlp_ext
+        from codesign.extensions import load_mlp_ext
 
         n_parts, sh_degree, sigmoid, _ = ctx.spec
         tensors = ctx.saved_tensors
@@ -134,7 +134,7 @@ def _sh_constants() -> Tensor:
 
 def fused_available() -> bool:
     """Whether the C++ fused MLP kernel is built (or can be built) on this machine."""
-    from codesign.fields._ext import load_mlp_ext
+    from codesign.extensions import load_mlp_ext
 
     return load_mlp_ext() is not None
 
@@ -273,7 +273,7 @@ def _signature(field: nn.Module, n: int, candidates: list[tuple[str, str]]) -> d
     """What a cached choice holds for: the machine, the field's MLP shapes, the candidates and the build of the
     C++ kernel (a choice made before a candidate existed, or with another build of it, is measured again)."""
     from codesign.bench import cpu_flags, cpu_model
-    from codesign.fields._ext import MLP_EXT_NAME
+    from codesign.extensions import MLP_EXT_NAME
 
     dev = next(field.parameters()).device
     shapes = [list(p.shape) for name, p in field.named_parameters() if "net" in name]

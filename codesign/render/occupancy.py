@@ -31,13 +31,23 @@ import math
 from typing import Callable
 
 import torch
-import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from codesign.render.contraction import CONTRACTIONS, Contraction, contract, uncontract, world_length_scale
 
-__all__ = ["OccupancyGrid"]
+__all__ = ["OccupancyGrid", "dilate"]
+
+
+def dilate(occupied: Bool[Tensor, "r r r"]) -> Bool[Tensor, "r r r"]:
+    """Each cell or any of its 26 neighbours occupied (a 3x3x3 max filter, zero outside the grid), axis by axis:
+    the same cells as ``max_pool3d(kernel_size=3, padding=1)``, ~100x faster on a 128^3 grid here."""
+    for dim in range(3):
+        out, n = occupied.clone(), occupied.shape[dim]
+        out.narrow(dim, 1, n - 1).logical_or_(occupied.narrow(dim, 0, n - 1))
+        out.narrow(dim, 0, n - 1).logical_or_(occupied.narrow(dim, 1, n - 1))
+        occupied = out
+    return occupied
 
 
 class OccupancyGrid(nn.Module):
@@ -126,8 +136,7 @@ class OccupancyGrid(nn.Module):
         flat[idx] = torch.maximum(flat[idx] * self.decay, sig)
         self.n_updates += 1
         thr = min(float(flat.mean()), self.density_threshold)
-        occ = (self.density > thr).float()[None, None]
-        self.binary = F.max_pool3d(occ, kernel_size=3, stride=1, padding=1)[0, 0] > 0
+        self.binary = dilate(self.density > thr)
 
     @torch.no_grad()
     def query(self, x: Float[Tensor, "N 3"]) -> Bool[Tensor, "N"]:

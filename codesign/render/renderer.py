@@ -11,7 +11,8 @@ and colours are scattered back into the dense (R, S) layout (zeros where dropped
 (bounds, samples, occupancy, background, thresholds) are one frozen :class:`RenderSettings`. A field that
 exposes ``feature(x) -> (sigma, feat)`` and ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes
 instead: densities of the kept samples, then colours only where the compositing weight exceeds ``colour_eps``
-(see :class:`RenderSettings`). With ``n_importance > 0`` a fine pass of the same field resamples by inverse CDF
+(see :class:`RenderSettings`); on CPU that path keeps the samples packed and composites them in C++
+(:mod:`codesign.render.fused`: the same values and gradients to float32 rounding). With ``n_importance > 0`` a fine pass of the same field resamples by inverse CDF
 of the coarse weights and both results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
@@ -42,6 +43,7 @@ from torch.profiler import record_function
 from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.render.contraction import contracted_bins
+from codesign.render.fused import evaluate_split_fused, fused_bins, fused_render_applies
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
@@ -273,8 +275,9 @@ def render_rays(
     if view_dirs is None:
         view_dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
     if settings.contraction_box is None:
-        t, hit = stratified_bins(origins, dirs, near=near, far=far, n_samples=n_samples, aabb=settings.aabb,
-                                 perturb=perturb, generator=generator)
+        bins = dict(near=near, far=far, n_samples=n_samples, aabb=settings.aabb, perturb=perturb, generator=generator)
+        fast = fused_bins(origins, dirs, **bins)
+        t, hit = fast if fast is not None else stratified_bins(origins, dirs, **bins)
     else:
         t, hit = contracted_bins(origins, dirs, near=near, far=far, n_samples=n_samples, box=settings.contraction_box,
                                  perturb=perturb, generator=generator)
@@ -282,16 +285,22 @@ def render_rays(
                   early_stop_eps=settings.early_stop_eps, generator=generator)
 
     @no_type_check  # a closure made per call: the test suite's type-check hook would wrap it anew each time (~1 ms)
-    def evaluate(fn: FieldFn, t: Tensor) -> tuple[Tensor, Tensor, int, int]:
+    def evaluate(fn: FieldFn, t: Tensor) -> tuple[dict[str, Tensor], int, int]:
         if split_colour and not splits_colour(fn):
             raise ValueError("render_rays: split_colour=True needs a field with feature(x) and rgb(x, d, feat) methods")
         if split_colour or (split_colour is None and splits_colour(fn)):
-            return _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=settings.colour_eps, **common)
-        sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
-        return sig, col, n, n
+            # The C++ path where it applies; it gives no gradient through the weights, which return_samples' users
+            # (the distortion and keypoint-depth losses) need.
+            if not return_samples and fused_render_applies(origins, t, settings.occupancy, settings.background):
+                return evaluate_split_fused(fn, origins, dirs, view_dirs, t, settings, generator)
+            sig, col, n, n_col = _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=settings.colour_eps,
+                                                 **common)
+        else:
+            sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
+            n_col = n
+        return composite(sig, col, t, background=settings.background), n, n_col
 
-    sigma, rgb, n_evals, n_col = evaluate(field_fn, t)
-    out = composite(sigma, rgb, t, background=settings.background)
+    out, n_evals, n_col = evaluate(field_fn, t)
     result = {"rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit}
     result["n_evals"] = torch.tensor(n_evals)
     result["n_evals_colour"] = torch.tensor(n_col)
@@ -299,9 +308,8 @@ def render_rays(
         t_extra = sample_pdf(t, out["weights"].detach(), settings.n_importance, deterministic=not perturb,
                              generator=generator)
         t = merge_bins(t, t_extra)
-        sigma, rgb, n_fine, n_col_fine = evaluate(field_fn, t)
         coarse = out
-        out = composite(sigma, rgb, t, background=settings.background)
+        out, n_fine, n_col_fine = evaluate(field_fn, t)
         result = {
             "rgb": out["rgb"], "depth": out["depth"], "opacity": out["opacity"], "hit": hit,
             "rgb_coarse": coarse["rgb"], "depth_coarse": coarse["depth"], "opacity_coarse": coarse["opacity"],

@@ -1,13 +1,14 @@
-"""Loader of the fields' C++ extensions (``csrc/``): compiled once per machine, cached, never fatal.
+"""Loader of the package's C++ extensions: compiled once per machine, cached, never fatal.
 
-Two kernels: ``grid.cpp`` (the grid lookup and its backward) and ``mlp.cpp`` (the tiny MLPs' fused forward
-and backward, built with ``-march=native``, so its build is also keyed by the CPU).
+Three kernels: ``fields/csrc/grid.cpp`` (the grid lookup and its backward), ``fields/csrc/mlp.cpp`` (the tiny
+MLPs' fused forward and backward, built with ``-march=native``, so its build is also keyed by the CPU) and
+``render/csrc/render.cpp`` (the renderer's occupancy test and packed compositing with its backward).
 ``torch.utils.cpp_extension.load`` builds the sources with ninja into torch's extension cache
 (``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``) and reuses the build while the sources are
 unchanged; the first build takes about a minute on a 2-core CPU. A module's name carries a hash of its
 source, so every checkout with the same source shares one build (built from a copy of the source in the
 build directory, so that no checkout's path makes ninja rebuild it). ``make`` (the venv step of ``make demo``
-/ ``make test``) builds them at install time (``python -m codesign.fields._ext``); otherwise training builds
+/ ``make test``) builds them at install time (``python -m codesign.extensions``); otherwise training builds
 them before its timer starts, saying so (:func:`load_grid_ext` with ``announce``). If the compiler or ninja is
 missing or a build fails, the loader warns once and returns ``None``, and the field falls back to its
 pure-PyTorch path.
@@ -25,10 +26,11 @@ from pathlib import Path
 from types import ModuleType
 from typing import Callable
 
-__all__ = ["load_grid_ext", "grid_ext_error", "grid_ext_built", "load_mlp_ext", "mlp_ext_error", "EXT_NAME",
-           "MLP_EXT_NAME"]
+__all__ = ["load_grid_ext", "grid_ext_error", "grid_ext_built", "load_mlp_ext", "mlp_ext_error", "load_render_ext",
+           "render_ext_error", "EXT_NAME", "MLP_EXT_NAME"]
 
-_CSRC = Path(__file__).resolve().parent / "csrc"
+_CSRC = Path(__file__).resolve().parent / "fields" / "csrc"
+_RENDER_CSRC = Path(__file__).resolve().parent / "render" / "csrc"
 _lock = threading.Lock()
 
 
@@ -48,15 +50,20 @@ class _Kernel:
     what: str
     cflags: tuple[str, ...]
     per_cpu: bool = False
+    csrc: Path = _CSRC
+    package: str = "fields"
 
     @property
     def name(self) -> str:
-        data = (_CSRC / self.source).read_bytes() + (_cpu_signature() if self.per_cpu else b"")
-        return f"codesign_fields_{Path(self.source).stem}_" + hashlib.sha1(data).hexdigest()[:12]
+        data = (self.csrc / self.source).read_bytes() + (_cpu_signature() if self.per_cpu else b"")
+        return f"codesign_{self.package}_{Path(self.source).stem}_" + hashlib.sha1(data).hexdigest()[:12]
 
 
 _GRID = _Kernel("grid.cpp", "C++ grid kernel", ("-O3", "-fopenmp"))
 _MLP = _Kernel("mlp.cpp", "C++ MLP kernel", ("-O3", "-march=native", "-ffp-contract=fast", "-fopenmp"), per_cpu=True)
+# No -march and no FMA contraction: sample positions round as torch's element-wise operations do.
+_RENDER = _Kernel("render.cpp", "C++ render kernel", ("-O3", "-ffp-contract=off", "-fopenmp"), csrc=_RENDER_CSRC,
+                  package="render")
 _state: dict[str, dict[str, object]] = {}
 EXT_NAME = _GRID.name
 """The grid extension's name: its source's hash, so identical sources in two checkouts share one cached build."""
@@ -69,7 +76,7 @@ def _stable_source(kernel: _Kernel = _GRID) -> Path:
     writes the source's path into the build's ninja file, so building from each checkout's own copy rebuilt the
     kernel (~30 s) whenever another checkout (a clone, a worktree) had loaded it last. The package's own file
     when the build directory cannot be had."""
-    own = _CSRC / kernel.source
+    own = kernel.csrc / kernel.source
     try:
         from torch.utils.cpp_extension import _get_build_directory
 
@@ -123,7 +130,7 @@ def _load(kernel: _Kernel, announce: Callable[[str], None] | None) -> ModuleType
         except Exception as exc:  # noqa: BLE001 - any build failure means: use the pure path
             state["error"] = f"{type(exc).__name__}: {exc}"
             warnings.warn(
-                f"codesign.fields: the {kernel.what} could not be compiled "
+                f"codesign.{kernel.package}: the {kernel.what} could not be compiled "
                 f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); "
                 "using the slower pure-PyTorch path. Install a C++ compiler and ninja to enable it.",
                 RuntimeWarning,
@@ -151,6 +158,12 @@ def load_mlp_ext(announce: Callable[[str], None] | None = None) -> ModuleType | 
     return _load(_MLP, announce)
 
 
+def load_render_ext(announce: Callable[[str], None] | None = None) -> ModuleType | None:
+    """The compiled render module (``occupied_bins``, ``packed_weights``, ``composite_forward`` / ``_backward``),
+    or ``None`` when it cannot be built."""
+    return _load(_RENDER, announce)
+
+
 def grid_ext_error() -> str | None:
     """Why the grid extension failed to build (``None`` if it built or was not tried)."""
     return _state.get(_GRID.source, {}).get("error")  # type: ignore[return-value]
@@ -161,10 +174,16 @@ def mlp_ext_error() -> str | None:
     return _state.get(_MLP.source, {}).get("error")  # type: ignore[return-value]
 
 
-if __name__ == "__main__":  # ``python -m codesign.fields._ext``: build (or find) the kernels now
+def render_ext_error() -> str | None:
+    """Why the render extension failed to build (``None`` if it built or was not tried)."""
+    return _state.get(_RENDER.source, {}).get("error")  # type: ignore[return-value]
+
+
+if __name__ == "__main__":  # ``python -m codesign.extensions``: build (or find) the kernels now
     import sys
 
     say = lambda m: print(f"[codesign] {m}", file=sys.stderr, flush=True)  # noqa: E731
-    for load_it, err, what in ((load_grid_ext, grid_ext_error, "grid"), (load_mlp_ext, mlp_ext_error, "MLP")):
+    for load_it, err, what in ((load_grid_ext, grid_ext_error, "grid"), (load_mlp_ext, mlp_ext_error, "MLP"),
+                               (load_render_ext, render_ext_error, "render")):
         mod = load_it(announce=say)
         say(f"C++ {what} kernel: {'ready' if mod is not None else 'unavailable, pure-PyTorch fallback: ' + str(err())}")
