@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -40,8 +41,10 @@ from codesign.geometry.lie import se3_exp
 from codesign.io import atomic_write_text
 from codesign.optim.train import train_field, train_settings
 from codesign.pose import (
+    OBJECT_POSE_SCHEDULE,
     CoarseToFine,
     GridCoarseToFine,
+    PhotometricSchedule,
     PoseRefiner,
     PoseWarmup,
     heldout_psnr,
@@ -61,9 +64,9 @@ from codesign.pose.evaluate import (
     object_axis_error_deg,
     spin_errors_deg,
 )
-from codesign.pose.gauss_newton import levenberg_marquardt_poses, pose_information
-from codesign.pose.recipes import CrossFitSchedule, FoldRefine, cross_fit_poses, polish_poses
-from codesign.pose.spin import search_spin
+from codesign.pose.gauss_newton import LMSchedule, ResidualRays, levenberg_marquardt_poses, pose_information
+from codesign.pose.recipes import CrossFitSchedule, FoldRefine, PolishSchedule, cross_fit_poses, polish_poses
+from codesign.pose.spin import SpinGrid, search_spin
 from codesign.pose.init import aim_at_silhouettes
 from codesign.pose.joint import default_stages, train_joint
 
@@ -316,9 +319,10 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
             if log is not None:
                 log.rows.append(log.row(res.steps, res.psnr, poses, "joint"))
             rkw = _fixed_render_kw(res)
+            schedule = PolishSchedule(rounds=a.polish, lm_iterations=a.polish_iterations, field_steps=a.polish_steps,
+                                      rays_per_view=a.polish_rays)
             out = polish_poses(field, ds, poses, pivot=refiner.pivot, translation_scale=a.distance, render_kw=rkw,
-                               rounds=a.polish, lm_iterations=a.polish_iterations, field_steps=a.polish_steps,
-                               rays_per_view=a.polish_rays, **kw)
+                               schedule=schedule, **kw)
             poses = out.c2w
             if log is not None:  # one row per LM round (its field refit's steps counted before it)
                 for k, lm in enumerate(out.rounds):
@@ -459,7 +463,8 @@ def part_true(a, mesh, train, test) -> dict:
         P[:3, 3] = centre
         start = f.obj2cam @ P @ E @ torch.linalg.inv(P)
         noisy = Frame(background=f.background, K=f.K, obj2cam=start, mask=f.mask, image=f.image, name=f.name)
-        refined = refine_object_pose(field, noisy, steps=a.obj_steps, aabb=train.aabb, n_samples=a.samples)
+        refined = refine_object_pose(field, noisy, schedule=replace(OBJECT_POSE_SCHEDULE, steps=a.obj_steps),
+                                     aabb=train.aabb, n_samples=a.samples)
         row = {"frame": f.name}
         for tag, T in (("before", start), ("after", refined)):
             r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
@@ -482,7 +487,7 @@ def _information(field, views, c2w: torch.Tensor, res, a):
     rkw = _fixed_render_kw(res)
     centre = 0.5 * (views.aabb[0] + views.aabb[1])
     return pose_information(field, views, c2w, pivot=centre, translation_scale=a.distance, render_kw=rkw,
-                            mask_weight=a.mask_weight, rays_per_view=a.rays)
+                            rays=ResidualRays(per_view=a.rays, mask_weight=a.mask_weight))
 
 
 class _FoldScores(NamedTuple):
@@ -519,6 +524,7 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
     settled = c2w.double().clone() if floor else None
     pivot = 0.5 * (views.aabb[0] + views.aabb[1])
     lr = a.lr if a.lr > 0 else 1e-2
+    rays = ResidualRays(per_view=a.rays, mask_weight=a.mask_weight)
     for k in range(2):
         held = list(range(k, n, 2))
         seen = [i for i in range(n) if i % 2 != k]
@@ -537,14 +543,14 @@ def _fold_information(views, c2w: torch.Tensor, a, score_at: torch.Tensor | None
         if other is not None:
             other[held] = _information(field, held_views, score_at[held].to(views.c2w.dtype), res, a).noise
         if margin is not None:
-            spin = search_spin(field, held_views, start, pivot=pivot, render_kw=rkw, span_deg=a.spin_span,
-                               step_deg=1.0, min_gain=0.0, rays_per_view=a.rays, mask_weight=a.mask_weight)
+            spin = search_spin(field, held_views, start, pivot=pivot, render_kw=rkw,
+                               grid=SpinGrid(span_deg=a.spin_span, step_deg=1.0, min_gain=0.0), rays=rays)
             margin[held], best_turn[held] = spin.margin(), spin.offsets_deg[spin.losses.argmin(-1)]
             start = spin.c2w
         if settled is not None:
             lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot, translation_scale=a.distance,
-                                           render_kw=rkw, iterations=a.lm_iterations, rays_per_view=a.rays,
-                                           mask_weight=a.mask_weight, seed=a.seed + k)
+                                           render_kw=rkw, schedule=LMSchedule(iterations=a.lm_iterations),
+                                           rays=replace(rays, seed=a.seed + k))
             settled[held] = lm.c2w.double()
     return _FoldScores(std, axis, noise, other, margin, best_turn, settled)
 
@@ -669,8 +675,9 @@ def part_joint(a, mesh, train, test, *, c2f: bool, noise: float) -> dict:
     init = init_test_poses(refined, train.c2w, test.c2w)
     psnr_init = heldout_psnr(field, test, init, render_kw=kw)
     tto_kw = _fixed_render_kw(res)
-    opt = test_time_optimize(field, test, init, steps=a.tto_steps, lr=1e-3, lr_end=1e-4, render_kw=tto_kw, seed=a.seed,
-                             pivot=centre, translation_scale=a.distance)
+    opt = test_time_optimize(field, test, init, schedule=PhotometricSchedule(steps=a.tto_steps, lr=1e-3, lr_end=1e-4,
+                                                                             seed=a.seed),
+                             render_kw=tto_kw, pivot=centre, translation_scale=a.distance)
     psnr = heldout_psnr(field, test, opt, render_kw=kw)
     return {
         "part": "joint" if c2f else "noc2f", "c2f": c2f, "field": a.field, "train_seconds": secs, "steps": res.steps,
@@ -715,7 +722,8 @@ def part_codesign(a) -> dict:
     g = torch.Generator().manual_seed(a.seed + 11)
     noisy = [_perturb_object_pose(f, centre, a, g) for f in frames.train]
     t1 = time.perf_counter()
-    refined, _ = refine_frame_poses(base.field, noisy, aabb=aabb, steps=a.obj_steps, seed=a.seed)
+    refined, _ = refine_frame_poses(base.field, noisy, aabb=aabb,
+                                    schedule=replace(OBJECT_POSE_SCHEDULE, steps=a.obj_steps, seed=a.seed))
     refine_s = time.perf_counter() - t1
 
     def errors(fs):

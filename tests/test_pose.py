@@ -191,8 +191,8 @@ def test_test_time_optimisation_recovers_a_perturbed_view():
     images, masks = render_set(c2w, K)
     start = noisy(c2w, rot=0.03, trans=0.002, seed=3)
     views = ViewDataset(images=images, intrinsics=[K], c2w=c2w, masks=masks, aabb=AABB)
-    out = pose_eval.test_time_optimize(blob, views, start, steps=30, lr=4e-3, lr_end=5e-4, n_rays=256,
-                                       render_kw=KW)
+    out = pose_eval.test_time_optimize(blob, views, start, render_kw=KW,
+                                       schedule=PhotometricSchedule(steps=30, lr=4e-3, lr_end=5e-4, n_rays=256))
     rot0, tr0 = pose_errors(start, c2w)
     rot1, tr1 = pose_errors(out, c2w)
     assert float(rot1[0]) < 0.5 * float(rot0[0])
@@ -209,8 +209,8 @@ def test_refine_object_pose_in_a_frame():
     frame = Frame(background=background, K=K, obj2cam=obj2cam, mask=(out["opacity"] > 0.5).float(), image=out["rgb"])
     start = obj2cam @ se3_exp(torch.tensor([0.004, -0.003, 0.002, 0.04, -0.03, 0.03]))
     noisy_frame = Frame(background=background, K=K, obj2cam=start, mask=frame.mask, image=frame.image)
-    refined = refine_object_pose(blob, noisy_frame, steps=45, lr=1e-2, lr_end=1e-3, aabb=AABB, n_rays=256,
-                                 n_samples=24)
+    schedule = PhotometricSchedule(steps=45, lr=1e-2, lr_end=1e-3, n_rays=256)
+    refined = refine_object_pose(blob, noisy_frame, schedule=schedule, aabb=AABB, n_samples=24)
     rot0, tr0 = pose_errors(start[None], obj2cam[None])
     rot1, tr1 = pose_errors(refined[None], obj2cam[None])
     # 3.3 deg / 5.4 mm -> about 1.5 deg / 1 mm in 45 steps on this 20x20 frame (a weakly curved valley).
@@ -222,7 +222,7 @@ def test_refine_object_pose_needs_the_image():
     K = Intrinsics.from_fov(0.8, 8, 8)
     frame = Frame(background=torch.zeros(8, 8, 3), K=K, obj2cam=torch.eye(4), mask=torch.ones(8, 8))
     with pytest.raises(ValueError, match="has no image"):
-        refine_object_pose(blob, frame, steps=1, lr=1e-3, aabb=AABB)
+        refine_object_pose(blob, frame, schedule=PhotometricSchedule(steps=1, lr=1e-3), aabb=AABB)
 
 
 # --- schedules --------------------------------------------------------------------------------------------------
@@ -432,8 +432,8 @@ def _frames(n: int, res: int = 20) -> tuple[list[Frame], list[Frame]]:
 
 def test_refine_frame_poses_brings_noisy_frames_closer_to_the_true_pose():
     true, noisy_frames = _frames(2)
-    refined, summary = refine_frame_poses(blob, noisy_frames, aabb=AABB, steps=45, lr=1e-2, lr_end=1e-3,
-                                          n_rays=256, n_samples=24)
+    refined, summary = refine_frame_poses(blob, noisy_frames, aabb=AABB, n_samples=24,
+                                          schedule=PhotometricSchedule(steps=45, lr=1e-2, lr_end=1e-3, n_rays=256))
     assert summary["frames"] == 2 and summary["mean_change_deg"] > 0
     for t, n, r in zip(true, noisy_frames, refined):
         rot0, tr0 = pose_errors(n.obj2cam[None], t.obj2cam[None])
@@ -442,7 +442,7 @@ def test_refine_frame_poses_brings_noisy_frames_closer_to_the_true_pose():
         assert r.name == n.name and r.image is n.image and r.mask is n.mask  # only the pose changes
     no_image = [Frame(background=n.background, K=n.K, obj2cam=n.obj2cam, mask=n.mask, name="bare")]
     with pytest.raises(ValueError, match="bare.*no image"):
-        refine_frame_poses(blob, no_image, aabb=AABB, steps=1)
+        refine_frame_poses(blob, no_image, aabb=AABB, schedule=PhotometricSchedule(steps=1))
 
 
 def test_refine_object_pose_config_option_and_cli_flag(monkeypatch, capsys):

@@ -11,7 +11,7 @@ from codesign.data.types import ViewDataset
 from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import Intrinsics, invert_pose, project_points
 from codesign.geometry.lie import se3_exp
-from codesign.pose.gauss_newton import levenberg_marquardt_poses
+from codesign.pose.gauss_newton import LMSchedule, ResidualRays, levenberg_marquardt_poses
 from codesign.pose.init import aim_at_silhouettes, nearest_point
 from codesign.render.renderer import RenderSettings, render_image
 from tests.test_pose import AABB, KW, blob, orbit, render_set
@@ -108,7 +108,7 @@ def test_levenberg_marquardt_recovers_perturbed_cameras_of_an_exact_field():
     xi = torch.cat([torch.randn(3, 3, generator=g) * 0.003, torch.randn(3, 3, generator=g) * 0.03], -1)
     start = views.c2w @ se3_exp(xi)
     out = levenberg_marquardt_poses(blob, views, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW,
-                                    iterations=8, rays_per_view=None)
+                                    schedule=LMSchedule(iterations=8), rays=ResidualRays(per_view=None))
     rot0, tr0 = pose_errors(start, views.c2w)
     rot1, tr1 = pose_errors(out.c2w, views.c2w)
     assert float(rot0.min()) > 1.0  # ~2 deg off to start with
@@ -121,7 +121,7 @@ def test_levenberg_marquardt_recovers_perturbed_cameras_of_an_exact_field():
 def test_levenberg_marquardt_at_the_true_poses_does_not_drift():
     views, _ = _views(2, 16)
     out = levenberg_marquardt_poses(blob, views, views.c2w, pivot=torch.zeros(3), translation_scale=0.16,
-                                    render_kw=KW, iterations=3, rays_per_view=None)
+                                    render_kw=KW, schedule=LMSchedule(iterations=3), rays=ResidualRays(per_view=None))
     rot, trans = pose_errors(out.c2w, views.c2w)
     assert float(rot.max()) < 0.05 and float(trans.max()) < 1e-4
     assert out.losses[0] < 1e-10
@@ -133,11 +133,11 @@ def test_levenberg_marquardt_bad_input():
         levenberg_marquardt_poses(blob, views, views.c2w[:1], pivot=torch.zeros(3), translation_scale=1.0, render_kw=KW)
     with pytest.raises(ValueError, match="damping > 0"):
         levenberg_marquardt_poses(blob, views, views.c2w, pivot=torch.zeros(3), translation_scale=1.0, render_kw=KW,
-                                  damping=0.0)
+                                  schedule=LMSchedule(damping=0.0))
 
 
 def test_search_spin_orbits_cameras_back_by_angles_beyond_lm_reach_and_leaves_good_ones():
-    from codesign.pose.spin import search_spin, turn_about_axis
+    from codesign.pose.spin import SpinGrid, search_spin, turn_about_axis
 
     K = Intrinsics.from_fov(math.radians(40), 24, 24)
     c2w = orbit(3)
@@ -146,18 +146,18 @@ def test_search_spin_orbits_cameras_back_by_angles_beyond_lm_reach_and_leaves_go
     turns = torch.tensor([12.0, -8.0, 0.0])
     start = turn_about_axis(c2w, torch.deg2rad(turns), torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3))
     assert float(pose_errors(start, c2w)[0][0]) > 11.0  # the first camera is 12 deg off
-    out = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, span_deg=20.0, step_deg=1.0,
-                      rays_per_view=None)
+    out = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW,
+                      grid=SpinGrid(span_deg=20.0, step_deg=1.0), rays=ResidualRays(per_view=None))
     assert out.offsets_deg.numel() == 41 and out.losses.shape == (3, 41)
     assert torch.allclose(out.turn_deg, -turns.double(), atol=1.0)  # to the grid step
     assert float(pose_errors(out.c2w, c2w)[0].max()) <= 1.0
     assert float(out.turn_deg[2]) == 0.0 and torch.equal(out.c2w[2], start[2])  # already right: left alone
     # A gain threshold nothing reaches leaves every camera where it was.
-    same = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, span_deg=4.0, step_deg=2.0,
-                       min_gain=0.99, rays_per_view=64)
+    same = search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW,
+                       grid=SpinGrid(span_deg=4.0, step_deg=2.0, min_gain=0.99), rays=ResidualRays(per_view=64))
     assert torch.equal(same.c2w, start) and not same.turn_deg.any()
     with pytest.raises(ValueError, match="span_deg > 0"):
-        search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, step_deg=0.0)
+        search_spin(blob, views, start, pivot=torch.zeros(3), render_kw=KW, grid=SpinGrid(step_deg=0.0))
     with pytest.raises(ValueError, match=r"c2w must be \(3, 4, 4\)"):
         search_spin(blob, views, start[:1], pivot=torch.zeros(3), render_kw=KW)
 
@@ -184,14 +184,16 @@ def test_pose_information_predicts_the_scatter_of_lm_poses_on_noisy_images():
 
     views, _ = _views(2, 16)
     sigma = 0.02
-    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, mask_weight=0.0, rays_per_view=None)
+    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW,
+              rays=ResidualRays(per_view=None, mask_weight=0.0))
     info = pose_information(blob, _with_noise(views, sigma, 0), views.c2w, **kw)
     assert info.covariance.shape == (2, 6, 6) and info.rays.tolist() == [256, 256]
     assert torch.allclose(info.noise, torch.full((2,), sigma**2, dtype=torch.float64), rtol=0.2)
     predicted = torch.diagonal(info.covariance[:, 3:, 3:], dim1=1, dim2=2).sum(-1)  # E[angle^2] (rad^2)
     sq = []
     for s in range(1, 9):
-        out = levenberg_marquardt_poses(blob, _with_noise(views, sigma, s), views.c2w, iterations=4, **kw)
+        out = levenberg_marquardt_poses(blob, _with_noise(views, sigma, s), views.c2w,
+                                        schedule=LMSchedule(iterations=4), **kw)
         sq.append(torch.deg2rad(pose_errors(out.c2w.double(), views.c2w.double())[0]) ** 2)
     measured = torch.stack(sq).mean(0)  # (2,) per camera over 8 draws
     ratio = (measured / predicted).sqrt()
@@ -206,7 +208,7 @@ def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
     c2w = orbit(2)
     images = torch.stack([render_image(_ringed, K, c, RenderSettings(**KW))["rgb"] for c in c2w])
     views = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
-    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, rays_per_view=None)
+    kw = dict(pivot=torch.zeros(3), translation_scale=0.16, render_kw=KW, rays=ResidualRays(per_view=None))
     sym = pose_information(_ringed, _with_noise(views, 0.02, 0), c2w, **kw)
     tex_views, _ = _views(2, 16)
     tex = pose_information(blob, _with_noise(tex_views, 0.02, 0), tex_views.c2w, **kw)
@@ -220,14 +222,15 @@ def test_pose_information_flags_the_spin_a_symmetric_object_does_not_pin():
 def test_spin_margin_tells_a_pinned_spin_from_a_symmetric_one():
     """The margin is large where the print pins the spin and ~0 where another turn explains the image as well
     (images with pixel noise, so the best loss is the noise floor, as in real views)."""
-    from codesign.pose.spin import search_spin
+    from codesign.pose.spin import SpinGrid, search_spin
 
     K = Intrinsics.from_fov(math.radians(40), 16, 16)
     c2w = orbit(2)
     images = torch.stack([render_image(_ringed, K, c, RenderSettings(**KW))["rgb"] for c in c2w])
     ringed = ViewDataset(images=images, intrinsics=[K] * 2, c2w=c2w, aabb=AABB)
     textured, _ = _views(2, 16)
-    kw = dict(pivot=torch.zeros(3), render_kw=KW, span_deg=12.0, step_deg=2.0, rays_per_view=None)
+    kw = dict(pivot=torch.zeros(3), render_kw=KW, grid=SpinGrid(span_deg=12.0, step_deg=2.0),
+              rays=ResidualRays(per_view=None))
     sym = search_spin(_ringed, _with_noise(ringed, 0.02, 0), c2w, **kw)
     tex = search_spin(blob, _with_noise(textured, 0.02, 1), textured.c2w, **kw)
     assert float(sym.margin().max()) < 0.01, sym.margin()

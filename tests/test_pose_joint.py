@@ -129,7 +129,7 @@ def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_
     from codesign.geometry.align import pose_errors
     from codesign.geometry.lie import se3_exp
     from codesign.optim.train import OccupancySettings, RaySettings, TrainOutput, TrainSchedule, train_field
-    from codesign.pose.recipes import polish_poses
+    from codesign.pose.recipes import PolishSchedule, polish_poses
 
     ds = _views(3, 20)
     field = _field()
@@ -138,9 +138,9 @@ def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_
     g = torch.Generator().manual_seed(2)
     start = ds.c2w @ se3_exp(torch.cat([torch.randn(3, 3, generator=g) * 0.002, torch.randn(3, 3, generator=g) * 0.04], -1))
     kw = dict(near=0.0, far=10.0, aabb=AABB, n_samples=16)
-    out = polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, rounds=2,
-                       lm_iterations=4, field_steps=10, rays_per_view=None, batch_rays=128, n_samples=16,
-                       occupancy=False, progress=False)
+    out = polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw,
+                       schedule=PolishSchedule(rounds=2, lm_iterations=4, field_steps=10, rays_per_view=None),
+                       batch_rays=128, n_samples=16, occupancy=False, progress=False)
     assert len(out.rounds) == 2 and len(out.refits) == 1 and out.refits[0].steps == 10
     assert torch.equal(out.c2w, out.rounds[-1].c2w)
     before, after = pose_errors(start, ds.c2w)[0].mean(), pose_errors(out.c2w, ds.c2w)[0].mean()
@@ -148,7 +148,8 @@ def test_polish_poses_alternates_lm_rounds_with_field_refits_and_brings_cameras_
     with pytest.raises(ValueError, match="set by polish_poses"):
         polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, steps=3)
     with pytest.raises(ValueError, match="rounds >= 1"):
-        polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw, rounds=0)
+        polish_poses(field, ds, start, pivot=torch.zeros(3), translation_scale=0.16, render_kw=kw,
+                     schedule=PolishSchedule(rounds=0))
 
 
 

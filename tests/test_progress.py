@@ -59,13 +59,14 @@ def test_bake_texture_shows_progress(capsys, progress):
 def test_refine_frame_poses_shows_progress(capsys, progress):
     from dataclasses import replace
 
-    from codesign.pose import refine_frame_poses
+    from codesign.pose import OBJECT_POSE_SCHEDULE, refine_frame_poses
     from tests._fields_standin import AABB, Ball, make_frame
 
     frames = [make_frame(16, 12, seed=i) for i in range(2)]
     frames = [replace(f, image=f.background.clone()) for f in frames]
     capsys.readouterr()
-    out, summary = refine_frame_poses(Ball(), frames, aabb=AABB, steps=1, n_rays=32, n_samples=8, progress=progress)
+    schedule = replace(OBJECT_POSE_SCHEDULE, steps=1, n_rays=32)
+    out, summary = refine_frame_poses(Ball(), frames, aabb=AABB, schedule=schedule, n_samples=8, progress=progress)
     assert len(out) == 2 and summary["frames"] == 2.0
     err = capsys.readouterr().err
     assert ("refine object poses" in err and "/2" in err) if progress else err == ""

@@ -50,10 +50,17 @@ from codesign.pose.evaluate import (
     similarity_inverse_apply,
     test_time_optimize,
 )
-from codesign.pose.gauss_newton import LMResult, PoseInformation, levenberg_marquardt_poses, pose_information
+from codesign.pose.gauss_newton import (
+    LMResult,
+    LMSchedule,
+    PoseInformation,
+    ResidualRays,
+    levenberg_marquardt_poses,
+    pose_information,
+)
 from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
 from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
-from codesign.pose.recipes import CrossFitResult, PolishResult, cross_fit_poses, polish_poses
+from codesign.pose.recipes import CrossFitResult, PolishResult, PolishSchedule, cross_fit_poses, polish_poses
 from codesign.optim.priors import (
     AppearanceTransform,
     DepthPriorLoss,
@@ -62,6 +69,7 @@ from codesign.optim.priors import (
     scale_shift_invariant_depth_loss,
 )
 from codesign.pose.refine import (
+    OBJECT_POSE_SCHEDULE,
     PhotometricResult,
     PhotometricSchedule,
     PoseMode,
@@ -71,7 +79,7 @@ from codesign.pose.refine import (
     refine_frame_poses,
     refine_object_pose,
 )
-from codesign.pose.spin import SpinSearchResult, search_spin, turn_about_axis
+from codesign.pose.spin import SpinGrid, SpinSearchResult, search_spin, turn_about_axis
 from codesign.pose.schedule import (
     CoarseToFine,
     GridCoarseToFine,
@@ -88,6 +96,7 @@ __all__ = [
     "PoseMode",
     "PhotometricResult",
     "PhotometricSchedule",
+    "OBJECT_POSE_SCHEDULE",
     "optimize_poses_photometric",
     "mask_box",
     "refine_object_pose",
@@ -115,11 +124,15 @@ __all__ = [
     "SilhouetteAim",
     "aim_at_silhouettes",
     "LMResult",
+    "LMSchedule",
+    "ResidualRays",
     "PolishResult",
+    "PolishSchedule",
     "levenberg_marquardt_poses",
     "polish_poses",
     "CrossFitResult",
     "cross_fit_poses",
+    "SpinGrid",
     "SpinSearchResult",
     "search_spin",
     "turn_about_axis",

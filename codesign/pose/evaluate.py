@@ -207,14 +207,10 @@ def test_time_optimize(
     views: ViewDataset,
     init_c2w: Tensor,
     *,
-    steps: int = 100,
-    lr: float = 1e-3,
-    lr_end: float | None = 1e-4,
-    n_rays: int = 1024,
+    schedule: PhotometricSchedule = PhotometricSchedule(steps=100, lr_end=1e-4),
     pivot: Tensor | None = None,
     translation_scale: float = 1.0,
     render_kw: dict | None = None,
-    seed: int = 0,
 ) -> Tensor:
     """Optimise each held-out pose photometrically against its image with the field frozen.
 
@@ -224,6 +220,8 @@ def test_time_optimize(
     Args:
         views: held-out views (images, intrinsics, background colour, masks if any).
         init_c2w: (M, 4, 4) initial poses (see :func:`init_test_poses`).
+        schedule: Adam's steps, learning rates, rays per step and seed
+            (:class:`~codesign.pose.refine.PhotometricSchedule`; here 100 steps from 1e-3 to 1e-4 by default).
         pivot, translation_scale: parametrisation of the corrections (see
             :class:`~codesign.pose.refine.PoseRefiner`): e.g. the object centre and the camera distance.
         render_kw: :func:`~codesign.render.renderer.render_rays` keywords (``near``, ``far``, ``aabb``,
@@ -253,7 +251,7 @@ def test_time_optimize(
         list(views.images),
         masks=boxes,
         backgrounds=bg,
-        schedule=PhotometricSchedule(steps=steps, lr=lr, lr_end=lr_end, n_rays=n_rays, seed=seed),
+        schedule=schedule,
         render_kw=kw,
     )
     return res.poses

@@ -8,7 +8,7 @@ wherever it is. A camera's pose given the field is instead a 6-parameter least-s
 pixels, cheap to solve exactly:
 
 * residuals ``r = [rgb - image, sqrt(mask_weight) (opacity - mask)]`` per ray, for the rays of every pixel
-  of the view's mask box (grown by 4 pixels), or a seeded subset of ``rays_per_view``
+  of the view's mask box (grown by 4 pixels), or a seeded subset of ``ResidualRays.per_view``
   (:mod:`codesign.pose.residuals`);
 * the Jacobian ``J = dr / d xi`` (4 x 6 per ray, ``xi`` the view's twist about ``pivot``, translation in units
   of ``translation_scale`` as in :class:`~codesign.pose.refine.PoseRefiner`) by autograd, one backward pass
@@ -41,11 +41,34 @@ from codesign.data.types import ViewDataset
 from codesign.pose.refine import PoseRefiner, frozen_parameters
 from codesign.pose.residuals import VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
-__all__ = ["LMResult", "PoseInformation", "levenberg_marquardt_poses", "pose_information"]
+__all__ = ["LMResult", "LMSchedule", "PoseInformation", "ResidualRays", "levenberg_marquardt_poses", "pose_information"]
 
 _MAX_STEP = 0.05
 """LM steps whose largest twist component exceeds this are scaled down to it (radians; units of
 ``translation_scale``)."""
+
+
+@dataclass(frozen=True)
+class ResidualRays:
+    """The rays a camera's residuals are taken on, fixed for a run (:mod:`codesign.pose.residuals`)."""
+
+    per_view: int | None = 2048
+    """Rays of each view (:func:`~codesign.pose.residuals.view_pixels`: its mask box grown by 4 pixels; ``None``:
+    every pixel of it). Views are rendered 8 at a time (memory in LM: ``8 * per_view`` rays with graph)."""
+    mask_weight: float = 1.0
+    """Weight of the opacity residual (0: colour only; ignored without masks)."""
+    seed: int = 0
+    """Seeds the ray subsets."""
+
+
+@dataclass(frozen=True)
+class LMSchedule:
+    """How long :func:`levenberg_marquardt_poses` runs and how damped it starts."""
+
+    iterations: int = 5
+    """LM iterations (each: one Jacobian pass, one trial render)."""
+    damping: float = 1e-3
+    """Initial ``lambda``."""
 
 
 @dataclass
@@ -71,12 +94,12 @@ def _lm_render_kw(render_kw: dict) -> dict:
     return {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "occupancy", "ndc")}
 
 
-def _fixed_batches(views: ViewDataset, dtype, *, rays_per_view, mask_weight: float, seed: int) -> list[RayBatch]:
+def _fixed_batches(views: ViewDataset, dtype, rays: ResidualRays) -> list[RayBatch]:
     """Every view's rays (:func:`view_pixels`, seeded once) in groups of :data:`VIEWS_PER_BATCH` views."""
     n = len(views)
-    gen = torch.Generator().manual_seed(int(seed))
-    pix = [view_pixels(views, i, rays_per_view, gen) for i in range(n)]
-    w = mask_weight if views.masks is not None else 0.0
+    gen = torch.Generator().manual_seed(int(rays.seed))
+    pix = [view_pixels(views, i, rays.per_view, gen) for i in range(n)]
+    w = rays.mask_weight if views.masks is not None else 0.0
     return [RayBatch(views, g, [pix[i] for i in g], w, dtype)
             for g in (list(range(s, min(s + VIEWS_PER_BATCH, n))) for s in range(0, n, VIEWS_PER_BATCH))]
 
@@ -104,11 +127,8 @@ def levenberg_marquardt_poses(
     pivot: Tensor,
     translation_scale: float,
     render_kw: dict,
-    iterations: int = 5,
-    mask_weight: float = 1.0,
-    rays_per_view: int | None = 2048,
-    damping: float = 1e-3,
-    seed: int = 0,
+    schedule: LMSchedule = LMSchedule(),
+    rays: ResidualRays = ResidualRays(),
 ) -> LMResult:
     """Refine every camera's pose against the frozen ``field_fn`` (module docs).
 
@@ -121,13 +141,8 @@ def levenberg_marquardt_poses(
             camera distance make its six components comparable.
         render_kw: :func:`render_rays` keywords (``near``, ``far``, ``aabb``, ``n_samples``); rendering is
             deterministic (no jitter, no early stop) so that a step is judged on the loss it was computed for.
-        iterations: LM iterations (each: one Jacobian pass, one trial render).
-        mask_weight: weight of the opacity residual (0: colour only; ignored without masks).
-        rays_per_view: the rays of each view (see :func:`~codesign.pose.residuals.view_pixels`; its mask box
-            grown by 4 pixels); fixed for the whole run. Views are rendered 8 at a time (memory: ``8 *
-            rays_per_view`` rays with graph).
-        damping: initial ``lambda``.
-        seed: seeds the ray subsets.
+        schedule: iterations and initial ``lambda`` (:class:`LMSchedule`).
+        rays: the rays per view, the mask residual's weight and their seed (:class:`ResidualRays`).
 
     Steps whose largest twist component exceeds 0.05 (radians; units of ``translation_scale``) are scaled down
     to it.
@@ -135,12 +150,13 @@ def levenberg_marquardt_poses(
     n = len(views)
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"levenberg_marquardt_poses: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
+    iterations, damping = schedule.iterations, schedule.damping
     if iterations < 0 or not damping > 0:
         raise ValueError("levenberg_marquardt_poses: need iterations >= 0 and damping > 0")
     kw = _lm_render_kw(render_kw)
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
-    batches = _fixed_batches(views, dtype, rays_per_view=rays_per_view, mask_weight=mask_weight, seed=seed)
+    batches = _fixed_batches(views, dtype, rays)
     pivot = torch.as_tensor(pivot, dtype=dtype)
     poses = c2w.detach().clone()
     lam = torch.full((n,), float(damping), dtype=torch.float64)
@@ -230,9 +246,7 @@ def pose_information(
     pivot: Tensor,
     translation_scale: float,
     render_kw: dict,
-    mask_weight: float = 1.0,
-    rays_per_view: int | None = 4096,
-    seed: int = 0,
+    rays: ResidualRays = ResidualRays(per_view=4096),
 ) -> PoseInformation:
     """Each camera's pose uncertainty given the frozen field: the Gauss-Newton (Cramer-Rao) covariance
     ``noise * (J^T J)^-1`` of its twist, from the residuals and Jacobians of :func:`levenberg_marquardt_poses`.
@@ -260,18 +274,18 @@ def pose_information(
     pivot = torch.as_tensor(pivot, dtype=dtype)
     H = torch.zeros(n, 6, 6, dtype=torch.float64)
     sq = torch.zeros(n, dtype=torch.float64)
-    rays = torch.zeros(n, dtype=torch.long)
+    counts = torch.zeros(n, dtype=torch.long)
     channels = 3
     with frozen_parameters(field_fn):
-        for b in _fixed_batches(views, dtype, rays_per_view=rays_per_view, mask_weight=mask_weight, seed=seed):
+        for b in _fixed_batches(views, dtype, rays):
             r, per_ray = render_residuals(field_fn, b, c2w.detach()[b.idx], bg, _lm_render_kw(render_kw), pivot,
                                           translation_scale, True)
             H[b.idx], _, sq[b.idx] = _normal_equations(b, r, per_ray)
-            rays[b.idx] = torch.tensor([p.shape[0] for p in b.pixels])
+            counts[b.idx] = torch.tensor([p.shape[0] for p in b.pixels])
             channels = r.shape[1]
-    noise = sq / (rays.to(torch.float64) * channels - 6.0).clamp_min(1.0)
+    noise = sq / (counts.to(torch.float64) * channels - 6.0).clamp_min(1.0)
     info = H / noise.clamp_min(1e-30)[:, None, None]
     val, vec = torch.linalg.eigh(info)
     val = val.clamp_min(1e-12 * val[:, -1:].clamp_min(1e-30))
     cov = vec @ torch.diag_embed(1.0 / val) @ vec.transpose(1, 2)
-    return PoseInformation(information=info, noise=noise, covariance=cov, rays=rays)
+    return PoseInformation(information=info, noise=noise, covariance=cov, rays=counts)

@@ -22,10 +22,11 @@ from typing import Callable
 from torch import Tensor
 
 from codesign.data.types import ViewDataset
-from codesign.pose.gauss_newton import LMResult, levenberg_marquardt_poses
-from codesign.pose.spin import SpinSearchResult, search_spin
+from codesign.pose.gauss_newton import LMResult, LMSchedule, ResidualRays, levenberg_marquardt_poses
+from codesign.pose.spin import SpinGrid, SpinSearchResult, search_spin
 
-__all__ = ["CrossFitResult", "CrossFitSchedule", "FoldRefine", "PolishResult", "cross_fit_poses", "polish_poses"]
+__all__ = ["CrossFitResult", "CrossFitSchedule", "FoldRefine", "PolishResult", "PolishSchedule", "cross_fit_poses",
+           "polish_poses"]
 
 
 @dataclass
@@ -37,6 +38,20 @@ class PolishResult:
     refits: list
 
 
+@dataclass(frozen=True)
+class PolishSchedule:
+    """:func:`polish_poses`'s rounds: LM on the poses, then a field refit at the poses it found."""
+
+    rounds: int = 2
+    """LM rounds (a field refit between each two)."""
+    lm_iterations: int = 6
+    """Iterations of :func:`levenberg_marquardt_poses` per round (round ``k``'s rays seeded ``k``)."""
+    field_steps: int = 400
+    """Steps of :func:`codesign.optim.train.train_field` (lr 2e-3, seed ``k``) before round ``k`` > 0."""
+    rays_per_view: int | None = 1024
+    """LM's rays per camera (``None``: every pixel)."""
+
+
 def polish_poses(
     field,
     views: ViewDataset,
@@ -45,15 +60,11 @@ def polish_poses(
     pivot: Tensor,
     translation_scale: float,
     render_kw: dict,
-    rounds: int = 2,
-    lm_iterations: int = 6,
-    field_steps: int = 400,
-    rays_per_view: int | None = 1024,
-    seed: int = 0,
+    schedule: PolishSchedule = PolishSchedule(),
     **train_kw,
 ) -> PolishResult:
-    """Alternate :func:`levenberg_marquardt_poses` with field training at the poses it found (``rounds`` LM
-    rounds, ``field_steps`` of :func:`codesign.optim.train.train_field` at lr 2e-3 between them), after
+    """Alternate :func:`levenberg_marquardt_poses` with field training at the poses it found (``schedule.rounds``
+    LM rounds, ``schedule.field_steps`` of :func:`codesign.optim.train.train_field` at lr 2e-3 between them), after
     :func:`codesign.pose.joint.train_joint`. ``train_kw`` go to ``train_settings`` (``batch_rays``, ``n_samples``,
     ``occupancy``, ``random_background``, ...); ``field`` is trained in place.
 
@@ -66,9 +77,10 @@ def polish_poses(
     """
     from codesign.optim.train import train_field, train_settings
 
+    rounds, field_steps = schedule.rounds, schedule.field_steps
     if rounds < 1 or field_steps < 0:
         raise ValueError(f"polish_poses: need rounds >= 1 and field_steps >= 0, got {rounds}, {field_steps}")
-    taken = {"steps", "lr", "lr_decay", "mask_loss_weight", "ray_transform", "extra_param_groups"}
+    taken = {"steps", "lr", "lr_decay", "mask_loss_weight", "seed", "ray_transform", "extra_param_groups"}
     bad = sorted(taken & set(train_kw))
     if bad:
         raise ValueError(f"polish_poses: {', '.join(bad)} are set by polish_poses, not as keywords")
@@ -79,10 +91,10 @@ def polish_poses(
             ds = views.subset(list(range(len(views))))
             ds.c2w = poses.to(views.c2w.dtype)
             refits.append(train_field(field, ds, **train_settings(steps=int(field_steps), lr=2e-3, lr_decay=0.5,
-                                      mask_loss_weight=1.0, seed=seed + k, **train_kw)))
+                                      mask_loss_weight=1.0, seed=k, **train_kw)))
         out = levenberg_marquardt_poses(field, views, poses, pivot=pivot, translation_scale=translation_scale,
-                                        render_kw=render_kw, iterations=lm_iterations, rays_per_view=rays_per_view,
-                                        seed=seed + k)
+                                        render_kw=render_kw, schedule=LMSchedule(iterations=schedule.lm_iterations),
+                                        rays=ResidualRays(per_view=schedule.rays_per_view, seed=k))
         poses = out.c2w
         lms.append(out)
     return PolishResult(c2w=poses, rounds=lms, refits=refits)
@@ -197,13 +209,15 @@ def cross_fit_poses(
             rkw = {key: res.render_kwargs[key] for key in ("near", "far", "aabb", "n_samples") if key in res.render_kwargs}
             start, held_views = poses[held], views.subset(held)
             if refine.spin_axis is not None and r < int(refine.spin_rounds):
-                found = search_spin(field, held_views, start, pivot=pivot, axis=refine.spin_axis, seed=seed + r,
-                                    render_kw={**rkw, "occupancy": res.render_kwargs.get("occupancy")})
+                found = search_spin(field, held_views, start, pivot=pivot,
+                                    render_kw={**rkw, "occupancy": res.render_kwargs.get("occupancy")},
+                                    grid=SpinGrid(axis=refine.spin_axis),
+                                    rays=ResidualRays(per_view=1024, seed=seed + r))
                 start = found.c2w
                 out.searches.append(found)
             lm = levenberg_marquardt_poses(field, held_views, start, pivot=pivot, translation_scale=translation_scale,
-                                           render_kw=rkw, iterations=refine.lm_iterations,
-                                           rays_per_view=refine.rays_per_view, seed=seed + r)
+                                           render_kw=rkw, schedule=LMSchedule(iterations=refine.lm_iterations),
+                                           rays=ResidualRays(per_view=refine.rays_per_view, seed=seed + r))
             new[held] = lm.c2w
             lms.append(lm)
             psnrs.append(float(res.psnr))

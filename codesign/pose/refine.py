@@ -66,6 +66,7 @@ __all__ = [
     "refine_object_pose",
     "refine_frame_poses",
     "frozen_parameters",
+    "OBJECT_POSE_SCHEDULE",
 ]
 
 PoseMode = Literal["camera", "object"]
@@ -429,18 +430,17 @@ def mask_box(mask: Tensor, dilate: int = 4) -> tuple[int, int, int, int]:
 _OBJECT_BOX_DILATE = 6
 """Pixels :func:`refine_object_pose` grows a frame's mask box by: where the object can be, given a small pose error."""
 
+OBJECT_POSE_SCHEDULE = PhotometricSchedule(steps=150, lr=5e-3, lr_end=5e-4)
+""":func:`refine_object_pose`'s default schedule (``dataclasses.replace`` it to change a field)."""
+
 
 def refine_object_pose(
     field_fn: FieldFn,
     frame: Frame,
     *,
-    steps: int = 150,
-    lr: float = 5e-3,
-    lr_end: float | None = 5e-4,
+    schedule: PhotometricSchedule = OBJECT_POSE_SCHEDULE,
     aabb: Tensor | None = None,
-    n_rays: int = 1024,
     n_samples: int = 48,
-    seed: int = 0,
 ) -> Tensor:
     """Refine a frame's object-to-camera pose by photometric alignment of the base field's render to its image.
 
@@ -452,7 +452,9 @@ def refine_object_pose(
     Args:
         field_fn: the frozen base field (object frame).
         frame: a :class:`~codesign.data.types.Frame` with ``image`` (the photo with the object).
+        schedule: Adam's steps, learning rates, rays per step and seed (:class:`PhotometricSchedule`).
         aabb: (2, 3) object box; defaults to ``field_fn.aabb``.
+        n_samples: samples per ray.
 
     Returns:
         (4, 4) refined ``obj2cam`` (detached), same dtype as ``frame.obj2cam``.
@@ -485,7 +487,7 @@ def refine_object_pose(
         [frame.image],
         masks=[box],
         backgrounds=[frame.background],
-        schedule=PhotometricSchedule(steps=steps, lr=lr, lr_end=lr_end, n_rays=n_rays, seed=seed),
+        schedule=schedule,
         render_kw=dict(near=near, far=far, aabb=aabb, n_samples=n_samples),
     )
     if not math.isfinite(res.losses[-1] if res.losses else 0.0):
@@ -498,15 +500,15 @@ def refine_frame_poses(
     frames: list[Frame],
     *,
     aabb: Tensor | None = None,
-    steps: int = 150,
+    schedule: PhotometricSchedule = OBJECT_POSE_SCHEDULE,
+    n_samples: int = 48,
     progress: bool = False,
-    **kwargs,
 ) -> tuple[list[Frame], dict[str, float]]:
     """Refine the object pose of every frame (:func:`refine_object_pose`), e.g. before co-design.
 
     Args:
         frames: frames with ``image`` (the photo with the object) whose ``obj2cam`` may be noisy.
-        aabb, steps, kwargs: passed to :func:`refine_object_pose`.
+        aabb, schedule, n_samples: passed to :func:`refine_object_pose`.
         progress: a progress bar over the frames on stderr (each takes about a minute on a 2-core CPU).
 
     Returns:
@@ -522,7 +524,7 @@ def refine_frame_poses(
         )
     out, rot, trans = [], [], []
     for f in bar(frames, desc="refine object poses", unit="frame", enabled=progress):
-        T = refine_object_pose(field_fn, f, aabb=aabb, steps=steps, **kwargs).to(f.obj2cam.dtype)
+        T = refine_object_pose(field_fn, f, schedule=schedule, aabb=aabb, n_samples=n_samples).to(f.obj2cam.dtype)
         r, t = pose_errors(T[None].double(), f.obj2cam[None].double())
         rot.append(float(r))
         trans.append(float(t))

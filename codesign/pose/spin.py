@@ -16,10 +16,25 @@ import torch
 from torch import Tensor
 
 from codesign.data.types import ViewDataset
+from codesign.pose.gauss_newton import ResidualRays
 from codesign.pose.refine import frozen_parameters
 from codesign.pose.residuals import VIEWS_PER_BATCH, RayBatch, render_residuals, view_pixels
 
-__all__ = ["SpinSearchResult", "search_spin", "turn_about_axis"]
+__all__ = ["SpinGrid", "SpinSearchResult", "search_spin", "turn_about_axis"]
+
+
+@dataclass(frozen=True)
+class SpinGrid:
+    """The turns :func:`search_spin` tries, and how much better one must be to be taken."""
+
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """The object's axis of (near) symmetry (world axes, through the search's ``pivot``)."""
+    span_deg: float = 25.0
+    """Turns over ``[-span_deg, span_deg]`` ..."""
+    step_deg: float = 1.0
+    """... in steps of this."""
+    min_gain: float = 0.03
+    """The best turn is taken only if it lowers the camera's loss by more than this fraction."""
 
 
 @dataclass
@@ -80,16 +95,12 @@ def search_spin(
     *,
     pivot: Tensor,
     render_kw: dict,
-    axis=(0.0, 0.0, 1.0),
-    span_deg: float = 25.0,
-    step_deg: float = 1.0,
-    min_gain: float = 0.03,
-    rays_per_view: int | None = 1024,
-    mask_weight: float = 1.0,
-    seed: int = 0,
+    grid: SpinGrid = SpinGrid(),
+    rays: ResidualRays = ResidualRays(per_view=1024),
 ) -> SpinSearchResult:
-    """Orbit each camera about the object's ``axis`` through ``pivot`` to the angle where the frozen field best
-    explains its image: an exhaustive 1-D search over ``[-span_deg, span_deg]`` in ``step_deg`` steps.
+    """Orbit each camera about the object's ``grid.axis`` through ``pivot`` to the angle where the frozen field
+    best explains its image: an exhaustive 1-D search over ``[-span_deg, span_deg]`` in ``step_deg`` steps
+    (:class:`SpinGrid`), every candidate scored on the same rays (:class:`~codesign.pose.gauss_newton.ResidualRays`).
 
     For an object that is nearly symmetric about an axis (a can), the turn about that axis is the pose error that
     local refinement cannot remove once it exceeds the width of the print's basin: a camera that sees mostly the
@@ -104,25 +115,26 @@ def search_spin(
     n = len(views)
     if c2w.shape != (n, 4, 4):
         raise ValueError(f"search_spin: c2w must be ({n}, 4, 4) for {n} views, got {tuple(c2w.shape)}")
+    span_deg, step_deg, min_gain = grid.span_deg, grid.step_deg, grid.min_gain
     if not (span_deg > 0 and step_deg > 0 and min_gain >= 0):
         raise ValueError("search_spin: need span_deg > 0, step_deg > 0 and min_gain >= 0")
     kw = {k: v for k, v in render_kw.items() if k not in ("perturb", "early_stop_eps", "background", "ndc")}
     dtype = c2w.dtype
     bg = torch.tensor(views.background, dtype=dtype)
     pivot = torch.as_tensor(pivot, dtype=dtype)
-    axis = torch.as_tensor(axis, dtype=dtype)
+    axis = torch.as_tensor(grid.axis, dtype=dtype)
     k = int(round(span_deg / step_deg))
     offsets = torch.arange(-k, k + 1, dtype=torch.float64) * float(step_deg)
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(int(rays.seed))
     losses = torch.zeros(n, offsets.numel(), dtype=torch.float64)
     with frozen_parameters(field_fn), torch.no_grad():
         for i in range(n):
-            pix = view_pixels(views, i, rays_per_view, gen)
+            pix = view_pixels(views, i, rays.per_view, gen)
             for s0 in range(0, offsets.numel(), VIEWS_PER_BATCH):
                 off = offsets[s0:s0 + VIEWS_PER_BATCH]
                 P = turn_about_axis(c2w[i].expand(off.numel(), 4, 4), torch.deg2rad(off), axis, pivot)
                 b = RayBatch(views, [i] * off.numel(), [pix] * off.numel(),
-                           mask_weight if views.masks is not None else 0.0, dtype)
+                           rays.mask_weight if views.masks is not None else 0.0, dtype)
                 r, _ = render_residuals(field_fn, b, P, bg, kw, pivot, 1.0, False)
                 losses[i, s0:s0 + off.numel()] = b.per_view_loss(r).to(torch.float64)
     here = losses[:, k]

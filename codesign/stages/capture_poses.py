@@ -191,11 +191,11 @@ def write_refined_transforms(source: Path, c2w: Tensor, out: Path) -> Path:
 def _confidence(field, views: ViewDataset, c2w: Tensor, *, pivot: Tensor, scale: float, render_kw: dict,
                 seed: int) -> dict[str, Tensor]:
     """Per camera: rotation / translation standard deviations along the least-pinned axes, residual variance."""
-    from codesign.pose.gauss_newton import pose_information
+    from codesign.pose.gauss_newton import ResidualRays, pose_information
 
+    rays = ResidualRays(per_view=1024, mask_weight=1.0 if views.masks is not None else 0.0, seed=seed)
     info = pose_information(field, views, c2w.to(torch.float32), pivot=pivot, translation_scale=scale,
-                            render_kw=render_kw, mask_weight=1.0 if views.masks is not None else 0.0,
-                            rays_per_view=1024, seed=seed)
+                            render_kw=render_kw, rays=rays)
     trans = torch.linalg.eigvalsh(info.covariance[:, :3, :3])[:, -1].clamp_min(0).sqrt() * scale
     return {"rotation_std_deg": info.rotation_std_deg(), "translation_std": trans, "residual": info.noise}
 
@@ -207,6 +207,7 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
     from codesign.base_field import resolve_scene_model, split_indices, views_as_modelled
     from codesign.evaluation import evaluate_views
     from codesign.pose.evaluate import test_time_optimize
+    from codesign.pose.refine import PhotometricSchedule
 
     cfg = scene.cfg
     t0 = time.perf_counter()
@@ -221,8 +222,9 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
         test = views.subset(te_idx)
         say(quiet, f"optimising the poses of {len(test)} held-out views against the trained field "
                    f"({TEST_TIME_STEPS} steps each)")
-        tto = test_time_optimize(base.field, test, test.c2w, steps=TEST_TIME_STEPS, lr=1e-3, lr_end=1e-4, n_rays=1024,
-                                 pivot=pivot, translation_scale=scale, render_kw=rkw, seed=cfg.scene.seed)
+        schedule = PhotometricSchedule(steps=TEST_TIME_STEPS, lr=1e-3, lr_end=1e-4, n_rays=1024, seed=cfg.scene.seed)
+        tto = test_time_optimize(base.field, test, test.c2w, schedule=schedule, pivot=pivot, translation_scale=scale,
+                                 render_kw=rkw)
         tto = tto.detach().to(torch.float32)
         tto[:, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0])
         c2w[te_idx] = tto

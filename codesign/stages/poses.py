@@ -39,11 +39,12 @@ class PosesStage(Stage):
     quiet: bool = False
 
     def compute(self, run: RunFolder) -> tuple[FrameSet, dict[str, Any]]:
-        from codesign.pose import refine_frame_poses
+        from codesign.pose import OBJECT_POSE_SCHEDULE, refine_frame_poses
 
         fs = self.frames
         say(self.quiet, f"refining the object pose of {len(fs.train) + len(fs.heldout)} frames")
-        kw = dict(aabb=self.aabb, steps=self.steps, seed=self.seed, progress=not self.quiet)
+        kw = dict(aabb=self.aabb, schedule=replace(OBJECT_POSE_SCHEDULE, steps=self.steps, seed=self.seed),
+                  progress=not self.quiet)
         train, pose_train = refine_frame_poses(self.base.field, fs.train, **kw)
         heldout, pose_heldout = refine_frame_poses(self.base.field, fs.heldout, **kw)
         save_checkpoint(run.file(self.outputs[0]), {"train": [f.obj2cam for f in train],
