@@ -57,7 +57,7 @@ def load_dataset(name: str, count: int, res: int) -> tuple[ViewDataset, ViewData
     import trimesh
 
     from codesign.data.procedural import make_can
-    from codesign.data.synth import render_views
+    from codesign.data.synth import ViewCameras, render_views
 
     if name == "ycb":
         if not YCB.exists():
@@ -68,7 +68,7 @@ def load_dataset(name: str, count: int, res: int) -> tuple[ViewDataset, ViewData
         mesh = make_can()
     else:
         raise ValueError(f"unknown dataset {name!r}; use ycb or default")
-    ds = render_views(mesh, count=count, resolution=(res, res))
+    ds = render_views(mesh, cameras=ViewCameras(count=count, resolution=(res, res)))
     held = list(range(0, count, 8))
     return ds.subset([i for i in range(count) if i not in held]), ds.subset(held)
 

@@ -30,9 +30,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np
 import torch
 
-from codesign.data.frames import make_frames
+from codesign.data.frames import FrameCameras, make_frames
 from codesign.data.procedural import make_can
-from codesign.data.synth import render_views
+from codesign.data.synth import ViewCameras, render_views
 from codesign.data.types import Frame
 from codesign.fields.grid import GridField
 from codesign.fields.nerf_mlp import NerfMLP
@@ -235,8 +235,8 @@ def _part_args(a: argparse.Namespace, part: str) -> argparse.Namespace:
 
 def _scene(a):
     mesh = _load_object(a.mesh)
-    ds = render_views(mesh, count=a.views + a.heldout, resolution=(a.res, a.res), distance=a.distance, seed=a.seed,
-                      supersample=a.supersample)
+    cameras = ViewCameras(count=a.views + a.heldout, resolution=(a.res, a.res), distance=a.distance, seed=a.seed)
+    ds = render_views(mesh, cameras=cameras, supersample=a.supersample)
     every = max(1, (a.views + a.heldout) // max(a.heldout, 1))
     test_idx = [i for i in range(len(ds)) if i % every == every - 1][: a.heldout]
     train_idx = [i for i in range(len(ds)) if i not in test_idx]
@@ -447,8 +447,9 @@ def part_true(a, mesh, train, test) -> dict:
            "gradient_check": _gradient_check(field, train, a)}
     # Object-pose refinement in scene frames, with the field trained on true poses.
     frames = make_frames(mesh, train_backgrounds=["skimage:coffee", "skimage:chelsea"], heldout_backgrounds=[],
-                         per_background=max(1, (a.obj_frames + 1) // 2), resolution=(a.obj_res, a.obj_res),
-                         distance=(0.3, 0.4), seed=a.seed).train[: a.obj_frames]
+                         per_background=max(1, (a.obj_frames + 1) // 2),
+                         cameras=FrameCameras(resolution=(a.obj_res, a.obj_res), distance=(0.3, 0.4)),
+                         seed=a.seed).train[: a.obj_frames]
     g = torch.Generator().manual_seed(a.seed + 7)
     rows = []
     centre = 0.5 * (train.aabb[0] + train.aabb[1])

@@ -58,7 +58,7 @@ def main(argv=None) -> int:
 
     from codesign.adapters.registry import load_estimator
     from codesign.config import DEFAULT_SCENE, resolve_path
-    from codesign.data.frames import make_frames
+    from codesign.data.frames import FrameCameras, make_frames
     from codesign.optim.eot import LightJitter
     from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
     from codesign.pipeline import load_base, load_scene, make_budget, make_perturbation, train_base
@@ -80,9 +80,10 @@ def main(argv=None) -> int:
     for size in args.sizes:
         w, h = _size(size)
         fov = 2.0 * math.degrees(math.atan(w / 2.0 / FOCAL_PX))
+        cameras = FrameCameras(resolution=(w, h), fov_deg=fov, distance=f.distance, max_tilt_deg=f.max_tilt_deg)
         fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds), heldout_backgrounds=[],
-                         per_background=f.per_background if not args.quick else 1, resolution=(w, h), fov_deg=fov,
-                         distance=f.distance, max_tilt_deg=f.max_tilt_deg, seed=args.seed, base_dir=scene.cfg.base_dir)
+                         per_background=f.per_background if not args.quick else 1, cameras=cameras, seed=args.seed,
+                         base_dir=scene.cfg.base_dir)
         frames[size] = (fov, fs)
     rows = []
     for spec in args.estimators:

@@ -94,27 +94,28 @@ def resolved_tables(scene: Scene) -> dict:
 def scene_views(scene: Scene, *, progress: bool = False) -> ViewDataset:
     """The scene's synthesised training + held-out views of the object (``[views]`` of the scene file);
     ``progress``: a bar on stderr."""
-    from codesign.data.synth import render_views
+    from codesign.data.synth import ViewCameras, render_views
 
     v = scene.cfg.views
-    return render_views(scene.mesh, count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
-                        layout=v.layout, seed=scene.cfg.scene.seed, supersample=v.supersample, progress=progress)
+    cameras = ViewCameras(count=v.count, resolution=v.resolution, fov_deg=v.fov_deg, distance=v.distance,
+                          layout=v.layout, seed=scene.cfg.scene.seed)
+    return render_views(scene.mesh, cameras=cameras, supersample=v.supersample, progress=progress)
 
 
 def build_frames(scene: Scene) -> FrameSet:
     """Scene frames: synthesised from the mesh on background photos, or loaded from ``frames.path``; with
     ``frames.target_mask`` each frame's ``target`` is that texture region at the frame's pose."""
-    from codesign.data.frames import load_frames, make_frames
+    from codesign.data.frames import FrameCameras, load_frames, make_frames
 
     f = scene.cfg.frames
     if f.path:
         fs = load_frames(resolve_path(f.path, scene.cfg.base_dir, what="frames folder"))
     else:
+        cameras = FrameCameras(resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
+                               max_tilt_deg=f.max_tilt_deg, yaw_deg=f.yaw_deg)
         fs = make_frames(scene.mesh, train_backgrounds=list(f.train_backgrounds),
                          heldout_backgrounds=list(f.heldout_backgrounds), per_background=f.per_background,
-                         resolution=f.resolution, fov_deg=f.fov_deg, distance=f.distance,
-                         max_tilt_deg=f.max_tilt_deg, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir,
-                         yaw_deg=f.yaw_deg)
+                         cameras=cameras, seed=scene.cfg.scene.seed, base_dir=scene.cfg.base_dir)
     region = target_region(scene)
     if region is not None:
         fs = replace(fs, train=region.attach(fs.train), heldout=region.attach(fs.heldout))

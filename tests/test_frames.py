@@ -37,10 +37,7 @@ def small_set(frames_mod):
         train_backgrounds=["skimage:coffee", "skimage:chelsea"],
         heldout_backgrounds=["skimage:rocket"],
         per_background=3,
-        resolution=(64, 56),
-        fov_deg=50.0,
-        distance=(0.3, 0.5),
-        max_tilt_deg=30.0,
+        cameras=frames_mod.FrameCameras(resolution=(64, 56), fov_deg=50.0, distance=(0.3, 0.5), max_tilt_deg=30.0),
         seed=5,
     )
     return can, fs
@@ -122,7 +119,8 @@ def test_heldout_frames_use_unseen_backgrounds_and_other_poses(small_set):
 
 def test_frames_are_seeded(frames_mod):
     can = make_can(segments=12, texture_size=48)
-    kw = dict(train_backgrounds=["skimage:coffee"], heldout_backgrounds=[], per_background=2, resolution=(32, 32))
+    kw = dict(train_backgrounds=["skimage:coffee"], heldout_backgrounds=[], per_background=2,
+              cameras=frames_mod.FrameCameras(resolution=(32, 32)))
     a = frames_mod.make_frames(can, seed=1, **kw)
     b = frames_mod.make_frames(can, seed=1, **kw)
     c = frames_mod.make_frames(can, seed=2, **kw)
@@ -137,9 +135,11 @@ def test_make_frames_rejects_bad_settings(frames_mod):
     with pytest.raises(ValueError, match="train_backgrounds is empty"):
         frames_mod.make_frames(can, train_backgrounds=[], heldout_backgrounds=["skimage:coffee"])
     with pytest.raises(ValueError, match="no object pose fits"):
-        frames_mod.make_frames(can, train_backgrounds=["skimage:coffee"], heldout_backgrounds=[], distance=(0.06, 0.07), resolution=(16, 16))
+        frames_mod.make_frames(can, train_backgrounds=["skimage:coffee"], heldout_backgrounds=[],
+                               cameras=frames_mod.FrameCameras(distance=(0.06, 0.07), resolution=(16, 16)))
     with pytest.raises(ValueError, match="unknown background"):
-        frames_mod.make_frames(can, train_backgrounds=["skimage:nothing"], heldout_backgrounds=[], resolution=(16, 16))
+        frames_mod.make_frames(can, train_backgrounds=["skimage:nothing"], heldout_backgrounds=[],
+                               cameras=frames_mod.FrameCameras(resolution=(16, 16)))
 
 
 # ------------------------------------------------------------------------------------------------ frames.json
@@ -217,6 +217,7 @@ def test_save_frames_rejects_mismatched_sizes(frames_mod, tmp_path):
 
 @pytest.mark.parametrize("scene", ["default", "ycb"])
 def test_scene_files_match_the_functions_keywords(scene):
+    import dataclasses
     import inspect
     import tomllib
     from pathlib import Path
@@ -226,8 +227,14 @@ def test_scene_files_match_the_functions_keywords(scene):
     path = Path(__file__).resolve().parents[1] / "scenes" / f"{scene}.toml"
     cfg = tomllib.loads(path.read_text())
     views = {k: v for k, v in cfg["views"].items() if k != "heldout_every"}  # the split is the trainer's
-    inspect.signature(synth.render_views).bind(None, **views)
-    inspect.signature(frames.make_frames).bind(None, **cfg["frames"], seed=cfg["scene"]["seed"], base_dir=path.parent)
+    # Each key is a keyword of the function or a field of its cameras' settings.
+    cams = {f.name for f in dataclasses.fields(synth.ViewCameras)}
+    synth.ViewCameras(**{k: v for k, v in views.items() if k in cams})
+    inspect.signature(synth.render_views).bind(None, **{k: v for k, v in views.items() if k not in cams})
+    cams = {f.name for f in dataclasses.fields(frames.FrameCameras)}
+    frames.FrameCameras(**{k: v for k, v in cfg["frames"].items() if k in cams})
+    inspect.signature(frames.make_frames).bind(None, **{k: v for k, v in cfg["frames"].items() if k not in cams},
+                                               seed=cfg["scene"]["seed"], base_dir=path.parent)
     assert not set(cfg["frames"]["train_backgrounds"]) & set(cfg["frames"]["heldout_backgrounds"])
     for spec in cfg["frames"]["train_backgrounds"] + cfg["frames"]["heldout_backgrounds"]:
         assert spec.removeprefix("skimage:") in SKIMAGE_BACKGROUNDS

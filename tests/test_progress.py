@@ -36,7 +36,8 @@ def test_render_views_shows_progress(synth, capsys, progress):
     from codesign.data.procedural import make_can
 
     capsys.readouterr()
-    ds = synth.render_views(make_can(segments=16, texture_size=64), count=3, resolution=(16, 16), progress=progress)
+    cameras = synth.ViewCameras(count=3, resolution=(16, 16))
+    ds = synth.render_views(make_can(segments=16, texture_size=64), cameras=cameras, progress=progress)
     assert len(ds) == 3
     err = capsys.readouterr().err
     assert ("render views" in err and "/3" in err) if progress else err == ""

@@ -204,7 +204,8 @@ def test_lit_differs_from_flat_but_keeps_the_silhouette(synth):
 def test_render_views_cameras_aim_at_the_object(synth):
     can = make_can(segments=32, texture_size=64)
     can.apply_translation([0.01, -0.02, 0.05])  # off-origin, like the YCB scan
-    views = synth.render_views(can, count=6, resolution=(40, 32), fov_deg=40.0, distance=0.3, background=(0.0, 1.0, 0.0))
+    views = synth.render_views(can, cameras=synth.ViewCameras(count=6, resolution=(40, 32), fov_deg=40.0, distance=0.3),
+                               background=(0.0, 1.0, 0.0))
     assert views.images.shape == (6, 32, 40, 3) and views.masks.shape == (6, 32, 40)
     assert views.names[0] == "images/r_000.png" and len(views.names) == 6
     centre = torch.tensor(np.asarray(can.bounds).mean(0), dtype=torch.float32)
@@ -234,7 +235,7 @@ def test_fibonacci_directions_cover_the_sphere_and_poles_get_an_up_vector(synth)
 def test_bad_arguments_raise(synth):
     can = make_can(segments=8, texture_size=48)
     with pytest.raises(ValueError, match="inside the object's bounding sphere"):
-        synth.render_views(can, count=2, resolution=(16, 16), distance=0.05)
+        synth.render_views(can, cameras=synth.ViewCameras(count=2, resolution=(16, 16), distance=0.05))
     with pytest.raises(ValueError, match="lens distortion"):
         K = Intrinsics(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16, distortion=(0.1, 0.0, 0.0, 0.0, 0.0))
         synth.render_mesh(can, K, invert_pose(synth.look_at(torch.tensor([0.3, 0.0, 0.0]), torch.zeros(3))))
@@ -246,7 +247,8 @@ def test_synthesised_dataset_round_trips_through_transforms_json(synth, tmp_path
     from codesign.data.blender import load_transforms
 
     can = make_can(segments=24, texture_size=64)
-    kw = dict(count=5, resolution=(24, 20), fov_deg=45.0, distance=0.35, layout="hemisphere", seed=2, background=(0.3, 0.6, 0.9))
+    cameras = synth.ViewCameras(count=5, resolution=(24, 20), fov_deg=45.0, distance=0.35, layout="hemisphere", seed=2)
+    kw = dict(cameras=cameras, background=(0.3, 0.6, 0.9))
     path = synth.synthesise_dataset(can, tmp_path / "ds", **kw)
     assert path.name == "transforms.json" and path.is_file()
     ref = synth.render_views(can, **kw)
@@ -264,7 +266,7 @@ def test_ycb_can_renders_centred(synth, ycb_can):
     from codesign.data.procedural import load_mesh
 
     mesh = load_mesh(str(ycb_can / "textured.obj"))
-    views = synth.render_views(mesh, count=3, resolution=(48, 48), fov_deg=40.0, distance=0.3)
+    views = synth.render_views(mesh, cameras=synth.ViewCameras(count=3, resolution=(48, 48), distance=0.3))
     for m in views.masks:
         ys, xs = torch.nonzero(m, as_tuple=True)
         assert len(ys) > 100

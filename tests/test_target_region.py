@@ -20,7 +20,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import torch._dynamo  # noqa: E402,F401  (before pyrender's EGL context)
 
 from codesign import cli  # noqa: E402
-from codesign.data.frames import TextureRegion, make_frames  # noqa: E402
+from codesign.data.frames import FrameCameras, TextureRegion, make_frames  # noqa: E402
 from codesign.data.procedural import make_can  # noqa: E402
 from tests import data_factories as F  # noqa: E402
 
@@ -38,7 +38,8 @@ def _mask_image(size: int = 64, left: float | None = 0.5) -> Image.Image:
 def can_frames():
     can = make_can()
     fs = make_frames(can, train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:rocket"],
-                     per_background=3, resolution=(64, 64), fov_deg=50.0, distance=(0.3, 0.4), seed=0)
+                     per_background=3, cameras=FrameCameras(resolution=(64, 64), fov_deg=50.0, distance=(0.3, 0.4)),
+                     seed=0)
     return can, fs.train + fs.heldout
 
 

@@ -27,7 +27,7 @@ Paths are relative to the folder.  A pose from OpenCV-convention data (y down, +
 Example:
     >>> from codesign.data.procedural import make_can
     >>> fs = make_frames(make_can(), train_backgrounds=["skimage:coffee"], heldout_backgrounds=["skimage:rocket"],
-    ...                  per_background=1, resolution=(32, 32))  # doctest: +SKIP
+    ...                  per_background=1, cameras=FrameCameras(resolution=(32, 32)))  # doctest: +SKIP
     >>> len(fs.train), len(fs.heldout)  # doctest: +SKIP
     (1, 1)
 """
@@ -38,6 +38,7 @@ import hashlib
 import json
 import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +55,7 @@ from codesign.data.types import Frame, FrameSet
 from codesign.geometry.camera import Intrinsics, project_points
 from codesign.errors import InputError, MissingInputError
 
-__all__ = ["make_frames", "sample_object_pose", "save_frames", "load_frames"]
+__all__ = ["FrameCameras", "make_frames", "sample_object_pose", "save_frames", "load_frames"]
 
 _MARGIN_PX = 2.0  # the object's projected box keeps this far from the image border
 _SPLIT_STREAM = {"train": 0, "heldout": 1}
@@ -141,19 +142,31 @@ def _composite(rgb: Tensor, mask: Tensor, background: Tensor) -> Tensor:
     return rgb * m + background * (1.0 - m)
 
 
+@dataclass(frozen=True)
+class FrameCameras:
+    """The camera of :func:`make_frames`' frames and where it sees the object from (:func:`sample_object_pose`)."""
+
+    resolution: tuple[int, int] | list[int] = (128, 128)
+    """(width, height) in pixels."""
+    fov_deg: float = 50.0
+    """Horizontal field of view."""
+    distance: tuple[float, float] | list[float] = (0.35, 0.6)
+    """(near, far) range of the object's depth in metres."""
+    max_tilt_deg: float = 30.0
+    """Largest downward view tilt."""
+    yaw_deg: tuple[float, float] | list[float] = (0.0, 360.0)
+    """Range of the object's turn about its up axis (which side faces the camera)."""
+
+
 def make_frames(
     mesh: trimesh.Trimesh,
     *,
     train_backgrounds: list[str],
     heldout_backgrounds: list[str],
     per_background: int = 4,
-    resolution: tuple[int, int] | list[int] = (128, 128),
-    fov_deg: float = 50.0,
-    distance: tuple[float, float] | list[float] = (0.35, 0.6),
-    max_tilt_deg: float = 30.0,
+    cameras: FrameCameras = FrameCameras(),
     seed: int = 0,
     base_dir: str | Path | None = None,
-    yaw_deg: tuple[float, float] | list[float] = (0.0, 360.0),
 ) -> FrameSet:
     """Synthetic scene frames: ``per_background`` posed, composited views of the mesh on each background (the
     object rendered flat: its unlit texture colour).
@@ -162,10 +175,7 @@ def make_frames(
         mesh: UV-textured mesh (object frame = mesh frame).
         train_backgrounds, heldout_backgrounds: background specs (see :func:`load_background`); must not share
             any photo, so held-out scores measure transfer to unseen scenes.
-        resolution: (width, height); fov_deg: horizontal field of view.
-        distance: (near, far) range of the object's depth in metres.
-        max_tilt_deg: largest downward view tilt.
-        yaw_deg: range of the object's turn about its up axis (which side faces the camera).
+        cameras: image size, field of view and the range of object poses (:class:`FrameCameras`).
         seed: scene seed; train and held-out poses come from independent streams of it.
         base_dir: folder that relative background paths are relative to.
 
@@ -183,7 +193,8 @@ def make_frames(
     for name, specs in (("train_backgrounds", train_backgrounds), ("heldout_backgrounds", heldout_backgrounds)):
         if len(set(specs)) != len(specs):
             raise ValueError(f"{name} lists a background twice: {specs}")
-    w, h = int(resolution[0]), int(resolution[1])
+    w, h = int(cameras.resolution[0]), int(cameras.resolution[1])
+    fov_deg, distance, yaw_deg = cameras.fov_deg, cameras.distance, cameras.yaw_deg
     if not 0.0 < fov_deg < 180.0:
         raise ValueError(f"fov_deg={fov_deg} must be in (0, 180)")
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
@@ -196,8 +207,8 @@ def make_frames(
         for spec in specs:
             bg = load_background(spec, (w, h), base_dir=base_dir)
             for i in range(per_background):
-                T = sample_object_pose(K, bounds, rng, distance=(float(distance[0]), float(distance[1])), max_tilt_deg=max_tilt_deg,
-                                       yaw_deg=(float(yaw_deg[0]), float(yaw_deg[1])))
+                T = sample_object_pose(K, bounds, rng, distance=(float(distance[0]), float(distance[1])),
+                                       max_tilt_deg=cameras.max_tilt_deg, yaw_deg=(float(yaw_deg[0]), float(yaw_deg[1])))
                 rgb, mask, _ = renderer.render(K, T)
                 frames.append(
                     Frame(background=bg, K=K, obj2cam=T.to(torch.float32), mask=mask, image=_composite(rgb, mask, bg), name=f"{_stem(spec)}_{i:02d}")

@@ -35,7 +35,7 @@ objects never cross contexts; :func:`release_renderer` frees it (also called at 
 
 Example:
     >>> from codesign.data.procedural import make_can
-    >>> views = render_views(make_can(), count=4, resolution=(32, 32))  # doctest: +SKIP
+    >>> views = render_views(make_can(), cameras=ViewCameras(count=4, resolution=(32, 32)))  # doctest: +SKIP
     >>> tuple(views.images.shape)  # doctest: +SKIP
     (4, 32, 32, 3)
 """
@@ -65,6 +65,7 @@ __all__ = [
     "Lighting",
     "MeshRenderer",
     "render_mesh",
+    "ViewCameras",
     "render_views",
     "synthesise_dataset",
     "look_at",
@@ -449,27 +450,37 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:
     return c2w
 
 
+@dataclass(frozen=True)
+class ViewCameras:
+    """The cameras of :func:`render_views`: how many, where around the object, and their images."""
+
+    count: int = 100
+    """Directions spread evenly (a Fibonacci lattice) around the mesh's box centre."""
+    resolution: tuple[int, int] | list[int] = (128, 128)
+    """(width, height) in pixels."""
+    fov_deg: float = 40.0
+    """Horizontal field of view."""
+    distance: float = 0.3
+    """Metres from the box centre."""
+    layout: Literal["sphere", "hemisphere"] = "sphere"
+    """Whole sphere, or the upper (+z) hemisphere only."""
+    seed: int = 0
+    """Rotates the lattice about the axis by a seeded random angle."""
+
+
 def render_views(
     mesh: trimesh.Trimesh,
     *,
-    count: int = 100,
-    resolution: tuple[int, int] | list[int] = (128, 128),
-    fov_deg: float = 40.0,
-    distance: float = 0.3,
-    layout: Literal["sphere", "hemisphere"] = "sphere",
-    seed: int = 0,
+    cameras: ViewCameras = ViewCameras(),
     background: tuple[float, float, float] | list[float] = (0.0, 0.0, 0.0),
     supersample: int = 1,
     progress: bool = False,
 ) -> ViewDataset:
-    """Views of the mesh from ``count`` directions spread evenly around its box centre, at ``distance`` metres,
-    rendered flat (the unlit texture colour, module docs).
+    """Views of the mesh from ``cameras.count`` directions spread evenly around its box centre, at
+    ``cameras.distance`` metres, rendered flat (the unlit texture colour, module docs).
 
     Args:
-        resolution: (width, height) in pixels.
-        fov_deg: horizontal field of view.
-        layout: whole sphere, or the upper (+z) hemisphere only.
-        seed: rotates the Fibonacci lattice about the axis by a seeded random angle.
+        cameras: their number, distance, layout, lattice seed, resolution and field of view (:class:`ViewCameras`).
         background: colour (3,) in [0, 1] shown where the mask is 0.
         supersample: colour pass at this many times the resolution, averaged in linear light (module docs).
         progress: a progress bar on stderr (:func:`codesign.progress.bar`).
@@ -478,6 +489,7 @@ def render_views(
         :class:`ViewDataset` with images (N, H, W, 3) on 8-bit levels (k / 255), masks, z-depths, c2w
         (N, 4, 4) float32 in the mesh's frame, names ``images/r_000.png`` ... and the mesh's padded AABB.
     """
+    count, resolution, fov_deg, distance = cameras.count, cameras.resolution, cameras.fov_deg, cameras.distance
     w, h = int(resolution[0]), int(resolution[1])
     if w < 1 or h < 1:
         raise ValueError(f"resolution={resolution} must be positive (width, height)")
@@ -489,9 +501,9 @@ def render_views(
     if distance <= renderer.radius:
         raise ValueError(f"distance={distance} m puts the camera inside the object's bounding sphere (radius {renderer.radius:.3f} m)")
     K = Intrinsics.from_fov(math.radians(fov_deg), w, h)
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(int(cameras.seed))
     spin = float(torch.rand((), generator=gen, dtype=torch.float64)) * 2.0 * math.pi
-    dirs = fibonacci_directions(count, layout)
+    dirs = fibonacci_directions(count, cameras.layout)
     rot = torch.tensor([[math.cos(spin), -math.sin(spin), 0.0], [math.sin(spin), math.cos(spin), 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     dirs = dirs @ rot.T
     centre = torch.as_tensor(renderer.centre, dtype=torch.float64)
