@@ -341,8 +341,8 @@ Before and after share their Monte Carlo seeds, so the gain is not blurred by re
 (the gain measured on NeRF composites in a co-design run) it also reports the transfer ratio.''',
     '''estimator = codesign.load_scene_estimator(scene)
 lights = LIGHTS
-metrics = compare.crosscheck(frames, mesh, texture_before, texture_after, estimator, lights=lights, spp=SPP,
-                             seed=0)
+metrics = compare.crosscheck(frames, mesh, texture_before, texture_after, estimator,
+                             renders=compare.CrosscheckRenders(lights=lights, spp=SPP, seed=0))
 print(f"{'light':18s}{'IoU before':>12s}{'IoU after':>12s}{'gain':>9s}")
 for light in (*lights, "mean"):
     m = {k: metrics[f"crosscheck.{light}.{k}"] for k in ("before.iou", "after.iou", "gain")}

@@ -20,7 +20,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from codesign.colour import srgb_to_linear
-from codesign.crosscheck.compare import composite, crosscheck, fidelity, mask_iou, transfer_ratio
+from codesign.crosscheck.compare import CrosscheckRenders, composite, crosscheck, fidelity, mask_iou, transfer_ratio
 from codesign.crosscheck.mitsuba import LIGHTS, blackbody_rgb, select_variant
 from codesign.data.types import Frame
 from codesign.geometry.camera import Intrinsics, project_points
@@ -366,7 +366,7 @@ def test_crosscheck_metrics(tmp_path):
     frames = _frames()
     blue = np.full((4, 4, 3), [0.1, 0.2, 0.8], np.float32)
     red = np.full((4, 4, 3), [0.9, 0.1, 0.1], np.float32)
-    m = crosscheck(frames, _quad(), blue, red, _redness, spp=4, nerf_gain=0.8, out_dir=tmp_path)
+    m = crosscheck(frames, _quad(), blue, red, _redness, renders=CrosscheckRenders(spp=4, out_dir=tmp_path), nerf_gain=0.8)
     lights = ("uniform", "key_warm", "two_lights_cool")
     for l in lights:
         for v in ("before", "after"):
@@ -386,7 +386,8 @@ def test_crosscheck_shows_progress_unless_asked_not_to(capsys):
     tex = np.full((2, 2, 3), 0.5, np.float32)
     for progress in (True, False):
         capsys.readouterr()
-        crosscheck(frames, _quad(), tex, tex, _redness, lights=("uniform",), spp=1, progress=progress)
+        crosscheck(frames, _quad(), tex, tex, _redness, renders=CrosscheckRenders(lights=("uniform",), spp=1),
+                   progress=progress)
         err = capsys.readouterr().err
         assert ("Mitsuba cross-check" in err and "/4" in err) if progress else err == "", err
 
@@ -397,9 +398,9 @@ def test_crosscheck_rejects_bad_frames():
     bad = Frame(background=f.background[:8], K=f.K, obj2cam=f.obj2cam, mask=f.mask)
     tex = np.ones((2, 2, 3), np.float32)
     with pytest.raises(ValueError, match="background"):
-        crosscheck([bad], _quad(), tex, tex, _redness, spp=1)
+        crosscheck([bad], _quad(), tex, tex, _redness, renders=CrosscheckRenders(spp=1))
     with pytest.raises(ValueError, match="lights"):
-        crosscheck([f], _quad(), tex, tex, _redness, lights=("noon",), spp=1)
+        crosscheck([f], _quad(), tex, tex, _redness, renders=CrosscheckRenders(lights=("noon",), spp=1))
 
 
 def test_transfer_ratio_formula():

@@ -11,7 +11,7 @@ This package is the only importer of ``mitsuba`` and ``drjit``; they are importe
   :func:`optimize_texture`.
 """
 
-from codesign.crosscheck.compare import composite, crosscheck, fidelity, mask_iou, transfer_ratio
+from codesign.crosscheck.compare import CrosscheckRenders, composite, crosscheck, fidelity, mask_iou, transfer_ratio
 from codesign.crosscheck.mitsuba import LIGHTS, available_variant, has_ad_variant, mitsuba_module, mitsuba_scene, render, select_variant
 from codesign.crosscheck.texture_opt import DifferentiableRender, optimize_texture
 
@@ -23,6 +23,7 @@ __all__ = [
     "available_variant",
     "select_variant",
     "has_ad_variant",
+    "CrosscheckRenders",
     "crosscheck",
     "transfer_ratio",
     "fidelity",

@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +53,7 @@ from codesign.io import atomic_write_bytes, encode_png
 from codesign.metrics import iou as metrics_iou
 from codesign.progress import bar
 
-__all__ = ["mask_iou", "composite", "crosscheck", "transfer_ratio", "fidelity"]
+__all__ = ["mask_iou", "composite", "CrosscheckRenders", "crosscheck", "transfer_ratio", "fidelity"]
 
 
 def mask_iou(prob: Tensor, mask: Tensor, threshold: float = 0.5) -> float:
@@ -167,6 +168,21 @@ _MAX_TEXTURE_SIZE = 2048
 """Longest texture edge :func:`crosscheck` hands to Mitsuba (larger textures are area-downsampled)."""
 
 
+@dataclass(frozen=True)
+class CrosscheckRenders:
+    """The Mitsuba renders of :func:`crosscheck`: under which lights, how many samples, their seed, where saved."""
+
+    lights: Sequence[str] = ("uniform", "key_warm", "two_lights_cool")
+    """Named lights of :mod:`codesign.crosscheck.mitsuba`."""
+    spp: int = 16
+    """Mitsuba samples per pixel."""
+    seed: int = 0
+    """The Monte Carlo seed of frame ``i``'s renders is ``seed + i`` (shared by before and after)."""
+    out_dir: str | Path | None = None
+    """When given, ``<out_dir>/<light>/<frame>_{before,after}.png`` (composites) and ``..._{before,after}_prob.png``
+    (estimator output) are written."""
+
+
 def crosscheck(
     frames: Sequence[Frame],
     mesh: trimesh.Trimesh,
@@ -174,11 +190,8 @@ def crosscheck(
     texture_after,
     estimator: Callable[[Tensor], Tensor],
     *,
-    lights: Sequence[str] = ("uniform", "key_warm", "two_lights_cool"),
-    spp: int = 16,
+    renders: CrosscheckRenders = CrosscheckRenders(),
     nerf_gain: Mapping[str, float] | float | None = None,
-    out_dir: str | Path | None = None,
-    seed: int = 0,
     progress: bool = False,
 ) -> dict[str, float]:
     """Render before/after textures for every frame and light, composite, run the estimator, score IoU
@@ -189,17 +202,14 @@ def crosscheck(
         mesh: the UV-mapped mesh (object frame).
         texture_before, texture_after: sRGB textures (PIL / (H, W, 3|4) uint8 or float [0, 1] array/tensor).
         estimator: frozen callable (B, 3, H, W) sRGB [0, 1] -> (B, H, W) probability (run under no_grad).
-        lights: named lights of :mod:`codesign.crosscheck.mitsuba`.
-        spp: Mitsuba samples per pixel.
+        renders: lights, samples per pixel, seed, and where the images go (:class:`CrosscheckRenders`).
         nerf_gain: the IoU gain measured through the NeRF composites; adds the transfer ratios.
-        out_dir: when given, writes ``<out_dir>/<light>/<frame>_{before,after}.png`` (composites) and
-            ``..._{before,after}_prob.png`` (estimator output).
-        seed: Monte Carlo seed of frame ``i``'s renders is ``seed + i`` (shared by before and after).
         progress: a progress bar over the renders (frames x lights x before/after) on stderr.
 
     Returns:
         The metrics of the module docs.
     """
+    lights, spp, seed, out_dir = renders.lights, renders.spp, renders.seed, renders.out_dir
     if len(frames) == 0:
         raise ValueError("frames is empty: crosscheck needs at least one scene frame")
     bad = [l for l in lights if l not in LIGHTS]

@@ -61,9 +61,10 @@ class CrosscheckStage(Stage):
         say(self.quiet, f"Mitsuba cross-check ({variant}): {len(sel)} frames x {len(cc.lights)} lights")
         tex_before = mesh_texture(scene.mesh)
         tex_after = mesh_texture(self.baked_mesh)
-        m = compare.crosscheck(sel, scene.mesh, tex_before, tex_after, self.estimator, lights=cc.lights, spp=spp,
-                               nerf_gain=self.nerf_gain, out_dir=run.file("images/mitsuba"), seed=scene.cfg.scene.seed,
-                               progress=not self.quiet)
+        renders = compare.CrosscheckRenders(lights=cc.lights, spp=spp, seed=scene.cfg.scene.seed,
+                                            out_dir=run.file("images/mitsuba"))
+        m = compare.crosscheck(sel, scene.mesh, tex_before, tex_after, self.estimator, renders=renders,
+                               nerf_gain=self.nerf_gain, progress=not self.quiet)
         flat = {f"crosscheck.{k}" if not k.startswith("crosscheck.") else k: v for k, v in m.items()}
         flat["timing.crosscheck_s"] = time.perf_counter() - t0
         flat["crosscheck.variant"] = variant
