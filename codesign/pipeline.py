@@ -103,6 +103,7 @@ __all__ = [
 ]
 
 _PREFIXED = ("procedural", "zoo", "shared")  # scene-file path prefixes that are not paths
+_VIDEO_FRAMES = 32  # frames of ``codesign train``'s path video
 
 
 # ------------------------------------------------------------------------------------------ codesign optimize
@@ -185,8 +186,7 @@ def run_optimize(
 
 
 def run_train(source: str | Path, *, out: str | Path, resume: bool = False, force: bool = False, quiet: bool = False,
-              video: bool | None = None, video_frames: int = 32, overrides: dict | None = None,
-              cli_paths: dict | None = None) -> Path:
+              video: bool | None = None, overrides: dict | None = None, cli_paths: dict | None = None) -> Path:
     """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json.
 
     What the field models is :func:`codesign.base_field.resolve_scene_model`'s choice (``train.scene_model``:
@@ -194,7 +194,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     (``scene.*``). A dataset (a real capture) follows the real-capture protocol (:func:`codesign.scene.source_dataset`): its
     scene box said in one line and recorded (``scene_box.*``), every 8th view held out, ``train.downscale``,
     held-out PSNR (``heldout.psnr_full``) and SSIM on the whole image, and ``video`` (default: on for datasets,
-    off for scene files) a ``video_frames``-frame path video through the training cameras, ``images/path.gif``.
+    off for scene files) a 32-frame path video through the training cameras, ``images/path.gif``.
     With ``train.refine_poses`` (``--refine-poses``, transforms.json datasets) the cameras' poses are refined first
     and the base field trained at them (:mod:`codesign.stages.capture_poses`: ``pose.*`` metrics, held-out scores
     after test-time pose optimisation, ``checkpoints/transforms.json`` and ``checkpoints/pose_confidence.json``).
@@ -221,7 +221,7 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     run.write_config(tables)
     if ds is not None:  # a dataset, not a scene: rerun with `codesign train DATASET` (run.json keeps the path)
         run.mark_stage("dataset", str(Path(source).resolve()))
-    frames = video_frames if (video if video is not None else ds is not None) else 0
+    frames = _VIDEO_FRAMES if (video if video is not None else ds is not None) else 0
     views = ds
     if refine:  # the staged joint recipe first; the base field is then trained at the refined poses
         from codesign.stages.capture_poses import CapturePosesStage

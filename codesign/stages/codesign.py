@@ -76,15 +76,14 @@ def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
     return PerturbationField(aabb, **kw)
 
 
-def make_budget(scene: Scene, lam: float | None = None):
-    """The budget on the change (``[optimize]`` lam, delta_e_*, tv_weight, palette_weight); ``lam`` overrides λ."""
+def make_budget(scene: Scene):
+    """The budget on the change (``[optimize]`` lam, delta_e_*, tv_weight, palette_weight)."""
     from codesign.optim.constraints import Budget, DeltaE2000Budget, PerturbationNorm, PrintGamutPenalty, TotalVariation
 
     o = scene.cfg.optimize
-    lam = o.lam if lam is None else lam
     terms: dict[str, Any] = {}
-    if lam > 0:
-        terms["norm"] = PerturbationNorm(weight=lam, reduce=o.norm_reduce)
+    if o.lam > 0:
+        terms["norm"] = PerturbationNorm(weight=o.lam, reduce=o.norm_reduce)
     if o.delta_e_weight > 0:
         terms["delta_e"] = DeltaE2000Budget(weight=o.delta_e_weight, max_mean=o.delta_e_max or None,
                                             max_pixel=o.delta_e_pixel_max or None)
@@ -156,7 +155,7 @@ class _SetProgress:
 
 def optimise_perturbation(
     scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, run: RunFolder | None = None,
-    lam: float | None = None, tag: str = "perturbation", quiet: bool = False, heldout: list[Frame] = (),
+    tag: str = "perturbation", quiet: bool = False, heldout: list[Frame] = (),
 ) -> tuple[nn.Module, dict, list[dict]]:
     """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history).
 
@@ -183,7 +182,7 @@ def optimise_perturbation(
         render, eot = _objective_settings(scene, base, aabb)
         objective = CodesignObjective(
             perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts, o.part_softmax),
-            budget=make_budget(scene, lam), render=render, eot=eot, heldout=heldout)
+            budget=make_budget(scene), render=render, eot=eot, heldout=heldout)
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0
     holder: dict = {"history": history}
