@@ -116,7 +116,7 @@ def _phases(prof: profile, n_steps: int, wall_s: float) -> dict:
     return out, {k: v / 1e3 / n_steps for k, v in top}
 
 
-def _field_throughput(field, n: int, repeats: int = 5) -> float:
+def _field_throughput(field, n: int, repeats: int = 15) -> float:
     """Forward+backward samples/s of the field alone on ``n`` samples in its box (bench_fields' measurement)."""
     gen = torch.Generator().manual_seed(0)
     lo, hi = field.aabb[0], field.aabb[1]

@@ -370,9 +370,10 @@ def train_base(scene: Scene, run: RunFolder | None, *, quiet: bool = False, view
     tc = cfg.train
     train_metrics: dict = {}
     if tc.field == "fast":  # built before the training budget starts, and said so (a first run compiles it)
-        from codesign.extensions import load_grid_ext
+        from codesign.extensions import load_grid_ext, load_render_ext
 
         load_grid_ext(announce=lambda m: say(quiet, m))
+        load_render_ext(announce=lambda m: say(quiet, m))
         train_metrics = choose_training_kernel(field, tc, announce=lambda m: say(quiet, m)).as_metrics()
     say(quiet, f"training the base field ({tc.field}) for {tc.max_seconds:.0f} s on {len(train_set)} views")
     if tc.depth_prior_weight > 0 and train_set.depths is None:

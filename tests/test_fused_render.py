@@ -72,13 +72,14 @@ def _packed_case(R: int = 300, S: int = 24, seed: int = 0):
     sigma = torch.rand(R, S, generator=g) * 30.0
     sigma[30:40] = 1e6  # opaque at the first sample
     flat = torch.nonzero(keep.reshape(-1)).squeeze(-1)
-    cflat = flat[torch.rand(flat.numel(), generator=g) < 0.7]  # some samples without colour
-    return t, sigma.reshape(-1)[flat], flat, torch.rand(cflat.numel(), 3, generator=g), cflat
+    flat = flat[torch.randperm(flat.numel(), generator=g)]  # any order: the kernel sorts each ray's samples
+    pick = torch.nonzero(torch.rand(flat.numel(), generator=g) < 0.7).squeeze(-1)  # some samples without colour
+    return t, sigma.reshape(-1)[flat], flat, torch.rand(pick.numel(), 3, generator=g), pick
 
 
 @pytest.mark.parametrize("bg_kind", ["none", "one", "rays"])
 def test_composite_packed_matches_composite_in_values_and_gradients(bg_kind):
-    t, sig_p, flat, rgb_p, cflat = _packed_case()
+    t, sig_p, flat, rgb_p, pick = _packed_case()
     R, S = t.shape[0], t.shape[1] - 1
     bg = {"none": None, "one": torch.tensor([0.2, 0.5, 0.9]), "rays": torch.rand(R, 3)}[bg_kind]
     g_out = [torch.randn(R, 3), torch.randn(R), torch.randn(R)]
@@ -88,10 +89,10 @@ def test_composite_packed_matches_composite_in_values_and_gradients(bg_kind):
         c = rgb_p.to(dtype).requires_grad_(True)
         b = None if bg is None else bg.to(dtype).requires_grad_(True)
         if packed:
-            out = composite_packed(t, s, flat, c, cflat, b)
+            out = composite_packed(t, s, flat, c, pick, b, dense_weights=True)
         else:
             dense_s = torch.zeros(R * S, dtype=dtype).index_put((flat,), s).reshape(R, S)
-            dense_c = torch.zeros(R * S, 3, dtype=dtype).index_put((cflat,), c).reshape(R, S, 3)
+            dense_c = torch.zeros(R * S, 3, dtype=dtype).index_put((flat[pick],), c).reshape(R, S, 3)
             out = composite(dense_s, dense_c, t.to(dtype), background=b)
         loss = sum((o * g.to(dtype)).sum() for o, g in zip((out["rgb"], out["depth"], out["opacity"]), g_out))
         grads = torch.autograd.grad(loss, [s, c] + ([] if b is None else [b]))
@@ -116,20 +117,20 @@ def _field() -> GridField:
     return f
 
 
-def _render(field, o, d, fused: bool, **kw):
+def _render(field, o, d, fused: bool, rays_grad: bool = True, **kw):
     field.zero_grad(set_to_none=True)
-    o, d = o.clone().requires_grad_(True), d.clone().requires_grad_(True)
+    o, d = o.clone().requires_grad_(rays_grad), d.clone().requires_grad_(rays_grad)
     settings = RenderSettings(near=0.0, far=1e6, aabb=AABB, n_samples=40, **kw)
     with fused_rendering(fused):
         out = render_rays(o, d, field, settings, perturb=True, generator=torch.Generator().manual_seed(5))
     loss = (out["rgb"] ** 2).sum() + 0.1 * out["depth"].sum() + out["opacity"].sum()
     loss.backward()
-    grads = [p.grad.clone() for p in field.parameters()] + [o.grad, d.grad]
+    grads = [p.grad.clone() for p in field.parameters()] + ([o.grad, d.grad] if rays_grad else [])
     return out, grads
 
 
-@pytest.mark.parametrize("with_grid", [True, False])
-def test_render_rays_fused_matches_the_pure_path(with_grid):
+@pytest.mark.parametrize("with_grid, rays_grad", [(True, True), (True, False), (False, True)])
+def test_render_rays_fused_matches_the_pure_path(with_grid, rays_grad):
     field = _field()
     occ = None
     if with_grid:
@@ -138,8 +139,8 @@ def test_render_rays_fused_matches_the_pure_path(with_grid):
         occ.binary[:, :8] = False  # carve some space so the grid matters
     o, d = _rays(512)
     bg = torch.rand(512, 3)
-    a, ga = _render(field, o, d, False, occupancy=occ, background=bg)
-    b, gb = _render(field, o, d, True, occupancy=occ, background=bg)
+    a, ga = _render(field, o, d, False, rays_grad, occupancy=occ, background=bg)
+    b, gb = _render(field, o, d, True, rays_grad, occupancy=occ, background=bg)
     assert int(a["n_evals"]) == int(b["n_evals"]) > 0 and int(a["n_evals_colour"]) == int(b["n_evals_colour"]) > 0
     for k in ("rgb", "depth", "opacity"):
         torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-5)
@@ -178,3 +179,14 @@ def test_dilate_is_the_3x3x3_max_filter():
         occ = torch.rand(r, r, r, generator=torch.Generator().manual_seed(r)) < p
         want = F.max_pool3d(occ.float()[None, None], kernel_size=3, stride=1, padding=1)[0, 0] > 0
         assert torch.equal(dilate(occ), want)
+
+
+def test_composite_packed_refuses_bins_outside_the_rays_or_given_twice():
+    t = torch.linspace(0.0, 1.0, 9).expand(2, -1).contiguous()
+    sig, rgb, none = torch.ones(2), torch.rand(0, 3), torch.empty(0, dtype=torch.long)
+    with pytest.raises(RuntimeError, match="outside the rays"):
+        composite_packed(t, sig, torch.tensor([3, 16]), rgb, none)
+    with pytest.raises(RuntimeError, match="given twice"):
+        composite_packed(t, sig, torch.tensor([3, 3]), rgb, none)
+    out = composite_packed(t, sig, torch.tensor([3, 9]), rgb, none)  # ray 0 bin 3, ray 1 bin 1
+    assert torch.allclose(out["opacity"], torch.full((2,), 1.0 - float(torch.exp(torch.tensor(-0.125)))))

@@ -302,29 +302,33 @@ def test_random_background_pins_the_opacity_of_a_black_object_on_black():
 
 
 def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(data, monkeypatch):
-    """A new machine compiles the C++ grid kernel on first use (about a minute): that happens before the
-    training timer starts, so a run with a 1 s budget still trains for about 1 s (stand-in build: 1.5 s)."""
+    """A new machine compiles the C++ grid and render kernels on first use (about a minute): that happens before
+    the training timer starts, so a run with a 1 s budget still trains for about 1 s (stand-in builds: 1 s each)."""
     import time
 
     from codesign import extensions as _ext
     from codesign.fields.grid import GridField
 
-    calls = []
+    calls: dict[str, int] = {}
 
-    def slow_build(announce=None):
-        if not calls:
-            time.sleep(1.5)
-        calls.append(1)
-        return None  # no kernel: the pure-PyTorch lookup
+    def slow_build(what):
+        def build(announce=None):
+            if what not in calls:
+                time.sleep(1.0)
+            calls[what] = calls.get(what, 0) + 1
+            return None  # no kernel: the pure-PyTorch path
+
+        return build
 
     monkeypatch.setattr(_ext, "_state", {})
-    monkeypatch.setattr(_ext, "load_grid_ext", slow_build)
+    monkeypatch.setattr(_ext, "load_grid_ext", slow_build("grid"))
+    monkeypatch.setattr(_ext, "load_render_ext", slow_build("render"))
     train, _ = data
     field = GridField(aabb=train.aabb, n_levels=2, base_res=4, finest_res=16, hidden=16, log2_table_size=None)
     t0 = time.perf_counter()
     res = train_field(field, train, **train_settings(max_seconds=1.0, **SMALL))
     wall = time.perf_counter() - t0
-    assert calls and wall >= 2.5
+    assert set(calls) == {"grid", "render"} and wall >= 3.0
     assert res.stopped_by == "time" and 1.0 <= res.elapsed < 1.5
     assert res.steps >= 3  # it trained during its budget, not only waited for the build
 

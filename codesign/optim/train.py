@@ -288,9 +288,10 @@ def _prepare_kernels(field: nn.Module) -> None:
 
     on_cpu = all(p.device.type == "cpu" for p in field.parameters())
     if on_cpu and any(isinstance(m, GridEncoding) and m.backend in ("auto", "cpp") for m in field.modules()):
-        from codesign.extensions import load_grid_ext
+        from codesign.extensions import load_grid_ext, load_render_ext
 
         load_grid_ext()
+        load_render_ext()
 
 
 def train_field(
@@ -442,6 +443,10 @@ def train_field(
     except ImportError:  # tqdm is a core dependency; this only guards stripped installs.
         bar = None
 
+    # What a step draws per ray: everything for the depth prior and the hooks' losses (which see the batch and
+    # the camera z-depth), else only what the step itself reads.
+    wants_all = depth_prior is not None or bool(hooks.extra_losses)
+    step_rays = rays if wants_all else {k: v for k, v in rays.items() if k not in ("pixels", "depth")}
     step = start
     n_samples_done = n_rays_done = 0
     elapsed_start = elapsed
@@ -474,7 +479,7 @@ def train_field(
         if n_kp:
             kpi = torch.randint(0, kp_index.shape[0], (n_kp,), generator=gen, device=device)
             idx = torch.cat([idx, kp_index[kpi]])
-        batch = {k: v.index_select(0, idx) for k, v in rays.items()}  # index_select: ~3x less overhead than v[idx]
+        batch = {k: v.index_select(0, idx) for k, v in step_rays.items()}  # ~3x less overhead than v[idx]
         o, d = batch["origins"], batch["dirs"]
         if sampling.pixel_jitter:
             vi = batch["view_idx"]
@@ -507,8 +512,10 @@ def train_field(
             for key, alpha in (("rgb", "opacity"), ("rgb_coarse", "opacity_coarse")):
                 if key in out:
                     out[key] = appearance.composite(batch["view_idx"], out[key], out[alpha], ray_bg)
-        cam_z = view_axes[batch["view_idx"]]
-        out["zdepth"] = out["depth"] * -(batch["dirs"] / torch.linalg.norm(batch["dirs"], dim=-1, keepdim=True) * cam_z).sum(-1)
+        if wants_all:  # camera z-depth for the depth prior and the hooks' losses
+            cam_z = view_axes[batch["view_idx"]]
+            out["zdepth"] = out["depth"] * -(batch["dirs"] / torch.linalg.norm(batch["dirs"], dim=-1, keepdim=True)
+                                             * cam_z).sum(-1)
         terms: dict[str, Tensor] = {"rgb": F.mse_loss(out["rgb"], batch["rgb"])}
         if "rgb_coarse" in out:
             terms["rgb_coarse"] = F.mse_loss(out["rgb_coarse"], batch["rgb"])

@@ -98,19 +98,19 @@ def fused_bins(
 
 class _PackedComposite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, sigma_p, rgb_p, bg, t, flat, cflat):  # type: ignore[override]
-        color, depth, opacity, weights, trans = _ext().composite_forward(t, sigma_p, flat, rgb_p, cflat, bg,
-                                                                          _DEPTH_EPS)
-        ctx.save_for_backward(sigma_p, rgb_p, bg, t, flat, cflat, weights, trans, depth, opacity)
-        ctx.mark_non_differentiable(weights, trans)
-        return color, depth, opacity, weights, trans
+    def forward(ctx, sigma_p, rgb_p, bg, t, flat, pick, dense_weights):  # type: ignore[override]
+        color, depth, opacity, w, trans, em1, dense = _ext().composite_forward(t, sigma_p, flat, rgb_p, pick, bg,
+                                                                               _DEPTH_EPS, dense_weights)
+        ctx.save_for_backward(sigma_p, rgb_p, bg, t, flat, pick, w, trans, em1, depth, opacity)
+        ctx.mark_non_differentiable(w, dense)
+        return color, depth, opacity, w, dense
 
     @staticmethod
-    def backward(ctx, g_rgb, g_depth, g_opacity, _gw, _gt):  # type: ignore[override]
-        sigma_p, rgb_p, bg, t, flat, cflat, weights, trans, depth, opacity = ctx.saved_tensors
-        g_sigma, g_col, g_bg = _ext().composite_backward(g_rgb, g_depth, g_opacity, t, sigma_p, flat, rgb_p, cflat,
-                                                         bg, weights, trans, depth, opacity, _DEPTH_EPS)
-        return g_sigma, g_col, (g_bg if ctx.needs_input_grad[2] else None), None, None, None
+    def backward(ctx, g_rgb, g_depth, g_opacity, _gw, _gd):  # type: ignore[override]
+        sigma_p, rgb_p, bg, t, flat, pick, w, trans, em1, depth, opacity = ctx.saved_tensors
+        g_sigma, g_col, g_bg = _ext().composite_backward(g_rgb, g_depth, g_opacity, t, sigma_p, flat, rgb_p, pick,
+                                                         bg, w, trans, em1, depth, opacity, _DEPTH_EPS)
+        return g_sigma, g_col, (g_bg if ctx.needs_input_grad[2] else None), None, None, None, None
 
 
 def composite_packed(
@@ -118,17 +118,24 @@ def composite_packed(
     sigma: Float[Tensor, "N"],
     flat: Int[Tensor, "N"],
     rgb: Float[Tensor, "M 3"],
-    cflat: Int[Tensor, "M"],
+    pick: Int[Tensor, "M"],
     background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | None = None,
+    *,
+    dense_weights: bool = False,
 ) -> dict[str, Tensor]:
-    """:func:`~codesign.render.volrend.composite` of packed samples: densities ``sigma`` at dense positions
-    ``flat`` (``ray * S + bin``, each once), colours ``rgb`` at ``cflat`` (bins without one are black); every
-    other bin is empty. Differentiable in ``sigma``, ``rgb`` and ``background``; ``weights`` and
-    ``transmittance`` (R, S) are returned without gradient."""
+    """:func:`~codesign.render.volrend.composite` of packed samples: densities ``sigma`` in bins ``flat``
+    (``ray * S + bin``, each bin at most once), colours ``rgb`` of the samples ``pick`` (indices into ``sigma``;
+    the others are black); bins without a sample are empty. Differentiable in ``sigma``, ``rgb`` and
+    ``background``. Also returns the packed weights ``weights_packed`` (N) and, with ``dense_weights``, the
+    (R, S) ``weights``, both without gradient."""
     bg = torch.empty(0) if background is None else background.to(torch.float32).contiguous()
-    color, depth, opacity, weights, trans = _PackedComposite.apply(
-        sigma.contiguous(), rgb.contiguous(), bg, t.contiguous(), flat.contiguous(), cflat.contiguous())
-    return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights, "transmittance": trans}
+    color, depth, opacity, w, dense = _PackedComposite.apply(
+        sigma.contiguous(), rgb.contiguous(), bg, t.contiguous(), flat.contiguous(), pick.contiguous(),
+        bool(dense_weights))
+    out = {"rgb": color, "depth": depth, "opacity": opacity, "weights_packed": w}
+    if dense_weights:
+        out["weights"] = dense
+    return out
 
 
 def evaluate_split_fused(
@@ -143,8 +150,8 @@ def evaluate_split_fused(
     """:func:`codesign.render.renderer._evaluate_split` followed by compositing, in the packed layout.
 
     The same samples, segments, early termination and colour selection as the pure path; returns the
-    composite (``rgb``, ``depth``, ``opacity``, ``weights``, ``transmittance``) and the density and colour
-    evaluation counts.
+    composite (``rgb``, ``depth``, ``opacity``, and the dense ``weights`` when ``n_importance > 0``) and the
+    density and colour evaluation counts.
     """
     ext = _ext()
     R, S = t.shape[0], t.shape[1] - 1
@@ -155,23 +162,21 @@ def evaluate_split_fused(
             keep = ext.occupied_bins(origins.detach(), dirs.detach(), t, torch.empty(0, dtype=torch.bool), torch.empty(0))
         else:
             keep = ext.occupied_bins(origins.detach(), dirs.detach(), t, occ.binary, occ.aabb.to(torch.float32))
-        mids = (0.5 * (t[:, 1:] + t[:, :-1])).reshape(-1)
-        deltas = (t[:, 1:] - t[:, :-1]).reshape(-1)
+        mids = (0.5 * (t[:, 1:] + t[:, :-1])).reshape(-1) if origins.requires_grad or dirs.requires_grad else None
     seg = S if early <= 0 else _SEGMENT
     log_stop = -math.log(early) if early > 0 else math.inf
     flats, sigs, feats, xs = [], [], [], []
     optical = torch.zeros(R, dtype=t.dtype)
+    # Positions are formed in C++ unless a gradient must reach the rays through them (pose refinement).
+    differentiable = origins.requires_grad or dirs.requires_grad
+    o_in, d_in = (torch.empty(0), torch.empty(0)) if differentiable else (origins, dirs)
     for s0 in range(0, S, seg):
         s1 = min(S, s0 + seg)
-        with torch.no_grad():
-            m = keep[:, s0:s1]
-            if early > 0 and s0 > 0:
-                m = m & (optical > log_stop).logical_not()[:, None]
-            rr, cc = torch.nonzero(m, as_tuple=True)
+        rr, fl, x = ext.segment_samples(keep, optical, s0, s1, log_stop, t, o_in, d_in)
         if rr.numel() == 0:
             continue
-        fl = rr * S + (cc + s0)
-        x = origins.index_select(0, rr) + dirs.index_select(0, rr) * mids.index_select(0, fl)[:, None]
+        if differentiable:
+            x = origins.index_select(0, rr) + dirs.index_select(0, rr) * mids.index_select(0, fl)[:, None]
         with record_function("render.density_pass"):
             s_val, f_val = field_fn.feature(x)
         s_val = add_density_noise(s_val.reshape(-1).to(t.dtype), settings.raw_noise_std, generator)
@@ -180,12 +185,12 @@ def evaluate_split_fused(
         feats.append(f_val)
         xs.append(x)
         if early > 0 and s1 < S:
-            with torch.no_grad():
-                optical = optical.index_add(0, rr, s_val.detach() * deltas.index_select(0, fl))
-    bg = settings.background
+            ext.add_optical_depth(optical, rr, fl, s_val.detach(), t)
+    bg, dense = settings.background, settings.n_importance > 0  # the fine pass resamples by the dense weights
     if not flats:
         empty = torch.empty(0, dtype=torch.long)
-        out = composite_packed(t, torch.empty(0, dtype=t.dtype), empty, torch.empty(0, 3, dtype=t.dtype), empty, bg)
+        out = composite_packed(t, torch.empty(0, dtype=t.dtype), empty, torch.empty(0, 3, dtype=t.dtype), empty, bg,
+                               dense_weights=dense)
         return out, 0, 0
     cat = lambda parts: parts[0] if len(parts) == 1 else torch.cat(parts)  # noqa: E731
     flat, sigma, feat, x_all = cat(flats), cat(sigs), cat(feats), cat(xs)
@@ -193,13 +198,12 @@ def evaluate_split_fused(
         thr = max(colour_eps, early)
         w = ext.packed_weights(t, sigma.detach().to(torch.float32), flat)
         pick = torch.nonzero(w > thr).squeeze(-1) if thr > 0 else torch.arange(flat.numel())
-    cflat = flat.index_select(0, pick)
     if pick.numel() > 0:
-        ray = torch.div(cflat, S, rounding_mode="floor")
+        ray = torch.div(flat.index_select(0, pick), S, rounding_mode="floor")
         with record_function("render.colour_pass"):
             rgb = field_fn.rgb(x_all.index_select(0, pick), view_dirs.index_select(0, ray), feat.index_select(0, pick))
         rgb = rgb.reshape(-1, 3).to(t.dtype)
     else:
         rgb = torch.empty(0, 3, dtype=t.dtype)
-    out = composite_packed(t, sigma, flat, rgb, cflat, bg)
+    out = composite_packed(t, sigma, flat, rgb, pick, bg, dense_weights=dense)
     return out, int(flat.numel()), int(pick.numel())
