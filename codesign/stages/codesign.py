@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -154,14 +155,15 @@ class _SetProgress:
 
 
 def optimise_perturbation(
-    scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, run: RunFolder | None = None,
-    tag: str = "perturbation", quiet: bool = False, heldout: list[Frame] = (),
+    scene: Scene, base: BaseModel, aabb: Tensor, frames: list[Frame], estimator, *, checkpoint: Path | None = None,
+    quiet: bool = False, heldout: list[Frame] = (),
 ) -> tuple[nn.Module, dict, list[dict]]:
     """Optimise a fresh zero-initialised perturbation on ``frames``; returns (perturbation, metrics, history).
 
-    With a run folder the perturbation, Adam's state, the step, the elapsed time and the history are
-    checkpointed atomically to ``checkpoints/TAG.pt`` (every 10 steps or 20 s), and a resumed run continues
-    where it stopped.
+    With a ``checkpoint`` path (a file of the run folder, e.g. ``checkpoints/perturbation.pt``) the perturbation,
+    Adam's state, the step, the elapsed time and the history are checkpointed atomically there (every 10 steps or
+    20 s), and when the file exists (only a resumed run has it: a new run folder starts empty) the optimisation
+    continues where it stopped.
     """
     o = scene.cfg.optimize
     seed = scene.cfg.scene.seed
@@ -169,8 +171,8 @@ def optimise_perturbation(
     pert = make_perturbation(scene, aabb)
     total = o.steps
     start, opt_state, past_s, history, n_variants = 0, None, 0.0, [], 0
-    ckpt = run.file(f"checkpoints/{tag}.pt") if run else None
-    if run is not None and run.resumed and ckpt.exists():
+    ckpt = checkpoint
+    if ckpt is not None and ckpt.exists():
         st = load_checkpoint(ckpt)
         pert.load_state_dict(st["perturbation"])
         start, opt_state = int(st["step"]), st["optimizer"] or None
@@ -250,7 +252,8 @@ class CodesignStage(Stage):
         from codesign.fields.perturbation import PerturbedField
 
         scene, base, aabb, heldout = self.scene, self.base, self.aabb, self.heldout
-        pert, metrics, history = optimise_perturbation(scene, base, aabb, self.train_frames, self.estimator, run=run,
+        pert, metrics, history = optimise_perturbation(scene, base, aabb, self.train_frames, self.estimator,
+                                                       checkpoint=run.file(self.outputs[0]),
                                                        quiet=self.quiet, heldout=heldout)
         write_json(run.file("history.json"), history)
         before_img, before = self.before

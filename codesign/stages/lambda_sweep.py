@@ -68,8 +68,9 @@ class LambdaSweepStage(Stage):
             say(self.quiet, f"sweep: λ = {lam:g}")
             lam_cfg = replace(sweep_scene.cfg, optimize=replace(sweep_scene.cfg.optimize, lam=lam))
             lam_scene = replace(sweep_scene, cfg=lam_cfg)
-            pert, m, _ = optimise_perturbation(lam_scene, base, aabb, self.train_frames, self.estimator, run=run,
-                                               tag=f"lambda_sweep_{i}", quiet=self.quiet, heldout=heldout)
+            pert, m, _ = optimise_perturbation(lam_scene, base, aabb, self.train_frames, self.estimator,
+                                               checkpoint=run.file(f"checkpoints/lambda_sweep_{i}.pt"),
+                                               quiet=self.quiet, heldout=heldout)
             img, sc = heldout_scores(scene, base, aabb, heldout, self.estimator, PerturbedField(base.field, pert))
             ch = change_size(self.before_img, img, masks)
             rows.append({"lam": lam, "iou_after": float(sc["iou"].mean()),
