@@ -320,9 +320,9 @@ def _train(ds, a, *, refiner=None, c2f=True, log=None):
                 log.rows.append(log.row(res.steps, res.psnr, poses, "joint"))
             rkw = _fixed_render_kw(res)
             schedule = PolishSchedule(rounds=a.polish, lm_iterations=a.polish_iterations, field_steps=a.polish_steps,
-                                      rays_per_view=a.polish_rays)
+                                      rays_per_view=a.polish_rays, seed=a.seed)
             out = polish_poses(field, ds, poses, pivot=refiner.pivot, translation_scale=a.distance, render_kw=rkw,
-                               schedule=schedule, **kw)
+                               schedule=schedule, **{k: v for k, v in kw.items() if k != "seed"})
             poses = out.c2w
             if log is not None:  # one row per LM round (its field refit's steps counted before it)
                 for k, lm in enumerate(out.rounds):

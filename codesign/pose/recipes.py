@@ -45,11 +45,13 @@ class PolishSchedule:
     rounds: int = 2
     """LM rounds (a field refit between each two)."""
     lm_iterations: int = 6
-    """Iterations of :func:`levenberg_marquardt_poses` per round (round ``k``'s rays seeded ``k``)."""
+    """Iterations of :func:`levenberg_marquardt_poses` per round."""
     field_steps: int = 400
-    """Steps of :func:`codesign.optim.train.train_field` (lr 2e-3, seed ``k``) before round ``k`` > 0."""
+    """Steps of :func:`codesign.optim.train.train_field` (lr 2e-3) before each round but the first."""
     rays_per_view: int | None = 1024
     """LM's rays per camera (``None``: every pixel)."""
+    seed: int = 0
+    """Seeds round ``k``'s field refit and LM rays (``seed + k``)."""
 
 
 def polish_poses(
@@ -91,10 +93,10 @@ def polish_poses(
             ds = views.subset(list(range(len(views))))
             ds.c2w = poses.to(views.c2w.dtype)
             refits.append(train_field(field, ds, **train_settings(steps=int(field_steps), lr=2e-3, lr_decay=0.5,
-                                      mask_loss_weight=1.0, seed=k, **train_kw)))
+                                      mask_loss_weight=1.0, seed=schedule.seed + k, **train_kw)))
         out = levenberg_marquardt_poses(field, views, poses, pivot=pivot, translation_scale=translation_scale,
                                         render_kw=render_kw, schedule=LMSchedule(iterations=schedule.lm_iterations),
-                                        rays=ResidualRays(per_view=schedule.rays_per_view, seed=k))
+                                        rays=ResidualRays(per_view=schedule.rays_per_view, seed=schedule.seed + k))
         poses = out.c2w
         lms.append(out)
     return PolishResult(c2w=poses, rounds=lms, refits=refits)
