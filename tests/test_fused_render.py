@@ -190,3 +190,21 @@ def test_composite_packed_refuses_bins_outside_the_rays_or_given_twice():
         composite_packed(t, sig, torch.tensor([3, 3]), rgb, none)
     out = composite_packed(t, sig, torch.tensor([3, 9]), rgb, none)  # ray 0 bin 3, ray 1 bin 1
     assert torch.allclose(out["opacity"], torch.full((2,), 1.0 - float(torch.exp(torch.tensor(-0.125)))))
+
+
+def test_single_pass_fields_composite_in_cpp_too():
+    """A plain callable (no feature/rgb: the perturbed field, the vanilla NeRF) is composited by the same kernel,
+    to float32 rounding of the pure path, with the same gradients."""
+    field = _field()
+    plain = lambda x, d: field(x, d)  # noqa: E731 - hides feature/rgb: the single-pass path
+    o, d = _rays(256)
+    a, ga = _render(field, o, d, False, split_colour=False)
+    b, gb = _render(field, o, d, True, split_colour=False)
+    with fused_rendering(True):
+        c = render_rays(o, d, plain, RenderSettings(near=0.0, far=1e6, aabb=AABB, n_samples=40), perturb=True,
+                        generator=torch.Generator().manual_seed(5))
+    for k in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-5)
+        assert torch.equal(c[k], b[k])
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4 * float(x.abs().max()))

@@ -27,7 +27,8 @@ from torch.profiler import record_function
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.volrend import add_density_noise
 
-__all__ = ["fused_rendering", "fused_render_applies", "fused_bins", "composite_packed", "evaluate_split_fused"]
+__all__ = ["fused_rendering", "fused_render_applies", "fused_bins", "composite_packed", "composite_dense",
+           "evaluate_split_fused"]
 
 # volrend._DEPTH_EPS: expected depth divides by max(opacity, this).
 _DEPTH_EPS = 1e-6
@@ -136,6 +137,22 @@ def composite_packed(
     if dense_weights:
         out["weights"] = dense
     return out
+
+
+def composite_dense(
+    t: Float[Tensor, "R E"],
+    sigma: Float[Tensor, "R S"],
+    rgb: Float[Tensor, "R S 3"],
+    background: Float[Tensor, "3"] | Float[Tensor, "R 3"] | None = None,
+    *,
+    dense_weights: bool = False,
+) -> dict[str, Tensor]:
+    """:func:`composite_packed` of every bin (the single-pass path's dense layout, zeros where nothing was
+    evaluated): the same sums in the same order as the two-pass path's, so a field rendered either way gives
+    the same bits wherever both evaluate the same samples (a zero perturbation renders its base exactly)."""
+    every = torch.arange(sigma.numel())
+    return composite_packed(t, sigma.reshape(-1), every, rgb.reshape(-1, 3), every, background,
+                            dense_weights=dense_weights)
 
 
 def evaluate_split_fused(

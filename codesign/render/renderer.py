@@ -43,7 +43,7 @@ from torch.profiler import record_function
 from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.render.contraction import contracted_bins
-from codesign.render.fused import evaluate_split_fused, fused_bins, fused_render_applies
+from codesign.render.fused import composite_dense, evaluate_split_fused, fused_bins, fused_render_applies
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
@@ -288,16 +288,19 @@ def render_rays(
     def evaluate(fn: FieldFn, t: Tensor) -> tuple[dict[str, Tensor], int, int]:
         if split_colour and not splits_colour(fn):
             raise ValueError("render_rays: split_colour=True needs a field with feature(x) and rgb(x, d, feat) methods")
+        # The C++ path where it applies; it gives no gradient through the weights, which return_samples' users
+        # (the distortion and keypoint-depth losses) need.
+        fused = not return_samples and fused_render_applies(origins, t, settings.occupancy, settings.background)
         if split_colour or (split_colour is None and splits_colour(fn)):
-            # The C++ path where it applies; it gives no gradient through the weights, which return_samples' users
-            # (the distortion and keypoint-depth losses) need.
-            if not return_samples and fused_render_applies(origins, t, settings.occupancy, settings.background):
+            if fused:
                 return evaluate_split_fused(fn, origins, dirs, view_dirs, t, settings, generator)
             sig, col, n, n_col = _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=settings.colour_eps,
                                                  **common)
         else:
             sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
             n_col = n
+            if fused:  # the same compositing as the two-pass path's, so both give the same bits
+                return composite_dense(t, sig, col, settings.background, dense_weights=settings.n_importance > 0), n, n
         return composite(sig, col, t, background=settings.background), n, n_col
 
     out, n_evals, n_col = evaluate(field_fn, t)
