@@ -208,3 +208,16 @@ def test_single_pass_fields_composite_in_cpp_too():
         assert torch.equal(c[k], b[k])
     for x, y in zip(ga, gb):
         torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4 * float(x.abs().max()))
+
+
+def test_environment_switch_selects_the_pure_path_for_a_whole_process():
+    import os
+    import subprocess
+    import sys
+
+    code = ("import torch; from codesign.render.fused import fused_render_applies as f; "
+            "print(f(torch.zeros(4, 3), torch.zeros(4, 9), None, None))")
+    for value, want in (("torch", "False"), ("fused", "True")):
+        env = dict(os.environ, CODESIGN_RENDER_KERNEL=value)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == want

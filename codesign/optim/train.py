@@ -448,6 +448,7 @@ def train_field(
     wants_all = depth_prior is not None or bool(hooks.extra_losses)
     step_rays = rays if wants_all else {k: v for k, v in rays.items() if k not in ("pixels", "depth")}
     step = start
+    occupied = grid.occupied_fraction if grid is not None else 1.0
     n_samples_done = n_rays_done = 0
     elapsed_start = elapsed
     last: StepSnapshot | None = None
@@ -474,6 +475,7 @@ def train_field(
         if occ_active and (step - occupancy.warmup) % occupancy.every == 0:
             with record_function("train.occupancy_update"):
                 grid.update(field.density, fraction=0.25, generator=gen)
+            occupied = grid.occupied_fraction  # changes only here
 
         idx = torch.randint(0, P, (sampling.batch_rays,), generator=gen, device=device)
         if n_kp:
@@ -555,7 +557,7 @@ def train_field(
         extras = {k: float(v.detach()) for k, v in terms.items()}
         extras["samples"] = float(out["n_evals"])  # field evaluations this step (fewer once the grid has carved)
         if grid is not None:
-            extras["occupied"] = grid.occupied_fraction
+            extras["occupied"] = occupied
         last = StepSnapshot(
             step=step - 1,
             progress=min(1.0, max(step / steps if steps else 0.0, elapsed / max_seconds if max_seconds else 0.0)),

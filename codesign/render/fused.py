@@ -9,14 +9,15 @@ and colours, no gathers of their gradients). The field is still evaluated, and d
 the packed samples, so gradients reach ``origins``/``dirs`` through ``x = o + t d`` as before.
 
 Values and gradients match the pure path to float32 rounding (the running sums are in double in both; the
-sums over a ray's samples are in double here, in float there). :func:`fused_rendering` switches it off, for
-comparisons and benchmarks.
+sums over a ray's samples are in double here, in float there). :func:`fused_rendering` switches it off within
+a block, and ``CODESIGN_RENDER_KERNEL=torch`` for a whole process, for comparisons and benchmarks.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 from typing import Iterator
 
 import torch
@@ -33,7 +34,8 @@ __all__ = ["fused_rendering", "fused_render_applies", "fused_bins", "composite_p
 # volrend._DEPTH_EPS: expected depth divides by max(opacity, this).
 _DEPTH_EPS = 1e-6
 _SEGMENT = 16  # renderer._SEGMENT_SPLIT: the density pass's early-termination segments
-_enabled = True
+# CODESIGN_RENDER_KERNEL=torch starts a process with the pure-PyTorch path (A/B runs of a whole command).
+_enabled = os.environ.get("CODESIGN_RENDER_KERNEL", "fused").strip().lower() != "torch"
 
 
 @contextlib.contextmanager
