@@ -41,7 +41,7 @@ from torch import Tensor
 
 from codesign.geometry.rays import ray_aabb
 
-__all__ = ["CONTRACTIONS", "Contraction", "FAR_BOX_SIDES", "contract", "uncontract", "world_length_scale", "contracted_bins",
+__all__ = ["CONTRACTIONS", "Contraction", "FAR_BOX_SIDES", "INNER_FRACTION", "contract", "uncontract", "world_length_scale", "contracted_bins",
            "contraction_box", "sampler_coordinate", "distortion_loss"]
 
 Contraction = Literal["linf"]
@@ -52,6 +52,8 @@ FAR_BOX_SIDES = 100.0
 """A whole-scene field's rays end this many sides of its contraction box away, in training
 (:func:`codesign.optim.train.train_field`'s default ``far``) and rendering alike; at ``|u| = 100`` the
 contracted norm is 1.99 of 2."""
+INNER_FRACTION = 0.5
+"""The share of :func:`contracted_bins`' samples linear in distance inside the box (the rest: in disparity)."""
 
 _EPS = 1e-6
 
@@ -128,13 +130,12 @@ def sampler_coordinate(
     near: float | Float[Tensor, "R"],
     far: float | Float[Tensor, "R"],
     box: Float[Tensor, "2 3"],
-    inner_fraction: float = 0.5,
 ) -> Float[Tensor, "R E"]:
     """Distances ``t`` along the rays as :func:`contracted_bins`' own parameter ``s`` in [0, 1] (linear in
     distance inside the box, in disparity beyond): the normalised ray coordinate of mip-NeRF 360's distortion
     loss (:func:`distortion_loss`)."""
     lo, t_mid, hi = (v[:, None] for v in _segments(origins, dirs, near, far, box))
-    f = float(inner_fraction)
+    f = INNER_FRACTION
     tc = t.clamp_min(1e-12)
     inner = f * (t - lo) / (t_mid - lo)
     outer = f + (1.0 - f) * (1.0 / t_mid - 1.0 / tc) / (1.0 / t_mid - 1.0 / hi)
@@ -166,9 +167,8 @@ def contracted_bins(
     box: Float[Tensor, "2 3"],
     perturb: bool = False,
     generator: torch.Generator | None = None,
-    inner_fraction: float = 0.5,
 ) -> tuple[Float[Tensor, "R {n_samples}+1"], Bool[Tensor, "R"]]:
-    """Bin edges (R, S+1) on ``[near, far]`` for an unbounded scene: ``inner_fraction`` of the bins linear in
+    """Bin edges (R, S+1) on ``[near, far]`` for an unbounded scene: :data:`INNER_FRACTION` of the bins linear in
     distance up to where the ray leaves ``box``, the rest linear in disparity ``1/t`` out to ``far``.
 
     ``perturb`` jitters each sample inside its stratum (as :func:`codesign.render.sampling.stratified_bins`,
@@ -179,8 +179,6 @@ def contracted_bins(
     """
     if n_samples < 2:
         raise ValueError(f"contracted_bins: n_samples must be >= 2, got {n_samples}")
-    if not 0.0 < inner_fraction < 1.0:
-        raise ValueError(f"contracted_bins: inner_fraction must be in (0, 1), got {inner_fraction}")
     R = origins.shape[0]
     dt, dev = origins.dtype, origins.device
     lo, t_mid, hi = _segments(origins, dirs, near, far, box)
@@ -190,7 +188,7 @@ def contracted_bins(
         pts = (torch.arange(n_samples, dtype=dt, device=dev) + jitter) / n_samples
         mids = 0.5 * (pts[:, 1:] + pts[:, :-1])
         u = torch.cat([torch.zeros_like(pts[:, :1]), mids, torch.ones_like(pts[:, :1])], dim=-1)
-    f = float(inner_fraction)
+    f = INNER_FRACTION
     lin = lo[:, None] + (t_mid - lo)[:, None] * (u / f)
     s = ((u - f) / (1.0 - f)).clamp(0.0, 1.0)
     disp = 1.0 / ((1.0 - s) / t_mid[:, None] + s / hi[:, None])

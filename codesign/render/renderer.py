@@ -112,13 +112,11 @@ def _evaluate(
     dirs: Tensor,
     view_dirs: Tensor,
     t: Tensor,
-    *,
-    occupancy: OccupancyGrid | None,
-    raw_noise_std: float,
-    early_stop_eps: float,
+    settings: RenderSettings,
     generator: torch.Generator | None,
 ) -> tuple[Tensor, Tensor, int]:
     """Dense (R, S) densities and (R, S, 3) colours, with the field evaluated only on kept samples."""
+    occupancy, raw_noise_std, early_stop_eps = settings.occupancy, settings.raw_noise_std, settings.early_stop_eps
     R, S = t.shape[0], t.shape[1] - 1
     x, keep = _positions(origins, dirs, t, occupancy)
     sig_parts: list[Tensor] = []
@@ -172,11 +170,7 @@ def _evaluate_split(
     dirs: Tensor,
     view_dirs: Tensor,
     t: Tensor,
-    *,
-    occupancy: OccupancyGrid | None,
-    raw_noise_std: float,
-    early_stop_eps: float,
-    colour_eps: float,
+    settings: RenderSettings,
     generator: torch.Generator | None,
 ) -> tuple[Tensor, Tensor, int, int]:
     """Two passes: densities of every kept sample, then colours only where the compositing weight > ``colour_eps``.
@@ -187,6 +181,8 @@ def _evaluate_split(
     per channel (each below the threshold), and the density gradient still flows through the transmittance
     of every evaluated sample.
     """
+    occupancy, raw_noise_std, early_stop_eps = settings.occupancy, settings.raw_noise_std, settings.early_stop_eps
+    colour_eps = settings.colour_eps
     R, S = t.shape[0], t.shape[1] - 1
     with record_function("render.positions"):
         x, keep = _positions(origins, dirs, t, occupancy)
@@ -281,8 +277,6 @@ def render_rays(
     else:
         t, hit = contracted_bins(origins, dirs, near=near, far=far, n_samples=n_samples, box=settings.contraction_box,
                                  perturb=perturb, generator=generator)
-    common = dict(occupancy=settings.occupancy, raw_noise_std=settings.raw_noise_std,
-                  early_stop_eps=settings.early_stop_eps, generator=generator)
 
     @no_type_check  # a closure made per call: the test suite's type-check hook would wrap it anew each time (~1 ms)
     def evaluate(fn: FieldFn, t: Tensor) -> tuple[dict[str, Tensor], int, int]:
@@ -294,10 +288,9 @@ def render_rays(
         if split_colour or (split_colour is None and splits_colour(fn)):
             if fused:
                 return evaluate_split_fused(fn, origins, dirs, view_dirs, t, settings, generator)
-            sig, col, n, n_col = _evaluate_split(fn, origins, dirs, view_dirs, t, colour_eps=settings.colour_eps,
-                                                 **common)
+            sig, col, n, n_col = _evaluate_split(fn, origins, dirs, view_dirs, t, settings, generator)
         else:
-            sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, **common)
+            sig, col, n = _evaluate(fn, origins, dirs, view_dirs, t, settings, generator)
             n_col = n
             if fused:  # the same compositing as the two-pass path's, so both give the same bits
                 return composite_dense(t, sig, col, settings.background, dense_weights=settings.n_importance > 0), n, n
