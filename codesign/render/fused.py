@@ -166,7 +166,8 @@ def evaluate_split_fused(
     settings,
     generator: torch.Generator | None,
 ) -> tuple[dict[str, Tensor], int, int]:
-    """:func:`codesign.render.renderer._evaluate_split` followed by compositing, in the packed layout.
+    """:func:`codesign.render.renderer._evaluate_split` followed by compositing, in the packed layout
+    (``field_fn`` has ``feature`` and ``rgb``; ``settings`` is the call's ``RenderSettings``).
 
     The same samples, segments, early termination and colour selection as the pure path; returns the
     composite (``rgb``, ``depth``, ``opacity``, and the dense ``weights`` when ``n_importance > 0``) and the
@@ -176,18 +177,18 @@ def evaluate_split_fused(
     R, S = t.shape[0], t.shape[1] - 1
     occ = settings.occupancy
     early, colour_eps = settings.early_stop_eps, settings.colour_eps
+    # Positions are formed in C++ unless a gradient must reach the rays through them (pose refinement).
+    differentiable = origins.requires_grad or dirs.requires_grad
     with record_function("render.positions"), torch.no_grad():
         if occ is None:
             keep = ext.occupied_bins(origins.detach(), dirs.detach(), t, torch.empty(0, dtype=torch.bool), torch.empty(0))
         else:
             keep = ext.occupied_bins(origins.detach(), dirs.detach(), t, occ.binary, occ.aabb.to(torch.float32))
-        mids = (0.5 * (t[:, 1:] + t[:, :-1])).reshape(-1) if origins.requires_grad or dirs.requires_grad else None
+        mids = (0.5 * (t[:, 1:] + t[:, :-1])).reshape(-1) if differentiable else None
     seg = S if early <= 0 else _SEGMENT
     log_stop = -math.log(early) if early > 0 else math.inf
     flats, sigs, feats, xs = [], [], [], []
     optical = torch.zeros(R, dtype=t.dtype)
-    # Positions are formed in C++ unless a gradient must reach the rays through them (pose refinement).
-    differentiable = origins.requires_grad or dirs.requires_grad
     o_in, d_in = (torch.empty(0), torch.empty(0)) if differentiable else (origins, dirs)
     for s0 in range(0, S, seg):
         s1 = min(S, s0 + seg)
