@@ -2,7 +2,7 @@
 
 Three kernels: ``fields/csrc/grid.cpp`` (the grid lookup and its backward), ``fields/csrc/mlp.cpp`` (the tiny
 MLPs' fused forward and backward, built with ``-march=native``, so its build is also keyed by the CPU) and
-``render/csrc/render.cpp`` (the renderer's occupancy test and packed compositing with its backward).
+``render/csrc/render.cpp`` (the renderer's bins, occupancy test and packed compositing with its backward).
 ``torch.utils.cpp_extension.load`` builds the sources with ninja into torch's extension cache
 (``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``) and reuses the build while the sources are
 unchanged; the first build takes about a minute on a 2-core CPU. A module's name carries a hash of its
@@ -10,8 +10,8 @@ source, so every checkout with the same source shares one build (built from a co
 build directory, so that no checkout's path makes ninja rebuild it). ``make`` (the venv step of ``make demo``
 / ``make test``) builds them at install time (``python -m codesign.extensions``); otherwise training builds
 them before its timer starts, saying so (:func:`load_grid_ext` with ``announce``). If the compiler or ninja is
-missing or a build fails, the loader warns once and returns ``None``, and the field falls back to its
-pure-PyTorch path.
+missing or a build fails, the loader warns once and returns ``None``, and the field or renderer falls back to
+its pure-PyTorch path.
 """
 
 from __future__ import annotations

@@ -26,14 +26,14 @@ from torch import Tensor
 from torch.profiler import record_function
 
 from codesign.render.occupancy import OccupancyGrid
-from codesign.render.volrend import add_density_noise
+from codesign.render.volrend import DEPTH_EPS, add_density_noise
 
 __all__ = ["fused_rendering", "fused_render_applies", "fused_bins", "composite_packed", "composite_dense",
            "evaluate_split_fused"]
 
-# volrend._DEPTH_EPS: expected depth divides by max(opacity, this).
-_DEPTH_EPS = 1e-6
-_SEGMENT = 16  # renderer._SEGMENT_SPLIT: the density pass's early-termination segments
+SEGMENT = 16
+"""Samples per ray in each density segment of the two-pass path (the unit of early termination), here and in
+the pure path (``renderer._evaluate_split``)."""
 # CODESIGN_RENDER_KERNEL=torch starts a process with the pure-PyTorch path (A/B runs of a whole command).
 _enabled = os.environ.get("CODESIGN_RENDER_KERNEL", "fused").strip().lower() != "torch"
 
@@ -103,7 +103,7 @@ class _PackedComposite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sigma_p, rgb_p, bg, t, flat, pick, dense_weights):  # type: ignore[override]
         color, depth, opacity, w, trans, em1, dense = _ext().composite_forward(t, sigma_p, flat, rgb_p, pick, bg,
-                                                                               _DEPTH_EPS, dense_weights)
+                                                                               DEPTH_EPS, dense_weights)
         ctx.save_for_backward(sigma_p, rgb_p, bg, t, flat, pick, w, trans, em1, depth, opacity)
         ctx.mark_non_differentiable(w, dense)
         return color, depth, opacity, w, dense
@@ -112,7 +112,7 @@ class _PackedComposite(torch.autograd.Function):
     def backward(ctx, g_rgb, g_depth, g_opacity, _gw, _gd):  # type: ignore[override]
         sigma_p, rgb_p, bg, t, flat, pick, w, trans, em1, depth, opacity = ctx.saved_tensors
         g_sigma, g_col, g_bg = _ext().composite_backward(g_rgb, g_depth, g_opacity, t, sigma_p, flat, rgb_p, pick,
-                                                         bg, w, trans, em1, depth, opacity, _DEPTH_EPS)
+                                                         bg, w, trans, em1, depth, opacity, DEPTH_EPS)
         return g_sigma, g_col, (g_bg if ctx.needs_input_grad[2] else None), None, None, None, None
 
 
@@ -185,7 +185,7 @@ def evaluate_split_fused(
         else:
             keep = ext.occupied_bins(origins.detach(), dirs.detach(), t, occ.binary, occ.aabb.to(torch.float32))
         mids = (0.5 * (t[:, 1:] + t[:, :-1])).reshape(-1) if differentiable else None
-    seg = S if early <= 0 else _SEGMENT
+    seg = S if early <= 0 else SEGMENT
     log_stop = -math.log(early) if early > 0 else math.inf
     flats, sigs, feats, xs = [], [], [], []
     optical = torch.zeros(R, dtype=t.dtype)

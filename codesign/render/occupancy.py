@@ -41,7 +41,7 @@ __all__ = ["OccupancyGrid", "dilate"]
 
 def dilate(occupied: Bool[Tensor, "r r r"]) -> Bool[Tensor, "r r r"]:
     """Each cell or any of its 26 neighbours occupied (a 3x3x3 max filter, zero outside the grid), axis by axis:
-    the same cells as ``max_pool3d(kernel_size=3, padding=1)``, ~100x faster on a 128^3 grid here."""
+    the same cells as ``max_pool3d(kernel_size=3, padding=1)``, without its float copy and 27-cell windows."""
     for dim in range(3):
         out, n = occupied.clone(), occupied.shape[dim]
         out.narrow(dim, 1, n - 1).logical_or_(occupied.narrow(dim, 0, n - 1))

@@ -12,8 +12,8 @@ and colours are scattered back into the dense (R, S) layout (zeros where dropped
 exposes ``feature(x) -> (sigma, feat)`` and ``rgb(x, d, feat)`` (the grid field) is evaluated in two passes
 instead: densities of the kept samples, then colours only where the compositing weight exceeds ``colour_eps``
 (see :class:`RenderSettings`); on CPU that path keeps the samples packed and composites them in C++
-(:mod:`codesign.render.fused`: the same values and gradients to float32 rounding). With ``n_importance > 0`` a fine pass of the same field resamples by inverse CDF
-of the coarse weights and both results are returned.
+(:mod:`codesign.render.fused`: the same values and gradients to float32 rounding). With ``n_importance > 0``
+a fine pass of the same field resamples by inverse CDF of the coarse weights and both results are returned.
 
 Gradients flow to the field's outputs and to ``origins``/``dirs`` (through ``x = o + t d``); the sample
 distances ``t`` and the masks are not differentiated.
@@ -43,7 +43,7 @@ from torch.profiler import record_function
 from codesign.geometry.camera import Intrinsics, pixel_grid, pixel_rays
 from codesign.geometry.rays import ndc_rays
 from codesign.render.contraction import contracted_bins
-from codesign.render.fused import composite_dense, evaluate_split_fused, fused_bins, fused_render_applies
+from codesign.render.fused import SEGMENT, composite_dense, evaluate_split_fused, fused_bins, fused_render_applies
 from codesign.render.occupancy import OccupancyGrid
 from codesign.render.sampling import bin_midpoints, merge_bins, sample_pdf, stratified_bins
 from codesign.render.volrend import add_density_noise, composite, render_weights
@@ -98,7 +98,7 @@ class RenderSettings:
 # segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
 _SEGMENT = 16
 # The two-pass path's density segments (densities are cheap, so a finer early-termination test pays off).
-_SEGMENT_SPLIT = 16
+_SEGMENT_SPLIT = SEGMENT
 
 
 def _log_stop(eps: float) -> float:

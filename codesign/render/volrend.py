@@ -33,11 +33,11 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-__all__ = ["composite", "render_weights", "add_density_noise"]
+__all__ = ["composite", "render_weights", "add_density_noise", "DEPTH_EPS"]
 
 # Expected depth divides by opacity; rays with opacity below this carry no surface (their depth is ~0 anyway)
-# and the floor keeps the gradient of the division bounded (at most 1 / _DEPTH_EPS per unit weight).
-_DEPTH_EPS = 1e-6
+# and the floor keeps the gradient of the division bounded (at most 1 / DEPTH_EPS per unit weight).
+DEPTH_EPS = 1e-6
 
 
 def render_weights(
@@ -98,7 +98,7 @@ def composite(
         if bg.shape not in ((3,), (R, 3)):
             raise ValueError(f"background must be a colour (3,) or per-ray colours (R, 3), got {tuple(bg.shape)}")
         color = color + (1.0 - opacity).unsqueeze(-1) * bg
-    depth = (weights * mids).sum(dim=-1) / opacity.clamp_min(_DEPTH_EPS)
+    depth = (weights * mids).sum(dim=-1) / opacity.clamp_min(DEPTH_EPS)
     return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights, "transmittance": trans}
 
 
