@@ -88,9 +88,28 @@ def capture(args: argparse.Namespace) -> dict:
     (nomask / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
     for sub in ("images", "sparse"):
         shutil.copytree(work / "masked" / sub, nomask / sub)
+    # truemask/: the same poses and images with the renderer's exact masks (what the automatic ones aim at).
+    true = work / "truemask"
+    if true.exists():
+        shutil.rmtree(true)
+    true.mkdir()
+    for sub in ("images", "sparse"):
+        shutil.copytree(work / "masked" / sub, true / sub)
+    (true / "masks").mkdir()
+    exact = {n: m for n, m in zip(ds.names, (ds.masks.numpy() > 0.5))}
+    ious = []
+    for fr in meta["frames"]:
+        name = Path(fr["file_path"]).name
+        Image.fromarray(exact[name].astype(np.uint8) * 255).save(true / "masks" / f"{Path(name).stem}.png")
+        fr["mask_path"] = f"masks/{Path(name).stem}.png"
+        auto = np.asarray(Image.open(work / "masked" / "masks" / f"{Path(name).stem}.png")) > 127
+        ious.append(float((auto & exact[name]).sum() / max(1, (auto | exact[name]).sum())))
+    (true / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"automatic masks against the exact ones: IoU median {np.median(ious):.3f}, min {min(ious):.3f}", flush=True)
     return {"mesh": mesh_name, "count": args.count, "res": args.res, "distance": args.distance,
             "room_half_size": args.room_half_size, "table_height": args.table_height,
             "table_half_size": args.table_half_size, "render_s": t_render, "sfm_s": t_sfm, "registered": reg,
+            "auto_mask_iou": {"median": float(np.median(ious)), "min": float(min(ious)), "per_view": ious},
             "sfm": summary.as_dict() if hasattr(summary, "as_dict") else {}}
 
 

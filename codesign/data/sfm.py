@@ -35,11 +35,11 @@ mask in at least half the images that see them; without masks, the points within
 (median camera distance) of the focus point. The aabb spans their 1st..99th percentiles per axis, padded by 10 % of
 its largest side.
 
-Automatic masks (``auto_masks=True``): the points near the focus point (as above) projected into each view,
-their convex hull dilated by 6 % of the image size as "probably object", everything outside it as "surely
-background", then OpenCV's GrabCut (5 iterations) decides, and the largest connected component is kept
-(on the 40-view benchmark scene: IoU ~0.98 median against the true masks; it fails when few sparse points
-land on the object, e.g. small or textureless objects in low-resolution photos).
+Automatic masks (``auto_masks=True``, :mod:`codesign.data.automask`): GrabCut in each photo from the projected
+points near the focus point, then again from the points those masks vote the object's (each one "surely object"),
+then made consistent across the photos: a voxel hull of the object carved by the masks, and each mask snapped
+to its photo's edges within 3 px of the hull's projection. They fail when few sparse points land on the object,
+e.g. small or textureless objects in low-resolution photos.
 
 :func:`render_textured_room` synthesises the check scene: a textured mesh inside a room whose floor, walls
 and ceiling carry photos (so SIFT has static texture to match), with exact poses and object masks.
@@ -66,6 +66,7 @@ import numpy as np
 import torch
 import trimesh
 
+from codesign.data.automask import auto_masks as consistent_masks, grabcut_mask, project_opencv
 from codesign.data.procedural import material_image
 from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.llff import write_poses_bounds
@@ -98,8 +99,6 @@ _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
 _AABB_PAD = 0.1
 # Per-axis percentiles of the object points that bound the aabb (drops stray triangulations).
 _AABB_PCT = (1.0, 99.0)
-# Dilation of the projected hull (fraction of the image diagonal-ish size max(h, w)) marked "probably object".
-_HULL_DILATE = 0.06
 # Sequential matching pairs each photo with this many next ones in name order.
 _OVERLAP = 10
 # Without masks, sparse points within this times the median camera distance of the focus point are the object's.
@@ -257,21 +256,6 @@ def _camera_dict(cam, model: CameraModel) -> dict[str, Any]:
             "k1": k1, "k2": k2, "k3": 0.0, "p1": p1, "p2": p2}
 
 
-def _project_cv(K: np.ndarray, dist: tuple[float, float, float, float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV-axis projection of world points (M, 3) with k1, k2, p1, p2: pixels (M, 2) and depth z (M,)."""
-    pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
-    z = pc[:, 2]
-    zs = np.where(np.abs(z) > 1e-12, z, 1e-12)  # guarded divisor: points at the camera centre are dropped by z > 0
-    x, y = pc[:, 0] / zs, pc[:, 1] / zs
-    k1, k2, p1, p2 = dist
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * k2)
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    uv = np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
-    return uv, z
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Masks
 
@@ -303,43 +287,6 @@ def _find_masks(mask_dir: Path, names: list[str]) -> dict[str, Path]:
             "masks need the photos' file stems"
         )
     return {n: by_stem[Path(n).stem] for n in names}
-
-
-def grabcut_mask(image: np.ndarray, points_uv: np.ndarray, *, dilate: float = _HULL_DILATE, iterations: int = 5) -> np.ndarray:
-    """Object mask (H, W) bool from an image and the object's projected sparse points, by GrabCut.
-
-    Args:
-        image: (H, W, 3) uint8 RGB.
-        points_uv: (M, 2) pixel positions of the object's points (M >= 3 inside the image, else all False).
-        dilate: the convex hull is grown by ``dilate * max(H, W)`` px: inside = "probably object", outside =
-            "surely background" (GrabCut then separates the object from the background inside the hull).
-        iterations: GrabCut iterations.
-    """
-    import cv2
-
-    h, w = image.shape[:2]
-    inside = (points_uv[:, 0] >= 0) & (points_uv[:, 0] < w) & (points_uv[:, 1] >= 0) & (points_uv[:, 1] < h)
-    pts = points_uv[inside]
-    if len(pts) < 3:
-        return np.zeros((h, w), dtype=bool)
-    hull = cv2.convexHull(pts.astype(np.float32)).astype(np.int32)
-    region = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(region, hull, 1)
-    r = max(1, int(round(dilate * max(h, w))))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    grown = cv2.dilate(region, kernel)
-    gc = np.where(grown > 0, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
-    if (gc == cv2.GC_BGD).sum() == 0:  # hull covers the frame: GrabCut needs background samples
-        gc[[0, -1], :] = cv2.GC_BGD
-        gc[:, [0, -1]] = cv2.GC_BGD
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.grabCut(np.ascontiguousarray(image[..., ::-1]), gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
-    fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
-    if n <= 1:
-        return np.zeros((h, w), dtype=bool)
-    keep = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    return labels == keep
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -511,42 +458,49 @@ def _write(rec, src: Path, names: list[str], staging: Path, camera_model: Camera
         ids = [index[int(p.point3D_id)] for p in by_name[n].get_observation_points2D() if int(p.point3D_id) in index]
         seen.append(np.asarray(ids, dtype=np.int64))
 
-    # Object points: inside the masks (given, or GrabCut from the points near the focus point) in >= half the
+    # Object points: inside the masks (given, or automatic from the points near the focus point) in >= half the
     # images that see them.
     radius_pts = np.linalg.norm(xyz - focus, axis=1) <= _OBJECT_RADIUS * float(np.median(dists))
-    masks: dict[str, np.ndarray] | None = None
+    w, h = size
+
+    def object_points(masks: list[np.ndarray]) -> np.ndarray:
+        votes, counts = np.zeros(len(xyz)), np.zeros(len(xyz))
+        for k in range(len(registered)):
+            ids = seen[k]
+            uv, z = project_opencv(Kcv, dist, w2c_cv[k], xyz[ids])
+            u = np.clip(np.floor(uv[:, 0]).astype(int), 0, w - 1)
+            v = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 1)
+            votes[ids] += masks[k][v, u] & (z > 0)
+            counts[ids] += 1
+        return (counts > 0) & (votes >= 0.5 * counts)
+
+    def object_box(obj_pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if len(obj_pts) >= 4:
+            return np.percentile(obj_pts, _AABB_PCT[0], axis=0), np.percentile(obj_pts, _AABB_PCT[1], axis=0)
+        r = _OBJECT_RADIUS * float(np.median(dists))  # too few object points: a box about the focus point
+        return focus - r, focus + r
+
+    def padded(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        pad = _AABB_PAD * float(np.max(hi - lo))
+        return np.stack([lo - pad, hi + pad])
+
+    masks: list[np.ndarray] | None = None
     if masks_given is not None:
-        masks = {n: _read_mask(masks_given[n], size) for n in registered}
+        masks = [_read_mask(masks_given[n], size) for n in registered]
     elif auto_masks:
         from PIL import Image
 
-        masks = {}
-        for k, n in enumerate(tqdm(registered, desc="auto masks (GrabCut)", disable=not verbose, file=sys.stderr)):
-            with Image.open(src / n) as img:
-                rgb = np.asarray(img.convert("RGB"))
-            uv, z = _project_cv(Kcv, dist, w2c_cv[k], xyz[radius_pts])
-            masks[n] = grabcut_mask(rgb, uv[z > 0])
-    if masks is not None:
-        votes, counts = np.zeros(len(xyz)), np.zeros(len(xyz))
-        w, h = size
-        for k, n in enumerate(registered):
-            ids = seen[k]
-            uv, z = _project_cv(Kcv, dist, w2c_cv[k], xyz[ids])
-            u = np.clip(np.floor(uv[:, 0]).astype(int), 0, w - 1)
-            v = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 1)
-            votes[ids] += masks[n][v, u] & (z > 0)
-            counts[ids] += 1
-        obj = (counts > 0) & (votes >= 0.5 * counts)
-    else:
-        obj = radius_pts
-    obj_pts = xyz[obj]
-    if len(obj_pts) >= 4:
-        lo, hi = np.percentile(obj_pts, _AABB_PCT[0], axis=0), np.percentile(obj_pts, _AABB_PCT[1], axis=0)
-    else:  # too few object points: a box around the focus point of the _OBJECT_RADIUS size
-        r = _OBJECT_RADIUS * float(np.median(dists))
-        lo, hi = focus - r, focus + r
-    pad = _AABB_PAD * float(np.max(hi - lo))
-    aabb = (np.stack([lo - pad, hi + pad]) - focus) * scale
+        def load(k: int) -> np.ndarray:
+            with Image.open(src / registered[k]) as img:
+                return np.asarray(img.convert("RGB"))
+
+        masks = consistent_masks(load, len(registered), Kcv, dist, w2c_cv, xyz[radius_pts],
+                                 lambda first: xyz[object_points(first)], lambda pts: padded(*object_box(pts)),
+                                 progress=lambda it: tqdm(it, desc="auto masks (GrabCut)", disable=not verbose,
+                                                          file=sys.stderr))
+    obj = object_points(masks) if masks is not None else radius_pts
+    lo, hi = object_box(xyz[obj])
+    aabb = (padded(lo, hi) - focus) * scale
 
     # Near / far per image (LLFF's imgs2poses), in the normalised frame.
     near_far = np.zeros((len(registered), 2))
@@ -572,7 +526,7 @@ def _write(rec, src: Path, names: list[str], staging: Path, camera_model: Camera
                                  "colmap_image_id": int(by_name[n].image_id)}
         if masks is not None:
             stem = Path(n).stem
-            atomic_write_bytes(staging / "masks" / f"{stem}.png", encode_png(masks[n].astype(np.uint8) * 255))
+            atomic_write_bytes(staging / "masks" / f"{stem}.png", encode_png(masks[k].astype(np.uint8) * 255))
             frame["mask_path"] = f"masks/{stem}.png"
         frames.append(frame)
     normalisation = {"centre": focus.tolist(), "scale": scale,

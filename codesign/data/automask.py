@@ -1,0 +1,212 @@
+"""Automatic object masks for a posed capture: GrabCut per photo, made consistent across the photos in 3D.
+
+GrabCut on one photo at a time errs where the object's colours meet like-coloured background: it takes in a
+patch of the wall behind the object in one photo and drops a grey rim against a grey table in another. Those
+errors are costly twice over: an object-only field trained on them grows floaters, and a held-out photo scored
+on its own mask is charged for every pixel its mask has wrong. Silhouettes of one rigid object must agree, so
+:func:`auto_masks` uses every photo's mask to check every other's:
+
+1. **Seeds.** Each photo is segmented by :func:`grabcut_mask`: the convex hull of the object's sparse points
+   (projected), grown by 6 % of the image, is "probably object", the rest "surely background"; with
+   ``seed_points`` each projected object point is also "surely object" (an object point projects inside the
+   object's silhouette from every side, hidden or not), which keeps grey rims that the colour model alone drops.
+2. **Carving** (:func:`carve_hull`). A voxel grid over the object's box; a voxel is carved when it projects
+   more than ``margin`` px outside the masks of at least ``min_views`` photos. One photo's error cannot carve
+   what the others keep, and a patch of background taken into one photo is carved by the others.
+3. **Snapping.** Each photo's mask is segmented once more with a trimap from the carved hull's projection:
+   farther than ``band`` px inside it "surely object", farther than ``band`` px outside "surely background",
+   and in between GrabCut decides from the photo's colours (starting from step 1's mask). The result follows
+   the photo's edges and agrees with the other photos.
+
+On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px) the
+pixels wrong against the renderer's exact masks fall from 257 to 151 per photo on average (worst photo's IoU
+0.897 -> 0.965); see ``benchmarks/figures/automask.json``.
+
+Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
+gives them; points are NumPy (M, 3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["project_opencv", "grabcut_mask", "carve_hull", "auto_masks", "HULL_DILATE"]
+
+HULL_DILATE = 0.06
+"""Growth of the projected points' convex hull (fraction of max(H, W)) marked "probably object"."""
+_MARGIN_PX = 2.0  # a voxel is carved by photos whose mask it misses by more than this (px) ...
+_MIN_VIEWS = 2  # ... in at least this many photos
+_VOXEL_PX = 2.0  # voxel side: this many pixels at the median camera distance ...
+_MAX_VOXELS = 2_000_000  # ... or coarser, so the grid stays this small
+_BAND_PX = 3  # half-width of the trimap's undecided band about the carved hull's projection (5 inside: worse)
+_SEED_PX = 1  # a seed point marks its pixel and the pixels this near it "surely object" (0: worse)
+_MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its step-1 mask
+
+
+def project_opencv(K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV-axis projection of world points (M, 3) with k1, k2, p1, p2: pixels (M, 2) and depth z (M,)."""
+    pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pc[:, 2]
+    zs = np.where(np.abs(z) > 1e-12, z, 1e-12)  # guarded divisor: points at the camera centre are dropped by z > 0
+    x, y = pc[:, 0] / zs, pc[:, 1] / zs
+    k1, k2, p1, p2 = dist
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * k2)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    uv = np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
+    return uv, z
+
+
+def _pixels(uv: np.ndarray, z: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return u, v, ok
+
+
+def _grabcut(image: np.ndarray, trimap: np.ndarray, iterations: int) -> np.ndarray | None:
+    """GrabCut from an initial label map; the largest connected object component, or None where it cannot run."""
+    import cv2
+
+    gc = trimap.copy()
+    fg_init = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    if not fg_init.any() or fg_init.all():
+        return None
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)  # GrabCut's k-means start draws from OpenCV's global generator: the same mask on every call
+    try:
+        cv2.grabCut(np.ascontiguousarray(image[..., ::-1]), gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:  # a label class with too few pixels for its colour model
+        return None
+    fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if n <= 1:
+        return np.zeros(fg.shape, dtype=bool)
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def grabcut_mask(image: np.ndarray, points_uv: np.ndarray, *, dilate: float = HULL_DILATE, iterations: int = 5,
+                 seed_points: bool = False) -> np.ndarray:
+    """Object mask (H, W) bool from an image and the object's projected sparse points, by GrabCut.
+
+    Args:
+        image: (H, W, 3) uint8 RGB.
+        points_uv: (M, 2) pixel positions of the object's points (M >= 3 inside the image, else all False).
+        dilate: the convex hull is grown by ``dilate * max(H, W)`` px: inside = "probably object", outside =
+            "surely background" (GrabCut then separates the object from the background inside the hull).
+        iterations: GrabCut iterations.
+        seed_points: also mark each point's pixel and its neighbours "surely object" (for points known to lie
+            on the object; not for points merely near it): :data:`_SEED_PX`.
+    """
+    import cv2
+
+    h, w = image.shape[:2]
+    inside = (points_uv[:, 0] >= 0) & (points_uv[:, 0] < w) & (points_uv[:, 1] >= 0) & (points_uv[:, 1] < h)
+    pts = points_uv[inside]
+    if len(pts) < 3:
+        return np.zeros((h, w), dtype=bool)
+    hull = cv2.convexHull(pts.astype(np.float32)).astype(np.int32)
+    region = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(region, hull, 1)
+    r = max(1, int(round(dilate * max(h, w))))
+    grown = cv2.dilate(region, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    gc = np.where(grown > 0, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
+    if (gc == cv2.GC_BGD).sum() == 0:  # hull covers the frame: GrabCut needs background samples
+        gc[[0, -1], :] = cv2.GC_BGD
+        gc[:, [0, -1]] = cv2.GC_BGD
+    if seed_points:
+        u, v = np.floor(pts[:, 0]).astype(np.int64), np.floor(pts[:, 1]).astype(np.int64)
+        seeds = np.zeros((h, w), np.uint8)
+        seeds[v, u] = 1
+        gc[cv2.dilate(seeds, np.ones((2 * _SEED_PX + 1,) * 2, np.uint8)) > 0] = cv2.GC_FGD
+    out = _grabcut(image, gc, iterations)
+    return np.zeros((h, w), dtype=bool) if out is None else out
+
+
+def carve_hull(masks: Sequence[np.ndarray], K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, box: np.ndarray,
+               *, margin_px: float = _MARGIN_PX, min_views: int = _MIN_VIEWS) -> tuple[np.ndarray, float]:
+    """The voxels of ``box`` (2, 3) that the masks agree are the object's.
+
+    A voxel is carved when its centre projects more than ``margin_px`` outside the masks of at least
+    ``min_views`` photos (photos it projects out of frame or behind say nothing). The voxel side is
+    :data:`_VOXEL_PX` pixels at the cameras' median distance to the box, coarser where the grid would exceed
+    :data:`_MAX_VOXELS`, and the margin is at least the voxel's footprint.
+
+    Args:
+        masks: N (H, W) bool masks; ``w2c``: (N, 4, 4) OpenCV world-to-camera poses of the same photos.
+
+    Returns:
+        the kept voxel centres (M, 3) and a voxel's footprint in pixels at the median camera distance.
+    """
+    import cv2
+
+    centres = np.linalg.inv(w2c)[:, :3, 3]
+    dmed = float(np.median(np.linalg.norm(centres - box.mean(0), axis=1)))
+    extent = np.maximum(box[1] - box[0], 1e-9)
+    side = max(_VOXEL_PX * dmed / float(K[0, 0]), float(np.cbrt(np.prod(extent) / _MAX_VOXELS)))
+    n = np.maximum(1, np.ceil(extent / side).astype(np.int64))
+    axes = [box[0, i] + (np.arange(n[i]) + 0.5) * side for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    margin = max(margin_px, side * float(K[0, 0]) / dmed)
+    carved = np.zeros(len(pts), np.int32)
+    for m, T in zip(masks, w2c):
+        outside = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 3)  # px to the mask (0 inside)
+        u, v, ok = _pixels(*project_opencv(K, dist, T.astype(np.float32), pts), *m.shape)
+        far = np.zeros(len(pts), bool)
+        far[ok] = outside[v[ok], u[ok]] > margin
+        carved += far
+    return pts[carved < min_views].astype(np.float64), side * float(K[0, 0]) / dmed
+
+
+def auto_masks(load_image: Callable[[int], np.ndarray], n_views: int, K: np.ndarray, dist: Sequence[float],
+               w2c: np.ndarray, near_points: np.ndarray, object_points: Callable[[list[np.ndarray]], np.ndarray],
+               box: Callable[[np.ndarray], np.ndarray], *, progress: Callable = iter) -> list[np.ndarray]:
+    """Masks for ``n_views`` posed photos, consistent across them (see the module doc).
+
+    Args:
+        load_image: view index -> (H, W, 3) uint8 RGB (read when needed: photos are not all held at once).
+        K, dist, w2c: the shared camera and the (N, 4, 4) OpenCV world-to-camera poses.
+        near_points: (M, 3) sparse points near the object (seeding the first masks; may include a little table).
+        object_points: first masks -> the sparse points that lie on the object (voted by the masks).
+        box: object points -> the object's (2, 3) box, the carving grid's extent.
+        progress: wraps each pass's view loop (a progress bar).
+
+    Returns:
+        N (H, W) bool masks: step 1's alone where too few object points are found to carve.
+    """
+    import cv2
+
+    def seeded(points: np.ndarray, seed: bool) -> list[np.ndarray]:
+        out = []
+        for k in progress(range(n_views)):
+            uv, z = project_opencv(K, dist, w2c[k], points)
+            out.append(grabcut_mask(load_image(k), uv[z > 0], seed_points=seed))
+        return out
+
+    first = seeded(near_points, False)
+    obj = object_points(first)
+    if len(obj) < 4:
+        return first
+    masks = seeded(obj, True)
+    hull, footprint = carve_hull(masks, K, dist, w2c, box(obj))
+    band = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _BAND_PX + 1, 2 * _BAND_PX + 1))
+    r = max(1, int(np.ceil(footprint)))  # closes the gaps between the projected voxel centres
+    close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    out = []
+    for k in progress(range(n_views)):
+        h, w = masks[k].shape
+        u, v, ok = _pixels(*project_opencv(K, dist, w2c[k], hull), h, w)
+        proj = np.zeros((h, w), np.uint8)
+        proj[v[ok], u[ok]] = 1
+        proj = cv2.morphologyEx(proj, cv2.MORPH_CLOSE, close)
+        if int(proj.sum()) < _MIN_HULL_PX:
+            out.append(masks[k])
+            continue
+        trimap = np.where(masks[k], cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
+        trimap[cv2.erode(proj, band) > 0] = cv2.GC_FGD
+        trimap[cv2.dilate(proj, band) == 0] = cv2.GC_BGD
+        snapped = _grabcut(load_image(k), trimap, 5)
+        out.append(masks[k] if snapped is None else snapped)
+    return out
