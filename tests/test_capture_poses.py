@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import pytest
 import torch
 
 from codesign.cli import main
@@ -127,3 +128,39 @@ def test_refine_poses_on_a_capture_without_masks_trains_the_whole_scene(tmp_path
     written = load_transforms(Path(m["pose"]["transforms"]))
     trained = load_checkpoint(run / "checkpoints" / "capture_poses.pt")["c2w"]
     assert written.masks is None and written.c2w[1:8].equal(trained[1:8])
+
+
+def test_a_drift_of_the_whole_camera_set_is_taken_out(tmp_path, monkeypatch):
+    """The images pin the cameras only up to a similarity of the whole set: joint training that moved every camera
+    by one rotation, shift and scale about the scene (here forced) gives back the given poses, and the drift is
+    reported as such, not as corrections."""
+    from codesign.geometry.align import pose_errors
+    from codesign.geometry.lie import so3_exp
+    from codesign.pose.refine import PoseRefiner
+
+    _few_test_time_steps(monkeypatch)
+    src, c2w = _capture(tmp_path / "ds", n=9, res=8)
+    R = so3_exp(torch.tensor([0.02, -0.03, 0.05], dtype=torch.float64))  # 3.53 deg
+
+    plain = PoseRefiner.corrected_poses
+
+    def drifted(self, poses=None):  # the joint stage's refiner (7 training cameras), not the test-time one's
+        if self.n_cameras != 7:
+            return plain(self, poses)
+        out = self.poses.double().clone()
+        out[:, :3, :3] = R @ out[:, :3, :3]
+        out[:, :3, 3] = 1.1 * out[:, :3, 3] @ R.T + torch.tensor([0.01, 0.0, -0.02], dtype=torch.float64)
+        return out.to(self.poses.dtype)
+
+    monkeypatch.setattr("codesign.pose.joint.train_joint", lambda *args, **kwargs: None)  # the drift alone
+    monkeypatch.setattr(PoseRefiner, "corrected_poses", drifted)
+    run = tmp_path / "run"
+    assert main(["train", str(src), "--refine-poses", "--steps", "2", "--set", "train.refine_poses_steps=4",
+                 "--set", "train.batch_rays=64", "--set", "train.n_samples=8", "--no-video", "-q",
+                 "--out", str(run)]) == 0
+    m = json.loads((run / "metrics.json").read_text())["pose"]
+    written = load_transforms(Path(m["transforms"]))
+    rot, dist = pose_errors(written.c2w[1:8].double(), load_transforms(src).c2w[1:8].double())  # training views
+    assert float(rot.max()) < 1e-3 and float(dist.max()) < 1e-5
+    assert m["mean_correction_deg"] < 1e-3
+    assert m["frame_drift_deg"] == pytest.approx(3.53, abs=0.01) and m["frame_drift_scale"] == pytest.approx(1.1, rel=1e-4)

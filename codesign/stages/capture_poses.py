@@ -5,9 +5,10 @@ Two parts around the base stage (:mod:`codesign.stages.base`):
 * :class:`CapturePosesStage` (before it): the pose plug-in's staged recipe on the training views
   (:func:`codesign.pose.joint.train_joint` with :func:`~codesign.pose.joint.default_stages`: blurred targets and
   the grid's levels opening coarse to fine, BARF's window for grids) from the poses the capture gives. Its result
-  is the dataset with the refined training poses and the held-out views' given poses carried into the refined
-  frame (the similarity that aligns the refined training cameras to their given poses, inverted: UP-NeRF's
-  initialisation of test poses). The base field is then trained at those poses as any other run.
+  is the dataset with the refined training poses, put back in the capture's own frame (the images fix the
+  cameras only up to a similarity of the whole set, along which joint training drifts: the similarity that best
+  maps the refined centres onto the given ones is applied), and the held-out views at their given poses. The base
+  field is then trained at those poses, in the frame of the capture's box, as any other run.
 * :func:`finish_capture_poses` (after it): each held-out view's pose optimised against the frozen base field
   (:func:`codesign.pose.evaluate.test_time_optimize`) and the held-out scores there, beside the scores at the
   given poses; each camera's confidence (:func:`codesign.pose.gauss_newton.pose_information`: the Cramer-Rao
@@ -21,6 +22,7 @@ from the 0.05 deg issue 21 asks, and a camera 10 deg off is named poorly explain
 
 Metrics: ``pose.refined``, ``pose.mean_correction_deg``, ``pose.mean_correction_m`` (training cameras: the
 rotation angle and centre shift between given and refined pose, in the capture's units), ``pose.max_correction_deg``,
+``pose.frame_drift_deg`` / ``pose.frame_drift_scale`` (the drift taken out: its rotation angle and scale),
 ``pose.steps``, ``pose.open_cameras``, ``pose.poorly_explained_cameras``, ``pose.test_time_steps``,
 ``heldout.psnr_test_time_pose``, ``heldout.psnr_full_test_time_pose``, ``heldout.ssim_test_time_pose``,
 ``timing.pose_s``, ``timing.test_time_pose_s``.
@@ -107,7 +109,7 @@ class CapturePosesStage(Stage):
     def compute(self, run: RunFolder) -> tuple[ViewDataset, dict[str, Any]]:
         from codesign.base_field import (finest_resolution, make_field, resolve_scene_model, split_indices,
                                          views_as_modelled, whole_scene_resolution)
-        from codesign.pose.evaluate import init_test_poses
+        from codesign.geometry.align import align_cameras, rotation_error_deg
         from codesign.pose.joint import default_stages, train_joint
         from codesign.pose.refine import PoseRefiner
 
@@ -140,19 +142,22 @@ class CapturePosesStage(Stage):
         train_joint(field, train_set, refiner, stages, c2f=True,
                     batch_rays=batch_rays, n_samples=n_samples, seed=cfg.scene.seed,
                     random_background=tc.random_background, progress=not self.quiet)
-        refined = refiner.corrected_poses().detach().to(torch.float32)
-        refined[:, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0])
         given = self.views.c2w.to(torch.float32)
+        # The images pin the cameras only up to a similarity of the whole set (the field moves with them), and
+        # joint training drifts along it. The refined cameras are put back in the capture's own frame, where its
+        # box and its held-out poses are given: the similarity that best maps their centres onto the given ones.
+        refined, (s, R, _) = align_cameras(refiner.corrected_poses().detach().double(), given[tr_idx].double())
+        refined = refined.to(torch.float32)
+        refined[:, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0])
         c2w = given.clone()
         c2w[tr_idx] = refined
-        if te_idx:
-            c2w[te_idx] = init_test_poses(refined, given[tr_idx], given[te_idx]).to(torch.float32)
-            c2w[te_idx, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0])
         rot, dist = _corrections(given[tr_idx], refined)
         save_checkpoint(run.file(self.outputs[0]), {"c2w": c2w, "given": given})
         metrics = {"pose.refined": True, "pose.steps": steps,
                    "pose.mean_correction_deg": float(rot.mean()), "pose.mean_correction_m": float(dist.mean()),
-                   "pose.max_correction_deg": float(rot.max()), "timing.pose_s": time.perf_counter() - t0}
+                   "pose.max_correction_deg": float(rot.max()),
+                   "pose.frame_drift_deg": float(rotation_error_deg(R, torch.eye(3, dtype=R.dtype))),
+                   "pose.frame_drift_scale": 1.0 / float(s), "timing.pose_s": time.perf_counter() - t0}
         say(self.quiet, f"poses refined: mean correction {metrics['pose.mean_correction_deg']:.3f} deg, "
                         f"{metrics['pose.mean_correction_m']:.4g} (scene units)")
         return replace(self.views, c2w=c2w), metrics
