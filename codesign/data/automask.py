@@ -18,9 +18,10 @@ on its own mask is charged for every pixel its mask has wrong. Silhouettes of on
    and in between GrabCut decides from the photo's colours (starting from step 1's mask). The result follows
    the photo's edges and agrees with the other photos.
 
-On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px) the
-pixels wrong against the renderer's exact masks fall from 257 to 151 per photo on average (worst photo's IoU
-0.897 -> 0.965); see ``benchmarks/figures/automask.json``.
+On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px, ~9900
+object pixels a photo) the pixels wrong against the renderer's exact masks fall from 257 to 156 a photo on
+average (worst photo's IoU 0.897 -> 0.966), and the object-only field trained 300 s on them from 21.7 to 23.8 dB
+held-out object PSNR (26.3 on the exact masks); see ``benchmarks/figures/automask.json``.
 
 Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
 gives them; points are NumPy (M, 3).
