@@ -123,7 +123,7 @@ def test_auto_masks_carve_a_patch_that_grabcut_alone_takes_in():
     # GrabCut decides 3 px beyond that: the patch's part farther out than that is what the other photos remove.
     beyond = _outside_px(exact[0]) > 10
     assert (alone & beyond).sum() > 15  # GrabCut on photo 0 alone takes in the like-coloured patch
-    masks = auto_masks(lambda k: imgs[k], len(w2c), K, NODIST, w2c, surface, lambda first: surface, lambda pts: BOX)
+    masks = auto_masks(lambda k: imgs[k], K, NODIST, w2c, surface, lambda first: surface, lambda pts: BOX)
     assert len(masks) == len(w2c) and all(m.shape == (RES, RES) and m.dtype == bool for m in masks)
     assert not (masks[0] & beyond).any()  # the other photos carve it
     iou = [(m & e).sum() / (m | e).sum() for m, e in zip(masks, exact)]
@@ -133,7 +133,7 @@ def test_auto_masks_carve_a_patch_that_grabcut_alone_takes_in():
 def test_auto_masks_without_object_points_keep_the_first_masks():
     w2c = _cameras(4)
     imgs, _, surface = _photos(w2c)
-    first = auto_masks(lambda k: imgs[k], 4, K, NODIST, w2c, surface, lambda first: surface[:3], lambda pts: BOX)
+    first = auto_masks(lambda k: imgs[k], K, NODIST, w2c, surface, lambda first: surface[:3], lambda pts: BOX)
     for k in range(4):
         uv, z = project_opencv(K, NODIST, w2c[k], surface)
         assert np.array_equal(first[k], grabcut_mask(imgs[k], uv[z > 0]))

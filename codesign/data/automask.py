@@ -6,16 +6,17 @@ errors are costly twice over: an object-only field trained on them grows floater
 on its own mask is charged for every pixel its mask has wrong. Silhouettes of one rigid object must agree, so
 :func:`auto_masks` uses every photo's mask to check every other's:
 
-1. **Seeds.** Each photo is segmented by :func:`grabcut_mask`: the convex hull of the object's sparse points
-   (projected), grown by 6 % of the image, is "probably object", the rest "surely background"; with
-   ``seed_points`` each projected object point is also "surely object" (an object point projects inside the
-   object's silhouette from every side, hidden or not), which keeps grey rims that the colour model alone drops.
+1. **Seeds.** Each photo is segmented by :func:`grabcut_mask`: the convex hull of the sparse points near the
+   object (projected), grown by 6 % of the image, is "probably object", the rest "surely background". The points
+   these masks vote the object's then segment each photo again, each one also "surely object" (an object
+   point projects inside the object's silhouette from every side, hidden or not), which keeps grey rims that
+   the colour model alone drops.
 2. **Carving** (:func:`carve_hull`). A voxel grid over the object's box; a voxel is carved when it projects
    more than ``margin`` px outside the masks of at least ``min_views`` photos. One photo's error cannot carve
    what the others keep, and a patch of background taken into one photo is carved by the others.
 3. **Snapping.** Each photo's mask is segmented once more with a trimap from the carved hull's projection:
    farther than ``band`` px inside it "surely object", farther than ``band`` px outside "surely background",
-   and in between GrabCut decides from the photo's colours (starting from step 1's mask). The result follows
+   and in between GrabCut decides from the photo's colours (starting from the seeded mask). The result follows
    the photo's edges and agrees with the other photos.
 
 On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px, ~9900
@@ -43,7 +44,7 @@ _VOXEL_PX = 2.0  # voxel side: this many pixels at the median camera distance ..
 _MAX_VOXELS = 2_000_000  # ... or coarser, so the grid stays this small
 _BAND_PX = 3  # half-width of the trimap's undecided band about the carved hull's projection (5 inside: worse)
 _SEED_PX = 1  # a seed point marks its pixel and the pixels this near it "surely object" (0: worse)
-_MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its step-1 mask
+_MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its seeded mask
 
 
 def project_opencv(K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -161,23 +162,25 @@ def carve_hull(masks: Sequence[np.ndarray], K: np.ndarray, dist: Sequence[float]
     return pts[carved < min_views].astype(np.float64), side * float(K[0, 0]) / dmed
 
 
-def auto_masks(load_image: Callable[[int], np.ndarray], n_views: int, K: np.ndarray, dist: Sequence[float],
-               w2c: np.ndarray, near_points: np.ndarray, object_points: Callable[[list[np.ndarray]], np.ndarray],
+def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Sequence[float], w2c: np.ndarray,
+               near_points: np.ndarray, object_points: Callable[[list[np.ndarray]], np.ndarray],
                box: Callable[[np.ndarray], np.ndarray], *, progress: Callable = iter) -> list[np.ndarray]:
-    """Masks for ``n_views`` posed photos, consistent across them (see the module doc).
+    """Masks for posed photos, consistent across them (see the module doc).
 
     Args:
         load_image: view index -> (H, W, 3) uint8 RGB (read when needed: photos are not all held at once).
-        K, dist, w2c: the shared camera and the (N, 4, 4) OpenCV world-to-camera poses.
+        K, dist, w2c: the shared camera and the photos' (N, 4, 4) OpenCV world-to-camera poses.
         near_points: (M, 3) sparse points near the object (seeding the first masks; may include a little table).
         object_points: first masks -> the sparse points that lie on the object (voted by the masks).
         box: object points -> the object's (2, 3) box, the carving grid's extent.
         progress: wraps each pass's view loop (a progress bar).
 
     Returns:
-        N (H, W) bool masks: step 1's alone where too few object points are found to carve.
+        N (H, W) bool masks: the first GrabCut's alone where too few object points are found to carve.
     """
     import cv2
+
+    n_views = len(w2c)
 
     def seeded(points: np.ndarray, seed: bool) -> list[np.ndarray]:
         out = []

@@ -494,7 +494,7 @@ def _write(rec, src: Path, names: list[str], staging: Path, camera_model: Camera
             with Image.open(src / registered[k]) as img:
                 return np.asarray(img.convert("RGB"))
 
-        masks = consistent_masks(load, len(registered), Kcv, dist, w2c_cv, xyz[radius_pts],
+        masks = consistent_masks(load, Kcv, dist, w2c_cv, xyz[radius_pts],
                                  lambda first: xyz[object_points(first)], lambda pts: padded(*object_box(pts)),
                                  progress=lambda it: tqdm(it, desc="auto masks (GrabCut)", disable=not verbose,
                                                           file=sys.stderr))
