@@ -1,5 +1,9 @@
 """``codesign train DATA --refine-poses`` on a capture whose poses are exact: how far the refinement moves them.
 
+With ``--noise-deg S`` the training cameras are first turned about the object's centre by a random rotation of
+S deg rms per axis (the held-out ones stay exact), and each run reports its cameras' error against the exact
+poses before and after refinement (after the similarity that best aligns them, as BARF scores).
+
 A capture synthesised here (``codesign synth`` of a scene file: views with exact poses and masks, every 8th
 held out) is trained with ``--refine-poses`` for each ``--seed``, and the refined training cameras are compared
 with the exact ones (``metrics.json``'s ``pose.*``: the corrections after the drift of the whole camera set is
@@ -34,6 +38,47 @@ def _codesign(args: list[str], threads: int) -> subprocess.CompletedProcess:
     return res
 
 
+def _perturbed(data: Path, noise_deg: float, seed: int = 0):
+    """A copy of the capture with its training cameras turned about the box centre; returns it and the exact poses."""
+    import math
+
+    import torch
+
+    from codesign.data.blender import load_transforms
+    from codesign.geometry.lie import so3_exp
+
+    meta = json.loads(data.read_text())
+    ds = load_transforms(data)
+    centre = ds.aabb.double().mean(0)
+    g = torch.Generator().manual_seed(seed)
+    for i, frame in enumerate(meta["frames"]):
+        if i % 8 == 0:  # held out (views.heldout_every = 8): kept exact
+            continue
+        R = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * math.radians(noise_deg))
+        T = torch.tensor(frame["transform_matrix"], dtype=torch.float64)
+        T[:3, :3] = R @ T[:3, :3]
+        T[:3, 3] = R @ (T[:3, 3] - centre) + centre
+        frame["transform_matrix"] = T.tolist()
+    out = data.with_name("transforms_noisy.json")
+    out.write_text(json.dumps(meta, indent=2) + "\n")
+    return out, ds.c2w.double()
+
+
+def _errors(noisy: Path, refined: Path, exact) -> dict:
+    """Mean rotation error (deg) of the training cameras against the exact poses, before and after refinement."""
+    from codesign.data.blender import load_transforms
+    from codesign.geometry.align import align_cameras, pose_errors
+
+    train = [i for i in range(exact.shape[0]) if i % 8]
+    out = {}
+    for key, path in (("before", noisy), ("after", refined)):
+        c2w = load_transforms(path).c2w.double()[train]
+        aligned, _ = align_cameras(c2w, exact[train])
+        rot, dist = pose_errors(aligned, exact[train])
+        out[f"rot_{key}_deg"], out[f"trans_{key}"] = float(rot.mean()), float(dist.mean())
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="folder for the capture and the runs")
@@ -42,6 +87,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=300, help="train.refine_poses_steps")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--noise-deg", type=float, default=0.0, help="turn the training cameras by this rms per axis")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra --set KEY=VALUE for the runs")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
@@ -52,6 +98,9 @@ def main() -> int:
     _codesign(["synth", str(args.scene), "--out", str(capture), "--force", "-q", "--set", f"views.count={args.views}",
                "--set", "views.heldout_every=8"], args.threads)
     data = capture / "views" / "transforms.json"
+    exact = None
+    if args.noise_deg > 0:
+        data, exact = _perturbed(data, args.noise_deg)
     runs = []
     for seed in args.seeds:
         run = args.work / f"run_seed{seed}"
@@ -66,13 +115,17 @@ def main() -> int:
                **{k: pose[k] for k in ("mean_correction_deg", "max_correction_deg", "mean_correction_m",
                                        "frame_drift_deg", "frame_drift_scale")},
                "open_cameras": len(pose["open_cameras"])}
+        if exact is not None:
+            row.update(_errors(data, Path(pose["transforms"]), exact))
         print(f"seed {seed}: exact poses moved {row['mean_correction_deg']:.3f} deg mean, "
               f"{row['max_correction_deg']:.3f} max (drift of the whole set taken out: {row['frame_drift_deg']:.3f} deg, "
-              f"scale {row['frame_drift_scale']:.4f}); {wall:.0f} s", flush=True)
+              f"scale {row['frame_drift_scale']:.4f}); {wall:.0f} s"
+              + (f"; error against the exact poses {row['rot_before_deg']:.3f} -> {row['rot_after_deg']:.3f} deg"
+                 if exact is not None else ""), flush=True)
         runs.append(row)
     result = {"benchmark": "refine_exact", "command": "python " + " ".join([str(Path(sys.argv[0]))] + sys.argv[1:]),
               "commit": git_commit(), "machine": machine_info(), "views": args.views, "steps": args.steps,
-              "sets": args.sets, "goal_deg": 0.05, "runs": runs,
+              "sets": args.sets, "noise_deg": args.noise_deg, "goal_deg": 0.05, "runs": runs,
               "mean_correction_deg": sum(r["mean_correction_deg"] for r in runs) / len(runs)}
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
