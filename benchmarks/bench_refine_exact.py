@@ -117,7 +117,7 @@ def main() -> int:
                "open_cameras": len(pose["open_cameras"])}
         if exact is not None:
             row.update(_errors(data, Path(pose["transforms"]), exact))
-        print(f"seed {seed}: exact poses moved {row['mean_correction_deg']:.3f} deg mean, "
+        print(f"seed {seed}: the cameras moved {row['mean_correction_deg']:.3f} deg mean, "
               f"{row['max_correction_deg']:.3f} max (drift of the whole set taken out: {row['frame_drift_deg']:.3f} deg, "
               f"scale {row['frame_drift_scale']:.4f}); {wall:.0f} s"
               + (f"; error against the exact poses {row['rot_before_deg']:.3f} -> {row['rot_after_deg']:.3f} deg"

@@ -292,9 +292,13 @@ class TrainCfg:
     (:mod:`codesign.stages.capture_poses`). transforms.json datasets with the fast field only."""
     refine_poses_steps: Int = Field(1500, ge=4)
     """Steps of the joint field + pose training of ``refine_poses`` (split over its four stages)."""
-    refine_poses_lr: Float = Field(3e-3, gt=0)
+    refine_poses_lr: Float = Field(1e-3, gt=0)
     """Starting pose learning rate of that training (decays a hundredfold over its stages; Adam moves each
-    camera's twist by about this much per step, radians about the scene's centre)."""
+    camera's twist by about this much per step, radians about the scene's centre). 1e-3 (BARF's) suits poses a few
+    degrees off, as structure from motion leaves them: on 40 views of the default can at 128 px it moved exact
+    poses 0.9-1.1 deg and took cameras 3.3 deg off to 2.9, where 3e-3 gave 2.9-3.2 and 4.6-4.8 deg
+    (``benchmarks/figures/refine_exact*.json``, ``refine_noise2*.json``); 3e-3 is what the staged recipe was
+    tuned with for BARF's 0.15 noise (``benchmarks/bench_pose.py``)."""
     depth_prior_weight: Float = Field(0.0, ge=0)
     """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
     maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;

@@ -17,10 +17,11 @@ Two parts around the base stage (:mod:`codesign.stages.base`):
   ``transform_matrix`` of every frame, file paths made absolute so it loads from there) and the confidence
   (``checkpoints/pose_confidence.json``); one warning line naming the cameras whose pose the images leave open.
 
-Not yet accurate: from exact poses (a 40-view capture of the default can at 128 px, 300 joint steps) it moves
-the cameras by 2.9-3.2 deg on average (three seeds; ``benchmarks/bench_refine_exact.py``,
-``benchmarks/figures/refine_exact.json``), far from the 0.05 deg issue 21 asks, and a camera 10 deg off is named
-poorly explained rather than corrected.
+Not yet accurate: on a 40-view capture of the default can at 128 px (300 joint steps, pose lr 1e-3) it moves
+exact poses by 0.9-1.1 deg on average and takes cameras 3.3 deg off only to 2.9 deg
+(``benchmarks/bench_refine_exact.py``; ``benchmarks/figures/refine_exact_lr1e-3.json``,
+``refine_noise2_lr1e-3.json``), far from the 0.05 deg issue 21 asks for exact poses, and a camera 10 deg off is
+named poorly explained rather than corrected.
 
 Metrics: ``pose.refined``, ``pose.mean_correction_deg``, ``pose.mean_correction_m`` (training cameras: the
 rotation angle and centre shift between given and refined pose, in the capture's units), ``pose.max_correction_deg``,
