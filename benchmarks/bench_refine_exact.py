@@ -28,6 +28,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+HELDOUT_EVERY = 8  # the synthesised capture's hold-out, as codesign train reads it back
+
 
 def _codesign(args: list[str], threads: int) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-c", "from codesign.cli import entry; entry()", *args]
@@ -44,6 +46,7 @@ def _perturbed(data: Path, noise_deg: float, seed: int = 0):
 
     import torch
 
+    from codesign.base_field import split_indices
     from codesign.data.blender import load_transforms
     from codesign.geometry.lie import so3_exp
 
@@ -51,9 +54,8 @@ def _perturbed(data: Path, noise_deg: float, seed: int = 0):
     ds = load_transforms(data)
     centre = ds.aabb.double().mean(0)
     g = torch.Generator().manual_seed(seed)
-    for i, frame in enumerate(meta["frames"]):
-        if i % 8 == 0:  # held out (views.heldout_every = 8): kept exact
-            continue
+    for i in split_indices(len(meta["frames"]), HELDOUT_EVERY)[0]:  # the held-out views stay exact
+        frame = meta["frames"][i]
         R = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * math.radians(noise_deg))
         T = torch.tensor(frame["transform_matrix"], dtype=torch.float64)
         T[:3, :3] = R @ T[:3, :3]
@@ -66,10 +68,11 @@ def _perturbed(data: Path, noise_deg: float, seed: int = 0):
 
 def _errors(noisy: Path, refined: Path, exact) -> dict:
     """Mean rotation error (deg) of the training cameras against the exact poses, before and after refinement."""
+    from codesign.base_field import split_indices
     from codesign.data.blender import load_transforms
     from codesign.geometry.align import align_cameras, pose_errors
 
-    train = [i for i in range(exact.shape[0]) if i % 8]
+    train = split_indices(exact.shape[0], HELDOUT_EVERY)[0]
     out = {}
     for key, path in (("before", noisy), ("after", refined)):
         c2w = load_transforms(path).c2w.double()[train]
@@ -96,7 +99,7 @@ def main() -> int:
 
     capture = args.work / "capture"
     _codesign(["synth", str(args.scene), "--out", str(capture), "--force", "-q", "--set", f"views.count={args.views}",
-               "--set", "views.heldout_every=8"], args.threads)
+               "--set", f"views.heldout_every={HELDOUT_EVERY}"], args.threads)
     data = capture / "views" / "transforms.json"
     exact = None
     if args.noise_deg > 0:

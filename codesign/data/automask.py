@@ -182,18 +182,18 @@ def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Seq
 
     n_views = len(w2c)
 
-    def seeded(points: np.ndarray, seed: bool) -> list[np.ndarray]:
+    def segment_all(points: np.ndarray, seed: bool) -> list[np.ndarray]:
         out = []
         for k in progress(range(n_views)):
             uv, z = project_opencv(K, dist, w2c[k], points)
             out.append(grabcut_mask(load_image(k), uv[z > 0], seed_points=seed))
         return out
 
-    first = seeded(near_points, False)
+    first = segment_all(near_points, False)
     obj = object_points(first)
     if len(obj) < 4:
         return first
-    masks = seeded(obj, True)
+    masks = segment_all(obj, True)
     hull, footprint = carve_hull(masks, K, dist, w2c, box(obj))
     band = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _BAND_PX + 1, 2 * _BAND_PX + 1))
     r = max(1, int(np.ceil(footprint)))  # closes the gaps between the projected voxel centres

@@ -97,8 +97,6 @@ class RenderSettings:
 # Samples are evaluated in segments of this many along the ray when early termination is on: after each
 # segment, rays whose transmittance fell below ``early_stop_eps`` stop (a segment is the unit of that test).
 _SEGMENT = 16
-# The two-pass path's density segments (densities are cheap, so a finer early-termination test pays off).
-_SEGMENT_SPLIT = SEGMENT
 
 
 def _log_stop(eps: float) -> float:
@@ -175,8 +173,9 @@ def _evaluate_split(
 ) -> tuple[Tensor, Tensor, int, int]:
     """Two passes: densities of every kept sample, then colours only where the compositing weight > ``colour_eps``.
 
-    The density pass runs in segments of ``_SEGMENT_SPLIT`` samples along the rays; with ``early_stop_eps > 0``
-    a ray's later segments are skipped once its transmittance is below it (their weights would be too).
+    The density pass runs in segments of :data:`~codesign.render.fused.SEGMENT` samples along the rays; with
+    ``early_stop_eps > 0`` a ray's later segments are skipped once its transmittance is below it (their weights
+    would be too).
     Colours of skipped samples are 0, so the rendered colour is low by at most the sum of the skipped weights
     per channel (each below the threshold), and the density gradient still flows through the transmittance
     of every evaluated sample.
@@ -190,7 +189,7 @@ def _evaluate_split(
     x_flat = x.reshape(-1, 3)
     sigma = torch.zeros(R * S, dtype=x.dtype, device=x.device)
     rgb = torch.zeros(R * S, 3, dtype=x.dtype, device=x.device)
-    seg = S if early_stop_eps <= 0 else _SEGMENT_SPLIT
+    seg = S if early_stop_eps <= 0 else SEGMENT
     flats, sigs, feats = [], [], []
     optical = torch.zeros(R, dtype=t.dtype, device=t.device)
     for s0 in range(0, S, seg):
