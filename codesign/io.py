@@ -24,6 +24,7 @@ import io
 import json
 import os
 import pickle
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,10 @@ import torch
 from codesign.errors import InputError, MissingInputError
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint", "load_checkpoint",
-           "encode_png"]
+           "encode_png", "remove_torn_writes"]
+
+# The temporary file of an atomic write of NAME: ".NAME." + mkstemp's 8 random characters + ".tmp".
+_TORN = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
 
 
 def _umask() -> int:
@@ -60,6 +64,18 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def remove_torn_writes(folder: str | os.PathLike) -> list[Path]:
+    """Delete what atomic writes killed mid-way left under ``folder`` (their temporary files); return them.
+
+    A process killed between :func:`tempfile.mkstemp` and :func:`os.replace` cannot clean up after itself, so a
+    command that resumes a run folder calls this first. Only names of the form ``.NAME.XXXXXXXX.tmp`` are touched.
+    """
+    torn = sorted(p for p in Path(folder).rglob(".*.tmp") if p.is_file() and _TORN.match(p.name))
+    for p in torn:
+        p.unlink(missing_ok=True)
+    return torn
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:

@@ -13,7 +13,8 @@ Layout::
 
 Rules: a new run refuses an existing folder unless ``resume`` (continue it) or ``force`` (replace it). A forced
 run is built in a staging folder beside the old one and swapped in only when it completes, so an interrupted
-forced run loses nothing. Every file is written atomically (temporary file + rename).
+forced run loses nothing. Every file is written atomically (temporary file + rename); resuming deletes the
+temporary files of writes that a killed run left half-done.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any
 import tomli_w
 
 from codesign.errors import InputError
-from codesign.io import atomic_write_json, atomic_write_text
+from codesign.io import atomic_write_json, atomic_write_text, remove_torn_writes
 
 __all__ = ["RunFolder", "jsonable", "write_json"]
 
@@ -75,6 +76,7 @@ class RunFolder:
         if resume:
             for cand in (staging, final):
                 if (cand / "run.json").exists():
+                    remove_torn_writes(cand)  # the temporary files of writes the interrupted run was killed in
                     run = cls(final, cand, resumed=True)
                     run._mark(status="running", resumed_at=time.time())
                     return run

@@ -131,6 +131,22 @@ def test_atomic_json_refuses_nan_and_keeps_the_old_file(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["m.json"]
 
 
+def test_resume_deletes_the_temporary_files_of_writes_a_kill_left_half_done(tmp_path):
+    """A run killed inside an atomic write leaves its temporary file (SIGKILL runs no cleanup); resuming the run
+    deletes it, and keeps every real file, a user's own ``notes.tmp`` included."""
+    run = RunFolder.open(tmp_path / "run")
+    cio.save_checkpoint(run.file("checkpoints/base_train.pt"), {"step": 25})
+    torn = run.path / "checkpoints" / ".base_train.pt.k3x_9q2a.tmp"
+    torn.write_bytes(b"half a checkpoint")
+    (run.path / "images" / ".after.png.ab12cd34.tmp").write_bytes(b"half a png")
+    mine = run.file("notes.tmp")
+    mine.write_text("kept")
+    assert len(_temp_files(run.path)) == 3
+    again = RunFolder.open(tmp_path / "run", resume=True)
+    assert _temp_files(again.path) == [str(mine)]
+    assert cio.load_checkpoint(again.path / "checkpoints" / "base_train.pt")["step"] == 25
+
+
 def test_failed_forced_run_loses_nothing(tmp_path):
     """--force builds the new run in a staging folder; until it completes, the old run is untouched."""
     old = F.earlier_run(tmp_path / "run")
