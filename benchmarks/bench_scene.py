@@ -14,6 +14,11 @@
    second (``--also-downscale 2``: the whole scene once more at half resolution, scored at that resolution).
 3. no subcommand: both.
 
+``capture --defects``: the photos carry a real camera's defects (JPEG at quality 90, each photo's exposure off by
+up to +-2 %, a 0.5 px blur). ``train --refine-poses``: the whole scene once more with ``codesign train
+--refine-poses``, whose held-out PSNR issue 21 asks to be at least that of the same training at the
+structure-from-motion poses on such a capture.
+
 Goals (issue 21 item 2): whole-scene held-out whole-image PSNR >= 24 dB after 300 s; object-only object PSNR
 >= 26 dB. The machine is shared: the result file records the load average at the start of each run.
 
@@ -54,6 +59,21 @@ def _mesh(spec: str):
     return load_mesh(spec), spec
 
 
+JPEG_QUALITY = 90
+EXPOSURE = 0.02
+BLUR_PX = 0.5
+
+
+def _defects(photo: Image.Image, rng: np.random.Generator) -> Image.Image:
+    """``photo`` with defects of a real camera: an exposure off by up to +-2 % (one gain on every channel) and a
+    slight blur (Gaussian, sigma 0.5 px); the caller saves it as JPEG (quality 90)."""
+    from PIL import ImageFilter
+
+    gain = 1.0 + rng.uniform(-EXPOSURE, EXPOSURE)
+    a = np.asarray(photo.filter(ImageFilter.GaussianBlur(BLUR_PX)), dtype=np.float32) * gain
+    return Image.fromarray(np.clip(a, 0, 255).round().astype(np.uint8))
+
+
 def capture(args: argparse.Namespace) -> dict:
     """Render the photos, run photos2dataset, write masked/ and nomask/ under ``args.work``."""
     from codesign.data.sfm import Room, build_dataset, render_textured_room
@@ -68,8 +88,13 @@ def capture(args: argparse.Namespace) -> dict:
     room = Room(half_size=args.room_half_size, table_height=args.table_height, table_half_size=args.table_half_size)
     ds = render_textured_room(mesh, count=args.count, resolution=(args.res, args.res), distance=args.distance,
                               seed=args.seed, room=room)
+    rng = np.random.default_rng(args.seed)
     for name, img in zip(ds.names, ds.images.numpy()):
-        Image.fromarray((img * 255.0).round().astype(np.uint8)).save(photos / name)
+        photo = Image.fromarray((img * 255.0).round().astype(np.uint8))
+        if args.defects:
+            _defects(photo, rng).save(photos / f"{Path(name).stem}.jpg", quality=JPEG_QUALITY)
+        else:
+            photo.save(photos / name)
     t_render = time.perf_counter() - t0
     print(f"rendered {len(ds)} photos at {args.res} px in {t_render:.1f} s -> {photos}", flush=True)
     t0 = time.perf_counter()
@@ -96,19 +121,21 @@ def capture(args: argparse.Namespace) -> dict:
     for sub in ("images", "sparse"):
         shutil.copytree(work / "masked" / sub, true / sub)
     (true / "masks").mkdir()
-    exact = {n: m for n, m in zip(ds.names, (ds.masks.numpy() > 0.5))}
+    exact = {Path(n).stem: m for n, m in zip(ds.names, (ds.masks.numpy() > 0.5))}
     ious = []
     for fr in meta["frames"]:
-        name = Path(fr["file_path"]).name
-        Image.fromarray(exact[name].astype(np.uint8) * 255).save(true / "masks" / f"{Path(name).stem}.png")
-        fr["mask_path"] = f"masks/{Path(name).stem}.png"
-        auto = np.asarray(Image.open(work / "masked" / "masks" / f"{Path(name).stem}.png")) > 127
-        ious.append(float((auto & exact[name]).sum() / max(1, (auto | exact[name]).sum())))
+        stem = Path(fr["file_path"]).stem
+        Image.fromarray(exact[stem].astype(np.uint8) * 255).save(true / "masks" / f"{stem}.png")
+        fr["mask_path"] = f"masks/{stem}.png"
+        auto = np.asarray(Image.open(work / "masked" / "masks" / f"{stem}.png")) > 127
+        ious.append(float((auto & exact[stem]).sum() / max(1, (auto | exact[stem]).sum())))
     (true / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"automatic masks against the exact ones: IoU median {np.median(ious):.3f}, min {min(ious):.3f}", flush=True)
     return {"mesh": mesh_name, "count": args.count, "res": args.res, "distance": args.distance,
             "room_half_size": args.room_half_size, "table_height": args.table_height,
-            "table_half_size": args.table_half_size, "render_s": t_render, "sfm_s": t_sfm, "registered": reg,
+            "table_half_size": args.table_half_size,
+            "defects": ({"jpeg_quality": JPEG_QUALITY, "exposure_pm": EXPOSURE, "blur_sigma_px": BLUR_PX}
+                        if args.defects else None), "render_s": t_render, "sfm_s": t_sfm, "registered": reg,
             "auto_mask_iou": {"median": float(np.median(ious)), "min": float(min(ious)), "per_view": ious},
             "sfm": summary.as_dict() if hasattr(summary, "as_dict") else {}}
 
@@ -141,9 +168,23 @@ def train(args: argparse.Namespace) -> dict:
     whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"])
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
+    extra = {}
+    if args.refine_poses:
+        r = _train(work / "nomask" / "transforms.json", work / "run_whole_refine", args.max_seconds, args.threads,
+                   ["--no-video", "--refine-poses"])
+        m = json.loads((work / "run_whole_refine" / "metrics.json").read_text())
+        r["pose"] = {k: m["pose"][k] for k in ("mean_correction_deg", "max_correction_deg", "mean_correction_m",
+                                               "frame_drift_deg", "steps")}
+        r["pose_s"] = m["timing"]["pose_s"]
+        r["psnr_full_test_time_pose"] = m["heldout"]["psnr_full_test_time_pose"]
+        print(f"whole scene, --refine-poses: held-out whole-image PSNR {r['psnr_full']:.2f} dB at the given poses "
+              f"({r['psnr_full_test_time_pose']:.2f} dB at test-time poses), cameras moved "
+              f"{r['pose']['mean_correction_deg']:.3f} deg mean", flush=True)
+        extra["whole_scene_refine_poses"] = r
+    if args.no_object:
+        return {"whole_scene": whole, **extra}
     obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, ["--no-video"])
     print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
-    extra = {}
     for f in args.also_downscale:
         r = _train(work / "nomask" / "transforms.json", work / f"run_whole_ds{f}", args.max_seconds, args.threads,
                    ["--no-video", "--downscale", str(f)])
@@ -170,6 +211,11 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of the training runs")
     ap.add_argument("--also-downscale", type=int, nargs="*", default=[],
                     help="also train the whole scene at these --downscale factors (evaluated at the same factor)")
+    ap.add_argument("--defects", action="store_true",
+                    help="capture: photos with a camera's defects (JPEG quality 90, exposure +-2 %%, blur 0.5 px)")
+    ap.add_argument("--refine-poses", action="store_true",
+                    help="train: the whole scene once more with --refine-poses (against the structure-from-motion poses)")
+    ap.add_argument("--no-object", action="store_true", help="train: skip the object-only run")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("part", nargs="?", choices=["capture", "train", "all"], default="all")
     args = ap.parse_args()

@@ -285,20 +285,24 @@ class TrainCfg:
     training views fit at 33.1 dB with it, 26.9 dB without."""
     refine_poses: Bool = False
     """``codesign train DATASET --refine-poses``: refine the training cameras' poses jointly with a field first
-    (:func:`codesign.pose.joint.train_joint` with :func:`~codesign.pose.joint.default_stages`: blurred targets
-    and the grid's levels opening coarse to fine, BARF-style), then train the base field at the refined poses,
+    (:func:`codesign.pose.joint.train_joint`, by ``refine_poses_recipe``), then train the base field at the refined poses,
     optimise each held-out view's pose against it (test-time pose optimisation, as BARF / UP-NeRF evaluate),
     and write the refined poses and each camera's confidence next to the checkpoint
     (:mod:`codesign.stages.capture_poses`). transforms.json datasets with the fast field only."""
+    refine_poses_recipe: Literal["sharp", "staged"] = "sharp"
+    """How ``refine_poses`` trains: ``sharp`` (:func:`~codesign.pose.joint.sharp_stages`: the field fits the given
+    poses for half the steps, then poses and field train together on the sharp images) for poses within a few
+    pixels, as structure from motion gives them; ``staged`` (:func:`~codesign.pose.joint.default_stages`: blurred
+    targets and the grid's levels opening coarse to fine, BARF-style) for poses several degrees off."""
     refine_poses_steps: Int = Field(1500, ge=4)
-    """Steps of the joint field + pose training of ``refine_poses`` (split over its four stages)."""
-    refine_poses_lr: Float = Field(1e-3, gt=0)
-    """Starting pose learning rate of that training (decays a hundredfold over its stages; Adam moves each
-    camera's twist by about this much per step, radians about the scene's centre). 1e-3 (BARF's) suits poses a few
-    degrees off, as structure from motion leaves them: on 40 views of the default can at 128 px it moved exact
-    poses 0.9-1.1 deg and took cameras 3.3 deg off to 2.9, where 3e-3 gave 2.9-3.2 and 4.6-4.8 deg
-    (``benchmarks/figures/refine_exact*.json``, ``refine_noise2*.json``); 3e-3 is what the staged recipe was
-    tuned with for BARF's 0.15 noise (``benchmarks/bench_pose.py``)."""
+    """Steps of the joint field + pose training of ``refine_poses``."""
+    refine_poses_lr: Float = Field(0.0, ge=0)
+    """Starting pose learning rate of that training (decays a hundredfold; Adam moves each camera's twist by about
+    this much per step, radians about the scene's centre, whatever the gradient's size). 0: the recipe's own,
+    3e-4 for ``sharp`` and 1e-3 (BARF's) for ``staged``. On 40 views of the default can at 128 px (300 steps,
+    ``benchmarks/bench_refine_exact.py``), ``sharp`` at 3e-4 moves exact poses by hundredths of a degree but
+    corrects little of a 3 deg error in 300 steps; at 1e-3 it moves exact poses by about 0.1 deg and corrects more
+    (``benchmarks/figures/refine_sharp*.json``)."""
     depth_prior_weight: Float = Field(0.0, ge=0)
     """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
     maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;

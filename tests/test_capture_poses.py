@@ -164,3 +164,22 @@ def test_a_drift_of_the_whole_camera_set_is_taken_out(tmp_path, monkeypatch):
     assert float(rot.max()) < 1e-3 and float(dist.max()) < 1e-5
     assert m["mean_correction_deg"] < 1e-3
     assert m["frame_drift_deg"] == pytest.approx(3.53, abs=0.01) and m["frame_drift_scale"] == pytest.approx(1.1, rel=1e-4)
+
+
+def test_refining_exact_poses_leaves_them_within_five_hundredths_of_a_degree(tmp_path, monkeypatch):
+    """Issue 21: ``--refine-poses`` on a capture whose poses are already right (12 views of the textured blob at
+    32 px, the default ``sharp`` recipe, 200 joint steps) moves no training camera by more than 0.05 deg (measured
+    here: 0.015-0.029 deg; the ``staged`` recipe moves the same cameras 0.9-2.5 deg)."""
+    from codesign.geometry.align import pose_errors
+
+    _few_test_time_steps(monkeypatch)
+    src, c2w = _capture(tmp_path / "ds", n=12, res=32)
+    run = tmp_path / "run"
+    assert main(["train", str(src), "--refine-poses", "--steps", "2", "--set", "train.refine_poses_steps=200",
+                 "--set", "train.batch_rays=1024", "--set", "train.n_samples=24", "--no-video", "-q",
+                 "--out", str(run)]) == 0
+    m = json.loads((run / "metrics.json").read_text())["pose"]
+    train_idx = [i for i in range(12) if i % 8]
+    rot, _ = pose_errors(load_transforms(Path(m["transforms"])).c2w[train_idx].double(), c2w[train_idx].double())
+    assert float(rot.max()) < 0.05, rot
+    assert m["max_correction_deg"] < 0.05

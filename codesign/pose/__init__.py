@@ -59,7 +59,7 @@ from codesign.pose.gauss_newton import (
     pose_information,
 )
 from codesign.pose.init import SilhouetteAim, aim_at_silhouettes
-from codesign.pose.joint import JointStage, blur_views, default_stages, train_joint
+from codesign.pose.joint import JointStage, blur_views, default_stages, sharp_stages, train_joint
 from codesign.pose.recipes import CrossFitResult, PolishResult, PolishSchedule, cross_fit_poses, polish_poses
 from codesign.optim.priors import (
     AppearanceTransform,
@@ -119,6 +119,7 @@ __all__ = [
     "heldout_psnr",
     "JointStage",
     "default_stages",
+    "sharp_stages",
     "blur_views",
     "train_joint",
     "SilhouetteAim",

@@ -46,7 +46,7 @@ from codesign.optim.train import TrainResult, train_field, train_settings
 from codesign.pose.refine import PoseRefiner
 from codesign.pose.schedule import GridCoarseToFine, PoseWarmup
 
-__all__ = ["JointStage", "default_stages", "blur_views", "train_joint"]
+__all__ = ["JointStage", "default_stages", "sharp_stages", "blur_views", "train_joint"]
 
 
 @dataclass(frozen=True)
@@ -137,6 +137,23 @@ def default_stages(
                    pose_lr=p[3], pose_lr_end=p[4], mask_weight=1.0),
     ]
     return [replace(st, pose_dofs=_NO_ORBIT) if i < hold_orbit else st for i, st in enumerate(stages)]
+
+
+def sharp_stages(steps: int = 1500, *, pose_lr: float = 1e-3, field_lr: float = 1e-2,
+                 pose_warmup: float = 0.5) -> list[JointStage]:
+    """The recipe for poses within a few pixels (structure from motion): one sharp stage, every grid level open.
+
+    The field first fits the images at the given poses for ``pose_warmup`` of the steps (poses frozen), then the
+    poses move at ``pose_lr`` decaying a hundredfold while the field's rate decays tenfold. Without the blurred
+    stages of :func:`default_stages` there is no coarse optimum for a good pose to drift to, and a pose starts to
+    move only once the field is sharp enough that its gradient is signal. On 40 views of the default can at
+    128 px (300 steps, pose lr 1e-3; ``benchmarks/bench_refine_exact.py``) it moved exact poses 0.15 deg with a
+    30 % warm-up and 0.08 deg with 50 %, where the staged recipe moved them 0.9-1.1 deg.
+    """
+    if steps < 2:
+        raise ValueError(f"sharp_stages: steps must be >= 2, got {steps}")
+    return [JointStage(int(steps), blur_px=0.0, levels=(1.0, 1.0), field_lr=field_lr, field_lr_end=0.1 * field_lr,
+                       pose_lr=pose_lr, pose_lr_end=0.01 * pose_lr, mask_weight=1.0, pose_warmup=pose_warmup)]
 
 
 def _gaussian(x: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -65,6 +65,10 @@ cameras' median is poorly explained by the field there (its pose, or its image, 
 BLUR_REFERENCE_PX = 64.0
 """Image width at which :func:`~codesign.pose.joint.default_stages`' blur was measured; narrower images get it
 scaled down in proportion."""
+SHARP_POSE_LR = 3e-4
+"""``train.refine_poses_lr`` 0 means this for the ``sharp`` recipe (config docs)."""
+STAGED_POSE_LR = 1e-3
+"""... and this for the ``staged`` one."""
 TEST_TIME_STEPS = 150
 """Adam steps of each held-out view's test-time pose optimisation (lr 1e-3 decaying to 1e-4, 1024 rays)."""
 
@@ -113,7 +117,7 @@ class CapturePosesStage(Stage):
         from codesign.base_field import (finest_resolution, make_field, resolve_scene_model, split_indices,
                                          views_as_modelled, whole_scene_resolution)
         from codesign.geometry.align import align_cameras, rotation_error_deg
-        from codesign.pose.joint import default_stages, train_joint
+        from codesign.pose.joint import default_stages, sharp_stages, train_joint
         from codesign.pose.refine import PoseRefiner
 
         cfg, tc = self.scene.cfg, self.scene.cfg.train
@@ -123,12 +127,14 @@ class CapturePosesStage(Stage):
         tr_idx, te_idx = split_indices(len(views), cfg.views.heldout_every)
         train_set = views.subset(tr_idx)
         pivot, scale = _pivot_and_scale(views)
+        staged = tc.refine_poses_recipe == "staged"
         if model.kind == "whole":
             box = model.box
             res = whole_scene_resolution(train_set, views.aabb, box)
-        else:  # room for the blurred targets' halo (codesign.pose.joint): 3 sigma of the 4 px blur at the object
+        else:  # staged: room for the blurred targets' halo (codesign.pose.joint): 3 sigma of the 4 px blur
             focal = float(train_set.intrinsics[0].fx)
-            pad = 3.0 * 4.0 * min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX) * scale / max(focal, 1e-6)
+            blur = 4.0 * min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX) if staged else 0.0
+            pad = 3.0 * blur * scale / max(focal, 1e-6)
             box = torch.stack([views.aabb[0] - pad, views.aabb[1] + pad])
             res = finest_resolution(train_set, box)
         torch.manual_seed(cfg.scene.seed)
@@ -136,11 +142,16 @@ class CapturePosesStage(Stage):
         refiner = PoseRefiner(len(train_set), mode="camera", poses=train_set.c2w, pivot=pivot, translation_scale=scale)
         steps = int(tc.refine_poses_steps)
         say(self.quiet, f"refining {len(train_set)} camera poses jointly with a field for {steps} steps "
-                        "(blurred targets, grid levels opening coarse to fine)")
-        # default_stages' blur (4 -> 2 -> 1 px) was measured at 64 px: scaled with the image, it stays the same
-        # fraction of it (unscaled, it biases exact poses on small images).
-        shrink = min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX)
-        stages = [replace(st, blur_px=st.blur_px * shrink) for st in default_stages(steps, pose_lr=tc.refine_poses_lr, field_lr=tc.lr or 1e-2)]
+                        + ("(blurred targets, grid levels opening coarse to fine)" if staged else
+                           "(the field fits the given poses for the first half)"))
+        if staged:
+            # default_stages' blur (4 -> 2 -> 1 px) was measured at 64 px: scaled with the image, it stays the same
+            # fraction of it (unscaled, it biases exact poses on small images).
+            shrink = min(1.0, float(train_set.intrinsics[0].width) / BLUR_REFERENCE_PX)
+            stages = [replace(st, blur_px=st.blur_px * shrink)
+                      for st in default_stages(steps, pose_lr=tc.refine_poses_lr or STAGED_POSE_LR, field_lr=tc.lr or 1e-2)]
+        else:
+            stages = sharp_stages(steps, pose_lr=tc.refine_poses_lr or SHARP_POSE_LR, field_lr=tc.lr or 1e-2)
         batch_rays, n_samples = tc.rays(model.kind == "whole")
         train_joint(field, train_set, refiner, stages, c2f=True,
                     batch_rays=batch_rays, n_samples=n_samples, seed=cfg.scene.seed,
