@@ -17,7 +17,8 @@
 ``capture --defects``: the photos carry a real camera's defects (JPEG at quality 90, each photo's exposure off by
 up to +-2 %, a 0.5 px blur). ``train --refine-poses``: the whole scene once more with ``codesign train
 --refine-poses``, whose held-out PSNR issue 21 asks to be at least that of the same training at the
-structure-from-motion poses on such a capture.
+structure-from-motion poses on such a capture; ``--steps N`` trains both for N steps instead of
+``--max-seconds`` so that a slower stretch of a shared machine does not decide the comparison.
 
 Goals (issue 21 item 2): whole-scene held-out whole-image PSNR >= 24 dB after 300 s; object-only object PSNR
 >= 26 dB. The machine is shared: the result file records the load average at the start of each run.
@@ -140,8 +141,9 @@ def capture(args: argparse.Namespace) -> dict:
             "sfm": summary.as_dict() if hasattr(summary, "as_dict") else {}}
 
 
-def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]) -> dict:
-    cmd = [sys.executable, "-m", "codesign.cli", "train", str(data), "--out", str(out), "--max-seconds", f"{seconds:g}",
+def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str], steps: int = 0) -> dict:
+    budget = ["--steps", str(steps), "--max-seconds", "0"] if steps else ["--max-seconds", f"{seconds:g}"]
+    cmd = [sys.executable, "-m", "codesign.cli", "train", str(data), "--out", str(out), *budget,
            "--seed", "0", "--force", *extra]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     load = os.getloadavg()[0]
@@ -165,13 +167,14 @@ def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]
 
 def train(args: argparse.Namespace) -> dict:
     work = args.work
-    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"])
+    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"],
+                   args.steps)
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
     extra = {}
     if args.refine_poses:
         r = _train(work / "nomask" / "transforms.json", work / "run_whole_refine", args.max_seconds, args.threads,
-                   ["--no-video", "--refine-poses"])
+                   ["--no-video", "--refine-poses"], args.steps)
         m = json.loads((work / "run_whole_refine" / "metrics.json").read_text())
         r["pose"] = {k: m["pose"][k] for k in ("mean_correction_deg", "max_correction_deg", "mean_correction_m",
                                                "frame_drift_deg", "steps")}
@@ -208,6 +211,8 @@ def main() -> int:
     ap.add_argument("--mesh", default="auto", help="'auto' (YCB can if present, else procedural), 'procedural' or a file")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-seconds", type=float, default=300.0, help="training budget of each codesign train run")
+    ap.add_argument("--steps", type=int, default=0,
+                    help="train the whole-scene runs this many steps instead of --max-seconds (runs compared at equal work)")
     ap.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of the training runs")
     ap.add_argument("--also-downscale", type=int, nargs="*", default=[],
                     help="also train the whole scene at these --downscale factors (evaluated at the same factor)")
