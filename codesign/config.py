@@ -299,10 +299,11 @@ class TrainCfg:
     refine_poses_lr: Float = Field(0.0, ge=0)
     """Starting pose learning rate of that training (decays a hundredfold; Adam moves each camera's twist by about
     this much per step, radians about the scene's centre, whatever the gradient's size). 0: the recipe's own,
-    3e-4 for ``sharp`` and 1e-3 (BARF's) for ``staged``. On 40 views of the default can at 128 px (300 steps,
-    ``benchmarks/bench_refine_exact.py``), ``sharp`` at 3e-4 moves exact poses by hundredths of a degree but
-    corrects little of a 3 deg error in 300 steps; at 1e-3 it moves exact poses by about 0.1 deg and corrects more
-    (``benchmarks/figures/refine_sharp*.json``)."""
+    3e-4 for ``sharp`` and 1e-3 (BARF's) for ``staged``. On 40 views of the default can at 128 px
+    (``benchmarks/bench_refine_exact.py``), ``sharp`` at 3e-4 moves exact poses 0.03 deg in 300 steps and 0.07 deg
+    in 1500, and takes cameras 3.27 deg off to 3.20 / 3.01 deg (``benchmarks/figures/refine_sharp*.json``);
+    ``staged`` at 1e-3 moved exact poses 0.9-1.1 deg and took the 3.27 deg to 2.9 in 300 steps
+    (``refine_exact_lr1e-3.json``, ``refine_noise2_lr1e-3.json``)."""
     depth_prior_weight: Float = Field(0.0, ge=0)
     """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
     maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;

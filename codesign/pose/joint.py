@@ -139,7 +139,7 @@ def default_stages(
     return [replace(st, pose_dofs=_NO_ORBIT) if i < hold_orbit else st for i, st in enumerate(stages)]
 
 
-def sharp_stages(steps: int = 1500, *, pose_lr: float = 1e-3, field_lr: float = 1e-2,
+def sharp_stages(steps: int = 1500, *, pose_lr: float = 3e-4, field_lr: float = 1e-2,
                  pose_warmup: float = 0.5) -> list[JointStage]:
     """The recipe for poses within a few pixels (structure from motion): one sharp stage, every grid level open.
 
@@ -147,8 +147,9 @@ def sharp_stages(steps: int = 1500, *, pose_lr: float = 1e-3, field_lr: float = 
     poses move at ``pose_lr`` decaying a hundredfold while the field's rate decays tenfold. Without the blurred
     stages of :func:`default_stages` there is no coarse optimum for a good pose to drift to, and a pose starts to
     move only once the field is sharp enough that its gradient is signal. On 40 views of the default can at
-    128 px (300 steps, pose lr 1e-3; ``benchmarks/bench_refine_exact.py``) it moved exact poses 0.15 deg with a
-    30 % warm-up and 0.08 deg with 50 %, where the staged recipe moved them 0.9-1.1 deg.
+    128 px (pose lr 3e-4; ``benchmarks/bench_refine_exact.py``) it moved exact poses 0.03 deg in 300 steps and
+    0.07 deg in 1500 (``benchmarks/figures/refine_sharp_exact*.json``), where the staged recipe at 1e-3 moved them
+    0.9-1.1 deg in 300.
     """
     if steps < 2:
         raise ValueError(f"sharp_stages: steps must be >= 2, got {steps}")

@@ -17,11 +17,16 @@ Two parts around the base stage (:mod:`codesign.stages.base`):
   ``transform_matrix`` of every frame, file paths made absolute so it loads from there) and the confidence
   (``checkpoints/pose_confidence.json``); one warning line naming the cameras whose pose the images leave open.
 
-Not yet accurate: on a 40-view capture of the default can at 128 px (300 joint steps, pose lr 1e-3) it moves
-exact poses by 0.9-1.1 deg on average and takes cameras 3.3 deg off only to 2.9 deg
-(``benchmarks/bench_refine_exact.py``; ``benchmarks/figures/refine_exact_lr1e-3.json``,
-``refine_noise2_lr1e-3.json``), far from the 0.05 deg issue 21 asks for exact poses, and a camera 10 deg off is
-named poorly explained rather than corrected.
+Two recipes (``train.refine_poses_recipe``). ``sharp``, the default, for poses within a few pixels as structure
+from motion gives them: the field fits the given poses for the first half of the steps, then the poses move at
+3e-4 on the sharp images. ``staged`` for poses degrees off: BARF-style coarse to fine, the blurred stages of
+:func:`~codesign.pose.joint.default_stages`. On a 40-view capture of the default can at 128 px
+(``benchmarks/bench_refine_exact.py``), ``sharp`` moves exact poses by 0.027-0.030 deg on average in 300 steps
+(max 0.05-0.06; ``benchmarks/figures/refine_sharp_exact.json``) and 0.068 deg in 1500
+(``refine_sharp_exact_1500.json``), where ``staged`` moved them 0.9-1.1 deg in 300
+(``refine_exact_lr1e-3.json``); but from cameras turned 3.27 deg it gets only to 3.20 (300 steps) and 3.01 deg
+(1500; ``refine_sharp_noise2*.json``), where ``staged`` got to 2.9 deg in 300 (``refine_noise2_lr1e-3.json``).
+A camera 10 deg off is named poorly explained rather than corrected.
 
 Metrics: ``pose.refined``, ``pose.mean_correction_deg``, ``pose.mean_correction_m`` (training cameras: the
 rotation angle and centre shift between given and refined pose, in the capture's units), ``pose.max_correction_deg``,
