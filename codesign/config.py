@@ -294,8 +294,10 @@ class TrainCfg:
     poses for half the steps, then poses and field train together on the sharp images) for poses within a few
     pixels, as structure from motion gives them; ``staged`` (:func:`~codesign.pose.joint.default_stages`: blurred
     targets and the grid's levels opening coarse to fine, BARF-style) for poses several degrees off."""
-    refine_poses_steps: Int = Field(1500, ge=4)
-    """Steps of the joint field + pose training of ``refine_poses``."""
+    refine_poses_steps: Int = Field(0, ge=0)
+    """Steps of the joint field + pose training of ``refine_poses`` (at least 4). 0: the recipe's own, 300 for
+    ``sharp`` (its poses move for the second half only, at most about 0.5 deg at 3e-4: enough for structure from
+    motion's errors, and exact poses drift more the longer it runs) and 1500 for ``staged``."""
     refine_poses_lr: Float = Field(0.0, ge=0)
     """Starting pose learning rate of that training (decays a hundredfold; Adam moves each camera's twist by about
     this much per step, radians about the scene's centre, whatever the gradient's size). 0: the recipe's own,
@@ -315,6 +317,8 @@ class TrainCfg:
     def _check(self):
         if self.max_seconds <= 0 and self.steps <= 0:
             raise ValueError("give max_seconds or steps (both are 0: training would never stop)")
+        if 0 < self.refine_poses_steps < 4:
+            _fail("refine_poses_steps", f"must be 0 (the recipe's own) or at least 4 (got {self.refine_poses_steps})")
         if self.n_samples == 1:
             raise ValueError("n_samples must be 0 (the scene model's default) or at least 2")
         if self.mlp_kernel == "fused" and self.mlp_precision == "bfloat16":

@@ -65,6 +65,9 @@ BAD_SCENES = [
     ("bool-for-int", {"scene": {"seed": True}}, ("[scene].seed: expected an integer, got true",)),
     ("far-before-near", {"frames": {"distance": [0.5, 0.3]}},
      ("[frames].distance: must be [near, far] with 0 < near <= far (got [0.5, 0.3])",)),
+    ("refine-steps", {"train": {"refine_poses_steps": 2}},
+     ("[train].refine_poses_steps: must be 0 (the recipe's own) or at least 4 (got 2)",)),
+    ("refine-recipe", {"train": {"refine_poses_recipe": "barf"}}, ("[train].refine_poses_recipe", "'staged'", "'barf'")),
 ]
 
 

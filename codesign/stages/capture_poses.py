@@ -70,6 +70,8 @@ cameras' median is poorly explained by the field there (its pose, or its image, 
 BLUR_REFERENCE_PX = 64.0
 """Image width at which :func:`~codesign.pose.joint.default_stages`' blur was measured; narrower images get it
 scaled down in proportion."""
+SHARP_STEPS, STAGED_STEPS = 300, 1500
+"""``train.refine_poses_steps`` 0 means these (config docs)."""
 SHARP_POSE_LR = 3e-4
 """``train.refine_poses_lr`` 0 means this for the ``sharp`` recipe (config docs)."""
 STAGED_POSE_LR = 1e-3
@@ -145,7 +147,7 @@ class CapturePosesStage(Stage):
         torch.manual_seed(cfg.scene.seed)
         field = make_field(tc.field, box, res, tc.density_levels, model.contraction)
         refiner = PoseRefiner(len(train_set), mode="camera", poses=train_set.c2w, pivot=pivot, translation_scale=scale)
-        steps = int(tc.refine_poses_steps)
+        steps = int(tc.refine_poses_steps) or (STAGED_STEPS if staged else SHARP_STEPS)
         say(self.quiet, f"refining {len(train_set)} camera poses jointly with a field for {steps} steps "
                         + ("(blurred targets, grid levels opening coarse to fine)" if staged else
                            "(the field fits the given poses for the first half)"))
