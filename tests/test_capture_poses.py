@@ -183,3 +183,30 @@ def test_refining_exact_poses_leaves_them_within_five_hundredths_of_a_degree(tmp
     rot, _ = pose_errors(load_transforms(Path(m["transforms"])).c2w[train_idx].double(), c2w[train_idx].double())
     assert float(rot.max()) < 0.05, rot
     assert m["max_correction_deg"] < 0.05
+
+
+def test_a_training_view_turned_ten_degrees_is_named_and_no_other(tmp_path, monkeypatch, capsys):
+    """Issue 21: one training camera of a 12-view, 32 px capture turned 10 deg about its own vertical axis in the
+    file is the one camera the run names poorly explained, in metrics.json, in pose_confidence.json and in one
+    warning line (with the hint to the staged recipe); the held-out views, judged against their own split, are not."""
+    from codesign.geometry.lie import so3_exp
+
+    _few_test_time_steps(monkeypatch)
+    src, _ = _capture(tmp_path / "ds", n=12, res=32)
+    meta = json.loads(src.read_text())
+    T = torch.tensor(meta["frames"][3]["transform_matrix"], dtype=torch.float64)
+    T[:3, :3] = T[:3, :3] @ so3_exp(torch.tensor([0.0, math.radians(10.0), 0.0], dtype=torch.float64))
+    meta["frames"][3]["transform_matrix"] = T.tolist()
+    src.write_text(json.dumps(meta))
+    run = tmp_path / "run"
+    assert main(["train", str(src), "--refine-poses", "--steps", "200", "--set", "train.refine_poses_steps=200",
+                 "--set", "train.batch_rays=1024", "--set", "train.n_samples=24", "--no-video",
+                 "--out", str(run)]) == 0
+    err = capsys.readouterr().err
+    m = json.loads((run / "metrics.json").read_text())["pose"]
+    name = load_transforms(src).names[3]
+    assert m["poorly_explained_cameras"] == [name]
+    cams = json.loads(Path(m["confidence"]).read_text())["cameras"]
+    assert [c["name"] for c in cams if c["poorly_explained"]] == [name]
+    warned = [line for line in err.splitlines() if "poorly" in line]
+    assert len(warned) == 1 and name in warned[0] and "refine_poses_recipe=staged" in warned[0]

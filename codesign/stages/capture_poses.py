@@ -26,7 +26,8 @@ from motion gives them: the field fits the given poses for the first half of the
 (``refine_sharp_exact_1500.json``), where ``staged`` moved them 0.9-1.1 deg in 300
 (``refine_exact_lr1e-3.json``); but from cameras turned 3.27 deg it gets only to 3.20 (300 steps) and 3.01 deg
 (1500; ``refine_sharp_noise2*.json``), where ``staged`` got to 2.9 deg in 300 (``refine_noise2_lr1e-3.json``).
-A camera 10 deg off is named poorly explained rather than corrected.
+A training camera turned 10 deg about its own axis is named poorly explained rather than corrected (tested
+on 12 views at 32 px); one orbited 10 deg about the object, whose image changes far less, is not.
 
 Metrics: ``pose.refined``, ``pose.mean_correction_deg``, ``pose.mean_correction_m`` (training cameras: the
 rotation angle and centre shift between given and refined pose, in the capture's units), ``pose.max_correction_deg``,
@@ -65,8 +66,9 @@ OPEN_PIXELS = 1.0
 (:meth:`PoseInformation.rotation_std_deg`) is above the angle of this many of its pixels, or that of its centre
 along its least-pinned direction is above the width this many pixels cover at the scene's centre."""
 POOR_RESIDUAL_FACTOR = 4.0
-"""A camera whose residual variance against the base field at its refined pose exceeds this many times the
-cameras' median is poorly explained by the field there (its pose, or its image, may still be wrong)."""
+"""A camera whose residual variance against the base field at its refined pose exceeds this many times the median
+of its split's cameras (training or held-out) is poorly explained by the field there (its pose, or its image, may
+still be wrong)."""
 BLUR_REFERENCE_PX = 64.0
 """Image width at which :func:`~codesign.pose.joint.default_stages`' blur was measured; narrower images get it
 scaled down in proportion."""
@@ -262,7 +264,10 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
     conf = _confidence(base.field, views, c2w, pivot=pivot, scale=scale, render_kw=rkw, seed=cfg.scene.seed)
     rot, dist = _corrections(given.c2w, c2w)
     names = list(given.names) if given.names else [f"view {i}" for i in range(len(given))]
-    median = float(conf["residual"].median())
+    # Each camera against the median of its own split: the field was trained on the training views and has only
+    # test-time poses for the held-out ones, whose residuals are larger for that alone.
+    split_median = {name: float(conf["residual"][idx].median()) if idx else 1.0
+                    for name, idx in (("train", tr_idx), ("heldout", te_idx))}
     dist_to_centre = (c2w[:, :3, 3] - pivot).norm(dim=-1)
     cams = []
     for i in range(len(given)):
@@ -270,7 +275,7 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
         K = given.intrinsics[i]
         pixel_deg = math.degrees(math.atan(1.0 / max(K.fx, K.fy)))  # one pixel's angle at the image centre
         pixel_width = float(dist_to_centre[i]) / max(K.fx, K.fy)  # what one pixel covers at the scene's centre
-        rel = float(conf["residual"][i]) / max(median, 1e-30)
+        rel = float(conf["residual"][i]) / max(split_median["heldout" if i in te_idx else "train"], 1e-30)
         cams.append({"name": names[i], "split": "heldout" if i in te_idx else "train",
                      "correction_deg": float(rot[i]), "correction_m": float(dist[i]),
                      "rotation_std_deg": r_std, "translation_std": t_std,
@@ -282,7 +287,7 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
     conf_path = atomic_write_json(run.file("checkpoints/pose_confidence.json"), jsonable({
         "cameras": cams,
         "open_if": {"rotation_std_px_above": OPEN_PIXELS, "translation_std_px_above": OPEN_PIXELS},
-        "poorly_explained_if": {"residual_vs_median_above": POOR_RESIDUAL_FACTOR},
+        "poorly_explained_if": {"residual_vs_median_above": POOR_RESIDUAL_FACTOR, "median_of": "the camera's split"},
         "about": "standard deviations (and in pixels: the camera's pixel angle; the width a pixel covers at the scene's "
                  "centre): the Cramer-Rao bound of each camera's pose given the base field "
                  "(codesign.pose.gauss_newton.pose_information), along its least-pinned axes; corrections: from "
@@ -297,8 +302,10 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
         say(False, f"warning: the images leave the pose of {len(open_names)} camera(s) open: {', '.join(open_names)} "
                    f"(see {conf_path.name})")
     if poor:
+        hint = ("; for poses degrees off, --set train.refine_poses_recipe=staged"
+                if cfg.train.refine_poses_recipe == "sharp" else "")
         say(False, f"warning: the field explains {len(poor)} camera(s) poorly at their refined pose (pose or image "
-                   f"may still be wrong): {', '.join(poor)}")
+                   f"may still be wrong{hint}): {', '.join(poor)}")
     metrics.update({"pose.open_cameras": open_names, "pose.poorly_explained_cameras": poor,
                     "pose.transforms": str(run.final / "checkpoints" / tf_path.name),
                     "pose.confidence": str(run.final / "checkpoints" / conf_path.name)})
