@@ -139,7 +139,7 @@ def default_stages(
     return [replace(st, pose_dofs=_NO_ORBIT) if i < hold_orbit else st for i, st in enumerate(stages)]
 
 
-def sharp_stages(steps: int = 1500, *, pose_lr: float = 3e-4, field_lr: float = 1e-2,
+def sharp_stages(steps: int = 300, *, pose_lr: float = 3e-4, field_lr: float = 1e-2,
                  pose_warmup: float = 0.5) -> list[JointStage]:
     """The recipe for poses within a few pixels (structure from motion): one sharp stage, every grid level open.
 

@@ -2,10 +2,9 @@
 
 Two parts around the base stage (:mod:`codesign.stages.base`):
 
-* :class:`CapturePosesStage` (before it): the pose plug-in's staged recipe on the training views
-  (:func:`codesign.pose.joint.train_joint` with :func:`~codesign.pose.joint.default_stages`: blurred targets and
-  the grid's levels opening coarse to fine, BARF's window for grids) from the poses the capture gives. Its result
-  is the dataset with the refined training poses, put back in the capture's own frame (the images fix the
+* :class:`CapturePosesStage` (before it): joint field + pose training of the training views
+  (:func:`codesign.pose.joint.train_joint` with one of the two recipes below) from the poses the capture gives.
+  Its result is the dataset with the refined training poses, put back in the capture's own frame (the images fix the
   cameras only up to a similarity of the whole set, along which joint training drifts: the similarity that best
   maps the refined centres onto the given ones is applied), and the held-out views at their given poses. The base
   field is then trained at those poses, in the frame of the capture's box, as any other run.
@@ -73,7 +72,7 @@ BLUR_REFERENCE_PX = 64.0
 """Image width at which :func:`~codesign.pose.joint.default_stages`' blur was measured; narrower images get it
 scaled down in proportion."""
 SHARP_STEPS, STAGED_STEPS = 300, 1500
-"""``train.refine_poses_steps`` 0 means these (config docs)."""
+"""``train.refine_poses_steps`` 0 means these (config docs; :func:`~codesign.pose.joint.sharp_stages`' default)."""
 SHARP_POSE_LR = 3e-4
 """``train.refine_poses_lr`` 0 means this for the ``sharp`` recipe (config docs)."""
 STAGED_POSE_LR = 1e-3
@@ -275,8 +274,9 @@ def finish_capture_poses(scene: Scene, run: RunFolder, source: Path, given: View
         K = given.intrinsics[i]
         pixel_deg = math.degrees(math.atan(1.0 / max(K.fx, K.fy)))  # one pixel's angle at the image centre
         pixel_width = float(dist_to_centre[i]) / max(K.fx, K.fy)  # what one pixel covers at the scene's centre
-        rel = float(conf["residual"][i]) / max(split_median["heldout" if i in te_idx else "train"], 1e-30)
-        cams.append({"name": names[i], "split": "heldout" if i in te_idx else "train",
+        split = "heldout" if i in te_idx else "train"
+        rel = float(conf["residual"][i]) / max(split_median[split], 1e-30)
+        cams.append({"name": names[i], "split": split,
                      "correction_deg": float(rot[i]), "correction_m": float(dist[i]),
                      "rotation_std_deg": r_std, "translation_std": t_std,
                      "rotation_std_px": r_std / pixel_deg, "translation_std_px": t_std / pixel_width,
