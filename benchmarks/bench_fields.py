@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-from codesign.fields import GridField, NerfMLP
+from codesign.fields import GridField, GridMLPSpec, GridSpec, NerfMLP
 from codesign.extensions import grid_ext_error, load_grid_ext, load_mlp_ext, mlp_ext_error
 from codesign.bench import git_commit, machine_info
 from codesign.fields.kernels import choose_mlp_kernel
@@ -255,12 +255,12 @@ def main() -> None:
     load_grid_ext()
     configs = {
         "GridField() default: dense L8 F2 16..128": dict(),
-        "default, MLP bf16": dict(mlp_precision="bfloat16"),
-        "default, MLP compiled": dict(mlp_kernel="compiled"),
-        "default, MLP compiled bf16": dict(mlp_kernel="compiled", mlp_precision="bfloat16"),
-        "default, MLP fused (C++)": dict(mlp_kernel="fused"),
-        "dense L8 F4 16..128": dict(n_levels=8, n_features=4, finest_res=128),
-        "hash L16 F2 16..512 T2^19": dict(n_levels=16, n_features=2, finest_res=512, log2_table_size=19),
+        "default, MLP bf16": dict(mlp=GridMLPSpec(mlp_precision="bfloat16")),
+        "default, MLP compiled": dict(mlp=GridMLPSpec(mlp_kernel="compiled")),
+        "default, MLP compiled bf16": dict(mlp=GridMLPSpec(mlp_kernel="compiled", mlp_precision="bfloat16")),
+        "default, MLP fused (C++)": dict(mlp=GridMLPSpec(mlp_kernel="fused")),
+        "dense L8 F4 16..128": dict(grid=GridSpec(n_levels=8, n_features=4, finest_res=128)),
+        "hash L16 F2 16..512 T2^19": dict(grid=GridSpec(n_levels=16, n_features=2, finest_res=512, log2_table_size=19)),
     }
     results = []
     for name, kw in configs.items():
@@ -275,7 +275,7 @@ def main() -> None:
         results.append(
             bench_grid(
                 "default grid, pure-torch lookup",
-                GridField(aabb=AABB, backend="torch"),
+                GridField(aabb=AABB, grid=GridSpec(backend="torch")),
                 x[:m],
                 d[:m],
                 max(2, args.repeats // 2),

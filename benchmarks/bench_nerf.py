@@ -128,7 +128,7 @@ class DensityScaled(torch.nn.Module):
 
 
 def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dict[str, dict]:
-    from codesign.fields import GridField, NerfMLP, finest_grid_resolution
+    from codesign.fields import GridField, GridMLPSpec, GridSpec, NerfMLP, finest_grid_resolution
 
     aabb = train.aabb
     # Field capacity follows the data: finest grid = the finest pixel footprint on the object (closest camera
@@ -138,7 +138,8 @@ def configs(train: ViewDataset, quick: bool, scale_density: bool = False) -> dic
     k = 1.0 / float((aabb[1] - aabb[0]).max())
 
     def make_fast():
-        return GridField(aabb=aabb, finest_res=finest, log2_table_size=19, hidden=32, mlp_precision="bfloat16")
+        return GridField(aabb=aabb, grid=GridSpec(finest_res=finest, log2_table_size=19),
+                         mlp=GridMLPSpec(hidden=32, mlp_precision="bfloat16"))
 
     return {
         # Seed 002's vanilla configuration: 8x256 MLP, PE 10/4, 64 coarse + 64 fine samples (one network for

@@ -34,8 +34,8 @@ from codesign.data.frames import FrameCameras, make_frames
 from codesign.data.procedural import make_can
 from codesign.data.synth import ViewCameras, render_views
 from codesign.data.types import Frame
-from codesign.fields.grid import GridField
-from codesign.fields.nerf_mlp import NerfMLP
+from codesign.fields.grid import GridField, GridSpec
+from codesign.fields.nerf_mlp import NerfEncoding, NerfLayers, NerfMLP
 from codesign.geometry.align import pose_errors
 from codesign.geometry.lie import se3_exp
 from codesign.io import atomic_write_text
@@ -260,11 +260,14 @@ def _field(ds, a, c2f: bool) -> tuple[torch.nn.Module, list]:
         field = make_field("fast", ds.aabb, finest_resolution(ds, ds.aabb), density_levels=a.density_levels)
         return field, ([GridCoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
     if a.field == "grid":
-        field = GridField(aabb=ds.aabb, n_levels=a.grid_levels, base_res=a.grid_base, finest_res=a.grid_finest,
-                          log2_table_size=None, sh_degree=a.sh_degree)
+        field = GridField(aabb=ds.aabb, grid=GridSpec(n_levels=a.grid_levels, base_res=a.grid_base,
+                                                       finest_res=a.grid_finest, log2_table_size=None),
+                          sh_degree=a.sh_degree)
         return field, ([GridCoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
-    field = NerfMLP(aabb=ds.aabb, width=a.width, n_layers=a.layers, skips=(a.layers // 2 - 1,) if a.layers > 2 else (),
-                    feature_dim=a.width, color_width=a.width // 2, c2f=c2f)
+    field = NerfMLP(aabb=ds.aabb, layers=NerfLayers(width=a.width, n_layers=a.layers,
+                                                    skips=(a.layers // 2 - 1,) if a.layers > 2 else (),
+                                                    feature_dim=a.width, color_width=a.width // 2),
+                    encoding=NerfEncoding(c2f=c2f))
     return field, ([CoarseToFine(field, start=a.c2f_start, end=a.c2f_end)] if c2f else [])
 
 

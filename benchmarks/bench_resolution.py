@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     from codesign.config import DEFAULT_SCENE, resolve_path
     from codesign.data.frames import FrameCameras, make_frames
     from codesign.optim.eot import LightJitter
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
+    from codesign.optim.problem import (CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender,
+                                       PhotometricJitter)
     from codesign.pipeline import load_base, load_scene, make_budget, make_perturbation, train_base
     from codesign.stages.codesign import task_loss
 
@@ -92,7 +93,8 @@ def main(argv=None) -> int:
         for size in args.sizes:
             fov, fs = frames[size]
             obj = CodesignObjective(
-                perturbation=make_perturbation(scene, aabb), base=base.field, frames=fs.train, estimator=est,
+                perturbation=make_perturbation(scene, aabb), base=base.field, frames=ObjectiveFrames(fs.train),
+                estimator=est,
                 task_loss=task_loss(o.loss, est.task), budget=make_budget(scene),
                 render=ObjectiveRender(aabb, base.renderer_kwargs(), o.composite, o.use_cache, o.rays_per_step,
                                        args.crop_scale if est.card.input.multiple_of is not None else 0.0),

@@ -72,10 +72,10 @@ def make_field(kind: str, aabb: Tensor, finest_res: int = 128, density_levels: i
     ``contraction``: ``"linf"`` for a whole, unbounded scene, ``aabb`` then being the contraction box
     (:mod:`codesign.render.contraction`).
     """
-    from codesign.fields import GridField, NerfMLP
+    from codesign.fields import GridField, GridSpec, NerfMLP
 
     if kind == "fast":
-        field = GridField(aabb=aabb, finest_res=max(int(finest_res), 17), log2_table_size=19,
+        field = GridField(aabb=aabb, grid=GridSpec(finest_res=max(int(finest_res), 17), log2_table_size=19),
                           density_levels=int(density_levels) or None,
                           **({} if contraction is None else {"contraction": contraction}))
         field.finest_res = int(finest_res)  # what save_base records, so load_base rebuilds the same grid

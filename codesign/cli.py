@@ -109,8 +109,8 @@ def optimize(
 
     ov = _overrides(seed, mesh, estimator, set_, optimize={"preset": preset, "steps": steps, "refine_object_pose": refine_object_pose},
                     train={"max_seconds": train_seconds}, crosscheck={"enabled": crosscheck})
-    report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume,
-                                   force=force, quiet=quiet, **ov)
+    report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume, force=force,
+                                   quiet=quiet, overrides=pipeline.SceneOverrides(ov["overrides"], ov["cli_paths"]))
     typer.echo(f"report: {report}")
 
 

@@ -26,7 +26,9 @@ from __future__ import annotations
 import json
 import time
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -91,6 +93,7 @@ __all__ = [
     "score_frames",
     "change_size",
     "run_optimize",
+    "SceneOverrides",
     "run_train",
     "run_evaluate",
     "run_crosscheck",
@@ -118,15 +121,42 @@ def _stage_base(scene: Scene, run: RunFolder, base_checkpoint: Path | None, quie
     return BaseStage(scene=scene, quiet=quiet).run(run)
 
 
+CLI_PATHS = ("mesh", "estimator")
+"""The scene's paths a command line may give (:func:`codesign.scene.load_scene`'s ``cli_paths``)."""
+
+
+@dataclass(frozen=True)
+class SceneOverrides:
+    """What the command line changes in a scene file, for :func:`run_optimize` (``--set`` and the named options)."""
+
+    tables: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """``{table: {key: value}}`` over the scene file's tables (``{"optimize": {"steps": 7}}``)."""
+    paths: dict[str, str | Path] = field(default_factory=dict)
+    """``--mesh`` / ``--estimator``: ``{"mesh": ..., "estimator": ...}``, resolved against the working directory
+    (a scene file's own paths are resolved against its folder)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.tables, dict) or not all(isinstance(kv, dict) for kv in self.tables.values()):
+            raise TypeError(f"SceneOverrides: tables must be {{table: {{key: value}}}}, got {self.tables!r}")
+        unknown = sorted(set(self.paths) - set(CLI_PATHS))
+        if unknown:
+            raise ValueError(f"SceneOverrides: paths may name only {', '.join(CLI_PATHS)}, got {', '.join(unknown)}")
+
+
 def run_optimize(
     scene_path: str | Path, *, out: str | Path, base_checkpoint: Path | None = None, sweep: bool = False,
-    resume: bool = False, force: bool = False, quiet: bool = False, overrides: dict | None = None,
-    cli_paths: dict | None = None,
+    resume: bool = False, force: bool = False, quiet: bool = False, overrides: SceneOverrides | dict | None = None,
 ) -> Path:
-    """``codesign optimize``: every stage (module doc); returns the report's path."""
+    """``codesign optimize``: every stage (module doc); returns the report's path.
+
+    ``overrides``: what the command line changes in the scene file (:class:`SceneOverrides`); a plain dict is its
+    ``tables`` alone (``{table: {key: value}}``, as :func:`codesign.sweep.run_trial` passes them).
+    """
     t_all = time.perf_counter()
+    if not isinstance(overrides, SceneOverrides):
+        overrides = SceneOverrides(tables=dict(overrides or {}))
     # Validate everything (scene, mesh, estimator, frames) before touching --out.
-    scene = load_scene(scene_path, overrides, cli_paths)
+    scene = load_scene(scene_path, overrides.tables, overrides.paths)
     estimator = load_scene_estimator(scene)
     task = getattr(estimator, "task", "segmentation")
     _task_loss(scene.cfg.optimize.loss, task)  # a loss the estimator's task cannot take: say so now

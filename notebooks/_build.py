@@ -370,7 +370,7 @@ import numpy as np
 import torch
 
 import codesign
-from codesign.fields.nerf_mlp import NerfMLP
+from codesign.fields.nerf_mlp import NerfEncoding, NerfLayers, NerfMLP
 from codesign.geometry.align import align_cameras, pose_errors
 from codesign.geometry.lie import se3_exp
 from codesign.optim.train import OccupancySettings, RaySettings, TrainHooks, TrainOutput, TrainSchedule, train_field
@@ -412,8 +412,8 @@ the `ray_transform` that corrects every ray before it is rendered.''',
 # translation_scale: metres per unit of the translation parameters, so one Adam rate suits turns and shifts
 refiner = PoseRefiner(N_VIEWS, mode="camera", poses=noisy_c2w, pivot=centre, translation_scale=DISTANCE)
 assert not refiner.delta.detach().any()  # zero-initialised: step 0 renders the given poses
-field = NerfMLP(aabb=views.aabb, width=WIDTH, n_layers=4, skips=(1,), feature_dim=WIDTH, color_width=WIDTH // 2,
-                c2f=True)
+field = NerfMLP(aabb=views.aabb, layers=NerfLayers(width=WIDTH, n_layers=4, skips=(1,), feature_dim=WIDTH,
+                                                 color_width=WIDTH // 2), encoding=NerfEncoding(c2f=True))
 c2f = CoarseToFine(field)  # rho: 0 -> L between 10 % and 50 % of training
 result = train_field(field, noisy, TrainSchedule(steps=STEPS, lr=1e-3, seed=0),
                      sampling=RaySettings(batch_rays=BATCH, n_samples=SAMPLES), occupancy=OccupancySettings(enabled=False),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from codesign.fields.perturbation import PerturbationField
+from codesign.fields.perturbation import PerturbationField, PerturbationGrid
 from codesign.render.cache import FrameCache, cache_vs_full
 from codesign.render.composite import render_frame
 from tests._fields_standin import AABB, Ball, make_frame
@@ -14,7 +14,7 @@ RK = {"n_samples": 48, "near": 0.1, "far": 3.0, "early_stop_eps": 0.0}
 
 
 def _pert(seed: int = 0) -> PerturbationField:
-    p = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2)
+    p = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=2))
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for grid in p.grids:

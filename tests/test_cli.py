@@ -145,9 +145,9 @@ def test_cli_options_override_the_scene(tmp_path, capsys, monkeypatch):
     rc, out, err = _run(["optimize", "s.toml", "--seed", "3", "--steps", "7", "--train-seconds", "2.5",
                          "--no-crosscheck", "--mesh", "m.obj", "--estimator", "zoo:x", "--force"], capsys)
     assert rc == 0, err
-    assert seen["overrides"] == {"scene": {"seed": 3}, "optimize": {"steps": 7}, "train": {"max_seconds": 2.5},
-                                 "crosscheck": {"enabled": False}}
-    assert seen["cli_paths"] == {"mesh": "m.obj", "estimator": "zoo:x"} and seen["force"] is True
+    assert seen["overrides"].tables == {"scene": {"seed": 3}, "optimize": {"steps": 7}, "train": {"max_seconds": 2.5},
+                                        "crosscheck": {"enabled": False}}
+    assert seen["overrides"].paths == {"mesh": "m.obj", "estimator": "zoo:x"} and seen["force"] is True
 
 
 # ------------------------------------------------------------------------------------------ smoke test

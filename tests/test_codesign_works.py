@@ -20,7 +20,7 @@ from codesign.metrics import iou
 from codesign.objectives import task_loss
 from codesign.optim.constraints import Budget, DeltaE2000Budget
 from codesign.optim.loop import LoopSchedule, codesign_loop
-from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
+from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender, PhotometricJitter
 from codesign.render.composite import render_frame
 from tests._fields_standin import AABB, Ball, make_frame
 
@@ -54,9 +54,9 @@ def test_co_design_makes_a_missing_estimator_find_the_object_on_an_unseen_frame(
     held = make_frame(48, 40, shift_x=0.08, seed=7)
     pert = PerturbationField(AABB)
     obj = CodesignObjective(
-        perturbation=pert, base=base, frames=train, estimator=est,
+        perturbation=pert, base=base, frames=ObjectiveFrames(train, heldout=[held]), estimator=est,
         task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(delta_e=DeltaE2000Budget(weight=0.01)),
-        render=ObjectiveRender(AABB, {"n_samples": 32}), heldout=[held],
+        render=ObjectiveRender(AABB, {"n_samples": 32}),
         eot=EOTSettings(batch_frames=2, jitter_variants=2, pose_jitter_deg=1.0, pose_jitter_m=0.002,
                         photometric=PhotometricJitter(brightness=0.05, contrast=0.05)))
     before = _heldout_iou(base, None, held, est)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from codesign.fields.perturbation import PerturbationField, PerturbedField
+from codesign.fields.perturbation import PerturbationField, PerturbationGrid, PerturbedField
 from codesign.geometry.camera import Intrinsics, invert_pose
 from codesign.render.composite import PixelBox, composite_frame, object_box, render_frame
 from codesign.render.renderer import RenderSettings, render_image
@@ -75,7 +75,7 @@ def test_empty_frames_return_background_and_flag():
 
 def test_rays_subset_gradients_only_on_subset_and_matches_full():
     base = Ball().requires_grad_(False)
-    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=1)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=1))
     field = PerturbedField(base, pert)
     f = make_frame()
     full = render_frame(field, f, aabb=AABB, renderer_kwargs=RK)

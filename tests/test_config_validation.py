@@ -288,7 +288,7 @@ def test_named_options_win_over_set_and_both_over_the_scene_and_preset(tmp_path,
             "--set", "optimize.lam=0.05", "--set", "scene.seed=4", "--seed", "6", "--set", "train.max_seconds=1"]
     rc, _, err = _run(argv, capsys)
     assert rc == 0, err
-    cfg = load_config(scene, seen["overrides"])
+    cfg = load_config(scene, seen["overrides"].tables)
     assert cfg.optimize.steps == 5 and cfg.scene.seed == 6  # the named options
     assert cfg.optimize.lam == 0.05 and cfg.train.max_seconds == 1.0  # --set over the scene file
     assert cfg.optimize.lr == 0.75 and cfg.optimize.max_train_frames == 1  # the preset fills what nobody set

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from codesign.colour import delta_e2000_rgb
-from codesign.fields.perturbation import PerturbationField, apply_delta
+from codesign.fields.perturbation import PerturbationField, PerturbationGrid, apply_delta
 from codesign.optim.constraints import (
     Budget,
     BudgetInputs,
@@ -48,7 +48,8 @@ def test_linf_hinge_and_projection():
 
 
 def test_field_max_change_bounds_effective_change_for_huge_delta():
-    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2, max_change=0.05)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=2),
+                             max_change=0.05)
     with torch.no_grad():
         for g in pert.grids:
             g.fill_(1e6)
@@ -89,7 +90,7 @@ def test_total_variation_image_and_grid():
     change[:, 2:] = 1.0  # one vertical edge of height 1 in 3 channels
     tv = TotalVariation.image_tv(change)
     assert tv.item() == pytest.approx(5 * 3.0 / 20, rel=1e-5)  # du: 5 of the 20 differences are 3; dv: 0
-    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=1)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=1))
     inp = BudgetInputs(perturbation=pert)
     assert TotalVariation(on="grid")(inp).item() == 0.0
     with torch.no_grad():

@@ -115,13 +115,13 @@ def test_co_design_feeds_a_cropping_classifier_the_object_box(tmp_path: Path):
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "classification", REDNESS, 'size = [32, 32]\ncrop = "object"', "channel = 1"))
     frames = [make_frame(64, 48, shift_x=s, seed=i) for i, s in enumerate((-0.2, 0.2))]
     pert = PerturbationField(AABB)
-    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=est,
+    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=ObjectiveFrames(frames), estimator=est,
                             task_loss=lambda out, t: task_loss("ce", out, 1), budget=Budget(),
                             render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=2))
     boxes = [v.object_box.tolist() for v in obj.variants]
@@ -159,7 +159,7 @@ def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(t
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "multiple_of = 8"))
@@ -168,7 +168,8 @@ def test_co_design_on_crops_reads_a_window_of_the_same_size_whatever_the_frame(t
     sides = []
     for w, h in [(64, 48), (256, 192)]:
         frames = [make_frame(w, h, shift_x=0.1, seed=1)]
-        obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=frames, estimator=est,
+        obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=ObjectiveFrames(frames),
+                                estimator=est,
                                 task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(),
                                 render=ObjectiveRender(AABB, {"n_samples": 16}, crop_scale=1.5),
                                 eot=EOTSettings(batch_frames=1))
@@ -190,21 +191,22 @@ def test_frames_larger_than_the_network_input_reach_it_resized_exactly(tmp_path:
     """A fixed-size estimator on 128x96 frames (input 32x32): a step feeds it resize(before) + the resized
     change over the rendered box, which equals the card's resize of the whole composite; the segmentation loss
     is taken at the network's size."""
-    from codesign.fields.perturbation import PerturbationField
+    from codesign.fields.perturbation import PerturbationField, PerturbationGrid
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     est = load_estimator(_card(tmp_path, "segmentation", PERPIXEL, "size = [32, 32]"))
     seen, predict = [], est.predict
     est.predict = lambda x, **kw: (seen.append(x.detach().clone()), predict(x, **kw))[1]
-    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=2))
     with torch.no_grad():
         for g in pert.grids:
             g.copy_(torch.randn(g.shape, generator=torch.Generator().manual_seed(5)))
     shapes = []
-    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=[make_frame(128, 96, shift_x=0.1, seed=1)],
+    obj = CodesignObjective(perturbation=pert, base=Ball(),
+                            frames=ObjectiveFrames([make_frame(128, 96, shift_x=0.1, seed=1)]),
                             estimator=est, task_loss=lambda out, t: (shapes.append(tuple(t.shape)), task_loss("bce", out, t))[1],
                             budget=Budget(), render=ObjectiveRender(AABB, {"n_samples": 16}),
                             eot=EOTSettings(batch_frames=1))
@@ -221,17 +223,18 @@ def test_frames_larger_than_the_network_input_reach_it_resized_exactly(tmp_path:
 def test_the_budget_reads_the_same_pixels_from_the_render_box_as_from_the_frame():
     """The change is measured on the object's box cut from each render's patch (no frame-sized gradient): the
     same tensors crop_to_masks cuts from the whole composites."""
-    from codesign.fields.perturbation import PerturbationField
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, _budget_crops, crop_to_masks
+    from codesign.fields.perturbation import PerturbationField, PerturbationGrid
+    from codesign.optim.problem import (CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender, _budget_crops,
+                                       crop_to_masks)
     from codesign.optim.constraints import Budget
     from tests._fields_standin import AABB, Ball, make_frame
 
-    pert = PerturbationField(AABB, decoder="linear", base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=2))
     with torch.no_grad():
         for g in pert.grids:
             g.copy_(torch.randn(g.shape, generator=torch.Generator().manual_seed(2)))
     frames = [make_frame(96, 64, shift_x=s, seed=i) for i, s in enumerate((-0.3, 0.2))]
-    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=frames, estimator=lambda x: x[:, 0],
+    obj = CodesignObjective(perturbation=pert, base=Ball(), frames=ObjectiveFrames(frames), estimator=lambda x: x[:, 0],
                             task_loss=lambda o, t: o.mean(), budget=Budget(),
                             render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=2))
     gen = torch.Generator().manual_seed(0)

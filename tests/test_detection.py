@@ -326,7 +326,7 @@ def test_missing_package_names_the_install_line(tmp_path: Path):
 def test_co_design_skips_frames_whose_box_is_under_4_px_and_refuses_when_all_are():
     from codesign.fields.perturbation import PerturbationField
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, ObjectiveFrames, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     class _Det:
@@ -344,9 +344,9 @@ def test_co_design_skips_frames_whose_box_is_under_4_px_and_refuses_when_all_are
     kw = dict(base=Ball(), estimator=_Det(), task_loss=lambda out, t: detection_loss(out, t), budget=Budget(),
               render=ObjectiveRender(AABB, {"n_samples": 32}))
     with pytest.warns(UserWarning, match=r"1 optimisation frame\(s\) skipped: the object's box is under 4 px \(standin1\)"):
-        obj = CodesignObjective(perturbation=PerturbationField(AABB), frames=[near, far], **kw)
+        obj = CodesignObjective(perturbation=PerturbationField(AABB), frames=ObjectiveFrames([near, far]), **kw)
     assert [v.frame.name for v in obj.variants] == ["standin0"]
     loss, logs = obj(0, torch.Generator().manual_seed(0))
     assert torch.isfinite(loss) and "train_success" in logs
     with pytest.raises(ValueError, match="every optimisation frame is empty or too small"), pytest.warns(UserWarning):
-        CodesignObjective(perturbation=PerturbationField(AABB), frames=[far], **kw)
+        CodesignObjective(perturbation=PerturbationField(AABB), frames=ObjectiveFrames([far]), **kw)

@@ -190,13 +190,14 @@ def test_objective_normals_from_base_density_face_the_camera():
     """The lighting EOT's normals (minus the base density's gradient, camera frame) on the stand-in ball."""
     from codesign.optim.constraints import Budget
     from codesign.optim.eot import LightJitter
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender
     from codesign.fields.perturbation import PerturbationField
     from tests._fields_standin import AABB, Ball
 
     frame = make_frame(24, 20, seed=0)
     obj = CodesignObjective(
-        perturbation=PerturbationField(AABB), base=Ball(), frames=[frame], estimator=lambda x: x.mean(1),
+        perturbation=PerturbationField(AABB), base=Ball(), frames=ObjectiveFrames([frame]),
+        estimator=lambda x: x.mean(1),
         task_loss=lambda p, t: (p - t).square().mean(), budget=Budget(),
         render=ObjectiveRender(AABB, {"n_samples": 32}), eot=EOTSettings(lighting=LightJitter(p=1.0)),
     )

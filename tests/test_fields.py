@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from codesign.fields import GridEncoding, GridField, NerfMLP, finest_grid_resolution, trunc_exp
+from codesign.fields import (GridEncoding, GridField, GridMLPSpec, GridSpec, NerfEncoding, NerfLayers, NerfMLP,
+                             finest_grid_resolution, trunc_exp)
 from codesign.extensions import grid_ext_error, load_grid_ext
 from codesign.fields.grid import grid_lookup_torch
 
@@ -26,17 +27,16 @@ def _outside(x: torch.Tensor) -> torch.Tensor:
     return ((x < AABB[0].to(x.dtype)) | (x > AABB[1].to(x.dtype))).any(-1)
 
 
-def _small_grid(**kw) -> GridField:
-    args = dict(aabb=AABB, n_levels=3, n_features=2, base_res=4, finest_res=16, hidden=16)
-    args.update(kw)
-    return GridField(**args)
+def _small_grid(backend="auto") -> GridField:
+    return GridField(aabb=AABB, grid=GridSpec(n_levels=3, n_features=2, base_res=4, finest_res=16, backend=backend),
+                     mlp=GridMLPSpec(hidden=16))
 
 
 def _fields():
     return {
         "grid": _small_grid(backend="torch"),
         "grid_auto": _small_grid(),
-        "mlp": NerfMLP(aabb=AABB, n_layers=4, width=32, skips=(1,), feature_dim=32, color_width=16),
+        "mlp": NerfMLP(aabb=AABB, layers=NerfLayers(n_layers=4, width=32, skips=(1,), feature_dim=32, color_width=16)),
     }
 
 
@@ -171,8 +171,9 @@ def test_nerf_mlp_seed002_configuration():
 
 def test_nerf_mlp_ipe_reduces_to_pe_and_c2f_window():
     torch.manual_seed(0)
-    pe = NerfMLP(aabb=AABB, n_layers=3, width=16, skips=(0,), feature_dim=8, color_width=8)
-    ipe = NerfMLP(aabb=AABB, n_layers=3, width=16, skips=(0,), feature_dim=8, color_width=8, encoding="ipe")
+    small = NerfLayers(n_layers=3, width=16, skips=(0,), feature_dim=8, color_width=8)
+    pe = NerfMLP(aabb=AABB, layers=small)
+    ipe = NerfMLP(aabb=AABB, layers=small, encoding=NerfEncoding(kind="ipe"))
     ipe.load_state_dict(pe.state_dict())
     x, d = _inputs(50, margin=0.0)
     torch.testing.assert_close(ipe(x, d, torch.zeros_like(x)), pe(x, d))
@@ -183,7 +184,7 @@ def test_nerf_mlp_ipe_reduces_to_pe_and_c2f_window():
     assert (s1 - s2).abs().max() < 1e-3
     with pytest.raises(ValueError, match="encoding='pe'"):
         pe(x, d, torch.zeros_like(x))
-    c2f = NerfMLP(aabb=AABB, n_layers=3, width=16, skips=(0,), feature_dim=8, color_width=8, c2f=True)
+    c2f = NerfMLP(aabb=AABB, layers=small, encoding=NerfEncoding(c2f=True))
     assert torch.all(c2f.enc_x.weights() == 0)
     c2f.set_progress(0.5)
     assert float(c2f.enc_x.rho) == pytest.approx(5.0) and float(c2f.enc_d.rho) == pytest.approx(2.0)
@@ -222,7 +223,7 @@ def test_bad_inputs_raise_clear_errors():
 def test_density_levels_keep_fine_levels_out_of_the_geometry():
     """With density_levels=k the density depends on the k coarsest levels only; colour still sees every level."""
     torch.manual_seed(0)
-    f = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=2, backend="torch")
+    f = GridField(aabb=AABB, grid=GridSpec(n_levels=4, base_res=4, finest_res=16, backend="torch"), density_levels=2)
     with torch.no_grad():
         f.encoding.table.normal_(std=0.5)
         f.encoding_fine.table.normal_(std=0.5)
@@ -245,13 +246,13 @@ def test_density_levels_keep_fine_levels_out_of_the_geometry():
     # A checkpoint from before the split (all levels in encoding.table) loads into the two tables.
     old = {k: v for k, v in f.state_dict().items() if k != "encoding_fine.table"}
     old["encoding.table"] = one.table.detach().clone()
-    g2 = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=2, backend="torch")
+    g2 = GridField(aabb=AABB, grid=GridSpec(n_levels=4, base_res=4, finest_res=16, backend="torch"), density_levels=2)
     g2.load_state_dict(old)
     torch.testing.assert_close(g2(x, d)[1], f(x, d)[1])
-    full = GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, backend="torch")
+    full = GridField(aabb=AABB, grid=GridSpec(n_levels=4, base_res=4, finest_res=16, backend="torch"))
     assert full.density_levels == 4
     with pytest.raises(ValueError, match="density_levels"):
-        GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, density_levels=5)
+        GridField(aabb=AABB, grid=GridSpec(n_levels=4, base_res=4, finest_res=16), density_levels=5)
 
 
 def test_base_checkpoint_keeps_density_levels(tmp_path):

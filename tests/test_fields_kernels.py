@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from codesign.config import TrainCfg
-from codesign.fields import GridField
+from codesign.fields import GridField, GridMLPSpec, GridSpec
 from codesign.fields import kernels
 
 AABB = [[-0.05, -0.05, -0.06], [0.05, 0.05, 0.06]]
@@ -13,7 +13,8 @@ AABB = [[-0.05, -0.05, -0.06], [0.05, 0.05, 0.06]]
 
 def _field(**kw) -> GridField:
     torch.manual_seed(0)
-    return GridField(aabb=AABB, n_levels=4, base_res=4, finest_res=16, log2_table_size=12, density_levels=2, **kw)
+    return GridField(aabb=AABB, grid=GridSpec(n_levels=4, base_res=4, finest_res=16, log2_table_size=12),
+                     mlp=GridMLPSpec(**kw), density_levels=2)
 
 
 def _run(field: GridField, n: int = 300) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:

@@ -102,9 +102,10 @@ def test_fused_relu_mask_is_the_hidden_output_sign():
 def test_grid_field_trains_the_same_with_the_fused_kernel():
     """The field's two heads, forward and backward, as :func:`choose_mlp_kernel` checks them: fused agrees with
     eager float32 at the float32 tolerance."""
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridSpec
 
-    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=4, base_res=4, finest_res=16, density_levels=2)
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], grid=GridSpec(n_levels=4, base_res=4, finest_res=16),
+                      density_levels=2)
     enc, d = kernels._inputs(field, 4099, seed=0)
     field.mlp_kernel = "eager"
     ref = kernels._fwd_bwd(field, enc, d)
@@ -114,16 +115,16 @@ def test_grid_field_trains_the_same_with_the_fused_kernel():
 
 
 def test_fused_is_a_float32_cpu_candidate_only(monkeypatch):
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridMLPSpec, GridSpec
 
-    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8)
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], grid=GridSpec(n_levels=2, base_res=4, finest_res=8))
     cands = kernels.kernel_candidates(field)
     assert ("fused", "float32") in cands and ("fused", "bfloat16") not in cands
     monkeypatch.setattr(kernels, "fused_available", lambda: False)
     assert all(k != "fused" for k, _ in kernels.kernel_candidates(field))
     with pytest.raises(ValueError, match="float32 only"):
-        GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8, mlp_kernel="fused",
-                  mlp_precision="bfloat16")
+        GridField(aabb=[[-1, -1, -1], [1, 1, 1]], grid=GridSpec(n_levels=2, base_res=4, finest_res=8),
+                  mlp=GridMLPSpec(mlp_kernel="fused", mlp_precision="bfloat16"))
 
 
 def test_fused_falls_back_to_eager_where_it_cannot_run(monkeypatch):
@@ -158,9 +159,9 @@ def test_config_refuses_a_bfloat16_fused_kernel(tmp_path):
 
 def test_a_cached_choice_is_measured_again_when_the_candidates_change(tmp_path):
     """A choice cached before the fused kernel existed (other candidates) must not hide it from later runs."""
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridSpec
 
-    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8)
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], grid=GridSpec(n_levels=2, base_res=4, finest_res=8))
     cache = tmp_path / "kernels.json"
     first = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache, candidates=[("eager", "float32")])
     again = kernels.choose_mlp_kernel(field, n=256, repeats=1, cache=cache, candidates=[("eager", "float32")])
@@ -206,11 +207,11 @@ def test_training_says_when_it_builds_the_fused_kernel(monkeypatch):
     from codesign import base_field
     from codesign.config import TrainCfg
     from codesign import extensions as _ext
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridSpec
 
     seen = []
     monkeypatch.setattr(_ext, "load_mlp_ext", lambda announce=None: seen.append(announce is not None))
-    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], n_levels=2, base_res=4, finest_res=8)
+    field = GridField(aabb=[[-1, -1, -1], [1, 1, 1]], grid=GridSpec(n_levels=2, base_res=4, finest_res=8))
     base_field.choose_training_kernel(field, TrainCfg(max_seconds=5.0, mlp_kernel="fused", mlp_precision="float32"),
                                       announce=print)
     assert seen == [True]

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from codesign.extensions import load_render_ext, render_ext_error
-from codesign.fields import GridField
+from codesign.fields import GridField, GridSpec
 from codesign.render import OccupancyGrid, RenderSettings, render_rays
 from codesign.render import fused as fused_mod
 from codesign.render.fused import composite_packed, fused_bins, fused_render_applies, fused_rendering
@@ -110,7 +110,7 @@ def test_composite_packed_matches_composite_in_values_and_gradients(bg_kind):
 
 def _field() -> GridField:
     torch.manual_seed(0)
-    f = GridField(aabb=AABB, finest_res=32, log2_table_size=12)
+    f = GridField(aabb=AABB, grid=GridSpec(finest_res=32, log2_table_size=12))
     with torch.no_grad():
         for p in f.parameters():
             p.add_(0.5 * torch.randn_like(p))

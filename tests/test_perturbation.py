@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from codesign.fields.perturbation import PerturbationField, PerturbedField, apply_delta, apply_density_delta
+from codesign.fields.perturbation import (PerturbationField, PerturbationGrid, PerturbationSchedule, PerturbedField,
+                                          apply_delta, apply_density_delta)
 from codesign.geometry.camera import invert_pose, pixel_rays
 from codesign.render.renderer import RenderSettings, render_rays
 from tests._fields_standin import AABB, Ball, make_frame
@@ -24,7 +25,7 @@ def _rays():
 @pytest.mark.parametrize("mode", ["colour", "density", "both"])
 def test_step0_render_bit_identical_with_gradients(decoder, mode):
     base = Ball().requires_grad_(False)
-    pert = PerturbationField(AABB, mode=mode, decoder=decoder, base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, mode=mode, grid=PerturbationGrid(decoder=decoder, base_resolution=4, levels=2))
     o, d = _rays()
     kw = dict(near=0.1, far=3.0, aabb=AABB, n_samples=32)
     ref = render_rays(o, d, base, RenderSettings(**kw))
@@ -39,13 +40,14 @@ def test_step0_render_bit_identical_with_gradients(decoder, mode):
 
 def test_zero_outside_region_and_aabb():
     box = torch.tensor([[0.0, -0.3, -0.3], [0.3, 0.3, 0.3]])
-    pert = PerturbationField(AABB, region=box, decoder="linear", base_resolution=4, levels=1)
+    pert = PerturbationField(AABB, region=box, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=1))
     with torch.no_grad():
         pert.grids[0].fill_(1.0)
     x = torch.tensor([[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.5, 0.0, 0.0]])
     drgb = pert.delta_rgb(x)
     assert torch.all(drgb[0] == 1.0) and torch.all(drgb[1:] == 0.0)
-    callable_region = PerturbationField(AABB, region=lambda p: (p[:, 1] > 0).float(), decoder="linear", levels=1)
+    callable_region = PerturbationField(AABB, region=lambda p: (p[:, 1] > 0).float(),
+                                        grid=PerturbationGrid(decoder="linear", levels=1))
     with torch.no_grad():
         callable_region.grids[0].fill_(1.0)
     y = torch.tensor([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
@@ -53,7 +55,7 @@ def test_zero_outside_region_and_aabb():
 
 
 def test_view_independent_colour():
-    pert = PerturbationField(AABB, base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(base_resolution=4, levels=2))
     torch.nn.init.normal_(pert.mlp[-1].weight)
     x = torch.rand(10, 3) * 0.4 - 0.2
     a = pert(x, torch.tensor([[0.0, 0.0, 1.0]]).expand(10, 3))[1]
@@ -84,7 +86,8 @@ def test_density_delta_bounded():
 
 
 def test_coarse_to_fine_window():
-    pert = PerturbationField(AABB, levels=3, coarse_to_fine=True, c2f_end=0.5)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(levels=3),
+                             schedule=PerturbationSchedule(coarse_to_fine=True, c2f_end=0.5))
     assert pert.window.tolist() == [1.0, 0.0, 0.0]
     pert.set_progress(0.375)  # alpha = 1.5: level 1 open, level 2 half way
     assert pert.window[1] == 1.0 and pert.window[2].item() == pytest.approx(0.5)
@@ -100,7 +103,7 @@ def test_coarse_to_fine_window():
     with torch.no_grad():
         pert.grids[2].add_(1.0)
     assert torch.equal(pert.delta_rgb(x), before)
-    always_open = PerturbationField(AABB, levels=3)
+    always_open = PerturbationField(AABB, grid=PerturbationGrid(levels=3))
     always_open.set_progress(0.0)
     assert always_open.window.tolist() == [1.0, 1.0, 1.0]
 
@@ -128,7 +131,7 @@ def test_record_and_no_base_grad():
 @pytest.mark.parametrize("mode", ["colour", "both"])
 def test_huge_delta_render_stays_finite_and_bounded(mode):
     base = Ball().requires_grad_(False)
-    pert = PerturbationField(AABB, mode=mode, decoder="linear", base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, mode=mode, grid=PerturbationGrid(decoder="linear", base_resolution=4, levels=2))
     with torch.no_grad():
         for g in pert.grids:
             g.fill_(1e30)
@@ -140,7 +143,7 @@ def test_huge_delta_render_stays_finite_and_bounded(mode):
 
 def test_step0_bit_identical_float64(dtype):
     base = Ball().to(dtype).requires_grad_(False)
-    pert = PerturbationField(AABB, base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(base_resolution=4, levels=2))
     o, d = _rays()
     o, d = o.to(dtype), d.to(dtype)
     kw = dict(near=0.1, far=3.0, aabb=AABB.to(dtype), n_samples=16)
@@ -150,11 +153,12 @@ def test_step0_bit_identical_float64(dtype):
 
 
 def test_step0_bit_identical_on_the_real_grid_field():
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridMLPSpec, GridSpec
 
-    base = GridField(aabb=AABB, n_levels=2, finest_res=16, log2_table_size=12, hidden=16, backend="torch")
+    base = GridField(aabb=AABB, grid=GridSpec(n_levels=2, finest_res=16, log2_table_size=12, backend="torch"),
+                     mlp=GridMLPSpec(hidden=16))
     base.requires_grad_(False)
-    pert = PerturbationField(AABB, base_resolution=4, levels=2)
+    pert = PerturbationField(AABB, grid=PerturbationGrid(base_resolution=4, levels=2))
     o, d = _rays()
     kw = dict(near=0.1, far=3.0, aabb=AABB, n_samples=16)
     ref = render_rays(o, d, base, RenderSettings(**kw))

@@ -10,8 +10,8 @@ import torch
 
 from codesign.data.types import Frame, ViewDataset
 from codesign.fields.encoding import c2f_weights
-from codesign.fields.grid import GridField
-from codesign.fields.nerf_mlp import NerfMLP
+from codesign.fields.grid import GridField, GridMLPSpec, GridSpec
+from codesign.fields.nerf_mlp import NerfLayers, NerfMLP
 from codesign.geometry.align import pose_errors
 from codesign.geometry.camera import Intrinsics, invert_pose, pixel_rays
 from codesign.geometry.lie import se3_exp
@@ -157,8 +157,8 @@ def test_train_field_step_zero_is_unchanged_by_the_refiner():
     params = []
     for use in (False, True):
         torch.manual_seed(0)
-        field = GridField(aabb=AABB, n_levels=2, n_features=2, base_res=4, finest_res=8, hidden=8,
-                          log2_table_size=None, backend="torch")
+        field = GridField(aabb=AABB, grid=GridSpec(n_levels=2, n_features=2, base_res=4, finest_res=8,
+                                                   log2_table_size=None, backend="torch"), mlp=GridMLPSpec(hidden=8))
         ref = PoseRefiner(2, mode="camera", poses=c2w, pivot=torch.zeros(3))
         kw = dict(ray_transform=ref, extra_param_groups=[ref.param_group(1e-3)]) if use else {}
         train_field(field, ds, **train_settings(steps=1, batch_rays=64, n_samples=8, occupancy=False, progress=False, **kw))
@@ -229,7 +229,7 @@ def test_refine_object_pose_needs_the_image():
 
 
 def test_coarse_to_fine_ramp_on_the_field_encodings():
-    field = NerfMLP(aabb=AABB, width=16, n_layers=2, skips=())
+    field = NerfMLP(aabb=AABB, layers=NerfLayers(width=16, n_layers=2, skips=()))
     encs = find_encodings(field)
     assert len(encs) == 2  # positions (L=10) and directions (L=4)
     c2f = CoarseToFine(field)
@@ -375,7 +375,7 @@ def _snap(progress: float) -> StepSnapshot:
 
 def test_grid_coarse_to_fine_closes_the_fine_levels_then_restores_the_field():
     torch.manual_seed(0)
-    field = GridField(aabb=AABB, n_levels=4, n_features=2, base_res=4, finest_res=16, backend="torch")
+    field = GridField(aabb=AABB, grid=GridSpec(n_levels=4, n_features=2, base_res=4, finest_res=16, backend="torch"))
     with torch.no_grad():
         field.encoding.table.uniform_(-1.0, 1.0)
     u = torch.rand(50, 3)
@@ -392,7 +392,7 @@ def test_grid_coarse_to_fine_closes_the_fine_levels_then_restores_the_field():
     c2f.on_end(None)
     assert field.encoding(u).equal(full)  # hooks removed: exactly the unwindowed field
     with pytest.raises(ValueError, match="no GridEncoding"):
-        GridCoarseToFine(NerfMLP(aabb=AABB, width=8, n_layers=2, skips=()))
+        GridCoarseToFine(NerfMLP(aabb=AABB, layers=NerfLayers(width=8, n_layers=2, skips=())))
 
 
 def test_pose_warmup_keeps_the_poses_fixed_then_frees_them():
@@ -460,7 +460,7 @@ def test_refine_object_pose_config_option_and_cli_flag(monkeypatch, capsys):
     seen = {}
     monkeypatch.setattr(pipeline, "run_optimize", lambda scene, **kw: seen.update(kw) or "r.html")
     assert cli.main(["optimize", "s.toml", "--refine-object-pose"]) == 0
-    assert seen["overrides"]["optimize"] == {"refine_object_pose": True}
+    assert seen["overrides"].tables["optimize"] == {"refine_object_pose": True}
 
 
 def test_optimize_pipeline_refines_the_frames_object_poses_before_codesign(tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from codesign.data.types import ViewDataset
-from codesign.fields.grid import GridField
+from codesign.fields.grid import GridField, GridMLPSpec, GridSpec
 from codesign.geometry.camera import Intrinsics
 from codesign.optim.callbacks import StepSnapshot
 from codesign.pose import GridCoarseToFine, PoseRefiner
@@ -31,8 +31,8 @@ def _views(n: int = 3, res: int = 10) -> ViewDataset:
 
 def _field() -> GridField:
     torch.manual_seed(0)
-    return GridField(aabb=AABB, n_levels=3, n_features=2, base_res=4, finest_res=16, hidden=8,
-                     log2_table_size=None, backend="torch")
+    return GridField(aabb=AABB, grid=GridSpec(n_levels=3, n_features=2, base_res=4, finest_res=16, log2_table_size=None,
+                                              backend="torch"), mlp=GridMLPSpec(hidden=8))
 
 
 def test_blur_views_keeps_mass_and_background_and_zero_is_a_copy():

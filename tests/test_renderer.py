@@ -138,10 +138,11 @@ def test_ndc_forward_facing_plane():
 
 def _split_pair():
     """A tiny GridField (has feature/rgb, so render_rays takes the two-pass path) and its plain-callable view."""
-    from codesign.fields import GridField
+    from codesign.fields import GridField, GridMLPSpec, GridSpec
 
     torch.manual_seed(0)
-    f = GridField(aabb=AABB, n_levels=2, base_res=4, finest_res=8, hidden=16, backend="torch")
+    f = GridField(aabb=AABB, grid=GridSpec(n_levels=2, base_res=4, finest_res=8, backend="torch"),
+                  mlp=GridMLPSpec(hidden=16))
     with torch.no_grad():
         f.encoding.table.normal_(0.0, 1.0)
     return f, (lambda x, d: f(x, d))

@@ -21,7 +21,7 @@ from codesign.base_field import BaseModel, composite_over_background, load_base,
 from codesign.data.blender import write_transforms
 from codesign.data.types import ViewDataset
 from codesign.errors import InputError
-from codesign.fields import GridField, NerfMLP
+from codesign.fields import GridField, GridSpec, NerfLayers, NerfMLP
 from codesign.geometry.camera import Intrinsics, pixel_rays
 from codesign.render.contraction import (contract, contracted_bins, contraction_box, distortion_loss, sampler_coordinate,
                                          uncontract, world_length_scale)
@@ -138,9 +138,11 @@ def test_contracted_fields_have_density_beyond_the_box(kind):
     far = torch.tensor([[3.0, 0.0, 0.0], [0.0, -40.0, 2.0]])
     d = torch.nn.functional.normalize(torch.ones(2, 3), dim=-1)
     if kind == "grid":
-        plain, whole = (GridField(aabb=box, n_levels=4, finest_res=32, backend="torch", contraction=c) for c in (None, "linf"))
+        plain, whole = (GridField(aabb=box, grid=GridSpec(n_levels=4, finest_res=32, backend="torch"), contraction=c)
+                         for c in (None, "linf"))
     else:
-        plain, whole = (NerfMLP(aabb=box, width=16, n_layers=2, skips=(), contraction=c) for c in (None, "linf"))
+        plain, whole = (NerfMLP(aabb=box, layers=NerfLayers(width=16, n_layers=2, skips=()), contraction=c)
+                         for c in (None, "linf"))
     assert bool((plain(far, d)[0] == 0).all())
     s, rgb = whole(far, d)
     assert bool((s > 0).all()) and bool(torch.isfinite(rgb).all())
@@ -267,7 +269,7 @@ def test_object_path_renders_unchanged_without_contraction():
     """The object-only path: a field without contraction, rendered without a contraction box, is the same
     computation as before the option existed (stratified bins clipped to the box; no extra keys)."""
     box = torch.tensor([[-0.5] * 3, [0.5] * 3])
-    f = GridField(aabb=box, n_levels=4, finest_res=32, backend="torch")
+    f = GridField(aabb=box, grid=GridSpec(n_levels=4, finest_res=32, backend="torch"))
     o = torch.tensor([[0.0, 0.0, 2.0]]).expand(4, 3).contiguous()
     d = torch.nn.functional.normalize(torch.tensor([[0.0, 0.0, -1.0], [0.1, 0.0, -1.0], [0.0, 0.2, -1.0],
                                                     [0.9, 0.0, -1.0]]), dim=-1)

@@ -159,7 +159,7 @@ def test_loss_is_least_when_the_ray_ends_at_the_keypoint():
 def test_whole_scene_training_ends_the_keypoints_rays_at_their_points(tmp_path):
     """Random photos (no consistent geometry to find): with the keypoint loss the rays through the keypoints
     end near their points; without it they do not."""
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridSpec
     from codesign.optim.train import (LossSettings, OccupancySettings, RaySettings, TrainOutput, TrainSchedule,
                                       train_field)
     from codesign.render.contraction import contraction_box
@@ -172,7 +172,8 @@ def test_whole_scene_training_ends_the_keypoints_rays_at_their_points(tmp_path):
     errors = {}
     for weight in (0.0, 0.1):
         torch.manual_seed(0)
-        field = GridField(aabb=box, n_levels=4, finest_res=64, log2_table_size=14, backend="torch", contraction="linf")
+        field = GridField(aabb=box, grid=GridSpec(n_levels=4, finest_res=64, log2_table_size=14, backend="torch"),
+                          contraction="linf")
         res = train_field(field, ds, TrainSchedule(steps=60, seed=0), sampling=RaySettings(batch_rays=128, n_samples=32),
                           occupancy=OccupancySettings(enabled=False), losses=LossSettings(sfm_depth_weight=weight),
                           output=TrainOutput(progress=False))

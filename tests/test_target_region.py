@@ -118,7 +118,7 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
     from codesign.fields.perturbation import PerturbationField
     from codesign.objectives import task_loss
     from codesign.optim.constraints import Budget
-    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender
+    from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender
     from tests._fields_standin import AABB, Ball, make_frame
 
     class _Seg:
@@ -145,7 +145,8 @@ def test_the_change_is_budgeted_over_the_whole_object_not_only_the_target():
     half = frame.mask.clone()
     half[:, :24] = 0  # the target: the object's right half
     frame = replace(frame, target=half)
-    obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=[frame], estimator=_Seg(),
+    obj = CodesignObjective(perturbation=PerturbationField(AABB), base=Ball(), frames=ObjectiveFrames([frame]),
+                            estimator=_Seg(),
                             task_loss=lambda out, t: task_loss("bce", out, t), budget=Budget(rec=_Record()),
                             render=ObjectiveRender(AABB, {"n_samples": 16}), eot=EOTSettings(batch_frames=1))
     assert float(obj.variants[0].target.sum()) == float(half.sum())

@@ -233,11 +233,12 @@ def test_atomic_writes_and_checkpoints(tmp_path):
 
 
 def test_grid_field_two_pass_training_and_the_occupancy_grid_carves_empty_space(data):
-    from codesign.fields import GridField
+    from codesign.fields import GridField, GridMLPSpec, GridSpec
 
     train, held = data
     torch.manual_seed(0)
-    field = GridField(aabb=train.aabb, n_levels=4, base_res=4, finest_res=32, hidden=32, log2_table_size=None)
+    field = GridField(aabb=train.aabb, grid=GridSpec(n_levels=4, base_res=4, finest_res=32, log2_table_size=None),
+                      mlp=GridMLPSpec(hidden=32))
     res = train_field(field, train, TrainSchedule(steps=150), sampling=RaySettings(batch_rays=512, n_samples=32),
                       occupancy=OccupancySettings(warmup=16, every=8, decay=0.6, resolution=16),
                       output=TrainOutput(progress=False))
@@ -307,7 +308,7 @@ def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(
     import time
 
     from codesign import extensions as _ext
-    from codesign.fields.grid import GridField
+    from codesign.fields.grid import GridField, GridMLPSpec, GridSpec
 
     calls: dict[str, int] = {}
 
@@ -324,7 +325,8 @@ def test_a_kernel_build_on_first_use_does_not_count_against_the_training_budget(
     monkeypatch.setattr(_ext, "load_grid_ext", slow_build("grid"))
     monkeypatch.setattr(_ext, "load_render_ext", slow_build("render"))
     train, _ = data
-    field = GridField(aabb=train.aabb, n_levels=2, base_res=4, finest_res=16, hidden=16, log2_table_size=None)
+    field = GridField(aabb=train.aabb, grid=GridSpec(n_levels=2, base_res=4, finest_res=16, log2_table_size=None),
+                      mlp=GridMLPSpec(hidden=16))
     t0 = time.perf_counter()
     res = train_field(field, train, **train_settings(max_seconds=1.0, **SMALL))
     wall = time.perf_counter() - t0

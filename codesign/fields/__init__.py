@@ -1,8 +1,8 @@
 """Fields: nn.Modules ``(x (N,3) metres, d (N,3) unit) -> (sigma (N,) >= 0, rgb (N,3) in [0,1])``.
 
-``GridField`` is the fast default; ``NerfMLP`` is the original NeRF MLP (with optional IPE and
-coarse-to-fine PE). Every field also has ``density(x)``, ``feature(x) -> (sigma, feature)``,
-``rgb(x, d, feature)`` and an ``aabb`` (2, 3) buffer.
+``GridField`` is the fast default (its settings: ``GridSpec``, ``GridMLPSpec``); ``NerfMLP`` is the original NeRF
+MLP (with optional IPE and coarse-to-fine PE; its settings: ``NerfLayers``, ``NerfEncoding``). Every field also
+has ``density(x)``, ``feature(x) -> (sigma, feature)``, ``rgb(x, d, feature)`` and an ``aabb`` (2, 3) buffer.
 """
 
 from codesign.fields.activation import density_activation, trunc_exp
@@ -14,13 +14,17 @@ from codesign.fields.encoding import (
     conical_frustum_gaussian,
     pixel_radius,
 )
-from codesign.fields.grid import GridEncoding, GridField, finest_grid_resolution
-from codesign.fields.nerf_mlp import NerfMLP
+from codesign.fields.grid import GridEncoding, GridField, GridMLPSpec, GridSpec, finest_grid_resolution
+from codesign.fields.nerf_mlp import NerfEncoding, NerfLayers, NerfMLP
 
 __all__ = [
     "GridEncoding",
     "GridField",
+    "GridMLPSpec",
+    "GridSpec",
     "IntegratedPositionalEncoding",
+    "NerfEncoding",
+    "NerfLayers",
     "NerfMLP",
     "PositionalEncoding",
     "SphericalHarmonics",

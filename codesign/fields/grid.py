@@ -34,8 +34,10 @@ Field heads: density MLP ``enc -> hidden -> (1 + geo_feat_dim)`` whose first out
 ``[geo_feat, SH(d)] -> hidden -> hidden -> 3`` (sigmoid) with degree-4 real spherical harmonics of the view
 direction. Density is 0 outside the AABB.
 
+The grid's layout is a :class:`GridSpec`, the tiny MLPs' a :class:`GridMLPSpec` (frozen settings, validated when made).
+
 Example:
-    >>> f = GridField(aabb=[[-0.1] * 3, [0.1] * 3], n_levels=4, finest_res=32, backend="torch")
+    >>> f = GridField(aabb=[[-0.1] * 3, [0.1] * 3], grid=GridSpec(n_levels=4, finest_res=32, backend="torch"))
     >>> sigma, rgb = f(torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3))
     >>> sigma.shape, rgb.shape
     (torch.Size([5]), torch.Size([5, 3]))
@@ -44,6 +46,7 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 from typing import Literal, assert_never
 
 import torch
@@ -55,9 +58,11 @@ from codesign.fields.encoding import SphericalHarmonics, check_aabb
 from codesign.fields.kernels import KERNELS, PRECISIONS, MlpKernel, MlpPrecision, colour_head, mlp_head
 from codesign.render.contraction import CONTRACTIONS, Contraction, contract
 
-__all__ = ["GridEncoding", "GridField", "HASH_PRIMES", "finest_grid_resolution", "grid_lookup_torch"]
+__all__ = ["GridEncoding", "GridField", "GridMLPSpec", "GridSpec", "HASH_PRIMES", "finest_grid_resolution",
+           "grid_lookup_torch"]
 
 Backend = Literal["auto", "cpp", "torch"]
+BACKENDS: tuple[Backend, ...] = ("auto", "cpp", "torch")
 
 # instant-ngp's spatial hash of a vertex (i, j, k): (i * P0) ^ (j * P1) ^ (k * P2), modulo the level's table size.
 HASH_PRIMES = (1, 2654435761, 805459861)
@@ -271,14 +276,73 @@ class GridEncoding(nn.Module):
         return grid_lookup_torch(u, *args)
 
 
+@dataclass(frozen=True)
+class GridSpec:
+    """The multi-resolution grid of a :class:`GridField`: the keywords of its :class:`GridEncoding` (the defaults
+    are the fast field's: dense 8 levels x 2 features, 16..128 cells per axis)."""
+
+    n_levels: int = 8
+    """Number of resolutions L."""
+    n_features: int = 2
+    """Features per vertex per level F."""
+    base_res: int = 16
+    """Coarsest resolution (cells per axis)."""
+    finest_res: int = 128
+    """Finest resolution (see :func:`finest_grid_resolution`)."""
+    log2_table_size: int | None = 22
+    """Levels with more than ``2^log2_table_size`` vertices are hashed; ``None``: all dense."""
+    backend: Backend = "auto"
+    """The lookup's implementation: ``"auto"``, ``"cpp"`` or ``"torch"`` (module doc)."""
+
+    def __post_init__(self) -> None:
+        if self.n_levels < 1 or self.n_features < 1 or self.base_res < 1 or self.finest_res < self.base_res:
+            raise ValueError(
+                f"GridEncoding: need n_levels, n_features, base_res >= 1 and finest_res >= base_res, got "
+                f"{self.n_levels}, {self.n_features}, {self.base_res}, {self.finest_res}"
+            )
+        if self.log2_table_size is not None and self.log2_table_size < 0:
+            raise ValueError(f"GridSpec: log2_table_size must be >= 0 or None, got {self.log2_table_size}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"GridSpec: backend must be one of {BACKENDS}, got {self.backend!r}")
+
+
+@dataclass(frozen=True)
+class GridMLPSpec:
+    """The tiny density and colour MLPs of a :class:`GridField`."""
+
+    hidden: int = 64
+    """Width of the tiny MLPs."""
+    geo_feat_dim: int = 15
+    """Geometry feature passed from the density MLP to the colour MLP."""
+    mlp_precision: MlpPrecision = "float32"
+    """``"float32"`` or ``"bfloat16"`` (the MLPs' GEMMs only, as instant-ngp runs its MLPs in half precision; the
+    grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16 matmuls on CPUs that have them.
+    The field's ``mlp_precision`` attribute starts here (training may change it)."""
+    mlp_kernel: MlpKernel = "eager"
+    """``"eager"``, ``"compiled"`` (``torch.compile`` of each MLP head while training) or ``"fused"`` (the C++
+    kernel of ``csrc/mlp.cpp``, float32 on CPU; elsewhere eager); see :mod:`codesign.fields.kernels`, whose
+    :func:`~codesign.fields.kernels.choose_mlp_kernel` picks kernel and precision by measurement on the machine.
+    The field's ``mlp_kernel`` attribute starts here (training may change it)."""
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1 or self.geo_feat_dim < 0:
+            raise ValueError(
+                f"GridField: need hidden >= 1 and geo_feat_dim >= 0, got {self.hidden}, {self.geo_feat_dim}")
+        if self.mlp_precision not in PRECISIONS:
+            raise ValueError(f"GridField: mlp_precision must be one of {PRECISIONS}, got {self.mlp_precision!r}")
+        if self.mlp_kernel not in KERNELS:
+            raise ValueError(f"GridField: mlp_kernel must be one of {KERNELS}, got {self.mlp_kernel!r}")
+        if self.mlp_kernel == "fused" and self.mlp_precision != "float32":
+            raise ValueError("GridField: the fused MLP kernel runs float32 only: set mlp_precision='float32'")
+
+
 class GridField(nn.Module):
     """Fast field ``(x, d) -> (sigma, rgb)``: :class:`GridEncoding` + tiny density and colour MLPs.
 
     Args:
         aabb: (2, 3) object box [min, max] in metres.
-        n_levels, n_features, base_res, finest_res, log2_table_size, backend: see :class:`GridEncoding`.
-        hidden: width of the tiny MLPs (64).
-        geo_feat_dim: geometry feature passed from the density MLP to the colour MLP (15).
+        grid: the multi-resolution grid (:class:`GridSpec`, the keywords of :class:`GridEncoding`).
+        mlp: the tiny MLPs (:class:`GridMLPSpec`: width 64, geometry feature 15, eager float32).
         sh_degree: view-direction encoding, real SH with ``sh_degree**2`` coefficients (4 -> 16).
         density_act: ``"trunc_exp"`` (default) or ``"softplus"``.
         density_levels: how many of the coarsest levels feed the density MLP (``None``: all). The finer levels
@@ -287,17 +351,10 @@ class GridField(nn.Module):
             on the wrong side of the boundary costs a whole background-vs-object error) and fine density levels
             fit training silhouettes with sub-pixel wiggles that do not generalise: on the default scene (1300
             steps) 4 of 8 levels raised held-out object PSNR from 25.9 to 26.5 dB.
-        mlp_precision: ``"float32"`` or ``"bfloat16"`` (the MLPs' GEMMs only, as instant-ngp runs its MLPs
-            in half precision; the grid, the activations and the outputs stay float32). Uses AMX/AVX512-BF16
-            matmuls on CPUs that have them.
-        mlp_kernel: ``"eager"``, ``"compiled"`` (``torch.compile`` of each MLP head while training) or
-            ``"fused"`` (the C++ kernel of ``csrc/mlp.cpp``, float32 on CPU; elsewhere eager); see
-            :mod:`codesign.fields.kernels`, whose :func:`~codesign.fields.kernels.choose_mlp_kernel` picks
-            kernel and precision by measurement on the machine).
         contraction: ``None`` (the object's field: the grid tiles ``aabb``, density 0 outside it) or ``"linf"``:
             a whole, unbounded scene (:mod:`codesign.render.contraction`): points are contracted by ``aabb``
             first and the grid tiles the contracted cube ``[-2, 2]^3`` (the box is its middle half per axis, so
-            ``finest_res`` counts cells over twice the box); the density is defined everywhere, still per box
+            ``grid.finest_res`` counts cells over twice the box); the density is defined everywhere, still per box
             length (``aabb``'s longest side).
     """
 
@@ -305,18 +362,10 @@ class GridField(nn.Module):
         self,
         *,
         aabb: Tensor | list | tuple,
-        n_levels: int = 8,
-        n_features: int = 2,
-        base_res: int = 16,
-        finest_res: int = 128,
-        log2_table_size: int | None = 22,
-        hidden: int = 64,
-        geo_feat_dim: int = 15,
+        grid: GridSpec = GridSpec(),
+        mlp: GridMLPSpec = GridMLPSpec(),
         sh_degree: int = 4,
         density_act: DensityActivation = "trunc_exp",
-        backend: Backend = "auto",
-        mlp_precision: MlpPrecision = "float32",
-        mlp_kernel: MlpKernel = "eager",
         density_levels: int | None = None,
         contraction: Contraction | None = None,
     ) -> None:
@@ -325,37 +374,35 @@ class GridField(nn.Module):
         if contraction is not None and contraction not in CONTRACTIONS:
             raise ValueError(f"GridField: contraction must be None or one of {CONTRACTIONS}, got {contraction!r}")
         self.contraction: Contraction | None = contraction
+        if not isinstance(grid, GridSpec) or not isinstance(mlp, GridMLPSpec):
+            raise TypeError(f"GridField: grid must be a GridSpec and mlp a GridMLPSpec, got {type(grid).__name__}, "
+                            f"{type(mlp).__name__}")
+        n_levels = grid.n_levels
         if density_levels is not None and not 1 <= int(density_levels) <= n_levels:
             raise ValueError(f"GridField: density_levels must be in 1..n_levels={n_levels} (or None), got {density_levels}")
         # Densities are per box length, not per metre: σ = act(h) / E with E the box's longest side. With metre
         # units an 8 cm object starts almost transparent (optical depth ~0.1 at σ ~ 1) and geometry gradients
         # are tiny; per box length the initial optical depth is ~1 whatever the object's size.
         self.register_buffer("density_scale", 1.0 / (self.aabb[1] - self.aabb[0]).max())
-        if mlp_precision not in PRECISIONS:
-            raise ValueError(f"GridField: mlp_precision must be one of {PRECISIONS}, got {mlp_precision!r}")
-        if mlp_kernel not in KERNELS:
-            raise ValueError(f"GridField: mlp_kernel must be one of {KERNELS}, got {mlp_kernel!r}")
-        if mlp_kernel == "fused" and mlp_precision != "float32":
-            raise ValueError("GridField: the fused MLP kernel runs float32 only: set mlp_precision='float32'")
-        self.mlp_precision: str = mlp_precision
-        self.mlp_kernel: str = mlp_kernel
+        self.mlp_precision: str = mlp.mlp_precision
+        self.mlp_kernel: str = mlp.mlp_kernel
         self.density_levels = n_levels if density_levels is None else int(density_levels)
-        grid = dict(n_levels=n_levels, n_features=n_features, base_res=base_res, finest_res=finest_res,
-                    log2_table_size=log2_table_size, backend=backend)
         k = self.density_levels
         rng = torch.get_rng_state()
-        self.encoding = GridEncoding(**grid, levels=(0, k))  # the levels the density (and colour) sees
-        self.encoding_fine = GridEncoding(**grid, levels=(k, n_levels)) if k < n_levels else None  # colour only
+        self.encoding = GridEncoding(**asdict(grid), levels=(0, k))  # the levels the density (and colour) sees
+        self.encoding_fine = GridEncoding(**asdict(grid), levels=(k, n_levels)) if k < n_levels else None  # colour only
         if self.encoding_fine is not None:  # one draw over all levels: the same start as a single table
             torch.set_rng_state(rng)
             with torch.no_grad():
                 rows = self.encoding.table.shape[0]
-                full = torch.empty(rows + self.encoding_fine.table.shape[0], n_features).uniform_(-INIT_SCALE, INIT_SCALE)
+                full = torch.empty(rows + self.encoding_fine.table.shape[0], grid.n_features)
+                full.uniform_(-INIT_SCALE, INIT_SCALE)
                 self.encoding.table.copy_(full[:rows])
                 self.encoding_fine.table.copy_(full[rows:])
             self._register_load_state_dict_pre_hook(self._split_single_table)
         self.sh = SphericalHarmonics(sh_degree)
         self.density_act: DensityActivation = density_act
+        hidden, geo_feat_dim = mlp.hidden, mlp.geo_feat_dim
         self.geo_feat_dim = geo_feat_dim
         fine_dim = 0 if self.encoding_fine is None else self.encoding_fine.out_dim  # passed to colour only
         self.density_net = nn.Sequential(

@@ -6,7 +6,8 @@ directly as summed Δ grids that start at zero (``decoder="linear"``). Either wa
 initialisation and the colour Δ does not depend on the view direction, so it can be baked into a UV texture.
 Coarse-to-fine: :meth:`PerturbationField.set_progress` opens finer levels with BARF's cosine window.
 Outside ``region`` (a box (2, 3) or a callable ``x -> (N,)`` weight in [0, 1]) and outside the AABB, Δ is
-forced to zero.
+forced to zero. The grid and its decoder are a :class:`PerturbationGrid`, the coarse-to-fine schedule a
+:class:`PerturbationSchedule` (frozen settings, validated when made).
 
 ``PerturbedField(base, perturbation)`` has the base field's contract ``(x, d) -> (σ, rgb)``:
 
@@ -29,6 +30,7 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable, Literal
 
 import torch
@@ -39,6 +41,8 @@ from typing_extensions import assert_never
 
 __all__ = [
     "PerturbationField",
+    "PerturbationGrid",
+    "PerturbationSchedule",
     "PerturbedField",
     "apply_delta",
     "apply_density_delta",
@@ -100,6 +104,49 @@ def region_weight(region: Region, x: Float[Tensor, "N 3"]) -> Float[Tensor, "N"]
     return ((x >= box[0]) & (x <= box[1])).all(dim=-1).to(x.dtype)
 
 
+@dataclass(frozen=True)
+class PerturbationGrid:
+    """The multi-resolution dense grid of a :class:`PerturbationField` and how it is decoded."""
+
+    base_resolution: int = 8
+    """Vertices per axis of the coarsest level (>= 2)."""
+    levels: int = 3
+    """Number of levels (>= 1); level k has ``base_resolution · growth^k`` vertices per axis."""
+    growth: float = 2.0
+    """Resolution factor between levels."""
+    features: int = 4
+    """Channels per level (``decoder="mlp"``; ``"linear"`` uses the output channels)."""
+    hidden: int = 32
+    """Width of the MLP's hidden layer (``decoder="mlp"``)."""
+    decoder: Decoder = "mlp"
+    """``"mlp"`` (feature grids + MLP, last layer zero) or ``"linear"`` (summed Δ grids, all zero)."""
+    init_scale: float = 0.1
+    """Half-width of the uniform init of feature grids (``"mlp"`` only)."""
+
+    def __post_init__(self) -> None:
+        if self.levels < 1 or self.base_resolution < 2:
+            raise ValueError(f"need levels >= 1 and base_resolution >= 2, got {self.levels}, {self.base_resolution}")
+        if self.decoder not in ("mlp", "linear"):
+            raise ValueError(f"decoder must be 'mlp' or 'linear', got {self.decoder!r}")
+        if self.growth <= 0 or self.features < 1 or self.hidden < 1:
+            raise ValueError(f"need growth > 0, features >= 1 and hidden >= 1, got {self.growth}, {self.features}, "
+                             f"{self.hidden}")
+
+
+@dataclass(frozen=True)
+class PerturbationSchedule:
+    """The coarse-to-fine schedule of a :class:`PerturbationField` (off by default: every level open)."""
+
+    coarse_to_fine: bool = False
+    """If True, levels above 0 start closed; :meth:`PerturbationField.set_progress` opens them."""
+    c2f_end: float = 0.5
+    """Run progress (0, 1] at which the coarse-to-fine window has opened every level."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.c2f_end <= 1.0:
+            raise ValueError(f"c2f_end must be in (0, 1], got {self.c2f_end}")
+
+
 class PerturbationField(nn.Module):
     """Zero-initialised view-independent Δ field on a multi-resolution dense grid.
 
@@ -107,15 +154,9 @@ class PerturbationField(nn.Module):
         aabb: (2, 3) box of the object; the grids span it, Δ is zero outside.
         mode: which outputs may change: ``"colour"`` (Δrgb), ``"density"`` (Δσ) or ``"both"``.
         region: optional box (2, 3) or callable ``x (N, 3) -> (N,)`` weight; Δ is multiplied by it (0 outside).
-        base_resolution: vertices per axis of the coarsest level.
-        levels: number of levels; level k has ``base_resolution · growth^k`` vertices per axis.
-        growth: resolution factor between levels.
-        features: channels per level (``decoder="mlp"``; ``"linear"`` uses the output channels).
-        hidden: width of the MLP's hidden layer.
-        decoder: ``"mlp"`` (feature grids + MLP, last layer zero) or ``"linear"`` (summed Δ grids, all zero).
-        coarse_to_fine: if True, levels above 0 start closed; :meth:`set_progress` opens them.
-        c2f_end: run progress (0, 1] at which the coarse-to-fine window has opened every level.
-        init_scale: half-width of the uniform init of feature grids (``"mlp"`` only).
+        grid: the grids and their decoder (:class:`PerturbationGrid`: 3 levels from 8 vertices per axis, doubling,
+            4 features each, decoded by a 32-wide MLP).
+        schedule: the coarse-to-fine window (:class:`PerturbationSchedule`: off).
         seed: seed for the feature-grid init (deterministic fields for a config seed).
         max_change: optional L-inf bound on the effective sRGB change per sample (and so per pixel), enforced
             by :func:`squash_linf` on Δrgb (a smooth reparametrisation, no projection step needed).
@@ -127,24 +168,18 @@ class PerturbationField(nn.Module):
         *,
         mode: Mode = "colour",
         region: Region = None,
-        base_resolution: int = 8,
-        levels: int = 3,
-        growth: float = 2.0,
-        features: int = 4,
-        hidden: int = 32,
-        decoder: Decoder = "mlp",
-        coarse_to_fine: bool = False,
-        init_scale: float = 0.1,
+        grid: PerturbationGrid = PerturbationGrid(),
+        schedule: PerturbationSchedule = PerturbationSchedule(),
         seed: int = 0,
         max_change: float | None = None,
-        c2f_end: float = 0.5,
     ) -> None:
         super().__init__()
         aabb = torch.as_tensor(aabb, dtype=torch.float32)
         if aabb.shape != (2, 3) or not bool((aabb[1] > aabb[0]).all()):
             raise ValueError(f"aabb must be (2, 3) [min, max] with max > min, got {aabb.tolist()}")
-        if levels < 1 or base_resolution < 2:
-            raise ValueError(f"need levels >= 1 and base_resolution >= 2, got {levels}, {base_resolution}")
+        if not isinstance(grid, PerturbationGrid) or not isinstance(schedule, PerturbationSchedule):
+            raise TypeError(f"grid must be a PerturbationGrid and schedule a PerturbationSchedule, got "
+                            f"{type(grid).__name__}, {type(schedule).__name__}")
         if mode not in ("colour", "density", "both"):
             raise ValueError(f"mode must be 'colour', 'density' or 'both', got {mode!r}")
         self.register_buffer("aabb", aabb)
@@ -153,9 +188,10 @@ class PerturbationField(nn.Module):
         if max_change is not None:
             squash_linf(torch.zeros(1, 3), max_change)  # validates the bound
         self.max_change = max_change
+        decoder, levels, features, init_scale = grid.decoder, grid.levels, grid.features, grid.init_scale
         self.decoder: Decoder = decoder
         self.levels = levels
-        self.resolutions = [int(round(base_resolution * growth**k)) for k in range(levels)]
+        self.resolutions = [int(round(grid.base_resolution * grid.growth**k)) for k in range(levels)]
         n_out = 4  # Δσ, Δr, Δg, Δb
         gen = torch.Generator().manual_seed(seed)
         grids = []
@@ -164,7 +200,8 @@ class PerturbationField(nn.Module):
                 for r in self.resolutions:
                     g = (torch.rand(1, features, r, r, r, generator=gen) * 2.0 - 1.0) * init_scale
                     grids.append(nn.Parameter(g))
-                self.mlp = nn.Sequential(nn.Linear(3 + features * levels, hidden), nn.ReLU(), nn.Linear(hidden, n_out))
+                self.mlp = nn.Sequential(nn.Linear(3 + features * levels, grid.hidden), nn.ReLU(),
+                                         nn.Linear(grid.hidden, n_out))
                 # Hidden layer: PyTorch's default U(±1/sqrt(fan_in)), drawn from the seeded generator.
                 first = self.mlp[0]
                 bound = 1.0 / math.sqrt(first.in_features)
@@ -180,12 +217,10 @@ class PerturbationField(nn.Module):
             case _:
                 assert_never(decoder)
         self.grids = nn.ParameterList(grids)
-        if not 0.0 < c2f_end <= 1.0:
-            raise ValueError(f"c2f_end must be in (0, 1], got {c2f_end}")
-        self.c2f_end = float(c2f_end)
+        self.c2f_end = float(schedule.c2f_end)
         self.register_buffer("window", torch.ones(levels))
-        self.coarse_to_fine = bool(coarse_to_fine)
-        if coarse_to_fine:
+        self.coarse_to_fine = bool(schedule.coarse_to_fine)
+        if self.coarse_to_fine:
             self.set_progress(0.0)
 
     def set_progress(self, progress: float) -> None:
@@ -193,8 +228,9 @@ class PerturbationField(nn.Module):
 
         With ``alpha = (levels - 1) · min(progress / c2f_end, 1)`` level k has weight
         ``(1 - cos(π·clip(alpha - k + 1, 0, 1))) / 2`` (BARF's window, one level per unit of alpha): at 0 only
-        level 0 is open, from ``progress = c2f_end`` on every level is. A field built with
-        ``coarse_to_fine=False`` ignores this call (all levels stay open), so schedule callbacks may always call it.
+        level 0 is open, from ``progress = c2f_end`` on every level is. A field built without coarse-to-fine
+        (:class:`PerturbationSchedule`'s default) ignores this call (all levels stay open), so schedule callbacks
+        may always call it.
         """
         if not self.coarse_to_fine:
             return

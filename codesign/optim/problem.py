@@ -36,8 +36,8 @@ from codesign.optim.eot import LightJitter, Photometric, check_finite_image, pho
 from codesign.render.cache import FrameCache
 from codesign.render.composite import FrameRender, PixelBox, render_frame
 
-__all__ = ["CodesignObjective", "ObjectiveRender", "EOTSettings", "PhotometricJitter", "Predictor", "jitter_pose",
-           "crop_to_masks"]
+__all__ = ["CodesignObjective", "ObjectiveFrames", "ObjectiveRender", "EOTSettings", "PhotometricJitter", "Predictor",
+           "jitter_pose", "crop_to_masks"]
 
 _WEIGHT_EPS = 1e-3  # cache: drop samples of lower weight (max colour error 0.3/255, 10x faster; bench_codesign.py)
 _MIN_BOX_PX = 4.0  # detection: frames whose target box is smaller are skipped
@@ -147,6 +147,23 @@ class PhotometricJitter:
 
 
 @dataclass(frozen=True)
+class ObjectiveFrames:
+    """The frames :class:`CodesignObjective` optimises on, checked against the held-out ones when made."""
+
+    train: Sequence[Frame]
+    """The optimisation frames (at least one; never a held-out one)."""
+    heldout: Sequence[Frame] = ()
+    """The held-out frames, only to refuse them if they appear among ``train`` (by identity or by name)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "train", tuple(self.train))
+        object.__setattr__(self, "heldout", tuple(self.heldout))
+        if not self.train:
+            raise ValueError("co-design needs at least one optimisation frame")
+        check_no_heldout(self.train, self.heldout)
+
+
+@dataclass(frozen=True)
 class ObjectiveRender:
     """How :class:`CodesignObjective` renders a step's composites and which part of them the estimator reads."""
 
@@ -208,14 +225,13 @@ class CodesignObjective:
     Args:
         perturbation: the :class:`~codesign.fields.perturbation.PerturbationField` being optimised.
         base: the frozen base field callable.
-        frames: optimisation frames (never held-out ones).
+        frames: the optimisation frames, checked against the held-out ones (:class:`ObjectiveFrames`).
         estimator: frozen estimator: images (B, 3, H, W) → its :class:`~codesign.adapters.preprocessing.TaskOutput`
             through ``estimator.predict`` (a plain callable returning (B, H, W) probabilities works too).
         task_loss: ``(output, target (B, H, W)) -> scalar``: ``output`` is what the estimator gives (the
             TaskOutput, whose log-probabilities keep a gradient where the model is confidently wrong).
         budget: :class:`~codesign.optim.constraints.Budget` of named terms.
         render, eot: see :class:`ObjectiveRender`, :class:`EOTSettings`.
-        heldout: the held-out frames, only to refuse them if they appear among ``frames``.
     """
 
     def __init__(
@@ -223,17 +239,15 @@ class CodesignObjective:
         *,
         perturbation: nn.Module,
         base: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
-        frames: Sequence[Frame],
+        frames: ObjectiveFrames,
         estimator: Predictor | Callable[[Tensor], Tensor],
         task_loss: Callable[[Tensor, Tensor], Tensor],
         budget: Budget,
         render: ObjectiveRender,
         eot: EOTSettings = EOTSettings(),
-        heldout: Sequence[Frame] = (),
     ) -> None:
-        if not frames:
-            raise ValueError("co-design needs at least one optimisation frame")
-        check_no_heldout(frames, heldout)
+        if not isinstance(frames, ObjectiveFrames):
+            raise TypeError(f"CodesignObjective: frames must be an ObjectiveFrames, got {type(frames).__name__}")
         use_cache = render.use_cache and getattr(perturbation, "mode", "colour") == "colour"  # else it goes stale
         self.perturbation, self.base, self.estimator = perturbation, base, estimator
         self.task_loss, self.budget, self.render, self.eot, self.use_cache = task_loss, budget, render, eot, use_cache
@@ -249,7 +263,7 @@ class CodesignObjective:
         gen = torch.Generator().manual_seed(eot.seed)
         n_var = max(1, eot.jitter_variants) if use_cache and any(j > 0 for j in self.pose_jitter) else 1
         self.variants: list[_Variant] = []
-        for frame in frames:
+        for frame in frames.train:
             for v in range(n_var):
                 f = frame if v == 0 else replace(frame, obj2cam=jitter_pose(frame.obj2cam, *self.pose_jitter, gen),
                                                  name=f"{frame.name}~{v}")

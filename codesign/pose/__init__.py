@@ -7,7 +7,7 @@ Typical joint refinement of noisy training cameras (the recipe of ``benchmarks/b
 
     centre = 0.5 * (ds.aabb[0] + ds.aabb[1])
     refiner = PoseRefiner(len(ds), mode="camera", poses=ds.c2w, pivot=centre, translation_scale=distance)
-    field = GridField(aabb=ds.aabb, n_levels=6, base_res=8, finest_res=64, log2_table_size=None)
+    field = GridField(aabb=ds.aabb, grid=GridSpec(n_levels=6, base_res=8, finest_res=64, log2_table_size=None))
     result = train_field(field, ds, TrainSchedule(steps=800, lr=1e-2), occupancy=OccupancySettings(enabled=False),
                          losses=LossSettings(mask_loss_weight=1.0), hooks=TrainHooks(
                              ray_transform=refiner, extra_param_groups=[refiner.param_group(1e-3, lr_decay=0.1)],

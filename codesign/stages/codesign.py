@@ -31,7 +31,8 @@ from codesign.errors import InputError
 from codesign.io import load_checkpoint, save_checkpoint
 from codesign.optim.eot import LightJitter
 from codesign.optim.loop import LoopSchedule, codesign_loop
-from codesign.optim.problem import CodesignObjective, EOTSettings, ObjectiveRender, PhotometricJitter
+from codesign.optim.problem import (CodesignObjective, EOTSettings, ObjectiveFrames, ObjectiveRender,
+                                   PhotometricJitter)
 from codesign.progress import say
 from codesign.runfolder import RunFolder, write_json
 from codesign.scene import Scene, target_region
@@ -68,10 +69,10 @@ def task_loss(kind: str, task: str, fp_weight: float = 1.0, balance_parts: bool 
 
 def make_perturbation(scene: Scene, aabb: Tensor) -> nn.Module:
     """A fresh (zero) perturbation field of the scene's ``[optimize]`` mode, over ``aabb``."""
-    from codesign.fields.perturbation import PerturbationField
+    from codesign.fields.perturbation import PerturbationField, PerturbationSchedule
 
     o = scene.cfg.optimize
-    kw = {"mode": o.mode, "coarse_to_fine": o.coarse_to_fine}
+    kw = {"mode": o.mode, "schedule": PerturbationSchedule(coarse_to_fine=o.coarse_to_fine)}
     if o.linf > 0:
         kw["max_change"] = o.linf
     return PerturbationField(aabb, **kw)
@@ -183,8 +184,10 @@ def optimise_perturbation(
     if start < total:
         render, eot = _objective_settings(scene, base, aabb)
         objective = CodesignObjective(
-            perturbation=pert, base=base.field, frames=frames, estimator=estimator, task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts, o.part_softmax),
-            budget=make_budget(scene), render=render, eot=eot, heldout=heldout)
+            perturbation=pert, base=base.field, frames=ObjectiveFrames(frames, heldout=heldout), estimator=estimator,
+            task_loss=task_loss(o.loss, getattr(estimator, "task", "segmentation"), o.fp_weight, o.balance_parts,
+                                o.part_softmax),
+            budget=make_budget(scene), render=render, eot=eot)
         n_variants = len(objective.variants)
     t_prep = time.perf_counter() - t0
     holder: dict = {"history": history}
