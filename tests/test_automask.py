@@ -137,3 +137,43 @@ def test_auto_masks_without_object_points_keep_the_first_masks():
     for k in range(4):
         uv, z = project_opencv(K, NODIST, w2c[k], surface)
         assert np.array_equal(first[k], grabcut_mask(imgs[k], uv[z > 0]))
+
+
+def _antialiased_disc_photo(r: float, seed: int = 0, ss: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A red disc of radius ``r`` px on grey noise, each pixel the mean of ``ss`` x ``ss`` samples (a camera's
+    edge pixels mix object and background), and its exact mask (pixel centres inside the disc)."""
+    rng = np.random.default_rng(seed)
+    n = RES * ss
+    v, u = (np.mgrid[:n, :n] + 0.5) / ss
+    inside = (u - RES / 2) ** 2 + (v - RES / 2) ** 2 < r**2
+    fg = np.array([200.0, 45.0, 40.0]) + rng.normal(0, 8, (RES, RES, 3)).repeat(ss, 0).repeat(ss, 1)
+    bg = np.array([110.0, 110.0, 105.0]) + rng.normal(0, 12, (RES, RES, 3)).repeat(ss, 0).repeat(ss, 1)
+    fine = np.where(inside[..., None], fg, bg)
+    photo = fine.reshape(RES, ss, RES, ss, 3).mean((1, 3))
+    return np.clip(photo, 0, 255).round().astype(np.uint8), _disc(RES / 2, RES / 2, r)
+
+
+@pytest.mark.parametrize("off_px", [-1.2, 1.2])
+def test_matting_puts_a_boundary_a_pixel_off_back_where_the_colours_say(off_px):
+    """GrabCut's boundary sits a pixel in or out where the rim's colours meet like ones: the matted mask's edge
+    follows the photo's pixel coverage instead."""
+    pytest.importorskip("pymatting")
+    from codesign.data.automask import matte_edges
+
+    photo, exact = _antialiased_disc_photo(60.3)
+    off = _disc(RES / 2, RES / 2, 60.3 + off_px)
+    before = int((off ^ exact).sum())
+    matted = matte_edges(photo, off)
+    assert matted.dtype == bool and matted.shape == exact.shape
+    assert before > 300  # a whole ring of ~380 pixels wrong
+    assert int((matted ^ exact).sum()) < 0.15 * before
+    assert int((matte_edges(photo, exact) ^ exact).sum()) < 0.15 * before  # and a right boundary stays put
+
+
+def test_matting_leaves_masks_with_nothing_to_decide_alone():
+    pytest.importorskip("pymatting")
+    from codesign.data.automask import matte_edges
+
+    photo, _ = _antialiased_disc_photo(40.0)
+    empty, full = np.zeros((RES, RES), bool), np.ones((RES, RES), bool)
+    assert not matte_edges(photo, empty).any() and matte_edges(photo, full).all()

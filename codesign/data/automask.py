@@ -18,6 +18,11 @@ on its own mask is charged for every pixel its mask has wrong. Silhouettes of on
    farther than ``band`` px inside it "surely object", farther than ``band`` px outside "surely background",
    and in between GrabCut decides from the photo's colours (starting from the seeded mask). The result follows
    the photo's edges and agrees with the other photos.
+4. **Matting the edge** (:func:`matte_edges`). GrabCut's smoothness term pulls a boundary a pixel in where the
+   object's rim is coloured like what lies behind it (the can's grey rim on a grey table). Closed-form matting
+   (Levin et al. 2008, :func:`pymatting.estimate_alpha_cf`) in a ``band``-px trimap about the boundary gives
+   each edge pixel its coverage from the colours of its neighbourhood; a pixel is the object's where the
+   coverage exceeds one half (its centre is covered), as a renderer's mask or a careful hand would mark it.
 
 On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px, ~9900
 object pixels a photo) the pixels wrong against the renderer's exact masks fall from 257 to 156 a photo on
@@ -34,7 +39,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["project_opencv", "grabcut_mask", "carve_hull", "auto_masks", "HULL_DILATE"]
+__all__ = ["project_opencv", "grabcut_mask", "carve_hull", "matte_edges", "auto_masks", "HULL_DILATE"]
 
 HULL_DILATE = 0.06
 """Growth of the projected points' convex hull (fraction of max(H, W)) marked "probably object"."""
@@ -45,6 +50,7 @@ _MAX_VOXELS = 2_000_000  # ... or coarser, so the grid stays this small
 _BAND_PX = 3  # half-width of the trimap's undecided band about the carved hull's projection (5 inside: worse)
 _SEED_PX = 1  # a seed point marks its pixel and the pixels this near it "surely object" (0: worse)
 _MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its seeded mask
+_MATTE_BAND_PX = 3  # matting's undecided band: this many px either side of the boundary (2, 4: worse)
 
 
 def project_opencv(K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +168,49 @@ def carve_hull(masks: Sequence[np.ndarray], K: np.ndarray, dist: Sequence[float]
     return pts[carved < min_views].astype(np.float64), side * float(K[0, 0]) / dmed
 
 
+def matte_edges(image: np.ndarray, mask: np.ndarray, *, band: int = _MATTE_BAND_PX, threshold: float = 0.5,
+                sure_object: np.ndarray | None = None, sure_background: np.ndarray | None = None) -> np.ndarray:
+    """``mask`` (H, W) bool with its boundary re-decided by closed-form matting (module doc, step 4).
+
+    Pixels farther than ``band`` px inside the mask stay the object's, farther than ``band`` px outside stay
+    background; in between, a pixel is the object's where its estimated coverage exceeds ``threshold``. A mask
+    that is empty, fills the frame or leaves no undecided band comes back unchanged.
+
+    Args:
+        image: (H, W, 3) uint8 RGB.
+        mask: (H, W) bool, e.g. GrabCut's.
+        sure_object, sure_background: optional (H, W) bool pixels decided already (the carved hull's trimap):
+            matting neither drops the first nor takes in the second, so a like-coloured patch of background
+            that the other photos carved away stays out.
+    """
+    import cv2
+    from pymatting import estimate_alpha_cf
+
+    if not mask.any() or mask.all():
+        return mask
+    m8 = mask.astype(np.uint8)
+    se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
+    trimap = np.full(mask.shape, 0.5)
+    trimap[cv2.erode(m8, se) > 0] = 1.0
+    trimap[cv2.dilate(m8, se) == 0] = 0.0
+    if sure_object is not None:
+        trimap[sure_object & mask] = 1.0
+    if sure_background is not None:
+        trimap[sure_background & ~mask] = 0.0
+    if not ((trimap == 1.0).any() and (trimap == 0.0).any()):
+        return mask
+    ys, xs = np.nonzero(trimap > 0)  # matte the object's neighbourhood only (seconds → tens of milliseconds)
+    pad = 2 * band + 2
+    y0, x0 = max(int(ys.min()) - pad, 0), max(int(xs.min()) - pad, 0)
+    y1, x1 = int(ys.max()) + pad + 1, int(xs.max()) + pad + 1
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float64) / 255.0
+    alpha = estimate_alpha_cf(crop, trimap[y0:y1, x0:x1])
+    out = mask.copy()
+    undecided = trimap[y0:y1, x0:x1] == 0.5
+    out[y0:y1, x0:x1][undecided] = alpha[undecided] > threshold
+    return out
+
+
 def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Sequence[float], w2c: np.ndarray,
                near_points: np.ndarray, object_points: Callable[[list[np.ndarray]], np.ndarray],
                box: Callable[[np.ndarray], np.ndarray], *, progress: Callable = iter) -> list[np.ndarray]:
@@ -211,6 +260,8 @@ def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Seq
         trimap = np.where(masks[k], cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
         trimap[cv2.erode(proj, band) > 0] = cv2.GC_FGD
         trimap[cv2.dilate(proj, band) == 0] = cv2.GC_BGD
-        snapped = _grabcut(load_image(k), trimap, 5)
-        out.append(masks[k] if snapped is None else snapped)
+        image = load_image(k)
+        snapped = _grabcut(image, trimap, 5)
+        out.append(matte_edges(image, masks[k] if snapped is None else snapped,
+                               sure_object=trimap == cv2.GC_FGD, sure_background=trimap == cv2.GC_BGD))
     return out
