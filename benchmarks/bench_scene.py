@@ -12,7 +12,10 @@
    masked/transforms.json`` (object-only, the automatic masks), ``--max-seconds`` (300) each, every 8th view
    held out, no video; reports the held-out whole-image PSNR / SSIM of the first and the object PSNR of the
    second (``--also-downscale 2``: the whole scene once more at half resolution, scored at that resolution).
-3. no subcommand: both.
+3. ``masks``: the automatic masks against the renderer's exact ones (``truemask/``, the same photos and poses):
+   wrong pixels a photo, IoU, and the held-out *reference ceiling* (:func:`mask_stats`); ``train`` adds them and
+   the object-only field re-scored on the exact held-out masks.
+4. no subcommand: capture and train.
 
 ``capture --defects``: the photos carry a real camera's defects (JPEG at quality 90, each photo's exposure off by
 up to +-2 %, a 0.5 px blur). ``train --refine-poses``: the whole scene once more with ``codesign train
@@ -165,13 +168,82 @@ def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]
                       if ln.removeprefix("[codesign] ").startswith(("scene box", "scene model", "depth at", "held-out"))]}
 
 
+def mask_stats(work: Path, heldout_every: int = 8) -> dict:
+    """The automatic masks (``masked/``) against the renderer's exact ones (``truemask/``): wrong pixels a photo
+    (extra + missed), IoU, and on the held-out views the *reference ceiling*: the PSNR between the references
+    the two sets of masks make (each photo composited over black by its mask) over the pixels the object PSNR
+    scores (the automatic mask dilated 2 px). A field scored on the automatic held-out masks can reach at most
+    about this figure however well it models the object."""
+    meta = json.loads((work / "truemask" / "transforms.json").read_text())
+    extra, missed, ious, mse = [], [], [], []
+    for i, fr in enumerate(meta["frames"]):
+        stem = Path(fr["file_path"]).stem
+        exact = np.asarray(Image.open(work / "truemask" / "masks" / f"{stem}.png")) > 127
+        auto = np.asarray(Image.open(work / "masked" / "masks" / f"{stem}.png")) > 127
+        extra.append(int((auto & ~exact).sum()))
+        missed.append(int((exact & ~auto).sum()))
+        ious.append(float((auto & exact).sum() / max(1, (auto | exact).sum())))
+        if i % heldout_every == 0:
+            photo = np.asarray(Image.open(work / "truemask" / fr["file_path"]), dtype=np.float64)[..., :3] / 255.0
+            a = np.pad(auto, 2)
+            scored = np.zeros_like(auto)
+            for dy in range(5):  # 5 x 5 max filter: evaluation's mask_dilate = 2
+                for dx in range(5):
+                    scored |= a[dy:dy + auto.shape[0], dx:dx + auto.shape[1]]
+            diff = photo * (auto != exact)[..., None]
+            mse.append(float((diff[scored] ** 2).mean()))
+    psnr = [float(-10.0 * np.log10(max(m, 1e-10))) for m in mse]
+    return {"photos": len(ious), "wrong_px_mean": float(np.mean(extra) + np.mean(missed)),
+            "extra_px_mean": float(np.mean(extra)), "missed_px_mean": float(np.mean(missed)),
+            "iou_median": float(np.median(ious)), "iou_min": float(min(ious)),
+            "heldout_reference_ceiling_psnr_db": float(np.mean(psnr)), "heldout_reference_ceiling_per_view": psnr}
+
+
+def _rescore(run: Path, data: Path, copy: Path) -> dict:
+    """``codesign evaluate`` of a copy of ``run`` pointed at ``data`` (the same photos and poses, other masks)."""
+    if copy.exists():
+        shutil.rmtree(copy)
+    shutil.copytree(run, copy)
+    state = json.loads((copy / "run.json").read_text())
+    state["stages"]["dataset"] = str(data.resolve())
+    (copy / "run.json").write_text(json.dumps(state, indent=2) + "\n")
+    cmd = [sys.executable, "-m", "codesign.cli", "evaluate", str(copy), "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"codesign evaluate failed ({res.returncode}): {res.stderr[-2000:]}")
+    ev = json.loads((copy / "metrics.json").read_text())["evaluate"]
+    return {"command": f"codesign evaluate {copy} (run.json's dataset -> {data})", "psnr_object": ev["psnr_object"],
+            "psnr_full": ev["psnr_full"], "ssim": ev["ssim"]}
+
+
+def _object_run(work: Path, args: argparse.Namespace) -> dict:
+    """The object-only field on the automatic masks, scored on them and on the exact ones, with the masks' figures."""
+    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, ["--no-video"])
+    print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
+    obj["masks"] = mask_stats(work)
+    obj["scored_on_exact_masks"] = _rescore(work / "run_object", work / "truemask" / "transforms.json",
+                                            work / "run_object_on_truemask")
+    print(f"  the same field scored on the exact held-out masks: {obj['scored_on_exact_masks']['psnr_object']:.2f} dB; "
+          f"the automatic masks' reference ceiling {obj['masks']['heldout_reference_ceiling_psnr_db']:.2f} dB", flush=True)
+    if args.exact_too:
+        ex = _train(work / "truemask" / "transforms.json", work / "run_object_truemask", args.max_seconds, args.threads,
+                    ["--no-video"])
+        print(f"object only (exact masks): held-out object PSNR {ex['psnr_object']:.2f} dB", flush=True)
+        obj["trained_on_exact_masks"] = ex
+    return obj
+
+
 def train(args: argparse.Namespace) -> dict:
     work = args.work
+    extra: dict = {}
+    if args.no_whole:
+        obj = _object_run(work, args)
+        return {"object_only": obj, "goals": {"object_only_psnr_object_db": 26.0},
+                "met": {"object_only": obj["psnr_object"] >= 26.0}}
     whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"],
                    args.steps)
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
-    extra = {}
     if args.refine_poses:
         r = _train(work / "nomask" / "transforms.json", work / "run_whole_refine", args.max_seconds, args.threads,
                    ["--no-video", "--refine-poses"], args.steps)
@@ -186,8 +258,7 @@ def train(args: argparse.Namespace) -> dict:
         extra["whole_scene_refine_poses"] = r
     if args.no_object:
         return {"whole_scene": whole, **extra}
-    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, ["--no-video"])
-    print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
+    obj = _object_run(work, args)
     for f in args.also_downscale:
         r = _train(work / "nomask" / "transforms.json", work / f"run_whole_ds{f}", args.max_seconds, args.threads,
                    ["--no-video", "--downscale", str(f)])
@@ -221,8 +292,11 @@ def main() -> int:
     ap.add_argument("--refine-poses", action="store_true",
                     help="train: the whole scene once more with --refine-poses (against the structure-from-motion poses)")
     ap.add_argument("--no-object", action="store_true", help="train: skip the object-only run")
+    ap.add_argument("--no-whole", action="store_true", help="train: the object-only run alone (automatic masks)")
+    ap.add_argument("--exact-too", action="store_true",
+                    help="train: the object-only field once more on the renderer's exact masks (truemask/)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
-    ap.add_argument("part", nargs="?", choices=["capture", "train", "all"], default="all")
+    ap.add_argument("part", nargs="?", choices=["capture", "masks", "train", "all"], default="all")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
 
@@ -235,6 +309,12 @@ def main() -> int:
         (args.work / "capture.json").write_text(json.dumps(result["capture"], indent=2) + "\n")
     elif (args.work / "capture.json").is_file():
         result["capture"] = json.loads((args.work / "capture.json").read_text())
+    if args.part == "masks":
+        result["masks"] = mask_stats(args.work)
+        print(f"automatic masks: {result['masks']['wrong_px_mean']:.1f} wrong px a photo "
+              f"({result['masks']['extra_px_mean']:.1f} extra + {result['masks']['missed_px_mean']:.1f} missed), "
+              f"IoU min {result['masks']['iou_min']:.3f}, held-out reference ceiling "
+              f"{result['masks']['heldout_reference_ceiling_psnr_db']:.2f} dB", flush=True)
     if args.part in ("train", "all"):
         result.update(train(args))
     if args.out is not None:
