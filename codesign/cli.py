@@ -66,7 +66,7 @@ def _root(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks."
     _STATE["debug"] = debug
 
 
-def _overrides(seed=None, mesh=None, estimator=None, sets=None, **sections) -> dict:
+def _overrides(seed=None, mesh=None, estimator=None, sets=None, **sections):
     """``--set`` items, then the named options over them (a named option wins for its key)."""
     ov: dict[str, dict] = {}
     if seed is not None:
@@ -80,7 +80,9 @@ def _overrides(seed=None, mesh=None, estimator=None, sets=None, **sections) -> d
         cli_paths["mesh"] = mesh
     if estimator is not None:
         cli_paths["estimator"] = estimator
-    return {"overrides": merge_overrides(parse_set(sets), ov), "cli_paths": cli_paths}
+    from codesign.pipeline import SceneOverrides
+
+    return SceneOverrides(merge_overrides(parse_set(sets), ov), cli_paths)
 
 
 @app.command(epilog=_keys_epilog(_SCENE_TABLES))
@@ -110,7 +112,7 @@ def optimize(
     ov = _overrides(seed, mesh, estimator, set_, optimize={"preset": preset, "steps": steps, "refine_object_pose": refine_object_pose},
                     train={"max_seconds": train_seconds}, crosscheck={"enabled": crosscheck})
     report = pipeline.run_optimize(scene, out=out, base_checkpoint=base, sweep=sweep, resume=resume, force=force,
-                                   quiet=quiet, overrides=pipeline.SceneOverrides(ov["overrides"], ov["cli_paths"]))
+                                   quiet=quiet, overrides=ov)
     typer.echo(f"report: {report}")
 
 
@@ -162,7 +164,7 @@ def train(
                                                    "downscale": downscale, "scene_model": scene_model,
                                                    "refine_poses": refine_poses},
                     views={"count": views})
-    path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, video=video, **ov)
+    path = pipeline.run_train(source, out=out, resume=resume, force=force, quiet=quiet, video=video, overrides=ov)
     typer.echo(f"metrics: {path}")
 
 
@@ -205,7 +207,7 @@ def synth(
     """Mesh → posed views (transforms.json with masks and depth) and scene frames (frames.json)."""
     from codesign import pipeline
 
-    path = pipeline.run_synth(scene, out=out, force=force, quiet=quiet, **_overrides(seed, mesh, None, set_))
+    path = pipeline.run_synth(scene, out=out, force=force, quiet=quiet, overrides=_overrides(seed, mesh, None, set_))
     typer.echo(f"dataset: {path}")
 
 

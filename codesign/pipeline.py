@@ -127,7 +127,7 @@ CLI_PATHS = ("mesh", "estimator")
 
 @dataclass(frozen=True)
 class SceneOverrides:
-    """What the command line changes in a scene file, for :func:`run_optimize` (``--set`` and the named options)."""
+    """What the command line changes in a scene file, for the ``run_*`` commands (``--set`` and the named options)."""
 
     tables: dict[str, dict[str, Any]] = field(default_factory=dict)
     """``{table: {key: value}}`` over the scene file's tables (``{"optimize": {"steps": 7}}``)."""
@@ -143,6 +143,11 @@ class SceneOverrides:
             raise ValueError(f"SceneOverrides: paths may name only {', '.join(CLI_PATHS)}, got {', '.join(unknown)}")
 
 
+def _scene_overrides(overrides: SceneOverrides | dict | None) -> SceneOverrides:
+    """A plain ``{table: {key: value}}`` dict (or None) as :class:`SceneOverrides` with no paths."""
+    return overrides if isinstance(overrides, SceneOverrides) else SceneOverrides(tables=dict(overrides or {}))
+
+
 def run_optimize(
     scene_path: str | Path, *, out: str | Path, base_checkpoint: Path | None = None, sweep: bool = False,
     resume: bool = False, force: bool = False, quiet: bool = False, overrides: SceneOverrides | dict | None = None,
@@ -153,8 +158,7 @@ def run_optimize(
     ``tables`` alone (``{table: {key: value}}``, as :func:`codesign.sweep.run_trial` passes them).
     """
     t_all = time.perf_counter()
-    if not isinstance(overrides, SceneOverrides):
-        overrides = SceneOverrides(tables=dict(overrides or {}))
+    overrides = _scene_overrides(overrides)
     # Validate everything (scene, mesh, estimator, frames) before touching --out.
     scene = load_scene(scene_path, overrides.tables, overrides.paths)
     estimator = load_scene_estimator(scene)
@@ -216,7 +220,7 @@ def run_optimize(
 
 
 def run_train(source: str | Path, *, out: str | Path, resume: bool = False, force: bool = False, quiet: bool = False,
-              video: bool | None = None, overrides: dict | None = None, cli_paths: dict | None = None) -> Path:
+              video: bool | None = None, overrides: SceneOverrides | dict | None = None) -> Path:
     """``codesign train``: base field on a scene's synthesised views or a dataset; writes metrics.json.
 
     What the field models is :func:`codesign.base_field.resolve_scene_model`'s choice (``train.scene_model``:
@@ -229,7 +233,8 @@ def run_train(source: str | Path, *, out: str | Path, resume: bool = False, forc
     and the base field trained at them (:mod:`codesign.stages.capture_poses`: ``pose.*`` metrics, held-out scores
     after test-time pose optimisation, ``checkpoints/transforms.json`` and ``checkpoints/pose_confidence.json``).
     """
-    scene, ds = source_dataset(Path(source), overrides, cli_paths, quiet)
+    overrides = _scene_overrides(overrides)
+    scene, ds = source_dataset(Path(source), overrides.tables, overrides.paths, quiet)
     if ds is not None and ds.depths is None and scene.cfg.train.depth_prior_weight > 0:
         raise InputError(f"train.depth_prior_weight = {scene.cfg.train.depth_prior_weight:g} needs views with depth "
                          f"maps; {source} has none")
@@ -347,13 +352,14 @@ def run_crosscheck(run_dir: str | Path, *, spp: int | None = None, quiet: bool =
     return mfile
 
 
-def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False, overrides: dict | None = None,
-              cli_paths: dict | None = None, quiet: bool = False) -> Path:
+def run_synth(scene_path: str | Path, *, out: str | Path, force: bool = False,
+              overrides: SceneOverrides | dict | None = None, quiet: bool = False) -> Path:
     """``codesign synth``: the scene's views as a transforms.json dataset and its frames as frames.json."""
     from codesign.data.blender import write_transforms
     from codesign.data.frames import save_frames
 
-    scene = load_scene(scene_path, overrides, cli_paths, need_estimator=False)
+    overrides = _scene_overrides(overrides)
+    scene = load_scene(scene_path, overrides.tables, overrides.paths, need_estimator=False)
     run = RunFolder.open(out, force=force)
     ds = scene_views(scene, progress=not quiet)
     path = write_transforms(ds, run.path / "views")

@@ -26,8 +26,11 @@ on its own mask is charged for every pixel its mask has wrong. Silhouettes of on
 
 On the 64-photo room benchmark (``benchmarks/bench_scene.py capture``: the YCB can on a table, 256 px, ~9900
 object pixels a photo) the pixels wrong against the renderer's exact masks fall from 257 to 156 a photo on
-average (worst photo's IoU 0.897 -> 0.966), and the object-only field trained 300 s on them from 21.7 to 23.8 dB
-held-out object PSNR (26.3 on the exact masks); see ``benchmarks/figures/automask.json``.
+average with steps 1-3 (worst photo's IoU 0.897 -> 0.966; ``benchmarks/figures/automask.json``) and to 112 with
+step 4 (IoU 0.972; 145 -> 115 on a second capture). The object-only field trained 300 s on them scores 23.8 ->
+24.4 dB held-out object PSNR on the automatic held-out masks, 26.3 on the exact masks
+(``benchmarks/figures/automask_matting.json``). What is left is mostly the can's bottom rim against the table,
+missed in every photo alike, so no photo can restore it.
 
 Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
 gives them; points are NumPy (M, 3).
