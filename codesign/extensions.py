@@ -12,6 +12,10 @@ build directory, so that no checkout's path makes ninja rebuild it). ``make`` (t
 them before its timer starts, saying so (:func:`load_grid_ext` with ``announce``). If the compiler or ninja is
 missing or a build fails, the loader warns once and returns ``None``, and the field or renderer falls back to
 its pure-PyTorch path.
+
+``python -m codesign.extensions`` also imports pymatting once where it is installed (the ``sfm`` extra's
+closed-form matting, :mod:`codesign.data.automask`): numba compiles its kernels on that first import (~45 s on a
+2-core CPU) and caches them, so the compile happens at install and not in a user's first ``--auto-masks`` run.
 """
 
 from __future__ import annotations
@@ -187,3 +191,13 @@ if __name__ == "__main__":  # ``python -m codesign.extensions``: build (or find)
                                (load_render_ext, render_ext_error, "render")):
         mod = load_it(announce=say)
         say(f"C++ {what} kernel: {'ready' if mod is not None else 'unavailable, pure-PyTorch fallback: ' + str(err())}")
+    import importlib.util
+    import time
+
+    if importlib.util.find_spec("pymatting") is not None:  # the sfm extra's matting (codesign.data.automask)
+        # numba compiles pymatting's kernels on its first import (~45 s here) and caches them beside its sources:
+        # done at install, not in a user's first photos2dataset --auto-masks (or in each fresh CI run's tests).
+        t0 = time.perf_counter()
+        import pymatting  # noqa: F401
+
+        say(f"pymatting's numba kernels: ready ({time.perf_counter() - t0:.0f} s)")
