@@ -66,8 +66,6 @@ from codesign.scoring import (
     save_images,
     score_frames,
 )
-from codesign.scoring import frames_tensors as _frames_tensors  # noqa: F401 (benchmarks)
-from codesign.scoring import targets as _targets  # noqa: F401 (benchmarks)
 from codesign.stages.bake import BakeStage
 from codesign.stages.base import BaseStage
 from codesign.stages.codesign import (
