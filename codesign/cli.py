@@ -236,7 +236,9 @@ def photos2dataset(
     matcher: Annotated[str, typer.Option("--matcher", help="exhaustive | sequential (video frames)")] = "exhaustive",
     camera: Annotated[str, typer.Option("--camera", help="PINHOLE | OPENCV (shared by all images)")] = "OPENCV",
     masks: Annotated[Optional[Path], typer.Option("--masks", help="Folder of object masks (same file names).")] = None,
-    auto_masks: Annotated[bool, typer.Option("--auto-masks", help="Estimate object masks (GrabCut from sparse points).")] = False,
+    auto_masks: Annotated[bool, typer.Option(
+        "--auto-masks",
+        help="Estimate object masks (GrabCut from sparse points, made to agree across the photos, edges matted).")] = False,
     force: Force = False,
 ) -> None:
     """Structure from motion (pycolmap) → transforms.json and LLFF poses_bounds.npy."""

@@ -37,8 +37,9 @@ its largest side.
 
 Automatic masks (``auto_masks=True``, :mod:`codesign.data.automask`): GrabCut in each photo from the projected
 points near the focus point, then again from the points those masks vote the object's (each one "surely object"),
-then made consistent across the photos: a voxel hull of the object carved by the masks, and each mask snapped
-to its photo's edges within 3 px of the hull's projection. They fail when few sparse points land on the object,
+then made consistent across the photos: a voxel hull of the object carved by the masks, each mask snapped
+to its photo's edges within 3 px of the hull's projection, and its edge re-decided by closed-form matting
+(:func:`~codesign.data.automask.matte_edges`). They fail when few sparse points land on the object,
 e.g. small or textureless objects in low-resolution photos.
 
 :func:`render_textured_room` synthesises the check scene: a textured mesh inside a room whose floor, walls
@@ -335,7 +336,8 @@ def build_dataset(
         matcher: ``"exhaustive"`` or ``"sequential"`` (the next ``_OVERLAP`` images in name order).
         camera_model: ``"PINHOLE"`` or ``"OPENCV"``, one camera shared by all photos.
         mask_dir: folder of object masks with the photos' file stems (white = object).
-        auto_masks: estimate masks with :func:`grabcut_mask` (ignored when ``mask_dir`` is given).
+        auto_masks: estimate masks (:func:`codesign.data.automask.auto_masks`: GrabCut, made consistent across
+            the photos, edges matted; ignored when ``mask_dir`` is given).
         verbose: print stage lines to stderr (and progress bars).
 
     Raises:
