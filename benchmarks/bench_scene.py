@@ -174,6 +174,8 @@ def mask_stats(work: Path, heldout_every: int = 8) -> dict:
     the two sets of masks make (each photo composited over black by its mask) over the pixels the object PSNR
     scores (the automatic mask dilated 2 px). A field scored on the automatic held-out masks can reach at most
     about this figure however well it models the object."""
+    from scipy.ndimage import binary_dilation
+
     meta = json.loads((work / "truemask" / "transforms.json").read_text())
     extra, missed, ious, mse = [], [], [], []
     for i, fr in enumerate(meta["frames"]):
@@ -185,11 +187,7 @@ def mask_stats(work: Path, heldout_every: int = 8) -> dict:
         ious.append(float((auto & exact).sum() / max(1, (auto | exact).sum())))
         if i % heldout_every == 0:
             photo = np.asarray(Image.open(work / "truemask" / fr["file_path"]), dtype=np.float64)[..., :3] / 255.0
-            a = np.pad(auto, 2)
-            scored = np.zeros_like(auto)
-            for dy in range(5):  # 5 x 5 max filter: evaluation's mask_dilate = 2
-                for dx in range(5):
-                    scored |= a[dy:dy + auto.shape[0], dx:dx + auto.shape[1]]
+            scored = binary_dilation(auto, np.ones((5, 5), bool))  # evaluation's mask_dilate = 2 (a 5 x 5 max)
             diff = photo * (auto != exact)[..., None]
             mse.append(float((diff[scored] ** 2).mean()))
     psnr = [float(-10.0 * np.log10(max(m, 1e-10))) for m in mse]

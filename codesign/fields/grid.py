@@ -220,11 +220,7 @@ class GridEncoding(nn.Module):
         levels: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
-        if n_levels < 1 or n_features < 1 or base_res < 1 or finest_res < base_res:
-            raise ValueError(
-                f"GridEncoding: need n_levels, n_features, base_res >= 1 and finest_res >= base_res, got "
-                f"{n_levels}, {n_features}, {base_res}, {finest_res}"
-            )
+        GridSpec(n_levels, n_features, base_res, finest_res, log2_table_size, backend)  # validates the layout
         res, sizes, hashed = _level_layout(n_levels, base_res, finest_res, log2_table_size)
         first, stop = (0, n_levels) if levels is None else (int(levels[0]), int(levels[1]))
         if not 0 <= first < stop <= n_levels:
