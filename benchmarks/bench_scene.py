@@ -168,6 +168,11 @@ def _train(data: Path, out: Path, seconds: float, threads: int, extra: list[str]
                       if ln.removeprefix("[codesign] ").startswith(("scene box", "scene model", "depth at", "held-out"))]}
 
 
+def _sets(args: argparse.Namespace) -> list[str]:
+    """``--set KEY=VALUE`` options passed on to every ``codesign train`` run."""
+    return [x for kv in args.sets for x in ("--set", kv)]
+
+
 def mask_stats(work: Path, heldout_every: int = 8) -> dict:
     """The automatic masks (``masked/``) against the renderer's exact ones (``truemask/``): wrong pixels a photo
     (extra + missed), IoU, and on the held-out views the *reference ceiling*: the PSNR between the references
@@ -216,7 +221,7 @@ def _rescore(run: Path, data: Path, copy: Path) -> dict:
 
 def _object_run(work: Path, args: argparse.Namespace) -> dict:
     """The object-only field on the automatic masks, scored on them and on the exact ones, with the masks' figures."""
-    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, ["--no-video"])
+    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, [*_sets(args), "--no-video"])
     print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
     obj["masks"] = mask_stats(work)
     obj["scored_on_exact_masks"] = _rescore(work / "run_object", work / "truemask" / "transforms.json",
@@ -225,7 +230,7 @@ def _object_run(work: Path, args: argparse.Namespace) -> dict:
           f"the automatic masks' reference ceiling {obj['masks']['heldout_reference_ceiling_psnr_db']:.2f} dB", flush=True)
     if args.exact_too:
         ex = _train(work / "truemask" / "transforms.json", work / "run_object_truemask", args.max_seconds, args.threads,
-                    ["--no-video"])
+                    [*_sets(args), "--no-video"])
         print(f"object only (exact masks): held-out object PSNR {ex['psnr_object']:.2f} dB", flush=True)
         obj["trained_on_exact_masks"] = ex
     return obj
@@ -238,13 +243,13 @@ def train(args: argparse.Namespace) -> dict:
         obj = _object_run(work, args)
         return {"object_only": obj, "goals": {"object_only_psnr_object_db": 26.0},
                 "met": {"object_only": obj["psnr_object"] >= 26.0}}
-    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, ["--no-video"],
+    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, [*_sets(args), "--no-video"],
                    args.steps)
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
     if args.refine_poses:
         r = _train(work / "nomask" / "transforms.json", work / "run_whole_refine", args.max_seconds, args.threads,
-                   ["--no-video", "--refine-poses"], args.steps)
+                   [*_sets(args), "--no-video", "--refine-poses"], args.steps)
         m = json.loads((work / "run_whole_refine" / "metrics.json").read_text())
         r["pose"] = {k: m["pose"][k] for k in ("mean_correction_deg", "max_correction_deg", "mean_correction_m",
                                                "frame_drift_deg", "steps")}
@@ -259,7 +264,7 @@ def train(args: argparse.Namespace) -> dict:
     obj = _object_run(work, args)
     for f in args.also_downscale:
         r = _train(work / "nomask" / "transforms.json", work / f"run_whole_ds{f}", args.max_seconds, args.threads,
-                   ["--no-video", "--downscale", str(f)])
+                   [*_sets(args), "--no-video", "--downscale", str(f)])
         print(f"whole scene at --downscale {f}: held-out whole-image PSNR {r['psnr_full']:.2f} dB", flush=True)
         extra[f"whole_scene_downscale_{f}"] = r
     return {"whole_scene": whole, "object_only": obj, **extra,
@@ -293,6 +298,8 @@ def main() -> int:
     ap.add_argument("--no-whole", action="store_true", help="train: the object-only run alone (automatic masks)")
     ap.add_argument("--exact-too", action="store_true",
                     help="train: the object-only field once more on the renderer's exact masks (truemask/)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="train: pass --set KEY=VALUE to every codesign train run (e.g. train.mask_edge_px=1)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("part", nargs="?", choices=["capture", "masks", "train", "all"], default="all")
     args = ap.parse_args()
