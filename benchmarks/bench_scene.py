@@ -221,7 +221,8 @@ def _rescore(run: Path, data: Path, copy: Path) -> dict:
 
 def _object_run(work: Path, args: argparse.Namespace) -> dict:
     """The object-only field on the automatic masks, scored on them and on the exact ones, with the masks' figures."""
-    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads, [*_sets(args), "--no-video"])
+    obj = _train(work / "masked" / "transforms.json", work / "run_object", args.max_seconds, args.threads,
+                 [*_sets(args), "--no-video"])
     print(f"object only (automatic masks): held-out object PSNR {obj['psnr_object']:.2f} dB", flush=True)
     obj["masks"] = mask_stats(work)
     obj["scored_on_exact_masks"] = _rescore(work / "run_object", work / "truemask" / "transforms.json",
@@ -243,8 +244,8 @@ def train(args: argparse.Namespace) -> dict:
         obj = _object_run(work, args)
         return {"object_only": obj, "goals": {"object_only_psnr_object_db": 26.0},
                 "met": {"object_only": obj["psnr_object"] >= 26.0}}
-    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads, [*_sets(args), "--no-video"],
-                   args.steps)
+    whole = _train(work / "nomask" / "transforms.json", work / "run_whole", args.max_seconds, args.threads,
+                   [*_sets(args), "--no-video"], args.steps)
     print(f"whole scene (no masks): held-out whole-image PSNR {whole['psnr_full']:.2f} dB, SSIM {whole['ssim']:.3f}",
           flush=True)
     if args.refine_poses:
@@ -299,7 +300,7 @@ def main() -> int:
     ap.add_argument("--exact-too", action="store_true",
                     help="train: the object-only field once more on the renderer's exact masks (truemask/)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                    help="train: pass --set KEY=VALUE to every codesign train run (e.g. train.mask_edge_px=1)")
+                    help="train: pass --set KEY=VALUE to every codesign train run (e.g. train.random_background=false)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("part", nargs="?", choices=["capture", "masks", "train", "all"], default="all")
     args = ap.parse_args()

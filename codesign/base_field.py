@@ -323,8 +323,7 @@ def train_settings_from_config(tc: TrainCfg, seed: int, whole: bool) -> dict[str
     return dict(
         schedule=TrainSchedule(steps=tc.steps or None, max_seconds=tc.max_seconds or None, lr=tc.lr or None, seed=seed),
         sampling=RaySettings(batch_rays=batch_rays, n_samples=n_samples, n_importance=tc.n_importance,
-                         pixel_jitter=tc.pixel_jitter, random_background=tc.random_background,
-                             mask_edge_px=tc.mask_edge_px),
+                         pixel_jitter=tc.pixel_jitter, random_background=tc.random_background),
         losses=LossSettings(appearance_embedding=tc.appearance_embedding, depth_prior_weight=tc.depth_prior_weight,
                             distortion_weight=tc.distortion_weight if whole else 0.0,
                             sfm_depth_weight=tc.sfm_depth_weight if whole else 0.0),

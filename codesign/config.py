@@ -246,11 +246,6 @@ class TrainCfg:
     random_background: Bool = True
     """Composite each training ray (and its target pixel, through the mask) over a random colour, so a wrong
     opacity always costs colour error (default scene, 1500 steps: held-out object PSNR 28.14 → 28.46 dB)."""
-    mask_edge_px: Int = Field(0, ge=0, le=16)
-    """Object-only training: draw no ray within this many pixels of a view's mask boundary, so masks a pixel or two
-    off along the object's edge (``photos2dataset --auto-masks`` where the rim has the colour of what lies behind
-    it) teach the field neither a colour nor an opacity there; the other views, which see that part of the
-    object inside their masks, decide it. 0: every pixel (exact masks)."""
     pixel_jitter: Bool = False
     """Cast each training ray through a random point of its pixel instead of its centre. The field then learns
     the views blurred by the pixel (its expectation over the jitter): for photos, with ``eval_supersample = 1``."""

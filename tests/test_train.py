@@ -11,8 +11,8 @@ from torch import nn
 
 from codesign.io import atomic_write_json, atomic_write_text, load_checkpoint, save_checkpoint
 from codesign.optim.callbacks import HistoryCallback, LoggingCallback
-from codesign.optim.train import (OccupancySettings, RaySettings, TrainOutput, TrainSchedule, mask_edge_band,
-                                  train_field, train_settings)
+from codesign.optim.train import (OccupancySettings, RaySettings, TrainOutput, TrainSchedule, train_field,
+                                  train_settings)
 from codesign.render import RenderSettings, render_image
 from tests._toy_scene import VoxelField, sphere_dataset
 
@@ -280,41 +280,6 @@ def test_pixel_jitter_casts_each_ray_through_a_random_point_of_its_own_pixel(dat
             assert 0.25 < float(off.std(0).min()) < 0.33  # uniform over the pixel (std 1/sqrt(12) = 0.29)
         else:
             torch.testing.assert_close(off, torch.full_like(off, 0.5), atol=1e-3, rtol=0)
-
-
-def test_mask_edge_band_is_the_ring_either_side_of_the_boundary():
-    m = torch.zeros(1, 10, 10)
-    m[0, 3:7, 3:7] = 1.0  # a 4 x 4 square
-    band = mask_edge_band(m, 1)[0]
-    ring = torch.zeros(10, 10, dtype=torch.bool)
-    ring[2:8, 2:8] = True  # one pixel out ...
-    ring[4:6, 4:6] = False  # ... and one pixel in
-    assert torch.equal(band, ring)
-    assert not mask_edge_band(m, 0).any()
-    assert not mask_edge_band(torch.ones(2, 5, 5), 2).any()  # nothing to be near: no boundary
-    with pytest.raises(ValueError, match="px must be >= 0"):
-        mask_edge_band(m, -1)
-
-
-def test_mask_edge_px_draws_no_ray_near_a_mask_boundary(data):
-    """Training rays never come from within ``mask_edge_px`` of a view's mask boundary, and do come from both
-    sides of it beyond that."""
-    train, _ = data
-    band = mask_edge_band(train.masks, 2)
-    drawn = []
-
-    def observe(batch, out):
-        drawn.append(band[batch["view_idx"], batch["pixels"][:, 1], batch["pixels"][:, 0]])
-        drawn.append(batch["mask"])
-        return out["rgb"].sum() * 0.0
-
-    train_field(VoxelField(res=8), train, **train_settings(steps=3, mask_edge_px=2, extra_losses=(observe,), **SMALL))
-    in_band, masks = torch.cat(drawn[0::2]), torch.cat(drawn[1::2])
-    assert not in_band.any()
-    assert (masks > 0.5).any() and (masks < 0.5).any()
-    drawn.clear()
-    train_field(VoxelField(res=8), train, **train_settings(steps=3, extra_losses=(observe,), **SMALL))
-    assert torch.cat(drawn[0::2]).any()  # without it, the edges are drawn as any pixel
 
 
 def test_random_background_pins_the_opacity_of_a_black_object_on_black():

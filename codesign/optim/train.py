@@ -105,25 +105,6 @@ class RaySettings:
     """Object-only mode (masks): composite every ray over a random colour, and the target pixel over the same
     colour (``rgb + (1 - mask) (bg' - bg)``: exact for binary and coverage masks), so a wrong opacity always
     costs colour error (over the dataset's black, a dark rim can be half transparent for free)."""
-    mask_edge_px: int = 0
-    """Object-only mode (masks): draw no ray within this many pixels of a view's mask boundary (either side), so a
-    mask that is a pixel or two off along the object's edge, as automatic masks are where the object's rim has
-    the colour of what lies behind it, teaches the field neither a colour nor an opacity there
-    (:func:`mask_edge_band`). 0: every pixel is drawn."""
-
-
-def mask_edge_band(masks: Tensor, px: int) -> Tensor:
-    """(N, H, W) bool: the pixels within ``px`` pixels (Chebyshev distance) of the boundary of ``masks > 0.5``
-    (N, H, W), on either side; all False for ``px`` 0."""
-    if px < 0:
-        raise ValueError(f"mask_edge_band: px must be >= 0, got {px}")
-    m = (masks > 0.5).to(torch.float32)[:, None]
-    if px == 0:
-        return torch.zeros(masks.shape, dtype=torch.bool, device=masks.device)
-    k = 2 * int(px) + 1
-    grown = F.max_pool2d(m, k, stride=1, padding=int(px))
-    shrunk = 1.0 - F.max_pool2d(1.0 - m, k, stride=1, padding=int(px))
-    return (grown > shrunk)[:, 0]
 
 
 @dataclass(frozen=True)
@@ -357,13 +338,6 @@ def train_field(
     lr = float(schedule.lr if schedule.lr is not None else getattr(field, "default_lr", 1e-2))
 
     rays = {k: v.to(device) for k, v in dataset_rays(dataset).items()}
-    # RaySettings.mask_edge_px: the masks' edges are not drawn (object-only mode; a whole scene keeps every ray,
-    # which its keypoint indices address)
-    if sampling.mask_edge_px and dataset.masks is not None and getattr(field, "contraction", None) is None:
-        off_edge = ~mask_edge_band(dataset.masks.to(device), int(sampling.mask_edge_px)).reshape(-1)
-        if not bool(off_edge.any()):
-            raise ValueError(f"train_field: mask_edge_px={sampling.mask_edge_px} leaves no pixel to train on")
-        rays = {k: v[off_edge] for k, v in rays.items()}
     P = rays["origins"].shape[0]
     view_axes = dataset.c2w[:, :3, 2].to(device=device, dtype=torch.float32)  # camera +z per view (world)
     has_mask = "mask" in rays
