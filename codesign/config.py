@@ -296,8 +296,8 @@ class TrainCfg:
     targets and the grid's levels opening coarse to fine, BARF-style) for poses several degrees off."""
     refine_poses_steps: Int = Field(0, ge=0)
     """Steps of the joint field + pose training of ``refine_poses`` (at least 4). 0: the recipe's own, 300 for
-    ``sharp`` (its poses move for the second half only, at most about 0.5 deg at 3e-4: enough for structure from
-    motion's errors, and exact poses drift more the longer it runs) and 1500 for ``staged``."""
+    ``sharp`` (its poses move for the second half only, at most about 0.1 deg per axis at 3e-4 decaying to 3e-6;
+    exact poses drift more the longer it runs) and 1500 for ``staged``."""
     refine_poses_lr: Float = Field(0.0, ge=0)
     """Starting pose learning rate of that training (decays a hundredfold; Adam moves each camera's twist by about
     this much per step, radians about the scene's centre, whatever the gradient's size). 0: the recipe's own,
@@ -305,7 +305,9 @@ class TrainCfg:
     (``benchmarks/bench_refine_exact.py``), ``sharp`` at 3e-4 moves exact poses 0.03 deg in 300 steps and 0.07 deg
     in 1500, and takes cameras 3.27 deg off to 3.20 / 3.01 deg (``benchmarks/figures/refine_sharp*.json``);
     ``staged`` at 1e-3 moved exact poses 0.9-1.1 deg and took the 3.27 deg to 2.9 in 300 steps
-    (``refine_exact_lr1e-3.json``, ``refine_noise2_lr1e-3.json``)."""
+    (``refine_exact_lr1e-3.json``, ``refine_noise2_lr1e-3.json``). ``sharp`` moves each camera by a fraction of its
+    budget whatever its error: exact poses by 0.03 deg (the YCB can, whose lid pins the spin, alike), poses 0.49 deg
+    off to 0.45 deg (``refine_sharp_budget_s20.json``); it does not correct errors larger than its budget."""
     depth_prior_weight: Float = Field(0.0, ge=0)
     """Weight of a scale- and shift-invariant depth loss (one least-squares scale and shift of the views' depth
     maps per image and batch, on the object's pixels): synthesised or monocular depth as a prior on the shape;

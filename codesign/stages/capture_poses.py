@@ -25,6 +25,8 @@ from motion gives them: the field fits the given poses for the first half of the
 (``refine_sharp_exact_1500.json``), where ``staged`` moved them 0.9-1.1 deg in 300
 (``refine_exact_lr1e-3.json``); but from cameras turned 3.27 deg it gets only to 3.20 (300 steps) and 3.01 deg
 (1500; ``refine_sharp_noise2*.json``), where ``staged`` got to 2.9 deg in 300 (``refine_noise2_lr1e-3.json``).
+``sharp``'s moves are set by its learning-rate budget (about 0.1 deg per axis), not by how far a camera is off:
+cameras 0.49 deg off end 0.45 deg off (``refine_sharp_budget_s20.json``).
 A training camera turned 10 deg about its own axis is named poorly explained rather than corrected (tested
 on 12 views at 32 px); one orbited 10 deg about the object, whose image changes far less, is not.
 
