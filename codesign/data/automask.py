@@ -29,8 +29,10 @@ object pixels a photo) the pixels wrong against the renderer's exact masks fall 
 average with steps 1-3 (worst photo's IoU 0.897 -> 0.966; ``benchmarks/figures/automask.json``) and to 112 with
 step 4 (IoU 0.972; 145 -> 115 on a second capture). The object-only field trained 300 s on them scores 23.8 ->
 24.4 dB held-out object PSNR on the automatic held-out masks, 26.3 on the exact masks
-(``benchmarks/figures/automask_matting.json``). What is left is mostly the can's bottom rim against the table,
-missed in every photo alike, so no photo can restore it.
+(``benchmarks/figures/automask_matting.json``). What was left there is mostly the can's bottom rim against the
+table, missed in every photo alike, so no photo can restore it. A third capture's masks are 128.6 px wrong a
+photo, more of it extra pixels (79.0) than missed ones (49.6, 37 of them at the bottom), and 0.5
+is the best coverage threshold for them (0.4 / 0.6 / 0.7: 140 / 129 / 139; ``automask_edge_s20.json``).
 
 Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
 gives them; points are NumPy (M, 3).
