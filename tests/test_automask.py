@@ -177,3 +177,22 @@ def test_matting_leaves_masks_with_nothing_to_decide_alone():
     photo, _ = _antialiased_disc_photo(40.0)
     empty, full = np.zeros((RES, RES), bool), np.ones((RES, RES), bool)
     assert not matte_edges(photo, empty).any() and matte_edges(photo, full).all()
+
+
+def test_auto_masks_of_large_photos_are_segmented_downscaled_and_come_back_full_size_in_place():
+    """Photos larger than ``work_size`` (a phone's) are segmented and carved on area-downscaled copies with the camera
+    scaled to them; the masks come back at the photos' size and in place (within a fraction of a pixel)."""
+    w2c = _cameras()
+    _, exact, surface = _photos(w2c)
+    imgs = []
+    for e in exact:  # a red sphere on blue: GrabCut's own errors stay small
+        img = np.empty(e.shape + (3,), np.uint8)
+        img[:], img[e] = (40, 60, 200), (210, 40, 40)
+        imgs.append(img)
+    masks = auto_masks(lambda k: imgs[k], K, NODIST, w2c, surface, lambda first: surface, lambda pts: BOX,
+                       work_size=RES // 4)  # segmented at 64 px
+    assert all(m.shape == (RES, RES) and m.dtype == bool for m in masks)
+    for m, e in zip(masks, exact):
+        assert (m & e).sum() / (m | e).sum() > 0.9
+        shift = np.argwhere(m).mean(0) - np.argwhere(e).mean(0)
+        assert np.abs(shift).max() < 0.75, shift

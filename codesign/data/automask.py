@@ -34,6 +34,17 @@ table, missed in every photo alike, so no photo can restore it. A third capture'
 photo, more of it extra pixels (79.0) than missed ones (49.6, 37 of them at the bottom), and 0.5
 is the best coverage threshold for them (0.4 / 0.6 / 0.7: 140 / 129 / 139; ``automask_edge_s20.json``).
 
+**Large photos.** GrabCut's cost grows with the pixel count (one call: 2.5 s on a 1024 px photo here, 79 s on
+a 4096 px one; three calls a photo), and the pixel-sized constants above were set on 256 px photos. Photos whose
+longest side exceeds :data:`WORK_SIZE` therefore go through steps 1-3 on an area-downscaled copy (the camera
+scaled with it), and the snapped mask is upsampled smoothly to the photo's size. Step 4 is left out there: on
+the room capture at 1024 px (64 photos), matting the downscaled masks or the upsampled ones added wrong pixels
+(2464 or 2034 a photo, against 1733 without). That capture's masks take 96 s and are 1730 px wrong a photo
+(1345 extra, 385 missed), against 503 s and 3167 (3140 extra) when made at full size, and the object-only field
+trained on them at ``--downscale 4`` scores 26.4 dB held-out object PSNR on the exact masks, against 24.0; at
+4096 px (the same photos upsampled, 16 MP) they take 159 s and 1.9 GB of memory
+(``benchmarks/figures/automask_large.json``).
+
 Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
 gives them; points are NumPy (M, 3).
 """
@@ -44,7 +55,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["project_opencv", "grabcut_mask", "carve_hull", "matte_edges", "auto_masks", "HULL_DILATE"]
+__all__ = ["project_opencv", "grabcut_mask", "carve_hull", "matte_edges", "auto_masks", "HULL_DILATE", "WORK_SIZE"]
 
 HULL_DILATE = 0.06
 """Growth of the projected points' convex hull (fraction of max(H, W)) marked "probably object"."""
@@ -56,6 +67,10 @@ _BAND_PX = 3  # half-width of the trimap's undecided band about the carved hull'
 _SEED_PX = 1  # a seed point marks its pixel and the pixels this near it "surely object" (0: worse)
 _MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its seeded mask
 _MATTE_BAND_PX = 3  # matting's undecided band: this many px either side of the boundary (2, 4: worse)
+WORK_SIZE = 512
+"""Longest side (px) at which :func:`auto_masks` segments and carves: larger photos (a phone's 12 MP) are segmented
+on an area-downscaled copy and the masks upsampled (module doc, "Large photos"; at 1024 px, 512 gave 1733 wrong
+pixels a photo, 256 gave 3969; ``automask_large.json``)."""
 
 
 def project_opencv(K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +233,8 @@ def matte_edges(image: np.ndarray, mask: np.ndarray, *, band: int = _MATTE_BAND_
 
 def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Sequence[float], w2c: np.ndarray,
                near_points: np.ndarray, object_points: Callable[[list[np.ndarray]], np.ndarray],
-               box: Callable[[np.ndarray], np.ndarray], *, progress: Callable = iter) -> list[np.ndarray]:
+               box: Callable[[np.ndarray], np.ndarray], *, progress: Callable = iter,
+               work_size: int = WORK_SIZE) -> list[np.ndarray]:
     """Masks for posed photos, consistent across them (see the module doc).
 
     Args:
@@ -228,6 +244,8 @@ def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Seq
         object_points: first masks -> the sparse points that lie on the object (voted by the masks).
         box: object points -> the object's (2, 3) box, the carving grid's extent.
         progress: wraps each pass's view loop (a progress bar).
+        work_size: photos whose longest side exceeds this are segmented and carved downscaled to this size, their
+            masks upsampled to the photos' (module doc, "Large photos").
 
     Returns:
         N (H, W) bool masks: the first GrabCut's alone where too few object points are found to carve.
@@ -235,38 +253,64 @@ def auto_masks(load_image: Callable[[int], np.ndarray], K: np.ndarray, dist: Seq
     import cv2
 
     n_views = len(w2c)
+    h_full, w_full = load_image(0).shape[:2]
+    scale = min(1.0, float(work_size) / max(h_full, w_full))
+    if scale < 1.0:  # steps 1-3 on area-downscaled copies, the camera scaled with them
+        w_work, h_work = max(1, round(w_full * scale)), max(1, round(h_full * scale))
+        sx, sy = w_work / w_full, h_work / h_full
+        K_work = np.array(K, dtype=np.float64)
+        K_work[0, 0], K_work[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+        K_work[0, 2], K_work[1, 2] = K[0, 2] * sx, K[1, 2] * sy  # pixel corners at integers (COLMAP's, _pixels')
+
+        def shrink(image: np.ndarray) -> np.ndarray:
+            return cv2.resize(image, (w_work, h_work), interpolation=cv2.INTER_AREA)
+
+        def full(m: np.ndarray) -> np.ndarray:
+            return cv2.resize(m.astype(np.uint8), (w_full, h_full), interpolation=cv2.INTER_NEAREST) > 0
+    else:
+        K_work = K
+
+        def shrink(image: np.ndarray) -> np.ndarray:
+            return image
+
+        def full(m: np.ndarray) -> np.ndarray:
+            return m
 
     def segment_all(points: np.ndarray, seed: bool) -> list[np.ndarray]:
         out = []
         for k in progress(range(n_views)):
-            uv, z = project_opencv(K, dist, w2c[k], points)
-            out.append(grabcut_mask(load_image(k), uv[z > 0], seed_points=seed))
+            uv, z = project_opencv(K_work, dist, w2c[k], points)
+            out.append(grabcut_mask(shrink(load_image(k)), uv[z > 0], seed_points=seed))
         return out
 
     first = segment_all(near_points, False)
-    obj = object_points(first)
+    obj = object_points([full(m) for m in first])
     if len(obj) < 4:
-        return first
+        return [full(m) for m in first]
     masks = segment_all(obj, True)
-    hull, footprint = carve_hull(masks, K, dist, w2c, box(obj))
+    hull, footprint = carve_hull(masks, K_work, dist, w2c, box(obj))
     band = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _BAND_PX + 1, 2 * _BAND_PX + 1))
     r = max(1, int(np.ceil(footprint)))  # closes the gaps between the projected voxel centres
     close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     out = []
     for k in progress(range(n_views)):
         h, w = masks[k].shape
-        u, v, ok = _pixels(*project_opencv(K, dist, w2c[k], hull), h, w)
+        u, v, ok = _pixels(*project_opencv(K_work, dist, w2c[k], hull), h, w)
         proj = np.zeros((h, w), np.uint8)
         proj[v[ok], u[ok]] = 1
         proj = cv2.morphologyEx(proj, cv2.MORPH_CLOSE, close)
         if int(proj.sum()) < _MIN_HULL_PX:
-            out.append(masks[k])
+            out.append(full(masks[k]))
             continue
         trimap = np.where(masks[k], cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
         trimap[cv2.erode(proj, band) > 0] = cv2.GC_FGD
         trimap[cv2.dilate(proj, band) == 0] = cv2.GC_BGD
         image = load_image(k)
-        snapped = _grabcut(image, trimap, 5)
-        out.append(matte_edges(image, masks[k] if snapped is None else snapped,
-                               sure_object=trimap == cv2.GC_FGD, sure_background=trimap == cv2.GC_BGD))
+        snapped = _grabcut(shrink(image), trimap, 5)
+        snapped = masks[k] if snapped is None else snapped
+        if scale < 1.0:  # the edge as segmented downscaled, upsampled smoothly (matting it there adds errors)
+            out.append(cv2.resize(snapped.astype(np.float32), (w_full, h_full), interpolation=cv2.INTER_LINEAR) > 0.5)
+        else:
+            out.append(matte_edges(image, snapped, sure_object=trimap == cv2.GC_FGD,
+                                   sure_background=trimap == cv2.GC_BGD))
     return out

@@ -39,8 +39,10 @@ Automatic masks (``auto_masks=True``, :mod:`codesign.data.automask`): GrabCut in
 points near the focus point, then again from the points those masks vote the object's (each one "surely object"),
 then made consistent across the photos: a voxel hull of the object carved by the masks, each mask snapped
 to its photo's edges within 3 px of the hull's projection, and its edge re-decided by closed-form matting
-(:func:`~codesign.data.automask.matte_edges`). They fail when few sparse points land on the object,
-e.g. small or textureless objects in low-resolution photos.
+(:func:`~codesign.data.automask.matte_edges`). Photos larger than 512 px are segmented on downscaled copies
+and the masks upsampled (:data:`~codesign.data.automask.WORK_SIZE`: a phone's 12 MP photos in minutes, not
+hours). They fail when few sparse points land on the object, e.g. small or textureless objects in
+low-resolution photos.
 
 :func:`render_textured_room` synthesises the check scene: a textured mesh inside a room whose floor, walls
 and ceiling carry photos (so SIFT has static texture to match), with exact poses and object masks.
