@@ -17,6 +17,9 @@
    the object-only field re-scored on the exact held-out masks.
 4. no subcommand: capture and train.
 
+``capture --supersample S``: each photo rendered at S times ``--res`` and box-filtered down, so its edge pixels
+blend object and room as a camera's do (the renderer's are either); the exact masks are the coverage above one half.
+
 ``capture --defects``: the photos carry a real camera's defects (JPEG at quality 90, each photo's exposure off by
 up to +-2 %, a 0.5 px blur). ``train --refine-poses``: the whole scene once more with ``codesign train
 --refine-poses``, whose held-out PSNR issue 21 asks to be at least that of the same training at the
@@ -90,8 +93,14 @@ def capture(args: argparse.Namespace) -> dict:
     photos.mkdir(parents=True)
     t0 = time.perf_counter()
     room = Room(half_size=args.room_half_size, table_height=args.table_height, table_half_size=args.table_half_size)
-    ds = render_textured_room(mesh, count=args.count, resolution=(args.res, args.res), distance=args.distance,
-                              seed=args.seed, room=room)
+    ss = int(args.supersample)
+    ds = render_textured_room(mesh, count=args.count, resolution=(args.res * ss, args.res * ss),
+                              distance=args.distance, seed=args.seed, room=room)
+    if ss > 1:  # a camera's pixels integrate their area: box-filter the render down (exact masks: coverage > 1/2)
+        import torch.nn.functional as F
+
+        ds.images = F.avg_pool2d(ds.images.permute(0, 3, 1, 2), ss).permute(0, 2, 3, 1).contiguous()
+        ds.masks = (F.avg_pool2d(ds.masks[:, None], ss)[:, 0] > 0.5).float()
     rng = np.random.default_rng(args.seed)
     for name, img in zip(ds.names, ds.images.numpy()):
         photo = Image.fromarray((img * 255.0).round().astype(np.uint8))
@@ -135,7 +144,7 @@ def capture(args: argparse.Namespace) -> dict:
         ious.append(float((auto & exact[stem]).sum() / max(1, (auto | exact[stem]).sum())))
     (true / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"automatic masks against the exact ones: IoU median {np.median(ious):.3f}, min {min(ious):.3f}", flush=True)
-    return {"mesh": mesh_name, "count": args.count, "res": args.res, "distance": args.distance,
+    return {"mesh": mesh_name, "count": args.count, "res": args.res, "supersample": ss, "distance": args.distance,
             "room_half_size": args.room_half_size, "table_height": args.table_height,
             "table_half_size": args.table_half_size,
             "defects": ({"jpeg_quality": JPEG_QUALITY, "exposure_pm": EXPOSURE, "blur_sigma_px": BLUR_PX}
@@ -279,6 +288,8 @@ def main() -> int:
                     help="folder for the photos, the datasets and the runs")
     ap.add_argument("--count", type=int, default=64)
     ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--supersample", type=int, default=1,
+                    help="capture: render at S x --res and box-filter down, so edge pixels blend as a camera's do")
     ap.add_argument("--distance", type=float, default=0.3)
     ap.add_argument("--room-half-size", type=float, default=0.6)
     ap.add_argument("--table-height", type=float, default=0.35)
