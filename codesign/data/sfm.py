@@ -69,7 +69,7 @@ import numpy as np
 import torch
 import trimesh
 
-from codesign.data.automask import auto_masks as consistent_masks, grabcut_mask, project_opencv
+from codesign.data.automask import WORK_SIZE, auto_masks as consistent_masks, grabcut_mask, project_opencv
 from codesign.data.procedural import material_image
 from codesign.io import atomic_write_bytes, encode_png
 from codesign.data.llff import write_poses_bounds
@@ -498,6 +498,9 @@ def _write(rec, src: Path, names: list[str], staging: Path, camera_model: Camera
             with Image.open(src / registered[k]) as img:
                 return np.asarray(img.convert("RGB"))
 
+        if max(w, h) > WORK_SIZE:
+            _log(f"automatic masks: the {w}x{h} photos are segmented downscaled to {WORK_SIZE} px (longest side), "
+                 "the masks upsampled", verbose)
         masks = consistent_masks(load, Kcv, dist, w2c_cv, xyz[radius_pts],
                                  lambda first: xyz[object_points(first)], lambda pts: padded(*object_box(pts)),
                                  progress=lambda it: tqdm(it, desc="auto masks (GrabCut)", disable=not verbose,
