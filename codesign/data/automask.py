@@ -39,11 +39,11 @@ a 4096 px one; three calls a photo), and the pixel-sized constants above were se
 longest side exceeds :data:`WORK_SIZE` therefore go through steps 1-3 on an area-downscaled copy (the camera
 scaled with it), and the snapped mask is upsampled smoothly to the photo's size. Step 4 is left out there: on
 the room capture at 1024 px (64 photos), matting the downscaled masks or the upsampled ones added wrong pixels
-(2464 or 2034 a photo, against 1733 without). That capture's masks take 96 s and are 1730 px wrong a photo
-(1345 extra, 385 missed), against 503 s and 3167 (3140 extra) when made at full size, and the object-only field
-trained on them at ``--downscale 4`` scores 26.4 dB held-out object PSNR on the exact masks, against 24.0; at
-4096 px (the same photos upsampled, 16 MP) they take 159 s and 1.9 GB of memory
-(``benchmarks/figures/automask_large.json``).
+(2464 or 2034 a photo, against 1733 without; these three before a fix of the scaled camera). That capture's
+masks take 96 s and are 1730 px wrong a photo (1345 extra, 385 missed), against 503 s and 3167 (3140 extra)
+when made at full size, and the object-only field trained on them at ``--downscale 4`` scores 26.4 dB
+held-out object PSNR on the exact masks, against 24.0; at 4096 px (the same photos upsampled, 16 MP) they
+take 159 s and 1.9 GB of memory (``benchmarks/figures/automask_large.json``).
 
 Cameras here are OpenCV's (``K`` 3x3, ``dist`` = k1, k2, p1, p2, world-to-camera ``w2c`` 4x4), as COLMAP
 gives them; points are NumPy (M, 3).
@@ -69,8 +69,8 @@ _MIN_HULL_PX = 16  # a photo where the hull covers fewer pixels keeps its seeded
 _MATTE_BAND_PX = 3  # matting's undecided band: this many px either side of the boundary (2, 4: worse)
 WORK_SIZE = 512
 """Longest side (px) at which :func:`auto_masks` segments and carves: larger photos (a phone's 12 MP) are segmented
-on an area-downscaled copy and the masks upsampled (module doc, "Large photos"; at 1024 px, 512 gave 1733 wrong
-pixels a photo, 256 gave 3969; ``automask_large.json``)."""
+on an area-downscaled copy and the masks upsampled (module doc, "Large photos"; at 1024 px, 512 gave 1730 wrong
+pixels a photo, 256 gave 3969 before a fix of the scaled camera; ``automask_large.json``)."""
 
 
 def project_opencv(K: np.ndarray, dist: Sequence[float], w2c: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
